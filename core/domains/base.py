@@ -1,0 +1,135 @@
+"""The interface every benchmark domain implements.
+
+A domain is a vectorised simulator of an MDP over a batch of states. Arrays are always laid out
+batch-first: ``states`` is ``(n, S)`` float64, ``actions`` is ``(n,)`` int64 holding indices into
+:attr:`Domain.action_values` (``(A, U)`` float64, the real vectors used for distances).
+
+Episodes end in an absorbing *terminal* state (a failure or a goal). :mod:`core.rollout` freezes a
+terminal state and stops stepping it; the domain itself only says which states are terminal and
+what a step from a live state does. A single system is a batch of one: there is exactly one
+dynamics implementation per domain.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import ClassVar
+
+import numpy as np
+
+__all__ = ["Domain", "check_states", "check_actions"]
+
+
+class Domain(ABC):
+    """Abstract base of the benchmark domains.
+
+    Subclasses set the class attributes and implement the abstract methods. Instances hold only
+    immutable parameters: they are safe to share between threads and processes.
+    """
+
+    #: registry name, e.g. ``"mountain_car"``
+    name: ClassVar[str]
+    #: one name per state dimension, ``len == S``
+    state_names: ClassVar[tuple[str, ...]]
+    #: one name per action, ``len == A``
+    action_names: ClassVar[tuple[str, ...]]
+    #: query length K of the paper (steps per TPQ trajectory)
+    K: ClassVar[int]
+    #: evaluation horizon T (steps per episode)
+    T: ClassVar[int]
+    #: seconds of simulated time per step (used for real-time replay)
+    dt: ClassVar[float]
+
+    # ---- sizes -------------------------------------------------------------------------------
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_names)
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+    @property
+    def n_features(self) -> int:
+        return int(self.features(np.zeros((1, self.state_dim))).shape[1])
+
+    @property
+    def theta_shape(self) -> tuple[int, int]:
+        """Shape ``(A, F)`` of a softmax policy's parameters."""
+        return (self.n_actions, self.n_features)
+
+    # ---- constants ---------------------------------------------------------------------------
+    @property
+    @abstractmethod
+    def action_values(self) -> np.ndarray:
+        """``(A, U)`` float64: the real vector of each action (for trajectory distances)."""
+
+    @property
+    @abstractmethod
+    def state_scale(self) -> np.ndarray:
+        """``(S,)`` float64: per-dimension scale so that position and velocity count alike."""
+
+    @property
+    @abstractmethod
+    def target_theta(self) -> np.ndarray:
+        """``(A, F)`` float64: the hand-designed target policy θ* as softmax parameters."""
+
+    # ---- dynamics ----------------------------------------------------------------------------
+    @abstractmethod
+    def features(self, states: np.ndarray) -> np.ndarray:
+        """φ(s): ``states (n, S)`` -> ``(n, F)`` float64."""
+
+    @abstractmethod
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One step from live states: ``states (n, S)``, ``actions (n,)`` int -> ``(n, S)``."""
+
+    @abstractmethod
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        """``states (n, S)`` -> ``(n,)`` bool: absorbing (failed or goal reached)."""
+
+    @abstractmethod
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        """Reward of a step from live ``states (n, S)`` to ``next_states (n, S)`` -> ``(n,)``.
+
+        Used ONLY for evaluation, never shown to the learner.
+        """
+
+    def terminal_reward(self, states: np.ndarray) -> np.ndarray:
+        """Reward of each step spent in an absorbing state, ``(n, S)`` -> ``(n,)``."""
+        return np.zeros(len(states))
+
+    @abstractmethod
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` episode start states from P0 -> ``(n, S)``."""
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` TPQ start states from P̂0 -> ``(n, S)``. Defaults to P0."""
+        return self.sample_start(n, rng)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+def check_states(domain: Domain, states: np.ndarray, what: str = "states") -> np.ndarray:
+    """Return ``states`` as a C-contiguous ``(n, S)`` float64 array or raise ``ValueError``."""
+    arr = np.asarray(states, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != domain.state_dim:
+        raise ValueError(
+            f"{what} for {domain.name} must have shape (n, {domain.state_dim}), got {arr.shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        bad = arr[~np.all(np.isfinite(arr), axis=1)][0]
+        raise ValueError(f"{what} for {domain.name} must be finite, got {bad.tolist()}")
+    return np.ascontiguousarray(arr)
+
+
+def check_actions(domain: Domain, actions: np.ndarray, n: int) -> np.ndarray:
+    """Return ``actions`` as an ``(n,)`` int64 array of valid action indices or raise."""
+    arr = np.asarray(actions)
+    if arr.shape != (n,) or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"actions for {domain.name} must be ({n},) integers, got {arr.shape} {arr.dtype}")
+    if n and (arr.min() < 0 or arr.max() >= domain.n_actions):
+        raise ValueError(
+            f"actions for {domain.name} must lie in 0..{domain.n_actions - 1}, got {arr.min()}..{arr.max()}"
+        )
+    return arr.astype(np.int64, copy=False)

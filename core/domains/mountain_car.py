@@ -1,0 +1,96 @@
+"""Mountain Car with two actions (Moore 1990; Sutton & Barto 2018, §10.1).
+
+Dynamics follow Gymnasium's ``classic_control/mountain_car.py`` with its force 0.001 and gravity
+0.0025, restricted to the paper's two actions (push left, push right; Gymnasium's 0 and 2).
+
+=====  ========  ===============  ==========
+index  name      bounds           unit
+=====  ========  ===============  ==========
+0      x         [-1.2, 0.6]      position
+1      v         [-0.07, 0.07]    per step
+=====  ========  ===============  ==========
+
+- Actions: ``push_left`` (a = -1), ``push_right`` (a = +1).
+- Step: v <- clip(v + 0.001 a - 0.0025 cos 3x, ±0.07); x <- clip(x + v, -1.2, 0.6) with the new
+  v; at the left wall with v < 0, v <- 0.
+- Episode ends (absorbing) at the goal x >= 0.5. Reward -1 per step until then, 0 after.
+- P0: x ~ U[-0.6, -0.4], v = 0. P̂0 (query starts): uniform over the whole box, so queries
+  cover every part of the valley.
+- Features (8, ours): (x, v, x², x³, xv, x²v, x³v, v²) on normalised x̃ = (x + 0.3)/0.9 and
+  ṽ = v/0.07, both in [-1, 1].
+- Target θ*: push in the direction of v, a softmax with weight difference 10 on ṽ.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.domains.base import Domain
+
+__all__ = ["MountainCar"]
+
+
+@dataclass(frozen=True)
+class MountainCar(Domain):
+    force: float = 0.001
+    gravity: float = 0.0025
+    min_position: float = -1.2
+    max_position: float = 0.6
+    max_speed: float = 0.07
+    goal_position: float = 0.5
+    #: weight on ṽ of each action in the target policy (difference = 2 × this)
+    target_gain: float = 5.0
+
+    name = "mountain_car"
+    state_names = ("x", "v")
+    action_names = ("push_left", "push_right")
+    K = 10
+    T = 500
+    dt = 0.02  # Gymnasium renders at 30 fps; 0.02 s/step plays a 500-step episode in 10 s
+
+    @property
+    def action_values(self) -> np.ndarray:
+        return np.array([[-1.0], [1.0]])
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return np.array([0.9, self.max_speed])
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        theta = np.zeros((2, 8))
+        theta[0, 1] = -self.target_gain
+        theta[1, 1] = self.target_gain
+        return theta
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        x = (states[:, 0] + 0.3) / 0.9
+        v = states[:, 1] / self.max_speed
+        x2 = x * x
+        x3 = x2 * x
+        return np.stack([x, v, x2, x3, x * v, x2 * v, x3 * v, v * v], axis=1)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x = states[:, 0]
+        push = 2.0 * actions - 1.0  # action index 0 -> -1, 1 -> +1
+        v = np.clip(states[:, 1] + self.force * push - self.gravity * np.cos(3.0 * x),
+                    -self.max_speed, self.max_speed)
+        x = np.clip(x + v, self.min_position, self.max_position)
+        v = np.where((x <= self.min_position) & (v < 0.0), 0.0, v)
+        return np.stack([x, v], axis=1)
+
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        return states[:, 0] >= self.goal_position
+
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        return np.full(len(states), -1.0)
+
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return np.stack([rng.uniform(-0.6, -0.4, n), np.zeros(n)], axis=1)
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        x = rng.uniform(self.min_position, self.goal_position, n)
+        v = rng.uniform(-self.max_speed, self.max_speed, n)
+        return np.stack([x, v], axis=1)
