@@ -1,0 +1,38 @@
+"""The ``tpq`` command line: one sub-command per module, each exposing ``register(subparsers)``.
+
+A sub-command module adds its parser with ``set_defaults(func=...)``; ``func(args) -> int`` is the
+exit code. Bad values are reported by argparse-style errors naming the value (exit 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from importlib import import_module
+
+# each module defines register(subparsers); keep this list sorted
+_COMMAND_MODULES = (
+    "app.commands.bench",
+    "app.commands.domains",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tpq", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:  # bad values found after parsing: name them, exit 2 like argparse
+        parser.exit(2, f"tpq {args.command}: error: {exc}\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
