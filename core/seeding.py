@@ -1,0 +1,28 @@
+"""Deterministic random streams derived from one seed.
+
+Every random choice of a learning run (posterior resample number n, query selection number n,
+the automated expert's answer number n, evaluation) gets its own generator, derived from the
+run's seed, the step number and the purpose. A run restarted from stored answers therefore
+recomputes exactly what it computed before, and the web service, ``tpq run`` and
+``tpq experiment`` agree for the same seed.
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+
+__all__ = ["PURPOSES", "session_rng"]
+
+PURPOSES = ("posterior", "select", "expert", "evaluate", "replay")
+
+
+def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:
+    """The generator for ``purpose`` at ``step`` (number of answers so far) of run ``seed``."""
+    if purpose not in PURPOSES:
+        raise ValueError(f"unknown purpose {purpose!r}; expected one of {PURPOSES}")
+    if seed < 0 or step < 0:
+        raise ValueError(f"seed and step must be >= 0, got {seed}, {step}")
+    code = zlib.crc32(purpose.encode())
+    return np.random.default_rng(np.random.SeedSequence([int(seed), int(step), code]))
