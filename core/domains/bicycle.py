@@ -1,0 +1,207 @@
+"""Bicycle balancing (Randløv & Alstrøm 1998), with the actions and 20 features of LSPI.
+
+Dynamics are Randløv & Alstrøm's "Learning to drive a bicycle using reinforcement learning and
+shaping" (ICML 1998) as used by Lagoudakis & Parr's LSPI code (JMLR 2003); the heading update is
+the small-step form ψ̇ = sign(θ)·v/r_b of the back wheel's turn instead of tracking both tyre
+positions.
+
+=====  ======  =====================  ========================================
+index  name    bounds                 meaning
+=====  ======  =====================  ========================================
+0      ω       [-π/15, π/15] alive    tilt of the bicycle from vertical (rad)
+1      ω̇       unbounded              tilt rate (rad/s)
+2      θ       [-1.3963, 1.3963]      handlebar angle from neutral (rad)
+3      θ̇       unbounded              handlebar rate (rad/s)
+4      ψ       [-π, π)                heading (rad), wrapped
+=====  ======  =====================  ========================================
+
+- Actions, in the paper's order, as (T, d) = (handlebar torque N·m, rider displacement m):
+  (-1, 0), (1, 0), (0, -0.02), (0, 0.02), (0, 0).
+- Step (dt = 0.01 s): the rider's displacement is perturbed by w ~ U[-0.02, 0.02] m, drawn from
+  the ``rng`` passed to :meth:`Bicycle.step`; φ = ω + atan((d + w)/h);
+  ω̈ = (h M g sin φ − cos φ (I_dc σ̇ θ̇ + sign θ v² (M_d R (1/r_f + 1/r_b) + M h / r_CM))) / I_bike;
+  θ̈ = (T − I_dv σ̇ ω̇) / I_dl; semi-implicit Euler in the order ω̇, ω, θ̇, θ; clip |θ| ≤ 1.3963;
+  ψ += dt sign(θ) v / r_b with the radii of the step's start, as Randløv & Alstrøm move the back
+  tyre. Radii for θ ≠ 0: r_CM = √((l−c)² + l²/tan²θ), r_f = l/|sin θ|, r_b = l/|tan θ|; for
+  θ = 0 all are 9999999 (straight ahead).
+- The bicycle falls (absorbing) when |ω| > π/15. Reward (ours, in the paper's spirit): −|ω'|/(π/15)
+  per step, ω' the tilt after the step, so at most 1 in size while alive; the step that falls
+  adds −1000, more than any K = 300 step sum of the per-step penalty, so that within a query
+  falling never pays. 0 per step once fallen. Horizon T = 30000 steps (5 min of riding, paper).
+- P0: the upright bicycle, all zeros. P̂0 (query starts, ours): close to balanced, as the paper
+  asks: ω, ω̇, θ, θ̇ uniform in ±(π/150, 0.05, 0.05, 0.1), a tenth of the fall angle and rates
+  from which the target recovered in 4000 of 4000 draws (at ±0.1 it fell in 3 %, so such
+  queries would show two falls), and the heading uniform on [-π, π), which a 30000-step episode
+  can reach and which no balancing policy should care about.
+- Features (20, LSPI): 1, ω, ω̇, ω², ω̇², ωω̇, θ, θ̇, θ², θ̇², θθ̇, ωθ, ωθ², ω²θ, ψ, ψ², ψθ, ψ̂, ψ̂², ψ̂θ,
+  raw units, with ψ̂ = π − ψ, or −π − ψ when ψ > 0 (the angle measured from the other side).
+- Target θ*: steer into the fall, u = 30ω + 5ω̇ − 5θ − 0.5θ̇, as a softmax with logits
+  (−βu, +βu, 0, 0, 0), β = 10 (T = +1 is likelier when u > 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.domains.base import Domain, check_actions, check_states
+
+__all__ = ["Bicycle"]
+
+#: feature index of ω, ω̇, θ, θ̇ in :meth:`Bicycle.features`
+_LINEAR = (1, 2, 6, 7)
+
+
+@dataclass(frozen=True)
+class Bicycle(Domain):
+    speed: float = 10.0 / 3.6  # v, m/s
+    gravity: float = 9.82  # g, m/s²
+    d_cm: float = 0.3  # vertical distance of the rider's centre of mass above the bike's, m
+    c: float = 0.66  # horizontal distance front tyre contact to centre of mass, m
+    h: float = 0.94  # height of the centre of mass over the ground, m
+    mass_cycle: float = 15.0  # M_c, kg
+    mass_tyre: float = 1.7  # M_d, kg
+    mass_person: float = 60.0  # M_p, kg
+    tyre_radius: float = 0.34  # R, m
+    wheelbase: float = 1.11  # l, distance between the tyres' contact points, m
+    max_handlebar: float = 1.3963  # rad (80°)
+    fall_angle: float = np.pi / 15  # rad (12°)
+    noise: float = 0.02  # half-width of the rider's displacement noise w, m
+    fall_penalty: float = 1000.0
+    #: β of the target policy's logits (−βu, +βu, 0, 0, 0)
+    target_gain: float = 10.0
+    #: half-widths of P̂0 for ω, ω̇, θ, θ̇
+    query_box: tuple[float, float, float, float] = (np.pi / 150, 0.05, 0.05, 0.1)
+
+    name = "bicycle"
+    state_names = ("omega", "omega_dot", "theta", "theta_dot", "psi")
+    action_names = ("torque_left", "torque_right", "lean_left", "lean_right", "none")
+    K = 300
+    T = 30000
+    dt = 0.01
+
+    # ---- derived constants -------------------------------------------------------------------
+    @property
+    def mass(self) -> float:
+        """M = M_c + M_p, kg."""
+        return self.mass_cycle + self.mass_person
+
+    @property
+    def sigma_dot(self) -> float:
+        """σ̇ = v/R, angular velocity of the tyres, rad/s."""
+        return self.speed / self.tyre_radius
+
+    @property
+    def inertia_bike(self) -> float:
+        """I_bike = (13/3) M_c h² + M_p (h + d_CM)², kg·m²."""
+        return 13.0 / 3.0 * self.mass_cycle * self.h**2 + self.mass_person * (self.h + self.d_cm) ** 2
+
+    @property
+    def inertia_dc(self) -> float:
+        """I_dc = M_d R², a tyre about its axle, kg·m²."""
+        return self.mass_tyre * self.tyre_radius**2
+
+    @property
+    def inertia_dv(self) -> float:
+        """I_dv = (3/2) M_d R², kg·m²."""
+        return 1.5 * self.mass_tyre * self.tyre_radius**2
+
+    @property
+    def inertia_dl(self) -> float:
+        """I_dl = (1/2) M_d R², a tyre about its diameter, kg·m²."""
+        return 0.5 * self.mass_tyre * self.tyre_radius**2
+
+    # ---- constants ---------------------------------------------------------------------------
+    @property
+    def action_values(self) -> np.ndarray:
+        return np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -0.02], [0.0, 0.02], [0.0, 0.0]])
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        # Rounded 90th percentiles of |s_k − s_0| over K-step runs from P̂0, pooled over the
+        # target and the uniform-random policy: (0.22, 1.1, 1.2, 5.5, 0.8) measured, and ω's is
+        # the fall angle π/15 ≈ 0.21. The target alone moves each dimension about a tenth of
+        # this, in the same proportions, so the weighting holds for good and bad policies alike
+        # (tests/test_bicycle.py measures it again).
+        return np.array([0.2, 1.0, 1.0, 5.0, 1.0])
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        u = np.zeros(20)
+        u[list(_LINEAR)] = (30.0, 5.0, -5.0, -0.5)  # u = 30ω + 5ω̇ − 5θ − 0.5θ̇
+        theta = np.zeros((5, 20))
+        theta[0] = -self.target_gain * u
+        theta[1] = self.target_gain * u
+        return theta
+
+    # ---- dynamics ----------------------------------------------------------------------------
+    def radii(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Turning radii (r_CM, r_f, r_b) in m of the handlebar angles ``theta (n,)``.
+
+        Each ``(n,)``; 9999999 where θ = 0 (the formulas divide by tan θ).
+        """
+        l = self.wheelbase  # noqa: E741
+        straight = theta == 0.0
+        safe = np.where(straight, 1.0, theta)
+        tan = np.tan(safe)
+        r_cm = np.sqrt((l - self.c) ** 2 + l**2 / tan**2)
+        r_f = l / np.abs(np.sin(safe))
+        r_b = l / np.abs(tan)
+        big = 9999999.0
+        return (np.where(straight, big, r_cm), np.where(straight, big, r_f),
+                np.where(straight, big, r_b))
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        states = check_states(self, states)
+        w, wd, t, td, psi = states.T
+        psi_hat = np.where(psi > 0.0, -np.pi - psi, np.pi - psi)
+        return np.stack(
+            [np.ones(len(states)), w, wd, w * w, wd * wd, w * wd,
+             t, td, t * t, td * td, t * td, w * t, w * t * t, w * w * t,
+             psi, psi * psi, psi * t, psi_hat, psi_hat * psi_hat, psi_hat * t],
+            axis=1,
+        )
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        states = check_states(self, states)
+        actions = check_actions(self, actions, len(states))
+        omega, omega_d, theta, theta_d, psi = states.T
+        torque, disp = self.action_values[actions].T
+        w = rng.uniform(-self.noise, self.noise, len(states))
+        r_cm, r_f, r_b = self.radii(theta)
+        v = self.speed
+        sign = np.sign(theta)
+        phi = omega + np.arctan((disp + w) / self.h)
+        omega_dd = (
+            self.h * self.mass * self.gravity * np.sin(phi)
+            - np.cos(phi) * (self.inertia_dc * self.sigma_dot * theta_d
+                             + sign * v**2 * (self.mass_tyre * self.tyre_radius * (1.0 / r_f + 1.0 / r_b)
+                                              + self.mass * self.h / r_cm))
+        ) / self.inertia_bike
+        theta_dd = (torque - self.inertia_dv * self.sigma_dot * omega_d) / self.inertia_dl
+        # semi-implicit Euler: each position moves with its freshly updated rate
+        omega_d = omega_d + self.dt * omega_dd
+        omega = omega + self.dt * omega_d
+        theta_d = theta_d + self.dt * theta_dd
+        theta = np.clip(theta + self.dt * theta_d, -self.max_handlebar, self.max_handlebar)
+        psi = psi + self.dt * sign * v / r_b
+        psi = (psi + np.pi) % (2.0 * np.pi) - np.pi
+        return np.stack([omega, omega_d, theta, theta_d, psi], axis=1)
+
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        return np.abs(check_states(self, states)[:, 0]) > self.fall_angle
+
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        check_states(self, states)
+        tilt = np.abs(check_states(self, next_states, "next_states")[:, 0]) / self.fall_angle
+        return -tilt - self.fall_penalty * (tilt > 1.0)
+
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return np.zeros((n, 5))
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        box = np.asarray(self.query_box)
+        return np.concatenate(
+            [rng.uniform(-box, box, (n, 4)), rng.uniform(-np.pi, np.pi, (n, 1))], axis=1
+        )
