@@ -2,13 +2,29 @@
 
 θ has shape ``(A, F)``; a batch of policies is ``(P, A, F)``. Features are ``(n, F)`` or, for a
 batch of policies each with its own states, ``(P, n, F)``.
+
+The action axis is tiny (A = 2..5 in every domain). NumPy reduces a short *last* axis tens of
+times slower than it combines A whole slices (≈300 µs against ≈8 µs for a max over 10⁴ × 2), so
+:func:`softmax` and :func:`sample_actions` loop over the A slices of the action axis instead of
+calling ``max``/``sum``/``cumsum`` along it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["logits", "log_probs", "probs", "sample_actions", "score", "check_theta"]
+__all__ = [
+    "logits",
+    "log_probs",
+    "probs",
+    "softmax",
+    "sample_actions",
+    "score",
+    "check_theta",
+]
+
+# above this many actions the per-slice loops lose to NumPy's own reductions
+_SLICE_LOOP_MAX_A = 32
 
 
 def check_theta(theta: np.ndarray, shape: tuple[int, int], what: str = "theta") -> np.ndarray:
@@ -26,29 +42,77 @@ def logits(features: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return features @ np.swapaxes(theta, -1, -2)
 
 
+def _max_over(z: np.ndarray, axis: int) -> np.ndarray:
+    """``z.max(axis, keepdims=True)``, fast for a short axis."""
+    if z.shape[axis] > _SLICE_LOOP_MAX_A:
+        return z.max(axis=axis, keepdims=True)
+    zs = np.moveaxis(z, axis, 0)
+    m = zs[0].copy()
+    for j in range(1, len(zs)):
+        np.maximum(m, zs[j], out=m)
+    return np.expand_dims(m, axis)
+
+
+def _sum_over(z: np.ndarray, axis: int) -> np.ndarray:
+    """``z.sum(axis, keepdims=True)``, fast for a short axis."""
+    if z.shape[axis] > _SLICE_LOOP_MAX_A:
+        return z.sum(axis=axis, keepdims=True)
+    zs = np.moveaxis(z, axis, 0)
+    t = zs[0].copy()
+    for j in range(1, len(zs)):
+        t += zs[j]
+    return np.expand_dims(t, axis)
+
+
+def softmax(z: np.ndarray, axis: int = -1, out: np.ndarray | None = None) -> np.ndarray:
+    """exp(z) normalised along ``axis``, shifted by the maximum so large logits cannot overflow.
+
+    ``z`` any shape; the result has ``z``'s shape and is written to ``out`` when given (``out``
+    may be ``z`` itself).
+    """
+    z = np.asarray(z, dtype=np.float64)
+    out = np.subtract(z, _max_over(z, axis), out=out)
+    np.exp(out, out=out)
+    out /= _sum_over(out, axis)
+    return out
+
+
 def log_probs(features: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """log π(·|s,θ): ``(..., n, F)``, ``(..., A, F)`` -> ``(..., n, A)``, stable in the logits."""
     z = logits(features, theta)
-    z = z - z.max(axis=-1, keepdims=True)
-    return z - np.log(np.exp(z).sum(axis=-1, keepdims=True))
+    z -= _max_over(z, -1)
+    return z - np.log(_sum_over(np.exp(z), -1))
 
 
 def probs(features: np.ndarray, theta: np.ndarray) -> np.ndarray:
     """π(·|s,θ): ``(..., n, F)``, ``(..., A, F)`` -> ``(..., n, A)``."""
     z = logits(features, theta)
-    z = np.exp(z - z.max(axis=-1, keepdims=True))
-    return z / z.sum(axis=-1, keepdims=True)
+    return softmax(z, -1, out=z)
 
 
-def sample_actions(p: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Draw one action per row of probabilities ``p (..., A)`` -> ``(...)`` int64.
+def sample_actions(p: np.ndarray, rng: np.random.Generator, *, axis: int = -1) -> np.ndarray:
+    """Draw one action per row of probabilities along ``axis`` of ``p`` -> ``p``'s shape
+    without that axis, int64.
 
-    Inverse-CDF sampling with one uniform per row: vectorised, no Python loop.
+    Inverse-CDF sampling with one uniform u per row: a = #{j < A−1 : u ≥ p_0 + … + p_j}. Only
+    the A − 1 inner thresholds are compared, so rounding in the cumulative sum can never yield
+    an index ≥ A.
     """
-    u = rng.random(p.shape[:-1] + (1,))
-    cdf = np.cumsum(p, axis=-1)
-    a = (u > cdf).sum(axis=-1)
-    return np.minimum(a, p.shape[-1] - 1).astype(np.int64)
+    ps = np.moveaxis(p, axis, 0)
+    A = len(ps)
+    u = rng.random(ps.shape[1:])
+    if A > _SLICE_LOOP_MAX_A:
+        cdf = np.cumsum(ps[:-1], axis=0)
+        return (u >= cdf).sum(axis=0, dtype=np.int64)
+    a = np.zeros(u.shape, dtype=np.int64)
+    if A == 1:
+        return a
+    c = ps[0].copy()
+    for j in range(A - 1):
+        if j:
+            c += ps[j]
+        a += u >= c
+    return a
 
 
 def score(features: np.ndarray, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain, check_states
-from core.policy import check_theta, probs, sample_actions
+from core.policy import check_theta, probs, sample_actions, softmax
 
 __all__ = ["Rollouts", "rollout", "episode_returns"]
 
@@ -40,7 +40,9 @@ class Rollouts:
         return self.actions >= 0
 
 
-def _as_batch(domain: Domain, thetas: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _as_batch(
+    domain: Domain, thetas: np.ndarray, starts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     thetas = check_theta(thetas, domain.theta_shape, "thetas")
     if thetas.ndim == 2:
         thetas = thetas[None]
@@ -50,9 +52,7 @@ def _as_batch(domain: Domain, thetas: np.ndarray, starts: np.ndarray) -> tuple[n
     if starts.ndim == 2:
         starts = np.broadcast_to(starts, (len(thetas),) + starts.shape)
     if starts.ndim != 3 or starts.shape[0] != len(thetas):
-        raise ValueError(
-            f"starts must be (Q, S) or (P={len(thetas)}, Q, S), got {starts.shape}"
-        )
+        raise ValueError(f"starts must be (Q, S) or (P={len(thetas)}, Q, S), got {starts.shape}")
     check_states(domain, starts.reshape(-1, starts.shape[-1]), "start states")
     return thetas, starts
 
@@ -71,38 +71,79 @@ def rollout(
 
     ``thetas``: ``(P, A, F)`` (or one ``(A, F)``, P = 1); ``starts``: ``(Q, S)`` shared by all
     policies or ``(P, Q, S)`` one set per policy. Returns :class:`Rollouts` with batch shape
-    ``(P, Q, n_samples)``.
+    ``(P, Q, n_samples)``. The same ``rng`` state gives the same rollouts.
     """
-    if n_samples < 1 or steps < 0:
-        raise ValueError(f"n_samples must be >= 1 and steps >= 0, got {n_samples}, {steps}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
+        raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
     thetas, starts = _as_batch(domain, thetas, starts)
     P, Q, S = starts.shape
-    N = n_samples
+    N = int(n_samples)
+    R = Q * N  # rollouts per policy
     A, F = domain.theta_shape
-    s = np.repeat(starts, N, axis=1).reshape(P * Q * N, S)
-    states = np.empty((steps + 1, P * Q * N, S))
-    actions = np.empty((steps, P * Q * N), dtype=np.int64)
-    states[0] = s
+    n = P * R
+    # Internal layout is action-/feature-major per policy, (P, A, R) and (P, F, R), so that every
+    # elementwise pass runs over R contiguous rollouts (see core.policy on short axes).
+    s = np.repeat(starts, N, axis=1).reshape(n, S)
+    states = np.empty((n, steps + 1, S))
+    actions = np.empty((n, steps), dtype=np.int64)
+    # A state row viewed as one opaque S×8-byte item: NumPy then copies and selects whole rows
+    # instead of running its inner loop over S = 2..5 numbers (≈4× faster for the freeze/store).
+    row = np.dtype((np.void, 8 * S))
+    states_rows = states.view(row)[..., 0]  # (n, K+1)
+    states[:, 0] = s
     live = ~domain.terminal(s)
-    score = np.zeros((P, A, Q * N, F)) if with_score else None
+    all_live = bool(live.all())
+    z = np.empty((P, A, R))
+    phi_t = np.empty((P, F, R))
+    if with_score:
+        # Σ_b (1[a=b] − π_b) = 0 row by row, so the last action's score is minus the sum of the
+        # others': only A − 1 blocks are accumulated.
+        acc = np.zeros((P, A - 1, F, R))
+        tmp = np.empty((P, F, R))
     for k in range(steps):
-        phi = domain.features(s).reshape(P, Q * N, F)
-        p = probs(phi, thetas)  # (P, QN, A)
-        a = sample_actions(p, rng).reshape(-1)
+        phi = domain.features(s)  # (n, F)
+        np.copyto(phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
+        np.matmul(thetas, phi_t, out=z)
+        p = softmax(z, axis=1, out=z)  # (P, A, R)
+        a = sample_actions(p, rng, axis=1).reshape(n)
         if with_score:
-            onehot = np.zeros_like(p)
-            np.put_along_axis(onehot, a.reshape(P, Q * N, 1), 1.0, axis=-1)
-            w = (onehot - p) * live.reshape(P, Q * N, 1)
-            score += np.swapaxes(w, 1, 2)[..., None] * phi[:, None]
-        s_next = domain.step(s, a, rng)
-        s = np.where(live[:, None], s_next, s)
-        actions[k] = np.where(live, a, -1)
-        states[k + 1] = s
-        live &= ~domain.terminal(s)
-    out_states = np.moveaxis(states, 0, 1).reshape(P, Q, N, steps + 1, S)
-    out_actions = actions.T.reshape(P, Q, N, steps)
-    if score is not None:
-        score = np.moveaxis(score.reshape(P, A, Q, N, F), 1, 3)  # (P, Q, N, A, F)
+            w = np.negative(p[:, : A - 1], out=p[:, : A - 1])  # −π_b for b < A−1 (p is spent)
+            a_pr = a.reshape(P, R)
+            for b in range(A - 1):
+                w[:, b] += a_pr == b
+            if not all_live:
+                w *= live.reshape(P, 1, R)
+            for b in range(A - 1):
+                np.multiply(w[:, b, None, :], phi_t, out=tmp)
+                acc[:, b] += tmp
+        s_next = np.ascontiguousarray(domain.step(s, a, rng), dtype=np.float64)
+        if all_live:
+            s = s_next
+            actions[:, k] = a
+        else:
+            # absorbing: terminal rows keep their state and record action -1
+            s = (
+                np.where(live, s_next.view(row)[:, 0], s.view(row)[:, 0])
+                .view(np.float64)
+                .reshape(n, S)
+            )
+            actions[:, k] = np.where(live, a, -1)
+        states_rows[:, k + 1] = s.view(row)[:, 0]
+        if all_live:
+            live = ~domain.terminal(s)
+            all_live = bool(live.all())
+        else:
+            live &= ~domain.terminal(s)
+    out_states = states.reshape(P, Q, N, steps + 1, S)
+    out_actions = actions.reshape(P, Q, N, steps)
+    score = None
+    if with_score:
+        score = np.empty((P, R, A, F))
+        score[:, :, : A - 1] = acc.transpose(0, 3, 1, 2)
+        score[:, :, A - 1] = -acc.sum(axis=1).transpose(0, 2, 1)
+        score = score.reshape(P, Q, N, A, F)
     return Rollouts(out_states, out_actions, score)
 
 
