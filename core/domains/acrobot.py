@@ -1,0 +1,180 @@
+"""Acrobot, the handstand task (Sutton 1996; Sutton & Barto 2018, §16.3 of the 1998 edition).
+
+Dynamics follow Gymnasium's ``classic_control/acrobot.py`` (ported from RLPy) with its "book"
+equations, which include the θ̇1² term the NIPS paper left out, and no torque noise.
+
+=====  ==========  ===============  =====================================
+index  name        bounds           unit
+=====  ==========  ===============  =====================================
+0      theta1      [-π, π]          rad, 0 = link 1 hanging down
+1      theta2      [-π, π]          rad, link 2 relative to link 1
+2      theta1_dot  [-4π, 4π]        rad/s
+3      theta2_dot  [-9π, 9π]        rad/s
+=====  ==========  ===============  =====================================
+
+- Actions: torque τ ∈ {-1, 0, +1} N·m at the joint between the links; their vectors for
+  trajectory distances are τ itself.
+- Step: one 4th-order Runge-Kutta step of dt = 0.2 s on the book equations
+  (m1 = m2 = 1 kg, l1 = 1 m, lc1 = lc2 = 0.5 m, I1 = I2 = 1 kg·m², g = 9.8 m/s²),
+  then wrap both angles to [-π, π] and clip θ̇1 to ±4π, θ̇2 to ±9π.
+- No termination (ours): the task is to reach and hold the handstand, not to touch a line.
+- Reward (ours): -‖foot - (0, 2)‖ of the state reached, foot = (sinθ1 + sin(θ1+θ2),
+  -cosθ1 - cos(θ1+θ2)) in m; 0 at the handstand, -4 hanging straight down.
+- P0: all four ~ U(-0.1, 0.1) (Gymnasium's reset).
+- P̂0 (query starts, ours): angles ~ U(-π, π), θ̇1 ~ U(-3π, 3π), θ̇2 ~ U(-5π, 5π). A swing-up
+  passes through every pair of angles, and the velocity boxes hold what the target visits
+  (measured over 200 episodes of 500 steps from P0: 97% of its steps have |θ̇1| ≤ 3π and 95%
+  have |θ̇2| ≤ 5π), without spending queries on the fastest spins the clipping allows.
+- Features: the 4 state variables, raw. Upright sits on the ±π wrap, so a linear policy on these
+  features is discontinuous exactly at the handstand (see DOMAINS.md).
+- State scale for distances: (π, π, 3π, 5π), the P̂0 half-widths.
+- Target θ*: the best 12-parameter softmax found by a cross-entropy search on the true reward,
+  stored below as :data:`TARGET_THETA`. It pumps energy and swings the links round through the
+  upright rather than holding a handstand (no linear policy on these features was found that
+  holds one), reaching a mean foot distance of 2.36 m against 3.73 m for uniform random.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.domains.base import Domain
+
+__all__ = ["Acrobot", "TARGET_THETA"]
+
+# Found by `python scripts/search_acrobot_target.py --seed 0` (cross-entropy search on the true
+# reward: 60 generations of 160 candidates x 20 episodes, about 70 s on one core). Re-scored on
+# 1000 fresh episodes it returned -1180.7 +- 1.6 (s.e.) over 500 steps, a mean foot distance of
+# 2.361 m (uniform random: 3.73, zero torque: 4.00). Seed 1 found a different θ of equal return
+# (-1178.8): the optimum is a plateau, this is one point on it.
+TARGET_THETA = np.array(
+    [[2.6392, 2.6025, 9.9097, 2.3828],
+     [-0.6990, 1.0938, 1.5950, 2.9777],
+     [-1.9892, 1.6849, -10.0143, -1.2945]]
+)
+TARGET_THETA.setflags(write=False)
+
+#: half-widths of the P̂0 box, also the state scale for trajectory distances
+_QUERY_HALF_WIDTHS = np.array([np.pi, np.pi, 3.0 * np.pi, 5.0 * np.pi])
+_QUERY_HALF_WIDTHS.setflags(write=False)
+
+
+def _wrap(x: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Wrap ``x`` into [low, high] by whole turns, exactly as Gymnasium's ``wrap`` (repeated
+    subtraction, not a modulo, so that the reference test matches to the last bit)."""
+    diff = high - low
+    while np.any(x > high):
+        x = np.where(x > high, x - diff, x)
+    while np.any(x < low):
+        x = np.where(x < low, x + diff, x)
+    return x
+
+
+@dataclass(frozen=True)
+class Acrobot(Domain):
+    link_length_1: float = 1.0  # m
+    link_length_2: float = 1.0  # m (the dynamics need only l1 and the centre lc2)
+    link_mass_1: float = 1.0  # kg
+    link_mass_2: float = 1.0  # kg
+    link_com_pos_1: float = 0.5  # m
+    link_com_pos_2: float = 0.5  # m
+    link_moi: float = 1.0  # kg·m², both links
+    gravity: float = 9.8  # m/s²
+    max_vel_1: float = 4 * np.pi  # rad/s
+    max_vel_2: float = 9 * np.pi  # rad/s
+    step_time: float = 0.2  # s per RK4 step
+
+    name = "acrobot"
+    state_names = ("theta1", "theta2", "theta1_dot", "theta2_dot")
+    action_names = ("torque_neg", "none", "torque_pos")
+    K = 10
+    T = 500
+    dt = 0.2
+
+    @property
+    def torques(self) -> np.ndarray:
+        """``(A,)`` float64: the torque in N·m of each action."""
+        return np.array([-1.0, 0.0, 1.0])
+
+    @property
+    def action_values(self) -> np.ndarray:
+        return self.torques[:, None]
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return _QUERY_HALF_WIDTHS.copy()
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        return np.array(TARGET_THETA)
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        return np.array(states, dtype=np.float64, copy=True)
+
+    def _dsdt(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
+        """Book equations: ``s (n, 4)``, torque ``a (n,)`` -> ds/dt ``(n, 4)``.
+
+        Written in Gymnasium's operation order, so that results agree to the last bits.
+        """
+        m1, m2 = self.link_mass_1, self.link_mass_2
+        l1, lc1, lc2 = self.link_length_1, self.link_com_pos_1, self.link_com_pos_2
+        I1 = I2 = self.link_moi
+        g = self.gravity
+        theta1, theta2, dtheta1, dtheta2 = s.T
+        d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * np.cos(theta2)) + I1 + I2
+        d2 = m2 * (lc2**2 + l1 * lc2 * np.cos(theta2)) + I2
+        phi2 = m2 * lc2 * g * np.cos(theta1 + theta2 - np.pi / 2.0)
+        phi1 = (
+            -m2 * l1 * lc2 * dtheta2**2 * np.sin(theta2)
+            - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
+            + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - np.pi / 2)
+            + phi2
+        )
+        ddtheta2 = (
+            a + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * np.sin(theta2) - phi2
+        ) / (m2 * lc2**2 + I2 - d2**2 / d1)
+        ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
+        return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2], axis=1)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        a = self.torques[actions]
+        h = self.step_time
+        h2 = h / 2.0
+        k1 = self._dsdt(states, a)
+        k2 = self._dsdt(states + h2 * k1, a)
+        k3 = self._dsdt(states + h2 * k2, a)
+        k4 = self._dsdt(states + h * k3, a)
+        ns = states + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return np.stack(
+            [
+                _wrap(ns[:, 0], -np.pi, np.pi),
+                _wrap(ns[:, 1], -np.pi, np.pi),
+                np.clip(ns[:, 2], -self.max_vel_1, self.max_vel_1),
+                np.clip(ns[:, 3], -self.max_vel_2, self.max_vel_2),
+            ],
+            axis=1,
+        )
+
+    def foot(self, states: np.ndarray) -> np.ndarray:
+        """Position of the tip of link 2 in m, ``(n, S)`` -> ``(n, 2)``, y up, hip at 0."""
+        t1, t12 = states[:, 0], states[:, 0] + states[:, 1]
+        return np.stack(
+            [self.link_length_1 * np.sin(t1) + self.link_length_2 * np.sin(t12),
+             -self.link_length_1 * np.cos(t1) - self.link_length_2 * np.cos(t12)],
+            axis=1,
+        )
+
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        return np.zeros(len(states), dtype=bool)
+
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        f = self.foot(next_states)
+        return -np.hypot(f[:, 0], f[:, 1] - 2.0)
+
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-0.1, 0.1, (n, 4))
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-_QUERY_HALF_WIDTHS, _QUERY_HALF_WIDTHS, (n, 4))

@@ -1,0 +1,142 @@
+"""Cart-Pole with three actions (Barto, Sutton & Anderson 1983; Florian 2007 for the equations).
+
+Dynamics follow Gymnasium's ``classic_control/cartpole.py`` (explicit Euler, τ = 0.02 s) with a
+third action, no force, so that the softmax policy has the paper's 3 × 4 = 12 parameters.
+
+=====  =======  ==========================  ======
+index  name     bounds (failure)            unit
+=====  =======  ==========================  ======
+0      x        [-2.4, 2.4]                 m
+1      x_dot    unbounded                   m/s
+2      theta    [-12°, 12°] = ±0.2094       rad, 0 = upright, + = clockwise
+3      theta_dot unbounded                  rad/s
+=====  =======  ==========================  ======
+
+- Actions: ``push_left`` (F = -10 N), ``none`` (F = 0), ``push_right`` (F = +10 N). Their vectors
+  for trajectory distances are F / 10 N = (-1, 0, +1), so that one step of a different action
+  weighs about as much as one scaled state dimension (raw newtons would swamp the states).
+- Step (Florian 2007, eqs. 23-24, as in Gymnasium): with m = m_c + m_p,
+  temp = (F + m_p l θ̇² sinθ) / m,
+  θ̈ = (g sinθ - cosθ temp) / (l (4/3 - m_p cos²θ / m)),  ẍ = temp - m_p l θ̈ cosθ / m,
+  then explicit Euler: x += τ ẋ, ẋ += τ ẍ, θ += τ θ̇, θ̇ += τ θ̈.
+- Episode ends (absorbing failure) when |θ| > 12° or |x| > 2.4 m. 12° is Gymnasium's threshold
+  ``12·2π/360 = 0.20944`` rad (DOMAINS.md rounds it to 0.2095).
+- Reward (ours): -[min((θ/θ_max)², 1) + min((x/x_max)², 1)] of the state reached, in [-2, 0].
+  Each step spent failed earns the worst per-step penalty, -2, so falling early never pays.
+  The terms are capped at 1 because the failing step itself overshoots the bounds slightly.
+- P0: all four ~ U(-0.05, 0.05) (Gymnasium's reset).
+- P̂0 (query starts, ours): uniform over x ∈ ±1.8 m, ẋ ∈ ±1.5 m/s, θ ∈ ±0.15 rad,
+  θ̇ ∈ ±1.0 rad/s: inside the failure bounds, covering the states a balancing or slowly failing
+  policy visits, while leaving most starts recoverable within a query (K = 20 steps = 0.4 s), so
+  that two trajectories from one start can differ in more than how soon they fail.
+- Features: the 4 state variables, raw.
+- State scale for distances: (2.4 m, 1.5 m/s, 0.2094 rad, 1.0 rad/s), the failure bounds for
+  positions and the P̂0 half-widths for velocities.
+- Target θ*: u = 0.5 x + 1.0 ẋ + 10 θ + 1.5 θ̇ and logits (-βu, 0, +βu), β = 3: a smoothed
+  bang-bang controller (push towards the side the pole falls to).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.domains.base import Domain
+
+__all__ = ["CartPole"]
+
+#: gains of the target's linear control signal u on (x, ẋ, θ, θ̇)
+TARGET_GAINS = (0.5, 1.0, 10.0, 1.5)
+
+
+@dataclass(frozen=True)
+class CartPole(Domain):
+    gravity: float = 9.8  # m/s²
+    masscart: float = 1.0  # kg
+    masspole: float = 0.1  # kg
+    length: float = 0.5  # m, half the pole's length
+    force_mag: float = 10.0  # N
+    tau: float = 0.02  # s per step
+    theta_threshold: float = 12 * 2 * math.pi / 360  # rad, as Gymnasium
+    x_threshold: float = 2.4  # m
+    #: β, the inverse temperature of the target softmax
+    target_gain: float = 3.0
+
+    name = "cart_pole"
+    state_names = ("x", "x_dot", "theta", "theta_dot")
+    action_names = ("push_left", "none", "push_right")
+    K = 20
+    T = 500
+    dt = 0.02
+
+    @property
+    def total_mass(self) -> float:
+        return self.masspole + self.masscart
+
+    @property
+    def polemass_length(self) -> float:
+        return self.masspole * self.length
+
+    @property
+    def forces(self) -> np.ndarray:
+        """``(A,)`` float64: the force in N of each action."""
+        return np.array([-self.force_mag, 0.0, self.force_mag])
+
+    @property
+    def action_values(self) -> np.ndarray:
+        return np.array([[-1.0], [0.0], [1.0]])
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return np.array([self.x_threshold, 1.5, self.theta_threshold, 1.0])
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        w = self.target_gain * np.array(TARGET_GAINS)
+        return np.stack([-w, np.zeros(4), w])
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        return np.array(states, dtype=np.float64, copy=True)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        x, x_dot, theta, theta_dot = states.T
+        force = self.forces[actions]
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        # the same operation order as Gymnasium, so that the reference test can ask for 1e-9
+        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass)
+        )
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        return np.stack(
+            [
+                x + self.tau * x_dot,
+                x_dot + self.tau * xacc,
+                theta + self.tau * theta_dot,
+                theta_dot + self.tau * thetaacc,
+            ],
+            axis=1,
+        )
+
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        return (np.abs(states[:, 0]) > self.x_threshold) | (
+            np.abs(states[:, 2]) > self.theta_threshold
+        )
+
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        th = np.minimum(np.square(next_states[:, 2] / self.theta_threshold), 1.0)
+        x = np.minimum(np.square(next_states[:, 0] / self.x_threshold), 1.0)
+        return -(th + x)
+
+    def terminal_reward(self, states: np.ndarray) -> np.ndarray:
+        return np.full(len(states), -2.0)
+
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return rng.uniform(-0.05, 0.05, (n, 4))
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        half = np.array([1.8, 1.5, 0.15, 1.0])
+        return rng.uniform(-half, half, (n, 4))
