@@ -1,0 +1,99 @@
+"""``tpq domains``: sizes of every domain and the returns of its target and of uniform random.
+
+``tpq domains [--json] [--episodes N] [--seed S] [--domain NAME ...]``; ``--json`` prints a list
+of objects with the keys :data:`KEYS`, otherwise a table that adds the standard errors.
+
+Each domain's episodes from P0 are rolled out by :func:`core.rollout.episode_returns`, target θ*
+and uniform random (θ = 0) in one batch, with the generator ``session_rng(seed, 0, "evaluate")``
+so that every domain's figures depend only on the seed and the number of episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from core.domains import DOMAIN_NAMES, get_domain
+from core.rollout import episode_returns
+from core.seeding import session_rng
+
+__all__ = ["register", "summarise", "run"]
+
+#: the keys of each object of ``--json``, in order
+KEYS = ("name", "state_dim", "n_actions", "n_features", "K", "T", "target_return",
+        "uniform_return")
+
+
+def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], dict[str, float]]:
+    """Sizes and mean returns of domain ``name`` over ``n_episodes`` episodes from P0.
+
+    Returns the row (the :data:`KEYS`) and the standard errors of its two means
+    (``target_se``, ``uniform_se``; 0 for a single episode).
+    """
+    domain = get_domain(name)
+    thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
+    returns = episode_returns(domain, thetas, n_episodes, session_rng(seed, 0, "evaluate"))
+    mean = returns.mean(axis=1)
+    se = returns.std(axis=1, ddof=1) / math.sqrt(n_episodes) if n_episodes > 1 else np.zeros(2)
+    row = {
+        "name": name,
+        "state_dim": domain.state_dim,
+        "n_actions": domain.n_actions,
+        "n_features": domain.n_features,
+        "K": domain.K,
+        "T": domain.T,
+        "target_return": float(mean[0]),
+        "uniform_return": float(mean[1]),
+    }
+    return row, {"target_se": float(se[0]), "uniform_se": float(se[1])}
+
+
+def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int, seed: int) -> str:
+    head = f"{'domain':<18}{'S':>3}{'A':>3}{'F':>4}{'K':>5}{'T':>7}  {'target return':>22}  {'uniform return':>22}"
+    lines = [head, "-" * len(head)]
+    for row, se in rows:
+        target = f"{row['target_return']:.2f} ± {se['target_se']:.2f}"
+        uniform = f"{row['uniform_return']:.2f} ± {se['uniform_se']:.2f}"
+        lines.append(f"{row['name']:<18}{row['state_dim']:>3}{row['n_actions']:>3}{row['n_features']:>4}"
+                     f"{row['K']:>5}{row['T']:>7}  {target:>22}  {uniform:>22}")
+    lines.append(f"mean ± standard error over {n_episodes} episodes from P0, seed {seed}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or DOMAIN_NAMES]
+    if args.json:
+        print(json.dumps([row for row, _ in rows], indent=2))
+    else:
+        print(_table(rows, args.episodes, args.seed))
+    return 0
+
+
+def _episodes(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "domains", help="list the domains with their sizes and target / uniform-random returns",
+        description=__doc__.splitlines()[0].split(": ", 1)[1],
+    )
+    parser.add_argument("--json", action="store_true", help="print a JSON list of objects")
+    parser.add_argument("--episodes", type=_episodes, default=100, metavar="N",
+                        help="episodes from P0 per policy and domain (default 100)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    parser.add_argument("--domain", action="append", choices=DOMAIN_NAMES, metavar="NAME",
+                        help="only this domain (repeatable; default: every domain)")
+    parser.set_defaults(func=run)
