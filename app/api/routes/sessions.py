@@ -1,0 +1,86 @@
+"""``/api/v1/sessions``: create a learning session, fetch its queries, answer them, read the policy.
+
+Routes are thin: validate (schemas), call :class:`app.service.Service`, return a public schema.
+The service's :class:`~app.service.NotFound` and :class:`~app.service.Conflict` become 404 and
+409 (handlers in :mod:`app.main`).
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path, Query, status
+from fastapi.responses import JSONResponse
+
+from app.api.deps import AuthedSession, DbDep, ServiceDep
+from app.schemas import (
+    AnswerCreate,
+    AnswerPublic,
+    ExportPublic,
+    PolicyPublic,
+    Preparing,
+    QueryPublic,
+    SessionCreate,
+    SessionCreated,
+    SessionPublic,
+)
+
+router = APIRouter(prefix="/sessions", tags=["sessions"])
+
+_PREPARING = {202: {"model": Preparing, "description": "being computed; poll again"}}
+
+
+def _preparing(detail: str) -> JSONResponse:
+    return JSONResponse(Preparing(detail=detail).model_dump(), status_code=status.HTTP_202_ACCEPTED)
+
+
+@router.post("", status_code=status.HTTP_201_CREATED)
+def create_session(body: SessionCreate, db: DbDep, service: ServiceDep) -> SessionCreated:
+    """Start a session; the first query is prepared in the background (poll ``/query``)."""
+    view, token = service.create_session(db, body)
+    return SessionCreated(**view.model_dump(), token=token)
+
+
+@router.get("/{session_id}")
+def read_session(session: AuthedSession, db: DbDep, service: ServiceDep) -> SessionPublic:
+    return service.session(db, session)
+
+
+@router.get("/{session_id}/query", response_model=QueryPublic, responses=_PREPARING)
+def read_current_query(
+    session: AuthedSession, db: DbDep, service: ServiceDep
+) -> QueryPublic | JSONResponse:
+    """The query waiting for an answer; 202 while it is prepared; 409 once the session ended."""
+    query = service.current_query(db, session)
+    return query if query is not None else _preparing("the next query is being prepared")
+
+
+@router.post("/{session_id}/queries/{query_id}/answer")
+def answer_query(
+    session: AuthedSession,
+    query_id: Annotated[int, Path()],
+    body: AnswerCreate,
+    db: DbDep,
+    service: ServiceDep,
+) -> AnswerPublic:
+    """Store the answer (200 once committed); the same answer again returns the same body."""
+    return service.answer(db, session, query_id, body.choice, body.response_ms)
+
+
+@router.get("/{session_id}/policy", response_model=PolicyPublic, responses=_PREPARING)
+def read_policy(
+    session: AuthedSession, db: DbDep, service: ServiceDep
+) -> PolicyPublic | JSONResponse:
+    """The MAP policy of the newest posterior; 202 before the first posterior exists."""
+    policy = service.policy(db, session)
+    return policy if policy is not None else _preparing("the first posterior is being sampled")
+
+
+@router.get("/{session_id}/export")
+def export_session(
+    session: AuthedSession,
+    db: DbDep,
+    service: ServiceDep,
+    posterior: Annotated[bool, Query(description="include every Posterior.to_dict()")] = False,
+) -> ExportPublic:
+    return service.export(db, session, with_posterior=posterior)

@@ -1,0 +1,66 @@
+"""The web app: ``create_app(settings)`` builds the FastAPI application.
+
+At start-up the database is migrated to the newest revision and the learning worker resumes
+every unfinished session; at shutdown the worker finishes its current task and stops.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI, Request, status
+from fastapi.responses import JSONResponse
+from fastapi.staticfiles import StaticFiles
+
+from app.api.routes import sessions
+from app.service import Conflict, NotFound, Service
+from app.settings import Settings
+from db.engine import make_engine
+from db.migrate import upgrade
+
+__all__ = ["create_app", "STATIC_DIR"]
+
+API_PREFIX = "/api/v1"
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The application over ``settings.database_url`` (default: from the environment)."""
+    settings = settings if settings is not None else Settings.from_env()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        engine = make_engine(settings.database_url)
+        upgrade(engine)
+        service = Service(engine)
+        app.state.settings, app.state.service = settings, service
+        if settings.run_worker:
+            service.start(resume=settings.resume)
+        try:
+            yield
+        finally:
+            service.stop()
+            engine.dispose()
+
+    app = FastAPI(
+        title="tpq",
+        summary="Learn a policy from trajectory preference queries",
+        version="0.1.0",
+        lifespan=lifespan,
+    )
+
+    @app.exception_handler(NotFound)
+    async def _not_found(_: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_409_CONFLICT)
+
+    app.include_router(sessions.router, prefix=API_PREFIX)
+    # a catch-all mount goes last, after every route
+    if STATIC_DIR.is_dir():
+        app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    return app

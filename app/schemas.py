@@ -1,0 +1,208 @@
+"""Request (``XCreate``) and response (``XPublic``) bodies of the REST API (``/api/v1``)."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from datetime import UTC, datetime
+from typing import Annotated, Any, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from core.domains import DOMAIN_NAMES, get_domain
+from core.learner import CHOICES, NOISE_PRESETS, SELECTOR_NAMES, LearnerConfig
+
+__all__ = [
+    "SessionCreate",
+    "SessionPublic",
+    "SessionCreated",
+    "TrajectoryPublic",
+    "QueryPublic",
+    "AnswerCreate",
+    "AnswerPublic",
+    "PolicyPublic",
+    "SnapshotPublic",
+    "QueryExport",
+    "ExportPublic",
+    "Preparing",
+]
+
+
+def _as_utc(value: datetime) -> datetime:
+    # SQLite hands back naive datetimes; they were written in UTC
+    return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
+
+
+UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
+FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
+Choice = Literal["A", "B", "equal", "skip"]
+assert set(CHOICES) == {"A", "B", "equal", "skip"}
+
+
+class SessionCreate(BaseModel):
+    """A new session. ``settings`` override fields of the domain's ``LearnerConfig``."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    domain: str
+    selector: str = "qbd"
+    expert: Literal["human", "automated"] = "human"
+    #: the automated expert's answer noise (one of ``core.expert.NOISE_PRESETS``)
+    expert_noise: str = "probit"
+    #: seed of every random choice of the session; drawn by the server if omitted
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] | None = None
+    max_queries: Annotated[int, Field(ge=1, le=10_000)] = 50
+    settings: dict[str, bool | int | FiniteNumber] = Field(default_factory=dict)
+
+    @field_validator("domain")
+    @classmethod
+    def _known_domain(cls, v: str) -> str:
+        if v not in DOMAIN_NAMES:
+            raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(DOMAIN_NAMES)}")
+        return v
+
+    @field_validator("selector")
+    @classmethod
+    def _known_selector(cls, v: str) -> str:
+        if v not in SELECTOR_NAMES:
+            raise ValueError(f"unknown selector {v!r}; known selectors: {', '.join(SELECTOR_NAMES)}")
+        return v
+
+    @field_validator("expert_noise")
+    @classmethod
+    def _known_noise(cls, v: str) -> str:
+        if v not in NOISE_PRESETS:
+            raise ValueError(f"unknown expert noise {v!r}; known: {', '.join(NOISE_PRESETS)}")
+        return v
+
+    @model_validator(mode="after")
+    def _valid_settings(self) -> SessionCreate:
+        self.learner_config()
+        return self
+
+    def learner_config(self) -> LearnerConfig:
+        """The learner configuration: the domain's defaults with ``settings`` on top."""
+        defaults = {f.name: f.default for f in fields(LearnerConfig)}
+        for name, value in self.settings.items():
+            if name not in defaults:
+                raise ValueError(
+                    f"unknown learner setting {name!r}; known: {', '.join(sorted(defaults))}"
+                )
+            want = type(defaults[name])
+            ok = isinstance(value, bool) if want is bool else (
+                not isinstance(value, bool) and isinstance(value, int if want is int else (int, float))
+            )
+            if not ok:
+                raise ValueError(f"learner setting {name!r} must be {want.__name__}, got {value!r}")
+        return LearnerConfig.for_domain(get_domain(self.domain), **self.settings)
+
+
+class SessionPublic(BaseModel):
+    id: str
+    domain: str
+    selector: str
+    expert: Literal["human", "automated"]
+    expert_noise: str
+    seed: int
+    max_queries: int
+    #: ``active`` | ``finished`` | ``failed`` (then ``error`` says why)
+    status: str
+    #: how many queries have been answered (skips included)
+    answers: int
+    #: the query waiting for an answer; ``null`` while the next one is being prepared or at the end
+    current_query_id: int | None
+    settings: dict[str, Any]
+    error: str | None
+    created_at: UtcDatetime
+    finished_at: UtcDatetime | None
+
+
+class SessionCreated(SessionPublic):
+    #: send as ``Authorization: Bearer <token>`` on every later call; shown only once
+    token: str
+
+
+class TrajectoryPublic(BaseModel):
+    #: ``(K+1, S)``: s_0 .. s_K
+    states: list[list[float]]
+    #: ``(K,)`` action indices; ``-1`` once the system is terminal
+    actions: list[int]
+
+
+class QueryPublic(BaseModel):
+    id: int
+    index: int
+    #: ``(S,)``
+    start_state: list[float]
+    #: trajectory 0 is A, 1 is B
+    trajectories: list[TrajectoryPublic]
+    created_at: UtcDatetime
+
+
+class AnswerCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    choice: Choice
+    #: milliseconds from showing the query to the answer
+    response_ms: Annotated[int, Field(ge=0, le=7 * 24 * 3600 * 1000)]
+
+
+class AnswerPublic(BaseModel):
+    query_id: int
+    index: int
+    choice: Choice
+    response_ms: int
+    answered_at: UtcDatetime
+
+
+class Diagnostics(BaseModel):
+    acceptance: float
+    ess: float
+    seconds: float
+    n_answers: int
+
+
+class PolicyPublic(BaseModel):
+    session_id: str
+    domain: str
+    #: answers the posterior is conditioned on
+    n_answers: int
+    #: the MAP policy's softmax parameters, ``(A, F)``
+    theta: list[list[float]]
+    action_names: list[str]
+    #: mean return of ``eval_episodes`` episodes of the MAP policy; ``null`` until evaluated
+    estimated_return: float | None
+    return_std: float | None
+    eval_episodes: int
+    diagnostics: Diagnostics
+
+
+class SnapshotPublic(BaseModel):
+    n_answers: int
+    map_theta: list[list[float]]
+    acceptance: float
+    ess: float
+    seconds: float
+    estimated_return: float | None
+    return_std: float | None
+    created_at: UtcDatetime
+    #: ``Posterior.to_dict()``; only with ``?posterior=true``
+    posterior: dict[str, Any] | None = None
+
+
+class QueryExport(QueryPublic):
+    #: ``(2, A, F)``: the policies that made trajectories A and B
+    thetas: list[list[list[float]]]
+    answer: AnswerPublic | None
+
+
+class ExportPublic(BaseModel):
+    session: SessionPublic
+    queries: list[QueryExport]
+    snapshots: list[SnapshotPublic]
+
+
+class Preparing(BaseModel):
+    """Body of a 202: the thing asked for is being computed; poll again."""
+
+    status: Literal["preparing"] = "preparing"
+    detail: str

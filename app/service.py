@@ -1,0 +1,560 @@
+"""The learning loop behind the REST API and ``tpq run``.
+
+Requests only read and write rows; every posterior resample and query selection runs in one
+background worker thread, never inside a request. The worker takes tasks from a priority queue:
+
+0. ``advance`` a human's session: after an answer is committed, write posterior n and query n
+   (or finish). If the answer matches a speculation (below) this is a copy from memory, so the
+   next query is in the database milliseconds after the answer's 200.
+1. ``speculate``: while query n is shown, compute posterior n+1 and query n+1 for both answers
+   "A" and "B". Every random stream is derived from (seed, step, purpose) by
+   :func:`core.seeding.session_rng`, so a speculation is bit-identical to computing after the
+   answer. "equal" and "skip" are computed after the answer.
+2. ``evaluate``: the MAP policy's estimated return after n answers (kept out of the latency path).
+3. ``advance`` an automated session: the automated expert answers, then the next step runs;
+   one step per task, so automated sessions never hold up a person.
+
+The database alone defines where a session stands (n answers; posterior n and query n are
+written in one transaction), so at start-up :meth:`Service.start` re-queues every active session
+and the worker recomputes exactly the pending step. Transactions are owned here: the
+:mod:`db.crud` helpers never commit, and no transaction stays open during a computation.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import itertools
+import logging
+import queue
+import secrets
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Engine
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from app.schemas import (
+    AnswerPublic,
+    Diagnostics,
+    ExportPublic,
+    PolicyPublic,
+    QueryExport,
+    QueryPublic,
+    SessionCreate,
+    SessionPublic,
+    SnapshotPublic,
+    TrajectoryPublic,
+)
+from core.domains import Domain, get_domain
+from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
+from core.protocol import evaluate_map, expert_choice, learning_step
+from db import crud
+from db.engine import make_sessionmaker
+from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
+
+__all__ = [
+    "Service",
+    "ServiceError",
+    "NotFound",
+    "Conflict",
+    "hash_token",
+    "query_public",
+    "answer_public",
+]
+
+log = logging.getLogger(__name__)
+
+# task priorities (lower runs first)
+P_HUMAN, P_SPECULATE, P_EVALUATE, P_AUTOMATED = 0, 1, 2, 3
+_STOP = ("stop",)
+#: speculative steps kept in memory (2 per session waiting for a person)
+MAX_SPECULATED = 512
+
+
+class ServiceError(Exception):
+    """A request the service refuses; ``str(exc)`` is the message for the client."""
+
+
+class NotFound(ServiceError):
+    pass
+
+
+class Conflict(ServiceError):
+    pass
+
+
+def hash_token(token: str) -> str:
+    """sha256 hex digest of a bearer token (only the digest is stored)."""
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+@dataclass(frozen=True)
+class _Spec:
+    """The immutable parts of a session the learner needs."""
+
+    domain: Domain
+    config: LearnerConfig
+    selector: str
+    seed: int
+    max_queries: int
+    expert: AutomatedExpert | None
+
+
+def _query_of(row: QueryRow) -> Query:
+    return Query.from_dict(
+        {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
+    )
+
+
+def _float(x: Any) -> float:
+    return float(np.asarray(x, dtype=np.float64))
+
+
+# ---- public views of rows ------------------------------------------------------------------
+
+
+def session_public(db: Session, row: SessionRow) -> SessionPublic:
+    answers = crud.count_answers(db, row.id)
+    latest = crud.latest_query(db, row.id)
+    waiting = (
+        row.status == "active" and latest is not None and latest.index == answers
+    )  # the newest query is unanswered
+    return SessionPublic(
+        id=row.id,
+        domain=row.domain,
+        selector=row.selector,
+        expert=row.expert,  # type: ignore[arg-type]
+        expert_noise=row.settings["expert_noise"],
+        seed=row.seed,
+        max_queries=row.max_queries,
+        status=row.status,
+        answers=answers,
+        current_query_id=latest.id if waiting and latest is not None else None,
+        settings=row.settings["learner"],
+        error=row.error,
+        created_at=row.created_at,
+        finished_at=row.finished_at,
+    )
+
+
+def query_public(row: QueryRow) -> QueryPublic:
+    return QueryPublic(
+        id=row.id,
+        index=row.index,
+        start_state=row.start_state,
+        trajectories=[
+            TrajectoryPublic(states=row.states[i], actions=row.actions[i]) for i in range(2)
+        ],
+        created_at=row.created_at,
+    )
+
+
+def answer_public(query: QueryRow, response: ResponseRow) -> AnswerPublic:
+    return AnswerPublic(
+        query_id=query.id,
+        index=query.index,
+        choice=response.choice,  # type: ignore[arg-type]
+        response_ms=response.response_ms,
+        answered_at=response.created_at,
+    )
+
+
+def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotPublic:
+    return SnapshotPublic(
+        n_answers=row.n_answers,
+        map_theta=row.map_theta,
+        acceptance=row.acceptance,
+        ess=row.ess,
+        seconds=row.seconds,
+        estimated_return=row.estimated_return,
+        return_std=row.return_std,
+        created_at=row.created_at,
+        posterior=row.posterior if with_posterior else None,
+    )
+
+
+# ---- the service ---------------------------------------------------------------------------
+
+
+class Service:
+    """Sessions, answers and the background learning worker over one database."""
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self.sessionmaker = make_sessionmaker(engine)
+        self._tasks: queue.PriorityQueue[tuple[int, int, tuple[Any, ...]]] = queue.PriorityQueue()
+        self._seq = itertools.count()
+        self._lock = threading.Lock()
+        self._queued: set[tuple[Any, ...]] = set()
+        # (session id, n answers, last choice) -> (posterior n, query n | None)
+        self._speculated: dict[tuple[str, int, str], tuple[Posterior, Query | None]] = {}
+        self._specs: dict[str, _Spec] = {}
+        self._changed = threading.Condition()
+        self._generation = 0  # bumped after every worker write, under ``_changed``
+        self._thread: threading.Thread | None = None
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def start(self, resume: bool = True) -> None:
+        """Start the worker; with ``resume``, continue every active session where it stood."""
+        if self._thread is not None:
+            return
+        if resume:
+            with self.sessionmaker() as db:
+                rows = [(sid, crud.get_session(db, sid)) for sid in crud.unfinished_session_ids(db)]
+            for sid, row in rows:
+                assert row is not None
+                self._schedule_advance(sid, row.expert)
+        self._thread = threading.Thread(target=self._work, name="tpq-learner", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout: float | None = 60.0) -> None:
+        """Finish the running task, drop the rest (they are recomputed on the next start)."""
+        if self._thread is None:
+            return
+        self._tasks.put((-1, next(self._seq), _STOP))
+        self._thread.join(timeout)
+        self._thread = None
+
+    # ---- requests (each one transaction, committed here) -----------------------------------
+    def create_session(self, db: Session, body: SessionCreate) -> tuple[SessionPublic, str]:
+        """Store a new session; returns its public view and the bearer token (shown once)."""
+        config = body.learner_config()
+        token = secrets.token_urlsafe(32)
+        row = SessionRow(
+            id=uuid.uuid4().hex,
+            domain=body.domain,
+            selector=body.selector,
+            settings={"learner": config.to_dict(), "expert_noise": body.expert_noise},
+            seed=body.seed if body.seed is not None else secrets.randbelow(2**63),
+            expert=body.expert,
+            status="active",
+            token_hash=hash_token(token),
+            max_queries=body.max_queries,
+        )
+        db.add(row)
+        db.flush()
+        view = session_public(db, row)
+        db.commit()
+        self._schedule_advance(row.id, row.expert)
+        return view, token
+
+    def authenticate(self, db: Session, session_id: str, token: str) -> SessionRow:
+        """The session if ``token`` is its bearer token; :class:`NotFound` or ``PermissionError``."""
+        row = crud.get_session(db, session_id)
+        if row is None:
+            raise NotFound(f"no session {session_id!r}")
+        if not hmac.compare_digest(hash_token(token), row.token_hash):
+            raise PermissionError(f"the token is not valid for session {session_id!r}")
+        return row
+
+    # Read-only requests end their transaction as soon as the view is built, so that the
+    # database's write lock (SQLite) is never held while a response is sent.
+    def session(self, db: Session, row: SessionRow) -> SessionPublic:
+        view = session_public(db, row)
+        db.commit()
+        return view
+
+    def current_query(self, db: Session, row: SessionRow) -> QueryPublic | None:
+        """The query waiting for an answer, ``None`` while the next one is prepared.
+
+        Raises :class:`Conflict` once the session is finished or failed.
+        """
+        if row.status != "active":
+            raise Conflict(
+                f"session {row.id!r} is {row.status}; it asks no more queries"
+                + (f" ({row.error})" if row.error else "")
+            )
+        latest = crud.latest_query(db, row.id)
+        view = None if latest is None or latest.response is not None else query_public(latest)
+        db.commit()
+        return view
+
+    def answer(
+        self, db: Session, row: SessionRow, query_id: int, choice: str, response_ms: int
+    ) -> AnswerPublic:
+        """Store the answer to the current query and wake the worker.
+
+        Answering an answered query again with the same choice returns the stored answer;
+        another choice, or a query that is not the current one, raises :class:`Conflict`.
+        """
+        query = crud.get_query(db, row.id, query_id)
+        if query is None:
+            raise NotFound(f"session {row.id!r} has no query {query_id}")
+        if query.response is not None:
+            return self._repeat(query, query.response, choice)
+        if row.expert == "automated":
+            raise Conflict(f"session {row.id!r} is answered by the automated expert")
+        latest = crud.latest_query(db, row.id)
+        if row.status != "active" or latest is None or latest.id != query.id:
+            raise Conflict(f"query {query_id} is not the current query of session {row.id!r}")
+        try:
+            response = crud.add_response(db, query, choice, response_ms)
+            db.commit()
+        except IntegrityError:  # answered concurrently: one answer wins, the other sees it
+            db.rollback()
+            db.refresh(query)
+            if query.response is None:
+                raise
+            return self._repeat(query, query.response, choice)
+        self._schedule_advance(row.id, row.expert)
+        return answer_public(query, response)
+
+    @staticmethod
+    def _repeat(query: QueryRow, response: ResponseRow, choice: str) -> AnswerPublic:
+        if response.choice != choice:
+            raise Conflict(
+                f"query {query.id} was already answered {response.choice!r}; "
+                f"an answer cannot be changed to {choice!r}"
+            )
+        return answer_public(query, response)
+
+    def policy(self, db: Session, row: SessionRow) -> PolicyPublic | None:
+        """The MAP policy of the newest posterior, ``None`` before the first one exists."""
+        snap = crud.latest_snapshot(db, row.id)
+        db.commit()
+        if snap is None:
+            return None
+        spec = self._spec(row)
+        return PolicyPublic(
+            session_id=row.id,
+            domain=row.domain,
+            n_answers=snap.n_answers,
+            theta=snap.map_theta,
+            action_names=list(spec.domain.action_names),
+            estimated_return=snap.estimated_return,
+            return_std=snap.return_std,
+            eval_episodes=spec.config.eval_episodes,
+            diagnostics=Diagnostics(
+                acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
+                n_answers=snap.n_answers,
+            ),
+        )
+
+    def export(self, db: Session, row: SessionRow, with_posterior: bool = False) -> ExportPublic:
+        """The whole session: queries with their answers, and every posterior snapshot."""
+        queries = [
+            QueryExport(
+                **query_public(q).model_dump(),
+                thetas=q.thetas,
+                answer=answer_public(q, q.response) if q.response is not None else None,
+            )
+            for q in crud.list_queries(db, row.id)
+        ]
+        snapshots = [snapshot_public(s, with_posterior) for s in crud.list_snapshots(db, row.id)]
+        view = ExportPublic(session=session_public(db, row), queries=queries, snapshots=snapshots)
+        db.commit()
+        return view
+
+    def wait(
+        self,
+        session_id: str,
+        predicate: Callable[[Session, SessionRow], bool],
+        timeout: float,
+    ) -> bool:
+        """Block until ``predicate(db, session)`` holds after some worker write, or timeout.
+
+        Returns whether it holds. For ``tpq run`` and tests; requests never wait.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            with self._changed:
+                generation = self._generation
+            with self.sessionmaker() as db:
+                row = crud.get_session(db, session_id)
+                if row is None:
+                    raise NotFound(f"no session {session_id!r}")
+                if predicate(db, row):
+                    return True
+            with self._changed:
+                while self._generation == generation:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        return False
+                    self._changed.wait(left)
+
+    # ---- scheduling ------------------------------------------------------------------------
+    def _put(self, priority: int, task: tuple[Any, ...]) -> None:
+        with self._lock:
+            if task in self._queued:
+                return
+            self._queued.add(task)
+        self._tasks.put((priority, next(self._seq), task))
+
+    def _schedule_advance(self, session_id: str, expert: str) -> None:
+        self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
+
+    def _notify(self) -> None:
+        with self._changed:
+            self._generation += 1
+            self._changed.notify_all()
+
+    def _spec(self, row: SessionRow) -> _Spec:
+        spec = self._specs.get(row.id)
+        if spec is None:
+            domain = get_domain(row.domain)
+            config = LearnerConfig.from_dict(row.settings["learner"])
+            expert = (
+                AutomatedExpert(domain, config, row.settings["expert_noise"])
+                if row.expert == "automated"
+                else None
+            )
+            spec = _Spec(domain, config, row.selector, row.seed, row.max_queries, expert)
+            self._specs[row.id] = spec
+        return spec
+
+    # ---- the worker ------------------------------------------------------------------------
+    def _work(self) -> None:
+        while True:
+            _, _, task = self._tasks.get()
+            if task == _STOP:
+                return
+            with self._lock:
+                self._queued.discard(task)
+            kind, session_id, *args = task
+            try:
+                if kind == "advance":
+                    self._advance(session_id)
+                elif kind == "speculate":
+                    self._speculate(session_id, *args)
+                elif kind == "evaluate":
+                    self._evaluate(session_id, *args)
+            except Exception as exc:  # the learner failed: record it on the session, go on
+                log.exception("task %s failed", task)
+                if kind != "speculate":
+                    self._fail(session_id, f"{type(exc).__name__}: {exc}")
+            self._notify()
+
+    def _fail(self, session_id: str, message: str) -> None:
+        with self.sessionmaker.begin() as db:
+            row = crud.get_session(db, session_id)
+            if row is not None and row.status == "active":
+                row.status, row.error = "failed", message[:2000]
+
+    def _load(
+        self, session_id: str
+    ) -> tuple[SessionRow, list[QueryRow], list[str], QueryRow | None, SnapshotRow | None] | None:
+        """Where an active session stands: its answered queries, their choices, the pending
+        (unanswered) query and the newest posterior snapshot; ``None`` if it is not active."""
+        with self.sessionmaker() as db:
+            row = crud.get_session(db, session_id)
+            if row is None or row.status != "active":
+                return None
+            history = crud.answered_history(db, session_id)
+            latest = crud.latest_query(db, session_id)
+            pending = latest if latest is not None and latest.response is None else None
+            snapshot = crud.latest_snapshot(db, session_id)
+            return row, [q for q, _ in history], [r.choice for _, r in history], pending, snapshot
+
+    def _advance(self, session_id: str) -> None:
+        state = self._load(session_id)
+        if state is None:
+            return
+        row, answered, choices, pending, snapshot = state
+        spec = self._spec(row)
+        n = len(choices)
+        if pending is not None:  # query n is waiting for its answer
+            if spec.expert is not None:
+                self._expert_answers(row, spec, pending)
+            else:
+                for choice in ("A", "B"):
+                    self._put(P_SPECULATE, ("speculate", session_id, n, choice))
+            return
+        if snapshot is not None and snapshot.n_answers >= n:  # step n is written already
+            return
+        key = (session_id, n, choices[-1]) if n else None
+        result = self._speculated.pop(key, None) if key else None
+        if result is None:
+            previous = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
+            result = learning_step(
+                spec.domain, spec.config, spec.selector, spec.seed,
+                [_query_of(q) for q in answered], choices, previous, spec.max_queries,
+            )
+        for stale in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
+            del self._speculated[stale]
+        posterior, query = result
+        with self.sessionmaker.begin() as db:
+            self._write_step(db, session_id, n, posterior, query)
+        self._notify()
+        self._put(P_EVALUATE, ("evaluate", session_id, n))
+        if query is not None:
+            self._schedule_advance(session_id, row.expert)
+
+    @staticmethod
+    def _write_step(
+        db: Session, session_id: str, n: int, posterior: Posterior, query: Query | None
+    ) -> None:
+        """Posterior n and query n (or the end of the session) in the caller's transaction."""
+        diag = posterior.diagnostics
+        crud.add_snapshot(
+            db, session_id, n,
+            map_theta=posterior.map_theta.tolist(),
+            acceptance=_float(diag.get("acceptance", np.nan)),
+            ess=_float(diag.get("ess", np.nan)),
+            seconds=_float(diag.get("seconds", 0.0)),
+            posterior=posterior.to_dict(),
+        )
+        if query is not None:
+            crud.add_query(
+                db, session_id, n,
+                start_state=query.start.tolist(), states=query.states.tolist(),
+                actions=query.actions.tolist(), thetas=query.thetas.tolist(),
+            )
+        else:
+            row = crud.get_session(db, session_id)
+            assert row is not None
+            row.status, row.finished_at = "finished", datetime.now(UTC)
+
+    def _expert_answers(self, row: SessionRow, spec: _Spec, pending: QueryRow) -> None:
+        assert spec.expert is not None
+        t0 = time.perf_counter()
+        choice = expert_choice(spec.expert, _query_of(pending), spec.seed, pending.index)
+        ms = int(round(1000 * (time.perf_counter() - t0)))
+        with self.sessionmaker.begin() as db:
+            query = crud.get_query(db, row.id, pending.id)
+            if query is None or query.response is not None:
+                return
+            crud.add_response(db, query, choice, ms)
+        self._schedule_advance(row.id, row.expert)
+
+    def _speculate(self, session_id: str, n: int, choice: str) -> None:
+        """Posterior n+1 and query n+1 as if query n were answered ``choice``."""
+        key = (session_id, n + 1, choice)
+        if key in self._speculated:
+            return
+        state = self._load(session_id)
+        if state is None:
+            return
+        row, answered, choices, pending, snapshot = state
+        if pending is None or pending.index != n or snapshot is None or snapshot.n_answers != n:
+            return  # answered meanwhile: the advance computes it
+        spec = self._spec(row)
+        while len(self._speculated) >= MAX_SPECULATED:  # abandoned sessions: drop the oldest
+            del self._speculated[next(iter(self._speculated))]
+        self._speculated[key] = learning_step(
+            spec.domain, spec.config, spec.selector, spec.seed,
+            [_query_of(q) for q in answered] + [_query_of(pending)], [*choices, choice],
+            Posterior.from_dict(snapshot.posterior), spec.max_queries,
+        )
+
+    def _evaluate(self, session_id: str, n: int) -> None:
+        with self.sessionmaker() as db:
+            row = crud.get_session(db, session_id)
+            snap = crud.get_snapshot(db, session_id, n)
+            if row is None or snap is None or snap.estimated_return is not None:
+                return
+            spec = self._spec(row)
+            posterior = Posterior.from_dict(snap.posterior)
+        returns = evaluate_map(spec.domain, spec.config, posterior, spec.seed, n)
+        with self.sessionmaker.begin() as db:
+            snap = crud.get_snapshot(db, session_id, n)
+            if snap is not None:
+                snap.estimated_return = float(np.mean(returns))
+                snap.return_std = float(np.std(returns))

@@ -1,0 +1,80 @@
+"""One learning step of a session, as a pure function: the web service, ``tpq run`` and
+``tpq experiment`` all call these, so the same seed gives the same queries, answers and MAP
+policies everywhere.
+
+Convention (``n`` = answers so far, skips included; rngs from :func:`core.seeding.session_rng`):
+
+- posterior n: the prior draws for n = 0 (``session_rng(seed, 0, "posterior")``), else
+  ``update_posterior`` on all n answers warm-started from posterior n−1
+  (``session_rng(seed, n, "posterior")``);
+- query n (for n < max_queries): ``select_query`` on posterior n (``session_rng(seed, n, "select")``);
+- the automated expert's answer to query n: ``session_rng(seed, n, "expert")``;
+- the MAP policy's estimated return after n answers: ``session_rng(seed, n, "evaluate")``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.learner import (
+    AutomatedExpert,
+    LearnerConfig,
+    Posterior,
+    Query,
+    prior_posterior,
+    select_query,
+    update_posterior,
+)
+from core.rollout import episode_returns
+from core.seeding import session_rng
+
+__all__ = ["learning_step", "expert_choice", "evaluate_map"]
+
+
+def learning_step(
+    domain: Domain,
+    config: LearnerConfig,
+    selector: str,
+    seed: int,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    previous: Posterior | None,
+    max_queries: int,
+) -> tuple[Posterior, Query | None]:
+    """Posterior n and query n (``None`` once n == ``max_queries``), n = ``len(choices)``.
+
+    ``previous`` is posterior n−1 (``None`` for n = 0); ``queries``/``choices`` are the n
+    answered queries and their answers in order.
+    """
+    n = len(choices)
+    if len(queries) != n or (previous is None) != (n == 0) or n > max_queries:
+        raise ValueError(
+            f"inconsistent step: {len(queries)} queries, {n} choices, "
+            f"previous {'missing' if previous is None else 'given'}, max_queries {max_queries}"
+        )
+    if n == 0:
+        posterior = prior_posterior(domain, config, session_rng(seed, 0, "posterior"))
+    else:
+        assert previous is not None
+        posterior = update_posterior(
+            domain, config, queries, choices, previous, session_rng(seed, n, "posterior")
+        )
+    if n == max_queries:
+        return posterior, None
+    return posterior, select_query(domain, config, selector, posterior, session_rng(seed, n, "select"))
+
+
+def expert_choice(expert: AutomatedExpert, query: Query, seed: int, index: int) -> str:
+    """The automated expert's answer to query number ``index`` (one of ``CHOICES``)."""
+    return expert.answer(query, session_rng(seed, index, "expert"))
+
+
+def evaluate_map(
+    domain: Domain, config: LearnerConfig, posterior: Posterior, seed: int, n_answers: int
+) -> np.ndarray:
+    """Returns of ``config.eval_episodes`` episodes of the MAP policy -> ``(eval_episodes,)``."""
+    rng = session_rng(seed, n_answers, "evaluate")
+    return episode_returns(domain, posterior.map_theta, config.eval_episodes, rng)[0]

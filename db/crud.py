@@ -1,0 +1,130 @@
+"""Small query helpers over :mod:`db.models`.
+
+Every helper takes an open :class:`~sqlalchemy.orm.Session` and never commits: the caller (the
+service) owns the transaction, so a failure anywhere leaves nothing half-written.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
+
+__all__ = [
+    "get_session",
+    "unfinished_session_ids",
+    "list_queries",
+    "get_query",
+    "latest_query",
+    "answered_history",
+    "count_answers",
+    "latest_snapshot",
+    "get_snapshot",
+    "list_snapshots",
+    "add_query",
+    "add_response",
+    "add_snapshot",
+]
+
+
+def get_session(db: Session, session_id: str) -> SessionRow | None:
+    return db.get(SessionRow, session_id)
+
+
+def unfinished_session_ids(db: Session) -> list[str]:
+    """Ids of the active sessions, oldest first."""
+    stmt = select(SessionRow.id).where(SessionRow.status == "active").order_by(SessionRow.created_at)
+    return list(db.scalars(stmt))
+
+
+def list_queries(db: Session, session_id: str) -> Sequence[QueryRow]:
+    stmt = select(QueryRow).where(QueryRow.session_id == session_id).order_by(QueryRow.index)
+    return db.scalars(stmt).all()
+
+
+def get_query(db: Session, session_id: str, query_id: int) -> QueryRow | None:
+    """The query ``query_id`` if it belongs to session ``session_id``."""
+    row = db.get(QueryRow, query_id)
+    return row if row is not None and row.session_id == session_id else None
+
+
+def latest_query(db: Session, session_id: str) -> QueryRow | None:
+    stmt = (
+        select(QueryRow)
+        .where(QueryRow.session_id == session_id)
+        .order_by(QueryRow.index.desc())
+        .limit(1)
+    )
+    return db.scalars(stmt).first()
+
+
+def answered_history(db: Session, session_id: str) -> list[tuple[QueryRow, ResponseRow]]:
+    """Every answered query of the session with its answer, in query order."""
+    stmt = (
+        select(QueryRow, ResponseRow)
+        .join(ResponseRow, ResponseRow.query_id == QueryRow.id)
+        .where(QueryRow.session_id == session_id)
+        .order_by(QueryRow.index)
+    )
+    return [(q, r) for q, r in db.execute(stmt).tuples()]
+
+
+def count_answers(db: Session, session_id: str) -> int:
+    stmt = (
+        select(func.count(ResponseRow.id))
+        .join(QueryRow, ResponseRow.query_id == QueryRow.id)
+        .where(QueryRow.session_id == session_id)
+    )
+    return int(db.scalar(stmt) or 0)
+
+
+def latest_snapshot(db: Session, session_id: str) -> SnapshotRow | None:
+    stmt = (
+        select(SnapshotRow)
+        .where(SnapshotRow.session_id == session_id)
+        .order_by(SnapshotRow.n_answers.desc())
+        .limit(1)
+    )
+    return db.scalars(stmt).first()
+
+
+def get_snapshot(db: Session, session_id: str, n_answers: int) -> SnapshotRow | None:
+    stmt = select(SnapshotRow).where(
+        SnapshotRow.session_id == session_id, SnapshotRow.n_answers == n_answers
+    )
+    return db.scalars(stmt).first()
+
+
+def list_snapshots(db: Session, session_id: str) -> Sequence[SnapshotRow]:
+    stmt = (
+        select(SnapshotRow)
+        .where(SnapshotRow.session_id == session_id)
+        .order_by(SnapshotRow.n_answers)
+    )
+    return db.scalars(stmt).all()
+
+
+def add_query(db: Session, session_id: str, index: int, **arrays: Any) -> QueryRow:
+    """Add query ``index``; ``arrays``: start_state, states, actions, thetas as JSON lists."""
+    row = QueryRow(session_id=session_id, index=index, **arrays)
+    db.add(row)
+    db.flush()  # assigns the id
+    return row
+
+
+def add_response(db: Session, query: QueryRow, choice: str, response_ms: int) -> ResponseRow:
+    row = ResponseRow(query_id=query.id, choice=choice, response_ms=response_ms)
+    db.add(row)
+    db.flush()  # raises IntegrityError here if the query was answered concurrently
+    return row
+
+
+def add_snapshot(db: Session, session_id: str, n_answers: int, **fields: Any) -> SnapshotRow:
+    row = SnapshotRow(session_id=session_id, n_answers=n_answers, **fields)
+    db.add(row)
+    db.flush()
+    return row

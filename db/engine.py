@@ -1,0 +1,64 @@
+"""Engine and session factories from a SQLAlchemy URL.
+
+Any SQLAlchemy URL works. The SQLite specifics live here and only here: the file's folder is
+created, the journal is WAL (readers never block the writer), foreign keys are enforced, and
+every transaction starts with ``BEGIN IMMEDIATE`` so that a read-then-write transaction never
+fails half-way on a lock upgrade when several threads write (it waits ``busy_timeout`` instead).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session, sessionmaker
+
+__all__ = ["default_url", "make_engine", "make_sessionmaker"]
+
+BUSY_TIMEOUT_MS = 30_000
+
+
+def default_url(data_dir: str | Path) -> str:
+    """The default database: ``<data_dir>/tpq.sqlite3``."""
+    return f"sqlite:///{Path(data_dir) / 'tpq.sqlite3'}"
+
+
+def make_engine(url: str, **kwargs: Any) -> Engine:
+    """An engine for ``url``; raises ``ValueError`` naming a URL SQLAlchemy cannot parse."""
+    try:
+        parsed = make_url(url)
+    except Exception as exc:  # sqlalchemy.exc.ArgumentError and friends
+        raise ValueError(f"not a database URL: {url!r} ({exc})") from None
+    if parsed.get_backend_name() != "sqlite":
+        return create_engine(parsed, pool_pre_ping=True, **kwargs)
+
+    database = parsed.database or ""
+    in_memory = database in ("", ":memory:") or database.startswith("file::memory:")
+    if not in_memory:
+        Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    connect_args = {"check_same_thread": False, "timeout": BUSY_TIMEOUT_MS / 1000}
+    engine = create_engine(parsed, connect_args=connect_args, **kwargs)
+
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_connection: Any, _record: Any) -> None:
+        # take over transaction control from the driver (see the module docstring)
+        dbapi_connection.isolation_level = None
+        cursor = dbapi_connection.cursor()
+        if not in_memory:
+            cursor.execute("PRAGMA journal_mode=WAL")
+        cursor.execute("PRAGMA foreign_keys=ON")
+        cursor.execute(f"PRAGMA busy_timeout={BUSY_TIMEOUT_MS}")
+        cursor.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(connection: Any) -> None:
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
+
+    return engine
+
+
+def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
+    """Sessions whose objects stay readable after commit (the service hands them to routes)."""
+    return sessionmaker(engine, expire_on_commit=False)

@@ -1,0 +1,170 @@
+"""The tables of tpq: learning sessions, the queries shown, the answers given, posterior snapshots.
+
+Arrays are stored as JSON lists (batch-first, as in ``core``): Python's JSON writes floats with
+``repr``, so a stored array reads back bit for bit. Nothing here is SQLite-specific.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+__all__ = [
+    "Base",
+    "SessionRow",
+    "QueryRow",
+    "ResponseRow",
+    "SnapshotRow",
+    "EXPERT_KINDS",
+    "SESSION_STATUSES",
+    "CHOICE_NAMES",
+]
+
+EXPERT_KINDS = ("human", "automated")
+#: active: queries are being asked (or prepared); finished: max_queries answered;
+#: failed: the learner raised, ``error`` says why
+SESSION_STATUSES = ("active", "finished", "failed")
+CHOICE_NAMES = ("A", "B", "equal", "skip")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+def _in(column: str, values: tuple[str, ...]) -> str:
+    return f"{column} IN ({', '.join(repr(v) for v in values)})"
+
+
+# named constraints so that migrations can refer to them on every backend
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class SessionRow(Base):
+    """One learning session: a domain, a selector, an expert and the seed of all its randomness."""
+
+    __tablename__ = "sessions"
+    __table_args__ = (
+        CheckConstraint(_in("expert", EXPERT_KINDS), name="expert"),
+        CheckConstraint(_in("status", SESSION_STATUSES), name="status"),
+        CheckConstraint("max_queries >= 1", name="max_queries"),
+        CheckConstraint("seed >= 0", name="seed"),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    domain: Mapped[str] = mapped_column(String(64))
+    selector: Mapped[str] = mapped_column(String(16))
+    #: the learner configuration (``LearnerConfig.to_dict()``) plus service options
+    settings: Mapped[dict[str, Any]]
+    seed: Mapped[int] = mapped_column(BigInteger)
+    expert: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), default="active", index=True)
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    #: sha256 hex digest of the bearer token; the token itself is never stored
+    token_hash: Mapped[str] = mapped_column(String(64))
+    max_queries: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+    queries: Mapped[list[QueryRow]] = relationship(
+        back_populates="session", order_by="QueryRow.index", cascade="all, delete-orphan"
+    )
+    snapshots: Mapped[list[SnapshotRow]] = relationship(
+        back_populates="session", order_by="SnapshotRow.n_answers", cascade="all, delete-orphan"
+    )
+
+
+class QueryRow(Base):
+    """Query number ``index`` of a session: a start state and one K-step run of each of 2 policies.
+
+    - ``start_state``: ``(S,)``; ``states``: ``(2, K+1, S)``; ``actions``: ``(2, K)`` int, ``-1``
+      after a terminal state; ``thetas``: ``(2, A, F)``. Row 0 is trajectory A, row 1 is B.
+    """
+
+    __tablename__ = "queries"
+    __table_args__ = (UniqueConstraint("session_id", "index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)
+    start_state: Mapped[list[Any]]
+    states: Mapped[list[Any]]
+    actions: Mapped[list[Any]]
+    thetas: Mapped[list[Any]]
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    session: Mapped[SessionRow] = relationship(back_populates="queries")
+    response: Mapped[ResponseRow | None] = relationship(
+        back_populates="query", cascade="all, delete-orphan", uselist=False
+    )
+
+
+class ResponseRow(Base):
+    """The one answer to a query (unique per query: an answer never counts twice)."""
+
+    __tablename__ = "responses"
+    __table_args__ = (
+        CheckConstraint(_in("choice", CHOICE_NAMES), name="choice"),
+        CheckConstraint("response_ms >= 0", name="response_ms"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    query_id: Mapped[int] = mapped_column(
+        ForeignKey("queries.id", ondelete="CASCADE"), unique=True
+    )
+    choice: Mapped[str] = mapped_column(String(8))
+    response_ms: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    query: Mapped[QueryRow] = relationship(back_populates="response")
+
+
+class SnapshotRow(Base):
+    """The posterior after ``n_answers`` answers (0 = the prior).
+
+    ``map_theta``: ``(A, F)``; ``posterior``: ``Posterior.to_dict()``, which restores the sampler
+    exactly (the warm start of the next resample). ``estimated_return`` is filled in later by a
+    low-priority evaluation (``None`` until then, or where the domain has no reward).
+    """
+
+    __tablename__ = "posterior_snapshots"
+    __table_args__ = (UniqueConstraint("session_id", "n_answers"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    n_answers: Mapped[int] = mapped_column(Integer)
+    map_theta: Mapped[list[Any]]
+    acceptance: Mapped[float] = mapped_column(Float)
+    ess: Mapped[float] = mapped_column(Float)
+    seconds: Mapped[float] = mapped_column(Float)
+    estimated_return: Mapped[float | None] = mapped_column(Float, default=None)
+    return_std: Mapped[float | None] = mapped_column(Float, default=None)
+    posterior: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    session: Mapped[SessionRow] = relationship(back_populates="snapshots")
