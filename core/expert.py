@@ -1,0 +1,74 @@
+"""The automated expert: answers TPQs as the response model says a person with target θ* would.
+
+It estimates d(ξ_A, θ*) and d(ξ_B, θ*) with its own rollouts of θ* and answers
+y ~ Bernoulli(Φ(f*/σ_r)) (``"probit"``), or noiselessly y = 1[f* > 0] (``"noiseless"``).
+Presets after B-Pref (Lee et al. 2021), with d standing in for B-Pref's segment return:
+
+- ``"mistake"``: noiseless, then the answer flipped with probability 0.1;
+- ``"equal"``: noiseless, but "equal" when |f*| < 0.1 σ_r (the runs are about as close);
+- ``"skip"``: noiseless, but "skip" when both runs are far from the target's behaviour
+  (min(d_A, d_B) above the 90th percentile of what two runs of θ* itself differ by).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
+from core.model import LearnerConfig, Query
+from core.rollout import rollout
+
+__all__ = ["NOISE_PRESETS", "AutomatedExpert"]
+
+NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip")
+
+
+@dataclass(frozen=True)
+class AutomatedExpert:
+    domain: Domain
+    config: LearnerConfig
+    noise: str = "probit"
+    mistake_rate: float = 0.1
+    equal_margin: float = 0.1
+    theta: np.ndarray | None = None  # defaults to the domain's target θ*
+
+    def __post_init__(self) -> None:
+        if self.noise not in NOISE_PRESETS:
+            raise ValueError(f"unknown expert noise {self.noise!r}; known: {', '.join(NOISE_PRESETS)}")
+
+    @property
+    def target(self) -> np.ndarray:
+        return self.domain.target_theta if self.theta is None else np.asarray(self.theta)
+
+    def distances(self, query: Query, rng: np.random.Generator) -> np.ndarray:
+        """(d(ξ_A, θ*), d(ξ_B, θ*)) estimated with ``config.expert_rollouts`` rollouts."""
+        d = expected_dissimilarity(self.domain, self.target[None], query.start[None],
+                                   query.states[None], query.actions[None],
+                                   self.config.expert_rollouts, rng, self.config.scale(self.domain))
+        return d[0, 0]
+
+    def answer(self, query: Query, rng: np.random.Generator) -> str:
+        """One of "A", "B", "equal", "skip"."""
+        d_a, d_b = self.distances(query, rng)
+        f_star = d_b - d_a
+        if self.noise == "probit":
+            return "A" if rng.random() < response_probability(d_a, d_b, self.config.sigma_r) else "B"
+        choice = "A" if f_star > 0 else "B"
+        if self.noise == "mistake" and rng.random() < self.mistake_rate:
+            return "B" if choice == "A" else "A"
+        if self.noise == "equal" and abs(f_star) < self.equal_margin * self.config.sigma_r:
+            return "equal"
+        if self.noise == "skip" and min(d_a, d_b) > self._self_spread(query, rng):
+            return "skip"
+        return choice
+
+    def _self_spread(self, query: Query, rng: np.random.Generator) -> float:
+        """90th percentile of f between two runs of θ* from the query's start."""
+        d, K = self.domain, query.actions.shape[-1]
+        r = rollout(d, self.target, query.start[None], 2 * 16, K, rng)
+        s, a = r.states[0, 0], r.actions[0, 0]
+        f = dissimilarity(d, s[:16], a[:16], s[16:], a[16:], self.config.scale(d))
+        return float(np.quantile(f, 0.9))

@@ -1,0 +1,38 @@
+"""The learner's public surface, in one import for the service and the experiments.
+
+    from core.learner import (LearnerConfig, Query, Posterior, prior_posterior,
+                              update_posterior, select_query, AutomatedExpert, CHOICES)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.expert import NOISE_PRESETS, AutomatedExpert
+from core.model import LearnerConfig, Posterior, Query
+from core.posterior import prior_posterior, update_posterior
+from core.selectors import SELECTOR_NAMES, make_selector
+
+__all__ = [
+    "CHOICES",
+    "NOISE_PRESETS",
+    "SELECTOR_NAMES",
+    "AutomatedExpert",
+    "LearnerConfig",
+    "Posterior",
+    "Query",
+    "prior_posterior",
+    "select_query",
+    "update_posterior",
+]
+
+CHOICES = ("A", "B", "equal", "skip")
+
+
+def select_query(
+    domain: Domain, config: LearnerConfig, selector: str, posterior: Posterior,
+    rng: np.random.Generator,
+) -> Query:
+    """The next query by the selector called ``selector`` ("random", "qbd" or "ebc")."""
+    return make_selector(selector, domain, config).select(posterior, rng)

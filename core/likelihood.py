@@ -1,0 +1,308 @@
+"""The one place that computes the expert response model and the likelihood of answers.
+
+Notation (``MODEL.md``): a query is (s_0, ξ_A, ξ_B); y = 1 means A preferred. The dissimilarity
+of two K-step trajectories is
+
+    f(ξ, ξ') = Σ_{t=0..K} ‖(s_t − s'_t) / scale‖ + Σ_{t=0..K−1} ‖u(a_t) − u(a'_t)‖,
+
+with u the action's real vector (zero for the ``-1`` recorded once a system is terminal).
+d(ξ, θ) = E f(ξ, ξ*), ξ* ~ π_θ from ξ's start; f* = d(ξ_B, θ) − d(ξ_A, θ) and
+P(y = 1 | q, θ) = Φ(f*/σ_r). An answer "equal" enters as y = ½, i.e. half an observation of
+each preference, so it pulls the posterior towards policies for which the two runs look alike.
+
+Two estimators of d live here:
+
+- :func:`expected_dissimilarity` / :func:`dissimilarity_gradient`: plain Monte Carlo over
+  rollouts of θ itself (for the selectors, the automated expert and the reference tests). The
+  gradient is the score-function estimator ∇d = E[f ∇ log P(ξ*|θ)] (MODEL.md slip 1: no minus
+  sign) with a leave-one-out baseline.
+- :class:`ISLikelihood`: the surrogate the posterior sampler uses. Rollouts are drawn once from a
+  mixture of reference policies θ_1..θ_R (the previous posterior's samples) and reweighted to
+  any θ by self-normalised importance sampling with the balance-heuristic weight
+  w(ξ) = P(ξ|θ) / (1/R Σ_r P(ξ|θ_r)). The state-transition densities cancel (they do not depend
+  on θ), so only action probabilities enter. With the rollouts fixed, the surrogate log posterior
+  is a smooth deterministic function of θ, so HMC with exact gradients samples it soundly: the
+  noise of the estimate is frozen for the whole sampling run instead of changing between the
+  leapfrog steps and the accept test. Its gradient, Σ_n w̃_n (f_n − d̂) ∇ log P(ξ_n|θ), carries
+  the self-normalised baseline d̂ automatically.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+from core.domains.base import Domain
+from core.policy import check_theta
+from core.rollout import Rollouts, rollout
+
+__all__ = [
+    "CHOICE_VALUES",
+    "choice_targets",
+    "dissimilarity",
+    "response_probability",
+    "log_prior",
+    "probit_log_likelihood",
+    "expected_dissimilarity",
+    "dissimilarity_gradient",
+    "ISLikelihood",
+]
+
+#: y of each answer; "skip" carries no data
+CHOICE_VALUES = {"A": 1.0, "B": 0.0, "equal": 0.5}
+
+_LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
+
+
+def choice_targets(choices: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Map answers to (indices of answers that carry data, their y values)."""
+    keep, ys = [], []
+    for i, c in enumerate(choices):
+        if c == "skip":
+            continue
+        if c not in CHOICE_VALUES:
+            raise ValueError(f"unknown choice {c!r}; expected one of A, B, equal, skip")
+        keep.append(i)
+        ys.append(CHOICE_VALUES[c])
+    return np.array(keep, dtype=np.int64), np.array(ys, dtype=np.float64)
+
+
+def _action_table(domain: Domain) -> np.ndarray:
+    """``(A + 1, U)``: action vectors with a zero row last, so index ``-1`` means no action."""
+    vals = domain.action_values
+    return np.vstack([vals, np.zeros((1, vals.shape[1]))])
+
+
+def dissimilarity(
+    domain: Domain,
+    states_a: np.ndarray,
+    actions_a: np.ndarray,
+    states_b: np.ndarray,
+    actions_b: np.ndarray,
+    scale: np.ndarray | None = None,
+) -> np.ndarray:
+    """f(ξ_a, ξ_b) for broadcastable batches.
+
+    ``states_*``: ``(..., K+1, S)``; ``actions_*``: ``(..., K)`` int -> ``(...)`` float64.
+    ``scale`` defaults to ``domain.state_scale``; pass ``np.ones(S)`` for the paper's raw units.
+    """
+    scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
+    ds = np.linalg.norm((states_a - states_b) / scale, axis=-1).sum(axis=-1)
+    table = _action_table(domain)
+    da = np.linalg.norm(table[actions_a] - table[actions_b], axis=-1).sum(axis=-1)
+    return ds + da
+
+
+def response_probability(d_a: np.ndarray, d_b: np.ndarray, sigma_r: float) -> np.ndarray:
+    """P(y = 1 | q, θ) = Φ((d_B − d_A) / σ_r), elementwise."""
+    return ndtr((np.asarray(d_b) - np.asarray(d_a)) / sigma_r)
+
+
+def probit_log_likelihood(z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Σ over the last axis of y log Φ(z) + (1 − y) log Φ(−z), and its derivative in z.
+
+    ``z``: ``(..., D)``, ``y``: ``(D,)`` -> ``((...), (..., D))``. Stable for large |z|.
+    """
+    lp, lm = log_ndtr(z), log_ndtr(-z)
+    log_pdf = -0.5 * z * z - _LOG_SQRT_2PI
+    dz = y * np.exp(log_pdf - lp) - (1.0 - y) * np.exp(log_pdf - lm)
+    return (y * lp + (1.0 - y) * lm).sum(axis=-1), dz
+
+
+def log_prior(
+    thetas: np.ndarray, mu: float, sigma2: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """log N(θ; μ, σ² I) up to a constant and its gradient: ``(..., P)`` -> ``(...), (..., P)``."""
+    diff = thetas - mu
+    return -0.5 * (diff * diff).sum(axis=-1) / sigma2, -diff / sigma2
+
+
+def _query_arrays(queries: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    starts = np.stack([q.start for q in queries])
+    states = np.stack([q.states for q in queries])  # (D, 2, K+1, S)
+    actions = np.stack([q.actions for q in queries])  # (D, 2, K)
+    return starts, states, actions
+
+
+def expected_dissimilarity(
+    domain: Domain,
+    thetas: np.ndarray,
+    starts: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    n_rollouts: int,
+    rng: np.random.Generator,
+    scale: np.ndarray | None = None,
+) -> np.ndarray:
+    """Monte-Carlo d(ξ, θ) for every policy and every trajectory of every query.
+
+    ``thetas (P, A, F)``, ``starts (Q, S)``, ``states (Q, J, K+1, S)``, ``actions (Q, J, K)``
+    (J trajectories per query, all starting at ``starts``) -> ``(P, Q, J)``. One batch of
+    ``n_rollouts`` rollouts per policy and query serves all J trajectories.
+    """
+    K = states.shape[-2] - 1
+    r = rollout(domain, thetas, starts, n_rollouts, K, rng)
+    # (P, Q, N, 1, K+1, S) against (1, Q, 1, J, K+1, S)
+    f = dissimilarity(
+        domain,
+        r.states[:, :, :, None],
+        r.actions[:, :, :, None],
+        states[None, :, None],
+        actions[None, :, None],
+        scale,
+    )
+    return f.mean(axis=2)
+
+
+def dissimilarity_gradient(
+    domain: Domain,
+    theta: np.ndarray,
+    start: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    n_rollouts: int,
+    rng: np.random.Generator,
+    *,
+    baseline: bool = True,
+    scale: np.ndarray | None = None,
+) -> tuple[float, np.ndarray]:
+    """Score-function estimate of d(ξ, θ) and ∇_θ d(ξ, θ) for one trajectory ξ.
+
+    ``theta (A, F)``, ``start (S,)``, ``states (K+1, S)``, ``actions (K,)`` -> ``(d, (A, F))``.
+    With ``baseline`` each rollout's f is centred on the mean f of the OTHER N−1 rollouts, which
+    keeps the estimator unbiased (the baseline is independent of that rollout's score).
+    """
+    if baseline and n_rollouts < 2:
+        raise ValueError("a leave-one-out baseline needs n_rollouts >= 2")
+    K = states.shape[0] - 1
+    r: Rollouts = rollout(domain, theta, start[None], n_rollouts, K, rng, with_score=True)
+    f = dissimilarity(domain, r.states[0, 0], r.actions[0, 0], states, actions, scale)  # (N,)
+    score = r.score[0, 0]  # (N, A, F)
+    d = float(f.mean())
+    if baseline:
+        f = f - (f.sum() - f) / (n_rollouts - 1)
+    return d, (f[:, None, None] * score).mean(axis=0)
+
+
+class ISLikelihood:
+    """Self-normalised importance-sampling surrogate of the log likelihood of D (see module doc).
+
+    Built once per posterior resample from the answered queries and R reference policies; then
+    :meth:`__call__` evaluates log P(D|θ) and its gradient for a batch of C policies at once.
+    """
+
+    def __init__(
+        self,
+        domain: Domain,
+        queries: Sequence,
+        y: np.ndarray,
+        references: np.ndarray,
+        n_per_reference: int,
+        sigma_r: float,
+        rng: np.random.Generator,
+        scale: np.ndarray | None = None,
+    ) -> None:
+        """``queries``: D objects with ``start (S,)``, ``states (2, K+1, S)``, ``actions (2, K)``;
+        ``y (D,)`` in [0, 1]; ``references (R, A, F)``."""
+        refs = check_theta(references, domain.theta_shape, "references")
+        self.domain, self.sigma_r = domain, float(sigma_r)
+        self.y = np.asarray(y, dtype=np.float64)
+        self.D = len(queries)
+        if self.D != len(self.y):
+            raise ValueError(f"{self.D} queries but {len(self.y)} answers")
+        self.A, self.F = domain.theta_shape
+        if self.D == 0:
+            return
+        starts, states, actions = _query_arrays(queries)
+        K = states.shape[-2] - 1
+        R = len(refs)
+        r = rollout(domain, refs, starts, n_per_reference, K, rng)  # batch (R, D, n)
+        self.N = R * n_per_reference
+        # (D, N, ...) with rollout n = (reference, sample)
+        roll_states = np.swapaxes(r.states, 0, 1).reshape(self.D, self.N, K + 1, -1)
+        roll_actions = np.swapaxes(r.actions, 0, 1).reshape(self.D, self.N, K)
+        f = dissimilarity(
+            domain, roll_states[:, :, None], roll_actions[:, :, None],
+            states[:, None], actions[:, None], scale,
+        )  # (D, N, 2)
+        self.f_a, self.f_b = f[..., 0], f[..., 1]
+        live = roll_actions >= 0  # (D, N, K)
+        self.phi = domain.features(roll_states[:, :, :K][live])  # (M, F)
+        self.act = roll_actions[live]  # (M,)
+        seg = np.broadcast_to(np.arange(self.D * self.N).reshape(self.D, self.N, 1), live.shape)
+        self.seg = seg[live]  # (M,) rollout of each live step, sorted
+        counts = live.reshape(self.D * self.N, K).sum(axis=1)
+        self._has_steps = counts > 0
+        self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[self._has_steps]
+        self.phi32 = self.phi.astype(np.float32)
+        self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, M)
+        self.onehot = np.zeros((self.A, len(self.act)), dtype=np.float32)  # (A, M)
+        self.onehot[self.act, np.arange(len(self.act))] = 1.0
+        # log of the balance-heuristic proposal density of each rollout's actions
+        logp_refs = self._log_path_probs(refs)[0]  # (R, D*N)
+        m = logp_refs.max(axis=0)
+        self.log_q = m + np.log(np.exp(logp_refs - m).mean(axis=0))
+
+    @property
+    def n_steps(self) -> int:
+        """Live steps M held by the surrogate (its cost per evaluation is O(M · C · A · F))."""
+        return 0 if self.D == 0 else len(self.act)
+
+    def _log_path_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π ``(C, A, M)``.
+
+        Laid out ``(C, A, M)`` so that reductions over the few actions are elementwise ops on
+        long contiguous rows (numpy reduces a short last axis slowly). The per-step arrays are
+        float32 (exp is ~4× faster); sums per rollout and everything after are float64, so the
+        energy HMC tests stays accurate to ~1e-6 per rollout.
+        """
+        z = thetas.astype(np.float32) @ self.phi_t  # (C, A, M)
+        z -= z.max(axis=1, keepdims=True)
+        ez = np.exp(z)
+        tot = ez.sum(axis=1)  # (C, M)
+        pi = ez / tot[:, None]
+        step_lp = (z * self.onehot).sum(axis=1) - np.log(tot)  # (C, M)
+        out = np.zeros((len(thetas), self.D * self.N))
+        if step_lp.shape[1]:
+            out[:, self._has_steps] = np.add.reduceat(step_lp, self._starts, axis=1, dtype=np.float64)
+        return out, pi
+
+    def _weights(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, M)``."""
+        logp, pi = self._log_path_probs(thetas)
+        logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N)
+        logw -= logw.max(axis=-1, keepdims=True)
+        w = np.exp(logw)
+        w /= w.sum(axis=-1, keepdims=True)
+        return w, pi
+
+    def expected_dissimilarities(self, thetas: np.ndarray) -> np.ndarray:
+        """The surrogate's d(ξ_A, θ), d(ξ_B, θ) for every query: ``(C, A, F)`` -> ``(C, D, 2)``."""
+        w, _ = self._weights(thetas)
+        return np.stack([(w * self.f_a).sum(axis=-1), (w * self.f_b).sum(axis=-1)], axis=-1)
+
+    def __call__(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """log P(D|θ) and its gradient: ``thetas (C, A, F)`` -> ``(C,), (C, A, F)``."""
+        C = len(thetas)
+        if self.D == 0:
+            return np.zeros(C), np.zeros((C, self.A, self.F))
+        w, pi = self._weights(thetas)
+        d_a = (w * self.f_a).sum(axis=-1)
+        d_b = (w * self.f_b).sum(axis=-1)
+        z = (d_b - d_a) / self.sigma_r
+        ll, dz = probit_log_likelihood(z, self.y)
+        # ∂f*/∂ log P(ξ_n|θ) = w̃_n [(f_Bn − d_B) − (f_An − d_A)]
+        c = (dz / self.sigma_r)[..., None] * w * (
+            (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
+        )
+        c_step = c.reshape(C, -1).astype(np.float32)[:, self.seg]  # (C, M)
+        weights = c_step[:, None, :] * (self.onehot - pi)  # (C, A, M)
+        grad = (weights @ self.phi32).astype(np.float64)  # (C, A, F)
+        return ll, grad
+
+    def importance_ess(self, thetas: np.ndarray) -> np.ndarray:
+        """Kish effective sample size of the weights per query: ``(C, A, F)`` -> ``(C, D)``."""
+        w, _ = self._weights(thetas)
+        return 1.0 / (w * w).sum(axis=-1)

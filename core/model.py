@@ -1,0 +1,155 @@
+"""Data objects of the learner: its settings, a posed query and a posterior sample set.
+
+All are frozen dataclasses of numpy arrays with ``to_dict`` / ``from_dict`` round trips through
+JSON-able Python values, so the service can store them and restore a sampler exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from core.domains.base import Domain
+
+__all__ = ["LearnerConfig", "Query", "Posterior"]
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Settings of the model, the sampler and the selectors (paper defaults where it has them)."""
+
+    #: response noise σ_r (paper: σ_r² = 1)
+    sigma_r: float = 1.0
+    #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
+    prior_sigma2: float = 2.0
+    prior_mu: float = 0.0
+    #: divide state differences by the domain's per-dimension scale (False = the paper's raw units)
+    scaled_distance: bool = True
+    # ---- posterior sampler
+    n_chains: int = 16
+    n_warmup: int = 12
+    n_samples: int = 12
+    #: warm-up of the very first resample (from prior draws)
+    n_warmup_first: int = 40
+    n_leapfrog: int = 8
+    #: reference policies whose mixture proposes the likelihood's rollouts, and rollouts of each
+    n_references: int = 8
+    n_rollouts_per_reference: int = 4
+    # ---- selectors
+    #: candidate start states M of QBD and EBC
+    n_candidates: int = 20
+    #: rollout pairs per candidate for QBD's disagreement
+    qbd_rollouts: int = 8
+    #: posterior samples and rollouts per sample for EBC's P(y|q,θ)
+    ebc_samples: int = 32
+    ebc_rollouts: int = 4
+    # ---- automated expert
+    expert_rollouts: int = 64
+    #: episodes for the MAP policy's estimated return
+    eval_episodes: int = 20
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, bool):
+                continue
+            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup")):
+                raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
+
+    @classmethod
+    def for_domain(cls, domain: Domain, **overrides: Any) -> LearnerConfig:
+        """Defaults tuned to the domain's cost (Bicycle's K = 300 rollouts are 30× longer)."""
+        base: dict[str, Any] = {}
+        if domain.K >= 100:
+            base = dict(n_chains=8, n_references=4, n_rollouts_per_reference=2,
+                        n_leapfrog=6, ebc_samples=16, ebc_rollouts=2, qbd_rollouts=4,
+                        expert_rollouts=16, eval_episodes=8)
+        base.update(overrides)
+        return cls(**base)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LearnerConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown learner settings: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def scale(self, domain: Domain) -> np.ndarray:
+        """The per-dimension state scale used in f."""
+        return domain.state_scale if self.scaled_distance else np.ones(domain.state_dim)
+
+
+def _arr(x: Any, dtype: Any = np.float64) -> np.ndarray:
+    return np.asarray(x, dtype=dtype)
+
+
+@dataclass(frozen=True)
+class Query:
+    """A TPQ: ``start (S,)``, ``states (2, K+1, S)``, ``actions (2, K)`` int (``-1`` once
+    terminal), ``thetas (2, A, F)`` the policies that made trajectory A (0) and B (1)."""
+
+    start: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    thetas: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "start": self.start.tolist(),
+            "states": self.states.tolist(),
+            "actions": self.actions.tolist(),
+            "thetas": self.thetas.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Query:
+        return cls(_arr(d["start"]), _arr(d["states"]), _arr(d["actions"], np.int64),
+                   _arr(d["thetas"]))
+
+
+@dataclass(frozen=True)
+class Posterior:
+    """A set of posterior draws and what the sampler needs to continue from them.
+
+    - ``samples (M, A, F)``: all kept draws (chains × draws per chain), ``log_post (M,)``
+    - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass (A·F,)``
+    - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
+    """
+
+    samples: np.ndarray
+    log_post: np.ndarray
+    chain_positions: np.ndarray
+    step_size: float
+    inv_mass: np.ndarray
+    diagnostics: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def map_theta(self) -> np.ndarray:
+        """The draw with the highest log posterior (the paper's policy choice), ``(A, F)``."""
+        return self.samples[int(np.argmax(self.log_post))]
+
+    @property
+    def mean_theta(self) -> np.ndarray:
+        """The posterior mean of θ, ``(A, F)`` (offered besides the MAP draw)."""
+        return self.samples.mean(axis=0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "samples": self.samples.tolist(),
+            "log_post": self.log_post.tolist(),
+            "chain_positions": self.chain_positions.tolist(),
+            "step_size": float(self.step_size),
+            "inv_mass": self.inv_mass.tolist(),
+            "diagnostics": dict(self.diagnostics),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Posterior:
+        return cls(_arr(d["samples"]), _arr(d["log_post"]), _arr(d["chain_positions"]),
+                   float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})))

@@ -1,0 +1,108 @@
+"""Sampling the posterior P(θ | D) ∝ N(θ; μ, σ² I) Π_D P(y | q, θ) with HMC.
+
+After each answer the posterior is resampled warm: the chains start where the previous run left
+them, with its step size and mass matrix, and the likelihood's rollouts are proposed by a mixture
+of the previous posterior's draws (see :class:`core.likelihood.ISLikelihood`).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.hmc import regularised_variance, sample
+from core.likelihood import ISLikelihood, choice_targets, log_prior
+from core.model import LearnerConfig, Posterior, Query
+
+__all__ = ["prior_posterior", "update_posterior", "log_posterior_fn"]
+
+
+def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
+    """Draws from the prior, standing in for the posterior before any answer."""
+    A, F = domain.theta_shape
+    n = config.n_chains * config.n_samples
+    sd = np.sqrt(config.prior_sigma2)
+    samples = config.prior_mu + sd * rng.standard_normal((n, A, F))
+    flat = samples.reshape(n, A * F)
+    lp, _ = log_prior(flat, config.prior_mu, config.prior_sigma2)
+    return Posterior(
+        samples=samples,
+        log_post=lp,
+        chain_positions=flat[-config.n_chains :].copy(),
+        step_size=0.3 * sd,
+        inv_mass=np.full(A * F, config.prior_sigma2),
+        diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
+                     "seconds": 0.0},
+    )
+
+
+def log_posterior_fn(
+    domain: Domain, config: LearnerConfig, likelihood: ISLikelihood
+):
+    """θ flattened ``(C, A·F)`` -> (log posterior ``(C,)``, gradient ``(C, A·F)``)."""
+    A, F = domain.theta_shape
+
+    def fn(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lp, glp = log_prior(x, config.prior_mu, config.prior_sigma2)
+        ll, gll = likelihood(x.reshape(len(x), A, F))
+        return lp + ll, glp + gll.reshape(len(x), A * F)
+
+    return fn
+
+
+def update_posterior(
+    domain: Domain,
+    config: LearnerConfig,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    previous: Posterior,
+    rng: np.random.Generator,
+) -> Posterior:
+    """Resample the posterior given all answers so far, warm-started from ``previous``.
+
+    ``queries`` and ``choices`` are aligned; "skip" answers carry no data, "equal" is y = ½.
+    """
+    if len(queries) != len(choices):
+        raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
+    t0 = time.perf_counter()
+    keep, y = choice_targets(choices)
+    used = [queries[i] for i in keep]
+    ref_idx = rng.choice(len(previous.samples), size=config.n_references,
+                         replace=len(previous.samples) < config.n_references)
+    references = previous.samples[ref_idx]
+    likelihood = ISLikelihood(
+        domain, used, y, references, config.n_rollouts_per_reference, config.sigma_r, rng,
+        config.scale(domain),
+    )
+    fn = log_posterior_fn(domain, config, likelihood)
+    first = previous.diagnostics.get("n_answers", 0) == 0
+    result = sample(
+        rng,
+        previous.chain_positions,
+        fn,
+        n_warmup=config.n_warmup_first if first else config.n_warmup,
+        n_samples=config.n_samples,
+        n_steps=config.n_leapfrog,
+        step_size=previous.step_size,
+        inv_mass=previous.inv_mass,
+    )
+    A, F = domain.theta_shape
+    samples = result.samples.reshape(-1, A, F)
+    log_post = result.logdensity.reshape(-1)
+    return Posterior(
+        samples=samples,
+        log_post=log_post,
+        chain_positions=result.state.position.copy(),
+        step_size=result.step_size,
+        inv_mass=regularised_variance(result.samples.reshape(-1, A * F)),
+        diagnostics={
+            "acceptance": result.acceptance,
+            "ess": result.ess,
+            "divergences": result.divergences,
+            "n_answers": len(choices),
+            "seconds": time.perf_counter() - t0,
+        },
+    )

@@ -1,0 +1,125 @@
+"""Query selection: Random, Query by Disagreement (QBD) and Expected Belief Change (EBC).
+
+Each selector is a small frozen object with one method ``select(posterior, rng) -> Query``.
+Candidates are built for all start states at once (one batched rollout), never one by one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtri
+
+from core.domains.base import Domain
+from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
+from core.model import LearnerConfig, Posterior, Query
+from core.rollout import rollout
+
+__all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "make_selector",
+           "ebc_scores", "qbd_threshold"]
+
+SELECTOR_NAMES = ("random", "qbd", "ebc")
+
+
+def qbd_threshold(sigma_r: float, confidence: float = 0.95) -> float:
+    """t with Φ(t/σ_r) = ``confidence``: a disagreement the expert would resolve that surely."""
+    return float(sigma_r * ndtri(confidence))
+
+
+def _query(start: np.ndarray, states: np.ndarray, actions: np.ndarray, thetas: np.ndarray) -> Query:
+    return Query(start.copy(), states.copy(), actions.copy(), thetas.copy())
+
+
+def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
+                rng: np.random.Generator, n_rollouts: int):
+    """M start states, M pairs of posterior draws, and ``n_rollouts`` rollouts of each.
+
+    Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, rollout states ``(M, 2, N, K+1, S)``
+    and actions ``(M, 2, N, K)``.
+    """
+    M = config.n_candidates
+    starts = domain.sample_query_start(M, rng)
+    idx = rng.integers(len(posterior.samples), size=(M, 2))
+    thetas = posterior.samples[idx]  # (M, 2, A, F)
+    A, F = domain.theta_shape
+    # policy (m, j) rolls out from start m only: P = 2M policies, each with its own start
+    own_starts = np.repeat(starts, 2, axis=0)[:, None]  # (2M, 1, S)
+    r = rollout(domain, thetas.reshape(2 * M, A, F), own_starts, n_rollouts, domain.K, rng)
+    S = domain.state_dim
+    states = r.states.reshape(M, 2, n_rollouts, domain.K + 1, S)
+    actions = r.actions.reshape(M, 2, n_rollouts, domain.K)
+    return starts, thetas, states, actions
+
+
+@dataclass(frozen=True)
+class RandomSelector:
+    """s_0 ~ P̂0; θ_a, θ_b i.i.d. from the PRIOR; one rollout of each."""
+
+    domain: Domain
+    config: LearnerConfig
+
+    def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
+        d, c = self.domain, self.config
+        start = d.sample_query_start(1, rng)
+        thetas = c.prior_mu + np.sqrt(c.prior_sigma2) * rng.standard_normal((2,) + d.theta_shape)
+        r = rollout(d, thetas, start, 1, d.K, rng)
+        return _query(start[0], r.states[:, 0, 0], r.actions[:, 0, 0], thetas)
+
+
+@dataclass(frozen=True)
+class QBDSelector:
+    """Query by disagreement: the first of M candidates whose expected f(ξ_i, ξ_j) exceeds t,
+    Φ(t/σ_r) = 0.95, else the candidate of largest disagreement. All M are simulated in one
+    batch (the paper draws them one by one and stops early; the chosen query is the same)."""
+
+    domain: Domain
+    config: LearnerConfig
+
+    def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
+        d, c = self.domain, self.config
+        starts, thetas, states, actions = _candidates(d, c, posterior, rng, c.qbd_rollouts)
+        g = dissimilarity(d, states[:, 0], actions[:, 0], states[:, 1], actions[:, 1],
+                          c.scale(d)).mean(axis=1)  # (M,)
+        passing = np.flatnonzero(g > qbd_threshold(c.sigma_r))
+        m = int(passing[0]) if len(passing) else int(np.argmax(g))
+        return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
+
+
+def ebc_scores(p_theta: np.ndarray) -> np.ndarray:
+    """Expected belief change H(q) from P(y=1|q,θ_s) of each posterior draw, ``(S, M)`` -> ``(M,)``.
+
+    H(q) = Σ_y P(y|q,D) E_θ|1 − P(y|q,θ)/P(y|q,D)| with P(y|q,D) = E_θ P(y|q,θ) (MODEL.md slip 2),
+    which for a binary answer equals 2 E_θ |P(y=1|q,θ) − P(y=1|q,D)|.
+    """
+    p_bar = p_theta.mean(axis=0)
+    return 2.0 * np.abs(p_theta - p_bar).mean(axis=0)
+
+
+@dataclass(frozen=True)
+class EBCSelector:
+    """Expected belief change: of M candidates (as in QBD, one rollout each), the one whose
+    answer is expected to move the posterior most in total variation."""
+
+    domain: Domain
+    config: LearnerConfig
+
+    def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
+        d, c = self.domain, self.config
+        starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1)
+        states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
+        pick = rng.choice(len(posterior.samples), size=c.ebc_samples,
+                          replace=len(posterior.samples) < c.ebc_samples)
+        dd = expected_dissimilarity(d, posterior.samples[pick], starts, states, actions,
+                                    c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
+        p = response_probability(dd[..., 0], dd[..., 1], c.sigma_r)  # (S, M)
+        m = int(np.argmax(ebc_scores(p)))
+        return _query(starts[m], states[m], actions[m], thetas[m])
+
+
+def make_selector(name: str, domain: Domain, config: LearnerConfig):
+    """The selector called ``name`` (one of :data:`SELECTOR_NAMES`)."""
+    classes = {"random": RandomSelector, "qbd": QBDSelector, "ebc": EBCSelector}
+    if name not in classes:
+        raise ValueError(f"unknown selector {name!r}; known selectors: {', '.join(SELECTOR_NAMES)}")
+    return classes[name](domain, config)

@@ -1,0 +1,80 @@
+"""A tiny deterministic domain whose K-step action sequences can all be enumerated.
+
+A walker on a line: state (x,), actions -1 / +1 move it by that much; features (1, x); nothing
+is terminal. With A = 2 and K = 3 there are 8 action sequences, so d(ξ, θ) and ∇d are exact sums.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.likelihood import dissimilarity
+from core.policy import log_probs
+
+
+class LineWalk(Domain):
+    name = "line_walk"
+    state_names = ("x",)
+    action_names = ("left", "right")
+    K = 3
+    T = 10
+    dt = 0.1
+
+    @property
+    def action_values(self) -> np.ndarray:
+        return np.array([[-1.0], [1.0]])
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        return np.array([1.0])
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        return np.array([[0.0, 0.5], [0.0, -0.5]])
+
+    def features(self, states):
+        return np.stack([np.ones(len(states)), states[:, 0]], axis=1)
+
+    def step(self, states, actions, rng):
+        return states + (2.0 * actions - 1.0)[:, None]
+
+    def terminal(self, states):
+        return np.zeros(len(states), dtype=bool)
+
+    def reward(self, states, next_states):
+        return -np.abs(next_states[:, 0])
+
+    def sample_start(self, n, rng):
+        return rng.uniform(-1, 1, (n, 1))
+
+
+def enumerate_paths(domain: LineWalk, theta: np.ndarray, start: np.ndarray, K: int):
+    """All action sequences: states (2^K, K+1, 1), actions (2^K, K), log P (2^K,),
+    ∇ log P (2^K, A, F)."""
+    seqs = np.array(list(itertools.product(range(2), repeat=K)), dtype=np.int64)
+    n = len(seqs)
+    states = np.empty((n, K + 1, 1))
+    states[:, 0] = start
+    logp = np.zeros(n)
+    grad = np.zeros((n,) + theta.shape)
+    for k in range(K):
+        phi = domain.features(states[:, k])
+        lp = log_probs(phi, theta)
+        logp += lp[np.arange(n), seqs[:, k]]
+        p = np.exp(lp)
+        onehot = np.eye(2)[seqs[:, k]]
+        grad += (onehot - p)[:, :, None] * phi[:, None, :]
+        states[:, k + 1] = domain.step(states[:, k], seqs[:, k], None)
+    return states, seqs, logp, grad
+
+
+def exact_d_and_grad(domain, theta, start, states, actions):
+    """Exact d(ξ, θ) and ∇_θ d by enumeration."""
+    K = actions.shape[0]
+    ps, pa, logp, glogp = enumerate_paths(domain, theta, start, K)
+    f = dissimilarity(domain, ps, pa, states, actions)
+    w = np.exp(logp)
+    return float((w * f).sum()), (w[:, None, None] * f[:, None, None] * glogp).sum(axis=0)
