@@ -14,6 +14,8 @@ from importlib import import_module
 _COMMAND_MODULES = (
     "app.commands.bench",
     "app.commands.domains",
+    "app.commands.run",
+    "app.commands.serve",
 )
 
 

@@ -1,0 +1,37 @@
+"""``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR]``: the web app under uvicorn.
+
+The database is any SQLAlchemy URL (``--db`` > ``TPQ_DATABASE_URL`` > a SQLite file in the data
+folder); it is migrated to the newest schema at start-up, and unfinished sessions resume.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("serve", help="run the web app and REST API", description=__doc__)
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port (default: %(default)s)")
+    p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL")
+    p.add_argument("--data-dir", metavar="DIR", help="folder of the default SQLite file (./data)")
+    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.main import create_app
+    from app.settings import Settings
+    from db.engine import make_engine
+
+    if not 0 < args.port < 65536:
+        raise ValueError(f"--port must lie in 1..65535, got {args.port}")
+    settings = Settings.from_env(data_dir=args.data_dir, database_url=args.db)
+    make_engine(settings.database_url).dispose()  # a bad URL fails here, naming itself
+    print(f"tpq serve: database {settings.database_url}; http://{args.host}:{args.port}/docs", flush=True)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    return 0
