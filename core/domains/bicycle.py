@@ -28,6 +28,9 @@ index  name    bounds                 meaning
   per step, ω' the tilt after the step, so at most 1 in size while alive; the step that falls
   adds −1000, more than any K = 300 step sum of the per-step penalty, so that within a query
   falling never pays. 0 per step once fallen. Horizon T = 30000 steps (5 min of riding, paper).
+  Over T the penalty is small against the per-step sum: the target earns about −335, a fall at
+  once about −1020, so a policy that balances while tilting three times as much as the target
+  scores like an immediate fall: read returns together with the time balanced.
 - P0: the upright bicycle, all zeros. P̂0 (query starts, ours): close to balanced, as the paper
   asks: ω, ω̇, θ, θ̇ uniform in ±(π/150, 0.05, 0.05, 0.1), a tenth of the fall angle and rates
   from which the target recovered in 4000 of 4000 draws (at ±0.1 it fell in 3 %, so such
