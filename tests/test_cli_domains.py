@@ -54,7 +54,7 @@ def test_json_lists_every_domain_with_exactly_the_keys(rows: list[dict]) -> None
 
 
 def test_returns_are_core_rollouts_episode_returns(rows: list[dict]) -> None:
-    for name in ("mountain_car", "bicycle"):
+    for name in ("mountain_car", "cart_pole"):  # cheap ones: the wiring is the same for all
         d = get_domain(name)
         thetas = np.stack([d.target_theta, np.zeros(d.theta_shape)])
         ref = episode_returns(d, thetas, 2, session_rng(3, 0, "evaluate")).mean(axis=1)
