@@ -380,6 +380,10 @@ class Service:
                         return False
                     self._changed.wait(left)
 
+    def speculated(self, session_id: str) -> set[tuple[int, str]]:
+        """The (n answers, last choice) steps of a session prepared ahead of the answer."""
+        return {(n, c) for sid, n, c in list(self._speculated) if sid == session_id}
+
     # ---- scheduling ------------------------------------------------------------------------
     def _put(self, priority: int, task: tuple[Any, ...]) -> None:
         with self._lock:

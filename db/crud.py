@@ -70,7 +70,7 @@ def answered_history(db: Session, session_id: str) -> list[tuple[QueryRow, Respo
         .where(QueryRow.session_id == session_id)
         .order_by(QueryRow.index)
     )
-    return [(q, r) for q, r in db.execute(stmt).tuples()]
+    return [(q, r) for q, r in db.execute(stmt)]
 
 
 def count_answers(db: Session, session_id: str) -> int:

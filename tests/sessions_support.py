@@ -1,0 +1,73 @@
+"""Shared pieces of the storage/API/service tests: tiny learner settings, an app on a real
+SQLite file, and polling helpers (no sleeps asserted on: deadlines only guard against hangs)."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+
+#: learner settings small enough that a step takes milliseconds
+TINY: dict[str, Any] = dict(
+    n_chains=2, n_warmup=2, n_samples=3, n_warmup_first=3, n_leapfrog=2, n_references=2,
+    n_rollouts_per_reference=2, n_candidates=3, qbd_rollouts=2, ebc_samples=3, ebc_rollouts=2,
+    expert_rollouts=4, eval_episodes=2,
+)
+DEADLINE = 60.0
+
+
+def db_url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'tpq.sqlite3'}"
+
+
+@contextlib.contextmanager
+def client(tmp_path: Path, **flags: bool) -> Iterator[TestClient]:
+    """The real app (lifespan included) over ``tmp_path/tpq.sqlite3``."""
+    app = create_app(Settings(data_dir=tmp_path, database_url=db_url(tmp_path), **flags))
+    with TestClient(app) as c:
+        yield c
+
+
+def new_session(c: TestClient, **body: Any) -> tuple[str, dict[str, str], dict[str, Any]]:
+    """POST a session (mountain car, QBD, tiny settings unless overridden) -> id, headers, body."""
+    payload = {"domain": "mountain_car", "selector": "qbd", "expert": "human", "seed": 11,
+               "max_queries": 3, "settings": TINY} | body
+    r = c.post("/api/v1/sessions", json=payload)
+    assert r.status_code == 201, r.text
+    data = r.json()
+    return data["id"], {"Authorization": f"Bearer {data['token']}"}, data
+
+
+def poll(c: TestClient, url: str, headers: dict[str, str], until: Any) -> Any:
+    """GET ``url`` until ``until(response)`` holds; returns that response."""
+    deadline = time.monotonic() + DEADLINE
+    while True:
+        r = c.get(url, headers=headers)
+        if until(r):
+            return r
+        assert time.monotonic() < deadline, f"{url} never got there: {r.status_code} {r.text[:200]}"
+        time.sleep(0.01)
+
+
+def current_query(c: TestClient, sid: str, headers: dict[str, str]) -> dict[str, Any]:
+    r = poll(c, f"/api/v1/sessions/{sid}/query", headers, lambda r: r.status_code != 202)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def answer(c: TestClient, sid: str, headers: dict[str, str], query_id: int, choice: str,
+           response_ms: int = 1234) -> Any:
+    return c.post(f"/api/v1/sessions/{sid}/queries/{query_id}/answer", headers=headers,
+                  json={"choice": choice, "response_ms": response_ms})
+
+
+def finished(c: TestClient, sid: str, headers: dict[str, str]) -> dict[str, Any]:
+    r = poll(c, f"/api/v1/sessions/{sid}", headers, lambda r: r.json()["status"] != "active")
+    return r.json()

@@ -1,0 +1,264 @@
+"""The REST contract of issue 4 against the real app on a real SQLite file (TestClient)."""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+
+import numpy as np
+import pytest
+from sqlalchemy import create_engine, text
+
+from core.domains import get_domain
+from tests.sessions_support import (
+    TINY,
+    answer,
+    client,
+    current_query,
+    db_url,
+    finished,
+    new_session,
+    poll,
+)
+
+API = "/api/v1/sessions"
+
+
+@pytest.fixture
+def c(tmp_path):
+    with client(tmp_path) as c:
+        yield c
+
+
+def _counts(tmp_path) -> dict[str, int]:
+    e = create_engine(db_url(tmp_path))
+    with e.connect() as conn:
+        out = {t: conn.execute(text(f"SELECT COUNT(*) FROM {t}")).scalar()
+               for t in ("sessions", "queries", "responses", "posterior_snapshots")}
+    e.dispose()
+    return out
+
+
+def test_create_returns_201_with_id_and_token_stored_only_hashed(c, tmp_path):
+    sid, _, body = new_session(c)
+    assert body["status"] == "active" and body["answers"] == 0 and body["settings"]["n_chains"] == 2
+    e = create_engine(db_url(tmp_path))
+    with e.connect() as conn:
+        stored = conn.execute(text("SELECT token_hash FROM sessions WHERE id = :i"), {"i": sid}).scalar()
+    e.dispose()
+    assert stored == hashlib.sha256(body["token"].encode()).hexdigest() and body["token"] not in stored
+
+
+def test_query_has_the_contract_shape(c):
+    sid, h, _ = new_session(c)
+    q = current_query(c, sid, h)
+    d = get_domain("mountain_car")
+    assert q["index"] == 0 and len(q["start_state"]) == d.state_dim
+    assert len(q["trajectories"]) == 2
+    for t in q["trajectories"]:
+        assert np.asarray(t["states"]).shape == (d.K + 1, d.state_dim)
+        assert np.asarray(t["actions"]).shape == (d.K,)
+        assert t["states"][0] == q["start_state"]
+    state = c.get(f"{API}/{sid}", headers=h).json()
+    assert state["current_query_id"] == q["id"] and state["answers"] == 0
+
+
+def test_query_is_202_while_being_prepared(tmp_path):
+    with client(tmp_path, run_worker=False) as c:  # no worker: the first query never comes
+        sid, h, _ = new_session(c)
+        r = c.get(f"{API}/{sid}/query", headers=h)
+        assert r.status_code == 202 and r.json()["status"] == "preparing"
+        assert c.get(f"{API}/{sid}", headers=h).json()["current_query_id"] is None
+        assert c.get(f"{API}/{sid}/policy", headers=h).status_code == 202
+
+
+def test_answer_then_next_query(c):
+    sid, h, _ = new_session(c)
+    q0 = current_query(c, sid, h)
+    r = answer(c, sid, h, q0["id"], "B", 987)
+    assert r.status_code == 200
+    assert r.json() | {"answered_at": None} == {
+        "query_id": q0["id"], "index": 0, "choice": "B", "response_ms": 987, "answered_at": None}
+    q1 = current_query(c, sid, h)
+    assert q1["index"] == 1 and q1["id"] != q0["id"]
+    assert c.get(f"{API}/{sid}", headers=h).json()["answers"] == 1
+
+
+def test_same_answer_twice_counts_once_with_the_same_body(c, tmp_path):
+    sid, h, _ = new_session(c)
+    q0 = current_query(c, sid, h)
+    first = answer(c, sid, h, q0["id"], "A", 10)
+    again = answer(c, sid, h, q0["id"], "A", 99)
+    assert first.status_code == again.status_code == 200 and again.json() == first.json()
+    assert c.get(f"{API}/{sid}", headers=h).json()["answers"] == 1
+    assert _counts(tmp_path)["responses"] == 1
+
+
+def test_a_different_answer_to_an_answered_query_is_409(c, tmp_path):
+    sid, h, _ = new_session(c)
+    q0 = current_query(c, sid, h)
+    assert answer(c, sid, h, q0["id"], "A").status_code == 200
+    r = answer(c, sid, h, q0["id"], "B")
+    assert r.status_code == 409 and "'A'" in r.json()["detail"]
+    assert _counts(tmp_path)["responses"] == 1
+
+
+def test_concurrent_different_answers_one_wins(c, tmp_path):
+    sid, h, _ = new_session(c)
+    q0 = current_query(c, sid, h)
+    codes: dict[str, int] = {}
+    threads = [threading.Thread(target=lambda ch=ch: codes.__setitem__(ch, answer(c, sid, h, q0["id"], ch).status_code))
+               for ch in ("A", "B")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(codes.values()) == [200, 409]
+    assert _counts(tmp_path)["responses"] == 1
+
+
+def test_answering_a_query_of_an_automated_session_is_409(c):
+    sid, h, _ = new_session(c, expert="automated", max_queries=2)
+    data = finished(c, sid, h)
+    assert data["status"] == "finished"
+    export = c.get(f"{API}/{sid}/export", headers=h).json()
+    last = export["queries"][-1]
+    other = "B" if last["answer"]["choice"] != "B" else "A"
+    assert answer(c, sid, h, last["id"], other).status_code == 409
+
+
+def test_query_after_the_end_is_409(c):
+    sid, h, _ = new_session(c, max_queries=1)
+    q0 = current_query(c, sid, h)
+    assert answer(c, sid, h, q0["id"], "A").status_code == 200
+    assert finished(c, sid, h)["status"] == "finished"
+    r = c.get(f"{API}/{sid}/query", headers=h)
+    assert r.status_code == 409 and "finished" in r.json()["detail"]
+
+
+def test_equal_and_skip_are_accepted_and_the_session_goes_on(c):
+    sid, h, _ = new_session(c, max_queries=3)
+    for choice in ("equal", "skip", "A"):
+        q = current_query(c, sid, h)
+        assert answer(c, sid, h, q["id"], choice).status_code == 200
+    assert finished(c, sid, h)["answers"] == 3
+    export = c.get(f"{API}/{sid}/export", headers=h).json()
+    assert [q["answer"]["choice"] for q in export["queries"]] == ["equal", "skip", "A"]
+
+
+def test_unknown_session_is_404(c):
+    _, h, _ = new_session(c)
+    assert c.get(f"{API}/0123456789abcdef", headers=h).status_code == 404
+    assert c.get(f"{API}/nope/query", headers=h).status_code == 404
+
+
+def test_unknown_or_foreign_query_is_404(c):
+    sid, h, _ = new_session(c)
+    sid2, h2, _ = new_session(c)
+    q = current_query(c, sid, h)
+    assert answer(c, sid, h, 10**6, "A").status_code == 404
+    assert answer(c, sid2, h2, q["id"], "A").status_code == 404  # belongs to the other session
+
+
+def test_missing_token_is_401(c):
+    sid, _, _ = new_session(c)
+    r = c.get(f"{API}/{sid}")
+    assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+    assert c.get(f"{API}/{sid}", headers={"Authorization": "Basic eDp5"}).status_code == 401
+
+
+def test_wrong_token_is_403(c):
+    sid, _, _ = new_session(c)
+    _, h2, _ = new_session(c)
+    for url in ("", "/query", "/policy", "/export"):
+        assert c.get(f"{API}/{sid}{url}", headers=h2).status_code == 403
+    assert c.post(f"{API}/{sid}/queries/1/answer", headers=h2,
+                  json={"choice": "A", "response_ms": 1}).status_code == 403
+
+
+@pytest.mark.parametrize(
+    ("body", "needle"),
+    [
+        ({"domain": "moon_car"}, "moon_car"),
+        ({"selector": "best"}, "best"),
+        ({"expert": "oracle"}, "human"),
+        ({"seed": "3"}, "integer"),
+        ({"seed": -1}, "greater than or equal"),
+        ({"max_queries": 0}, "greater than or equal"),
+        ({"settings": {"n_chain": 2}}, "n_chain"),
+        ({"settings": {"n_chains": 0}}, "n_chains"),
+        ({"settings": {"sigma_r": float("inf")}}, "finite"),
+        ({"colour": "red"}, "colour"),
+    ],
+)
+def test_bad_session_bodies_are_422_naming_the_problem(c, tmp_path, body, needle):
+    payload = {"domain": "mountain_car", "selector": "qbd", "seed": 1, "settings": TINY} | body
+    r = c.post(API, json=payload) if "inf" not in str(body) else c.post(
+        API, content='{"domain": "mountain_car", "settings": {"sigma_r": Infinity}}',
+        headers={"Content-Type": "application/json"})
+    assert r.status_code == 422
+    assert needle in str(r.json()["detail"])
+    assert _counts(tmp_path)["sessions"] == 0
+
+
+@pytest.mark.parametrize(
+    "content",
+    [
+        '{"choice": "A", "response_ms": 5',  # malformed JSON
+        '{"choice": "maybe", "response_ms": 5}',  # unknown choice
+        '{"choice": "A", "response_ms": NaN}',  # NaN
+        '{"choice": "A", "response_ms": 1.5}',  # wrong type
+        '{"choice": "A", "response_ms": "5"}',  # wrong type
+        '{"choice": "A"}',  # missing field
+        '["A", 5]',  # not an object
+    ],
+)
+def test_bad_answers_are_422_and_store_nothing(c, tmp_path, content):
+    sid, h, _ = new_session(c)
+    q = current_query(c, sid, h)
+    r = c.post(f"{API}/{sid}/queries/{q['id']}/answer", content=content,
+               headers=h | {"Content-Type": "application/json"})
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"]
+    assert _counts(tmp_path)["responses"] == 0
+    assert c.get(f"{API}/{sid}", headers=h).json()["current_query_id"] == q["id"]
+
+
+def test_policy_reports_the_map_theta_and_its_return(c):
+    sid, h, _ = new_session(c, max_queries=2)
+    for choice in ("A", "B"):
+        assert answer(c, sid, h, current_query(c, sid, h)["id"], choice).status_code == 200
+    finished(c, sid, h)
+    p = poll(c, f"{API}/{sid}/policy", h, lambda r: r.json().get("estimated_return") is not None).json()
+    d = get_domain("mountain_car")
+    assert p["n_answers"] == 2 and np.asarray(p["theta"]).shape == d.theta_shape
+    assert p["action_names"] == list(d.action_names) and p["eval_episodes"] == TINY["eval_episodes"]
+    assert -d.T <= p["estimated_return"] <= 0  # mountain car: -1 per step until the goal
+    assert p["diagnostics"]["n_answers"] == 2 and 0 <= p["diagnostics"]["acceptance"] <= 1
+
+
+def test_export_holds_queries_answers_and_snapshots(c):
+    sid, h, _ = new_session(c, max_queries=2)
+    for choice in ("A", "equal"):
+        assert answer(c, sid, h, current_query(c, sid, h)["id"], choice).status_code == 200
+    finished(c, sid, h)
+    e = c.get(f"{API}/{sid}/export", headers=h).json()
+    assert e["session"]["status"] == "finished"
+    assert [q["index"] for q in e["queries"]] == [0, 1]
+    assert [q["answer"]["choice"] for q in e["queries"]] == ["A", "equal"]
+    assert np.asarray(e["queries"][0]["thetas"]).shape == (2, *get_domain("mountain_car").theta_shape)
+    assert [s["n_answers"] for s in e["snapshots"]] == [0, 1, 2]
+    assert all(s["posterior"] is None for s in e["snapshots"])
+    full = c.get(f"{API}/{sid}/export?posterior=true", headers=h).json()
+    assert np.asarray(full["snapshots"][2]["posterior"]["samples"]).shape[0] == TINY["n_chains"] * TINY["n_samples"]
+
+
+def test_automated_session_runs_to_completion_on_the_server(c):
+    sid, h, _ = new_session(c, expert="automated", max_queries=3, selector="ebc")
+    data = finished(c, sid, h)
+    assert data["status"] == "finished" and data["answers"] == 3 and data["current_query_id"] is None
+
+
+def test_openapi_docs_are_served(c):
+    assert c.get("/docs").status_code == 200
+    paths = c.get("/openapi.json").json()["paths"]
+    assert "/api/v1/sessions/{session_id}/queries/{query_id}/answer" in paths

@@ -1,0 +1,117 @@
+"""Storage: migrations, SQLite settings, constraints, exact array round trips, helpers never commit."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
+from sqlalchemy import inspect, text
+from sqlalchemy.exc import IntegrityError
+
+from db import crud
+from db.engine import make_engine, make_sessionmaker
+from db.migrate import current_revision, head_revision, upgrade
+from db.models import Base, SessionRow
+
+
+@pytest.fixture
+def engine(tmp_path):
+    e = make_engine(f"sqlite:///{tmp_path / 'sub' / 'db.sqlite3'}")
+    upgrade(e)
+    yield e
+    e.dispose()
+
+
+def _session(sid: str = "s1") -> SessionRow:
+    return SessionRow(id=sid, domain="mountain_car", selector="qbd", settings={"learner": {}},
+                      seed=1, expert="human", status="active", token_hash="0" * 64, max_queries=3)
+
+
+def _arrays() -> dict:
+    return dict(start_state=[0.0, 0.0], states=[[[0.0, 0.0]] * 2] * 2, actions=[[0], [1]],
+                thetas=[[[0.0]]] * 2)
+
+
+def test_migrations_upgrade_an_empty_file_to_head(tmp_path):
+    path = tmp_path / "empty.sqlite3"
+    path.touch()
+    e = make_engine(f"sqlite:///{path}")
+    assert current_revision(e) is None
+    upgrade(e)
+    assert current_revision(e) == head_revision()
+    assert set(inspect(e).get_table_names()) >= {
+        "sessions", "queries", "responses", "posterior_snapshots", "alembic_version"
+    }
+    with e.connect() as conn:  # the migrated schema is exactly what the models declare
+        assert compare_metadata(MigrationContext.configure(conn), Base.metadata) == []
+    e.dispose()
+
+
+def test_upgrade_again_keeps_the_data(engine):
+    Session = make_sessionmaker(engine)
+    with Session.begin() as db:
+        db.add(_session())
+    upgrade(engine)
+    with Session() as db:
+        assert crud.get_session(db, "s1") is not None
+
+
+def test_sqlite_runs_in_wal_mode_with_foreign_keys(engine):
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+    with pytest.raises(IntegrityError), make_sessionmaker(engine).begin() as db:
+        crud.add_query(db, "no-such-session", 0, **_arrays())
+
+
+def test_one_response_per_query_and_only_known_choices(engine):
+    Session = make_sessionmaker(engine)
+    with Session.begin() as db:
+        db.add(_session())
+        db.flush()
+        qid = crud.add_query(db, "s1", 0, **_arrays()).id
+    with Session.begin() as db:
+        crud.add_response(db, crud.get_query(db, "s1", qid), "A", 5)
+    with pytest.raises(IntegrityError), Session.begin() as db:
+        crud.add_response(db, crud.get_query(db, "s1", qid), "B", 5)
+    with pytest.raises(IntegrityError), Session.begin() as db:
+        q = crud.add_query(db, "s1", 1, **_arrays())
+        crud.add_response(db, q, "maybe", 5)
+    with Session() as db:
+        assert [(q.index, r.choice) for q, r in crud.answered_history(db, "s1")] == [(0, "A")]
+        assert len(crud.list_queries(db, "s1")) == 1  # the failed transaction left nothing
+
+
+def test_helpers_never_commit(engine):
+    Session = make_sessionmaker(engine)
+    with Session() as db:
+        db.add(_session())
+        db.flush()
+        crud.add_query(db, "s1", 0, **_arrays())
+        crud.add_snapshot(db, "s1", 0, map_theta=[[0.0]], acceptance=1.0, ess=1.0, seconds=0.0,
+                          posterior={})
+        db.rollback()
+    with engine.connect() as conn:
+        for table in ("sessions", "queries", "posterior_snapshots"):
+            assert conn.execute(text(f"SELECT COUNT(*) FROM {table}")).scalar() == 0
+
+
+def test_arrays_round_trip_bit_for_bit(engine):
+    rng = np.random.default_rng(0)
+    states = rng.standard_normal((2, 11, 2)) * 10.0 ** rng.integers(-300, 300, (2, 11, 2))
+    Session = make_sessionmaker(engine)
+    with Session.begin() as db:
+        db.add(_session())
+        db.flush()
+        crud.add_query(db, "s1", 0, **(_arrays() | {"states": states.tolist()}))
+    fresh = make_engine(str(engine.url))  # another engine: nothing cached in memory
+    with make_sessionmaker(fresh)() as db:
+        back = np.asarray(crud.latest_query(db, "s1").states)
+    fresh.dispose()
+    assert np.array_equal(back, states)
+
+
+def test_bad_url_is_named():
+    with pytest.raises(ValueError, match="not-a-url"):
+        make_engine("not-a-url")
