@@ -1,0 +1,216 @@
+"""``tpq bench``: throughput benchmarks, one sub-command per benchmark.
+
+Each benchmark is a :class:`Benchmark` in :data:`BENCHMARKS` (name -> configure + measure). The
+shared options ``--json`` and ``--out DIR`` belong to every benchmark: the result, a JSON object,
+is printed (as JSON with ``--json``, else as a table) and written to ``DIR/<name>.json``
+(default ``bench/results``). To add ``tpq bench posterior``, write its ``measure(args) -> dict``
+and its ``configure(parser)`` and add one entry to :data:`BENCHMARKS`.
+
+``tpq bench rollouts`` times :func:`core.rollout.rollout` with the score (``with_score=True``)
+for every domain: a batch of P policies drawn from the prior N(0, 2 I) × Q start states from
+P̂0 × N samples, each rolled out for the domain's query length K. The rate counts every
+(rollout, step) pair of the batch, absorbed ones included, and uses the fastest of ``--repeats``
+timed calls after one warm-up call (the least disturbed by other processes); see
+:func:`bench_rollouts` for the time budget that keeps slow domains to one call.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from core.domains import DOMAIN_NAMES, get_domain
+from core.rollout import rollout
+
+__all__ = ["BENCHMARKS", "Benchmark", "register", "bench_rollouts", "batch_layout"]
+
+#: standard deviation of the prior the benchmark policies are drawn from (MODEL.md: σ² = 2)
+_PRIOR_SD = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class Benchmark:
+    """One ``tpq bench <name>`` sub-command."""
+
+    help: str
+    #: adds the benchmark's own options to its sub-parser
+    configure: Callable[[argparse.ArgumentParser], None]
+    #: runs the benchmark and returns its JSON-serialisable result
+    measure: Callable[[argparse.Namespace], dict[str, Any]]
+    #: renders the result as text for the terminal
+    table: Callable[[dict[str, Any]], str]
+
+
+# ---- rollouts -------------------------------------------------------------------------------
+
+
+def batch_layout(batch: int) -> tuple[int, int, int]:
+    """``(P, Q, N)`` with P ≤ 10 policies, N ≤ 10 samples and P·Q·N ≥ ``batch`` (= for 10⁴)."""
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    P = min(10, batch)
+    N = max(1, min(10, batch // P))
+    Q = math.ceil(batch / (P * N))
+    return P, Q, N
+
+
+def bench_rollouts(
+    names: tuple[str, ...], batch: int, repeats: int, seed: int, budget: float = 10.0
+) -> dict[str, dict[str, Any]]:
+    """Rollout throughput with score per domain -> ``{name: {state_steps_per_s, batch, K}}``.
+
+    Each domain gets one warm-up call and up to ``repeats`` timed calls, fewer once the timed
+    calls have taken ``budget`` seconds; if the warm-up alone took longer than ``budget``, its
+    time is the measurement (so a slow domain costs one call, not ``repeats + 1``).
+    """
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    if not budget > 0:
+        raise ValueError(f"budget must be > 0 seconds, got {budget}")
+    P, Q, N = batch_layout(batch)
+    results: dict[str, dict[str, Any]] = {}
+    for name in names:
+        try:
+            domain = get_domain(name)
+        except ModuleNotFoundError as exc:  # TEMPORARY while teammates write the domains
+            if not (exc.name or "").startswith("core.domains."):
+                raise
+            print(
+                f"bench rollouts: skipping {name}: module {exc.name} does not exist yet",
+                file=sys.stderr,
+            )
+            continue
+        rng = np.random.default_rng(seed)
+        thetas = _PRIOR_SD * rng.standard_normal((P, *domain.theta_shape))
+        starts = domain.sample_query_start(Q, rng)
+        K = domain.K
+        t0 = time.perf_counter()
+        rollout(domain, thetas, starts, N, K, rng, with_score=True)  # warm-up (caches, imports)
+        warm = time.perf_counter() - t0
+        # a domain slower than the budget per call is measured by its warm-up call alone
+        best = warm if warm > budget else math.inf
+        spent = 0.0
+        for _ in range(repeats if warm <= budget else 0):
+            t0 = time.perf_counter()
+            rollout(domain, thetas, starts, N, K, rng, with_score=True)
+            dt = time.perf_counter() - t0
+            best, spent = min(best, dt), spent + dt
+            if spent > budget:
+                break
+        results[name] = {"state_steps_per_s": P * Q * N * K / best, "batch": P * Q * N, "K": K}
+    return results
+
+
+def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--batch",
+        type=_positive_int,
+        default=10_000,
+        metavar="N",
+        help="rollouts per call, at least N (default 10000)",
+    )
+    parser.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=3,
+        metavar="R",
+        help="timed calls per domain; the fastest counts (default 3)",
+    )
+    parser.add_argument(
+        "--domains",
+        nargs="+",
+        choices=DOMAIN_NAMES,
+        default=list(DOMAIN_NAMES),
+        metavar="NAME",
+        help="domains to measure (default: all)",
+    )
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="stop repeating a domain's timed calls after this long (default 10)",
+    )
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+
+
+def _measure_rollouts(args: argparse.Namespace) -> dict[str, Any]:
+    return bench_rollouts(tuple(args.domains), args.batch, args.repeats, args.seed, args.budget)
+
+
+def _table_rollouts(result: dict[str, Any]) -> str:
+    head = f"{'domain':<18}{'batch':>8}{'K':>6}{'M state-steps/s':>18}"
+    lines = [head, "-" * len(head)]
+    for name, row in result.items():
+        lines.append(
+            f"{name:<18}{row['batch']:>8}{row['K']:>6}{row['state_steps_per_s'] / 1e6:>18.2f}"
+        )
+    lines.append("core.rollout.rollout with score, one process, fastest of the timed calls")
+    return "\n".join(lines)
+
+
+#: every ``tpq bench`` sub-command, by name
+BENCHMARKS: dict[str, Benchmark] = {
+    "rollouts": Benchmark(
+        help="state-steps per second of core.rollout.rollout (with score) per domain",
+        configure=_configure_rollouts,
+        measure=_measure_rollouts,
+        table=_table_rollouts,
+    ),
+}
+
+
+# ---- command line ---------------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
+    return n
+
+
+def _run(args: argparse.Namespace) -> int:
+    bench = BENCHMARKS[args.benchmark]
+    result = bench.measure(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(result, indent=2)
+    (out / f"{args.benchmark}.json").write_text(text + "\n")
+    print(text if args.json else bench.table(result))
+    if not args.json:
+        print(f"written to {out / f'{args.benchmark}.json'}", file=sys.stderr)
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "bench",
+        help="run throughput benchmarks",
+        description=__doc__.splitlines()[0].split(": ", 1)[1],
+    )
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--json", action="store_true", help="print the result as JSON")
+    common.add_argument(
+        "--out",
+        default="bench/results",
+        metavar="DIR",
+        help="directory of <benchmark>.json (default bench/results)",
+    )
+    sub = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name, bench in BENCHMARKS.items():
+        p = sub.add_parser(name, parents=[common], help=bench.help, description=bench.help)
+        bench.configure(p)
+        p.set_defaults(func=_run)
