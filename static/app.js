@@ -1,0 +1,328 @@
+// The tpq page: start or resume a session, show each query's replay, send the answers.
+// No framework, no build step. Talks to the REST API under /api/v1 (see /docs).
+"use strict";
+
+const API = "/api/v1";
+const TASKS = {
+  mountain_car: ["Mountain Car", "The car (box) should reach the green flag on the right hill. " +
+    "Its engine is too weak to drive straight up: it has to rock back and forth. " +
+    "The faint line is the path of the whole run."],
+  cart_pole: ["Cart-Pole", "The pole should stay upright on the cart, and the cart between " +
+    "the red limits. The faint line is the path of the pole's tip."],
+  cart_pole_pymunk: ["Cart-Pole (pymunk)", "The pole should stay upright on the cart, and the " +
+    "cart between the red limits. The faint line is the path of the pole's tip."],
+  acrobot: ["Acrobot", "A two-link pendulum hangs from the dark pivot; only the elbow has a " +
+    "motor. The red foot should swing up to the green target line. The faint line is the " +
+    "foot's path."],
+  acrobot_pymunk: ["Acrobot (pymunk)", "A two-link pendulum hangs from the dark pivot; only the " +
+    "elbow has a motor. The red foot should swing up to the green target line."],
+  bicycle: ["Bicycle", "Each run shows the bicycle from behind (the lean; past a red line it " +
+    "falls) and from above (the front wheel and handlebar turning). The bicycle should not fall."],
+};
+
+const state = {
+  id: null, token: null, session: null, query: null, shownAt: 0,
+  busy: false, pollTimer: null,
+};
+
+const $ = (id) => document.getElementById(id);
+
+// ---- errors, in words ------------------------------------------------------------------------
+function showError(message) {
+  const box = $("error");
+  box.textContent = message;
+  box.hidden = false;
+}
+function clearError() { $("error").hidden = true; }
+
+function describe(detail) {
+  if (typeof detail === "string") return detail;
+  if (Array.isArray(detail)) {  // FastAPI validation errors
+    return detail.map((d) => `${(d.loc || []).slice(1).join(".") || "request"}: ${d.msg}`).join("; ");
+  }
+  return JSON.stringify(detail);
+}
+
+class ApiError extends Error {
+  constructor(status, message) { super(message); this.status = status; }
+}
+
+const WHAT = {
+  401: "The session's key is missing from the link.",
+  403: "The key in this link does not open this session.",
+  404: "There is no such session (or query) on this server.",
+  409: "The server refused this:",
+  422: "The server could not accept the request:",
+};
+
+async function api(method, path, body) {
+  let resp;
+  try {
+    resp = await fetch(API + path, {
+      method,
+      headers: Object.assign(
+        { "Accept": "application/json" },
+        body !== undefined ? { "Content-Type": "application/json" } : {},
+        state.token ? { "Authorization": "Bearer " + state.token } : {}),
+      body: body !== undefined ? JSON.stringify(body) : undefined,
+    });
+  } catch (err) {
+    throw new ApiError(0, `Cannot reach the server (${err.message}). Check your connection and reload.`);
+  }
+  let data = null;
+  try { data = await resp.json(); } catch (_) { /* empty or non-JSON body */ }
+  if (!resp.ok) {
+    const detail = data && data.detail !== undefined ? describe(data.detail) : resp.statusText;
+    const lead = WHAT[resp.status] || `The server answered with an error (HTTP ${resp.status}):`;
+    throw new ApiError(resp.status, `${lead} ${detail}`);
+  }
+  return { status: resp.status, data };
+}
+
+// ---- views ----------------------------------------------------------------------------------
+function showStart() {
+  $("start-view").hidden = false;
+  $("query-view").hidden = true;
+}
+
+function sessionUrl() {
+  return `${location.origin}/sessions/${state.id}#token=${encodeURIComponent(state.token)}`;
+}
+
+function replaySrc(path) {
+  const url = `${API}${path}?token=${encodeURIComponent(state.token)}`;
+  return `/viser-client/index.html?playbackPath=${encodeURIComponent(url)}&hideViserLogo`;
+}
+
+function setButtons(enabled) {
+  for (const b of document.querySelectorAll(".choice")) b.disabled = !enabled;
+}
+
+function renderProgress() {
+  const s = state.session;
+  if (!s) return;
+  const n = s.answers;
+  const shown = state.query ? ` · question ${state.query.index + 1}` : "";
+  $("progress").textContent = `${n} of ${s.max_queries} answered${shown}`;
+}
+
+async function openSession(id, token) {
+  state.id = id;
+  state.token = token;
+  $("start-view").hidden = true;
+  $("query-view").hidden = false;
+  const link = sessionUrl();
+  $("session-link").href = link;
+  $("session-link").textContent = link;
+  const { data } = await api("GET", `/sessions/${id}`);
+  state.session = data;
+  const [name, note] = TASKS[data.domain] || [data.domain, ""];
+  $("task-name").textContent = `${name} · ${data.selector}`;
+  $("task-note").textContent = note;
+  renderProgress();
+  await nextQuery();
+}
+
+// Poll GET .../query until the next query is ready (202 while it is being prepared).
+async function nextQuery() {
+  clearTimeout(state.pollTimer);
+  setButtons(false);
+  let delay = 50;
+  for (;;) {
+    let res;
+    try {
+      res = await api("GET", `/sessions/${state.id}/query`);
+    } catch (err) {
+      if (err.status === 409) { await finished(); return; }
+      throw err;
+    }
+    if (res.status === 200) { showQuery(res.data); return; }
+    $("replay-wait").hidden = false;
+    await new Promise((r) => { state.pollTimer = setTimeout(r, delay); });
+    delay = Math.min(delay * 1.5, 1000);
+  }
+}
+
+function showQuery(q) {
+  const frame = $("replay-frame");
+  if (!state.query || state.query.id !== q.id) {
+    frame.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/replay.viser`);
+  }
+  state.query = q;
+  frame.dataset.queryId = String(q.id);
+  $("replay-wait").hidden = true;
+  state.shownAt = performance.now();
+  state.busy = false;
+  setButtons(true);
+  renderProgress();
+}
+
+async function finished() {
+  state.query = null;
+  const { data } = await api("GET", `/sessions/${state.id}`);
+  state.session = data;
+  renderProgress();
+  setButtons(false);
+  $("replay-wait").hidden = true;
+  const box = $("finished");
+  box.hidden = false;
+  box.textContent = data.status === "finished"
+    ? `Done: all ${data.answers} questions answered. Thank you! "What it has learned" below shows the result.`
+    : `This session is ${data.status}${data.error ? ": " + data.error : ""}.`;
+  $("learned").open = true;
+  refreshLearned();
+}
+
+async function answer(choice) {
+  if (state.busy || !state.query) return;
+  state.busy = true;
+  setButtons(false);
+  clearError();
+  const q = state.query;
+  const response_ms = Math.max(0, Math.round(performance.now() - state.shownAt));
+  try {
+    await api("POST", `/sessions/${state.id}/queries/${q.id}/answer`, { choice, response_ms });
+    state.session.answers += 1;
+    renderProgress();
+    $("replay-wait").hidden = false;
+    await nextQuery();
+    if ($("learned").open) refreshLearned();
+  } catch (err) {
+    showError(err.message);
+    state.busy = false;
+    setButtons(true);
+  }
+}
+
+// ---- what it has learned ----------------------------------------------------------------------
+async function refreshLearned() {
+  try {
+    const pol = await api("GET", `/sessions/${state.id}/policy`);
+    if (pol.status === 202) {
+      $("plot").textContent = "The learner has not formed its first beliefs yet.";
+      return;
+    }
+    $("policy-frame").src = replaySrc(`/sessions/${state.id}/policy/replay.viser`) + `&n=${pol.data.n_answers}`;
+    const exp = await api("GET", `/sessions/${state.id}/export`);
+    const points = exp.data.snapshots
+      .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
+      .map((s) => [s.n_answers, s.estimated_return]);
+    drawPlot(points, pol.data);
+  } catch (err) {
+    showError(err.message);
+  }
+}
+
+function drawPlot(points, policy) {
+  const box = $("plot");
+  if (!points.length) {
+    box.textContent = "The return of the learned policy has not been estimated yet (it is computed in the background after each answer).";
+    return;
+  }
+  const W = 700, H = 260, L = 70, R = 20, T = 20, B = 45;
+  const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
+  const x0 = 0, x1 = Math.max(1, ...xs);
+  let y0 = Math.min(...ys), y1 = Math.max(...ys);
+  if (y1 - y0 < 1e-9) { y0 -= 1; y1 += 1; }
+  const pad = 0.08 * (y1 - y0); y0 -= pad; y1 += pad;
+  const sx = (x) => L + (x - x0) / (x1 - x0) * (W - L - R);
+  const sy = (y) => T + (y1 - y) / (y1 - y0) * (H - T - B);
+  const path = points.map((p, i) => `${i ? "L" : "M"}${sx(p[0]).toFixed(1)},${sy(p[1]).toFixed(1)}`).join("");
+  const dots = points.map((p) => `<circle class="dot" r="3" cx="${sx(p[0]).toFixed(1)}" cy="${sy(p[1]).toFixed(1)}"><title>${p[0]} answers: ${p[1].toFixed(2)}</title></circle>`).join("");
+  const fmt = (v) => Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(2);
+  const ticks = [y0, (y0 + y1) / 2, y1].map((v) => `<text x="${L - 6}" y="${sy(v) + 4}" text-anchor="end">${fmt(v)}</text>`).join("");
+  box.innerHTML = `<svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Estimated return of the learned policy against the number of answers">
+    <line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>
+    <line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>
+    ${ticks}
+    <text x="${L}" y="${H - B + 16}" text-anchor="middle">0</text>
+    <text x="${sx(x1)}" y="${H - B + 16}" text-anchor="middle">${x1}</text>
+    <text x="${(L + W - R) / 2}" y="${H - 8}" text-anchor="middle">answers given</text>
+    <text x="14" y="${(T + H - B) / 2}" transform="rotate(-90 14 ${(T + H - B) / 2})" text-anchor="middle">return of the learned policy</text>
+    <path class="curve" d="${path}"/>${dots}
+  </svg>
+  <p class="note">Higher is better: the task's own score of the learned policy, averaged over
+    ${policy.eval_episodes} runs (the learner never sees it). Latest: ${fmt(points[points.length - 1][1])}.</p>`;
+}
+
+// ---- wiring -----------------------------------------------------------------------------------
+function tokenFromHash(hash) {
+  const m = /(?:^#|&)token=([^&]+)/.exec(hash);
+  return m ? decodeURIComponent(m[1]) : null;
+}
+
+function route() {
+  const m = /^\/sessions\/([^/]+)\/?$/.exec(location.pathname);
+  if (!m) { showStart(); return; }
+  const token = tokenFromHash(location.hash);
+  if (!token) {
+    showStart();
+    showError("This session link has no key (#token=… at its end). Paste the full link below.");
+    return;
+  }
+  openSession(decodeURIComponent(m[1]), token).catch((err) => showError(err.message));
+}
+
+$("start-form").addEventListener("submit", async (ev) => {
+  ev.preventDefault();
+  clearError();
+  const f = new FormData(ev.target);
+  const body = {
+    domain: f.get("domain"), selector: f.get("selector"), expert: "human",
+    max_queries: Number(f.get("max_queries")),
+  };
+  const button = ev.target.querySelector("button[type=submit]");
+  button.disabled = true;
+  try {
+    state.token = null;
+    const { data } = await api("POST", "/sessions", body);
+    history.pushState(null, "", `/sessions/${data.id}#token=${encodeURIComponent(data.token)}`);
+    await openSession(data.id, data.token);
+  } catch (err) {
+    showError(err.message);
+  } finally {
+    button.disabled = false;
+  }
+});
+
+$("resume-form").addEventListener("submit", (ev) => {
+  ev.preventDefault();
+  clearError();
+  let url;
+  try { url = new URL(new FormData(ev.target).get("link"), location.origin); } catch (_) {
+    showError("That is not a link."); return;
+  }
+  if (!/^\/sessions\/[^/]+\/?$/.test(url.pathname) || !tokenFromHash(url.hash)) {
+    showError("That link is not a session link: it should look like …/sessions/<id>#token=<key>.");
+    return;
+  }
+  if (url.pathname === location.pathname) {  // only the fragment differs: no reload happens
+    history.replaceState(null, "", url.pathname + url.hash);
+    route();
+  } else {
+    location.assign(url.pathname + url.hash);
+  }
+});
+
+for (const b of document.querySelectorAll(".choice")) {
+  b.addEventListener("click", () => answer(b.dataset.choice));
+}
+document.addEventListener("keydown", (ev) => {
+  if (ev.target instanceof HTMLInputElement || ev.altKey || ev.ctrlKey || ev.metaKey) return;
+  const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
+  if (choice && !$("query-view").hidden) { ev.preventDefault(); answer(choice); }
+});
+// keys keep working after a click into the replay (the iframe would otherwise take them)
+$("replay-frame").addEventListener("load", () => {
+  try {
+    $("replay-frame").contentWindow.addEventListener("keydown", (ev) => {
+      const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
+      if (choice) { ev.preventDefault(); answer(choice); }
+    });
+  } catch (_) { /* another origin: keys work only outside the replay */ }
+});
+$("learned").addEventListener("toggle", () => { if ($("learned").open && state.id) refreshLearned(); });
+$("learned-refresh").addEventListener("click", refreshLearned);
+window.addEventListener("popstate", route);
+
+route();
