@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain, check_states
-from core.policy import check_theta, probs, sample_actions, softmax
+from core.policy import check_theta, sample_actions, softmax
 
 __all__ = ["Rollouts", "rollout", "episode_returns"]
 
@@ -57,6 +57,57 @@ def _as_batch(
     return thetas, starts
 
 
+def _check_count(value: object, what: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{what} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+class _Stepper:
+    """The per-step work shared by :func:`rollout` and :func:`episode_returns`.
+
+    ``P`` policies, each driving ``R`` systems stored policy-major in ``(n = P R, S)`` states.
+    Internally the action and feature axes come first per policy, ``(P, A, R)`` and
+    ``(P, F, R)``, so that every elementwise pass runs over R contiguous systems (see
+    :mod:`core.policy` on short axes). Buffers are reused from step to step.
+    """
+
+    def __init__(self, domain: Domain, thetas: np.ndarray, R: int) -> None:
+        self.domain, self.thetas, self.R = domain, thetas, R
+        self.P = len(thetas)
+        self.A, self.F = domain.theta_shape
+        self.z = np.empty((self.P, self.A, R))
+        self.phi_t = np.empty((self.P, self.F, R))
+        # A state row viewed as one opaque item of S float64: NumPy then selects and copies
+        # whole rows instead of running its inner loop over S = 2..5 numbers (about 4x faster).
+        self.row = np.dtype((np.void, 8 * domain.state_dim))
+
+    def act(self, s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """Actions ``(n,)`` drawn at states ``s (n, S)`` and their probabilities ``(P, A, R)``.
+
+        The probabilities live in a reused buffer: valid until the next call.
+        """
+        P, F, R = self.P, self.F, self.R
+        phi = self.domain.features(s)  # (n, F)
+        np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
+        np.matmul(self.thetas, self.phi_t, out=self.z)
+        p = softmax(self.z, axis=1, out=self.z)
+        return sample_actions(p, rng, axis=1).reshape(P * R), p
+
+    def rows(self, s: np.ndarray) -> np.ndarray:
+        """``(n, S)`` float64 -> ``(n,)`` view of whole rows."""
+        return s.view(self.row)[:, 0]
+
+    def freeze(self, live: np.ndarray, s_next: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``s_next`` where ``live``, else ``s`` (absorbing terminal states): ``(n, S)``."""
+        kept = np.where(live, self.rows(s_next), self.rows(s))
+        return kept.view(np.float64).reshape(s.shape)
+
+    def step(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        s_next = self.domain.step(s, a, rng)
+        return np.ascontiguousarray(s_next, dtype=np.float64)
+
+
 def rollout(
     domain: Domain,
     thetas: np.ndarray,
@@ -71,80 +122,61 @@ def rollout(
 
     ``thetas``: ``(P, A, F)`` (or one ``(A, F)``, P = 1); ``starts``: ``(Q, S)`` shared by all
     policies or ``(P, Q, S)`` one set per policy. Returns :class:`Rollouts` with batch shape
-    ``(P, Q, n_samples)``. The same ``rng`` state gives the same rollouts.
+    ``(P, Q, n_samples)``. The same ``rng`` state gives the same rollouts: each step draws one
+    uniform per system (policy-major order), then calls ``domain.step`` with ``rng``.
     """
-    if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 1:
-        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
-    if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 0:
-        raise ValueError(f"steps must be an integer >= 0, got {steps!r}")
+    N = _check_count(n_samples, "n_samples", 1)
+    K = _check_count(steps, "steps", 0)
     thetas, starts = _as_batch(domain, thetas, starts)
     P, Q, S = starts.shape
-    N = int(n_samples)
-    R = Q * N  # rollouts per policy
-    A, F = domain.theta_shape
+    R = Q * N  # systems per policy
     n = P * R
-    # Internal layout is action-/feature-major per policy, (P, A, R) and (P, F, R), so that every
-    # elementwise pass runs over R contiguous rollouts (see core.policy on short axes).
+    A, F = domain.theta_shape
+    run = _Stepper(domain, thetas, R)
     s = np.repeat(starts, N, axis=1).reshape(n, S)
-    states = np.empty((n, steps + 1, S))
-    actions = np.empty((n, steps), dtype=np.int64)
-    # A state row viewed as one opaque S×8-byte item: NumPy then copies and selects whole rows
-    # instead of running its inner loop over S = 2..5 numbers (≈4× faster for the freeze/store).
-    row = np.dtype((np.void, 8 * S))
-    states_rows = states.view(row)[..., 0]  # (n, K+1)
+    states = np.empty((n, K + 1, S))
+    actions = np.empty((n, K), dtype=np.int64)
+    states_rows = states.view(run.row)[..., 0]  # (n, K+1)
     states[:, 0] = s
     live = ~domain.terminal(s)
     all_live = bool(live.all())
-    z = np.empty((P, A, R))
-    phi_t = np.empty((P, F, R))
     if with_score:
         # Σ_b (1[a=b] − π_b) = 0 row by row, so the last action's score is minus the sum of the
-        # others': only A − 1 blocks are accumulated.
+        # others': only A − 1 blocks are accumulated, as (P, A−1, F, R).
         acc = np.zeros((P, A - 1, F, R))
         tmp = np.empty((P, F, R))
-    for k in range(steps):
-        phi = domain.features(s)  # (n, F)
-        np.copyto(phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
-        np.matmul(thetas, phi_t, out=z)
-        p = softmax(z, axis=1, out=z)  # (P, A, R)
-        a = sample_actions(p, rng, axis=1).reshape(n)
+    for k in range(K):
+        a, p = run.act(s, rng)
         if with_score:
             w = np.negative(p[:, : A - 1], out=p[:, : A - 1])  # −π_b for b < A−1 (p is spent)
             a_pr = a.reshape(P, R)
             for b in range(A - 1):
                 w[:, b] += a_pr == b
             if not all_live:
-                w *= live.reshape(P, 1, R)
+                w *= live.reshape(P, 1, R)  # absorbed systems contribute no score
             for b in range(A - 1):
-                np.multiply(w[:, b, None, :], phi_t, out=tmp)
+                np.multiply(w[:, b, None, :], run.phi_t, out=tmp)
                 acc[:, b] += tmp
-        s_next = np.ascontiguousarray(domain.step(s, a, rng), dtype=np.float64)
+        s_next = run.step(s, a, rng)
         if all_live:
             s = s_next
             actions[:, k] = a
         else:
-            # absorbing: terminal rows keep their state and record action -1
-            s = (
-                np.where(live, s_next.view(row)[:, 0], s.view(row)[:, 0])
-                .view(np.float64)
-                .reshape(n, S)
-            )
+            s = run.freeze(live, s_next, s)
             actions[:, k] = np.where(live, a, -1)
-        states_rows[:, k + 1] = s.view(row)[:, 0]
+        states_rows[:, k + 1] = run.rows(s)
         if all_live:
             live = ~domain.terminal(s)
             all_live = bool(live.all())
         else:
             live &= ~domain.terminal(s)
-    out_states = states.reshape(P, Q, N, steps + 1, S)
-    out_actions = actions.reshape(P, Q, N, steps)
     score = None
     if with_score:
         score = np.empty((P, R, A, F))
         score[:, :, : A - 1] = acc.transpose(0, 3, 1, 2)
         score[:, :, A - 1] = -acc.sum(axis=1).transpose(0, 2, 1)
         score = score.reshape(P, Q, N, A, F)
-    return Rollouts(out_states, out_actions, score)
+    return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
 
 
 def episode_returns(
@@ -157,27 +189,32 @@ def episode_returns(
 ) -> np.ndarray:
     """Undiscounted return of ``n_episodes`` episodes from P0 per policy.
 
-    ``thetas``: ``(P, A, F)`` or ``(A, F)`` -> ``(P, n_episodes)`` float64. A policy given as
-    ``None`` rows is not supported; for the uniform-random policy pass zeros. Episodes run for
-    ``horizon`` (default ``domain.T``) steps; steps spent in an absorbing state earn
-    ``domain.terminal_reward``. States are not stored, so long horizons cost no memory.
+    ``thetas``: ``(P, A, F)`` or ``(A, F)`` -> ``(P, n_episodes)`` float64. For the
+    uniform-random policy pass zeros. Episodes run for ``horizon`` (default ``domain.T``)
+    steps; steps spent in an absorbing state earn ``domain.terminal_reward``. States are not
+    stored, so long horizons cost no memory. Random numbers are drawn as in :func:`rollout`
+    (after the ``P · n_episodes`` start states), so both replay the same episodes for a seed.
     """
-    T = domain.T if horizon is None else int(horizon)
-    if n_episodes < 1 or T < 1:
-        raise ValueError(f"n_episodes and horizon must be >= 1, got {n_episodes}, {T}")
+    n_episodes = _check_count(n_episodes, "n_episodes", 1)
+    T = _check_count(domain.T if horizon is None else horizon, "horizon", 1)
     thetas = check_theta(thetas, domain.theta_shape, "thetas")
     if thetas.ndim == 2:
         thetas = thetas[None]
+    if thetas.ndim != 3:
+        raise ValueError(f"thetas must be (P, A, F) or (A, F), got {thetas.shape}")
     P = len(thetas)
-    A, F = domain.theta_shape
-    s = domain.sample_start(P * n_episodes, rng)
+    run = _Stepper(domain, thetas, n_episodes)
+    s = np.ascontiguousarray(domain.sample_start(P * n_episodes, rng), dtype=np.float64)
     live = ~domain.terminal(s)
     total = np.zeros(P * n_episodes)
     for _ in range(T):
-        phi = domain.features(s).reshape(P, n_episodes, F)
-        a = sample_actions(probs(phi, thetas), rng).reshape(-1)
-        s_next = domain.step(s, a, rng)
-        total += np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
-        s = np.where(live[:, None], s_next, s)
+        a, _ = run.act(s, rng)
+        s_next = run.step(s, a, rng)
+        if live.all():
+            total += domain.reward(s, s_next)
+            s = s_next
+        else:
+            total += np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
+            s = run.freeze(live, s_next, s)
         live &= ~domain.terminal(s)
     return total.reshape(P, n_episodes)

@@ -200,9 +200,9 @@ def test_episode_returns_equal_minus_live_steps_of_the_same_rollouts(mc) -> None
 
 def test_episode_returns_bad_input(mc) -> None:
     rng = np.random.default_rng(11)
-    with pytest.raises(ValueError, match="n_episodes and horizon must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_episodes must be an integer >= 1, got 0"):
         episode_returns(mc, mc.target_theta, 0, rng)
-    with pytest.raises(ValueError, match="got 3, 0"):
+    with pytest.raises(ValueError, match="horizon must be an integer >= 1, got 0"):
         episode_returns(mc, mc.target_theta, 3, rng, horizon=0)
     with pytest.raises(ValueError, match="thetas"):
         episode_returns(mc, np.zeros((8, 2)), 3, rng)
