@@ -27,6 +27,7 @@ __all__ = [
     "sample",
     "effective_sample_size",
     "regularised_variance",
+    "regularised_covariance",
 ]
 
 LogDensityFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -60,6 +61,25 @@ def init_state(position: np.ndarray, logdensity_fn: LogDensityFn) -> HMCState:
     return HMCState(position, logp, grad)
 
 
+def _velocity(p: np.ndarray, inv_mass: np.ndarray) -> np.ndarray:
+    """dx/dt = M⁻¹ p for a diagonal ``(P,)`` or dense ``(P, P)`` inverse mass."""
+    return p * inv_mass if inv_mass.ndim == 1 else p @ inv_mass
+
+
+def _kinetic(p: np.ndarray, inv_mass: np.ndarray) -> np.ndarray:
+    """½ pᵀ M⁻¹ p per chain: ``(C, P)`` -> ``(C,)``."""
+    return 0.5 * (p * _velocity(p, inv_mass)).sum(axis=1)
+
+
+def _draw_momentum(rng: np.random.Generator, shape: tuple[int, int], inv_mass: np.ndarray) -> np.ndarray:
+    """p ~ N(0, M): with M⁻¹ = L Lᵀ, p = L⁻ᵀ z (rows: zᵀ L⁻¹)."""
+    z = rng.standard_normal(shape)
+    if inv_mass.ndim == 1:
+        return z / np.sqrt(inv_mass)
+    chol = np.linalg.cholesky(inv_mass)
+    return np.linalg.solve(chol.T, z.T).T
+
+
 def leapfrog(
     state: HMCState,
     momentum: np.ndarray,
@@ -74,7 +94,7 @@ def leapfrog(
     p = momentum + 0.5 * step_size * g
     logp = state.logdensity
     for i in range(n_steps):
-        x = x + step_size * inv_mass * p
+        x = x + step_size * _velocity(p, inv_mass)
         logp, g = logdensity_fn(x)
         if i < n_steps - 1:
             p = p + step_size * g
@@ -92,14 +112,16 @@ def hmc_step(
 ) -> tuple[HMCState, HMCInfo]:
     """One HMC transition of every chain: Gaussian momentum, leapfrog, Metropolis accept.
 
-    ``inv_mass (P,)`` is the diagonal inverse mass matrix; ``step_size`` scalar or ``(C,)``.
+    ``inv_mass`` is the inverse mass matrix, diagonal ``(P,)`` or dense ``(P, P)`` (e.g. the
+    previous posterior's covariance, which undoes its correlations); ``step_size`` scalar or
+    ``(C,)``.
     """
     C, P = state.position.shape
     eps = np.broadcast_to(np.asarray(step_size, dtype=np.float64), (C,))[:, None]
-    momentum = rng.standard_normal((C, P)) / np.sqrt(inv_mass)
-    kinetic0 = 0.5 * (momentum * momentum * inv_mass).sum(axis=1)
+    momentum = _draw_momentum(rng, (C, P), inv_mass)
+    kinetic0 = _kinetic(momentum, inv_mass)
     new, p = leapfrog(state, momentum, logdensity_fn, eps, inv_mass, n_steps)
-    kinetic1 = 0.5 * (p * p * inv_mass).sum(axis=1)
+    kinetic1 = _kinetic(p, inv_mass)
     delta = (kinetic1 - new.logdensity) - (kinetic0 - state.logdensity)
     delta = np.where(np.isfinite(delta), delta, np.inf)
     acceptance = np.exp(-np.maximum(delta, 0.0))
@@ -116,7 +138,7 @@ def hmc_step(
 @dataclass(frozen=True)
 class SampleResult:
     """Draws ``samples (n, C, P)`` with ``logdensity (n, C)``, the final ``state``, the adapted
-    ``step_size`` and ``inv_mass (P,)``, and diagnostics of the sampling phase."""
+    ``step_size`` and ``inv_mass`` (``(P,)`` or ``(P, P)``), and diagnostics of the sampling."""
 
     samples: np.ndarray
     logdensity: np.ndarray
@@ -164,7 +186,7 @@ def sample(
         log_eps = mu - np.sqrt(t) / 0.05 * h_bar
         eta = t ** -0.75
         log_eps_bar = eta * log_eps + (1.0 - eta) * log_eps_bar
-        if adapt_mass and t == n_warmup // 2 and C >= 4:
+        if adapt_mass and inv_mass.ndim == 1 and t == n_warmup // 2 and C >= 4:
             # a mass matrix from the chains' spread; it changes the scale, so restart averaging
             inv_mass = regularised_variance(state.position)
             h_bar, mu = 0.0, log_eps + np.log(10.0)
@@ -189,6 +211,16 @@ def regularised_variance(draws: np.ndarray) -> np.ndarray:
     diagonal mass matrix: ``(n / (n + 5)) var + 1e-3 (5 / (n + 5))`` -> ``(P,)``."""
     n = len(draws)
     return (n / (n + 5.0)) * draws.var(axis=0) + 1e-3 * (5.0 / (n + 5.0))
+
+
+def regularised_covariance(draws: np.ndarray) -> np.ndarray:
+    """Covariance of ``draws (n, P)`` shrunk towards its diagonal (weight P / (n + P), so few
+    draws in many dimensions stay well conditioned), then Stan's ridge -> ``(P, P)``."""
+    n, P = draws.shape
+    cov = np.cov(draws, rowvar=False).reshape(P, P)
+    lam = P / (n + P)
+    cov = (1.0 - lam) * cov + lam * np.diag(np.diag(cov))
+    return (n / (n + 5.0)) * cov + 1e-3 * (5.0 / (n + 5.0)) * np.eye(P)
 
 
 def effective_sample_size(samples: np.ndarray) -> np.ndarray:

@@ -29,8 +29,8 @@ class LearnerConfig:
     scaled_distance: bool = True
     # ---- posterior sampler
     n_chains: int = 16
-    n_warmup: int = 12
-    n_samples: int = 12
+    n_warmup: int = 6
+    n_samples: int = 10
     #: warm-up of the very first resample (from prior draws)
     n_warmup_first: int = 40
     n_leapfrog: int = 8
@@ -118,7 +118,7 @@ class Posterior:
     """A set of posterior draws and what the sampler needs to continue from them.
 
     - ``samples (M, A, F)``: all kept draws (chains × draws per chain), ``log_post (M,)``
-    - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass (A·F,)``
+    - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass`` (``(A·F,)`` or ``(A·F, A·F)``)
     - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
     """
 

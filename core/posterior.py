@@ -3,6 +3,14 @@
 After each answer the posterior is resampled warm: the chains start where the previous run left
 them, with its step size and mass matrix, and the likelihood's rollouts are proposed by a mixture
 of the previous posterior's draws (see :class:`core.likelihood.ISLikelihood`).
+
+The sampler moves in rotated coordinates η = H θ, H the orthonormal Helmert basis over actions
+whose last row is the mean over actions. A softmax is unchanged when the same vector is added to
+every θ_a, so the likelihood is flat along that mean and only the prior bounds it: the posterior
+is long in that direction and narrow across it. After the rotation that direction is one axis
+per feature; the isotropic prior stays isotropic. From the second resample on, the inverse mass
+matrix is the previous posterior's (shrunk) covariance, which undoes the remaining correlations.
+``Posterior.chain_positions`` and ``inv_mass`` are in these coordinates.
 """
 
 from __future__ import annotations
@@ -13,11 +21,34 @@ from collections.abc import Sequence
 import numpy as np
 
 from core.domains.base import Domain
-from core.hmc import regularised_variance, sample
+from core.hmc import regularised_covariance, sample
 from core.likelihood import ISLikelihood, choice_targets, log_prior
 from core.model import LearnerConfig, Posterior, Query
 
-__all__ = ["prior_posterior", "update_posterior", "log_posterior_fn"]
+__all__ = ["prior_posterior", "update_posterior", "log_posterior_fn", "helmert_basis"]
+
+
+def helmert_basis(n: int) -> np.ndarray:
+    """Orthonormal ``(n, n)``: rows 0..n−2 are contrasts, row n−1 is ones / √n."""
+    h = np.zeros((n, n))
+    for k in range(1, n):
+        h[k - 1, :k] = 1.0
+        h[k - 1, k] = -k
+        h[k - 1] /= np.sqrt(k * (k + 1.0))
+    h[n - 1] = 1.0 / np.sqrt(n)
+    return h
+
+
+def _to_sampler(thetas: np.ndarray) -> np.ndarray:
+    """θ ``(C, A, F)`` -> η flattened ``(C, A·F)``."""
+    h = helmert_basis(thetas.shape[1])
+    return (h @ thetas).reshape(len(thetas), -1)
+
+
+def _from_sampler(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """η flattened ``(C, A·F)`` -> θ ``(C, A, F)``."""
+    h = helmert_basis(shape[0])
+    return h.T @ x.reshape(len(x), *shape)
 
 
 def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
@@ -26,12 +57,11 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
     n = config.n_chains * config.n_samples
     sd = np.sqrt(config.prior_sigma2)
     samples = config.prior_mu + sd * rng.standard_normal((n, A, F))
-    flat = samples.reshape(n, A * F)
-    lp, _ = log_prior(flat, config.prior_mu, config.prior_sigma2)
+    lp, _ = log_prior(samples.reshape(n, A * F), config.prior_mu, config.prior_sigma2)
     return Posterior(
         samples=samples,
         log_post=lp,
-        chain_positions=flat[-config.n_chains :].copy(),
+        chain_positions=_to_sampler(samples[-config.n_chains :]),
         step_size=0.3 * sd,
         inv_mass=np.full(A * F, config.prior_sigma2),
         diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
@@ -42,13 +72,16 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
 def log_posterior_fn(
     domain: Domain, config: LearnerConfig, likelihood: ISLikelihood
 ):
-    """θ flattened ``(C, A·F)`` -> (log posterior ``(C,)``, gradient ``(C, A·F)``)."""
+    """η = H θ flattened ``(C, A·F)`` -> (log posterior ``(C,)``, gradient in η ``(C, A·F)``)."""
     A, F = domain.theta_shape
+    h = helmert_basis(A)
 
     def fn(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        lp, glp = log_prior(x, config.prior_mu, config.prior_sigma2)
-        ll, gll = likelihood(x.reshape(len(x), A, F))
-        return lp + ll, glp + gll.reshape(len(x), A * F)
+        theta = h.T @ x.reshape(len(x), A, F)
+        lp, glp = log_prior(theta.reshape(len(x), A * F), config.prior_mu, config.prior_sigma2)
+        ll, gll = likelihood(theta)
+        grad = glp.reshape(len(x), A, F) + gll
+        return lp + ll, (h @ grad).reshape(len(x), A * F)
 
     return fn
 
@@ -90,14 +123,14 @@ def update_posterior(
         inv_mass=previous.inv_mass,
     )
     A, F = domain.theta_shape
-    samples = result.samples.reshape(-1, A, F)
+    samples = _from_sampler(result.samples.reshape(-1, A * F), (A, F))
     log_post = result.logdensity.reshape(-1)
     return Posterior(
         samples=samples,
         log_post=log_post,
         chain_positions=result.state.position.copy(),
         step_size=result.step_size,
-        inv_mass=regularised_variance(result.samples.reshape(-1, A * F)),
+        inv_mass=regularised_covariance(result.samples.reshape(-1, A * F)),
         diagnostics={
             "acceptance": result.acceptance,
             "ess": result.ess,

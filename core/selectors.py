@@ -17,7 +17,7 @@ from core.model import LearnerConfig, Posterior, Query
 from core.rollout import rollout
 
 __all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "make_selector",
-           "ebc_scores", "qbd_threshold"]
+           "ebc_scores", "qbd_choice", "qbd_threshold"]
 
 SELECTOR_NAMES = ("random", "qbd", "ebc")
 
@@ -67,6 +67,13 @@ class RandomSelector:
         return _query(start[0], r.states[:, 0, 0], r.actions[:, 0, 0], thetas)
 
 
+def qbd_choice(disagreement: np.ndarray, threshold: float) -> int:
+    """Index of the first candidate whose disagreement ``(M,)`` exceeds ``threshold``, else of
+    the largest disagreement."""
+    passing = np.flatnonzero(disagreement > threshold)
+    return int(passing[0]) if len(passing) else int(np.argmax(disagreement))
+
+
 @dataclass(frozen=True)
 class QBDSelector:
     """Query by disagreement: the first of M candidates whose expected f(ξ_i, ξ_j) exceeds t,
@@ -81,8 +88,7 @@ class QBDSelector:
         starts, thetas, states, actions = _candidates(d, c, posterior, rng, c.qbd_rollouts)
         g = dissimilarity(d, states[:, 0], actions[:, 0], states[:, 1], actions[:, 1],
                           c.scale(d)).mean(axis=1)  # (M,)
-        passing = np.flatnonzero(g > qbd_threshold(c.sigma_r))
-        m = int(passing[0]) if len(passing) else int(np.argmax(g))
+        m = qbd_choice(g, qbd_threshold(c.sigma_r))
         return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
 
 

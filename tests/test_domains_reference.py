@@ -154,7 +154,10 @@ def test_cart_pole_reward_and_failure_closed_form() -> None:
     np.testing.assert_array_equal(d.terminal(s), [False, False, True])
     np.testing.assert_array_equal(d.terminal_reward(s), [-2.0, -2.0, -2.0])
     assert d.theta_threshold == pytest.approx(0.20944, abs=1e-5)
-    np.testing.assert_allclose(d.target_theta[2], 3.0 * np.array([0.5, 1.0, 10.0, 1.5]))
+    # the target's logits are (−βu, 0, βu), u = 0.5x + 1.0ẋ + 10θ + 1.5θ̇, on scaled features
+    u = s @ np.array([0.5, 1.0, 10.0, 1.5])
+    np.testing.assert_allclose(d.features(s) @ d.target_theta.T,
+                               np.stack([-3.0 * u, 0 * u, 3.0 * u], axis=1), atol=1e-12)
 
 
 def test_acrobot_reward_closed_form() -> None:

@@ -78,3 +78,16 @@ def exact_d_and_grad(domain, theta, start, states, actions):
     f = dissimilarity(domain, ps, pa, states, actions)
     w = np.exp(logp)
     return float((w * f).sum()), (w[:, None, None] * f[:, None, None] * glogp).sum(axis=0)
+
+
+def exact_log_likelihood(domain, thetas, queries, y, sigma_r=1.0):
+    """Exact log P(D|θ) by enumeration for each of ``thetas (P, A, F)`` -> ``(P,)``."""
+    from core.likelihood import probit_log_likelihood
+
+    z = np.empty((len(thetas), len(queries)))
+    for p, theta in enumerate(thetas):
+        for i, q in enumerate(queries):
+            d_a, _ = exact_d_and_grad(domain, theta, q.start, q.states[0], q.actions[0])
+            d_b, _ = exact_d_and_grad(domain, theta, q.start, q.states[1], q.actions[1])
+            z[p, i] = (d_b - d_a) / sigma_r
+    return probit_log_likelihood(z, np.asarray(y))[0]

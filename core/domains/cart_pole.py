@@ -29,7 +29,9 @@ index  name     bounds (failure)            unit
   θ̇ ∈ ±1.0 rad/s: inside the failure bounds, covering the states a balancing or slowly failing
   policy visits, while leaving most starts recoverable within a query (K = 20 steps = 0.4 s), so
   that two trajectories from one start can differ in more than how soon they fail.
-- Features: the 4 state variables, raw.
+- Features: the 4 state variables divided by ``state_scale`` (ours): in raw units the target
+  needs weights like 30 on θ, some 20 prior standard deviations (σ² = 2) out; scaled, every
+  weight of θ* is within a few. The policy class is unchanged (a rescaling of θ).
 - State scale for distances: (2.4 m, 1.5 m/s, 0.2094 rad, 1.0 rad/s), the failure bounds for
   positions and the P̂0 half-widths for velocities.
 - Target θ*: u = 0.5 x + 1.0 ẋ + 10 θ + 1.5 θ̇ and logits (-βu, 0, +βu), β = 3: a smoothed
@@ -94,11 +96,12 @@ class CartPole(Domain):
 
     @property
     def target_theta(self) -> np.ndarray:
-        w = self.target_gain * np.array(TARGET_GAINS)
+        # logits (−βu, 0, βu) on scaled features: u = Σ gain_i s_i = Σ (gain_i scale_i) φ_i
+        w = self.target_gain * np.array(TARGET_GAINS) * self.state_scale
         return np.stack([-w, np.zeros(4), w])
 
     def features(self, states: np.ndarray) -> np.ndarray:
-        return np.array(states, dtype=np.float64, copy=True)
+        return states / self.state_scale
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         x, x_dot, theta, theta_dot = states.T

@@ -1,0 +1,111 @@
+import numpy as np
+import pytest
+
+from core.domains import get_domain
+from core.learner import (
+    AutomatedExpert,
+    LearnerConfig,
+    Posterior,
+    prior_posterior,
+    select_query,
+    update_posterior,
+)
+from core.seeding import session_rng
+from tests.tiny_domain import LineWalk, exact_log_likelihood
+
+DOM = LineWalk()
+
+
+def _data(n, seed=0):
+    cfg = LearnerConfig()
+    rng = np.random.default_rng(seed)
+    post = prior_posterior(DOM, cfg, rng)
+    qs = [select_query(DOM, cfg, "random", post, rng) for _ in range(n)]
+    expert = AutomatedExpert(DOM, cfg, noise="noiseless")
+    return qs, [expert.answer(q, rng) for q in qs]
+
+
+def test_probit_posterior_matches_exact_reference():
+    """Posterior draws after 6 answers against importance sampling of the prior with the exact
+    (enumerated) likelihood: 4000 prior draws, self-normalised."""
+    qs, cs = _data(6)
+    cfg = LearnerConfig(n_chains=16, n_samples=40, n_warmup=20, n_references=8,
+                        n_rollouts_per_reference=60)
+    rng = np.random.default_rng(1)
+    post = prior_posterior(DOM, cfg, rng)
+    for n in range(1, len(qs) + 1):  # one answer at a time, warm-started
+        post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, rng)
+    draws = post.samples.reshape(len(post.samples), -1)
+
+    ref_rng = np.random.default_rng(2)
+    prior = np.sqrt(2.0) * ref_rng.standard_normal((4000, 2, 2))
+    y = np.array([1.0 if c == "A" else 0.0 for c in cs])
+    logw = exact_log_likelihood(DOM, prior, qs, y)
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    flat = prior.reshape(4000, -1)
+    ref_mean = w @ flat
+    ref_sd = np.sqrt(w @ (flat - ref_mean) ** 2)
+    assert 1.0 / (w**2).sum() > 300  # the reference itself is well resolved
+    assert np.all(np.abs(draws.mean(0) - ref_mean) < 0.3 * ref_sd + 0.05)
+    np.testing.assert_allclose(draws.std(0), ref_sd, rtol=0.3)
+    assert post.diagnostics["acceptance"] > 0.5
+    assert post.diagnostics["n_answers"] == 6
+
+
+def test_posterior_round_trips_through_dict():
+    qs, cs = _data(3)
+    cfg = LearnerConfig(n_chains=4, n_samples=5, n_warmup=3)
+    rng = np.random.default_rng(3)
+    post = update_posterior(DOM, cfg, qs, cs, prior_posterior(DOM, cfg, rng), rng)
+    back = Posterior.from_dict(post.to_dict())
+    np.testing.assert_array_equal(back.samples, post.samples)
+    np.testing.assert_array_equal(back.map_theta, post.map_theta)
+    assert back.step_size == post.step_size and back.diagnostics == post.diagnostics
+    # the restored sampler continues exactly as the original
+    a = update_posterior(DOM, cfg, qs, cs, post, np.random.default_rng(9))
+    b = update_posterior(DOM, cfg, qs, cs, back, np.random.default_rng(9))
+    np.testing.assert_array_equal(a.samples, b.samples)
+
+
+def test_map_is_highest_log_posterior_draw():
+    qs, cs = _data(4)
+    cfg = LearnerConfig(n_chains=4, n_samples=6, n_warmup=3)
+    rng = np.random.default_rng(4)
+    post = update_posterior(DOM, cfg, qs, cs, prior_posterior(DOM, cfg, rng), rng)
+    assert post.samples.shape == (24, 2, 2)
+    np.testing.assert_array_equal(post.map_theta, post.samples[np.argmax(post.log_post)])
+
+
+def test_skips_carry_no_data():
+    qs, cs = _data(3)
+    cfg = LearnerConfig(n_chains=4, n_samples=5, n_warmup=3)
+    prev = prior_posterior(DOM, cfg, np.random.default_rng(5))
+    skipped = update_posterior(DOM, cfg, qs, ["skip"] * 3, prev, np.random.default_rng(6))
+    # with no data the target is the prior: log posterior = log prior exactly
+    flat = skipped.samples.reshape(len(skipped.samples), -1)
+    np.testing.assert_allclose(skipped.log_post, -0.5 * (flat**2).sum(1) / 2.0)
+
+
+def test_mountain_car_learns_towards_the_target():
+    """A short EBC run on Mountain Car: the MAP policy pushes with the velocity, as θ* does."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig.for_domain(dom)
+    post = prior_posterior(dom, cfg, session_rng(0, 0, "posterior"))
+    expert = AutomatedExpert(dom, cfg)
+    qs, cs = [], []
+    for n in range(15):
+        qs.append(select_query(dom, cfg, "ebc", post, session_rng(0, n, "select")))
+        cs.append(expert.answer(qs[-1], session_rng(0, n, "expert")))
+        post = update_posterior(dom, cfg, qs, cs, post, session_rng(0, n + 1, "posterior"))
+    theta = post.map_theta
+    # weight difference on the normalised velocity feature: push right when v > 0
+    assert theta[1, 1] - theta[0, 1] > 1.0
+
+
+def test_update_refuses_misaligned_answers():
+    qs, cs = _data(2)
+    cfg = LearnerConfig(n_chains=4, n_samples=2)
+    with pytest.raises(ValueError, match="2 queries but 1 choices"):
+        update_posterior(DOM, cfg, qs, cs[:1], prior_posterior(DOM, cfg, np.random.default_rng()),
+                         np.random.default_rng())

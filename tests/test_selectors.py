@@ -1,0 +1,121 @@
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from core.domains import get_domain
+from core.learner import AutomatedExpert, LearnerConfig, Query, prior_posterior, select_query
+from core.likelihood import dissimilarity
+from core.selectors import ebc_scores, make_selector, qbd_choice, qbd_threshold
+
+
+def _brute_force_ebc(p_theta):
+    """The paper's expected variational distance, term by term, with the normalising constant
+    P(y|q,D) estimated from the same posterior draws."""
+    S, M = p_theta.shape
+    out = np.zeros(M)
+    for m in range(M):
+        for y in (1, 0):
+            lik = [p_theta[s, m] if y == 1 else 1 - p_theta[s, m] for s in range(S)]
+            pred = sum(lik) / S
+            change = sum(abs(1 - lik[s] / pred) for s in range(S)) / S
+            out[m] += pred * change
+    return out
+
+
+def test_ebc_score_matches_brute_force():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 1, (7, 5))
+    p[:, 0] = 0.5  # all agree: no expected change
+    np.testing.assert_allclose(ebc_scores(p), _brute_force_ebc(p), rtol=1e-12)
+    assert ebc_scores(p)[0] == 0.0
+    # maximal disagreement: half certain of A, half of B
+    assert ebc_scores(np.array([[1.0], [1.0], [0.0], [0.0]]))[0] == pytest.approx(1.0)
+
+
+def test_qbd_threshold():
+    assert norm.cdf(qbd_threshold(1.0)) == pytest.approx(0.95)
+    assert qbd_threshold(2.0) == pytest.approx(2 * qbd_threshold(1.0))
+
+
+@pytest.mark.parametrize("name", ["random", "qbd", "ebc"])
+def test_selectors_pose_valid_queries(name):
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=6, ebc_samples=8)
+    post = prior_posterior(dom, cfg, np.random.default_rng(1))
+    q = select_query(dom, cfg, name, post, np.random.default_rng(2))
+    assert q.start.shape == (2,) and q.states.shape == (2, dom.K + 1, 2)
+    assert q.actions.shape == (2, dom.K) and q.thetas.shape == (2, 2, 8)
+    np.testing.assert_array_equal(q.states[:, 0], np.stack([q.start, q.start]))
+    flat = post.samples.reshape(len(post.samples), -1)
+    from_posterior = [any(np.array_equal(t.ravel(), s) for s in flat) for t in q.thetas]
+    # Random draws its policies from the prior afresh; QBD and EBC from the posterior draws
+    assert all(from_posterior) == (name != "random")
+    again = select_query(dom, cfg, name, post, np.random.default_rng(2))
+    np.testing.assert_array_equal(again.states, q.states)
+    assert Query.from_dict(q.to_dict()).to_dict() == q.to_dict()
+
+
+def test_qbd_choice_takes_first_passing_else_largest():
+    assert qbd_choice(np.array([0.5, 2.0, 3.0]), 1.0) == 1
+    assert qbd_choice(np.array([0.5, 0.9, 0.2]), 1.0) == 1
+
+
+def test_qbd_finds_the_disagreeing_pair():
+    """Posterior draws: near-deterministic θ* and its opposite. Pairs of the same policy barely
+    differ from the same start; QBD must pose a pair of opposite policies."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(n_chains=2, n_samples=3, n_candidates=20)
+    post = prior_posterior(dom, cfg, np.random.default_rng(3))
+    strong = 10.0 * dom.target_theta
+    samples = np.stack([strong] * 3 + [-strong] * 3)
+    post = dataclasses.replace(post, samples=samples, log_post=np.zeros(6))
+    for seed in range(5):
+        q = make_selector("qbd", dom, cfg).select(post, np.random.default_rng(seed))
+        assert not np.array_equal(q.thetas[0], q.thetas[1])
+        g = dissimilarity(dom, q.states[0], q.actions[0], q.states[1], q.actions[1])
+        assert g > qbd_threshold(cfg.sigma_r)
+
+
+def test_unknown_selector_refused():
+    dom = get_domain("mountain_car")
+    with pytest.raises(ValueError, match="unknown selector 'best'"):
+        make_selector("best", dom, LearnerConfig())
+
+
+def test_expert_answers_follow_the_response_model():
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(expert_rollouts=200)
+    rng = np.random.default_rng(5)
+    post = prior_posterior(dom, cfg, rng)
+    q = select_query(dom, cfg, "random", post, rng)
+    probit = AutomatedExpert(dom, cfg, noise="probit")
+    d_a, d_b = probit.distances(q, np.random.default_rng(6))
+    p = norm.cdf((d_b - d_a) / cfg.sigma_r)
+    answers = [probit.answer(q, np.random.default_rng(i)) for i in range(400)]
+    freq = np.mean([a == "A" for a in answers])
+    assert abs(freq - p) < 4 * np.sqrt(p * (1 - p) / 400) + 0.05
+    noiseless = AutomatedExpert(dom, cfg, noise="noiseless")
+    assert noiseless.answer(q, np.random.default_rng(7)) == ("A" if d_b > d_a else "B")
+
+
+def test_expert_prefers_the_target_run():
+    """A run of θ* itself against a run of the opposite policy: the noiseless expert picks θ*."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig()
+    from core.rollout import rollout
+
+    rng = np.random.default_rng(8)
+    start = np.array([[-0.5, 0.02]])
+    thetas = np.stack([-dom.target_theta, dom.target_theta])
+    r = rollout(dom, thetas, start, 1, dom.K, rng)
+    q = Query(start[0], r.states[:, 0, 0], r.actions[:, 0, 0], thetas)
+    assert AutomatedExpert(dom, cfg, noise="noiseless").answer(q, rng) == "B"
+    equal = Query(start[0], r.states[[1, 1], 0, 0], r.actions[[1, 1], 0, 0], thetas[[1, 1]])
+    assert AutomatedExpert(dom, cfg, noise="equal").answer(equal, rng) == "equal"
+
+
+def test_unknown_expert_noise_refused():
+    with pytest.raises(ValueError, match="unknown expert noise 'loud'"):
+        AutomatedExpert(get_domain("mountain_car"), LearnerConfig(), noise="loud")
