@@ -79,16 +79,7 @@ def bench_rollouts(
     P, Q, N = batch_layout(batch)
     results: dict[str, dict[str, Any]] = {}
     for name in names:
-        try:
-            domain = get_domain(name)
-        except ModuleNotFoundError as exc:  # TEMPORARY while teammates write the domains
-            if not (exc.name or "").startswith("core.domains."):
-                raise
-            print(
-                f"bench rollouts: skipping {name}: module {exc.name} does not exist yet",
-                file=sys.stderr,
-            )
-            continue
+        domain = get_domain(name)
         rng = np.random.default_rng(seed)
         thetas = _PRIOR_SD * rng.standard_normal((P, *domain.theta_shape))
         starts = domain.sample_query_start(Q, rng)
