@@ -49,7 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.database_url)
         upgrade(engine)
-        service = Service(engine)
+        service = Service(engine, compute_workers=settings.compute_workers)
         app.state.settings, app.state.service = settings, service
         if settings.run_worker:
             service.start(resume=settings.resume)

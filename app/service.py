@@ -1,7 +1,7 @@
 """The learning loop behind the REST API and ``tpq run``.
 
 Requests only read and write rows; every posterior resample and query selection runs in one
-background worker thread, never inside a request. The worker takes tasks from a priority queue:
+background learner thread, never inside a request. It takes tasks from a priority queue:
 
 0. ``advance`` a human's session: after an answer is committed, write posterior n and query n
    (or finish). If the answer matches a speculation (below) this is a copy from memory, so the
@@ -10,9 +10,13 @@ background worker thread, never inside a request. The worker takes tasks from a 
    "A" and "B". Every random stream is derived from (seed, step, purpose) by
    :func:`core.seeding.session_rng`, so a speculation is bit-identical to computing after the
    answer. "equal" and "skip" are computed after the answer.
-2. ``evaluate``: the MAP policy's estimated return after n answers (kept out of the latency path).
-3. ``advance`` an automated session: the automated expert answers, then the next step runs;
+2. ``advance`` an automated session: the automated expert answers, then the next step runs;
    one step per task, so automated sessions never hold up a person.
+
+A second thread, the evaluator, estimates the MAP policy's return after each step, so that this
+never stands between an answer and the next query. The numerical work itself runs through
+:class:`app.compute.Compute`: inline, or in worker processes (``compute_workers``), where it
+leaves the interpreter lock to the request threads and both speculative branches run at once.
 
 The database alone defines where a session stands (n answers; posterior n and query n are
 written in one transaction), so at start-up :meth:`Service.start` re-queues every active session
@@ -32,6 +36,7 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
+from concurrent.futures import Future
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -41,6 +46,8 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app import compute
+from app.compute import Compute
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -53,11 +60,10 @@ from app.schemas import (
     SnapshotPublic,
     TrajectoryPublic,
 )
-from core.domains import Domain, get_domain
-from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
-from core.protocol import evaluate_map, expert_choice, learning_step
+from core.domains import get_domain
+from core.learner import LearnerConfig, Posterior, Query
 from db import crud
-from db.engine import make_sessionmaker
+from db.engine import make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
 __all__ = [
@@ -73,8 +79,10 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 # task priorities (lower runs first)
-P_HUMAN, P_SPECULATE, P_EVALUATE, P_AUTOMATED = 0, 1, 2, 3
+P_HUMAN, P_SPECULATE, P_AUTOMATED = 0, 1, 2
+P_EVALUATE = 0  # on the evaluator's own queue
 _STOP = ("stop",)
+_TaskQueue = queue.PriorityQueue[tuple[int, int, tuple[Any, ...]]]
 #: speculative steps kept in memory (2 per session waiting for a person)
 MAX_SPECULATED = 512
 
@@ -100,12 +108,14 @@ def hash_token(token: str) -> str:
 class _Spec:
     """The immutable parts of a session the learner needs."""
 
-    domain: Domain
+    domain: str
     config: LearnerConfig
     selector: str
     seed: int
     max_queries: int
-    expert: AutomatedExpert | None
+    #: the automated expert's answer noise; ``None`` for a human
+    expert_noise: str | None
+    action_names: tuple[str, ...]
 
 
 def _query_of(row: QueryRow) -> Query:
@@ -187,41 +197,55 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
 class Service:
     """Sessions, answers and the background learning worker over one database."""
 
-    def __init__(self, engine: Engine) -> None:
+    def __init__(self, engine: Engine, compute_workers: int = 0) -> None:
         self.engine = engine
+        self._compute_workers = compute_workers
+        self._compute: Compute | None = None
         self.sessionmaker = make_sessionmaker(engine)
-        self._tasks: queue.PriorityQueue[tuple[int, int, tuple[Any, ...]]] = queue.PriorityQueue()
+        #: sessions for transactions that only read: they never block the worker's writes
+        self.reader = make_sessionmaker(read_only(engine))
+        self._learner_tasks: _TaskQueue = queue.PriorityQueue()
+        self._evaluator_tasks: _TaskQueue = queue.PriorityQueue()
         self._seq = itertools.count()
         self._lock = threading.Lock()
         self._queued: set[tuple[Any, ...]] = set()
-        # (session id, n answers, last choice) -> (posterior n, query n | None)
-        self._speculated: dict[tuple[str, int, str], tuple[Posterior, Query | None]] = {}
+        # (session id, n answers, last choice) -> future (posterior n, query n | None)
+        self._speculated: dict[tuple[str, int, str], Future[tuple[Posterior, Query | None]]] = {}
         self._specs: dict[str, _Spec] = {}
         self._changed = threading.Condition()
         self._generation = 0  # bumped after every worker write, under ``_changed``
-        self._thread: threading.Thread | None = None
+        self._threads: list[threading.Thread] = []
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
         """Start the worker; with ``resume``, continue every active session where it stood."""
-        if self._thread is not None:
+        if self._threads:
             return
+        self._compute = Compute(self._compute_workers)
         if resume:
-            with self.sessionmaker() as db:
+            with self.reader() as db:
                 rows = [(sid, crud.get_session(db, sid)) for sid in crud.unfinished_session_ids(db)]
             for sid, row in rows:
                 assert row is not None
                 self._schedule_advance(sid, row.expert)
-        self._thread = threading.Thread(target=self._work, name="tpq-learner", daemon=True)
-        self._thread.start()
+        self._threads = [
+            threading.Thread(target=self._work, args=(tasks,), name=name, daemon=True)
+            for name, tasks in (("tpq-learner", self._learner_tasks),
+                                ("tpq-evaluator", self._evaluator_tasks))
+        ]
+        for thread in self._threads:
+            thread.start()
 
     def stop(self, timeout: float | None = 60.0) -> None:
         """Finish the running task, drop the rest (they are recomputed on the next start)."""
-        if self._thread is None:
-            return
-        self._tasks.put((-1, next(self._seq), _STOP))
-        self._thread.join(timeout)
-        self._thread = None
+        for tasks in (self._learner_tasks, self._evaluator_tasks):
+            tasks.put((-1, next(self._seq), _STOP))
+        for thread in self._threads:
+            thread.join(timeout)
+        self._threads = []
+        if self._compute is not None:
+            self._compute.shutdown()
+            self._compute = None
 
     # ---- requests (each one transaction, committed here) -----------------------------------
     def create_session(self, db: Session, body: SessionCreate) -> tuple[SessionPublic, str]:
@@ -328,7 +352,7 @@ class Service:
             domain=row.domain,
             n_answers=snap.n_answers,
             theta=snap.map_theta,
-            action_names=list(spec.domain.action_names),
+            action_names=list(spec.action_names),
             estimated_return=snap.estimated_return,
             return_std=snap.return_std,
             eval_episodes=spec.config.eval_episodes,
@@ -367,7 +391,7 @@ class Service:
         while True:
             with self._changed:
                 generation = self._generation
-            with self.sessionmaker() as db:
+            with self.reader() as db:
                 row = crud.get_session(db, session_id)
                 if row is None:
                     raise NotFound(f"no session {session_id!r}")
@@ -382,7 +406,11 @@ class Service:
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) steps of a session prepared ahead of the answer."""
-        return {(n, c) for sid, n, c in list(self._speculated) if sid == session_id}
+        return {
+            (n, c)
+            for (sid, n, c), f in list(self._speculated.items())
+            if sid == session_id and f.done() and f.exception() is None
+        }
 
     # ---- scheduling ------------------------------------------------------------------------
     def _put(self, priority: int, task: tuple[Any, ...]) -> None:
@@ -390,7 +418,8 @@ class Service:
             if task in self._queued:
                 return
             self._queued.add(task)
-        self._tasks.put((priority, next(self._seq), task))
+        tasks = self._evaluator_tasks if task[0] == "evaluate" else self._learner_tasks
+        tasks.put((priority, next(self._seq), task))
 
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
@@ -403,21 +432,18 @@ class Service:
     def _spec(self, row: SessionRow) -> _Spec:
         spec = self._specs.get(row.id)
         if spec is None:
-            domain = get_domain(row.domain)
-            config = LearnerConfig.from_dict(row.settings["learner"])
-            expert = (
-                AutomatedExpert(domain, config, row.settings["expert_noise"])
-                if row.expert == "automated"
-                else None
+            noise = row.settings["expert_noise"] if row.expert == "automated" else None
+            spec = _Spec(
+                row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
+                row.seed, row.max_queries, noise, get_domain(row.domain).action_names,
             )
-            spec = _Spec(domain, config, row.selector, row.seed, row.max_queries, expert)
             self._specs[row.id] = spec
         return spec
 
     # ---- the worker ------------------------------------------------------------------------
-    def _work(self) -> None:
+    def _work(self, tasks: _TaskQueue) -> None:
         while True:
-            _, _, task = self._tasks.get()
+            _, _, task = tasks.get()
             if task == _STOP:
                 return
             with self._lock:
@@ -447,7 +473,7 @@ class Service:
     ) -> tuple[SessionRow, list[QueryRow], list[str], QueryRow | None, SnapshotRow | None] | None:
         """Where an active session stands: its answered queries, their choices, the pending
         (unanswered) query and the newest posterior snapshot; ``None`` if it is not active."""
-        with self.sessionmaker() as db:
+        with self.reader() as db:
             row = crud.get_session(db, session_id)
             if row is None or row.status != "active":
                 return None
@@ -465,7 +491,7 @@ class Service:
         spec = self._spec(row)
         n = len(choices)
         if pending is not None:  # query n is waiting for its answer
-            if spec.expert is not None:
+            if spec.expert_noise is not None:
                 self._expert_answers(row, spec, pending)
             else:
                 for choice in ("A", "B"):
@@ -473,14 +499,20 @@ class Service:
             return
         if snapshot is not None and snapshot.n_answers >= n:  # step n is written already
             return
-        key = (session_id, n, choices[-1]) if n else None
-        result = self._speculated.pop(key, None) if key else None
+        assert self._compute is not None
+        speculation = self._speculated.pop((session_id, n, choices[-1]), None) if n else None
+        result = None
+        if speculation is not None:
+            try:
+                result = speculation.result()
+            except Exception:  # computed again below, where a failure fails the session
+                log.exception("speculation for session %s step %d failed", session_id, n)
         if result is None:
             previous = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
-            result = learning_step(
-                spec.domain, spec.config, spec.selector, spec.seed,
+            result = self._compute.submit(
+                compute.step, spec.domain, spec.config, spec.selector, spec.seed,
                 [_query_of(q) for q in answered], choices, previous, spec.max_queries,
-            )
+            ).result()
         for stale in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
             del self._speculated[stale]
         posterior, query = result
@@ -517,9 +549,12 @@ class Service:
             row.status, row.finished_at = "finished", datetime.now(UTC)
 
     def _expert_answers(self, row: SessionRow, spec: _Spec, pending: QueryRow) -> None:
-        assert spec.expert is not None
+        assert spec.expert_noise is not None and self._compute is not None
         t0 = time.perf_counter()
-        choice = expert_choice(spec.expert, _query_of(pending), spec.seed, pending.index)
+        choice = self._compute.submit(
+            compute.answer, spec.domain, spec.config, spec.expert_noise, _query_of(pending),
+            spec.seed, pending.index,
+        ).result()
         ms = int(round(1000 * (time.perf_counter() - t0)))
         with self.sessionmaker.begin() as db:
             query = crud.get_query(db, row.id, pending.id)
@@ -529,7 +564,8 @@ class Service:
         self._schedule_advance(row.id, row.expert)
 
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
-        """Posterior n+1 and query n+1 as if query n were answered ``choice``."""
+        """Start computing posterior n+1 and query n+1 as if query n were answered ``choice``
+        (in a worker process this returns at once and the other branch starts alongside)."""
         key = (session_id, n + 1, choice)
         if key in self._speculated:
             return
@@ -542,21 +578,25 @@ class Service:
         spec = self._spec(row)
         while len(self._speculated) >= MAX_SPECULATED:  # abandoned sessions: drop the oldest
             del self._speculated[next(iter(self._speculated))]
-        self._speculated[key] = learning_step(
-            spec.domain, spec.config, spec.selector, spec.seed,
+        assert self._compute is not None
+        self._speculated[key] = self._compute.submit(
+            compute.step, spec.domain, spec.config, spec.selector, spec.seed,
             [_query_of(q) for q in answered] + [_query_of(pending)], [*choices, choice],
             Posterior.from_dict(snapshot.posterior), spec.max_queries,
         )
 
     def _evaluate(self, session_id: str, n: int) -> None:
-        with self.sessionmaker() as db:
+        with self.reader() as db:
             row = crud.get_session(db, session_id)
             snap = crud.get_snapshot(db, session_id, n)
             if row is None or snap is None or snap.estimated_return is not None:
                 return
             spec = self._spec(row)
             posterior = Posterior.from_dict(snap.posterior)
-        returns = evaluate_map(spec.domain, spec.config, posterior, spec.seed, n)
+        assert self._compute is not None
+        returns = self._compute.submit(
+            compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n
+        ).result()
         with self.sessionmaker.begin() as db:
             snap = crud.get_snapshot(db, session_id, n)
             if snap is not None:

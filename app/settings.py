@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from db.engine import default_url
 
@@ -23,6 +24,10 @@ class Settings:
     run_worker: bool = True
     #: continue every unfinished session at start-up
     resume: bool = True
+    #: worker processes for the learner's computations (0: in the learner thread). Processes keep
+    #: the numerical work from competing with the request threads for the interpreter lock and
+    #: compute the two speculative branches side by side.
+    compute_workers: int = 0
 
     def __post_init__(self) -> None:
         if not self.database_url:
@@ -30,7 +35,7 @@ class Settings:
 
     @classmethod
     def from_env(
-        cls, *, data_dir: str | Path | None = None, database_url: str | None = None, **flags: bool
+        cls, *, data_dir: str | Path | None = None, database_url: str | None = None, **flags: Any
     ) -> Settings:
         """Settings from ``TPQ_*`` variables; arguments that are not ``None`` win over them."""
         data = Path(data_dir if data_dir is not None else os.environ.get("TPQ_DATA_DIR", "data"))

@@ -4,6 +4,8 @@ Any SQLAlchemy URL works. The SQLite specifics live here and only here: the file
 created, the journal is WAL (readers never block the writer), foreign keys are enforced, and
 every transaction starts with ``BEGIN IMMEDIATE`` so that a read-then-write transaction never
 fails half-way on a lock upgrade when several threads write (it waits ``busy_timeout`` instead).
+Transactions on a :func:`read_only` engine start with a plain ``BEGIN``: in WAL mode they never
+block a writer, nor wait for one.
 """
 
 from __future__ import annotations
@@ -15,9 +17,11 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["default_url", "make_engine", "make_sessionmaker"]
+__all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only"]
 
 BUSY_TIMEOUT_MS = 30_000
+#: execution option marking transactions that only read (other backends ignore it)
+READ_ONLY_OPTION = "tpq_read_only"
 
 
 def default_url(data_dir: str | Path) -> str:
@@ -54,9 +58,15 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        connection.exec_driver_sql("BEGIN IMMEDIATE")
+        read_only = connection.get_execution_options().get(READ_ONLY_OPTION, False)
+        connection.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
 
     return engine
+
+
+def read_only(engine: Engine) -> Engine:
+    """The same engine (same pool) for transactions that only read."""
+    return engine.execution_options(**{READ_ONLY_OPTION: True})
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

@@ -28,7 +28,7 @@ def db_url(tmp_path: Path) -> str:
 
 
 @contextlib.contextmanager
-def client(tmp_path: Path, **flags: bool) -> Iterator[TestClient]:
+def client(tmp_path: Path, **flags: Any) -> Iterator[TestClient]:
     """The real app (lifespan included) over ``tmp_path/tpq.sqlite3``."""
     app = create_app(Settings(data_dir=tmp_path, database_url=db_url(tmp_path), **flags))
     with TestClient(app) as c:

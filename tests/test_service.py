@@ -61,9 +61,10 @@ def assert_matches_reference(e: dict, ref: tuple) -> None:
         assert np.array_equal(s["posterior"]["samples"], rp.samples)
 
 
-def test_speculated_answers_give_exactly_the_computed_next_query(tmp_path):
+@pytest.mark.parametrize("workers", [0, 2], ids=["in-thread", "processes"])
+def test_speculated_answers_give_exactly_the_computed_next_query(tmp_path, workers):
     choices = ["A", "B", "A"]
-    with client(tmp_path) as c:
+    with client(tmp_path, compute_workers=workers) as c:
         service = c.app.state.service
         sid, h, _ = new_session(c, selector="qbd", seed=5, max_queries=3)
         for n, choice in enumerate(choices):

@@ -22,9 +22,13 @@ def get_service(request: Request) -> Service:
 ServiceDep = Annotated[Service, Depends(get_service)]
 
 
-def get_db(service: ServiceDep) -> Iterator[Session]:
-    """One database session per request; the service commits, closing rolls back the rest."""
-    with service.sessionmaker() as db:
+def get_db(request: Request, service: ServiceDep) -> Iterator[Session]:
+    """One database session per request; the service commits, closing rolls back the rest.
+
+    GET requests only read, so they get a read-only session that never blocks the worker.
+    """
+    factory = service.reader if request.method in ("GET", "HEAD") else service.sessionmaker
+    with factory() as db:
         yield db
 
 

@@ -1,4 +1,4 @@
-"""``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR]``: the web app under uvicorn.
+"""``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR] [--workers N]``: the web app.
 
 The database is any SQLAlchemy URL (``--db`` > ``TPQ_DATABASE_URL`` > a SQLite file in the data
 folder); it is migrated to the newest schema at start-up, and unfinished sessions resume.
@@ -17,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=8000, help="TCP port (default: %(default)s)")
     p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL")
     p.add_argument("--data-dir", metavar="DIR", help="folder of the default SQLite file (./data)")
+    p.add_argument("--workers", type=int, default=2, metavar="N",
+                   help="processes for the learner's computations, 0 = a thread (default: %(default)s)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=run)
 
@@ -30,7 +32,11 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0 < args.port < 65536:
         raise ValueError(f"--port must lie in 1..65535, got {args.port}")
-    settings = Settings.from_env(data_dir=args.data_dir, database_url=args.db)
+    if args.workers < 0:
+        raise ValueError(f"--workers must be >= 0, got {args.workers}")
+    settings = Settings.from_env(
+        data_dir=args.data_dir, database_url=args.db, compute_workers=args.workers
+    )
     make_engine(settings.database_url).dispose()  # a bad URL fails here, naming itself
     print(f"tpq serve: database {settings.database_url}; http://{args.host}:{args.port}/docs", flush=True)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)

@@ -1,0 +1,84 @@
+"""The learner's work as picklable module-level calls, run in the learner thread or in worker
+processes (``Settings.compute_workers``).
+
+In worker processes the numerical work never competes with the web server's threads for the
+interpreter lock, and the two speculative branches (answers A and B) run side by side. Domains
+travel by name and are built once per process. Every function is pure: the same arguments give
+bit-identical results in any process.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from functools import cache
+from typing import Any, TypeVar
+
+import numpy as np
+
+from core.domains import Domain, get_domain
+from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
+from core.protocol import evaluate_map, expert_choice, learning_step
+
+__all__ = ["Compute", "step", "answer", "evaluate"]
+
+T = TypeVar("T")
+
+
+@cache
+def _domain(name: str) -> Domain:
+    return get_domain(name)
+
+
+def step(
+    domain: str, config: LearnerConfig, selector: str, seed: int, queries: Sequence[Query],
+    choices: Sequence[str], previous: Posterior | None, max_queries: int,
+) -> tuple[Posterior, Query | None]:
+    """:func:`core.protocol.learning_step` for the domain called ``domain``."""
+    return learning_step(_domain(domain), config, selector, seed, queries, choices, previous,
+                         max_queries)
+
+
+def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
+    """The automated expert's answer to query ``index``."""
+    return expert_choice(AutomatedExpert(_domain(domain), config, noise), query, seed, index)
+
+
+def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int, n: int) -> np.ndarray:
+    """Returns of the MAP policy after ``n`` answers, ``(config.eval_episodes,)``."""
+    return evaluate_map(_domain(domain), config, posterior, seed, n)
+
+
+def _warm_up() -> None:
+    import core.learner  # noqa: F401  (imports numpy/scipy before the first real task)
+
+
+class Compute:
+    """Runs the functions above inline (``workers == 0``) or in a pool of worker processes."""
+
+    def __init__(self, workers: int = 0) -> None:
+        if workers < 0:
+            raise ValueError(f"compute workers must be >= 0, got {workers}")
+        # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
+        self._pool = (
+            ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            if workers else None
+        )
+        if self._pool is not None:
+            for f in [self._pool.submit(_warm_up) for _ in range(workers)]:
+                f.result()
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        if self._pool is not None:
+            return self._pool.submit(fn, *args)
+        future: Future[T] = Future()
+        try:
+            future.set_result(fn(*args))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
+
+    def shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
