@@ -15,6 +15,7 @@ from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
 
 __all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only"]
@@ -36,7 +37,10 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     except Exception as exc:  # sqlalchemy.exc.ArgumentError and friends
         raise ValueError(f"not a database URL: {url!r} ({exc})") from None
     if parsed.get_backend_name() != "sqlite":
-        return create_engine(parsed, pool_pre_ping=True, **kwargs)
+        try:
+            return create_engine(parsed, pool_pre_ping=True, **kwargs)
+        except (ArgumentError, NoSuchModuleError, ImportError) as exc:  # unknown dialect/driver
+            raise ValueError(f"cannot open database URL {url!r}: {exc}") from None
 
     database = parsed.database or ""
     in_memory = database in ("", ":memory:") or database.startswith("file::memory:")

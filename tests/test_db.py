@@ -112,6 +112,7 @@ def test_arrays_round_trip_bit_for_bit(engine):
     assert np.array_equal(back, states)
 
 
-def test_bad_url_is_named():
-    with pytest.raises(ValueError, match="not-a-url"):
-        make_engine("not-a-url")
+@pytest.mark.parametrize("url", ["not-a-url", "nonsense://host/db"])
+def test_bad_url_is_named(url):
+    with pytest.raises(ValueError, match=url):
+        make_engine(url)

@@ -128,3 +128,12 @@ def test_tpq_run_refuses_bad_values(tmp_path, capsys):
         tpq(["run", "--domain", "mountain_car", "--selector", "qbd", "--queries", "2", "--seed",
              "1", "--db", db_url(tmp_path), "--set", "n_chain=3"])
     assert exc.value.code == 2 and "n_chain" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("args", "needle"), [(["--db", "nonsense://x"], "nonsense"),
+                                              (["--port", "70000"], "70000"),
+                                              (["--workers", "-1"], "-1")])
+def test_tpq_serve_refuses_bad_values(capsys, args, needle):
+    with pytest.raises(SystemExit) as exc:
+        tpq(["serve", *args])
+    assert exc.value.code == 2 and needle in capsys.readouterr().err
