@@ -14,6 +14,7 @@ from importlib import import_module
 _COMMAND_MODULES = (
     "app.commands.bench",
     "app.commands.domains",
+    "app.commands.experiment",
     "app.commands.run",
     "app.commands.serve",
 )

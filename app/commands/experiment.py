@@ -1,0 +1,91 @@
+"""``tpq experiment``: the paper's learning curves with the automated expert, headless.
+
+    tpq experiment --domain mountain_car --selectors random,qbd,ebc --queries 50 --runs 20 \
+        --seed 0 --out runs/mc --jobs 2
+
+Writes DIR/curves.csv (domain,selector,run,n_queries,map_return,normalized_score) and
+DIR/curves.png; a half-done DIR is resumed; the same seed gives the same CSV.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from app.experiment import ExperimentSpec, run_experiment
+from core.domains import DOMAIN_NAMES, PAPER_DOMAINS
+from core.expert import NOISE_PRESETS
+from core.selectors import SELECTOR_NAMES
+
+
+def _positive(what: str):
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
+        if n < 1:
+            raise argparse.ArgumentTypeError(f"{what} must be >= 1, got {n}")
+        return n
+
+    return parse
+
+
+def _seed(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {n}")
+    return n
+
+
+def parse_domains(text: str) -> tuple[str, ...]:
+    names = PAPER_DOMAINS if text == "all" else tuple(t.strip() for t in text.split(","))
+    bad = [n for n in names if n not in DOMAIN_NAMES]
+    if bad:
+        raise argparse.ArgumentTypeError(
+            f"unknown domain {bad[0]!r}; known: all, {', '.join(DOMAIN_NAMES)}")
+    return names
+
+
+def parse_selectors(text: str) -> tuple[str, ...]:
+    names = tuple(t.strip() for t in text.split(","))
+    bad = [n for n in names if n not in SELECTOR_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown selector {bad[0] if bad else text!r}; known: {', '.join(SELECTOR_NAMES)}")
+    return names
+
+
+def run(args: argparse.Namespace) -> int:
+    queries, runs = args.queries, args.runs
+    if args.quick:
+        queries, runs = 20, 3
+    spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
+                          min(args.eval_every, queries))
+    csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress)
+    print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("experiment", help="learning curves with the automated expert",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--domain", type=parse_domains, required=True,
+                   help="a domain, a comma-separated list, or 'all' (the paper's four)")
+    p.add_argument("--selectors", type=parse_selectors, default=SELECTOR_NAMES,
+                   help="comma-separated: random,qbd,ebc (default: all three)")
+    p.add_argument("--queries", type=_positive("--queries"), default=50)
+    p.add_argument("--runs", type=_positive("--runs"), default=20)
+    p.add_argument("--seed", type=_seed, default=0, help="run r uses seed + r")
+    p.add_argument("--out", required=True, help="output directory (resumed if half done)")
+    p.add_argument("--jobs", type=_positive("--jobs"), default=1, help="parallel processes")
+    p.add_argument("--quick", action="store_true", help="3 runs x 20 queries")
+    p.add_argument("--noise", choices=NOISE_PRESETS, default="probit",
+                   help="the automated expert's answer noise")
+    p.add_argument("--eval-every", type=_positive("--eval-every"), default=5,
+                   help="evaluate the MAP policy every this many queries")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)

@@ -1,0 +1,252 @@
+"""Headless experiments: the paper's Figure 1 for any domain and selectors.
+
+A *task* is one run of one selector on one domain: ``n_queries`` queries answered by the
+automated expert, the MAP policy evaluated at a grid of query counts. Run r uses seed
+``seed + r`` with the step convention of :mod:`core.protocol`, so ``tpq run --seed S`` repeats
+run 0 of ``tpq experiment --seed S`` answer for answer. All selectors of run r share that seed
+(common random numbers: the same prior draws and expert noise streams).
+
+Layout of the output folder::
+
+    DIR/experiment.json        what was asked (a resumed run must ask the same)
+    DIR/reference.json         target and uniform-random returns per domain
+    DIR/runs/<domain>/<selector>-<run>.csv   one finished task each (written atomically)
+    DIR/curves.csv             all finished tasks, sorted
+    DIR/curves.png             mean ± standard error of the MAP return against queries
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import multiprocessing
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from core.domains import get_domain
+from core.learner import AutomatedExpert, LearnerConfig
+from core.protocol import expert_choice, learning_step
+from core.rollout import episode_returns
+from core.seeding import session_rng
+
+__all__ = ["ExperimentSpec", "run_task", "run_experiment", "eval_points", "CSV_HEADER"]
+
+CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
+#: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
+REFERENCE_EPISODES = {"bicycle": 20}
+DEFAULT_REFERENCE_EPISODES = 200
+
+
+@dataclass(frozen=True)
+class ExperimentSpec:
+    domains: tuple[str, ...]
+    selectors: tuple[str, ...]
+    n_queries: int
+    runs: int
+    seed: int
+    noise: str = "probit"
+    eval_every: int = 5
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["domains"], d["selectors"] = list(self.domains), list(self.selectors)
+        return d
+
+
+def eval_points(n_queries: int, every: int) -> list[int]:
+    """Query counts at which the MAP policy is evaluated: 0, every, 2·every, …, n_queries."""
+    pts = list(range(0, n_queries + 1, every))
+    return pts if pts[-1] == n_queries else pts + [n_queries]
+
+
+def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec,
+             on_query: Callable[[], None] | None = None) -> list[tuple[int, float]]:
+    """One learning run; returns ``(n_queries, mean MAP return)`` at every evaluation point.
+
+    The MAP policies of all evaluation points are evaluated together in one batch of
+    episodes (``session_rng(seed, n_queries, "evaluate")``): Bicycle's 30,000-step episodes
+    then cost one simulation per run instead of one per point.
+    """
+    domain = get_domain(domain_name)
+    config = LearnerConfig.for_domain(domain)
+    expert = AutomatedExpert(domain, config, spec.noise)
+    seed = spec.seed + run
+    points = set(eval_points(spec.n_queries, spec.eval_every))
+    queries, choices, maps = [], [], []
+    posterior = None
+    for n in range(spec.n_queries + 1):
+        posterior, query = learning_step(domain, config, selector, seed, queries, choices,
+                                         posterior, spec.n_queries)
+        if n in points:
+            maps.append((n, posterior.map_theta))
+        if query is None:
+            break
+        queries.append(query)
+        choices.append(expert_choice(expert, query, seed, n))
+        if on_query is not None:
+            on_query()
+    thetas = np.stack([t for _, t in maps])
+    returns = episode_returns(domain, thetas, config.eval_episodes,
+                              session_rng(seed, spec.n_queries, "evaluate"))
+    return [(n, float(r)) for (n, _), r in zip(maps, returns.mean(axis=1), strict=True)]
+
+
+def reference_returns(domain_name: str, seed: int) -> dict[str, float]:
+    """Mean returns of the target policy and of the uniform-random policy (θ = 0)."""
+    domain = get_domain(domain_name)
+    n = REFERENCE_EPISODES.get(domain_name, DEFAULT_REFERENCE_EPISODES)
+    thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
+    r = episode_returns(domain, thetas, n, session_rng(seed, 0, "evaluate")).mean(axis=1)
+    return {"target": float(r[0]), "uniform": float(r[1]), "episodes": n}
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _task_path(out: Path, domain: str, selector: str, run: int) -> Path:
+    return out / "runs" / domain / f"{selector}-{run}.csv"
+
+
+def _task_csv(domain: str, selector: str, run: int, curve: Sequence[tuple[int, float]],
+              ref: dict[str, float]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    span = ref["target"] - ref["uniform"]
+    for n, r in curve:
+        w.writerow([domain, selector, run, n, f"{r:.6g}", f"{(r - ref['uniform']) / span:.6g}"])
+    return buf.getvalue()
+
+
+def _task_worker(args: tuple) -> tuple[str, str, int, list[tuple[int, float]]]:
+    domain, selector, run, spec = args
+    return domain, selector, run, run_task(domain, selector, run, spec)
+
+
+def check_output_dir(out: Path, spec: ExperimentSpec) -> None:
+    """Refuse an unwritable DIR, or one holding a different experiment, before any work."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".tpq-write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise ValueError(f"output directory {str(out)!r} is not writable: {exc.strerror}") from None
+    meta = out / "experiment.json"
+    if meta.exists():
+        old = json.loads(meta.read_text())
+        if old != spec.to_dict():
+            raise ValueError(
+                f"{str(out)!r} holds a different experiment ({old}); use another --out to start anew"
+            )
+    else:
+        _write_atomic(meta, json.dumps(spec.to_dict(), indent=2))
+
+
+def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: bool = True) -> Path:
+    """Run every missing task (resuming a half-done DIR), then write curves.csv and curves.png."""
+    check_output_dir(out, spec)
+    refs_path = out / "reference.json"
+    refs = json.loads(refs_path.read_text()) if refs_path.exists() else {}
+    for d in spec.domains:
+        if d not in refs:
+            refs[d] = reference_returns(d, spec.seed)
+            _write_atomic(refs_path, json.dumps(refs, indent=2))
+    todo = [(d, s, r, spec) for d in spec.domains for r in range(spec.runs) for s in spec.selectors
+            if not _task_path(out, d, s, r).exists()]
+    from tqdm import tqdm
+
+    total = len(spec.domains) * len(spec.selectors) * spec.runs
+    bar = tqdm(total=total, initial=total - len(todo), unit="run", disable=not progress,
+               desc="tpq experiment")
+
+    def finish(domain: str, selector: str, run: int, curve: list[tuple[int, float]]) -> None:
+        path = _task_path(out, domain, selector, run)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _write_atomic(path, _task_csv(domain, selector, run, curve, refs[domain]))
+        bar.update(1)
+
+    if jobs <= 1:
+        for task in todo:
+            finish(*_task_worker(task))
+    else:
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+            for fut in as_completed([pool.submit(_task_worker, t) for t in todo]):
+                finish(*fut.result())
+    bar.close()
+    curves = combine(out, spec)
+    plot_curves(curves, out / "curves.png", refs)
+    return out / "curves.csv"
+
+
+def combine(out: Path, spec: ExperimentSpec) -> list[dict]:
+    """Concatenate the task files in a fixed order into DIR/curves.csv; return the rows."""
+    rows: list[dict] = []
+    for d in spec.domains:
+        for s in spec.selectors:
+            for r in range(spec.runs):
+                path = _task_path(out, d, s, r)
+                if path.exists():
+                    rows.extend(dict(zip(CSV_HEADER, line, strict=True))
+                                for line in csv.reader(path.read_text().splitlines()))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, CSV_HEADER, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(out / "curves.csv", buf.getvalue())
+    return rows
+
+
+def summarise(rows: Sequence[dict], key: str = "map_return") -> dict:
+    """{(domain, selector): (n_queries (k,), mean (k,), standard error (k,), runs)}"""
+    groups: dict[tuple[str, str], dict[int, list[float]]] = {}
+    for row in rows:
+        g = groups.setdefault((row["domain"], row["selector"]), {})
+        g.setdefault(int(row["n_queries"]), []).append(float(row[key]))
+    out = {}
+    for k, g in groups.items():
+        ns = np.array(sorted(g))
+        vals = [np.array(g[n]) for n in ns]
+        mean = np.array([v.mean() for v in vals])
+        se = np.array([v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0 for v in vals])
+        out[k] = (ns, mean, se, min(len(v) for v in vals))
+    return out
+
+
+def plot_curves(rows: Sequence[dict], path: Path, refs: dict) -> None:
+    """The paper's Figure 1 layout: one panel per domain, one line per selector."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stats = summarise(rows)
+    domains = sorted({d for d, _ in stats}, key=lambda d: list(refs).index(d) if d in refs else 0)
+    if not domains:
+        return
+    fig, axes = plt.subplots(1, len(domains), figsize=(4.5 * len(domains), 3.6), squeeze=False)
+    for ax, d in zip(axes[0], domains, strict=True):
+        for (dd, sel), (ns, mean, se, runs) in sorted(stats.items()):
+            if dd != d:
+                continue
+            line, = ax.plot(ns, mean, label=f"{sel} ({runs} runs)")
+            ax.fill_between(ns, mean - se, mean + se, color=line.get_color(), alpha=0.2)
+        if d in refs:
+            ax.axhline(refs[d]["target"], color="k", ls="--", lw=0.8, label="target")
+            ax.axhline(refs[d]["uniform"], color="gray", ls=":", lw=0.8, label="uniform random")
+        ax.set_title(d.replace("_", " "))
+        ax.set_xlabel("queries")
+        ax.set_ylabel("return of the MAP policy")
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

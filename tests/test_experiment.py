@@ -1,0 +1,68 @@
+import csv
+import subprocess
+import sys
+
+import pytest
+
+from app.cli import main
+from app.experiment import CSV_HEADER, ExperimentSpec, run_experiment
+
+
+def _spec(**kw):
+    base = dict(domains=("mountain_car",), selectors=("random", "qbd", "ebc"), n_queries=3,
+                runs=2, seed=5, eval_every=1)
+    base.update(kw)
+    return ExperimentSpec(**base)
+
+
+def test_same_seed_same_csv_and_resume(tmp_path):
+    spec = _spec()
+    a = run_experiment(tmp_path / "a", spec, progress=False).read_text()
+    rows = list(csv.DictReader(a.splitlines()))
+    assert tuple(rows[0]) == CSV_HEADER
+    assert len(rows) == 3 * 2 * 4  # selectors x runs x evaluation points 0..3
+    assert {r["n_queries"] for r in rows} == {"0", "1", "2", "3"}
+    # normalised score is (R - R_uniform) / (R_target - R_uniform)
+    import json
+
+    ref = json.loads((tmp_path / "a" / "reference.json").read_text())["mountain_car"]
+    r = rows[5]
+    expected = (float(r["map_return"]) - ref["uniform"]) / (ref["target"] - ref["uniform"])
+    assert float(r["normalized_score"]) == pytest.approx(expected, rel=1e-4)
+    assert (tmp_path / "a" / "curves.png").stat().st_size > 1000
+    # a fresh directory with the same seed reproduces the CSV byte for byte, also with 2 jobs
+    b = run_experiment(tmp_path / "b", spec, jobs=2, progress=False).read_text()
+    assert a == b
+    # a half-done directory resumes: drop one finished task, rerun, same result
+    (tmp_path / "a" / "runs" / "mountain_car" / "qbd-1.csv").unlink()
+    assert run_experiment(tmp_path / "a", spec, progress=False).read_text() == a
+
+
+def test_different_experiment_in_same_dir_refused(tmp_path):
+    run_experiment(tmp_path, _spec(selectors=("random",), runs=1, n_queries=1), progress=False)
+    with pytest.raises(ValueError, match="holds a different experiment"):
+        run_experiment(tmp_path, _spec(selectors=("random",), runs=1, n_queries=2), progress=False)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--domain", "moon"], "unknown domain 'moon'"),
+    (["--domain", "mountain_car", "--selectors", "random,best"], "unknown selector 'best'"),
+    (["--domain", "mountain_car", "--queries", "0"], "--queries must be >= 1, got 0"),
+    (["--domain", "mountain_car", "--runs", "-2"], "--runs must be >= 1, got -2"),
+    (["--domain", "mountain_car", "--jobs", "x"], "--jobs must be an integer, got 'x'"),
+])
+def test_bad_arguments_are_refused_before_work(tmp_path, args, message):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "experiment", *args, "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr
+    assert not out.exists()
+
+
+def test_unwritable_out_refused(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as exc:
+        main(["experiment", "--domain", "mountain_car", "--out", str(blocker / "sub")])
+    assert exc.value.code == 2
+    assert "is not writable" in capsys.readouterr().err
