@@ -316,8 +316,10 @@ class Service:
             return self._repeat(query, query.response, choice)
         if row.expert == "automated":
             raise Conflict(f"session {row.id!r} is answered by the automated expert")
+        if row.status != "active":
+            raise Conflict(f"session {row.id!r} is {row.status}; it takes no more answers")
         latest = crud.latest_query(db, row.id)
-        if row.status != "active" or latest is None or latest.id != query.id:
+        if latest is None or latest.id != query.id:
             raise Conflict(f"query {query_id} is not the current query of session {row.id!r}")
         try:
             response = crud.add_response(db, query, choice, response_ms)
