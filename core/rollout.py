@@ -77,7 +77,9 @@ class _Stepper:
         self.P = len(thetas)
         self.A, self.F = domain.theta_shape
         self.z = np.empty((self.P, self.A, R))
-        self.phi_t = np.empty((self.P, self.F, R))
+        self._phi_t = np.empty((self.P, self.F, R))
+        #: φ of the last :meth:`act` as ``(P, F, R)``
+        self.phi_t = self._phi_t
         # A state row viewed as one opaque item of S float64: NumPy then selects and copies
         # whole rows instead of running its inner loop over S = 2..5 numbers (about 4x faster).
         self.row = np.dtype((np.void, 8 * domain.state_dim))
@@ -89,7 +91,11 @@ class _Stepper:
         """
         P, F, R = self.P, self.F, self.R
         phi = self.domain.features(s)  # (n, F)
-        np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
+        if phi.T.flags.c_contiguous:  # built feature-major: (P, F, R) is a free view
+            self.phi_t = phi.T.reshape(F, P, R).transpose(1, 0, 2)
+        else:
+            self.phi_t = self._phi_t
+            np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
         np.matmul(self.thetas, self.phi_t, out=self.z)
         p = softmax(self.z, axis=1, out=self.z)
         return sample_actions(p, rng, axis=1).reshape(P * R), p
@@ -142,8 +148,8 @@ def rollout(
     all_live = bool(live.all())
     if with_score:
         # Σ_b (1[a=b] − π_b) = 0 row by row, so the last action's score is minus the sum of the
-        # others': only A − 1 blocks are accumulated, as (P, A−1, F, R).
-        acc = np.zeros((P, A - 1, F, R))
+        # others': only blocks b < A − 1 of acc (P, A, F, R) are accumulated step by step.
+        acc = np.zeros((P, A, F, R))
         tmp = np.empty((P, F, R))
     for k in range(K):
         a, p = run.act(s, rng)
@@ -172,9 +178,12 @@ def rollout(
             live &= ~domain.terminal(s)
     score = None
     if with_score:
+        last = acc[:, A - 1]
+        for b in range(A - 1):
+            last -= acc[:, b]
+        # one transposing copy; filling the (P, R, A, F) result block by block is 15x slower
         score = np.empty((P, R, A, F))
-        score[:, :, : A - 1] = acc.transpose(0, 3, 1, 2)
-        score[:, :, A - 1] = -acc.sum(axis=1).transpose(0, 2, 1)
+        np.copyto(score, acc.transpose(0, 3, 1, 2))
         score = score.reshape(P, Q, N, A, F)
     return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
 

@@ -151,6 +151,22 @@ def test_first_actions_follow_the_policy_probabilities(mc) -> None:
     assert np.all(np.abs(freq - p1) < 5 * np.sqrt(p1 * (1 - p1) / n)), (freq, p1)
 
 
+def test_feature_major_features_give_the_same_rollouts(mc) -> None:
+    # rollout takes a copy-free view when a domain builds φ feature-major; same numbers either way
+    class FeatureMajorMC(type(mc)):
+        def features(self, states: np.ndarray) -> np.ndarray:
+            return np.asfortranarray(super().features(states))
+
+    fm = FeatureMajorMC()
+    assert fm.features(np.zeros((3, 2))).T.flags.c_contiguous
+    thetas, starts = _thetas(mc, 3), _near_goal_starts()
+    a = rollout(mc, thetas, starts, 6, 10, np.random.default_rng(12), with_score=True)
+    b = rollout(fm, thetas, starts, 6, 10, np.random.default_rng(12), with_score=True)
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_allclose(a.score, b.score, rtol=1e-12, atol=1e-12)
+
+
 # ---- bad input ----------------------------------------------------------------------------
 
 
