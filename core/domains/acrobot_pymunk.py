@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
-from core.domains._pymunk_batch import F, BatchSpace
+from core.domains._pymunk_batch import BatchSpace, F
 from core.domains.acrobot import Acrobot, _wrap
 
 __all__ = ["PymunkAcrobot"]
@@ -49,7 +49,7 @@ def _perp(angle: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class PymunkAcrobot(Acrobot):
     #: pymunk steps per domain step of dt
-    substeps: int = 200
+    substeps: int = 100
     #: pymunk solver iterations per sub-step
     iterations: int = 10
 

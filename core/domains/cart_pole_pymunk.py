@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
-from core.domains._pymunk_batch import F, BatchSpace
+from core.domains._pymunk_batch import BatchSpace, F
 from core.domains.cart_pole import CartPole
 
 __all__ = ["PymunkCartPole"]
@@ -90,15 +90,15 @@ class PymunkCartPole(CartPole):
             return np.array(states, dtype=np.float64, copy=True).reshape(0, 4)
         x, x_dot, theta, theta_dot = np.asarray(states, dtype=np.float64).T
         s, c = np.sin(theta), np.cos(theta)
-        l = self.length
+        half = self.length
         zero = np.zeros(n)
         bs = self.build_space(n)
         bs.set_kinematics(
             angle=np.stack([zero, -theta]),
-            position=np.stack([np.stack([x, zero], -1), np.stack([x + l * s, l * c], -1)]),
+            position=np.stack([np.stack([x, zero], -1), np.stack([x + half * s, half * c], -1)]),
             velocity=np.stack(
                 [np.stack([x_dot, zero], -1),
-                 np.stack([x_dot + l * c * theta_dot, -l * s * theta_dot], -1)]
+                 np.stack([x_dot + half * c * theta_dot, -half * s * theta_dot], -1)]
             ),
             angular_velocity=np.stack([zero, -theta_dot]),
         )
