@@ -100,3 +100,14 @@ def test_run_refuses_bad_values_given_in_code() -> None:
         cmd.run(argparse.Namespace(episodes=0, seed=0, json=True))
     with pytest.raises(ValueError, match="-1"):
         cmd.summarise("mountain_car", 2, seed=-1)
+
+
+def test_through_the_tpq_dispatcher(capsys: pytest.CaptureFixture[str]) -> None:
+    from app.cli import main
+
+    assert main(["domains", "--json", "--episodes", "1", "--domain", "cart_pole"]) == 0
+    (row,) = json.loads(capsys.readouterr().out)
+    assert row["name"] == "cart_pole" and tuple(row) == cmd.KEYS
+    with pytest.raises(SystemExit) as exc:
+        main(["domains", "--episodes", "0"])
+    assert exc.value.code == 2 and "got 0" in capsys.readouterr().err
