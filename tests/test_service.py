@@ -137,3 +137,14 @@ def test_tpq_serve_refuses_bad_values(capsys, args, needle):
     with pytest.raises(SystemExit) as exc:
         tpq(["serve", *args])
     assert exc.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_settings_come_from_the_environment(tmp_path, monkeypatch):
+    from app.settings import Settings
+
+    monkeypatch.setenv("TPQ_DATA_DIR", str(tmp_path / "d"))
+    monkeypatch.delenv("TPQ_DATABASE_URL", raising=False)
+    assert Settings.from_env().database_url == f"sqlite:///{tmp_path / 'd' / 'tpq.sqlite3'}"
+    monkeypatch.setenv("TPQ_DATABASE_URL", "sqlite:///elsewhere.db")
+    assert Settings.from_env().database_url == "sqlite:///elsewhere.db"
+    assert Settings.from_env(database_url="sqlite:///given.db").database_url == "sqlite:///given.db"
