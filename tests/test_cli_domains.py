@@ -97,7 +97,7 @@ def test_bad_episode_count_names_the_value(bad: str, capsys: pytest.CaptureFixtu
 
 def test_run_refuses_bad_values_given_in_code() -> None:
     with pytest.raises(ValueError, match="got 0"):
-        cmd.run(argparse.Namespace(episodes=0, seed=0, json=True))
+        cmd.run(argparse.Namespace(episodes=0, seed=0, json=True, domain=["mountain_car"]))
     with pytest.raises(ValueError, match="-1"):
         cmd.summarise("mountain_car", 2, seed=-1)
 

@@ -65,8 +65,6 @@ def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     rows = [summarise(name, args.episodes, args.seed) for name in args.domain or DOMAIN_NAMES]
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
