@@ -14,6 +14,9 @@ modulo 2π.
 
 from __future__ import annotations
 
+import pickle
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 
@@ -86,12 +89,18 @@ def test_step_shapes(cls, n: int) -> None:
 
 @pytest.mark.parametrize("cls", [PymunkCartPole, PymunkAcrobot])
 def test_step_is_pure_and_systems_do_not_interact(cls) -> None:
-    """Same inputs, same outputs, to the bit, whatever ran before and whatever shares the batch."""
+    """Same inputs, same outputs, to the bit, whatever ran before and whatever shares the batch.
+
+    The first call builds a Space; the later calls of the same size reuse it after other
+    states went through it, so this also checks that clearing the joints' impulses leaves
+    nothing behind (without clearing, results differ by about 1e-15).
+    """
     d = cls(substeps=10)
     rng = np.random.default_rng(5)
     s, a = d.sample_query_start(40, rng), rng.integers(0, 3, 40)
-    first = d.step(s, a, np.random.default_rng(0))
-    d.step(d.sample_query_start(7, rng), rng.integers(0, 3, 7), rng)  # something else between
+    first = d.step(s, a, np.random.default_rng(0))  # a fresh Space
+    for n in (40, 7, 40):  # other states through the kept Spaces
+        d.step(d.sample_query_start(n, rng), rng.integers(0, 3, n), rng)
     np.testing.assert_array_equal(d.step(s, a, np.random.default_rng(99)), first)
     alone = np.concatenate([d.step(s[i : i + 1], a[i : i + 1], rng) for i in (0, 17, 39)])
     np.testing.assert_array_equal(alone, first[[0, 17, 39]])
@@ -100,11 +109,35 @@ def test_step_is_pure_and_systems_do_not_interact(cls) -> None:
 
 
 @pytest.mark.parametrize("cls", [PymunkCartPole, PymunkAcrobot])
-def test_bad_parameters_raise(cls) -> None:
+def test_step_is_safe_across_threads_and_pickles(cls) -> None:
+    """Concurrent calls on one instance (cffi releases the GIL inside pymunk) and a pickled
+    copy, as a worker process would get, give the serial results."""
+    d = cls(substeps=10)
+    rng = np.random.default_rng(6)
+    jobs = [(d.sample_query_start(30, rng), rng.integers(0, 3, 30)) for _ in range(8)]
+    serial = [d.step(s, a, rng) for s, a in jobs]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        threaded = list(pool.map(lambda job: d.step(job[0], job[1], rng), jobs))
+    copy = pickle.loads(pickle.dumps(d))
+    assert copy == d
+    for s_out, t_out, (s, a) in zip(serial, threaded, jobs, strict=True):
+        np.testing.assert_array_equal(t_out, s_out)
+        np.testing.assert_array_equal(copy.step(s, a, rng), s_out)
+
+
+@pytest.mark.parametrize("cls", [PymunkCartPole, PymunkAcrobot])
+def test_bad_input_raises(cls) -> None:
     with pytest.raises(ValueError, match="substeps"):
         cls(substeps=0)
     with pytest.raises(ValueError, match="iterations"):
         cls(iterations=0)
+    d, rng = cls(substeps=2), np.random.default_rng(0)
+    with pytest.raises(ValueError, match="finite"):
+        d.step(np.array([[0.0, np.nan, 0.0, 0.0]]), np.array([1]), rng)
+    with pytest.raises(ValueError, match="shape"):
+        d.step(np.zeros((2, 3)), np.array([1, 1]), rng)
+    with pytest.raises(ValueError, match="0..2"):
+        d.step(np.zeros((2, 4)), np.array([1, 3]), rng)
 
 
 # ---- Cart-Pole ------------------------------------------------------------------------------

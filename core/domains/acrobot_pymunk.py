@@ -13,7 +13,9 @@ Mechanics (SI units, y up, the hip at the origin):
   joint to link 1 at the knee, l1 = 1 m from the hip;
 - gravity (0, -9.8) m/s²; the action's torque τ acts at the knee, +τ on link 2 and -τ on
   link 1 (equal and opposite), so that +τ increases θ2 as in the reference's equations;
-- no shapes, so the systems of a batch overlap without colliding; all share one Space.
+- no shapes, so the systems of a batch overlap without colliding; all share one Space, built
+  on the first call of a batch size and reused by later ones with nothing carried over (see
+  :mod:`core.domains._pymunk_batch`).
 
 State mapping: with θ1 = 0 hanging down and angles counter-clockwise, link 1's body angle is θ1
 and link 2's is θ1 + θ2; each link's centre is placed from the joint positions.
@@ -30,8 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
-from core.domains._pymunk_batch import BatchSpace, F
+from core.domains._pymunk_batch import BatchSpace, F, PooledSpaces
 from core.domains.acrobot import Acrobot, _wrap
+from core.domains.base import check_actions, check_states
 
 __all__ = ["PymunkAcrobot"]
 
@@ -47,7 +50,7 @@ def _perp(angle: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class PymunkAcrobot(Acrobot):
+class PymunkAcrobot(PooledSpaces, Acrobot):
     #: pymunk steps per domain step of dt
     substeps: int = 100
     #: pymunk solver iterations per sub-step
@@ -86,13 +89,16 @@ class PymunkAcrobot(Acrobot):
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One step of dt from ``states (n, 4)`` under ``actions (n,)`` -> ``(n, 4)``.
 
-        A pure function of its inputs: a new Space is built, every body is placed from the input
-        states through the batch API, stepped, and read back. ``rng`` is unused (deterministic).
+        A pure function of its inputs: in a Space kept for this batch size (impulses cleared, see
+        :mod:`core.domains._pymunk_batch`), every body is placed from the input states through
+        the batch API, stepped, and read back. ``rng`` is unused (deterministic).
         """
+        states = check_states(self, states)
+        actions = check_actions(self, actions, len(states))
         n = len(states)
         if n == 0:
-            return np.array(states, dtype=np.float64, copy=True).reshape(0, 4)
-        t1, t2, w1, w2 = np.asarray(states, dtype=np.float64).T
+            return states.copy()
+        t1, t2, w1, w2 = states.T
         angle = np.stack([t1, t1 + t2])  # (2, n) absolute link angles
         omega = np.stack([w1, w1 + w2])
         down, perp = _down(angle), _perp(angle)
@@ -102,15 +108,13 @@ class PymunkAcrobot(Acrobot):
             [lc1 * omega[0, :, None] * perp[0],
              l1 * omega[0, :, None] * perp[0] + lc2 * omega[1, :, None] * perp[1]]
         )
-        bs = self.build_space(n)
-        bs.set_kinematics(angle=angle, position=position, velocity=velocity, angular_velocity=omega)
         tau = self.torques[actions]
         torque = np.stack([-tau, tau])
-        h = self.step_time / self.substeps
-        for _ in range(self.substeps):
-            bs.set_torques(torque)  # Chipmunk clears torques after each step
-            bs.step(h)
-        k = bs.get_kinematics()
+        with self.spaces().space(n) as bs:
+            bs.set_kinematics(angle=angle, position=position, velocity=velocity,
+                              angular_velocity=omega)
+            bs.advance(self.step_time, self.substeps, torque=torque)
+            k = bs.get_kinematics()
         a, w = k[F.ANGLE], k[F.ANGULAR_VELOCITY]
         return np.stack(
             [

@@ -12,7 +12,8 @@ Mechanics (SI units, y up, the pivot at height 0):
   about its centre (the 4/3 in Florian's equations), its lower end on a pivot joint at the
   cart's centre; gravity (0, -9.8) m/s² acts on both bodies, the action's force on the cart;
 - no shapes, so the systems of a batch overlap without colliding (and without an O(N²) broad
-  phase); all systems of a batch share one Space.
+  phase); all systems of a batch share one Space, built on the first call of a batch size and
+  reused by later ones with nothing carried over (see :mod:`core.domains._pymunk_batch`).
 
 State mapping: θ is clockwise from upright while pymunk angles are counter-clockwise, so the
 pole's body angle is -θ; the pole's centre is at (x + l sinθ, l cosθ).
@@ -31,7 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 
-from core.domains._pymunk_batch import BatchSpace, F
+from core.domains._pymunk_batch import BatchSpace, F, PooledSpaces
+from core.domains.base import check_actions, check_states
 from core.domains.cart_pole import CartPole
 
 __all__ = ["PymunkCartPole"]
@@ -41,7 +43,7 @@ GROOVE_HALF_LENGTH = 1000.0
 
 
 @dataclass(frozen=True)
-class PymunkCartPole(CartPole):
+class PymunkCartPole(PooledSpaces, CartPole):
     #: pymunk steps per domain step of τ
     substeps: int = 20
     #: pymunk solver iterations per sub-step
@@ -82,33 +84,35 @@ class PymunkCartPole(CartPole):
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One step of τ from ``states (n, 4)`` under ``actions (n,)`` -> ``(n, 4)``.
 
-        A pure function of its inputs: a new Space is built, every body is placed from the input
-        states through the batch API, stepped, and read back. ``rng`` is unused (deterministic).
+        A pure function of its inputs: in a Space kept for this batch size (impulses cleared, see
+        :mod:`core.domains._pymunk_batch`), every body is placed from the input states through
+        the batch API, stepped, and read back. ``rng`` is unused (deterministic).
         """
+        states = check_states(self, states)
+        actions = check_actions(self, actions, len(states))
         n = len(states)
         if n == 0:
-            return np.array(states, dtype=np.float64, copy=True).reshape(0, 4)
-        x, x_dot, theta, theta_dot = np.asarray(states, dtype=np.float64).T
+            return states.copy()
+        x, x_dot, theta, theta_dot = states.T
         s, c = np.sin(theta), np.cos(theta)
         half = self.length
         zero = np.zeros(n)
-        bs = self.build_space(n)
-        bs.set_kinematics(
-            angle=np.stack([zero, -theta]),
-            position=np.stack([np.stack([x, zero], -1), np.stack([x + half * s, half * c], -1)]),
-            velocity=np.stack(
-                [np.stack([x_dot, zero], -1),
-                 np.stack([x_dot + half * c * theta_dot, -half * s * theta_dot], -1)]
-            ),
-            angular_velocity=np.stack([zero, -theta_dot]),
-        )
         force = np.zeros((2, n, 2))
         force[0, :, 0] = self.forces[actions]
-        h = self.tau / self.substeps
-        for _ in range(self.substeps):
-            bs.set_forces(force)  # Chipmunk clears forces after each step
-            bs.step(h)
-        k = bs.get_kinematics()
+        with self.spaces().space(n) as bs:
+            bs.set_kinematics(
+                angle=np.stack([zero, -theta]),
+                position=np.stack(
+                    [np.stack([x, zero], -1), np.stack([x + half * s, half * c], -1)]
+                ),
+                velocity=np.stack(
+                    [np.stack([x_dot, zero], -1),
+                     np.stack([x_dot + half * c * theta_dot, -half * s * theta_dot], -1)]
+                ),
+                angular_velocity=np.stack([zero, -theta_dot]),
+            )
+            bs.advance(self.tau, self.substeps, force=force)
+            k = bs.get_kinematics()
         return np.stack(
             [
                 k[F.POSITION][0, :, 0],
