@@ -198,7 +198,7 @@ def test_cart_pole_rollout_of_target_balances() -> None:
 def test_acrobot_follows_the_exact_dynamics_at_first_order() -> None:
     """pymunk against RK4 at 0.01 s (20 per step), from P0, K = 10 steps.
 
-    pymunk's sub-steps are first order: 25 and 50 sub-steps measured 2.6e-3 and 1.3e-3, the
+    pymunk's sub-steps are first order: 25 and 50 sub-steps measured 2.5e-3 and 1.3e-3, the
     default 100 (h = 2 ms) 6.4e-4. Tolerance 1e-3 for the default, and halving h must halve
     the error. A physics error does not shrink: I = 1/12 instead of 1 gives 0.69, the torque's
     sign flipped 0.40.

@@ -53,8 +53,10 @@ def _perp(angle: np.ndarray) -> np.ndarray:
 class PymunkAcrobot(PooledSpaces, Acrobot):
     #: pymunk steps per domain step of dt
     substeps: int = 100
-    #: pymunk solver iterations per sub-step
-    iterations: int = 10
+    #: pymunk solver iterations per sub-step. Warm-started from the previous sub-step's
+    #: impulses, 1 to 30 give the same error against the exact dynamics to 3 digits (measured
+    #: from P0 and P̂0), while each iteration costs about as much as the rest of a sub-step.
+    iterations: int = 2
 
     name = "acrobot_pymunk"
 

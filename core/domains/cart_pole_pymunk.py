@@ -46,8 +46,10 @@ GROOVE_HALF_LENGTH = 1000.0
 class PymunkCartPole(PooledSpaces, CartPole):
     #: pymunk steps per domain step of τ
     substeps: int = 20
-    #: pymunk solver iterations per sub-step
-    iterations: int = 10
+    #: pymunk solver iterations per sub-step. Warm-started from the previous sub-step's
+    #: impulses, 1 to 30 give the same error against the exact dynamics to 3 digits (measured
+    #: from P0 and P̂0), while each iteration costs about as much as the rest of a sub-step.
+    iterations: int = 2
 
     name = "cart_pole_pymunk"
 
