@@ -93,7 +93,7 @@ def test_step_is_pure_and_systems_do_not_interact(cls) -> None:
 
     The first call builds a Space; the later calls of the same size reuse it after other
     states went through it, so this also checks that clearing the joints' impulses leaves
-    nothing behind (without clearing, results differ by about 1e-15).
+    nothing behind (without clearing, results differ by 1e-15 to 1e-4).
     """
     d = cls(substeps=10)
     rng = np.random.default_rng(5)

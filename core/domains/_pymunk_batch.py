@@ -9,8 +9,8 @@ one in Python: about 0.1 ms per system, plus as much again to free them).
 A kept Space must not carry anything from one call to the next, or ``step()`` would not be a
 pure function of its inputs. Bodies are fully overwritten through the batch API. Joints are the
 catch: every Chipmunk joint keeps the impulse it accumulated in the last step (``jAcc``) and
-warm-starts the next step with it; reusing a Space without clearing it changes results in the
-last bits (measured: 6e-15). pymunk has no batch access to joints and no reset, so
+warm-starts the next step with it; reusing a Space without clearing it changes results
+(measured: by 6e-15 on Cart-Pole, by 1e-4 on Acrobot with 10 sub-steps). pymunk has no batch access to joints and no reset, so
 :meth:`BatchSpace.clear_impulses` takes one throw-away step with every joint's ``max_force`` at
 0, which clamps ``jAcc`` to exactly zero: a Python loop over the joints (2 per system, about
 3 ms per 1000 systems). A kept Space then gives the same bits as a fresh one (tested).
@@ -196,7 +196,9 @@ class SpacePool:
     @contextmanager
     def space(self, n: int) -> Iterator[BatchSpace]:
         """A Space for ``n`` systems with no impulses left from earlier use; given back after
-        the block unless it raised (a Space left mid-step or with non-finite state is dropped)."""
+        the block unless it raised: a Space left mid-step, or whose state went non-finite
+        (:meth:`BatchSpace.get_kinematics` raises ``FloatingPointError``), is dropped, since a
+        NaN impulse would survive :meth:`BatchSpace.clear_impulses`."""
         with self._lock:
             bs = self._free.pop(n, None)
         if bs is None:
