@@ -20,6 +20,9 @@ from core.policy import check_theta, sample_actions, softmax
 
 __all__ = ["Rollouts", "rollout", "episode_returns"]
 
+#: float64 items (256 KiB) per block of the score's product buffer: fits in L2
+_CHUNK_ITEMS = 32768
+
 
 @dataclass(frozen=True)
 class Rollouts:
@@ -150,7 +153,9 @@ def rollout(
         # Σ_b (1[a=b] − π_b) = 0 row by row, so the last action's score is minus the sum of the
         # others': only blocks b < A − 1 of acc (P, A, F, R) are accumulated step by step.
         acc = np.zeros((P, A, F, R))
-        tmp = np.empty((P, F, R))
+        # the product φ ⊙ w goes through a cache-sized buffer, a block of policies at a time
+        chunk = max(1, min(P, _CHUNK_ITEMS // max(1, F * R)))
+        tmp = np.empty((chunk, F, R))
     for k in range(K):
         a, p = run.act(s, rng)
         if with_score:
@@ -160,9 +165,12 @@ def rollout(
                 w[:, b] += a_pr == b
             if not all_live:
                 w *= live.reshape(P, 1, R)  # absorbed systems contribute no score
-            for b in range(A - 1):
-                np.multiply(w[:, b, None, :], run.phi_t, out=tmp)
-                acc[:, b] += tmp
+            for lo in range(0, P, chunk):
+                hi = min(P, lo + chunk)
+                t = tmp[: hi - lo]
+                for b in range(A - 1):
+                    np.multiply(w[lo:hi, b, None, :], run.phi_t[lo:hi], out=t)
+                    acc[lo:hi, b] += t
         s_next = run.step(s, a, rng)
         if all_live:
             s = s_next

@@ -139,6 +139,20 @@ def test_score_is_the_sum_of_policy_scores_over_live_steps(name: str) -> None:
     np.testing.assert_allclose(r.score, expected, rtol=1e-10, atol=1e-10)
 
 
+def test_score_with_large_batches_summed_block_by_block(mc) -> None:
+    # R = 5 x 700 systems per policy: the score's product buffer then holds one policy at a time
+    P, K = 3, 6
+    thetas = _thetas(mc, P, seed=13, scale=3.0)
+    r = rollout(mc, thetas, _near_goal_starts(), 700, K, np.random.default_rng(14), with_score=True)
+    for p in range(P):
+        s = r.states[p, ..., :K, :].reshape(-1, 2)
+        a = r.actions[p].reshape(-1)
+        g = score(mc.features(s), np.maximum(a, 0), thetas[p])
+        g[a < 0] = 0.0
+        expected = g.reshape(5, 700, K, 2, 8).sum(axis=2)
+        np.testing.assert_allclose(r.score[p], expected, rtol=1e-10, atol=1e-10)
+
+
 def test_first_actions_follow_the_policy_probabilities(mc) -> None:
     # 40 000 rollouts of one policy from two start states: the frequency of a_0 must match
     # π(·|s_0, θ) within 5 binomial standard errors
