@@ -10,8 +10,8 @@ and its ``configure(parser)`` and add one entry to :data:`BENCHMARKS`.
 for every domain: a batch of P policies drawn from the prior N(0, 2 I) × Q start states from
 P̂0 × N samples, each rolled out for the domain's query length K. The rate counts every
 (rollout, step) pair of the batch, absorbed ones included, and uses the fastest of ``--repeats``
-timed calls after one warm-up call (the least disturbed by other processes); see
-:func:`bench_rollouts` for the time budget that keeps slow domains to one call.
+timed calls after one warm-up call, timed by default in CPU seconds of the process (``--clock``);
+see :func:`bench_rollouts` for the clock and the time budget that keeps slow domains to one call.
 """
 
 from __future__ import annotations
@@ -63,15 +63,31 @@ def batch_layout(batch: int) -> tuple[int, int, int]:
     return P, Q, N
 
 
+#: the clocks ``--clock`` offers: CPU seconds of this process, or elapsed seconds
+CLOCKS: dict[str, Callable[[], float]] = {"cpu": time.process_time, "wall": time.perf_counter}
+
+
 def bench_rollouts(
-    names: tuple[str, ...], batch: int, repeats: int, seed: int, budget: float = 10.0
+    names: tuple[str, ...],
+    batch: int,
+    repeats: int,
+    seed: int,
+    budget: float = 10.0,
+    clock: str = "cpu",
 ) -> dict[str, dict[str, Any]]:
     """Rollout throughput with score per domain -> ``{name: {state_steps_per_s, batch, K}}``.
 
     Each domain gets one warm-up call and up to ``repeats`` timed calls, fewer once the timed
     calls have taken ``budget`` seconds; if the warm-up alone took longer than ``budget``, its
     time is the measurement (so a slow domain costs one call, not ``repeats + 1``).
+
+    ``clock="cpu"`` times the CPU seconds of this process: the rate of one core, undisturbed by
+    other processes sharing the machine (NumPy runs these rollouts on one thread; a library that
+    used more would be charged for all of them). ``clock="wall"`` times elapsed seconds.
     """
+    if clock not in CLOCKS:
+        raise ValueError(f"clock must be one of {sorted(CLOCKS)}, got {clock!r}")
+    now = CLOCKS[clock]
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     if not budget > 0:
@@ -84,16 +100,16 @@ def bench_rollouts(
         thetas = _PRIOR_SD * rng.standard_normal((P, *domain.theta_shape))
         starts = domain.sample_query_start(Q, rng)
         K = domain.K
-        t0 = time.perf_counter()
+        t0 = now()
         rollout(domain, thetas, starts, N, K, rng, with_score=True)  # warm-up (caches, imports)
-        warm = time.perf_counter() - t0
+        warm = now() - t0
         # a domain slower than the budget per call is measured by its warm-up call alone
         best = warm if warm > budget else math.inf
         spent = 0.0
         for _ in range(repeats if warm <= budget else 0):
-            t0 = time.perf_counter()
+            t0 = now()
             rollout(domain, thetas, starts, N, K, rng, with_score=True)
-            dt = time.perf_counter() - t0
+            dt = now() - t0
             best, spent = min(best, dt), spent + dt
             if spent > budget:
                 break
@@ -112,9 +128,9 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--repeats",
         type=_positive_int,
-        default=3,
+        default=10,
         metavar="R",
-        help="timed calls per domain; the fastest counts (default 3)",
+        help="timed calls per domain; the fastest counts (default 10)",
     )
     parser.add_argument(
         "--domains",
@@ -131,11 +147,20 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
         metavar="SECONDS",
         help="stop repeating a domain's timed calls after this long (default 10)",
     )
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="cpu",
+        help="cpu: CPU seconds of this process (one core, robust on a shared machine); "
+        "wall: elapsed seconds (default cpu)",
+    )
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
 
 
 def _measure_rollouts(args: argparse.Namespace) -> dict[str, Any]:
-    return bench_rollouts(tuple(args.domains), args.batch, args.repeats, args.seed, args.budget)
+    return bench_rollouts(
+        tuple(args.domains), args.batch, args.repeats, args.seed, args.budget, args.clock
+    )
 
 
 def _table_rollouts(result: dict[str, Any]) -> str:
@@ -145,7 +170,7 @@ def _table_rollouts(result: dict[str, Any]) -> str:
         lines.append(
             f"{name:<18}{row['batch']:>8}{row['K']:>6}{row['state_steps_per_s'] / 1e6:>18.2f}"
         )
-    lines.append("core.rollout.rollout with score, one process, fastest of the timed calls")
+    lines.append("core.rollout.rollout with score; fastest of the timed calls (see --clock)")
     return "\n".join(lines)
 
 
