@@ -30,7 +30,8 @@ class Rollouts:
 
     - ``states``: ``(*B, K+1, S)`` float64, s_0 .. s_K
     - ``actions``: ``(*B, K)`` int64, a_0 .. a_{K-1}; ``-1`` once the system is terminal
-    - ``score``: ``(*B, A, F)`` float64, Σ_k ∇_θ log π(a_k|s_k,θ) over live steps, or ``None``
+    - ``score``: ``(*B, A, F)`` float64, Σ_k ∇_θ log π(a_k|s_k,θ) over live steps, or ``None``;
+      a strided view of an ``(P, A, F, Q·N)`` block (use ``np.ascontiguousarray`` if that matters)
     """
 
     states: np.ndarray
@@ -189,10 +190,9 @@ def rollout(
         last = acc[:, A - 1]
         for b in range(A - 1):
             last -= acc[:, b]
-        # one transposing copy; filling the (P, R, A, F) result block by block is 15x slower
-        score = np.empty((P, R, A, F))
-        np.copyto(score, acc.transpose(0, 3, 1, 2))
-        score = score.reshape(P, Q, N, A, F)
+        # a strided view, not a copy: a fresh 8·P·R·A·F-byte result costs its page faults on
+        # every call (about 15% of a Mountain Car batch of 10⁴ rollouts)
+        score = acc.transpose(0, 3, 1, 2).reshape(P, Q, N, A, F)
     return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
 
 
