@@ -24,6 +24,7 @@ __all__ = [
     "init_state",
     "leapfrog",
     "hmc_step",
+    "de_step",
     "sample",
     "effective_sample_size",
     "regularised_variance",
@@ -135,6 +136,39 @@ def hmc_step(
     return out, HMCInfo(acceptance, accepted, delta, delta > 1000.0)
 
 
+def de_step(
+    rng: np.random.Generator,
+    state: HMCState,
+    logdensity_fn: LogDensityFn,
+    gamma: float,
+) -> tuple[HMCState, np.ndarray]:
+    """A differential-evolution move of the chains (ter Braak 2006), red-black so it is exact.
+
+    The chains are split into two halves; each chain of one half proposes
+    x' = x + γ (x_j − x_k) + e, with j ≠ k from the OTHER half and e tiny noise, and accepts
+    with min(1, π(x')/π(x)). Given the other half the proposal is symmetric, so every half-step
+    leaves the product of the chains' targets invariant. With γ = 1 a chain can jump to where
+    another chain stands, which lets chains stuck in a minor mode reach the others (HMC alone
+    cannot cross the valleys between modes). Returns the new state and ``accepted (C,)``.
+    """
+    x, logp, grad = state.position.copy(), state.logdensity.copy(), state.grad.copy()
+    C, P = x.shape
+    accepted = np.zeros(C, dtype=bool)
+    halves = (np.arange(0, C, 2), np.arange(1, C, 2))
+    for me, other in (halves, halves[::-1]):
+        if len(other) < 2 or len(me) == 0:
+            continue
+        pick = np.array([rng.choice(other, 2, replace=False) for _ in me])
+        scale = 1e-4 * np.abs(x[other]).mean()
+        prop = x[me] + gamma * (x[pick[:, 0]] - x[pick[:, 1]]) + scale * rng.standard_normal((len(me), P))
+        lp_new, g_new = logdensity_fn(prop)
+        ok = np.log(rng.random(len(me))) < np.where(np.isfinite(lp_new), lp_new - logp[me], -np.inf)
+        idx = me[ok]
+        x[idx], logp[idx], grad[idx] = prop[ok], lp_new[ok], g_new[ok]
+        accepted[idx] = True
+    return HMCState(x, logp, grad), accepted
+
+
 @dataclass(frozen=True)
 class SampleResult:
     """Draws ``samples (n, C, P)`` with ``logdensity (n, C)``, the final ``state``, the adapted
@@ -162,12 +196,16 @@ def sample(
     inv_mass: np.ndarray,
     target_accept: float = 0.8,
     adapt_mass: bool = True,
+    de_jump: float = 0.0,
 ) -> SampleResult:
     """Warm-up (step size by dual averaging, Hoffman & Gelman 2014 §3.2; diagonal mass from the
     spread of the chains at the end) then ``n_samples`` transitions of every chain.
 
     ``position (C, P)``: the chains' starting points, e.g. the previous posterior's last draws.
-    The integration time is jittered (step size × U[0.8, 1.2]) against periodic orbits.
+    The integration time is jittered (step size × U[0.8, 1.2]) against periodic orbits. With
+    ``de_jump > 0`` every transition is followed by a differential-evolution move
+    (:func:`de_step`), with γ = 1 (a mode jump) with probability ``de_jump``, else the
+    random-walk scale 2.38/√(2P).
     """
     if n_samples < 1 or n_warmup < 0 or n_steps < 1 or step_size <= 0:
         raise ValueError(
@@ -179,9 +217,18 @@ def sample(
     C = state.position.shape[0]
     log_eps, log_eps_bar, h_bar = np.log(step_size), np.log(step_size), 0.0
     mu = np.log(10.0 * step_size)
+    P = state.position.shape[1]
+
+    def de(state: HMCState) -> HMCState:
+        if de_jump <= 0 or C < 4:
+            return state
+        gamma = 1.0 if rng.random() < de_jump else 2.38 / np.sqrt(2.0 * P)
+        return de_step(rng, state, logdensity_fn, gamma)[0]
+
     for t in range(1, n_warmup + 1):
         jitter = rng.uniform(0.8, 1.2, C)
         state, info = hmc_step(rng, state, logdensity_fn, np.exp(log_eps) * jitter, inv_mass, n_steps)
+        state = de(state)
         h_bar += (target_accept - info.acceptance.mean() - h_bar) / (t + 10.0)
         log_eps = mu - np.sqrt(t) / 0.05 * h_bar
         eta = t ** -0.75
@@ -197,6 +244,7 @@ def sample(
     for i in range(n_samples):
         jitter = rng.uniform(0.8, 1.2, C)
         state, info = hmc_step(rng, state, logdensity_fn, eps * jitter, inv_mass, n_steps)
+        state = de(state)
         samples[i], logds[i] = state.position, state.logdensity
         acc += info.acceptance.mean()
         div += int(info.divergent.sum())

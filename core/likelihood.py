@@ -238,8 +238,8 @@ class ISLikelihood:
         self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[self._has_steps]
         self.phi32 = self.phi.astype(np.float32)
         self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, M)
-        self.onehot = np.zeros((self.A, len(self.act)), dtype=np.float32)  # (A, M)
-        self.onehot[self.act, np.arange(len(self.act))] = 1.0
+        # flat index of (a_k, k) in an (A, M) block: the taken action's entry of each step
+        self._taken = self.act * len(self.act) + np.arange(len(self.act))
         # log of the balance-heuristic proposal density of each rollout's actions
         logp_refs = self._log_path_probs(refs)[0]  # (R, D*N)
         m = logp_refs.max(axis=0)
@@ -254,20 +254,22 @@ class ISLikelihood:
         """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π ``(C, A, M)``.
 
         Laid out ``(C, A, M)`` so that reductions over the few actions are elementwise ops on
-        long contiguous rows (numpy reduces a short last axis slowly). The per-step arrays are
-        float32 (exp is ~4× faster); sums per rollout and everything after are float64, so the
-        energy HMC tests stays accurate to ~1e-6 per rollout.
+        long contiguous rows (numpy reduces a short last axis slowly), and computed in place.
+        The per-step arrays are float32 (exp is ~4× faster); sums per rollout and everything
+        after are float64, so the energy HMC tests stays accurate to ~1e-6 per rollout.
         """
+        C = len(thetas)
         z = thetas.astype(np.float32) @ self.phi_t  # (C, A, M)
         z -= z.max(axis=1, keepdims=True)
-        ez = np.exp(z)
-        tot = ez.sum(axis=1)  # (C, M)
-        pi = ez / tot[:, None]
-        step_lp = (z * self.onehot).sum(axis=1) - np.log(tot)  # (C, M)
-        out = np.zeros((len(thetas), self.D * self.N))
+        step_lp = z.reshape(C, -1)[:, self._taken]  # (C, M) logit of the action taken
+        np.exp(z, out=z)
+        tot = z.sum(axis=1)  # (C, M)
+        z /= tot[:, None]  # now π
+        step_lp -= np.log(tot)
+        out = np.zeros((C, self.D * self.N))
         if step_lp.shape[1]:
             out[:, self._has_steps] = np.add.reduceat(step_lp, self._starts, axis=1, dtype=np.float64)
-        return out, pi
+        return out, z
 
     def _weights(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, M)``."""
@@ -298,8 +300,11 @@ class ISLikelihood:
             (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
         )
         c_step = c.reshape(C, -1).astype(np.float32)[:, self.seg]  # (C, M)
-        weights = c_step[:, None, :] * (self.onehot - pi)  # (C, A, M)
-        grad = (weights @ self.phi32).astype(np.float64)  # (C, A, F)
+        # weights c_step · (onehot − π), built in π's buffer
+        pi *= -c_step[:, None, :]
+        flat = pi.reshape(C, -1)
+        flat[:, self._taken] += c_step
+        grad = (pi @ self.phi32).astype(np.float64)  # (C, A, F)
         return ll, grad
 
     def importance_ess(self, thetas: np.ndarray) -> np.ndarray:

@@ -34,6 +34,8 @@ class LearnerConfig:
     #: warm-up of the very first resample (from prior draws)
     n_warmup_first: int = 40
     n_leapfrog: int = 8
+    #: probability of a mode-jumping differential-evolution move between chains per transition
+    de_jump: float = 0.1
     #: reference policies whose mixture proposes the likelihood's rollouts, and rollouts of each
     n_references: int = 8
     n_rollouts_per_reference: int = 4
@@ -55,7 +57,7 @@ class LearnerConfig:
             v = getattr(self, f.name)
             if isinstance(v, bool):
                 continue
-            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup")):
+            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
 
     @classmethod

@@ -121,6 +121,7 @@ def update_posterior(
         n_steps=config.n_leapfrog,
         step_size=previous.step_size,
         inv_mass=previous.inv_mass,
+        de_jump=config.de_jump,
     )
     A, F = domain.theta_shape
     samples = _from_sampler(result.samples.reshape(-1, A * F), (A, F))

@@ -97,3 +97,25 @@ def test_bad_settings_refused():
     with pytest.raises(ValueError, match="n_samples"):
         sample(np.random.default_rng(), np.zeros((2, 2)), _gaussian(np.ones(2)), n_warmup=1,
                n_samples=0, n_steps=1, step_size=0.1, inv_mass=np.ones(2))
+
+
+def test_differential_evolution_moves_keep_the_target():
+    """DE moves alone (red-black, with mode jumps) sample a Gaussian with the right moments."""
+    from core.hmc import de_step, init_state
+
+    sd = np.array([0.5, 1.0, 2.0, 3.0])
+    mean = np.array([1.0, -1.0, 0.0, 2.0])
+
+    def fn(x):
+        return -0.5 * (((x - mean) / sd) ** 2).sum(1), -(x - mean) / sd**2
+
+    rng = np.random.default_rng(0)
+    state = init_state(3 * rng.standard_normal((16, 4)), fn)
+    draws = []
+    for t in range(3000):
+        state, _ = de_step(rng, state, fn, 1.0 if rng.random() < 0.1 else 2.38 / np.sqrt(8))
+        if t >= 500:
+            draws.append(state.position)
+    draws = np.concatenate(draws)
+    np.testing.assert_allclose(draws.mean(0), mean, atol=0.15 * sd.max())
+    np.testing.assert_allclose(draws.std(0), sd, rtol=0.1)

@@ -31,11 +31,14 @@ def test_probit_posterior_matches_exact_reference():
     qs, cs = _data(6)
     cfg = LearnerConfig(n_chains=16, n_samples=40, n_warmup=20, n_references=8,
                         n_rollouts_per_reference=60)
-    rng = np.random.default_rng(1)
-    post = prior_posterior(DOM, cfg, rng)
-    for n in range(1, len(qs) + 1):  # one answer at a time, warm-started
-        post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, rng)
-    draws = post.samples.reshape(len(post.samples), -1)
+    runs = []
+    for seed in (1, 2):  # two independent sessions, pooled: short chains are correlated
+        rng = np.random.default_rng(seed)
+        post = prior_posterior(DOM, cfg, rng)
+        for n in range(1, len(qs) + 1):  # one answer at a time, warm-started
+            post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, rng)
+        runs.append(post.samples.reshape(len(post.samples), -1))
+    draws = np.concatenate(runs)
 
     ref_rng = np.random.default_rng(2)
     prior = np.sqrt(2.0) * ref_rng.standard_normal((4000, 2, 2))

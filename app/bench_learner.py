@@ -1,0 +1,76 @@
+"""Benchmarks of the learner: ``tpq bench posterior`` and ``tpq bench select``.
+
+Both build a realistic state first: a QBD session answered by the automated expert, one
+answer at a time, up to ``n_answers − 1`` answers (so the sampler's step size and mass matrix
+are adapted as in a running session), and the ``n_answers``-th query answered. Then:
+
+- posterior: the time of one warm-started resample after one more answer (the step every answer
+  triggers), its effective sample size and ESS per second; the median of ``repeats`` resamples.
+- select: the time of QBD's and of EBC's selection with the same number of candidates, and
+  their ratio (the paper: EBC about 10× QBD).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from core.domains import get_domain
+from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
+from core.protocol import expert_choice, learning_step
+
+__all__ = ["learned_state", "bench_posterior", "bench_select"]
+
+
+def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "qbd"):
+    """A session after ``n_answers − 1`` answers, run as a real one (:mod:`core.protocol`):
+    returns (domain, config, the ``n_answers`` queries, their choices, posterior n − 1)."""
+    domain = get_domain(domain_name)
+    config = LearnerConfig.for_domain(domain)
+    expert = AutomatedExpert(domain, config)
+    queries: list = []
+    choices: list = []
+    post = None
+    for n in range(n_answers):
+        post, query = learning_step(domain, config, selector, seed, queries, choices, post,
+                                    n_answers)
+        queries.append(query)
+        choices.append(expert_choice(expert, query, seed, n))
+    return domain, config, queries, choices, post
+
+
+def bench_posterior(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name in names:
+        domain, config, queries, choices, post = learned_state(name, n_answers, seed)
+        times, ess, acc = [], [], []
+        for r in range(repeats):
+            t0 = time.perf_counter()
+            new = update_posterior(domain, config, queries, choices, post,
+                                   np.random.default_rng([seed, r]))
+            times.append(time.perf_counter() - t0)
+            ess.append(new.diagnostics["ess"])
+            acc.append(new.diagnostics["acceptance"])
+        t, e = float(np.median(times)), float(np.median(ess))
+        out[name] = {"resample_s": t, "ess": e, "ess_per_s": e / t, "acceptance": float(np.median(acc)),
+                     "n_answers": n_answers, "draws": int(config.n_chains * config.n_samples)}
+    return out
+
+
+def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for name in names:
+        domain, config, queries, choices, post = learned_state(name, n_answers, seed)
+        row: dict[str, Any] = {"candidates": config.n_candidates}
+        for sel in ("random", "qbd", "ebc"):
+            times = []
+            for r in range(repeats):
+                t0 = time.perf_counter()
+                select_query(domain, config, sel, post, np.random.default_rng([seed, r]))
+                times.append(time.perf_counter() - t0)
+            row[f"{sel}_s"] = float(np.median(times))
+        row["ebc_over_qbd"] = row["ebc_s"] / row["qbd_s"]
+        out[name] = row
+    return out
