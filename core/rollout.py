@@ -108,10 +108,13 @@ class _Stepper:
         """``(n, S)`` float64 -> ``(n,)`` view of whole rows."""
         return s.view(self.row)[:, 0]
 
-    def freeze(self, live: np.ndarray, s_next: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """``s_next`` where ``live``, else ``s`` (absorbing terminal states): ``(n, S)``."""
-        kept = np.where(live, self.rows(s_next), self.rows(s))
-        return kept.view(np.float64).reshape(s.shape)
+    def freeze(self, dead: np.ndarray, s_next: np.ndarray, s: np.ndarray) -> np.ndarray:
+        """``s_next`` with the ``dead`` rows (absorbing terminal states) of ``s``: ``(n, S)``.
+
+        Writes into ``s_next``, the fresh array :meth:`step` returned.
+        """
+        np.copyto(self.rows(s_next), self.rows(s), where=dead)
+        return s_next
 
     def step(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         s_next = self.domain.step(s, a, rng)
@@ -177,8 +180,10 @@ def rollout(
             s = s_next
             actions[:, k] = a
         else:
-            s = run.freeze(live, s_next, s)
-            actions[:, k] = np.where(live, a, -1)
+            dead = ~live
+            s = run.freeze(dead, s_next, s)
+            np.copyto(a, -1, where=dead)  # a is spent: the step has been taken
+            actions[:, k] = a
         states_rows[:, k + 1] = run.rows(s)
         if all_live:
             live = ~domain.terminal(s)
@@ -232,6 +237,6 @@ def episode_returns(
             s = s_next
         else:
             total += np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
-            s = run.freeze(live, s_next, s)
+            s = run.freeze(~live, s_next, s)
         live &= ~domain.terminal(s)
     return total.reshape(P, n_episodes)
