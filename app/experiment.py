@@ -13,6 +13,7 @@ Layout of the output folder::
     DIR/runs/<domain>/<selector>-<run>.csv   one finished task each (written atomically)
     DIR/curves.csv             all finished tasks, sorted
     DIR/curves.png             mean ± standard error of the MAP return against queries
+    DIR/summary.md             normalised score per selector at each query count, and its AUC
 """
 
 from __future__ import annotations
@@ -185,6 +186,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     bar.close()
     curves = combine(out, spec)
     plot_curves(curves, out / "curves.png", refs)
+    _write_atomic(out / "summary.md", summary_markdown(curves, refs))
     return out / "curves.csv"
 
 
@@ -220,6 +222,35 @@ def summarise(rows: Sequence[dict], key: str = "map_return") -> dict:
         se = np.array([v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else 0.0 for v in vals])
         out[k] = (ns, mean, se, min(len(v) for v in vals))
     return out
+
+
+def area_under_curve(ns: np.ndarray, values: np.ndarray) -> float:
+    """Trapezoid area of ``values`` over ``ns``, divided by the span: the curve's mean height."""
+    if len(ns) < 2:
+        return float(values[0])
+    area = float(np.sum(np.diff(ns) * (values[1:] + values[:-1]) / 2.0))
+    return area / float(ns[-1] - ns[0])
+
+
+def summary_markdown(rows: Sequence[dict], refs: dict) -> str:
+    """Markdown tables: normalised score (mean ± s.e.) per domain and selector at every
+    evaluated query count, and the area under the normalised-score curve."""
+    stats = summarise(rows, "normalized_score")
+    lines: list[str] = []
+    for d in sorted({d for d, _ in stats}):
+        sel = [(s, stats[(d, s)]) for dd, s in sorted(stats) if dd == d]
+        ns = sel[0][1][0]
+        ref = refs.get(d, {})
+        lines += [f"### {d}", "",
+                  f"target return {ref.get('target', float('nan')):.2f}, uniform-random return "
+                  f"{ref.get('uniform', float('nan')):.2f} ({ref.get('episodes', '?')} episodes)", "",
+                  "| selector | runs | " + " | ".join(f"{n} q" for n in ns) + " | AUC |",
+                  "|---|---|" + "---|" * (len(ns) + 1)]
+        for s, (nq, mean, se, runs) in sel:
+            cells = [f"{m:.2f} ± {e:.2f}" for m, e in zip(mean, se, strict=True)]
+            lines.append(f"| {s} | {runs} | " + " | ".join(cells) + f" | {area_under_curve(nq, mean):.3f} |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 def plot_curves(rows: Sequence[dict], path: Path, refs: dict) -> None:

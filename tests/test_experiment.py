@@ -30,12 +30,23 @@ def test_same_seed_same_csv_and_resume(tmp_path):
     expected = (float(r["map_return"]) - ref["uniform"]) / (ref["target"] - ref["uniform"])
     assert float(r["normalized_score"]) == pytest.approx(expected, rel=1e-4)
     assert (tmp_path / "a" / "curves.png").stat().st_size > 1000
+    summary = (tmp_path / "a" / "summary.md").read_text()
+    assert "| ebc | 2 |" in summary and "AUC" in summary
     # a fresh directory with the same seed reproduces the CSV byte for byte, also with 2 jobs
     b = run_experiment(tmp_path / "b", spec, jobs=2, progress=False).read_text()
     assert a == b
     # a half-done directory resumes: drop one finished task, rerun, same result
     (tmp_path / "a" / "runs" / "mountain_car" / "qbd-1.csv").unlink()
     assert run_experiment(tmp_path / "a", spec, progress=False).read_text() == a
+
+
+def test_area_under_curve_closed_form():
+    import numpy as np
+
+    from app.experiment import area_under_curve
+
+    # a straight line from 0 to 1 over [0, 10] has mean height 0.5
+    assert area_under_curve(np.array([0, 5, 10]), np.array([0.0, 0.5, 1.0])) == pytest.approx(0.5)
 
 
 def test_different_experiment_in_same_dir_refused(tmp_path):
