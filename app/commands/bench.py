@@ -77,9 +77,10 @@ def bench_rollouts(
 ) -> dict[str, dict[str, Any]]:
     """Rollout throughput with score per domain -> ``{name: {state_steps_per_s, batch, K}}``.
 
-    Each domain gets one warm-up call and up to ``repeats`` timed calls, fewer once the timed
-    calls have taken ``budget`` seconds; if the warm-up alone took longer than ``budget``, its
-    time is the measurement (so a slow domain costs one call, not ``repeats + 1``).
+    Each domain gets one warm-up call (all of them first, see below) and up to ``repeats`` timed
+    calls, fewer once the timed calls have taken ``budget`` seconds; if the warm-up alone took
+    longer than ``budget``, its time is the measurement (so a slow domain costs one call, not
+    ``repeats + 1``).
 
     ``clock="cpu"`` times the CPU seconds of this process: the rate of one core, undisturbed by
     other processes sharing the machine (NumPy runs these rollouts on one thread; a library that
@@ -93,16 +94,22 @@ def bench_rollouts(
     if not budget > 0:
         raise ValueError(f"budget must be > 0 seconds, got {budget}")
     P, Q, N = batch_layout(batch)
-    results: dict[str, dict[str, Any]] = {}
+    # Every domain's warm-up call runs before any domain is timed. Until a process has freed
+    # a few large arrays, glibc's malloc keeps mapping fresh pages for each call's arrays and
+    # trimming them afterwards (≈ 2000 page faults per Mountain Car call; 9.5 against 11-12 M
+    # state-steps/s measured); a long-running process is past that state.
+    runs = []
     for name in names:
         domain = get_domain(name)
         rng = np.random.default_rng(seed)
         thetas = _PRIOR_SD * rng.standard_normal((P, *domain.theta_shape))
         starts = domain.sample_query_start(Q, rng)
-        K = domain.K
         t0 = now()
-        rollout(domain, thetas, starts, N, K, rng, with_score=True)  # warm-up (caches, imports)
-        warm = now() - t0
+        rollout(domain, thetas, starts, N, domain.K, rng, with_score=True)
+        runs.append((name, domain, thetas, starts, rng, now() - t0))
+    results: dict[str, dict[str, Any]] = {}
+    for name, domain, thetas, starts, rng, warm in runs:
+        K = domain.K
         # a domain slower than the budget per call is measured by its warm-up call alone
         best = warm if warm > budget else math.inf
         spent = 0.0
