@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from core.domains import DOMAIN_NAMES, get_domain
+from app.bench_learner import bench_posterior, bench_select
 from core.rollout import rollout
 
 __all__ = ["BENCHMARKS", "Benchmark", "register", "bench_rollouts", "batch_layout"]
@@ -181,6 +182,30 @@ def _table_rollouts(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# ---- learner (app/bench_learner.py) ------------------------------------------------------
+
+
+def _configure_learner(parser: argparse.ArgumentParser) -> None:
+    from core.domains import PAPER_DOMAINS
+
+    parser.add_argument("--domains", nargs="+", choices=DOMAIN_NAMES, default=list(PAPER_DOMAINS),
+                        metavar="NAME", help="domains to measure (default: the paper's four)")
+    parser.add_argument("--answers", type=_positive_int, default=50, metavar="D",
+                        help="answers in the session when measured (default 50)")
+    parser.add_argument("--repeats", type=_positive_int, default=3, metavar="R",
+                        help="timed repeats; the median counts (default 3)")
+    parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+
+
+def _table_learner(result: dict[str, Any], keys: tuple[str, ...]) -> str:
+    head = f"{'domain':<18}" + "".join(f"{k:>14}" for k in keys)
+    lines = [head, "-" * len(head)]
+    for name, row in result.items():
+        lines.append(f"{name:<18}" + "".join(f"{row[k]:>14.3f}" for k in keys))
+    lines.append("median of the timed repeats, wall-clock seconds, one process")
+    return "\n".join(lines)
+
+
 #: every ``tpq bench`` sub-command, by name
 BENCHMARKS: dict[str, Benchmark] = {
     "rollouts": Benchmark(
@@ -188,6 +213,18 @@ BENCHMARKS: dict[str, Benchmark] = {
         configure=_configure_rollouts,
         measure=_measure_rollouts,
         table=_table_rollouts,
+    ),
+    "posterior": Benchmark(
+        help="one warm-started posterior resample after the 50th answer, per domain",
+        configure=lambda p: _configure_learner(p),
+        measure=lambda a: bench_posterior(tuple(a.domains), a.answers, a.repeats, a.seed),
+        table=lambda r: _table_learner(r, ("resample_s", "ess", "ess_per_s", "acceptance")),
+    ),
+    "select": Benchmark(
+        help="time of Random, QBD and EBC query selection with the same candidates, per domain",
+        configure=lambda p: _configure_learner(p),
+        measure=lambda a: bench_select(tuple(a.domains), a.answers, a.repeats, a.seed),
+        table=lambda r: _table_learner(r, ("random_s", "qbd_s", "ebc_s", "ebc_over_qbd")),
     ),
 }
 
