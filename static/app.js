@@ -22,7 +22,7 @@ const TASKS = {
 
 const state = {
   id: null, token: null, session: null, query: null, shownAt: 0,
-  busy: false, pollTimer: null,
+  busy: false, pollTimer: null, spareTimer: null, spareAfter: null, learnedTimer: null,
 };
 
 const $ = (id) => document.getElementById(id);
@@ -143,13 +143,37 @@ async function nextQuery() {
   }
 }
 
+// Two viser clients take turns: while the person watches query q in the current one, the spare
+// one starts up (script, WebGL) with the replay of "the query after q", which the server holds
+// back until that query exists. After the answer the spare simply becomes the current one.
 function showQuery(q) {
-  const frame = $("replay-frame");
-  if (!state.query || state.query.id !== q.id) {
-    frame.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/replay.viser`);
+  const [current, spare] = [document.querySelector("#replay iframe.current"),
+                            document.querySelector("#replay iframe.spare")];
+  let shown = current;
+  if (state.query && state.query.id === q.id) {
+    // the same query again (e.g. after an error): keep it
+  } else if (state.query && state.spareAfter === state.query.id && q.index === state.query.index + 1) {
+    spare.classList.replace("spare", "current");
+    current.classList.replace("current", "spare");
+    spare.removeAttribute("aria-hidden");
+    current.setAttribute("aria-hidden", "true");
+    current.src = "about:blank";
+    shown = spare;
+  } else {
+    current.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/replay.viser`);
   }
   state.query = q;
-  frame.dataset.queryId = String(q.id);
+  $("replay").dataset.queryId = String(q.id);
+  shown.dataset.queryId = String(q.id);
+  // start the spare a moment later, so that it does not slow down the replay just shown
+  clearTimeout(state.spareTimer);
+  state.spareAfter = null;
+  state.spareTimer = setTimeout(() => {
+    if (state.query !== q || q.index + 1 >= state.session.max_queries) return;
+    const next = document.querySelector("#replay iframe.spare");
+    next.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/next/replay.viser`);
+    state.spareAfter = q.id;
+  }, 700);
   $("replay-wait").hidden = true;
   state.shownAt = performance.now();
   state.busy = false;
@@ -195,19 +219,29 @@ async function answer(choice) {
 }
 
 // ---- what it has learned ----------------------------------------------------------------------
+// While the panel is open and the newest estimate is missing, look again every few seconds
+// (the policy's return is estimated in the background, after the next query is ready).
+function retryLearned() {
+  clearTimeout(state.learnedTimer);
+  state.learnedTimer = setTimeout(() => { if ($("learned").open) refreshLearned(); }, 3000);
+}
+
 async function refreshLearned() {
   try {
     const pol = await api("GET", `/sessions/${state.id}/policy`);
     if (pol.status === 202) {
       $("plot").textContent = "The learner has not formed its first beliefs yet.";
+      retryLearned();
       return;
     }
-    $("policy-frame").src = replaySrc(`/sessions/${state.id}/policy/replay.viser`) + `&n=${pol.data.n_answers}`;
+    const src = replaySrc(`/sessions/${state.id}/policy/replay.viser`) + `&n=${pol.data.n_answers}`;
+    if ($("policy-frame").getAttribute("src") !== src) $("policy-frame").src = src;
     const exp = await api("GET", `/sessions/${state.id}/export`);
     const points = exp.data.snapshots
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
       .map((s) => [s.n_answers, s.estimated_return]);
     drawPlot(points, pol.data);
+    if (pol.data.estimated_return === null) retryLearned();
   } catch (err) {
     showError(err.message);
   }
@@ -312,15 +346,28 @@ document.addEventListener("keydown", (ev) => {
   const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
   if (choice && !$("query-view").hidden) { ev.preventDefault(); answer(choice); }
 });
-// keys keep working after a click into the replay (the iframe would otherwise take them)
-$("replay-frame").addEventListener("load", () => {
+// The viser client warns about software WebGL (machines without a GPU); the person can do
+// nothing about it and it covers run A, so it is hidden (the replay is same-origin).
+function quiet(frame) {
   try {
-    $("replay-frame").contentWindow.addEventListener("keydown", (ev) => {
-      const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
-      if (choice) { ev.preventDefault(); answer(choice); }
-    });
-  } catch (_) { /* another origin: keys work only outside the replay */ }
-});
+    const style = frame.contentDocument.createElement("style");
+    style.textContent = "#webgl-software-rendering { display: none !important; }";
+    frame.contentDocument.head.appendChild(style);
+  } catch (_) { /* not same-origin */ }
+}
+$("policy-frame").addEventListener("load", () => quiet($("policy-frame")));
+// keys keep working after a click into the replay (the iframe would otherwise take them)
+for (const frame of document.querySelectorAll("#replay iframe")) {
+  frame.addEventListener("load", () => {
+    quiet(frame);
+    try {
+      frame.contentWindow.addEventListener("keydown", (ev) => {
+        const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
+        if (choice && frame.classList.contains("current")) { ev.preventDefault(); answer(choice); }
+      });
+    } catch (_) { /* another origin: keys work only outside the replay */ }
+  });
+}
 $("learned").addEventListener("toggle", () => { if ($("learned").open && state.id) refreshLearned(); });
 $("learned-refresh").addEventListener("click", refreshLearned);
 window.addEventListener("popstate", route);

@@ -244,9 +244,9 @@ def bicycle_drawing(states: np.ndarray, color: RGB) -> Drawing:
         Part("lean", "box", (_BIKE_H, 0.07), color, bar_c, bar_a),
         Part("rider", "sphere", (0.1, 0.1), color, top, np.zeros(n)),
         Part("frame", "box", (_BIKE_L, 0.05), _DARK, (rear_hub + head) / 2, np.full(n, np.pi / 2)),
-        Part("rear_wheel", "box", (2 * wheel_r, 0.09), _DARK, rear_hub, np.full(n, np.pi / 2)),
-        Part("front_wheel", "box", (2 * wheel_r, 0.09), _DARK, head, front_a),
-        Part("handlebar", "box", (0.7, 0.06), color, head, front_a + np.pi / 2),
+        Part("rear_wheel", "box", (2 * wheel_r, 0.12), _GREY, rear_hub, np.full(n, np.pi / 2)),
+        Part("front_wheel", "box", (2 * wheel_r, 0.12), _GREY, head, front_a),
+        Part("handlebar", "box", (0.7, 0.05), color, head, front_a + np.pi / 2),
     ]
     labels = [("rear view: lean ω", (-0.45, -0.12)), ("top view: handlebar θ", (u0 - 0.5, -0.42))]
     return Drawing(parts, lines, labels, trail=top, extent=(-0.95, u0 + 0.7, -0.6, 1.6))

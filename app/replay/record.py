@@ -45,6 +45,8 @@ HOLD_SECONDS = 0.6
 #: assumed width / height of the replay area, used to fit the camera (static/style.css)
 VIEW_ASPECT = 2.0
 _FOV = np.deg2rad(12.0)  # narrow field of view from far away: looks nearly orthographic
+#: a directional light shines along its local −z: turned to shine along +y, from the camera
+_LIGHT_WXYZ = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
 _PANEL_GAP = 0.25  # fraction of a panel's width left between A and B
 
 
@@ -110,6 +112,13 @@ class Recorder:
             server = self._get_server()
             server.scene.reset()
             server.scene.set_up_direction("+z")
+            # No image-based lighting: the client's environment map costs seconds of main thread
+            # per page in software WebGL (headless Chromium) and adds nothing to flat 2D drawings.
+            server.scene.configure_environment_map(hdri=None)
+            server.scene.configure_default_lights(enabled=False)
+            server.scene.add_light_ambient("/light/ambient", intensity=1.6)
+            server.scene.add_light_directional("/light/front", intensity=1.2,
+                                               wxyz=tuple(_LIGHT_WXYZ))
             _set_camera(server, _union_extent([d for _, d in placed]))
             handles = _draw_static(server, placed, caption)
             ser = server.get_scene_serializer()
@@ -198,8 +207,8 @@ def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],
         all_handles.append(hs)
     if caption:
         ext = _union_extent([d for _, d in placed])
-        scene.add_label("/caption", caption, position=(ext[0], 0.0, ext[2]),
-                        anchor="top-left", font_screen_scale=0.8)
+        scene.add_label("/caption", caption, position=(ext[0], 0.0, ext[3] + 0.15 * (ext[3] - ext[2])),
+                        anchor="bottom-left", font_screen_scale=1.1)
     return all_handles
 
 

@@ -3,6 +3,10 @@ and the HTML page of a session.
 
 - ``GET /api/v1/sessions/{id}/queries/{query_id}/replay.viser``: both runs of a query side by
   side (A left, B right), recorded once from the stored states and cached on disk.
+- ``GET /api/v1/sessions/{id}/queries/{query_id}/next/replay.viser``: the replay of the query
+  that follows ``query_id``, held open until that query exists. The page loads it into a spare,
+  already started viser client while the person watches ``query_id``, so the next replay plays
+  the moment the next query is stored (no client start-up after the answer).
 - ``GET /api/v1/sessions/{id}/policy/replay.viser``: one full episode of the newest MAP policy
   from a start state of P0 (drawn from the session's "replay" random stream, so it is the same
   episode every time for the same posterior).
@@ -18,7 +22,9 @@ ALSO accept ``?token=<token>``. Such a token does reach access logs; it only ope
 
 from __future__ import annotations
 
+import asyncio
 import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -28,14 +34,16 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import FileResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy import select
+from starlette.concurrency import run_in_threadpool
 
 from app.api.deps import DbDep, ServiceDep
 from app.replay.record import Recorder, ReplayCache, policy_episode, record_episode, record_pair
-from app.service import NotFound
+from app.service import NotFound, Service
 from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
-from db.models import SessionRow
+from db.models import QueryRow, SessionRow
 
 __all__ = ["router", "VISER_CLIENT_DIR", "replays_of"]
 
@@ -122,6 +130,60 @@ def query_replay(session: ReplaySession, query_id: int, db: DbDep, request: Requ
     data = replays.cache.get_or_build(
         path, lambda: record_pair(replays.recorder, domain_name, dt, states[0], states[1]))
     return _viser(data)
+
+
+def _query_after(service: Service, session_id: str, query_id: int) -> tuple[int, list] | None:
+    """``(id, states)`` of the query after ``query_id`` once stored, else ``None``; 404 / 409."""
+    with service.sessionmaker() as db:
+        q = crud.get_query(db, session_id, query_id)
+        if q is None:
+            raise HTTPException(status.HTTP_404_NOT_FOUND,
+                                f"session {session_id!r} has no query {query_id}")
+        nxt = db.scalars(select(QueryRow).where(QueryRow.session_id == session_id,
+                                                QueryRow.index == q.index + 1)).first()
+        if nxt is not None:
+            return nxt.id, nxt.states
+        row = crud.get_session(db, session_id)
+        if row is None or row.status != "active":
+            raise HTTPException(status.HTTP_409_CONFLICT,
+                                f"session {session_id!r} asks no query after {query_id}")
+        return None
+
+
+@router.get(API + "/{session_id}/queries/{query_id}/next/replay.viser", tags=["replays"],
+            response_class=Response,
+            responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"},
+                       408: {"description": "no next query within max_wait seconds"}})
+async def next_query_replay(
+    session: ReplaySession,
+    query_id: int,
+    db: DbDep,
+    service: ServiceDep,
+    request: Request,
+    max_wait: Annotated[float, Query(ge=0, le=3600, description="seconds to wait")] = 1800,
+) -> Response:
+    """The replay of the query after ``query_id``, sent as soon as that query is stored.
+
+    The ``X-Query-Id`` header names it. 409 if the session ends instead.
+    """
+    sid, domain_name = session.id, session.domain
+    db.commit()  # hold no transaction while waiting
+    deadline = time.monotonic() + max_wait
+    while (found := await run_in_threadpool(_query_after, service, sid, query_id)) is None:
+        if time.monotonic() > deadline or await request.is_disconnected():
+            raise HTTPException(status.HTTP_408_REQUEST_TIMEOUT,
+                                f"no query after {query_id} within {max_wait:g} s")
+        await asyncio.sleep(0.03)
+    next_id, states_list = found
+    replays = replays_of(request)
+    states = np.asarray(states_list, dtype=np.float64)
+    dt = get_domain(domain_name).dt
+    data = await run_in_threadpool(
+        replays.cache.get_or_build, replays.cache.path(sid, f"q{next_id}"),
+        lambda: record_pair(replays.recorder, domain_name, dt, states[0], states[1]))
+    resp = _viser(data)
+    resp.headers["X-Query-Id"] = str(next_id)
+    return resp
 
 
 @router.get(API + "/{session_id}/policy/replay.viser", tags=["replays"],

@@ -1,0 +1,251 @@
+"""The page in a real browser: Debian's chromium driven by Playwright against a real server.
+
+The app runs under uvicorn in a subprocess on a free loopback port with a fresh SQLite file.
+Screenshots of the query view of every domain go to ``test-artifacts/`` (gitignored); the
+answer-to-next-replay times are printed and written to ``test-artifacts/latency.json``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from sqlalchemy import create_engine, select
+from sqlalchemy.orm import Session
+
+from db.models import ResponseRow
+
+pytestmark = pytest.mark.browser
+
+CHROMIUM = "/usr/bin/chromium"
+if not os.path.exists(CHROMIUM):
+    pytest.skip(f"{CHROMIUM} is missing: install Debian's chromium package "
+                "(scripts/test.sh does it)", allow_module_level=True)
+
+from PIL import Image  # noqa: E402  (after the skip: only needed with a browser)
+from playwright.sync_api import Browser, Page, sync_playwright  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+ARTIFACTS = ROOT / "test-artifacts"
+LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+               "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 1200, "height": 1000}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
+    data = tmp_path_factory.mktemp("tpq-browser")
+    url = f"sqlite:///{data / 'tpq.sqlite3'}"
+    port = _free_port()
+    env = dict(os.environ, TPQ_DATA_DIR=str(data), TPQ_DATABASE_URL=url)
+    log = open(data / "server.log", "wb")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app",
+         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                if httpx.get(base + "/", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"the server did not start: {(data / 'server.log').read_text()}")
+            time.sleep(0.2)
+        yield {"base": base, "db_url": url}
+    finally:
+        proc.terminate()
+        proc.wait(20)
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Browser]:
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture()
+def page(browser: Browser) -> Iterator[Page]:
+    ctx = browser.new_context(viewport=VIEWPORT)
+    pg = ctx.new_page()
+    yield pg
+    ctx.close()
+
+
+def _drawn(png: bytes) -> bool:
+    """Run A's blue parts on the left half and run B's orange parts on the right half."""
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    h, w, _ = img.shape
+    img = img[: int(h * 0.9)]  # above the player's bar
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    blue = (b > 110) & (b > r + 50) & (b > g + 20)
+    orange = (r > 130) & (r > g + 40) & (g > b + 10)
+    return bool(blue[:, : w // 2].sum() > 40 and orange[:, w // 2:].sum() > 40
+                and img.std() > 10)
+
+
+def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, bytes]:
+    """Poll screenshots of the replay until it has drawn; returns (time.monotonic(), png)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        png = page.locator("#replay").screenshot()
+        now = time.monotonic()
+        if _drawn(png):
+            return now, png
+        if now > deadline:
+            (ARTIFACTS / "not-drawn.png").write_bytes(png)
+            raise AssertionError("the replay did not draw (see test-artifacts/not-drawn.png)")
+        page.wait_for_timeout(30)
+
+
+def _query_id(page: Page) -> str | None:
+    return page.locator("#replay").get_attribute("data-query-id")
+
+
+def _wait_new_query(page: Page, old: str | None, timeout_ms: float = 60000) -> str:
+    page.wait_for_function(
+        "old => { const f = document.getElementById('replay');"
+        " return f.dataset.queryId && f.dataset.queryId !== old"
+        " && !document.getElementById('btn-a').disabled; }",
+        arg=old, timeout=timeout_ms)
+    qid = _query_id(page)
+    assert qid is not None
+    return qid
+
+
+def _stored_choice(db_url: str, query_id: str) -> str | None:
+    engine = create_engine(db_url)
+    try:
+        with Session(engine) as db:
+            row = db.scalars(select(ResponseRow).where(ResponseRow.query_id == int(query_id))).first()
+            return None if row is None else row.choice
+    finally:
+        engine.dispose()
+
+
+def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(server["base"] + "/")
+    page.screenshot(path=str(ARTIFACTS / "start.png"), full_page=True)
+    page.check("input[name=domain][value=mountain_car]")
+    page.check("input[name=selector][value=qbd]")
+    page.fill("input[name=max_queries]", "30")
+    page.click("#start-form button[type=submit]")
+    q1 = _wait_new_query(page, None)
+    assert "/sessions/" in page.url and "#token=" in page.url
+    _wait_drawn(page)
+    page.wait_for_timeout(300)
+    page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-mountain_car.png"))
+
+    page.keyboard.press("ArrowRight")
+    q2 = _wait_new_query(page, q1)
+    assert _stored_choice(server["db_url"], q1) == "B"
+    assert page.inner_text("#progress").startswith("1 of 30 answered")
+    _wait_drawn(page)
+
+    page.click("#btn-a")
+    q3 = _wait_new_query(page, q2)
+    assert _stored_choice(server["db_url"], q2) == "A"
+    assert page.inner_text("#progress").startswith("2 of 30 answered")
+
+    page.keyboard.press("ArrowDown")
+    q4 = _wait_new_query(page, q3)
+    assert _stored_choice(server["db_url"], q3) == "equal"
+    page.click("#btn-skip")
+    _wait_new_query(page, q4)
+    assert _stored_choice(server["db_url"], q4) == "skip"
+    assert page.locator("#error").is_hidden()
+
+    # answer -> next replay drawn, over 10 answers (the backend prepared the next one ahead)
+    times: list[float] = []
+    query_times: list[float] = []
+    qid = _query_id(page)
+    for i in range(10):
+        _wait_drawn(page)
+        page.wait_for_timeout(400)  # a person watches; the server speculates meanwhile
+        t0 = time.monotonic()
+        page.keyboard.press("ArrowLeft" if i % 2 else "ArrowRight")
+        qid = _wait_new_query(page, qid)
+        tq = time.monotonic()
+        t1, _ = _wait_drawn(page)
+        times.append(t1 - t0)
+        query_times.append(tq - t0)
+    p50, p95 = np.percentile(times, [50, 95])
+    report = {"domain": "mountain_car", "selector": "qbd", "answers": len(times),
+              "seconds": [round(t, 3) for t in times], "p50": round(float(p50), 3),
+              "p95": round(float(p95), 3), "max": round(max(times), 3),
+              "query_shown_seconds": [round(t, 3) for t in query_times]}
+    (ARTIFACTS / "latency.json").write_text(json.dumps(report, indent=1))
+    print("answer -> next replay drawn:", report)
+    assert errors == []
+
+
+def test_what_it_has_learned_shows_the_policy_and_a_plot(server: dict, page: Page) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    s = _create(server, "mountain_car", "random")
+    page.goto(f"{server['base']}/sessions/{s['id']}#token={s['token']}")
+    _wait_new_query(page, None)
+    for key in ("ArrowRight", "ArrowLeft"):
+        old = _query_id(page)
+        page.keyboard.press(key)
+        _wait_new_query(page, old)
+    page.click("#learned summary")
+    page.wait_for_selector("#plot svg circle.dot", timeout=60000)
+    frame = page.frame_locator("#policy-frame")
+    frame.locator("canvas").first.wait_for(timeout=30000)
+    page.wait_for_timeout(1500)
+    page.locator("#learned").screenshot(path=str(ARTIFACTS / "learned-mountain_car.png"))
+    assert page.locator("#plot circle.dot").count() >= 1
+
+
+def test_bad_links_are_explained(server: dict, page: Page) -> None:
+    s = _create(server, "mountain_car", "random")
+    page.goto(f"{server['base']}/sessions/{s['id']}#token=wrong")
+    page.wait_for_selector("#error:not([hidden])")
+    assert "does not open this session" in page.inner_text("#error")
+    page.goto(f"{server['base']}/sessions/{s['id']}")
+    page.wait_for_selector("#error:not([hidden])")
+    assert "no key" in page.inner_text("#error")
+
+
+def _create(server: dict, domain: str, selector: str) -> dict:
+    r = httpx.post(server["base"] + "/api/v1/sessions", timeout=30, json={
+        "domain": domain, "selector": selector, "expert": "human", "seed": 7, "max_queries": 10})
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+@pytest.mark.parametrize("domain", ["cart_pole", "acrobot", "bicycle", "cart_pole_pymunk",
+                                    "acrobot_pymunk"])
+def test_query_view_screenshot(server: dict, page: Page, domain: str) -> None:
+    ARTIFACTS.mkdir(exist_ok=True)
+    s = _create(server, domain, "random")
+    page.goto(f"{server['base']}/sessions/{s['id']}#token={s['token']}")
+    _wait_new_query(page, None, timeout_ms=120000)
+    _wait_drawn(page)
+    page.wait_for_timeout(600)
+    page.locator("#query-view").screenshot(path=str(ARTIFACTS / f"query-{domain}.png"))

@@ -1,0 +1,117 @@
+"""The replay routes over HTTP against a real SQLite file: auth by header or ?token=, the cache,
+the held-open "next" replay, the policy replay, the viser client and the page routes."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+from fastapi.testclient import TestClient
+
+from app.main import create_app
+from app.settings import Settings
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    data = tmp_path_factory.mktemp("tpq-replay-api")
+    with TestClient(create_app(Settings(data_dir=data))) as c:
+        c.data_dir = data  # type: ignore[attr-defined]
+        yield c
+
+
+def _session(client: TestClient, max_queries: int = 5) -> tuple[str, str]:
+    r = client.post("/api/v1/sessions", json={"domain": "mountain_car", "selector": "random",
+                                              "expert": "human", "seed": 3,
+                                              "max_queries": max_queries})
+    assert r.status_code == 201, r.text
+    return r.json()["id"], r.json()["token"]
+
+
+def _query(client: TestClient, sid: str, token: str, timeout: float = 60) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        r = client.get(f"/api/v1/sessions/{sid}/query", headers={"Authorization": f"Bearer {token}"})
+        if r.status_code == 200:
+            return r.json()
+        assert r.status_code == 202, r.text
+        assert time.monotonic() < deadline, "no query was prepared"
+        time.sleep(0.05)
+
+
+def test_query_replay_by_header_or_token_and_cached(client: TestClient) -> None:
+    sid, token = _session(client)
+    q = _query(client, sid, token)
+    url = f"/api/v1/sessions/{sid}/queries/{q['id']}/replay.viser"
+    by_header = client.get(url, headers={"Authorization": f"Bearer {token}"})
+    assert by_header.status_code == 200
+    assert by_header.headers["content-type"] == "application/octet-stream"
+    size = int.from_bytes(by_header.content[:8], "little")
+    assert size > len(by_header.content) > 100  # zstd-compressed .viser
+    by_query = client.get(url, params={"token": token})
+    assert by_query.content == by_header.content  # served from the cache, byte-identical
+    cached = list((client.data_dir / "replays").rglob(f"q{q['id']}.viser"))  # type: ignore[attr-defined]
+    assert len(cached) == 1 and cached[0].read_bytes() == by_header.content
+
+
+def test_replay_auth_and_unknown_ids(client: TestClient) -> None:
+    sid, token = _session(client)
+    q = _query(client, sid, token)
+    url = f"/api/v1/sessions/{sid}/queries/{q['id']}/replay.viser"
+    r = client.get(url)
+    assert r.status_code == 401 and "token" in r.json()["detail"]
+    assert client.get(url, params={"token": "nope"}).status_code == 403
+    assert client.get(f"/api/v1/sessions/nosuch/queries/{q['id']}/replay.viser",
+                      params={"token": token}).status_code == 404
+    r = client.get(f"/api/v1/sessions/{sid}/queries/999999/replay.viser", params={"token": token})
+    assert r.status_code == 404 and "999999" in r.json()["detail"]
+    # a query of another session is not this session's
+    sid2, token2 = _session(client)
+    assert client.get(f"/api/v1/sessions/{sid2}/queries/{q['id']}/replay.viser",
+                      params={"token": token2}).status_code == 404
+
+
+def test_next_replay_is_held_until_the_answer(client: TestClient) -> None:
+    sid, token = _session(client)
+    q = _query(client, sid, token)
+    got: dict = {}
+
+    def fetch() -> None:
+        got["r"] = client.get(f"/api/v1/sessions/{sid}/queries/{q['id']}/next/replay.viser",
+                              params={"token": token})
+        got["t"] = time.monotonic()
+
+    t = threading.Thread(target=fetch)
+    t.start()
+    time.sleep(0.5)
+    assert "r" not in got  # still waiting: no next query before an answer
+    r = client.post(f"/api/v1/sessions/{sid}/queries/{q['id']}/answer",
+                    headers={"Authorization": f"Bearer {token}"},
+                    json={"choice": "B", "response_ms": 500})
+    assert r.status_code == 200
+    t.join(60)
+    nxt = _query(client, sid, token)
+    assert got["r"].status_code == 200 and got["r"].headers["x-query-id"] == str(nxt["id"])
+    direct = client.get(f"/api/v1/sessions/{sid}/queries/{nxt['id']}/replay.viser",
+                        params={"token": token})
+    assert direct.content == got["r"].content
+    r = client.get(f"/api/v1/sessions/{sid}/queries/{nxt['id']}/next/replay.viser",
+                   params={"token": token, "max_wait": 0})
+    assert r.status_code == 408 and "within 0 s" in r.json()["detail"]
+
+
+def test_policy_replay_and_the_viser_client_and_the_page(client: TestClient) -> None:
+    sid, token = _session(client)
+    _query(client, sid, token)  # the first posterior exists once the first query does
+    r = client.get(f"/api/v1/sessions/{sid}/policy/replay.viser", params={"token": token})
+    assert r.status_code == 200 and len(r.content) > 100
+    again = client.get(f"/api/v1/sessions/{sid}/policy/replay.viser",
+                       headers={"Authorization": f"Bearer {token}"})
+    assert again.content == r.content  # the same episode for the same posterior
+    page = client.get("/viser-client/index.html")
+    assert page.status_code == 200 and "Viser" in page.text
+    for path in ("/", f"/sessions/{sid}"):
+        r = client.get(path)
+        assert r.status_code == 200 and "Which run is closer" in r.text
