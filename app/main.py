@@ -2,6 +2,10 @@
 
 At start-up the database is migrated to the newest revision and the learning worker resumes
 every unfinished session; at shutdown the worker finishes its current task and stops.
+
+Around every request: bodies above ``settings.max_body_bytes`` get 413
+(:class:`app.api.limits.BodySizeLimit`); CORS is closed (no CORS headers at all) unless
+``settings.cors_origins`` names origins.
 """
 
 from __future__ import annotations
@@ -15,10 +19,12 @@ from typing import Any
 from fastapi import FastAPI, Request, status
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from app.api.routes import replays, sessions
+from app.api.limits import BodySizeLimit
+from app.api.routes import health, replays, sessions
 from app.service import Conflict, NotFound, Service
 from app.settings import Settings
 from db.engine import make_engine
@@ -49,7 +55,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.database_url)
         upgrade(engine)
-        service = Service(engine, compute_workers=settings.compute_workers)
+        service = Service(
+            engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token
+        )
         app.state.settings, app.state.service = settings, service
         if settings.run_worker:
             service.start(resume=settings.resume)
@@ -79,9 +87,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         detail = _json_safe(jsonable_encoder(exc.errors()))
         return JSONResponse({"detail": detail}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
+    app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
     app.include_router(replays.router)  # replays, the viser client and the page routes
     # a catch-all mount goes last, after every route
     if STATIC_DIR.is_dir():
         app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.cors_origins),
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "Content-Type"],
+        )
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)  # outermost
     return app

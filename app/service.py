@@ -197,8 +197,12 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
 class Service:
     """Sessions, answers and the background learning worker over one database."""
 
-    def __init__(self, engine: Engine, compute_workers: int = 0) -> None:
+    def __init__(
+        self, engine: Engine, compute_workers: int = 0, admin_token: str | None = None
+    ) -> None:
         self.engine = engine
+        #: sha256 of the admin token (``None``: no admin); compared like session tokens
+        self._admin_hash = hash_token(admin_token) if admin_token else None
         self._compute_workers = compute_workers
         self._compute: Compute | None = None
         self.sessionmaker = make_sessionmaker(engine)
@@ -278,6 +282,40 @@ class Service:
         if not hmac.compare_digest(hash_token(token), row.token_hash):
             raise PermissionError(f"the token is not valid for session {session_id!r}")
         return row
+
+    def is_admin(self, token: str) -> bool:
+        """Whether ``token`` is the admin token (constant-time comparison of the digests)."""
+        return self._admin_hash is not None and hmac.compare_digest(
+            hash_token(token), self._admin_hash
+        )
+
+    @property
+    def has_admin(self) -> bool:
+        return self._admin_hash is not None
+
+    def get_session(self, db: Session, session_id: str) -> SessionRow:
+        """The session ``session_id`` (for the admin); :class:`NotFound` if there is none."""
+        row = crud.get_session(db, session_id)
+        if row is None:
+            raise NotFound(f"no session {session_id!r}")
+        return row
+
+    def list_sessions(self, db: Session, limit: int, offset: int) -> list[SessionPublic]:
+        """Sessions, newest first, ``offset`` skipped and at most ``limit`` of them."""
+        views = [session_public(db, row) for row in crud.list_sessions(db, limit, offset)]
+        db.commit()
+        return views
+
+    def delete_session(self, db: Session, row: SessionRow) -> None:
+        """Delete the session with its queries, answers and snapshots (one transaction).
+
+        A learner task still running for it finds no session to write to and does nothing;
+        its speculations are left to the learner thread, which alone iterates over them (they
+        are never used again and age out at ``MAX_SPECULATED``).
+        """
+        crud.delete_session(db, row.id)
+        db.commit()
+        self._specs.pop(row.id, None)
 
     # Read-only requests end their transaction as soon as the view is built, so that the
     # database's write lock (SQLite) is never held while a response is sent.

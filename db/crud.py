@@ -9,13 +9,15 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
 __all__ = [
     "get_session",
+    "list_sessions",
+    "delete_session",
     "unfinished_session_ids",
     "list_queries",
     "get_query",
@@ -33,6 +35,22 @@ __all__ = [
 
 def get_session(db: Session, session_id: str) -> SessionRow | None:
     return db.get(SessionRow, session_id)
+
+
+def list_sessions(db: Session, limit: int, offset: int = 0) -> Sequence[SessionRow]:
+    """Sessions, newest first: ``limit`` of them after skipping ``offset``."""
+    stmt = (
+        select(SessionRow)
+        .order_by(SessionRow.created_at.desc(), SessionRow.id)
+        .limit(limit)
+        .offset(offset)
+    )
+    return db.scalars(stmt).all()
+
+
+def delete_session(db: Session, session_id: str) -> None:
+    """Delete a session; its queries, answers and snapshots go with it (``ON DELETE CASCADE``)."""
+    db.execute(delete(SessionRow).where(SessionRow.id == session_id))
 
 
 def unfinished_session_ids(db: Session) -> list[str]:

@@ -6,10 +6,16 @@ every transaction starts with ``BEGIN IMMEDIATE`` so that a read-then-write tran
 fails half-way on a lock upgrade when several threads write (it waits ``busy_timeout`` instead).
 Transactions on a :func:`read_only` engine start with a plain ``BEGIN``: in WAL mode they never
 block a writer, nor wait for one.
+
+Before an existing SQLite file is opened for writing it is checked read-only
+(:func:`check_sqlite_file`): a corrupted file, or another program's database, is refused with a
+``ValueError`` and left byte for byte as it was (opening it normally would already switch its
+journal to WAL, i.e. rewrite its header).
 """
 
 from __future__ import annotations
 
+import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +24,57 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import ArgumentError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
 
-__all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only"]
+from db.models import Base
+
+__all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only", "check_sqlite_file"]
 
 BUSY_TIMEOUT_MS = 30_000
 #: execution option marking transactions that only read (other backends ignore it)
 READ_ONLY_OPTION = "tpq_read_only"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+#: tables of SQLite and Alembic that a tpq database holds besides :mod:`db.models`'
+_BOOKKEEPING_TABLES = {"sqlite_sequence", "sqlite_stat1", "alembic_version"}
+
+
+def check_sqlite_file(path: str | Path) -> None:
+    """Refuse a file that is neither absent/empty nor a sound tpq SQLite database.
+
+    Only reads (a read-only connection): raises ``ValueError`` naming the file and the problem
+    for a folder, a file that is not SQLite, a corrupted one (``PRAGMA quick_check``), or a
+    SQLite database of another program (tables tpq does not know, or no ``alembic_version``).
+    """
+    path = Path(path).expanduser()
+    if not path.exists():
+        return
+    if not path.is_file():
+        raise ValueError(f"the database path {str(path)!r} is not a file")
+    if path.stat().st_size == 0:
+        return  # an empty file is an empty SQLite database
+    with path.open("rb") as f:
+        header = f.read(len(_SQLITE_MAGIC))
+    if header != _SQLITE_MAGIC:
+        raise ValueError(
+            f"{str(path)!r} is not a SQLite database (it starts with {header!r}); refusing to open it"
+        )
+    try:
+        conn = sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+        try:
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            problems = [r[0] for r in conn.execute("PRAGMA quick_check(5)")]
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as exc:
+        raise ValueError(f"{str(path)!r} is a corrupted SQLite database ({exc}); refusing to open it") from None
+    if problems != ["ok"]:
+        raise ValueError(
+            f"{str(path)!r} is a corrupted SQLite database ({'; '.join(problems)}); refusing to open it"
+        )
+    foreign = sorted(tables - set(Base.metadata.tables) - _BOOKKEEPING_TABLES)
+    if foreign or (tables and "alembic_version" not in tables):
+        raise ValueError(
+            f"{str(path)!r} is not a tpq database (tables: {', '.join(sorted(tables))}); "
+            "refusing to open it"
+        )
 
 
 def default_url(data_dir: str | Path) -> str:
@@ -45,6 +97,7 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
     database = parsed.database or ""
     in_memory = database in ("", ":memory:") or database.startswith("file::memory:")
     if not in_memory:
+        check_sqlite_file(database)
         Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
     connect_args = {"check_same_thread": False, "timeout": BUSY_TIMEOUT_MS / 1000}
     engine = create_engine(parsed, connect_args=connect_args, **kwargs)

@@ -1,4 +1,10 @@
-"""FastAPI dependencies: the service, a database session, the session a bearer token opens."""
+"""FastAPI dependencies: the service, a database session, the session a bearer token opens.
+
+Two kinds of bearer token: a session's own (opens that session only) and the admin token
+(``TPQ_ADMIN_TOKEN``), which lists every session and exports or deletes any of them. Both are
+compared as sha256 digests in constant time (:meth:`app.service.Service.is_admin`,
+:meth:`~app.service.Service.authenticate`).
+"""
 
 from __future__ import annotations
 
@@ -12,7 +18,7 @@ from sqlalchemy.orm import Session
 from app.service import NotFound, Service
 from db.models import SessionRow
 
-__all__ = ["ServiceDep", "DbDep", "AuthedSession"]
+__all__ = ["ServiceDep", "DbDep", "AuthedSession", "OwnerOrAdminSession", "Admin"]
 
 
 def get_service(request: Request) -> Service:
@@ -37,25 +43,57 @@ DbDep = Annotated[Session, Depends(get_db)]
 _bearer = HTTPBearer(auto_error=False, description="the token returned by POST /sessions")
 
 
-def authenticated_session(
-    session_id: Annotated[str, Path(description="the id returned by POST /sessions")],
-    db: DbDep,
-    service: ServiceDep,
-    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-) -> SessionRow:
-    """The session ``session_id``: 401 without a bearer token, 404 unknown, 403 wrong token."""
+CredentialsDep = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+SessionIdPath = Annotated[str, Path(description="the id returned by POST /sessions")]
+
+
+def _token(credentials: HTTPAuthorizationCredentials | None) -> str:
     if credentials is None:
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
             "missing bearer token: send 'Authorization: Bearer <token>'",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    return credentials.credentials
+
+
+def authenticated_session(
+    session_id: SessionIdPath, db: DbDep, service: ServiceDep, credentials: CredentialsDep
+) -> SessionRow:
+    """The session ``session_id``: 401 without a bearer token, 404 unknown, 403 wrong token."""
+    token = _token(credentials)
     try:
-        return service.authenticate(db, session_id, credentials.credentials)
+        return service.authenticate(db, session_id, token)
     except NotFound as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
     except PermissionError as exc:
         raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
 
 
+def owner_or_admin_session(
+    session_id: SessionIdPath, db: DbDep, service: ServiceDep, credentials: CredentialsDep
+) -> SessionRow:
+    """As :func:`authenticated_session`, but the admin token opens every session too."""
+    if service.is_admin(_token(credentials)):
+        try:
+            return service.get_session(db, session_id)
+        except NotFound as exc:
+            raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    return authenticated_session(session_id, db, service, credentials)
+
+
+def admin(service: ServiceDep, credentials: CredentialsDep) -> None:
+    """Only the admin token passes: 401 without a token, 403 with any other."""
+    token = _token(credentials)
+    if not service.has_admin:
+        raise HTTPException(
+            status.HTTP_403_FORBIDDEN,
+            "this needs the admin token, and this server has none (set TPQ_ADMIN_TOKEN)",
+        )
+    if not service.is_admin(token):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "this needs the admin token")
+
+
 AuthedSession = Annotated[SessionRow, Depends(authenticated_session)]
+OwnerOrAdminSession = Annotated[SessionRow, Depends(owner_or_admin_session)]
+Admin = Depends(admin)

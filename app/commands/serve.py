@@ -1,7 +1,9 @@
 """``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR] [--workers N]``: the web app.
 
 The database is any SQLAlchemy URL (``--db`` > ``TPQ_DATABASE_URL`` > a SQLite file in the data
-folder); it is migrated to the newest schema at start-up, and unfinished sessions resume.
+folder); it is migrated to the newest schema at start-up, and unfinished sessions resume. A file
+that is not a tpq database (corrupted, or another program's) is refused and left untouched.
+Access: ``TPQ_ADMIN_TOKEN``, ``TPQ_CORS_ORIGINS``, ``TPQ_MAX_BODY_BYTES`` (see app/settings.py).
 """
 
 from __future__ import annotations
@@ -12,9 +14,12 @@ __all__ = ["register", "run"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from app.settings import DEFAULT_HOST, DEFAULT_PORT
+
     p = subparsers.add_parser("serve", help="run the web app and REST API", description=__doc__)
-    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default: %(default)s)")
-    p.add_argument("--port", type=int, default=8000, help="TCP port (default: %(default)s)")
+    p.add_argument("--host", default=DEFAULT_HOST,
+                   help="interface to listen on (default: %(default)s, this machine only)")
+    p.add_argument("--port", type=int, default=DEFAULT_PORT, help="TCP port (default: %(default)s)")
     p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL")
     p.add_argument("--data-dir", metavar="DIR", help="folder of the default SQLite file (./data)")
     p.add_argument("--workers", type=int, default=2, metavar="N",

@@ -1,6 +1,8 @@
 """``/api/v1/sessions``: create a learning session, fetch its queries, answer them, read the policy.
 
 Routes are thin: validate (schemas), call :class:`app.service.Service`, return a public schema.
+Each session opens with its own token; the admin token (``TPQ_ADMIN_TOKEN``) lists every
+session and exports or deletes any (see :mod:`app.api.deps`).
 The service's :class:`~app.service.NotFound` and :class:`~app.service.Conflict` become 404 and
 409 (handlers in :mod:`app.main`).
 """
@@ -9,10 +11,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query, status
+from fastapi import APIRouter, Path, Query, Response, status
 from fastapi.responses import JSONResponse
 
-from app.api.deps import AuthedSession, DbDep, ServiceDep
+from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, ServiceDep
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
@@ -32,6 +34,17 @@ _PREPARING = {202: {"model": Preparing, "description": "being computed; poll aga
 
 def _preparing(detail: str) -> JSONResponse:
     return JSONResponse(Preparing(detail=detail).model_dump(), status_code=status.HTTP_202_ACCEPTED)
+
+
+@router.get("", dependencies=[Admin])
+def list_sessions(
+    db: DbDep,
+    service: ServiceDep,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+) -> list[SessionPublic]:
+    """Every session, newest first (admin token only)."""
+    return service.list_sessions(db, limit, offset)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED)
@@ -76,9 +89,16 @@ def read_policy(
     return policy if policy is not None else _preparing("the first posterior is being sampled")
 
 
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_session(session: OwnerOrAdminSession, db: DbDep, service: ServiceDep) -> Response:
+    """Delete the session with its queries, answers and posteriors (its token or the admin's)."""
+    service.delete_session(db, session)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
 @router.get("/{session_id}/export")
 def export_session(
-    session: AuthedSession,
+    session: OwnerOrAdminSession,
     db: DbDep,
     service: ServiceDep,
     posterior: Annotated[bool, Query(description="include every Posterior.to_dict()")] = False,
