@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from core.domains import DOMAIN_NAMES, get_domain
 from app.bench_learner import bench_posterior, bench_select
+from core.domains import DOMAIN_NAMES, get_domain
 from core.rollout import rollout
 
 __all__ = ["BENCHMARKS", "Benchmark", "register", "bench_rollouts", "batch_layout"]
