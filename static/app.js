@@ -158,9 +158,11 @@ function showQuery(q) {
     spare.removeAttribute("aria-hidden");
     current.setAttribute("aria-hidden", "true");
     current.src = "about:blank";
+    current.classList.remove("leaving");
     shown = spare;
   } else {
     current.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/replay.viser`);
+    current.classList.remove("leaving");
   }
   state.query = q;
   $("replay").dataset.queryId = String(q.id);
@@ -209,10 +211,13 @@ async function answer(choice) {
     state.session.answers += 1;
     renderProgress();
     $("replay-wait").hidden = false;
+    // stop painting the answered replay: frees the CPU for the next one (software WebGL)
+    document.querySelector("#replay iframe.current").classList.add("leaving");
     await nextQuery();
     if ($("learned").open) refreshLearned();
   } catch (err) {
     showError(err.message);
+    for (const f of document.querySelectorAll("#replay iframe")) f.classList.remove("leaving");
     state.busy = false;
     setButtons(true);
   }

@@ -120,6 +120,12 @@ def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, bytes]:
         page.wait_for_timeout(30)
 
 
+_TWO_FRAMES = """() => new Promise(done => {
+  const w = document.querySelector('#replay iframe.current').contentWindow;
+  w.requestAnimationFrame(() => w.requestAnimationFrame(done));
+})"""
+
+
 def _query_id(page: Page) -> str | None:
     return page.locator("#replay").get_attribute("data-query-id")
 
@@ -183,6 +189,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     # answer -> next replay drawn, over 10 answers (the backend prepared the next one ahead)
     times: list[float] = []
     query_times: list[float] = []
+    frame_times: list[float] = []
     qid = _query_id(page)
     for i in range(10):
         _wait_drawn(page)
@@ -191,14 +198,23 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         page.keyboard.press("ArrowLeft" if i % 2 else "ArrowRight")
         qid = _wait_new_query(page, qid)
         tq = time.monotonic()
-        t1, _ = _wait_drawn(page)
+        # two animation frames of the replay now in front: it has painted its scene
+        page.evaluate(_TWO_FRAMES)
+        tf = time.monotonic()
+        t1, _ = _wait_drawn(page)  # and the pixels show both runs (a screenshot: slower)
         times.append(t1 - t0)
         query_times.append(tq - t0)
-    p50, p95 = np.percentile(times, [50, 95])
+        frame_times.append(tf - t0)
+    def stats(ts: list[float]) -> dict:
+        p50, p95 = np.percentile(ts, [50, 95])
+        return {"p50": round(float(p50), 3), "p95": round(float(p95), 3),
+                "max": round(max(ts), 3), "seconds": [round(t, 3) for t in ts]}
+
     report = {"domain": "mountain_car", "selector": "qbd", "answers": len(times),
-              "seconds": [round(t, 3) for t in times], "p50": round(float(p50), 3),
-              "p95": round(float(p95), 3), "max": round(max(times), 3),
-              "query_shown_seconds": [round(t, 3) for t in query_times]}
+              "answer_to_query_shown": stats(query_times),
+              "answer_to_replay_painted": stats(frame_times),
+              "answer_to_screenshot_showing_both_runs": stats(times),
+              "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     (ARTIFACTS / "latency.json").write_text(json.dumps(report, indent=1))
     print("answer -> next replay drawn:", report)
     assert errors == []
