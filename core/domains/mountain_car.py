@@ -70,7 +70,8 @@ class MountainCar(Domain):
         v = states[:, 1] / self.max_speed
         x2 = x * x
         x3 = x2 * x
-        return np.stack([x, v, x2, x3, x * v, x2 * v, x3 * v, v * v], axis=1)
+        # feature-major then transposed: one contiguous write per feature (rollout reads it as is)
+        return np.stack([x, v, x2, x3, x * v, x2 * v, x3 * v, v * v]).T
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         x = states[:, 0]
