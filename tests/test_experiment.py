@@ -58,9 +58,9 @@ def test_different_experiment_in_same_dir_refused(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--domain", "moon"], "unknown domain 'moon'"),
     (["--domain", "mountain_car", "--selectors", "random,best"], "unknown selector 'best'"),
-    (["--domain", "mountain_car", "--queries", "0"], "--queries must be >= 1, got 0"),
-    (["--domain", "mountain_car", "--runs", "-2"], "--runs must be >= 1, got -2"),
-    (["--domain", "mountain_car", "--jobs", "x"], "--jobs must be an integer, got 'x'"),
+    (["--domain", "mountain_car", "--queries", "0"], "--queries: must be >= 1, got 0"),
+    (["--domain", "mountain_car", "--runs", "-2"], "--runs: must be >= 1, got -2"),
+    (["--domain", "mountain_car", "--jobs", "x"], "--jobs: must be an integer, got 'x'"),
 ])
 def test_bad_arguments_are_refused_before_work(tmp_path, args, message):
     out = tmp_path / "out"

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from app.bench_learner import bench_posterior, bench_select
+from app.commands._args import positive_int
 from core.domains import DOMAIN_NAMES, get_domain
 from core.rollout import rollout
 
@@ -128,14 +129,14 @@ def bench_rollouts(
 def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--batch",
-        type=_positive_int,
+        type=positive_int,
         default=10_000,
         metavar="N",
         help="rollouts per call, at least N (default 10000)",
     )
     parser.add_argument(
         "--repeats",
-        type=_positive_int,
+        type=positive_int,
         default=10,
         metavar="R",
         help="timed calls per domain; the fastest counts (default 10)",
@@ -190,9 +191,9 @@ def _configure_learner(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--domains", nargs="+", choices=DOMAIN_NAMES, default=list(PAPER_DOMAINS),
                         metavar="NAME", help="domains to measure (default: the paper's four)")
-    parser.add_argument("--answers", type=_positive_int, default=50, metavar="D",
+    parser.add_argument("--answers", type=positive_int, default=50, metavar="D",
                         help="answers in the session when measured (default 50)")
-    parser.add_argument("--repeats", type=_positive_int, default=3, metavar="R",
+    parser.add_argument("--repeats", type=positive_int, default=3, metavar="R",
                         help="timed repeats; the median counts (default 3)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
 
@@ -230,16 +231,6 @@ BENCHMARKS: dict[str, Benchmark] = {
 
 
 # ---- command line ---------------------------------------------------------------------------
-
-
-def _positive_int(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from app.commands._args import positive_int
 from core.domains import DOMAIN_NAMES, get_domain
 from core.rollout import episode_returns
 from core.seeding import session_rng
@@ -73,23 +74,13 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _episodes(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {n}")
-    return n
-
-
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "domains", help="list the domains with their sizes and target / uniform-random returns",
         description=__doc__.splitlines()[0].split(": ", 1)[1],
     )
     parser.add_argument("--json", action="store_true", help="print a JSON list of objects")
-    parser.add_argument("--episodes", type=_episodes, default=100, metavar="N",
+    parser.add_argument("--episodes", type=positive_int, default=100, metavar="N",
                         help="episodes from P0 per policy and domain (default 100)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
     parser.add_argument("--domain", action="append", choices=DOMAIN_NAMES, metavar="NAME",

@@ -12,33 +12,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from app.commands._args import non_negative_int, positive_int
 from app.experiment import ExperimentSpec, run_experiment
 from core.domains import DOMAIN_NAMES, PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
 from core.selectors import SELECTOR_NAMES
-
-
-def _positive(what: str):
-    def parse(text: str) -> int:
-        try:
-            n = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{what} must be an integer, got {text!r}") from None
-        if n < 1:
-            raise argparse.ArgumentTypeError(f"{what} must be >= 1, got {n}")
-        return n
-
-    return parse
-
-
-def _seed(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"seed must be an integer, got {text!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"seed must be >= 0, got {n}")
-    return n
 
 
 def parse_domains(text: str) -> tuple[str, ...]:
@@ -77,15 +55,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="a domain, a comma-separated list, or 'all' (the paper's four)")
     p.add_argument("--selectors", type=parse_selectors, default=SELECTOR_NAMES,
                    help="comma-separated: random,qbd,ebc (default: all three)")
-    p.add_argument("--queries", type=_positive("--queries"), default=50)
-    p.add_argument("--runs", type=_positive("--runs"), default=20)
-    p.add_argument("--seed", type=_seed, default=0, help="run r uses seed + r")
+    p.add_argument("--queries", type=positive_int, default=50)
+    p.add_argument("--runs", type=positive_int, default=20)
+    p.add_argument("--seed", type=non_negative_int, default=0, help="run r uses seed + r")
     p.add_argument("--out", required=True, help="output directory (resumed if half done)")
-    p.add_argument("--jobs", type=_positive("--jobs"), default=1, help="parallel processes")
+    p.add_argument("--jobs", type=positive_int, default=1, help="parallel processes")
     p.add_argument("--quick", action="store_true", help="3 runs x 20 queries")
     p.add_argument("--noise", choices=NOISE_PRESETS, default="probit",
                    help="the automated expert's answer noise")
-    p.add_argument("--eval-every", type=_positive("--eval-every"), default=5,
+    p.add_argument("--eval-every", type=positive_int, default=5,
                    help="evaluate the MAP policy every this many queries")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
