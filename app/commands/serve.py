@@ -29,9 +29,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from app.main import create_app
     from app.settings import Settings
     from db.engine import make_engine
 
@@ -42,7 +39,14 @@ def run(args: argparse.Namespace) -> int:
     settings = Settings.from_env(
         data_dir=args.data_dir, database_url=args.db, compute_workers=args.workers
     )
-    make_engine(settings.database_url).dispose()  # a bad URL fails here, naming itself
+    # a bad URL or a database file that is not tpq's fails here, naming itself, before the
+    # (slow) import of the web app
+    make_engine(settings.database_url).dispose()
+
+    import uvicorn
+
+    from app.main import create_app
+
     print(f"tpq serve: database {settings.database_url}; http://{args.host}:{args.port}/docs", flush=True)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0

@@ -1,0 +1,98 @@
+"""``tpq serve`` as a real subprocess on a free loopback port, for the fault tests and the load
+script (``scripts/load_test.py``): start, wait until healthy, SIGKILL, restart on the same
+database. Its output goes to a log file (a full pipe would stall the server)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+__all__ = ["Server", "free_port"]
+
+
+def free_port() -> int:
+    """A TCP port that was free on 127.0.0.1 a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Server:
+    """``python -m app.cli serve`` (the ``tpq`` entry point) over the SQLite file ``db_path``."""
+
+    def __init__(self, db_path: Path, log_path: Path, *, workers: int = 0,
+                 port: int | None = None, env: dict[str, str] | None = None) -> None:
+        self.db_path, self.log_path, self.workers = Path(db_path), Path(log_path), workers
+        self.port = port if port is not None else free_port()
+        self.env = env or {}
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.starts = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def command(self) -> list[str]:
+        # no --host: the default (loopback) is what is served
+        return [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port),
+                "--db", f"sqlite:///{self.db_path}", "--workers", str(self.workers),
+                "--log-level", "warning"]
+
+    def spawn(self) -> subprocess.Popen[bytes]:
+        """Start the process without waiting for it (see :meth:`start`)."""
+        assert self.proc is None or self.proc.poll() is not None, "already running"
+        log = self.log_path.open("ab")
+        env = os.environ | {"PYTHONUNBUFFERED": "1"} | self.env
+        root = Path(__file__).resolve().parents[1]
+        self.proc = subprocess.Popen(self.command(), stdout=log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, env=env, cwd=root)
+        log.close()
+        self.starts += 1
+        return self.proc
+
+    def start(self, timeout: float = 90.0) -> None:
+        """Start and return once ``GET /api/v1/health`` answers 200."""
+        proc = self.spawn()
+        deadline = time.monotonic() + timeout
+        with httpx.Client(base_url=self.url, timeout=2.0) as c:
+            while True:
+                if proc.poll() is not None:
+                    raise RuntimeError(f"tpq serve exited with {proc.returncode}:\n{self.log()[-3000:]}")
+                try:
+                    if c.get("/api/v1/health").status_code == 200:
+                        return
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline:
+                    self.kill()
+                    raise RuntimeError(f"tpq serve not healthy after {timeout} s:\n{self.log()[-3000:]}")
+                time.sleep(0.05)
+
+    def running(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def kill(self) -> None:
+        """SIGKILL: no shutdown handler runs, as in a power cut of the process."""
+        if self.proc is not None and self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+        if self.proc is not None:
+            self.proc.wait()
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """SIGTERM (a clean shutdown), SIGKILL if it takes longer than ``timeout``."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
