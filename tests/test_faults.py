@@ -151,11 +151,11 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path):
             after_answer = kills < KILLS and kills % 2 == 1
             if kills < KILLS and not after_answer:  # at any moment of the client's loop
 
-                def _kill() -> None:
+                def _kill(fired: threading.Event) -> None:
                     fired.set()
                     server.kill()
 
-                timer = threading.Timer(float(rng.uniform(0.0, 0.5)), _kill)
+                timer = threading.Timer(float(rng.uniform(0.0, 0.5)), _kill, args=(fired,))
                 timer.start()
             try:
                 outcome = client.drive(after_answer, deadline)
