@@ -35,6 +35,8 @@ def _as_utc(value: datetime) -> datetime:
 UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
 Choice = Literal["A", "B", "equal", "skip"]
+#: bound of every integer learner setting (counts of chains, samples, rollouts...)
+MAX_INT_SETTING = 1_000_000
 assert set(CHOICES) == {"A", "B", "equal", "skip"}
 
 
@@ -82,6 +84,7 @@ class SessionCreate(BaseModel):
     def learner_config(self) -> LearnerConfig:
         """The learner configuration: the domain's defaults with ``settings`` on top."""
         defaults = {f.name: f.default for f in fields(LearnerConfig)}
+        overrides: dict[str, bool | int | float] = {}
         for name, value in self.settings.items():
             if name not in defaults:
                 raise ValueError(
@@ -93,7 +96,18 @@ class SessionCreate(BaseModel):
             )
             if not ok:
                 raise ValueError(f"learner setting {name!r} must be {want.__name__}, got {value!r}")
-        return LearnerConfig.for_domain(get_domain(self.domain), **self.settings)
+            if want is int and not -MAX_INT_SETTING <= value <= MAX_INT_SETTING:
+                # also keeps numpy from seeing ints beyond 64 bits (was a 500)
+                raise ValueError(
+                    f"learner setting {name!r} must lie within ±{MAX_INT_SETTING}, got {value!r}"
+                )
+            if want is float and not isinstance(value, float):
+                try:  # an integer for a real setting: numpy cannot take one beyond 64 bits
+                    value = float(value)
+                except OverflowError:
+                    raise ValueError(f"learner setting {name!r} is too large: {value!r}") from None
+            overrides[name] = value
+        return LearnerConfig.for_domain(get_domain(self.domain), **overrides)
 
 
 class SessionPublic(BaseModel):

@@ -71,7 +71,8 @@ def read_current_query(
 @router.post("/{session_id}/queries/{query_id}/answer")
 def answer_query(
     session: AuthedSession,
-    query_id: Annotated[int, Path()],
+    # bounded like the database's 64-bit ids (a larger int overflows the driver: was a 500)
+    query_id: Annotated[int, Path(ge=1, le=2**63 - 1)],
     body: AnswerCreate,
     db: DbDep,
     service: ServiceDep,

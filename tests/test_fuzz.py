@@ -1,0 +1,114 @@
+"""Property-based fuzzing of the REST API from its own OpenAPI schema (schemathesis).
+
+Every operation gets up to 25 generated requests (valid and invalid ones), in-process over ASGI
+on a real SQLite file. Properties: no 5xx, and every 4xx is JSON with a non-empty ``detail``.
+Most requests are sent with the path ids and the token of a real session that has a query
+waiting, so they get past authentication into the handlers; the others keep their generated ids.
+The replay routes (``tags=["replays"]``) are left out: they are under construction elsewhere.
+
+The app under test runs without the learning worker, so generated sessions are stored but no
+posterior is ever computed for them.
+"""
+
+from __future__ import annotations
+
+import atexit
+import shutil
+import tempfile
+import zlib
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+import pytest
+import schemathesis
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from app.main import create_app
+from app.settings import Settings
+from core.learner import LearnerConfig
+from tests.sessions_support import client, current_query, new_session
+
+ADMIN = "fuzz-admin-" + "z" * 24
+_DIR = Path(tempfile.mkdtemp(prefix="tpq-fuzz-"))
+atexit.register(shutil.rmtree, _DIR, ignore_errors=True)
+_URL = f"sqlite:///{_DIR / 'tpq.sqlite3'}"
+
+app = create_app(Settings(data_dir=_DIR, database_url=_URL, admin_token=ADMIN, run_worker=False))
+schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(tag="replays")
+
+
+@pytest.fixture(scope="module")
+def real() -> dict[str, Any]:
+    """A session of the fuzzed database with its first query computed (by a worker app)."""
+    with client(_DIR) as c:  # the same file: db_url(_DIR) == _URL
+        sid, headers, _ = new_session(c)
+        query = current_query(c, sid, headers)
+    return {"session_id": sid, "query_id": query["id"], "headers": headers}
+
+
+def _use_real(case: Any) -> bool:
+    """Two cases in three get the real ids (a deterministic choice, so failures replay)."""
+    key = repr(sorted(case.path_parameters.items())) + repr(case.query)
+    return zlib.crc32(key.encode()) % 3 != 0
+
+
+@schema.parametrize()
+@settings(max_examples=25, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much,
+                                 HealthCheck.function_scoped_fixture])
+def test_no_server_errors_and_every_4xx_says_why(case, real):
+    headers = dict(real["headers"])
+    if case.path_parameters is not None and _use_real(case) and case.method != "DELETE":
+        for name in ("session_id", "query_id"):
+            if name in case.path_parameters:
+                case.path_parameters[name] = real[name]
+    elif case.path == "/api/v1/sessions" and case.method == "GET":
+        headers = {"Authorization": f"Bearer {ADMIN}"}
+    response = case.call(headers=headers)
+    where = f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:500]}"
+    assert response.status_code < 500, where
+    if 400 <= response.status_code < 500:
+        body = response.json()
+        assert isinstance(body, dict) and body.get("detail"), where
+
+
+# ---- what the fuzzing above found, and a sharper generator for the same class ---------------
+
+_LEARNER_FIELDS = sorted(f.name for f in fields(LearnerConfig))
+_setting_values = st.one_of(
+    st.booleans(),
+    st.integers(min_value=-(2**80), max_value=2**80),
+    st.floats(allow_nan=False, allow_infinity=False),
+)
+
+
+@given(st.dictionaries(st.sampled_from(_LEARNER_FIELDS), _setting_values, max_size=4))
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+def test_any_learner_settings_get_201_or_a_422_that_names_the_setting(real, values):
+    # the schema's `settings` is an open dict, so schemathesis rarely hits real setting names
+    body = {"domain": "mountain_car", "max_queries": 1, "settings": values}
+    response = schema["/api/v1/sessions"]["POST"].Case(body=body, media_type="application/json").call()
+    assert response.status_code in (201, 422), response.text[:500]
+    if response.status_code == 422:
+        assert any(name in response.text for name in values), response.text[:500]
+
+
+@pytest.mark.parametrize(
+    ("path", "params", "body"),
+    [
+        ("/api/v1/sessions/{session_id}/queries/{query_id}/answer",
+         {"query_id": 2**70}, {"choice": "A", "response_ms": 1}),  # was an OverflowError
+        ("/api/v1/sessions", {}, {"domain": "mountain_car", "settings": {"n_chains": 10**30}}),
+    ],
+    ids=["huge-query-id", "huge-int-setting"],
+)
+def test_found_by_fuzzing_now_422(real, path, params, body):
+    op = schema[path]["POST"]
+    if params:
+        params = {"session_id": real["session_id"]} | params
+    case = op.Case(path_parameters=params or None, body=body, media_type="application/json")
+    r = case.call(headers=real["headers"])
+    assert r.status_code == 422 and r.json()["detail"], r.text
