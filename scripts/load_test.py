@@ -1,0 +1,210 @@
+"""Load test: N simulated experts on N human-expert sessions against one ``tpq serve`` on loopback.
+
+    python scripts/load_test.py [--experts 20] [--duration 60] [--workers 2] [--out bench/results]
+
+Starts ``tpq serve`` on a free 127.0.0.1 port over a fresh SQLite file, creates one session per
+expert (Mountain Car, QBD, small learner settings: ``--settings``), and lets every expert answer
+each query as soon as it appears (it polls ``GET /query`` every ``--poll-ms``) until
+``--duration`` seconds are over or it has given ``--max-answers``. An expert answers "A" or "B"
+at random (its own seeded generator); the learner's work per answer does not depend on which.
+
+Measured, over all experts:
+
+- answers per second (acknowledged answers / duration);
+- latency of the answer call (``POST .../answer`` until its 200);
+- next-query readiness: from an answer's 200 until ``GET /query`` returns the next query (the
+  time a person would wait; its resolution is the poll interval);
+- lost answers: every 200 is compared with the session's export (admin token) after the run.
+
+The result is printed and written to ``<out>/load.json``. Bounded in count and time: the run
+stops by itself, and the server is stopped (SIGTERM, then SIGKILL) whatever happens.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import secrets
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.server_support import Server  # noqa: E402  (the same server harness as the fault tests)
+
+API = "/api/v1/sessions"
+SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
+            "expert_rollouts": 8, "eval_episodes": 2}
+
+
+@dataclass
+class Expert:
+    """One simulated expert and what it measured."""
+
+    index: int
+    session_id: str = ""
+    headers: dict[str, str] = field(default_factory=dict)
+    acked: dict[int, str] = field(default_factory=dict)  # query id -> choice acknowledged
+    answer_s: list[float] = field(default_factory=list)
+    ready_s: list[float] = field(default_factory=list)
+    first_query_s: float | None = None
+    errors: list[str] = field(default_factory=list)
+
+
+def _percentiles(xs: list[float]) -> dict[str, float | None]:
+    if not xs:
+        return {"n": 0, "p50_ms": None, "p95_ms": None, "max_ms": None, "mean_ms": None}
+    a = np.asarray(xs) * 1000.0
+    return {"n": int(a.size), "p50_ms": round(float(np.percentile(a, 50)), 2),
+            "p95_ms": round(float(np.percentile(a, 95)), 2), "max_ms": round(float(a.max()), 2),
+            "mean_ms": round(float(a.mean()), 2)}
+
+
+def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[float],
+                max_answers: int, poll_s: float, seed: int) -> None:
+    rng = np.random.default_rng([seed, e.index])
+    with httpx.Client(base_url=url, timeout=30.0) as c:
+        start.wait()
+        created = time.monotonic()
+        answered_at: float | None = None  # when the previous answer got its 200
+        try:
+            while time.monotonic() < stop_at[0] and len(e.acked) < max_answers:
+                r = c.get(f"{API}/{e.session_id}/query", headers=e.headers)
+                if r.status_code == 202:
+                    time.sleep(poll_s)
+                    continue
+                if r.status_code != 200:
+                    e.errors.append(f"GET query: {r.status_code} {r.text[:200]}")
+                    break
+                now = time.monotonic()
+                if answered_at is None:
+                    e.first_query_s = now - created
+                else:
+                    e.ready_s.append(now - answered_at)
+                q = r.json()
+                choice = "A" if rng.random() < 0.5 else "B"
+                t0 = time.monotonic()
+                r = c.post(f"{API}/{e.session_id}/queries/{q['id']}/answer", headers=e.headers,
+                           json={"choice": choice, "response_ms": 0})
+                answered_at = time.monotonic()
+                if r.status_code != 200:
+                    e.errors.append(f"POST answer: {r.status_code} {r.text[:200]}")
+                    break
+                e.answer_s.append(answered_at - t0)
+                e.acked[q["id"]] = choice
+        except httpx.HTTPError as exc:
+            e.errors.append(f"{type(exc).__name__}: {exc}")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    settings = json.loads(args.settings)
+    admin = secrets.token_urlsafe(24)
+    tmp = Path(tempfile.mkdtemp(prefix="tpq-load-"))
+    server = Server(tmp / "tpq.sqlite3", tmp / "serve.log", workers=args.workers,
+                    env={"TPQ_ADMIN_TOKEN": admin})
+    experts = [Expert(i) for i in range(args.experts)]
+    load_before = os.getloadavg()
+    try:
+        server.start()
+        with httpx.Client(base_url=server.url, timeout=30.0) as c:
+            for e in experts:
+                r = c.post(API, json={"domain": "mountain_car", "selector": args.selector,
+                                      "expert": "human", "seed": args.seed + e.index,
+                                      "max_queries": 10_000, "settings": settings})
+                r.raise_for_status()
+                e.session_id = r.json()["id"]
+                e.headers = {"Authorization": f"Bearer {r.json()['token']}"}
+        start = threading.Barrier(len(experts) + 1)
+        stop_at = [0.0]
+        threads = [threading.Thread(target=_run_expert, daemon=True,
+                                    args=(e, server.url, start, stop_at, args.max_answers,
+                                          args.poll_ms / 1000.0, args.seed))
+                   for e in experts]
+        for t in threads:
+            t.start()
+        stop_at[0] = time.monotonic() + args.duration
+        t_start = time.monotonic()
+        start.wait()
+        for t in threads:
+            t.join(timeout=max(0.0, stop_at[0] - time.monotonic()) + 60.0)
+        elapsed = time.monotonic() - t_start
+        stuck = sum(t.is_alive() for t in threads)
+        # lost answers: every acknowledged answer must be in the export, as acknowledged
+        lost = extra = 0
+        with httpx.Client(base_url=server.url, timeout=60.0,
+                          headers={"Authorization": f"Bearer {admin}"}) as c:
+            for e in experts:
+                export = c.get(f"{API}/{e.session_id}/export")
+                export.raise_for_status()
+                stored = {q["id"]: q["answer"]["choice"] for q in export.json()["queries"]
+                          if q["answer"] is not None}
+                lost += sum(stored.get(qid) != ch for qid, ch in e.acked.items())
+                extra += len(set(stored) - set(e.acked))
+    finally:
+        server.stop()
+    answers = sum(len(e.acked) for e in experts)
+    per_expert = [len(e.acked) for e in experts]
+    result = {
+        "benchmark": "load",
+        "when": datetime.now(UTC).isoformat(timespec="seconds"),
+        "experts": args.experts,
+        "duration_s": round(elapsed, 2),
+        "server": {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
+                   "database": "sqlite (fresh file)"},
+        "session": {"domain": "mountain_car", "selector": args.selector, "settings": settings},
+        "poll_ms": args.poll_ms,
+        "answers": answers,
+        "answers_per_s": round(answers / elapsed, 2),
+        "answers_per_expert": {"min": min(per_expert), "max": max(per_expert)},
+        "answer_call": _percentiles([x for e in experts for x in e.answer_s]),
+        "next_query_ready": _percentiles([x for e in experts for x in e.ready_s]),
+        "first_query": _percentiles([e.first_query_s for e in experts if e.first_query_s is not None]),
+        "lost_answers": lost,
+        "unacknowledged_stored": extra,
+        "errors": [err for e in experts for err in e.errors][:20],
+        "stuck_experts": stuck,
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "loadavg_before": [round(x, 2) for x in load_before],
+                    "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
+    }
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--experts", type=int, default=20, help="experts = sessions (default: %(default)s)")
+    p.add_argument("--duration", type=float, default=60.0, help="seconds (default: %(default)s)")
+    p.add_argument("--max-answers", type=int, default=5000, help="per expert (default: %(default)s)")
+    p.add_argument("--workers", type=int, default=2, help="tpq serve --workers (default: %(default)s)")
+    p.add_argument("--selector", default="qbd")
+    p.add_argument("--settings", default=json.dumps(SETTINGS), help="learner settings, JSON")
+    p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=ROOT / "bench" / "results")
+    args = p.parse_args(argv)
+    for name in ("experts", "max_answers"):
+        if getattr(args, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 < args.duration <= 3600:
+        p.error(f"--duration must lie in (0, 3600], got {args.duration}")
+    result = run(args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return 0 if result["lost_answers"] == 0 and not result["errors"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
