@@ -91,7 +91,7 @@ class _Client:
                 q = r.json()
                 self._send(c, q["id"], CHOICES[q["index"] % len(CHOICES)])
                 if kill_after_answer:  # lands in the resample that the answer started
-                    time.sleep(float(self.rng.uniform(0.0, 0.03)))
+                    time.sleep(float(self.rng.uniform(0.0, 0.01)))
                     self.server.kill()
                     return "killed"
         raise AssertionError("the session did not finish in time")
