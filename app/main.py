@@ -65,6 +65,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             service.stop()
+            replays = getattr(app.state, "replays", None)  # made on the first replay request
+            if replays is not None:
+                replays.recorder.close()
             engine.dispose()
 
     app = FastAPI(
