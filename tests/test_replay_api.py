@@ -115,3 +115,12 @@ def test_policy_replay_and_the_viser_client_and_the_page(client: TestClient) -> 
     for path in ("/", f"/sessions/{sid}"):
         r = client.get(path)
         assert r.status_code == 200 and "Which run is closer" in r.text
+
+
+def test_out_of_range_query_ids_are_422_not_500(client: TestClient) -> None:
+    sid, token = _session(client)
+    for path in (f"/api/v1/sessions/{sid}/queries/{2**70}/replay.viser",
+                 f"/api/v1/sessions/{sid}/queries/0/next/replay.viser"):
+        r = client.get(path, params={"token": token})
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"]

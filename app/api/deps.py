@@ -97,3 +97,7 @@ def admin(service: ServiceDep, credentials: CredentialsDep) -> None:
 AuthedSession = Annotated[SessionRow, Depends(authenticated_session)]
 OwnerOrAdminSession = Annotated[SessionRow, Depends(owner_or_admin_session)]
 Admin = Depends(admin)
+
+
+#: a query's id in a path: a positive 64-bit integer (larger ones would overflow the database driver)
+QueryId = Annotated[int, Path(ge=1, le=2**63 - 1, description="the query's id")]

@@ -37,7 +37,7 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbDep, ServiceDep
+from app.api.deps import DbDep, QueryId, ServiceDep
 from app.replay.record import Recorder, ReplayCache, policy_episode, record_episode, record_pair
 from app.service import NotFound, Service
 from core.domains import get_domain
@@ -113,7 +113,8 @@ def _viser(data: bytes) -> Response:
 @router.get(API + "/{session_id}/queries/{query_id}/replay.viser", tags=["replays"],
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"}})
-def query_replay(session: ReplaySession, query_id: int, db: DbDep, request: Request) -> Response:
+def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
+                 request: Request) -> Response:
     """Both runs of query ``query_id`` side by side, A left and B right, at real-time speed."""
     replays = replays_of(request)
     path = replays.cache.path(session.id, f"q{query_id}")
@@ -156,7 +157,7 @@ def _query_after(service: Service, session_id: str, query_id: int) -> tuple[int,
                        408: {"description": "no next query within max_wait seconds"}})
 async def next_query_replay(
     session: ReplaySession,
-    query_id: int,
+    query_id: QueryId,
     db: DbDep,
     service: ServiceDep,
     request: Request,

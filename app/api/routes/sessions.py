@@ -11,10 +11,10 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Path, Query, Response, status
+from fastapi import APIRouter, Query, Response, status
 from fastapi.responses import JSONResponse
 
-from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, ServiceDep
+from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
@@ -72,7 +72,7 @@ def read_current_query(
 def answer_query(
     session: AuthedSession,
     # bounded like the database's 64-bit ids (a larger int overflows the driver: was a 500)
-    query_id: Annotated[int, Path(ge=1, le=2**63 - 1)],
+    query_id: QueryId,
     body: AnswerCreate,
     db: DbDep,
     service: ServiceDep,
