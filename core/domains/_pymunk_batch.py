@@ -215,7 +215,20 @@ class SpacePool:
 
 class PooledSpaces:
     """Mixin for a frozen-dataclass domain with a ``build_space(n)`` method: its own
-    :class:`SpacePool`, made on first use and left out of pickles (a process gets its own)."""
+    :class:`SpacePool`, made on first use and left out of pickles (a process gets its own).
+
+    The domain declares ``substeps`` (pymunk steps per domain step) and ``iterations``
+    (solver iterations per sub-step) as dataclass fields; both are checked here.
+    """
+
+    substeps: int
+    iterations: int
+
+    def __post_init__(self) -> None:
+        if self.substeps < 1 or self.iterations < 1:
+            raise ValueError(
+                f"substeps and iterations must be >= 1, got {self.substeps}, {self.iterations}"
+            )
 
     def build_space(self, n: int) -> BatchSpace:  # pragma: no cover - overridden
         raise NotImplementedError

@@ -60,12 +60,6 @@ class PymunkAcrobot(PooledSpaces, Acrobot):
 
     name = "acrobot_pymunk"
 
-    def __post_init__(self) -> None:
-        if self.substeps < 1 or self.iterations < 1:
-            raise ValueError(
-                f"substeps and iterations must be >= 1, got {self.substeps}, {self.iterations}"
-            )
-
     def build_space(self, n: int) -> BatchSpace:
         """A fresh Space with ``n`` acrobots (roles 0 = link 1, 1 = link 2), not yet placed.
 

@@ -53,12 +53,6 @@ class PymunkCartPole(PooledSpaces, CartPole):
 
     name = "cart_pole_pymunk"
 
-    def __post_init__(self) -> None:
-        if self.substeps < 1 or self.iterations < 1:
-            raise ValueError(
-                f"substeps and iterations must be >= 1, got {self.substeps}, {self.iterations}"
-            )
-
     @property
     def pole_moment(self) -> float:
         """Moment of inertia of the pole about its centre in kg·m²: m_p (2l)² / 12."""
