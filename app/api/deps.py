@@ -61,7 +61,11 @@ def authenticated_session(
     session_id: SessionIdPath, db: DbDep, service: ServiceDep, credentials: CredentialsDep
 ) -> SessionRow:
     """The session ``session_id``: 401 without a bearer token, 404 unknown, 403 wrong token."""
-    token = _token(credentials)
+    return open_session(service, db, session_id, _token(credentials))
+
+
+def open_session(service: Service, db: Session, session_id: str, token: str) -> SessionRow:
+    """The session ``session_id`` if ``token`` is its own: 404 unknown, 403 wrong token."""
     try:
         return service.authenticate(db, session_id, token)
     except NotFound as exc:

@@ -37,9 +37,9 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import DbDep, QueryId, ServiceDep
+from app.api.deps import DbDep, QueryId, ServiceDep, open_session
 from app.replay.record import Recorder, ReplayCache, policy_episode, record_episode, record_pair
-from app.service import NotFound, Service
+from app.service import Service
 from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
@@ -93,12 +93,7 @@ def replay_session(
             "missing token: send 'Authorization: Bearer <token>' or add '?token=<token>'",
             headers={"WWW-Authenticate": "Bearer"},
         )
-    try:
-        return service.authenticate(db, session_id, given)
-    except NotFound as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
-    except PermissionError as exc:
-        raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
+    return open_session(service, db, session_id, given)
 
 
 ReplaySession = Annotated[SessionRow, Depends(replay_session)]
