@@ -19,7 +19,7 @@ import numpy as np
 
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
-from core.protocol import expert_choice, learning_step
+from core.protocol import automated_session
 
 __all__ = ["learned_state", "bench_posterior", "bench_select"]
 
@@ -30,14 +30,14 @@ def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "
     domain = get_domain(domain_name)
     config = LearnerConfig.for_domain(domain)
     expert = AutomatedExpert(domain, config)
-    queries: list = []
-    choices: list = []
-    post = None
-    for n in range(n_answers):
-        post, query = learning_step(domain, config, selector, seed, queries, choices, post,
-                                    n_answers)
+    queries, choices, post = [], [], None
+    for n, posterior, query, choice in automated_session(domain, config, selector, seed,
+                                                         n_answers, expert):
         queries.append(query)
-        choices.append(expert_choice(expert, query, seed, n))
+        choices.append(choice)
+        if n == n_answers - 1:  # posterior n_answers − 1 and the n_answers-th answered query
+            post = posterior
+            break
     return domain, config, queries, choices, post
 
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig
-from core.protocol import expert_choice, learning_step
+from core.protocol import automated_session
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
@@ -79,18 +79,12 @@ def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec,
     expert = AutomatedExpert(domain, config, spec.noise)
     seed = spec.seed + run
     points = set(eval_points(spec.n_queries, spec.eval_every))
-    queries, choices, maps = [], [], []
-    posterior = None
-    for n in range(spec.n_queries + 1):
-        posterior, query = learning_step(domain, config, selector, seed, queries, choices,
-                                         posterior, spec.n_queries)
+    maps = []
+    for n, posterior, query, _ in automated_session(domain, config, selector, seed,
+                                                     spec.n_queries, expert):
         if n in points:
             maps.append((n, posterior.map_theta))
-        if query is None:
-            break
-        queries.append(query)
-        choices.append(expert_choice(expert, query, seed, n))
-        if on_query is not None:
+        if query is not None and on_query is not None:
             on_query()
     thetas = np.stack([t for _, t in maps])
     returns = episode_returns(domain, thetas, config.eval_episodes,

@@ -14,7 +14,7 @@ Convention (``n`` = answers so far, skips included; rngs from :func:`core.seedin
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ from core.learner import (
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
-__all__ = ["learning_step", "expert_choice", "evaluate_map"]
+__all__ = ["learning_step", "expert_choice", "evaluate_map", "automated_session"]
 
 
 def learning_step(
@@ -78,3 +78,33 @@ def evaluate_map(
     """Returns of ``config.eval_episodes`` episodes of the MAP policy -> ``(eval_episodes,)``."""
     rng = session_rng(seed, n_answers, "evaluate")
     return episode_returns(domain, posterior.map_theta, config.eval_episodes, rng)[0]
+
+
+def automated_session(
+    domain: Domain,
+    config: LearnerConfig,
+    selector: str,
+    seed: int,
+    max_queries: int,
+    expert: AutomatedExpert,
+) -> Iterator[tuple[int, Posterior, Query | None, str | None]]:
+    """A whole session answered by ``expert``, step by step, in memory.
+
+    Yields ``(n, posterior n, query n, the expert's answer to it)`` for n = 0 .. max_queries;
+    the last item has no query and no answer. The same steps, answer for answer, as the web
+    service and ``tpq run`` take for this seed.
+    """
+    queries: list[Query] = []
+    choices: list[str] = []
+    posterior: Posterior | None = None
+    for n in range(max_queries + 1):
+        posterior, query = learning_step(domain, config, selector, seed, queries, choices,
+                                         posterior, max_queries)
+        if query is None:
+            yield n, posterior, None, None
+            return
+        choice = expert_choice(expert, query, seed, n)
+        yield n, posterior, query, choice
+        queries.append(query)
+        choices.append(choice)
+
