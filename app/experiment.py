@@ -23,7 +23,7 @@ import io
 import json
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -66,8 +66,8 @@ def eval_points(n_queries: int, every: int) -> list[int]:
     return pts if pts[-1] == n_queries else pts + [n_queries]
 
 
-def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec,
-             on_query: Callable[[], None] | None = None) -> list[tuple[int, float]]:
+def run_task(domain_name: str, selector: str, run: int,
+             spec: ExperimentSpec) -> list[tuple[int, float]]:
     """One learning run; returns ``(n_queries, mean MAP return)`` at every evaluation point.
 
     The MAP policies of all evaluation points are evaluated together in one batch of
@@ -80,12 +80,10 @@ def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec,
     seed = spec.seed + run
     points = set(eval_points(spec.n_queries, spec.eval_every))
     maps = []
-    for n, posterior, query, _ in automated_session(domain, config, selector, seed,
-                                                     spec.n_queries, expert):
+    for n, posterior, _, _ in automated_session(domain, config, selector, seed,
+                                                 spec.n_queries, expert):
         if n in points:
             maps.append((n, posterior.map_theta))
-        if query is not None and on_query is not None:
-            on_query()
     thetas = np.stack([t for _, t in maps])
     returns = episode_returns(domain, thetas, config.eval_episodes,
                               session_rng(seed, spec.n_queries, "evaluate"))
