@@ -10,6 +10,7 @@ bit-identical results in any process.
 from __future__ import annotations
 
 import multiprocessing
+import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from functools import cache
@@ -19,9 +20,9 @@ import numpy as np
 
 from core.domains import Domain, get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
-from core.protocol import evaluate_map, expert_choice, learning_step
+from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
-__all__ = ["Compute", "step", "answer", "evaluate"]
+__all__ = ["Compute", "step", "provisional", "answer", "evaluate"]
 
 T = TypeVar("T")
 
@@ -40,6 +41,15 @@ def step(
                          max_queries)
 
 
+def provisional(
+    domain: str, config: LearnerConfig, selector: str, seed: int, base: Posterior,
+    queries: Sequence[Query], choices: Sequence[str], known: Sequence[np.ndarray] = (),
+) -> tuple[Posterior, Query, list[np.ndarray]]:
+    """:func:`core.protocol.provisional_query` for the domain called ``domain``."""
+    return provisional_query(_domain(domain), config, selector, seed, base, queries, choices,
+                             known)
+
+
 def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
     """The automated expert's answer to query ``index``."""
     return expert_choice(AutomatedExpert(_domain(domain), config, noise), query, seed, index)
@@ -50,8 +60,18 @@ def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int
     return evaluate_map(_domain(domain), config, posterior, seed, n)
 
 
-def _warm_up() -> None:
+#: niceness added to worker processes: their resamples are throughput work, while the server
+#: process answers requests and poses provisional queries, which a person waits for
+WORKER_NICENESS = 10
+
+
+def _init_worker() -> None:
+    os.nice(WORKER_NICENESS)
     import core.learner  # noqa: F401  (imports numpy/scipy before the first real task)
+
+
+def _ready() -> None:
+    pass
 
 
 class Compute:
@@ -62,11 +82,12 @@ class Compute:
             raise ValueError(f"compute workers must be >= 0, got {workers}")
         # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
         self._pool = (
-            ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                initializer=_init_worker)
             if workers else None
         )
         if self._pool is not None:
-            for f in [self._pool.submit(_warm_up) for _ in range(workers)]:
+            for f in [self._pool.submit(_ready) for _ in range(workers)]:
                 f.result()
 
     def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:

@@ -21,6 +21,7 @@ __all__ = [
     "AnswerPublic",
     "PolicyPublic",
     "SnapshotPublic",
+    "Provisional",
     "QueryExport",
     "ExportPublic",
     "Preparing",
@@ -203,9 +204,20 @@ class SnapshotPublic(BaseModel):
     posterior: dict[str, Any] | None = None
 
 
+class Provisional(BaseModel):
+    """A query posed before the sampler had taken in every answer: selected from posterior
+    ``base_answers`` reweighted by the answers since (importance resampling)."""
+
+    base_answers: int
+    #: effective number of distinct draws left by the reweighting (1 … number of draws)
+    weight_ess: float
+
+
 class QueryExport(QueryPublic):
     #: ``(2, A, F)``: the policies that made trajectories A and B
     thetas: list[list[list[float]]]
+    #: ``null``: selected from the posterior after all earlier answers
+    provisional: Provisional | None = None
     answer: AnswerPublic | None
 
 

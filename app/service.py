@@ -1,27 +1,30 @@
 """The learning loop behind the REST API and ``tpq run``.
 
-Requests only read and write rows; every posterior resample and query selection runs in one
-background learner thread, never inside a request. It takes tasks from a priority queue:
+Requests only read and write rows; every posterior resample and query selection runs in the
+background, never inside a request. One learner thread takes tasks from a priority queue and
+never waits for a resample: each runs as a future (in a worker process with ``compute_workers``)
+whose completion queues the session's next ``advance``.
 
-0. ``advance`` a human's session: after an answer is committed, write posterior n and query n
-   (or finish). If the answer matches a speculation (below) this is a copy from memory, so the
-   next query is in the database milliseconds after the answer's 200.
-1. ``speculate``: while query n is shown, compute posterior n+1 and query n+1 for both answers
-   "A" and "B". Every random stream is derived from (seed, step, purpose) by
-   :func:`core.seeding.session_rng`, so a speculation is bit-identical to computing after the
-   answer. "equal" and "skip" are computed after the answer.
+0. ``advance`` a human's session: after an answer, write posterior n and query n once the
+   resample is done, or, if it is not, a provisional query n at once
+   (:func:`core.protocol.provisional_query`: the newest posterior's draws reweighted by the
+   answers since; milliseconds, computed in this thread). Posterior n follows when its resample
+   finishes; a speculation (below) that matches the answer is that resample, started early.
+1. ``speculate``: while query n is shown, prepare both answers "A" and "B": the provisional
+   query n+1 for each, and posterior n+1 with query n+1 in the workers. Every random stream is
+   derived from (seed, step, purpose) by :func:`core.seeding.session_rng`, so a speculation is
+   bit-identical to computing after the answer. "equal" and "skip" are computed after the answer.
 2. ``advance`` an automated session: the automated expert answers, then the next step runs;
-   one step per task, so automated sessions never hold up a person.
+   automated sessions never get provisional queries, so they match ``tpq experiment`` exactly.
 
 A second thread, the evaluator, estimates the MAP policy's return after each step, so that this
-never stands between an answer and the next query. The numerical work itself runs through
-:class:`app.compute.Compute`: inline, or in worker processes (``compute_workers``), where it
-leaves the interpreter lock to the request threads and both speculative branches run at once.
+never stands between an answer and the next query. Worker processes run at a lower CPU priority
+than the server process, which serves requests and poses provisional queries.
 
-The database alone defines where a session stands (n answers; posterior n and query n are
-written in one transaction), so at start-up :meth:`Service.start` re-queues every active session
-and the worker recomputes exactly the pending step. Transactions are owned here: the
-:mod:`db.crud` helpers never commit, and no transaction stays open during a computation.
+The database alone defines where a session stands (n answers, the posteriors written so far, the
+queries posed), so at start-up :meth:`Service.start` re-queues every active session and the worker
+recomputes exactly what is missing. Transactions are owned here: the :mod:`db.crud` helpers never
+commit, and no transaction stays open during a computation.
 """
 
 from __future__ import annotations
@@ -215,6 +218,10 @@ class Service:
         self._queued: set[tuple[Any, ...]] = set()
         # (session id, n answers, last choice) -> future (posterior n, query n | None)
         self._speculated: dict[tuple[str, int, str], Future[tuple[Posterior, Query | None]]] = {}
+        # the same key -> (m, posterior m reweighted by the answers since, provisional query n)
+        self._provisional: dict[tuple[str, int, str], tuple[int, Posterior, Query]] = {}
+        # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
+        self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
         self._specs: dict[str, _Spec] = {}
         self._changed = threading.Condition()
         self._generation = 0  # bumped after every worker write, under ``_changed``
@@ -408,6 +415,7 @@ class Service:
             QueryExport(
                 **query_public(q).model_dump(),
                 thetas=q.thetas,
+                provisional=q.provisional,
                 answer=answer_public(q, q.response) if q.response is not None else None,
             )
             for q in crud.list_queries(db, row.id)
@@ -524,50 +532,133 @@ class Service:
             return row, [q for q, _ in history], [r.choice for _, r in history], pending, snapshot
 
     def _advance(self, session_id: str) -> None:
+        """Move the session one step on from where the database says it stands."""
         state = self._load(session_id)
         if state is None:
             return
         row, answered, choices, pending, snapshot = state
         spec = self._spec(row)
         n = len(choices)
-        if pending is not None:  # query n is waiting for its answer
+        if snapshot is None or snapshot.n_answers < n:  # posterior n is not written yet
+            self._catch_up(row, spec, answered, choices, pending, snapshot)
+        elif pending is not None:  # query n is waiting for its answer
             if spec.expert_noise is not None:
                 self._expert_answers(row, spec, pending)
             else:
                 for choice in ("A", "B"):
                     self._put(P_SPECULATE, ("speculate", session_id, n, choice))
+
+    def _catch_up(
+        self, row: SessionRow, spec: _Spec, answered: list[QueryRow], choices: list[str],
+        pending: QueryRow | None, snapshot: SnapshotRow | None,
+    ) -> None:
+        """Posterior n is missing: write the newest finished resample, or start one.
+
+        The learner thread never waits for a resample: each runs as a future whose completion
+        queues another ``advance``. A person who answers before it finishes gets a provisional
+        query at once (:func:`core.protocol.provisional_query`); posterior n, and the queries
+        after it, follow from the sampler as usual.
+        """
+        sid, n = row.id, len(choices)
+        m = snapshot.n_answers if snapshot is not None else -1
+        futures = {k: self._speculated.get(self._step_key(sid, k, choices)) for k in range(m + 1, n + 1)}
+        for k in sorted((k for k, f in futures.items() if f is not None and f.done()), reverse=True):
+            future = futures[k]
+            assert future is not None
+            if future.exception() is not None:  # pure and deterministic: computing again fails too
+                exc = future.exception()
+                del self._speculated[self._step_key(sid, k, choices)]
+                raise RuntimeError(f"resampling after {k} answers failed: {exc}") from exc
+            posterior, query = future.result()
+            with self.sessionmaker.begin() as db:
+                self._write_posterior(db, sid, k, posterior)
+                if k == n:
+                    self._write_query(db, sid, n, query)
+            self._forget(sid, k)
+            self._notify()
+            self._put(P_EVALUATE, ("evaluate", sid, k))
+            self._schedule_advance(sid, row.expert)
             return
-        if snapshot is not None and snapshot.n_answers >= n:  # step n is written already
-            return
-        assert self._compute is not None
-        speculation = self._speculated.pop((session_id, n, choices[-1]), None) if n else None
-        result = None
-        if speculation is not None:
-            try:
-                result = speculation.result()
-            except Exception:  # computed again below, where a failure fails the session
-                log.exception("speculation for session %s step %d failed", session_id, n)
-        if result is None:
+        if not any(f is not None for f in futures.values()):  # nothing running: start posterior n
             previous = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
-            result = self._compute.submit(
-                compute.step, spec.domain, spec.config, spec.selector, spec.seed,
-                [_query_of(q) for q in answered], choices, previous, spec.max_queries,
-            ).result()
-        for stale in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
-            del self._speculated[stale]
-        posterior, query = result
-        with self.sessionmaker.begin() as db:
-            self._write_step(db, session_id, n, posterior, query)
-        self._notify()
-        self._put(P_EVALUATE, ("evaluate", session_id, n))
-        if query is not None:
-            self._schedule_advance(session_id, row.expert)
+            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, previous).done():
+                return  # computed in this thread (no compute workers): the next advance writes it
+        if spec.expert_noise is not None:
+            return
+        if pending is not None:  # a provisional query n is shown: prepare provisional n+1
+            for choice in ("A", "B"):
+                self._put(P_SPECULATE, ("speculate", sid, n, choice))
+        elif 0 < n < spec.max_queries:
+            assert snapshot is not None
+            base = Posterior.from_dict(snapshot.posterior)
+            cached = self._provisional.pop(self._step_key(sid, n, choices), None)
+            if cached is None or cached[0] != m:
+                cached = (m, *self._provisional_query(spec, sid, base, answered[m:], choices[m:],
+                                                      given=n - m))
+            _, reweighted, query = cached
+            with self.sessionmaker.begin() as db:
+                self._write_query(db, sid, n, query, provisional={
+                    "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
+                })
+            self._notify()
+            self._schedule_advance(sid, row.expert)
 
     @staticmethod
-    def _write_step(
-        db: Session, session_id: str, n: int, posterior: Posterior, query: Query | None
-    ) -> None:
-        """Posterior n and query n (or the end of the session) in the caller's transaction."""
+    def _step_key(session_id: str, n: int, choices: list[str]) -> tuple[str, int, str]:
+        """Key of the resample after n answers whose last one is ``choices[n - 1]``."""
+        return session_id, n, choices[n - 1] if n else ""
+
+    def _submit_step(
+        self, row: SessionRow, spec: _Spec, queries: list[Query], choices: list[str],
+        previous: Posterior | None,
+    ) -> Future[tuple[Posterior, Query | None]]:
+        """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``."""
+        key = self._step_key(row.id, len(choices), choices)
+        if key in self._speculated:
+            return self._speculated[key]
+        while len(self._speculated) >= MAX_SPECULATED:  # abandoned sessions: drop the oldest
+            del self._speculated[next(iter(self._speculated))]
+        assert self._compute is not None
+        future = self._compute.submit(
+            compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
+            previous, spec.max_queries,
+        )
+        self._speculated[key] = future
+        sid, expert = row.id, row.expert
+        future.add_done_callback(lambda _: self._schedule_advance(sid, expert))
+        return future
+
+    def _provisional_query(
+        self, spec: _Spec, session_id: str, base: Posterior, queries: list[QueryRow],
+        choices: list[str], given: int,
+    ) -> tuple[Posterior, Query]:
+        """Computed here in the learner thread: milliseconds, and the compute workers are busy.
+
+        The first ``given`` choices are the person's (the rest are speculative); their
+        log-likelihoods under ``base``'s draws are kept, so each answer is weighed once.
+        """
+        key = (session_id, int(base.diagnostics.get("n_answers", 0)))
+        known = self._log_liks.get(key, [])
+        reweighted, query, log_liks = compute.provisional(
+            spec.domain, spec.config, spec.selector, spec.seed, base,
+            [_query_of(q) for q in queries], choices, known[:given],
+        )
+        if given > len(known):
+            while len(self._log_liks) >= MAX_SPECULATED:
+                del self._log_liks[next(iter(self._log_liks))]
+            self._log_liks[key] = log_liks[:given]
+        return reweighted, query
+
+    def _forget(self, session_id: str, n: int) -> None:
+        """Drop what was prepared for steps up to n, and weights of draws older than posterior n."""
+        for cache in (self._speculated, self._provisional):
+            for stale in [k for k in cache if k[0] == session_id and k[1] <= n]:
+                del cache[stale]
+        for stale in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
+            del self._log_liks[stale]
+
+    @staticmethod
+    def _write_posterior(db: Session, session_id: str, n: int, posterior: Posterior) -> None:
         diag = posterior.diagnostics
         crud.add_snapshot(
             db, session_id, n,
@@ -577,24 +668,35 @@ class Service:
             seconds=_float(diag.get("seconds", 0.0)),
             posterior=posterior.to_dict(),
         )
-        if query is not None:
-            crud.add_query(
-                db, session_id, n,
-                start_state=query.start.tolist(), states=query.states.tolist(),
-                actions=query.actions.tolist(), thetas=query.thetas.tolist(),
-            )
-        else:
+
+    @staticmethod
+    def _write_query(
+        db: Session, session_id: str, n: int, query: Query | None,
+        provisional: dict[str, Any] | None = None,
+    ) -> None:
+        """Query n, unless it exists already; ``None`` ends the session."""
+        if query is None:
             row = crud.get_session(db, session_id)
             assert row is not None
             row.status, row.finished_at = "finished", datetime.now(UTC)
+            return
+        latest = crud.latest_query(db, session_id)
+        if latest is not None and latest.index >= n:  # posed provisionally before the resample
+            return
+        crud.add_query(
+            db, session_id, n,
+            start_state=query.start.tolist(), states=query.states.tolist(),
+            actions=query.actions.tolist(), thetas=query.thetas.tolist(), provisional=provisional,
+        )
 
     def _expert_answers(self, row: SessionRow, spec: _Spec, pending: QueryRow) -> None:
-        assert spec.expert_noise is not None and self._compute is not None
+        """The automated expert's answer, computed here: a few rollouts, never queued behind a
+        resample in the compute workers."""
+        assert spec.expert_noise is not None
         t0 = time.perf_counter()
-        choice = self._compute.submit(
-            compute.answer, spec.domain, spec.config, spec.expert_noise, _query_of(pending),
-            spec.seed, pending.index,
-        ).result()
+        choice = compute.answer(
+            spec.domain, spec.config, spec.expert_noise, _query_of(pending), spec.seed, pending.index
+        )
         ms = int(round(1000 * (time.perf_counter() - t0)))
         with self.sessionmaker.begin() as db:
             query = crud.get_query(db, row.id, pending.id)
@@ -604,26 +706,27 @@ class Service:
         self._schedule_advance(row.id, row.expert)
 
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
-        """Start computing posterior n+1 and query n+1 as if query n were answered ``choice``
-        (in a worker process this returns at once and the other branch starts alongside)."""
-        key = (session_id, n + 1, choice)
-        if key in self._speculated:
-            return
+        """Prepare step n+1 as if query n were answered ``choice``: a provisional query n+1 at
+        once, and (once posterior n exists) posterior n+1 and query n+1 in a compute worker."""
         state = self._load(session_id)
         if state is None:
             return
         row, answered, choices, pending, snapshot = state
-        if pending is None or pending.index != n or snapshot is None or snapshot.n_answers != n:
+        if pending is None or pending.index != n or snapshot is None:
             return  # answered meanwhile: the advance computes it
         spec = self._spec(row)
-        while len(self._speculated) >= MAX_SPECULATED:  # abandoned sessions: drop the oldest
-            del self._speculated[next(iter(self._speculated))]
-        assert self._compute is not None
-        self._speculated[key] = self._compute.submit(
-            compute.step, spec.domain, spec.config, spec.selector, spec.seed,
-            [_query_of(q) for q in answered] + [_query_of(pending)], [*choices, choice],
-            Posterior.from_dict(snapshot.posterior), spec.max_queries,
-        )
+        queries, after = [*answered, pending], [*choices, choice]
+        if snapshot.n_answers == n:
+            self._submit_step(row, spec, [_query_of(q) for q in queries], after,
+                              Posterior.from_dict(snapshot.posterior))
+        key, m = self._step_key(session_id, n + 1, after), snapshot.n_answers
+        cached = self._provisional.get(key)
+        if n + 1 < spec.max_queries and (cached is None or cached[0] != m):
+            while len(self._provisional) >= MAX_SPECULATED:
+                del self._provisional[next(iter(self._provisional))]
+            base = Posterior.from_dict(snapshot.posterior)
+            self._provisional[key] = (m, *self._provisional_query(
+                spec, session_id, base, queries[m:], after[m:], given=n - m))
 
     def _evaluate(self, session_id: str, n: int) -> None:
         with self.reader() as db:

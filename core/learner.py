@@ -11,7 +11,12 @@ import numpy as np
 from core.domains.base import Domain
 from core.expert import NOISE_PRESETS, AutomatedExpert
 from core.model import LearnerConfig, Posterior, Query
-from core.posterior import prior_posterior, update_posterior
+from core.posterior import (
+    answer_log_likelihood,
+    prior_posterior,
+    reweight_posterior,
+    update_posterior,
+)
 from core.selectors import SELECTOR_NAMES, make_selector
 
 __all__ = [
@@ -19,10 +24,12 @@ __all__ = [
     "NOISE_PRESETS",
     "SELECTOR_NAMES",
     "AutomatedExpert",
+    "answer_log_likelihood",
     "LearnerConfig",
     "Posterior",
     "Query",
     "prior_posterior",
+    "reweight_posterior",
     "select_query",
     "update_posterior",
 ]

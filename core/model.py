@@ -47,6 +47,9 @@ class LearnerConfig:
     #: posterior samples and rollouts per sample for EBC's P(y|q,θ)
     ebc_samples: int = 32
     ebc_rollouts: int = 4
+    #: rollouts per draw and query that weight the draws by answers the sampler has not seen yet
+    #: (:func:`core.posterior.reweight_posterior`, the stand-in while a resample runs)
+    reweight_rollouts: int = 8
     # ---- automated expert
     expert_rollouts: int = 64
     #: episodes for the MAP policy's estimated return
@@ -67,7 +70,7 @@ class LearnerConfig:
         if domain.K >= 100:
             base = dict(n_chains=8, n_references=4, n_rollouts_per_reference=2,
                         n_leapfrog=6, ebc_samples=16, ebc_rollouts=2, qbd_rollouts=4,
-                        expert_rollouts=16, eval_episodes=8)
+                        expert_rollouts=16, eval_episodes=8, reweight_rollouts=2)
         base.update(overrides)
         return cls(**base)
 

@@ -22,10 +22,17 @@ import numpy as np
 
 from core.domains.base import Domain
 from core.hmc import regularised_covariance, sample
-from core.likelihood import ISLikelihood, choice_targets, log_prior
+from core.likelihood import (
+    ISLikelihood,
+    choice_targets,
+    expected_dissimilarity,
+    log_prior,
+    probit_log_likelihood,
+)
 from core.model import LearnerConfig, Posterior, Query
 
-__all__ = ["prior_posterior", "update_posterior", "log_posterior_fn", "helmert_basis"]
+__all__ = ["prior_posterior", "update_posterior", "answer_log_likelihood", "reweight_posterior",
+           "log_posterior_fn", "helmert_basis"]
 
 
 def helmert_basis(n: int) -> np.ndarray:
@@ -137,6 +144,70 @@ def update_posterior(
             "ess": result.ess,
             "divergences": result.divergences,
             "n_answers": len(choices),
+            "warm_start": previous.diagnostics.get("n_answers", 0),
             "seconds": time.perf_counter() - t0,
+        },
+    )
+
+
+def answer_log_likelihood(
+    domain: Domain,
+    config: LearnerConfig,
+    samples: np.ndarray,
+    query: Query,
+    choice: str,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """log P(choice | query, θ_i) for every draw ``samples (M, A, F)`` -> ``(M,)``.
+
+    d(ξ, θ_i) is plain Monte Carlo over ``config.reweight_rollouts`` rollouts of θ_i from the
+    query's start; "skip" carries no data (zeros).
+    """
+    keep, y = choice_targets([choice])
+    if not len(keep):
+        return np.zeros(len(samples))
+    d = expected_dissimilarity(
+        domain, samples, query.start[None], query.states[None], query.actions[None],
+        config.reweight_rollouts, rng, config.scale(domain),
+    )  # (M, 1, 2)
+    return probit_log_likelihood((d[..., 1] - d[..., 0]) / config.sigma_r, y)[0]
+
+
+def reweight_posterior(
+    base: Posterior, log_lik: np.ndarray, n_new: int, rng: np.random.Generator
+) -> Posterior:
+    """``base``'s draws weighted by the likelihood of answers it has not seen, then resampled.
+
+    Sequential importance resampling: draw i gets weight w_i ∝ exp(``log_lik[i]``), the summed
+    :func:`answer_log_likelihood` of the ``n_new`` answers after ``base``'s, and the ``M`` draws
+    are resampled systematically to an equal-weight set of the same size ``(M, A, F)``. It costs
+    a batched rollout per answer instead of a sampler run, so a query can be posed the moment a
+    person answers while :func:`update_posterior` (which it does not replace) still runs.
+
+    ``diagnostics["weight_ess"]`` is 1/Σw_i² (1 … M): the fewer distinct draws survive, the
+    further the answers moved the posterior from ``base``. ``chain_positions``, ``step_size``
+    and ``inv_mass`` stay ``base``'s (a sampler continues from ``base``, never from these).
+    """
+    M = len(base.samples)
+    if np.shape(log_lik) != (M,):
+        raise ValueError(f"log_lik must have shape ({M},), got {np.shape(log_lik)}")
+    w = np.exp(log_lik - log_lik.max())
+    w /= w.sum()
+    positions = (rng.random() + np.arange(M)) / M
+    idx = np.minimum(np.searchsorted(np.cumsum(w), positions), M - 1)
+    n_base = int(base.diagnostics.get("n_answers", 0))
+    return Posterior(
+        samples=base.samples[idx],
+        log_post=(base.log_post + log_lik)[idx],
+        chain_positions=base.chain_positions,
+        step_size=base.step_size,
+        inv_mass=base.inv_mass,
+        diagnostics={
+            "acceptance": float("nan"),
+            "ess": float("nan"),
+            "weight_ess": float(1.0 / np.sum(w * w)),
+            "n_answers": n_base + n_new,
+            "reweighted_from": n_base,
+            "seconds": 0.0,
         },
     )

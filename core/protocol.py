@@ -6,8 +6,13 @@ Convention (``n`` = answers so far, skips included; rngs from :func:`core.seedin
 
 - posterior n: the prior draws for n = 0 (``session_rng(seed, 0, "posterior")``), else
   ``update_posterior`` on all n answers warm-started from posterior n−1
-  (``session_rng(seed, n, "posterior")``);
+  (``session_rng(seed, n, "posterior")``); the web service may warm-start from an older
+  posterior m < n−1 when a person answered several queries while the sampler ran;
 - query n (for n < max_queries): ``select_query`` on posterior n (``session_rng(seed, n, "select")``);
+  or, when a person answers faster than the sampler, a provisional query n: ``select_query`` on
+  an older posterior m reweighted by answers m..n−1 (:func:`provisional_query`; answer j's
+  likelihood with ``session_rng(seed, j, "reweight")``, resampling and selection with the same
+  ``"select"`` stream);
 - the automated expert's answer to query n: ``session_rng(seed, n, "expert")``;
 - the MAP policy's estimated return after n answers: ``session_rng(seed, n, "evaluate")``.
 """
@@ -24,14 +29,17 @@ from core.learner import (
     LearnerConfig,
     Posterior,
     Query,
+    answer_log_likelihood,
     prior_posterior,
+    reweight_posterior,
     select_query,
     update_posterior,
 )
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
-__all__ = ["learning_step", "expert_choice", "evaluate_map", "automated_session"]
+__all__ = ["learning_step", "provisional_query", "expert_choice", "evaluate_map",
+           "automated_session"]
 
 
 def learning_step(
@@ -46,8 +54,8 @@ def learning_step(
 ) -> tuple[Posterior, Query | None]:
     """Posterior n and query n (``None`` once n == ``max_queries``), n = ``len(choices)``.
 
-    ``previous`` is posterior n−1 (``None`` for n = 0); ``queries``/``choices`` are the n
-    answered queries and their answers in order.
+    ``previous`` is posterior n−1, or any older posterior to warm-start from (``None`` for
+    n = 0); ``queries``/``choices`` are the n answered queries and their answers in order.
     """
     n = len(choices)
     if len(queries) != n or (previous is None) != (n == 0) or n > max_queries:
@@ -65,6 +73,42 @@ def learning_step(
     if n == max_queries:
         return posterior, None
     return posterior, select_query(domain, config, selector, posterior, session_rng(seed, n, "select"))
+
+
+def provisional_query(
+    domain: Domain,
+    config: LearnerConfig,
+    selector: str,
+    seed: int,
+    base: Posterior,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    known: Sequence[np.ndarray] = (),
+) -> tuple[Posterior, Query, list[np.ndarray]]:
+    """Query n chosen at once from posterior m (``base``) reweighted by the n − m answers since.
+
+    ``queries``/``choices`` are the n − m answered queries after ``base``'s (answer j's
+    likelihood uses ``session_rng(seed, j, "reweight")``, so it is the same whichever later
+    query needs it). ``known``: log-likelihoods ``(M,)`` of the first answers, returned by an
+    earlier call with the same ``base``; they are not computed again. Returns the reweighted
+    draws, the query ``selector`` picks from them (``session_rng(seed, n, "select")``), and the
+    n − m log-likelihoods. Milliseconds where :func:`learning_step` takes a sampler run.
+    """
+    m = int(base.diagnostics.get("n_answers", 0))
+    n = m + len(choices)
+    if not choices or len(queries) != len(choices) or len(known) > len(choices):
+        raise ValueError(
+            f"a provisional query needs answers after its base posterior: {len(queries)} queries, "
+            f"{len(choices)} choices, {len(known)} known likelihoods"
+        )
+    log_liks = list(known) + [
+        answer_log_likelihood(domain, config, base.samples, queries[j], choices[j],
+                              session_rng(seed, m + j, "reweight"))
+        for j in range(len(known), len(choices))
+    ]
+    rng = session_rng(seed, n, "select")
+    reweighted = reweight_posterior(base, np.sum(log_liks, axis=0), len(choices), rng)
+    return reweighted, select_query(domain, config, selector, reweighted, rng), log_liks
 
 
 def expert_choice(expert: AutomatedExpert, query: Query, seed: int, index: int) -> str:

@@ -15,7 +15,7 @@ import numpy as np
 
 __all__ = ["PURPOSES", "session_rng"]
 
-PURPOSES = ("posterior", "select", "expert", "evaluate", "replay")
+PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay")
 
 
 def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:

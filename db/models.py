@@ -104,6 +104,9 @@ class QueryRow(Base):
 
     - ``start_state``: ``(S,)``; ``states``: ``(2, K+1, S)``; ``actions``: ``(2, K)`` int, ``-1``
       after a terminal state; ``thetas``: ``(2, A, F)``. Row 0 is trajectory A, row 1 is B.
+    - ``provisional``: ``None`` when the query was selected from posterior ``index``; else
+      ``{"base_answers": m, "weight_ess": e}``: it was selected from posterior m reweighted by the
+      answers since (the person answered before the sampler had finished).
     """
 
     __tablename__ = "queries"
@@ -116,6 +119,7 @@ class QueryRow(Base):
     states: Mapped[list[Any]]
     actions: Mapped[list[Any]]
     thetas: Mapped[list[Any]]
+    provisional: Mapped[dict[str, Any] | None] = mapped_column(default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     session: Mapped[SessionRow] = relationship(back_populates="queries")

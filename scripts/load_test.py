@@ -1,6 +1,7 @@
 """Load test: N simulated experts on N human-expert sessions against one ``tpq serve`` on loopback.
 
-    python scripts/load_test.py [--experts 20] [--duration 60] [--workers 2] [--out bench/results]
+    python scripts/load_test.py [--experts 20] [--duration 60] [--workers 2] [--domain mountain_car]
+                                [--selector qbd] [--out bench/results] [--name load]
 
 Starts ``tpq serve`` on a free 127.0.0.1 port over a fresh SQLite file, creates one session per
 expert (Mountain Car, QBD, small learner settings: ``--settings``), and lets every expert answer
@@ -14,9 +15,11 @@ Measured, over all experts:
 - latency of the answer call (``POST .../answer`` until its 200);
 - next-query readiness: from an answer's 200 until ``GET /query`` returns the next query (the
   time a person would wait; its resolution is the poll interval);
-- lost answers: every 200 is compared with the session's export (admin token) after the run.
+- lost answers: every 200 is compared with the session's export (admin token) after the run;
+- how many queries were provisional (posed from reweighted draws because the answer came before
+  the sampler had finished, see ``app/service.py``).
 
-The result is printed and written to ``<out>/load.json``. Bounded in count and time: the run
+The result is printed and written to ``<out>/<name>.json``. Bounded in count and time: the run
 stops by itself, and the server is stopped (SIGTERM, then SIGKILL) whatever happens.
 """
 
@@ -42,6 +45,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from core.domains import DOMAIN_NAMES  # noqa: E402
+from core.selectors import SELECTOR_NAMES  # noqa: E402
 from tests.server_support import Server  # noqa: E402  (the same server harness as the fault tests)
 
 API = "/api/v1/sessions"
@@ -120,7 +125,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         server.start()
         with httpx.Client(base_url=server.url, timeout=30.0) as c:
             for e in experts:
-                r = c.post(API, json={"domain": "mountain_car", "selector": args.selector,
+                r = c.post(API, json={"domain": args.domain, "selector": args.selector,
                                       "expert": "human", "seed": args.seed + e.index,
                                       "max_queries": 10_000, "settings": settings})
                 r.raise_for_status()
@@ -142,7 +147,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         elapsed = time.monotonic() - t_start
         stuck = sum(t.is_alive() for t in threads)
         # lost answers: every acknowledged answer must be in the export, as acknowledged
-        lost = extra = 0
+        lost = extra = provisional = 0
         with httpx.Client(base_url=server.url, timeout=60.0,
                           headers={"Authorization": f"Bearer {admin}"}) as c:
             for e in experts:
@@ -152,6 +157,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                           if q["answer"] is not None}
                 lost += sum(stored.get(qid) != ch for qid, ch in e.acked.items())
                 extra += len(set(stored) - set(e.acked))
+                provisional += sum(q["provisional"] is not None for q in export.json()["queries"])
     finally:
         server.stop()
     answers = sum(len(e.acked) for e in experts)
@@ -163,7 +169,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "duration_s": round(elapsed, 2),
         "server": {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
                    "database": "sqlite (fresh file)"},
-        "session": {"domain": "mountain_car", "selector": args.selector, "settings": settings},
+        "session": {"domain": args.domain, "selector": args.selector, "settings": settings},
         "poll_ms": args.poll_ms,
         "answers": answers,
         "answers_per_s": round(answers / elapsed, 2),
@@ -171,6 +177,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "answer_call": _percentiles([x for e in experts for x in e.answer_s]),
         "next_query_ready": _percentiles([x for e in experts for x in e.ready_s]),
         "first_query": _percentiles([e.first_query_s for e in experts if e.first_query_s is not None]),
+        "provisional_queries": provisional,
         "lost_answers": lost,
         "unacknowledged_stored": extra,
         "errors": [err for e in experts for err in e.errors][:20],
@@ -188,11 +195,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="seconds (default: %(default)s)")
     p.add_argument("--max-answers", type=int, default=5000, help="per expert (default: %(default)s)")
     p.add_argument("--workers", type=int, default=2, help="tpq serve --workers (default: %(default)s)")
-    p.add_argument("--selector", default="qbd")
+    p.add_argument("--domain", default="mountain_car", choices=DOMAIN_NAMES)
+    p.add_argument("--selector", default="qbd", choices=SELECTOR_NAMES)
     p.add_argument("--settings", default=json.dumps(SETTINGS), help="learner settings, JSON")
     p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results")
+    p.add_argument("--name", default="load", help="result file <out>/<name>.json (default: %(default)s)")
     args = p.parse_args(argv)
     for name in ("experts", "max_answers"):
         if getattr(args, name) < 1:
@@ -201,7 +210,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--duration must lie in (0, 3600], got {args.duration}")
     result = run(args)
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "load.json").write_text(json.dumps(result, indent=2) + "\n")
+    (args.out / f"{args.name}.json").write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return 0 if result["lost_answers"] == 0 and not result["errors"] else 1
 

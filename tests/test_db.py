@@ -48,6 +48,29 @@ def test_migrations_upgrade_an_empty_file_to_head(tmp_path):
     e.dispose()
 
 
+def test_a_database_of_the_first_schema_upgrades_with_its_queries_intact(tmp_path):
+    """A file written by revision 0001 (before queries had ``provisional``) opens after the
+    upgrade: its rows are all there, and its queries read as selected from their posterior."""
+    e = make_engine(f"sqlite:///{tmp_path / 'old.sqlite3'}")
+    upgrade(e, "0001")
+    with e.begin() as conn:
+        conn.execute(text(
+            "INSERT INTO sessions (id, domain, selector, settings, seed, expert, status, "
+            "token_hash, max_queries, created_at) VALUES ('old', 'mountain_car', 'qbd', '{}', 1, "
+            "'human', 'active', :h, 3, '2026-12-01 00:00:00')"), {"h": "0" * 64})
+        conn.execute(text(
+            "INSERT INTO queries (session_id, \"index\", start_state, states, actions, thetas, "
+            "created_at) VALUES ('old', 0, '[0.5]', '[[[0.5]], [[0.25]]]', '[[], []]', "
+            "'[[[1.0]], [[2.0]]]', '2026-12-01 00:00:01')"))
+    upgrade(e)
+    assert current_revision(e) == head_revision()
+    with make_sessionmaker(e)() as db:
+        (q,) = crud.list_queries(db, "old")
+        assert q.states == [[[0.5]], [[0.25]]] and q.thetas == [[[1.0]], [[2.0]]]
+        assert q.provisional is None
+    e.dispose()
+
+
 def test_upgrade_again_keeps_the_data(engine):
     Session = make_sessionmaker(engine)
     with Session.begin() as db:

@@ -6,10 +6,13 @@ from core.learner import (
     AutomatedExpert,
     LearnerConfig,
     Posterior,
+    answer_log_likelihood,
     prior_posterior,
+    reweight_posterior,
     select_query,
     update_posterior,
 )
+from core.protocol import provisional_query
 from core.seeding import session_rng
 from tests.tiny_domain import LineWalk, exact_log_likelihood
 
@@ -112,3 +115,53 @@ def test_update_refuses_misaligned_answers():
     with pytest.raises(ValueError, match="2 queries but 1 choices"):
         update_posterior(DOM, cfg, qs, cs[:1], prior_posterior(DOM, cfg, np.random.default_rng()),
                          np.random.default_rng())
+
+
+def test_answer_log_likelihood_matches_exact_enumeration():
+    qs, cs = _data(3)
+    cfg = LearnerConfig(reweight_rollouts=80_000)
+    thetas = np.sqrt(2.0) * np.random.default_rng(7).standard_normal((5, 2, 2))
+    for q, c in zip(qs, cs, strict=True):
+        y = np.array([1.0 if c == "A" else 0.0])
+        exact = exact_log_likelihood(DOM, thetas, [q], y)
+        est = answer_log_likelihood(DOM, cfg, thetas, q, c, np.random.default_rng(8))
+        # compared as probabilities (far in the tail log Φ(z) ≈ −z²/2 magnifies any error):
+        # sd(f) ≈ 5 gives z an MC sd of about 2·5/√80000 ≈ 0.035, so P an sd below 0.015
+        np.testing.assert_allclose(np.exp(est), np.exp(exact), atol=0.05)
+    assert np.array_equal(answer_log_likelihood(DOM, cfg, thetas, qs[0], "skip",
+                                                np.random.default_rng()), np.zeros(5))
+
+
+def test_reweighting_resamples_each_draw_in_proportion_to_its_weight():
+    """Systematic resampling keeps draw i floor(M w_i) or ceil(M w_i) times, and the weights'
+    ESS is 1/Σw²; no data leaves every draw once."""
+    cfg = LearnerConfig(n_chains=10, n_samples=30)
+    base = prior_posterior(DOM, cfg, np.random.default_rng(1))
+    M = len(base.samples)
+    log_lik = np.random.default_rng(2).normal(0.0, 1.5, M)
+    out = reweight_posterior(base, log_lik, 2, np.random.default_rng(3))
+    w = np.exp(log_lik - log_lik.max())
+    w /= w.sum()
+    flat = base.samples.reshape(M, -1)
+    counts = np.array([np.all(out.samples.reshape(M, -1) == row, axis=1).sum() for row in flat])
+    assert counts.sum() == M
+    assert np.all((counts == np.floor(M * w)) | (counts == np.ceil(M * w)))
+    assert out.diagnostics["weight_ess"] == pytest.approx(1.0 / np.sum(w * w))
+    assert out.diagnostics["n_answers"] == 2 and out.diagnostics["reweighted_from"] == 0
+    same = reweight_posterior(base, np.zeros(M), 1, np.random.default_rng(4))
+    np.testing.assert_array_equal(same.samples, base.samples)
+    assert same.diagnostics["weight_ess"] == pytest.approx(M)
+
+
+def test_provisional_query_reuses_known_likelihoods_exactly():
+    qs, cs = _data(4)
+    cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=4)
+    base = prior_posterior(DOM, cfg, np.random.default_rng(5))
+    post, query, log_liks = provisional_query(DOM, cfg, "qbd", 3, base, qs, cs)
+    assert len(log_liks) == 4 and post.diagnostics["n_answers"] == 4
+    again, query2, log_liks2 = provisional_query(DOM, cfg, "qbd", 3, base, qs, cs, log_liks[:3])
+    np.testing.assert_array_equal(again.samples, post.samples)
+    np.testing.assert_array_equal(query2.states, query.states)
+    np.testing.assert_array_equal(log_liks2[3], log_liks[3])
+    with pytest.raises(ValueError, match="answers after its base"):
+        provisional_query(DOM, cfg, "qbd", 3, base, [], [])
