@@ -22,7 +22,7 @@ from core.domains import Domain, get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
-__all__ = ["Compute", "step", "provisional", "answer", "evaluate"]
+__all__ = ["Compute", "step", "provisional", "answer", "evaluate", "references"]
 
 T = TypeVar("T")
 
@@ -63,6 +63,14 @@ def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int
 #: niceness added to worker processes: their resamples are throughput work, while the server
 #: process answers requests and poses provisional queries, which a person waits for
 WORKER_NICENESS = 10
+
+
+def references(domain: str) -> dict[str, float]:
+    """Mean returns of the domain's target policy and of uniform random (``tpq experiment``'s
+    ``reference.json`` for seed 0): ``{"target", "uniform", "episodes"}``."""
+    from app.experiment import reference_returns
+
+    return reference_returns(domain, 0)
 
 
 def _init_worker() -> None:

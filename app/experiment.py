@@ -32,7 +32,7 @@ import numpy as np
 
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig
-from core.protocol import automated_session
+from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
@@ -92,11 +92,9 @@ def run_task(domain_name: str, selector: str, run: int,
 
 def reference_returns(domain_name: str, seed: int) -> dict[str, float]:
     """Mean returns of the target policy and of the uniform-random policy (θ = 0)."""
-    domain = get_domain(domain_name)
     n = REFERENCE_EPISODES.get(domain_name, DEFAULT_REFERENCE_EPISODES)
-    thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
-    r = episode_returns(domain, thetas, n, session_rng(seed, 0, "evaluate")).mean(axis=1)
-    return {"target": float(r[0]), "uniform": float(r[1]), "episodes": n}
+    r = target_and_uniform_returns(get_domain(domain_name), n, session_rng(seed, 0, "evaluate"))
+    return {"target": float(r[0].mean()), "uniform": float(r[1].mean()), "episodes": n}
 
 
 def _write_atomic(path: Path, text: str) -> None:

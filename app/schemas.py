@@ -20,6 +20,7 @@ __all__ = [
     "AnswerCreate",
     "AnswerPublic",
     "PolicyPublic",
+    "ReferenceReturns",
     "SnapshotPublic",
     "Provisional",
     "QueryExport",
@@ -176,6 +177,15 @@ class Diagnostics(BaseModel):
     n_answers: int
 
 
+class ReferenceReturns(BaseModel):
+    """The two ends of the scale a return is read on: the domain's built-in target policy and
+    a uniformly random one, each averaged over ``episodes`` episodes from P0."""
+
+    target: float
+    uniform: float
+    episodes: int
+
+
 class PolicyPublic(BaseModel):
     session_id: str
     domain: str
@@ -188,6 +198,8 @@ class PolicyPublic(BaseModel):
     estimated_return: float | None
     return_std: float | None
     eval_episodes: int
+    #: ``null`` until estimated (once per domain and server, after the first evaluation)
+    reference_returns: ReferenceReturns | None = None
     diagnostics: Diagnostics
 
 

@@ -223,6 +223,8 @@ class Service:
         # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
         self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
         self._specs: dict[str, _Spec] = {}
+        #: domain -> mean returns of its target and of uniform random, filled by the evaluator
+        self._references: dict[str, dict[str, float]] = {}
         self._changed = threading.Condition()
         self._generation = 0  # bumped after every worker write, under ``_changed``
         self._threads: list[threading.Thread] = []
@@ -403,6 +405,7 @@ class Service:
             estimated_return=snap.estimated_return,
             return_std=snap.return_std,
             eval_episodes=spec.config.eval_episodes,
+            reference_returns=self._references.get(row.domain),
             diagnostics=Diagnostics(
                 acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
                 n_answers=snap.n_answers,
@@ -451,6 +454,11 @@ class Service:
                     if left <= 0:
                         return False
                     self._changed.wait(left)
+
+    @property
+    def generation(self) -> int:
+        """Bumped after every write of the learner: no change, no new query to look for."""
+        return self._generation
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) steps of a session prepared ahead of the answer."""
@@ -745,3 +753,6 @@ class Service:
             if snap is not None:
                 snap.estimated_return = float(np.mean(returns))
                 snap.return_std = float(np.std(returns))
+        if spec.domain not in self._references:  # once per domain: the scale of the plot
+            self._references[spec.domain] = self._compute.submit(
+                compute.references, spec.domain).result()

@@ -39,7 +39,7 @@ from core.rollout import episode_returns
 from core.seeding import session_rng
 
 __all__ = ["learning_step", "provisional_query", "expert_choice", "evaluate_map",
-           "automated_session"]
+           "target_and_uniform_returns", "automated_session"]
 
 
 def learning_step(
@@ -122,6 +122,16 @@ def evaluate_map(
     """Returns of ``config.eval_episodes`` episodes of the MAP policy -> ``(eval_episodes,)``."""
     rng = session_rng(seed, n_answers, "evaluate")
     return episode_returns(domain, posterior.map_theta, config.eval_episodes, rng)[0]
+
+
+def target_and_uniform_returns(
+    domain: Domain, n_episodes: int, rng: np.random.Generator
+) -> np.ndarray:
+    """Returns of the target policy θ* (row 0) and of uniform random, θ = 0 (row 1), over
+    ``n_episodes`` episodes from P0 each -> ``(2, n_episodes)``: the two ends of the scale on
+    which a learned policy's return is read."""
+    thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
+    return episode_returns(domain, thetas, n_episodes, rng)
 
 
 def automated_session(

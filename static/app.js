@@ -20,6 +20,16 @@ const TASKS = {
     "falls) and from above (the front wheel and handlebar turning). The bicycle should not fall."],
 };
 
+// what the return on the "What it has learned" plot adds up
+const RETURNS = {
+  mountain_car: "−1 for every step before the car reaches the flag, so −500 means it never got there within 500 steps",
+  cart_pole: "a penalty every step for the pole's tilt and the cart's distance from the centre, the largest once the pole has fallen",
+  acrobot: "minus the foot's distance from the target point above the pivot, every step",
+  bicycle: "a penalty every step for the lean, and a large one for falling over",
+};
+RETURNS.cart_pole_pymunk = RETURNS.cart_pole;
+RETURNS.acrobot_pymunk = RETURNS.acrobot;
+
 const state = {
   id: null, token: null, session: null, query: null, shownAt: 0,
   busy: false, pollTimer: null, spareTimer: null, spareAfter: null, learnedTimer: null,
@@ -246,7 +256,7 @@ async function refreshLearned() {
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
       .map((s) => [s.n_answers, s.estimated_return]);
     drawPlot(points, pol.data);
-    if (pol.data.estimated_return === null) retryLearned();
+    if (pol.data.estimated_return === null || !pol.data.reference_returns) retryLearned();
   } catch (err) {
     showError(err.message);
   }
@@ -258,8 +268,10 @@ function drawPlot(points, policy) {
     box.textContent = "The return of the learned policy has not been estimated yet (it is computed in the background after each answer).";
     return;
   }
-  const W = 700, H = 260, L = 70, R = 20, T = 20, B = 45;
-  const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]);
+  const W = 700, H = 260, L = 70, R = 150, T = 20, B = 45;
+  const refs = policy.reference_returns;
+  const lines = refs ? [[refs.target, "built-in target policy"], [refs.uniform, "random actions"]] : [];
+  const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]).concat(lines.map((l) => l[0]));
   const x0 = 0, x1 = Math.max(1, ...xs);
   let y0 = Math.min(...ys), y1 = Math.max(...ys);
   if (y1 - y0 < 1e-9) { y0 -= 1; y1 += 1; }
@@ -270,10 +282,13 @@ function drawPlot(points, policy) {
   const dots = points.map((p) => `<circle class="dot" r="3" cx="${sx(p[0]).toFixed(1)}" cy="${sy(p[1]).toFixed(1)}"><title>${p[0]} answers: ${p[1].toFixed(2)}</title></circle>`).join("");
   const fmt = (v) => Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(2);
   const ticks = [y0, (y0 + y1) / 2, y1].map((v) => `<text x="${L - 6}" y="${sy(v) + 4}" text-anchor="end">${fmt(v)}</text>`).join("");
+  const refLines = lines.map(([v, label]) => `<line class="ref" x1="${L}" y1="${sy(v).toFixed(1)}" x2="${W - R}" y2="${sy(v).toFixed(1)}"/>
+    <text class="ref-label" x="${W - R + 6}" y="${sy(v) + 4}">${label} (${fmt(v)})</text>`).join("");
+  const meaning = RETURNS[policy.domain] ? ` The return is ${RETURNS[policy.domain]}.` : "";
   box.innerHTML = `<svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Estimated return of the learned policy against the number of answers">
     <line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>
     <line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>
-    ${ticks}
+    ${ticks}${refLines}
     <text x="${L}" y="${H - B + 16}" text-anchor="middle">0</text>
     <text x="${sx(x1)}" y="${H - B + 16}" text-anchor="middle">${x1}</text>
     <text x="${(L + W - R) / 2}" y="${H - 8}" text-anchor="middle">answers given</text>
@@ -281,7 +296,7 @@ function drawPlot(points, policy) {
     <path class="curve" d="${path}"/>${dots}
   </svg>
   <p class="note">Higher is better: the task's own score of the learned policy, averaged over
-    ${policy.eval_episodes} runs (the learner never sees it). Latest: ${fmt(points[points.length - 1][1])}.</p>`;
+    ${policy.eval_episodes} runs (the learner never sees it). Latest: ${fmt(points[points.length - 1][1])}.${meaning}</p>`;
 }
 
 // ---- wiring -----------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
 
+from app.experiment import reference_returns
 from core.domains import get_domain
 from tests.sessions_support import (
     TINY,
@@ -234,6 +235,10 @@ def test_policy_reports_the_map_theta_and_its_return(c):
     assert p["action_names"] == list(d.action_names) and p["eval_episodes"] == TINY["eval_episodes"]
     assert -d.T <= p["estimated_return"] <= 0  # mountain car: -1 per step until the goal
     assert p["diagnostics"]["n_answers"] == 2 and 0 <= p["diagnostics"]["acceptance"] <= 1
+    # the plot's scale: tpq experiment's reference returns for seed 0, once the evaluator has them
+    p = poll(c, f"{API}/{sid}/policy", h, lambda r: r.json()["reference_returns"] is not None).json()
+    assert p["reference_returns"] == reference_returns("mountain_car", 0)
+    assert p["reference_returns"]["target"] > -200 and p["reference_returns"]["uniform"] == -500
 
 
 def test_export_holds_queries_answers_and_snapshots(c):

@@ -107,6 +107,17 @@ def test_bicycle_shows_lean_from_behind_and_handlebar_from_above() -> None:
     np.testing.assert_allclose(p["frame"].angle, np.pi / 2)  # the frame stays put: θ is relative
 
 
+def test_a_fallen_bicycle_is_drawn_lying_on_its_side() -> None:
+    omega = np.array([0.0, 0.1, 0.2, np.pi / 15 + 1e-3, -0.25])  # the last two: fallen
+    s = np.column_stack([omega, np.zeros((5, 4))])
+    top = _parts(poses.drawing("bicycle", s))["rider"].position
+    lean = np.arctan2(top[:, 0], top[:, 1])
+    np.testing.assert_allclose(lean[:3], omega[:3], atol=1e-12)
+    np.testing.assert_allclose(lean[3:], np.deg2rad([80.0, -80.0]), atol=1e-12)
+    # the domain's own test of a fall is the drawing's
+    assert list(get_domain("bicycle").terminal(s)) == [False, False, False, True, True]
+
+
 def test_bad_states_and_domains_are_named() -> None:
     with pytest.raises(ValueError, match=r"mountain_car.*\(K\+1, 2\).*\(3, 4\)"):
         poses.drawing("mountain_car", np.zeros((3, 4)))

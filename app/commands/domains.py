@@ -3,7 +3,7 @@
 ``tpq domains [--json] [--episodes N] [--seed S] [--domain NAME ...]``; ``--json`` prints a list
 of objects with the keys :data:`KEYS`, otherwise a table that adds the standard errors.
 
-Each domain's episodes from P0 are rolled out by :func:`core.rollout.episode_returns`, target θ*
+Each domain's episodes from P0 are rolled out by :func:`core.protocol.target_and_uniform_returns`, target θ*
 and uniform random (θ = 0) in one batch, with the generator ``session_rng(seed, 0, "evaluate")``
 so that every domain's figures depend only on the seed and the number of episodes.
 """
@@ -19,7 +19,7 @@ import numpy as np
 
 from app.commands._args import positive_int
 from core.domains import DOMAIN_NAMES, get_domain
-from core.rollout import episode_returns
+from core.protocol import target_and_uniform_returns
 from core.seeding import session_rng
 
 __all__ = ["register", "summarise", "run"]
@@ -36,8 +36,7 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
     (``target_se``, ``uniform_se``; 0 for a single episode).
     """
     domain = get_domain(name)
-    thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
-    returns = episode_returns(domain, thetas, n_episodes, session_rng(seed, 0, "evaluate"))
+    returns = target_and_uniform_returns(domain, n_episodes, session_rng(seed, 0, "evaluate"))
     mean = returns.mean(axis=1)
     se = returns.std(axis=1, ddof=1) / math.sqrt(n_episodes) if n_episodes > 1 else np.zeros(2)
     row = {

@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.domains.bicycle import Bicycle
+
 __all__ = [
     "Part",
     "Drawing",
@@ -202,7 +204,10 @@ def mountain_car_drawing(states: np.ndarray, color: RGB) -> Drawing:
 
 
 # ---- Bicycle ---------------------------------------------------------------------------------
-BICYCLE_FALL_ANGLE = np.pi / 15  # rad, |ω| beyond this is a fall
+BICYCLE_FALL_ANGLE = Bicycle.fall_angle  # rad, |ω| beyond this is a fall
+#: how a fallen bicycle is drawn: lying almost flat (the stored lean stops at the fall angle,
+#: a mere 12°, since a fall ends the run)
+BICYCLE_FALLEN_LEAN = np.deg2rad(80.0)
 _BIKE_H = 0.94  # m, height of the centre of mass (Randløv & Alstrøm)
 _BIKE_L = 1.11  # m, wheel base
 _TOP_VIEW_U = 1.6  # m, where the top view sits to the right of the rear view
@@ -214,13 +219,15 @@ def bicycle_drawing(states: np.ndarray, color: RGB) -> Drawing:
 
     - Rear view (left, at u = 0): the bike is a bar from the ground contact (0, 0) to the centre
       of mass at height h = 0.94 m, leaning by ω: top at (h sin ω, h cos ω). Red lines mark the
-      fall angle ±π/15.
+      fall angle ±π/15. Once |ω| passes it the run has ended in a fall, and the bike is drawn
+      lying on its side (lean ±80°), so that a fall cannot be missed.
     - Top view (right, at u = 1.6, forward = up): the frame is fixed, the front wheel is turned by
       the handlebar angle θ (θ > 0 turns left, counter-clockwise) about the head at the frame's
       front end. The heading ψ is not drawn (it changes little within a query).
     """
     s = _check(states, 5, "bicycle")
     omega, theta = s[:, 0], s[:, 2]
+    omega = np.where(np.abs(omega) > BICYCLE_FALL_ANGLE, np.sign(omega) * BICYCLE_FALLEN_LEAN, omega)
     n = len(s)
     base = np.zeros((n, 2))
     top = _BIKE_H * np.stack([np.sin(omega), np.cos(omega)], axis=1)
