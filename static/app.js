@@ -36,6 +36,7 @@ const state = {
 };
 
 const $ = (id) => document.getElementById(id);
+window.tpqTimings = [];
 
 // ---- errors, in words ------------------------------------------------------------------------
 function showError(message) {
@@ -147,6 +148,7 @@ async function nextQuery() {
       throw err;
     }
     if (res.status === 200) { showQuery(res.data); return; }
+    if (state.answered) state.answered.polls += 1;
     $("replay-wait").hidden = false;
     await new Promise((r) => { state.pollTimer = setTimeout(r, delay); });
     delay = Math.min(delay * 1.5, 1000);
@@ -188,6 +190,12 @@ function showQuery(q) {
   }, 700);
   $("replay-wait").hidden = true;
   state.shownAt = performance.now();
+  if (state.answered) {  // for the browser test's latency report (ms since the key or click)
+    const a = state.answered;
+    window.tpqTimings.push({ stored: a.stored - a.t0, shown: state.shownAt - a.t0, polls: a.polls,
+                             spare: shown !== current });
+    state.answered = null;
+  }
   state.busy = false;
   setButtons(true);
   renderProgress();
@@ -215,9 +223,11 @@ async function answer(choice) {
   setButtons(false);
   clearError();
   const q = state.query;
-  const response_ms = Math.max(0, Math.round(performance.now() - state.shownAt));
+  const t0 = performance.now();
+  const response_ms = Math.max(0, Math.round(t0 - state.shownAt));
   try {
     await api("POST", `/sessions/${state.id}/queries/${q.id}/answer`, { choice, response_ms });
+    state.answered = { t0, stored: performance.now(), polls: 0 };
     state.session.answers += 1;
     renderProgress();
     $("replay-wait").hidden = false;

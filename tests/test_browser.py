@@ -10,9 +10,6 @@ from __future__ import annotations
 import io
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -35,6 +32,8 @@ if not os.path.exists(CHROMIUM):
 from PIL import Image  # noqa: E402  (after the skip: only needed with a browser)
 from playwright.sync_api import Browser, Page, sync_playwright  # noqa: E402
 
+from tests.server_support import Server  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"
 LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
@@ -42,40 +41,17 @@ LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking
 VIEWPORT = {"width": 1200, "height": 1000}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
+    """``tpq serve`` as a person starts it (its default 2 learner processes)."""
     data = tmp_path_factory.mktemp("tpq-browser")
-    url = f"sqlite:///{data / 'tpq.sqlite3'}"
-    port = _free_port()
-    env = dict(os.environ, TPQ_DATA_DIR=str(data), TPQ_DATABASE_URL=url)
-    log = open(data / "server.log", "wb")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "--factory", "app.main:create_app",
-         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
+    srv = Server(data / "tpq.sqlite3", data / "server.log", workers=2,
+                 env={"TPQ_DATA_DIR": str(data)})
+    srv.start()
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(base + "/", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError(f"the server did not start: {(data / 'server.log').read_text()}")
-            time.sleep(0.2)
-        yield {"base": base, "db_url": url}
+        yield {"base": srv.url, "db_url": f"sqlite:///{srv.db_path}"}
     finally:
-        proc.terminate()
-        proc.wait(20)
-        log.close()
+        srv.stop()
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +186,9 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         return {"p50": round(float(p50), 3), "p95": round(float(p95), 3),
                 "max": round(max(ts), 3), "seconds": [round(t, 3) for t in ts]}
 
+    in_page = page.evaluate("window.tpqTimings")[-len(times):]
     report = {"domain": "mountain_car", "selector": "qbd", "answers": len(times),
+              "in_page_ms": in_page,
               "answer_to_query_shown": stats(query_times),
               "answer_to_replay_painted": stats(frame_times),
               "answer_to_screenshot_showing_both_runs": stats(times),
