@@ -17,7 +17,8 @@ const TASKS = {
   acrobot_pymunk: ["Acrobot (pymunk)", "A two-link pendulum hangs from the dark pivot; only the " +
     "elbow has a motor. The red foot should swing up to the green target line."],
   bicycle: ["Bicycle", "Each run shows the bicycle from behind (the lean; past a red line it " +
-    "falls) and from above (the front wheel and handlebar turning). The bicycle should not fall."],
+    "falls, and is then drawn lying on the ground) and from above (the front wheel and handlebar " +
+    "turning). The bicycle should not fall."],
 };
 
 // what the return on the "What it has learned" plot adds up
@@ -278,9 +279,9 @@ function drawPlot(points, policy) {
     box.textContent = "The return of the learned policy has not been estimated yet (it is computed in the background after each answer).";
     return;
   }
-  const W = 700, H = 260, L = 70, R = 150, T = 20, B = 45;
+  const W = 700, H = 260, L = 70, R = 160, T = 20, B = 45;
   const refs = policy.reference_returns;
-  const lines = refs ? [[refs.target, "built-in target policy"], [refs.uniform, "random actions"]] : [];
+  const lines = refs ? [[refs.target, "target policy"], [refs.uniform, "random actions"]] : [];
   const xs = points.map((p) => p[0]), ys = points.map((p) => p[1]).concat(lines.map((l) => l[0]));
   const x0 = 0, x1 = Math.max(1, ...xs);
   let y0 = Math.min(...ys), y1 = Math.max(...ys);
