@@ -82,14 +82,16 @@ def _drawn(png: bytes) -> bool:
                 and img.std() > 10)
 
 
-def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, bytes]:
-    """Poll screenshots of the replay until it has drawn; returns (time.monotonic(), png)."""
+def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, float, bytes]:
+    """Poll screenshots of the replay until it has drawn; returns (time.monotonic() when the
+    screenshot that shows it was asked for, and when it came back, png)."""
     deadline = time.monotonic() + timeout
     while True:
+        asked = time.monotonic()
         png = page.locator("#replay").screenshot()
         now = time.monotonic()
         if _drawn(png):
-            return now, png
+            return asked, now, png
         if now > deadline:
             (ARTIFACTS / "not-drawn.png").write_bytes(png)
             raise AssertionError("the replay did not draw (see test-artifacts/not-drawn.png)")
@@ -166,6 +168,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     times: list[float] = []
     query_times: list[float] = []
     frame_times: list[float] = []
+    asked_times: list[float] = []
     qid = _query_id(page)
     for i in range(10):
         _wait_drawn(page)
@@ -177,8 +180,10 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         # two animation frames of the replay now in front: it has painted its scene
         page.evaluate(_TWO_FRAMES)
         tf = time.monotonic()
-        t1, _ = _wait_drawn(page)  # and the pixels show both runs (a screenshot: slower)
+        # and the pixels show both runs: drawn between asking for that screenshot and getting it
+        t_asked, t1, _ = _wait_drawn(page)
         times.append(t1 - t0)
+        asked_times.append(t_asked - t0)
         query_times.append(tq - t0)
         frame_times.append(tf - t0)
     def stats(ts: list[float]) -> dict:
@@ -192,6 +197,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
               "answer_to_query_shown": stats(query_times),
               "answer_to_replay_painted": stats(frame_times),
               "answer_to_screenshot_showing_both_runs": stats(times),
+              "answer_to_asking_for_that_screenshot": stats(asked_times),
               "load_average_1min": round(os.getloadavg()[0], 2), "cpus": os.cpu_count()}
     (ARTIFACTS / "latency.json").write_text(json.dumps(report, indent=1))
     print("answer -> next replay drawn:", report)
