@@ -42,7 +42,6 @@ __all__ = [
     "CHOICE_VALUES",
     "choice_targets",
     "dissimilarity",
-    "dissimilarity_terms",
     "response_probability",
     "log_prior",
     "probit_log_likelihood",
@@ -88,35 +87,12 @@ def dissimilarity(
 
     ``states_*``: ``(..., K+1, S)``; ``actions_*``: ``(..., K)`` int -> ``(...)`` float64.
     ``scale`` defaults to ``domain.state_scale``; pass ``np.ones(S)`` for the paper's raw units.
-    The same sum as :func:`dissimilarity_terms`, added up in its own order (states, then
-    actions), which the recorded experiments' numbers depend on to the last bit.
     """
     scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
     ds = np.linalg.norm((states_a - states_b) / scale, axis=-1).sum(axis=-1)
     table = _action_table(domain)
     da = np.linalg.norm(table[actions_a] - table[actions_b], axis=-1).sum(axis=-1)
     return ds + da
-
-
-def dissimilarity_terms(
-    domain: Domain,
-    states_a: np.ndarray,
-    actions_a: np.ndarray,
-    states_b: np.ndarray,
-    actions_b: np.ndarray,
-    scale: np.ndarray | None = None,
-) -> np.ndarray:
-    """The terms of f by how many actions they depend on: ``(..., K+1)``, summing to f.
-
-    Term j = ‖(s_j − s'_j)/scale‖ + ‖u(a_{j−1}) − u(a'_{j−1})‖ (no action term for j = 0): the
-    part of f fixed by the first j actions of each run, which is what per-decision importance
-    sampling weighs with the probability of those j actions only.
-    """
-    scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
-    terms = np.linalg.norm((states_a - states_b) / scale, axis=-1)
-    table = _action_table(domain)
-    terms[..., 1:] += np.linalg.norm(table[actions_a] - table[actions_b], axis=-1)
-    return terms
 
 
 def response_probability(d_a: np.ndarray, d_b: np.ndarray, sigma_r: float) -> np.ndarray:
@@ -227,18 +203,11 @@ class ISLikelihood:
         sigma_r: float,
         rng: np.random.Generator,
         scale: np.ndarray | None = None,
-        per_decision: bool = False,
     ) -> None:
         """``queries``: D objects with ``start (S,)``, ``states (2, K+1, S)``, ``actions (2, K)``;
-        ``y (D,)`` in [0, 1]; ``references (R, A, F)``.
-
-        ``per_decision``: weigh each term of f (:func:`dissimilarity_terms`) with the probability
-        of the actions it depends on only (per-decision importance sampling, Precup, Sutton &
-        Singh 2000), self-normalised per term. Over long runs a whole path's weight is carried by
-        one or two rollouts (Bicycle, K = 300); the early terms' weights stay spread.
-        """
+        ``y (D,)`` in [0, 1]; ``references (R, A, F)``."""
         refs = check_theta(references, domain.theta_shape, "references")
-        self.domain, self.sigma_r, self.per_decision = domain, float(sigma_r), bool(per_decision)
+        self.domain, self.sigma_r = domain, float(sigma_r)
         self.y = np.asarray(y, dtype=np.float64)
         self.D = len(queries)
         if self.D != len(self.y):
@@ -254,15 +223,12 @@ class ISLikelihood:
         # (D, N, ...) with rollout n = (reference, sample)
         roll_states = np.swapaxes(r.states, 0, 1).reshape(self.D, self.N, K + 1, -1)
         roll_actions = np.swapaxes(r.actions, 0, 1).reshape(self.D, self.N, K)
-        pair = (roll_states[:, :, None], roll_actions[:, :, None], states[:, None], actions[:, None])
-        f = dissimilarity(domain, *pair, scale)  # (D, N, 2)
+        f = dissimilarity(
+            domain, roll_states[:, :, None], roll_actions[:, :, None],
+            states[:, None], actions[:, None], scale,
+        )  # (D, N, 2)
         self.f_a, self.f_b = f[..., 0], f[..., 1]
-        if self.per_decision:
-            terms = dissimilarity_terms(domain, *pair, scale)  # (D, N, 2, K+1)
-            self.h_a, self.h_b = terms[:, :, 0], terms[:, :, 1]  # (D, N, K+1)
-        self.K = K
         live = roll_actions >= 0  # (D, N, K)
-        self._live = live.reshape(-1)
         self.phi = domain.features(roll_states[:, :, :K][live])  # (M, F)
         self.act = roll_actions[live]  # (M,)
         seg = np.broadcast_to(np.arange(self.D * self.N).reshape(self.D, self.N, 1), live.shape)
@@ -274,9 +240,8 @@ class ISLikelihood:
         self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, M)
         # flat index of (a_k, k) in an (A, M) block: the taken action's entry of each step
         self._taken = self.act * len(self.act) + np.arange(len(self.act))
-        # log of the balance-heuristic proposal density of each rollout's actions (per prefix
-        # of j actions, j = 0..K, when per-decision)
-        logp_refs = (self._log_prefix_probs if self.per_decision else self._log_path_probs)(refs)[0]
+        # log of the balance-heuristic proposal density of each rollout's actions
+        logp_refs = self._log_path_probs(refs)[0]  # (R, D*N)
         m = logp_refs.max(axis=0)
         self.log_q = m + np.log(np.exp(logp_refs - m).mean(axis=0))
 
@@ -285,12 +250,13 @@ class ISLikelihood:
         """Live steps M held by the surrogate (its cost per evaluation is O(M · C · A · F))."""
         return 0 if self.D == 0 else len(self.act)
 
-    def _step_log_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """log π(a_k|s_k,θ) of every live step ``(C, M)`` and π ``(C, A, M)``, float32.
+    def _log_path_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π ``(C, A, M)``.
 
         Laid out ``(C, A, M)`` so that reductions over the few actions are elementwise ops on
-        long contiguous rows (numpy reduces a short last axis slowly), and computed in place
-        (exp is ~4× faster in float32).
+        long contiguous rows (numpy reduces a short last axis slowly), and computed in place.
+        The per-step arrays are float32 (exp is ~4× faster); sums per rollout and everything
+        after are float64, so the energy HMC tests stays accurate to ~1e-6 per rollout.
         """
         C = len(thetas)
         z = thetas.astype(np.float32) @ self.phi_t  # (C, A, M)
@@ -300,53 +266,23 @@ class ISLikelihood:
         tot = z.sum(axis=1)  # (C, M)
         z /= tot[:, None]  # now π
         step_lp -= np.log(tot)
-        return step_lp, z
-
-    def _log_path_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π ``(C, A, M)``.
-
-        The per-step arrays are float32; sums per rollout and everything after are float64, so
-        the energy HMC tests stays accurate to ~1e-6 per rollout.
-        """
-        C = len(thetas)
-        step_lp, z = self._step_log_probs(thetas)
         out = np.zeros((C, self.D * self.N))
         if step_lp.shape[1]:
             out[:, self._has_steps] = np.add.reduceat(step_lp, self._starts, axis=1, dtype=np.float64)
         return out, z
 
-    def _log_prefix_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """log P of each rollout's first j actions, j = 0..K: ``(C, A, F)`` -> ``(C, D·N, K+1)``
-        and π ``(C, A, M)`` (see :meth:`_log_path_probs`)."""
-        C = len(thetas)
-        step_lp, z = self._step_log_probs(thetas)
-        steps = np.zeros((C, self.D * self.N * self.K))
-        steps[:, self._live] = step_lp
-        out = np.zeros((C, self.D * self.N, self.K + 1))
-        np.cumsum(steps.reshape(C, self.D * self.N, self.K), axis=-1, out=out[..., 1:])
-        return out, z
-
     def _weights(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, M)``."""
-        if self.per_decision:
-            logp, pi = self._log_prefix_probs(thetas)
-            logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N, self.K + 1)
-            axis = 2  # (C, D, N, K+1): normalised over the rollouts, for each prefix
-        else:
-            logp, pi = self._log_path_probs(thetas)
-            logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N)
-            axis = -1
-        logw -= logw.max(axis=axis, keepdims=True)
+        logp, pi = self._log_path_probs(thetas)
+        logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N)
+        logw -= logw.max(axis=-1, keepdims=True)
         w = np.exp(logw)
-        w /= w.sum(axis=axis, keepdims=True)
+        w /= w.sum(axis=-1, keepdims=True)
         return w, pi
 
     def expected_dissimilarities(self, thetas: np.ndarray) -> np.ndarray:
         """The surrogate's d(ξ_A, θ), d(ξ_B, θ) for every query: ``(C, A, F)`` -> ``(C, D, 2)``."""
         w, _ = self._weights(thetas)
-        if self.per_decision:
-            return np.stack([(w * self.h_a).sum(axis=(2, 3)), (w * self.h_b).sum(axis=(2, 3))],
-                            axis=-1)
         return np.stack([(w * self.f_a).sum(axis=-1), (w * self.f_b).sum(axis=-1)], axis=-1)
 
     def __call__(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -355,18 +291,15 @@ class ISLikelihood:
         if self.D == 0:
             return np.zeros(C), np.zeros((C, self.A, self.F))
         w, pi = self._weights(thetas)
-        if self.per_decision:
-            c_step, ll = self._per_decision_coefficients(w)
-        else:
-            d_a = (w * self.f_a).sum(axis=-1)
-            d_b = (w * self.f_b).sum(axis=-1)
-            z = (d_b - d_a) / self.sigma_r
-            ll, dz = probit_log_likelihood(z, self.y)
-            # ∂f*/∂ log P(ξ_n|θ) = w̃_n [(f_Bn − d_B) − (f_An − d_A)]
-            c = (dz / self.sigma_r)[..., None] * w * (
-                (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
-            )
-            c_step = c.reshape(C, -1).astype(np.float32)[:, self.seg]  # (C, M)
+        d_a = (w * self.f_a).sum(axis=-1)
+        d_b = (w * self.f_b).sum(axis=-1)
+        z = (d_b - d_a) / self.sigma_r
+        ll, dz = probit_log_likelihood(z, self.y)
+        # ∂f*/∂ log P(ξ_n|θ) = w̃_n [(f_Bn − d_B) − (f_An − d_A)]
+        c = (dz / self.sigma_r)[..., None] * w * (
+            (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
+        )
+        c_step = c.reshape(C, -1).astype(np.float32)[:, self.seg]  # (C, M)
         # weights c_step · (onehot − π), built in π's buffer
         pi *= -c_step[:, None, :]
         flat = pi.reshape(C, -1)
@@ -374,26 +307,7 @@ class ISLikelihood:
         grad = (pi @ self.phi32).astype(np.float64)  # (C, A, F)
         return ll, grad
 
-    def _per_decision_coefficients(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """From per-prefix weights ``w (C, D, N, K+1)``: the coefficient of ∇ log π(a_k|s_k) of
-        every live step ``(C, M)`` and log P(D|θ) ``(C,)``.
-
-        Term j depends on log P of the first j actions, so step k's coefficient sums the terms
-        j > k: c_{n,k} = Σ_{j>k} ∂ll/∂z · w̃_{n,j} [(h_B − d̂_B,j) − (h_A − d̂_A,j)]_{n,j} / σ_r.
-        """
-        C = len(w)
-        part_a = (w * self.h_a).sum(axis=2, keepdims=True)  # (C, D, 1, K+1)
-        part_b = (w * self.h_b).sum(axis=2, keepdims=True)
-        z = (part_b.sum(axis=(2, 3)) - part_a.sum(axis=(2, 3))) / self.sigma_r  # (C, D)
-        ll, dz = probit_log_likelihood(z, self.y)
-        e = (dz / self.sigma_r)[..., None, None] * w * ((self.h_b - part_b) - (self.h_a - part_a))
-        after = np.cumsum(e[..., :0:-1], axis=-1)[..., ::-1]  # (C, D, N, K): Σ_{j>k} e_j
-        return after.reshape(C, -1)[:, self._live].astype(np.float32), ll
-
     def importance_ess(self, thetas: np.ndarray) -> np.ndarray:
-        """Kish effective sample size of the weights per query: ``(C, A, F)`` -> ``(C, D)``
-        (per-decision: of the whole runs' weights, the last and most uneven prefix)."""
+        """Kish effective sample size of the weights per query: ``(C, A, F)`` -> ``(C, D)``."""
         w, _ = self._weights(thetas)
-        if self.per_decision:
-            w = w[..., -1]
         return 1.0 / (w * w).sum(axis=-1)

@@ -39,10 +39,6 @@ class LearnerConfig:
     #: reference policies whose mixture proposes the likelihood's rollouts, and rollouts of each
     n_references: int = 8
     n_rollouts_per_reference: int = 4
-    #: per-decision importance weights in the likelihood (each term of f weighed by the actions
-    #: it depends on; lower variance over long runs) instead of whole-run weights (the default,
-    #: with which docs/results.md was measured)
-    per_decision: bool = False
     # ---- selectors
     #: candidate start states M of QBD and EBC
     n_candidates: int = 20

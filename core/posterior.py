@@ -115,7 +115,7 @@ def update_posterior(
     references = previous.samples[ref_idx]
     likelihood = ISLikelihood(
         domain, used, y, references, config.n_rollouts_per_reference, config.sigma_r, rng,
-        config.scale(domain), per_decision=config.per_decision,
+        config.scale(domain),
     )
     fn = log_posterior_fn(domain, config, likelihood)
     first = previous.diagnostics.get("n_answers", 0) == 0

@@ -103,13 +103,12 @@ def _queries(n, rng):
     return [Query(starts[i], r.states[:, i, 0], r.actions[:, i, 0], thetas) for i in range(n)]
 
 
-@pytest.mark.parametrize("per_decision", [False, True], ids=["whole-path", "per-decision"])
-def test_is_surrogate_gradient_matches_finite_differences(per_decision):
+def test_is_surrogate_gradient_matches_finite_differences():
     rng = np.random.default_rng(3)
     qs = _queries(6, rng)
     y = np.array([1.0, 0.0, 1.0, 0.5, 0.0, 1.0])
     refs = rng.normal(0, 0.5, (4, 2, 2))
-    lik = ISLikelihood(DOM, qs, y, refs, 8, 1.0, rng, per_decision=per_decision)
+    lik = ISLikelihood(DOM, qs, y, refs, 8, 1.0, rng)
     theta = rng.normal(0, 0.5, (3, 2, 2))
     _, grad = lik(theta)
     h = 1e-3  # the per-step log probabilities are float32: a smaller h drowns in rounding
@@ -121,14 +120,13 @@ def test_is_surrogate_gradient_matches_finite_differences(per_decision):
         np.testing.assert_allclose(grad[:, idx[0], idx[1]], fd, rtol=1e-2, atol=1e-3)
 
 
-@pytest.mark.parametrize("per_decision", [False, True], ids=["whole-path", "per-decision"])
-def test_is_surrogate_converges_to_exact_likelihood(per_decision):
+def test_is_surrogate_converges_to_exact_likelihood():
     """With many rollouts, the surrogate's log likelihood at θ approaches the exact one."""
     rng = np.random.default_rng(4)
     qs = _queries(3, rng)
     y = np.array([1.0, 0.0, 1.0])
     refs = np.stack([THETA, THETA + 0.3, THETA - 0.3])
-    lik = ISLikelihood(DOM, qs, y, refs, 20_000, 1.0, rng, per_decision=per_decision)
+    lik = ISLikelihood(DOM, qs, y, refs, 20_000, 1.0, rng)
     exact = []
     for q in qs:
         d_a, _ = exact_d_and_grad(DOM, THETA, q.start, q.states[0], q.actions[0])
