@@ -39,6 +39,9 @@ FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
 Choice = Literal["A", "B", "equal", "skip"]
 #: bound of every integer learner setting (counts of chains, samples, rollouts...)
 MAX_INT_SETTING = 1_000_000
+#: bound of the elements of any one array a session's learner builds (float64: 800 MB), so that
+#: settings cannot make the server run out of memory
+MAX_ARRAY_ELEMENTS = 100_000_000
 assert set(CHOICES) == {"A", "B", "equal", "skip"}
 
 
@@ -80,7 +83,15 @@ class SessionCreate(BaseModel):
 
     @model_validator(mode="after")
     def _valid_settings(self) -> SessionCreate:
-        self.learner_config()
+        config = self.learner_config()
+        sizes = config.array_sizes(get_domain(self.domain), self.max_queries)
+        for part, size in sizes.items():
+            if size > MAX_ARRAY_ELEMENTS:
+                raise ValueError(
+                    f"these settings make {part} hold {size:.3g} numbers, more than the "
+                    f"{MAX_ARRAY_ELEMENTS:.0e} one session may use; lower the counts involved "
+                    f"(or max_queries)"
+                )
         return self
 
     def learner_config(self) -> LearnerConfig:

@@ -74,6 +74,25 @@ class LearnerConfig:
         base.update(overrides)
         return cls(**base)
 
+    def array_sizes(self, domain: Domain, max_queries: int) -> dict[str, int]:
+        """Elements of the largest array each part of the learner builds for a session of
+        ``max_queries`` answers on ``domain`` (what the memory needed grows with)."""
+        A, F = domain.theta_shape
+        steps = (domain.K + 1) * domain.state_dim  # one stored rollout
+        draws = self.n_chains * self.n_samples
+        return {
+            "the likelihood's rollouts": max_queries * self.n_references
+            * self.n_rollouts_per_reference * steps,
+            "the sampler's kernel": self.n_chains * A * max_queries * self.n_references
+            * self.n_rollouts_per_reference * domain.K,
+            "the posterior draws": draws * A * F,
+            "QBD's candidate rollouts": self.n_candidates * 2 * self.qbd_rollouts * steps,
+            "EBC's rollouts": self.n_candidates * self.ebc_samples * self.ebc_rollouts * steps,
+            "the expert's rollouts": self.expert_rollouts * steps,
+            "a provisional query's rollouts": draws * self.reweight_rollouts * steps,
+            "an evaluation's episodes": self.eval_episodes * A * F,
+        }
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

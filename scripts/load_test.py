@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for e in experts:
                 r = c.post(API, json={"domain": args.domain, "selector": args.selector,
                                       "expert": "human", "seed": args.seed + e.index,
-                                      "max_queries": 10_000, "settings": settings})
+                                      "max_queries": args.max_answers + 1, "settings": settings})
                 r.raise_for_status()
                 e.session_id = r.json()["id"]
                 e.headers = {"Authorization": f"Bearer {r.json()['token']}"}

@@ -189,6 +189,11 @@ def test_wrong_token_is_403(c):
         ({"settings": {"n_chain": 2}}, "n_chain"),
         ({"settings": {"n_chains": 0}}, "n_chains"),
         ({"settings": {"sigma_r": float("inf")}}, "finite"),
+        # each count is allowed, but together they would not fit in memory
+        ({"settings": TINY | {"n_chains": 2000, "n_references": 10,
+                              "n_rollouts_per_reference": 10}}, "the sampler's kernel"),
+        ({"settings": TINY | {"expert_rollouts": 1_000_000}, "domain": "bicycle"},
+         "the expert's rollouts"),
         ({"colour": "red"}, "colour"),
     ],
 )

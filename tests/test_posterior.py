@@ -165,3 +165,18 @@ def test_provisional_query_reuses_known_likelihoods_exactly():
     np.testing.assert_array_equal(log_liks2[3], log_liks[3])
     with pytest.raises(ValueError, match="answers after its base"):
         provisional_query(DOM, cfg, "qbd", 3, base, [], [])
+
+
+def test_array_sizes_follow_the_shapes_the_learner_builds():
+    """The sizes the API bounds are those of the arrays really built (Mountain Car, 3 answers)."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(n_chains=3, n_samples=4, n_references=2, n_rollouts_per_reference=5)
+    sizes = cfg.array_sizes(dom, 3)
+    post = prior_posterior(dom, cfg, np.random.default_rng(0))
+    assert sizes["the posterior draws"] == post.samples.size
+    qs = [select_query(dom, cfg, "random", post, np.random.default_rng(i)) for i in range(3)]
+    from core.likelihood import ISLikelihood
+    lik = ISLikelihood(dom, qs, np.ones(3), post.samples[:2], 5, 1.0, np.random.default_rng(1))
+    # live steps: at most K per rollout (fewer once a run reaches the goal)
+    assert lik.n_steps * dom.n_actions * cfg.n_chains <= sizes["the sampler's kernel"]
+    assert sizes["the likelihood's rollouts"] == 3 * 2 * 5 * (dom.K + 1) * dom.state_dim
