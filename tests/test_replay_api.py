@@ -124,3 +124,18 @@ def test_out_of_range_query_ids_are_422_not_500(client: TestClient) -> None:
         r = client.get(path, params={"token": token})
         assert r.status_code == 422, r.text
         assert r.json()["detail"]
+
+
+def test_deleting_a_session_deletes_its_cached_replays(client: TestClient) -> None:
+    sid, token = _session(client)
+    keep_sid, keep_token = _session(client)
+    for s, t in ((sid, token), (keep_sid, keep_token)):
+        q = _query(client, s, t)
+        assert client.get(f"/api/v1/sessions/{s}/queries/{q['id']}/replay.viser",
+                          params={"token": t}).status_code == 200
+    replays = client.data_dir / "replays"  # type: ignore[attr-defined]
+    assert list(replays.rglob(f"{sid}/*.viser")) and list(replays.rglob(f"{keep_sid}/*.viser"))
+    r = client.delete(f"/api/v1/sessions/{sid}", headers={"Authorization": f"Bearer {token}"})
+    assert r.status_code == 204
+    assert not list(replays.rglob(f"{sid}*"))
+    assert list(replays.rglob(f"{keep_sid}/*.viser"))  # another session's replays stay

@@ -13,6 +13,7 @@ never visited by a browser) is used behind a lock and its scene is reset before 
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
@@ -287,6 +288,11 @@ class ReplayCache:
             if not p or "/" in p or "\\" in p or p.startswith("."):
                 raise ValueError(f"bad replay cache key part {p!r}")
         return self.root.joinpath(*parts[:-1], parts[-1] + ".viser")
+
+    def remove(self, *key: str | int) -> None:
+        """Delete every recording filed under ``key`` (a session id: all of its replays)."""
+        folder = self.path(*key).with_suffix("")
+        shutil.rmtree(folder, ignore_errors=True)
 
     def get_or_build(self, path: Path, build: Callable[[], bytes]) -> bytes:
         """The cached bytes at ``path``, or ``build()`` them once (concurrent callers wait)."""

@@ -11,10 +11,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import JSONResponse
 
 from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
+from app.api.routes.replays import replays_of
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
@@ -91,9 +92,14 @@ def read_policy(
 
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_session(session: OwnerOrAdminSession, db: DbDep, service: ServiceDep) -> Response:
-    """Delete the session with its queries, answers and posteriors (its token or the admin's)."""
+def delete_session(
+    session: OwnerOrAdminSession, db: DbDep, service: ServiceDep, request: Request
+) -> Response:
+    """Delete the session with its queries, answers, posteriors and cached replays (its token
+    or the admin's)."""
+    sid = session.id
     service.delete_session(db, session)
+    replays_of(request).cache.remove(sid)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
