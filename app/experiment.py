@@ -59,6 +59,11 @@ class ExperimentSpec:
         d["domains"], d["selectors"] = list(self.domains), list(self.selectors)
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict) -> ExperimentSpec:
+        """The inverse of :meth:`to_dict` (``DIR/experiment.json``)."""
+        return cls(**{**d, "domains": tuple(d["domains"]), "selectors": tuple(d["selectors"])})
+
 
 def eval_points(n_queries: int, every: int) -> list[int]:
     """Query counts at which the MAP policy is evaluated: 0, every, 2·every, …, n_queries."""
@@ -107,8 +112,9 @@ def _task_path(out: Path, domain: str, selector: str, run: int) -> Path:
     return out / "runs" / domain / f"{selector}-{run}.csv"
 
 
-def _task_csv(domain: str, selector: str, run: int, curve: Sequence[tuple[int, float]],
-              ref: dict[str, float]) -> str:
+def task_csv(domain: str, selector: str, run: int, curve: Sequence[tuple[int, float]],
+             ref: dict[str, float]) -> str:
+    """The rows of one task's file ``DIR/runs/<domain>/<selector>-<run>.csv`` (no header)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     span = ref["target"] - ref["uniform"]
@@ -162,7 +168,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     def finish(domain: str, selector: str, run: int, curve: list[tuple[int, float]]) -> None:
         path = _task_path(out, domain, selector, run)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _write_atomic(path, _task_csv(domain, selector, run, curve, refs[domain]))
+        _write_atomic(path, task_csv(domain, selector, run, curve, refs[domain]))
         bar.update(1)
 
     if jobs <= 1:

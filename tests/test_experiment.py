@@ -1,6 +1,7 @@
 import csv
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -38,6 +39,15 @@ def test_same_seed_same_csv_and_resume(tmp_path):
     # a half-done directory resumes: drop one finished task, rerun, same result
     (tmp_path / "a" / "runs" / "mountain_car" / "qbd-1.csv").unlink()
     assert run_experiment(tmp_path / "a", spec, progress=False).read_text() == a
+    # and scripts/reproduce_task.py recomputes one task of the folder to the same rows
+    assert ExperimentSpec.from_dict(json.loads((tmp_path / "a" / "experiment.json").read_text())) == spec
+    script = [sys.executable, str(Path(__file__).resolve().parents[1] / "scripts" / "reproduce_task.py"),
+              str(tmp_path / "a"), "mountain_car"]
+    done = subprocess.run([*script, "ebc", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and done.stdout.strip() == "identical", done.stdout + done.stderr
+    (tmp_path / "a" / "runs" / "mountain_car" / "ebc-1.csv").write_text("mountain_car,ebc,1,0,0,0\n")
+    done = subprocess.run([*script, "ebc", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 1 and "DIFFERENT" in done.stdout
 
 
 def test_area_under_curve_closed_form():
