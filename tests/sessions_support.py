@@ -1,5 +1,6 @@
 """Shared pieces of the storage/API/service tests: tiny learner settings, an app on a real
-SQLite file, and polling helpers (no sleeps asserted on: deadlines only guard against hangs)."""
+SQLite file, polling helpers (no sleeps asserted on: deadlines only guard against hangs), and
+the check that an exported session replays bit for bit from its answers."""
 
 from __future__ import annotations
 
@@ -9,10 +10,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.settings import Settings
+from core.domains import get_domain
+from core.learner import LearnerConfig, Posterior, Query
+from core.protocol import learning_step, provisional_query
 
 #: learner settings small enough that a step takes milliseconds
 TINY: dict[str, Any] = dict(
@@ -71,3 +76,43 @@ def answer(c: TestClient, sid: str, headers: dict[str, str], query_id: int, choi
 def finished(c: TestClient, sid: str, headers: dict[str, str]) -> dict[str, Any]:
     r = poll(c, f"/api/v1/sessions/{sid}", headers, lambda r: r.json()["status"] != "active")
     return r.json()
+
+
+def replay_export(e: dict[str, Any]) -> int:
+    """Recompute every stored posterior and query of an exported session (``?posterior=true``)
+    from its answers alone, and check that each is bit-identical; returns how many queries were
+    provisional.
+
+    Posterior k: :func:`learning_step` warm-started from the snapshot its diagnostics name. Query
+    n: the query of posterior n's step, or for a provisional one :func:`provisional_query` from
+    the posterior it names, reweighted by the answers since.
+    """
+    s = e["session"]
+    domain = get_domain(s["domain"])
+    config = LearnerConfig.from_dict(s["settings"])
+    queries = [Query.from_dict({
+        "start": q["start_state"], "states": [t["states"] for t in q["trajectories"]],
+        "actions": [t["actions"] for t in q["trajectories"]], "thetas": q["thetas"],
+    }) for q in e["queries"]]
+    choices = [q["answer"]["choice"] for q in e["queries"] if q["answer"] is not None]
+    posteriors = {p["n_answers"]: Posterior.from_dict(p["posterior"]) for p in e["snapshots"]}
+    assert set(posteriors) >= {0, len(choices)}  # the prior and the posterior after every answer
+    args = (domain, config, s["selector"], s["seed"])
+    for k, post in posteriors.items():
+        previous = posteriors[post.diagnostics["warm_start"]] if k else None
+        ref, ref_query = learning_step(*args, queries[:k], choices[:k], previous, s["max_queries"])
+        assert np.array_equal(post.samples, ref.samples)
+        if k < len(queries) and e["queries"][k]["provisional"] is None:
+            assert np.array_equal(queries[k].states, ref_query.states)
+    for n, q in enumerate(e["queries"]):
+        if q["provisional"] is None:
+            assert n in posteriors
+            continue
+        m = q["provisional"]["base_answers"]
+        assert m < n
+        reweighted, ref_query, _ = provisional_query(*args, posteriors[m], queries[m:n],
+                                                     choices[m:n])
+        assert q["provisional"]["weight_ess"] == reweighted.diagnostics["weight_ess"]
+        assert np.array_equal(queries[n].states, ref_query.states)
+        assert np.array_equal(queries[n].thetas, ref_query.thetas)
+    return sum(q["provisional"] is not None for q in e["queries"])

@@ -4,7 +4,7 @@ corrupted and foreign database files.
 
 The promise checked: an answer acknowledged (200) is stored exactly once, the session goes on
 after every restart to its end, and what is stored equals a fresh replay of the session from its
-seed and stored answers (:func:`core.protocol.learning_step`).
+seed and stored answers (:func:`tests.sessions_support.replay_export`).
 """
 
 from __future__ import annotations
@@ -20,12 +20,10 @@ import httpx
 import numpy as np
 import pytest
 
-from core.domains import get_domain
-from core.learner import LearnerConfig, Posterior, Query
-from core.protocol import learning_step
 from db.engine import make_engine
 from db.migrate import upgrade
 from tests.server_support import Server
+from tests.sessions_support import replay_export
 
 API = "/api/v1/sessions"
 SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
@@ -109,34 +107,13 @@ def _state(db: Path, sid: str) -> tuple[int, int]:
     return answers, -1 if snap is None else snap
 
 
-def _replay(export: dict[str, Any]) -> None:
-    """The stored queries and posteriors equal a fresh run of learning_step over the answers."""
-    s = export["session"]
-    domain = get_domain(s["domain"])
-    config = LearnerConfig.from_dict(s["settings"])
-    stored_q = [Query.from_dict({"start": q["start_state"],
-                                 "states": [t["states"] for t in q["trajectories"]],
-                                 "actions": [t["actions"] for t in q["trajectories"]],
-                                 "thetas": q["thetas"]}) for q in export["queries"]]
-    choices = [q["answer"]["choice"] for q in export["queries"]]
-    previous = None
-    for n, snap in enumerate(export["snapshots"]):
-        assert snap["n_answers"] == n
-        posterior, query = learning_step(domain, config, s["selector"], s["seed"], stored_q[:n],
-                                         choices[:n], previous, s["max_queries"])
-        stored = Posterior.from_dict(snap["posterior"])
-        assert np.array_equal(stored.samples, posterior.samples), f"posterior {n} differs"
-        assert np.array_equal(snap["map_theta"], posterior.map_theta)
-        if query is not None:
-            for field in ("start", "states", "actions", "thetas"):
-                assert np.array_equal(getattr(stored_q[n], field), getattr(query, field)), (n, field)
-        previous = posterior
-
-
-def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path):
+@pytest.mark.parametrize("workers", [0, 2], ids=["in-thread", "processes"])
+def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, workers):
+    """In a thread every resample finishes before the next query; with worker processes the
+    instant answers get provisional queries, and kills land between them and their resamples."""
     rng = np.random.default_rng(20261214)
     db = tmp_path / "tpq.sqlite3"
-    server = Server(db, tmp_path / "serve.log")
+    server = Server(db, tmp_path / "serve.log", workers=workers)
     deadline = time.monotonic() + DEADLINE
     kills = mid_step = 0
     try:
@@ -196,8 +173,13 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path):
         per_query = conn.execute("SELECT query_id, COUNT(*) FROM responses GROUP BY query_id").fetchall()
     conn.close()
     assert sorted(per_query) == sorted((qid, 1) for qid in client.acked)
-    assert [s["n_answers"] for s in export["snapshots"]] == list(range(MAX_QUERIES + 1))
-    _replay(export)
+    provisional = replay_export(export)
+    print(f"{provisional} provisional queries")
+    if workers == 0:
+        assert provisional == 0
+        assert [s["n_answers"] for s in export["snapshots"]] == list(range(MAX_QUERIES + 1))
+    else:
+        assert provisional > 0
 
 
 def test_two_clients_answering_one_query_at_once_count_once(tmp_path):

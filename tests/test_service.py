@@ -11,8 +11,8 @@ import pytest
 
 from app.cli import main as tpq
 from core.domains import get_domain
-from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
-from core.protocol import expert_choice, learning_step, provisional_query
+from core.learner import AutomatedExpert, LearnerConfig, Posterior
+from core.protocol import expert_choice, learning_step
 from tests.sessions_support import (
     DEADLINE,
     TINY,
@@ -22,6 +22,7 @@ from tests.sessions_support import (
     db_url,
     finished,
     new_session,
+    replay_export,
 )
 
 API = "/api/v1/sessions"
@@ -61,45 +62,6 @@ def assert_matches_reference(e: dict, ref: tuple) -> None:
         assert np.array_equal(s["posterior"]["samples"], rp.samples)
 
 
-def replay_export(e: dict, settings: dict) -> int:
-    """Recompute every stored posterior and query of an exported Mountain Car session from its
-    answers alone, and check that each is bit-identical; returns how many were provisional.
-
-    Posterior k: :func:`learning_step` warm-started from the snapshot its diagnostics name. Query
-    n: the query of posterior n's step, or for a provisional one :func:`provisional_query` from
-    the posterior it names, reweighted by the answers since.
-    """
-    s = e["session"]
-    domain = get_domain(s["domain"])
-    config = LearnerConfig.for_domain(domain, **settings)
-    queries = [Query.from_dict({
-        "start": q["start_state"], "states": [t["states"] for t in q["trajectories"]],
-        "actions": [t["actions"] for t in q["trajectories"]], "thetas": q["thetas"],
-    }) for q in e["queries"]]
-    choices = [q["answer"]["choice"] for q in e["queries"] if q["answer"] is not None]
-    posteriors = {p["n_answers"]: Posterior.from_dict(p["posterior"]) for p in e["snapshots"]}
-    assert set(posteriors) >= {0, len(choices)}  # the prior and the posterior after every answer
-    args = (domain, config, s["selector"], s["seed"])
-    for k, post in posteriors.items():
-        previous = posteriors[post.diagnostics["warm_start"]] if k else None
-        ref, ref_query = learning_step(*args, queries[:k], choices[:k], previous, s["max_queries"])
-        assert np.array_equal(post.samples, ref.samples)
-        if k < len(queries) and e["queries"][k]["provisional"] is None:
-            assert np.array_equal(queries[k].states, ref_query.states)
-    for n, q in enumerate(e["queries"]):
-        if q["provisional"] is None:
-            assert n in posteriors
-            continue
-        m = q["provisional"]["base_answers"]
-        assert m < n
-        reweighted, ref_query, _ = provisional_query(*args, posteriors[m], queries[m:n],
-                                                     choices[m:n])
-        assert q["provisional"]["weight_ess"] == reweighted.diagnostics["weight_ess"]
-        assert np.array_equal(queries[n].states, ref_query.states)
-        assert np.array_equal(queries[n].thetas, ref_query.thetas)
-    return sum(q["provisional"] is not None for q in e["queries"])
-
-
 def test_instant_answers_get_provisional_queries_that_replay_exactly(tmp_path):
     """A person faster than the sampler: each answer comes the moment its query appears, so the
     next query is provisional (chosen from reweighted draws) while the resample runs."""
@@ -114,7 +76,7 @@ def test_instant_answers_get_provisional_queries_that_replay_exactly(tmp_path):
         assert finished(c, sid, h)["answers"] == len(choices)
         e = export(c, sid, h)
     assert [q["answer"]["choice"] for q in e["queries"]] == choices
-    assert replay_export(e, slow) >= 2
+    assert replay_export(e) >= 2
 
 
 @pytest.mark.parametrize("workers", [0, 2], ids=["in-thread", "processes"])
@@ -133,7 +95,7 @@ def test_speculated_answers_give_exactly_the_computed_next_query(tmp_path, worke
         finished(c, sid, h)
         e = export(c, sid, h)
     assert_matches_reference(e, reference("qbd", 5, choices, 3))
-    assert replay_export(e, TINY) == 0
+    assert replay_export(e) == 0
 
 
 def test_restart_resumes_each_pending_step_exactly(tmp_path):
