@@ -193,8 +193,8 @@ function showQuery(q) {
   state.shownAt = performance.now();
   if (state.answered) {  // for the browser test's latency report (ms since the key or click)
     const a = state.answered;
-    window.tpqTimings.push({ stored: a.stored - a.t0, shown: state.shownAt - a.t0, polls: a.polls,
-                             spare: shown !== current });
+    window.tpqTimings.push({ at: a.t0, stored: a.stored - a.t0, shown: state.shownAt - a.t0,
+                             polls: a.polls, spare: shown !== current });
     state.answered = null;
   }
   state.busy = false;

@@ -98,6 +98,14 @@ def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, float, bytes]
         page.wait_for_timeout(30)
 
 
+#: when (page clock, ms) the recording now in front finished arriving in its viser client
+_RECORDING_ARRIVED = """() => {
+  const w = document.querySelector('#replay iframe.current').contentWindow;
+  const e = w.performance.getEntriesByType('resource')
+    .filter(r => r.name.includes('replay.viser')).pop();
+  return e ? w.performance.timeOrigin + e.responseEnd - performance.timeOrigin : null;
+}"""
+
 _TWO_FRAMES = """() => new Promise(done => {
   const w = document.querySelector('#replay iframe.current').contentWindow;
   w.requestAnimationFrame(() => w.requestAnimationFrame(done));
@@ -169,6 +177,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     query_times: list[float] = []
     frame_times: list[float] = []
     asked_times: list[float] = []
+    arrived: list[float | None] = []
     qid = _query_id(page)
     for i in range(10):
         _wait_drawn(page)
@@ -180,6 +189,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         # two animation frames of the replay now in front: it has painted its scene
         page.evaluate(_TWO_FRAMES)
         tf = time.monotonic()
+        arrived.append(page.evaluate(_RECORDING_ARRIVED))
         # and the pixels show both runs: drawn between asking for that screenshot and getting it
         t_asked, t1, _ = _wait_drawn(page)
         times.append(t1 - t0)
@@ -192,8 +202,13 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
                 "max": round(max(ts), 3), "seconds": [round(t, 3) for t in ts]}
 
     in_page = page.evaluate("window.tpqTimings")[-len(times):]
+    # in the page's own clock: the replay plays in front once the query is shown and its
+    # recording has arrived in the viser client (whichever comes last)
+    assert all(a is not None for a in arrived)
+    in_front = [max(t["shown"], a - t["at"]) / 1000 for t, a in zip(in_page, arrived, strict=True)]
     report = {"domain": "mountain_car", "selector": "qbd", "answers": len(times),
               "in_page_ms": in_page,
+              "in_page_answer_to_replay_in_front_with_its_recording": stats(in_front),
               "answer_to_query_shown": stats(query_times),
               "answer_to_replay_painted": stats(frame_times),
               "answer_to_screenshot_showing_both_runs": stats(times),
