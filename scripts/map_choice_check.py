@@ -25,6 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.experiment import reference_returns  # noqa: E402
 from core.domains import DOMAIN_NAMES, get_domain  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
 from core.likelihood import ISLikelihood, choice_targets, log_prior  # noqa: E402
@@ -71,11 +72,18 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"--runs must be comma-separated integers, got {args.runs!r}")
     if args.queries < 1 or any(r < 0 for r in runs):
         p.error("--queries must be >= 1 and runs >= 0")
+    ref = reference_returns(args.domain, 0)
     print(f"{'run':>4} {'MAP':>10} {'validated':>10} {'mean':>10}   ({args.domain}, "
           f"{args.selector}, {args.queries} answers; mean return of 20 episodes)")
+    scores = []
     for run in runs:
-        print(f"{run:>4} " + " ".join(f"{r:>10.1f}" for r in check(args.domain, args.selector,
-                                                                      run, args.queries)), flush=True)
+        returns = check(args.domain, args.selector, run, args.queries)
+        scores.append([(r - ref["uniform"]) / (ref["target"] - ref["uniform"]) for r in returns])
+        print(f"{run:>4} " + " ".join(f"{r:>10.1f}" for r in returns), flush=True)
+    mean, se = np.mean(scores, axis=0), np.std(scores, axis=0, ddof=1) / np.sqrt(len(scores)) \
+        if len(scores) > 1 else np.zeros(3)
+    print("normalised score, mean ± se: " + ", ".join(
+        f"{k} {m:.2f} ± {e:.2f}" for k, m, e in zip(("MAP", "validated", "mean"), mean, se, strict=True)))
     return 0
 
 
