@@ -121,6 +121,14 @@ class _Spec:
     action_names: tuple[str, ...]
 
 
+def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
+    """``cache[key] = value``, first dropping the oldest entries beyond ``MAX_SPECULATED`` (those
+    of abandoned sessions: a session in use forgets its own entries as it moves on)."""
+    while len(cache) >= MAX_SPECULATED:
+        del cache[next(iter(cache))]
+    cache[key] = value
+
+
 def _query_of(row: QueryRow) -> Query:
     return Query.from_dict(
         {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
@@ -218,8 +226,8 @@ class Service:
         self._queued: set[tuple[Any, ...]] = set()
         # (session id, n answers, last choice) -> future (posterior n, query n | None)
         self._speculated: dict[tuple[str, int, str], Future[tuple[Posterior, Query | None]]] = {}
-        # the same key -> (m, posterior m reweighted by the answers since, provisional query n)
-        self._provisional: dict[tuple[str, int, str], tuple[int, Posterior, Query]] = {}
+        # the same key -> (posterior m reweighted by the answers since, provisional query n)
+        self._provisional: dict[tuple[str, int, str], tuple[Posterior, Query]] = {}
         # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
         self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
         self._specs: dict[str, _Spec] = {}
@@ -587,9 +595,9 @@ class Service:
             self._put(P_EVALUATE, ("evaluate", sid, k))
             self._schedule_advance(sid, row.expert)
             return
+        base = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
         if not any(f is not None for f in futures.values()):  # nothing running: start posterior n
-            previous = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
-            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, previous).done():
+            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, base).done():
                 return  # computed in this thread (no compute workers): the next advance writes it
         if spec.expert_noise is not None:
             return
@@ -597,13 +605,12 @@ class Service:
             for choice in ("A", "B"):
                 self._put(P_SPECULATE, ("speculate", sid, n, choice))
         elif 0 < n < spec.max_queries:
-            assert snapshot is not None
-            base = Posterior.from_dict(snapshot.posterior)
+            assert base is not None
             cached = self._provisional.pop(self._step_key(sid, n, choices), None)
-            if cached is None or cached[0] != m:
-                cached = (m, *self._provisional_query(spec, sid, base, answered[m:], choices[m:],
-                                                      given=n - m))
-            _, reweighted, query = cached
+            if cached is None or cached[0].diagnostics["reweighted_from"] != m:
+                cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
+                                                 given=n - m)
+            reweighted, query = cached
             with self.sessionmaker.begin() as db:
                 self._write_query(db, sid, n, query, provisional={
                     "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
@@ -624,14 +631,12 @@ class Service:
         key = self._step_key(row.id, len(choices), choices)
         if key in self._speculated:
             return self._speculated[key]
-        while len(self._speculated) >= MAX_SPECULATED:  # abandoned sessions: drop the oldest
-            del self._speculated[next(iter(self._speculated))]
         assert self._compute is not None
         future = self._compute.submit(
             compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
             previous, spec.max_queries,
         )
-        self._speculated[key] = future
+        _bounded_put(self._speculated, key, future)
         sid, expert = row.id, row.expert
         future.add_done_callback(lambda _: self._schedule_advance(sid, expert))
         return future
@@ -652,9 +657,7 @@ class Service:
             [_query_of(q) for q in queries], choices, known[:given],
         )
         if given > len(known):
-            while len(self._log_liks) >= MAX_SPECULATED:
-                del self._log_liks[next(iter(self._log_liks))]
-            self._log_liks[key] = log_liks[:given]
+            _bounded_put(self._log_liks, key, log_liks[:given])
         return reweighted, query
 
     def _forget(self, session_id: str, n: int) -> None:
@@ -724,16 +727,15 @@ class Service:
             return  # answered meanwhile: the advance computes it
         spec = self._spec(row)
         queries, after = [*answered, pending], [*choices, choice]
-        if snapshot.n_answers == n:
-            self._submit_step(row, spec, [_query_of(q) for q in queries], after,
-                              Posterior.from_dict(snapshot.posterior))
-        key, m = self._step_key(session_id, n + 1, after), snapshot.n_answers
+        base, m = Posterior.from_dict(snapshot.posterior), snapshot.n_answers
+        if m == n:
+            self._submit_step(row, spec, [_query_of(q) for q in queries], after, base)
+        key = self._step_key(session_id, n + 1, after)
         cached = self._provisional.get(key)
-        if n + 1 < spec.max_queries and (cached is None or cached[0] != m):
-            while len(self._provisional) >= MAX_SPECULATED:
-                del self._provisional[next(iter(self._provisional))]
-            base = Posterior.from_dict(snapshot.posterior)
-            self._provisional[key] = (m, *self._provisional_query(
+        if n + 1 < spec.max_queries and (
+            cached is None or cached[0].diagnostics["reweighted_from"] != m
+        ):
+            _bounded_put(self._provisional, key, self._provisional_query(
                 spec, session_id, base, queries[m:], after[m:], given=n - m))
 
     def _evaluate(self, session_id: str, n: int) -> None:
