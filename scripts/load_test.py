@@ -153,11 +153,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for e in experts:
                 export = c.get(f"{API}/{e.session_id}/export")
                 export.raise_for_status()
-                stored = {q["id"]: q["answer"]["choice"] for q in export.json()["queries"]
-                          if q["answer"] is not None}
+                queries = export.json()["queries"]
+                stored = {q["id"]: q["answer"]["choice"] for q in queries if q["answer"] is not None}
                 lost += sum(stored.get(qid) != ch for qid, ch in e.acked.items())
                 extra += len(set(stored) - set(e.acked))
-                provisional += sum(q["provisional"] is not None for q in export.json()["queries"])
+                provisional += sum(q["provisional"] is not None for q in queries)
     finally:
         server.stop()
     answers = sum(len(e.acked) for e in experts)
