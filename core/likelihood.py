@@ -285,6 +285,13 @@ class ISLikelihood:
         w, _ = self._weights(thetas)
         return np.stack([(w * self.f_a).sum(axis=-1), (w * self.f_b).sum(axis=-1)], axis=-1)
 
+    def log_likelihood(self, thetas: np.ndarray) -> np.ndarray:
+        """log P(D|θ) alone, without the gradient's cost: ``(C, A, F)`` -> ``(C,)``."""
+        if self.D == 0:
+            return np.zeros(len(thetas))
+        d = self.expected_dissimilarities(thetas)
+        return probit_log_likelihood((d[..., 1] - d[..., 0]) / self.sigma_r, self.y)[0]
+
     def __call__(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """log P(D|θ) and its gradient: ``thetas (C, A, F)`` -> ``(C,), (C, A, F)``."""
         C = len(thetas)

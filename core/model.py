@@ -39,6 +39,9 @@ class LearnerConfig:
     #: reference policies whose mixture proposes the likelihood's rollouts, and rollouts of each
     n_references: int = 8
     n_rollouts_per_reference: int = 4
+    #: score the draws for the MAP choice on a second, independent likelihood surrogate (False:
+    #: the sampler's own energies, as the first sessions reported)
+    independent_map: bool = True
     # ---- selectors
     #: candidate start states M of QBD and EBC
     n_candidates: int = 20
@@ -141,7 +144,8 @@ class Query:
 class Posterior:
     """A set of posterior draws and what the sampler needs to continue from them.
 
-    - ``samples (M, A, F)``: all kept draws (chains × draws per chain), ``log_post (M,)``
+    - ``samples (M, A, F)``: all kept draws (chains × draws per chain), ``log_post (M,)`` their
+      estimated log posterior (up to a constant; see :func:`core.posterior.update_posterior`)
     - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass`` (``(A·F,)`` or ``(A·F, A·F)``)
     - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
     """

@@ -93,6 +93,30 @@ def log_posterior_fn(
     return fn
 
 
+def _held_out_log_posterior(
+    domain: Domain,
+    config: LearnerConfig,
+    queries: Sequence[Query],
+    y: np.ndarray,
+    samples: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """log prior + log likelihood of every draw ``samples (M, A, F)`` -> ``(M,)``, the likelihood
+    from a second surrogate: fresh rollouts proposed by references picked among the new draws.
+
+    Why not the sampler's own energies: its surrogate's Monte-Carlo noise is frozen for the whole
+    resample and the chains drift towards draws that happen to fit it, so the draw the sampler
+    scores highest is biased towards lucky fits (a winner's curse over the draws; measured in
+    docs/results.md). Noise the draws were never chosen by cannot favour them.
+    """
+    refs = samples[rng.choice(len(samples), size=config.n_references,
+                              replace=len(samples) < config.n_references)]
+    held_out = ISLikelihood(domain, queries, y, refs, config.n_rollouts_per_reference,
+                            config.sigma_r, rng, config.scale(domain))
+    lp, _ = log_prior(samples.reshape(len(samples), -1), config.prior_mu, config.prior_sigma2)
+    return lp + held_out.log_likelihood(samples)
+
+
 def update_posterior(
     domain: Domain,
     config: LearnerConfig,
@@ -104,6 +128,8 @@ def update_posterior(
     """Resample the posterior given all answers so far, warm-started from ``previous``.
 
     ``queries`` and ``choices`` are aligned; "skip" answers carry no data, "equal" is y = ½.
+    The returned ``log_post`` (which picks the MAP draw) is estimated on rollouts independent of
+    the sampler's when ``config.independent_map`` (see :func:`_held_out_log_posterior`).
     """
     if len(queries) != len(choices):
         raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
@@ -133,6 +159,8 @@ def update_posterior(
     A, F = domain.theta_shape
     samples = _from_sampler(result.samples.reshape(-1, A * F), (A, F))
     log_post = result.logdensity.reshape(-1)
+    if config.independent_map and len(used):
+        log_post = _held_out_log_posterior(domain, config, used, y, samples, rng)
     return Posterior(
         samples=samples,
         log_post=log_post,

@@ -83,6 +83,27 @@ def test_map_is_highest_log_posterior_draw():
     np.testing.assert_array_equal(post.map_theta, post.samples[np.argmax(post.log_post)])
 
 
+def test_map_scores_are_an_independent_estimate_of_the_exact_log_posterior():
+    """With ``independent_map`` the draws are scored on fresh rollouts: against the enumerated
+    likelihood they agree within Monte-Carlo error, and they are not the sampler's energies."""
+    qs, cs = _data(5)
+    y = np.array([1.0 if c == "A" else 0.0 for c in cs])
+    kw = dict(n_chains=4, n_samples=5, n_warmup=3, n_rollouts_per_reference=2000)
+    post = update_posterior(DOM, LearnerConfig(**kw), qs, cs,
+                            prior_posterior(DOM, LearnerConfig(**kw), np.random.default_rng(1)),
+                            np.random.default_rng(2))
+    flat = post.samples.reshape(len(post.samples), -1)
+    exact = -0.5 * (flat**2).sum(1) / 2.0 + exact_log_likelihood(DOM, post.samples, qs, y)
+    # compared as probabilities per draw: the log of a small probability magnifies MC error
+    np.testing.assert_allclose(np.exp(post.log_post), np.exp(exact), atol=0.02)
+    sampler = update_posterior(DOM, LearnerConfig(**kw, independent_map=False), qs, cs,
+                               prior_posterior(DOM, LearnerConfig(**kw), np.random.default_rng(1)),
+                               np.random.default_rng(2))
+    np.testing.assert_array_equal(sampler.samples, post.samples)  # same chains either way
+    assert not np.array_equal(sampler.log_post, post.log_post)
+    np.testing.assert_allclose(np.exp(sampler.log_post), np.exp(exact), atol=0.02)
+
+
 def test_skips_carry_no_data():
     qs, cs = _data(3)
     cfg = LearnerConfig(n_chains=4, n_samples=5, n_warmup=3)
