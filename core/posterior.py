@@ -31,8 +31,8 @@ from core.likelihood import (
 )
 from core.model import LearnerConfig, Posterior, Query
 
-__all__ = ["prior_posterior", "update_posterior", "answer_log_likelihood", "reweight_posterior",
-           "log_posterior_fn", "helmert_basis"]
+__all__ = ["prior_posterior", "update_posterior", "held_out_log_posterior", "answer_log_likelihood",
+           "reweight_posterior", "log_posterior_fn", "helmert_basis"]
 
 
 def helmert_basis(n: int) -> np.ndarray:
@@ -93,7 +93,7 @@ def log_posterior_fn(
     return fn
 
 
-def _held_out_log_posterior(
+def held_out_log_posterior(
     domain: Domain,
     config: LearnerConfig,
     queries: Sequence[Query],
@@ -102,7 +102,8 @@ def _held_out_log_posterior(
     rng: np.random.Generator,
 ) -> np.ndarray:
     """log prior + log likelihood of every draw ``samples (M, A, F)`` -> ``(M,)``, the likelihood
-    from a second surrogate: fresh rollouts proposed by references picked among the new draws.
+    from a second surrogate: fresh rollouts proposed by references picked among the draws.
+    ``queries`` and ``y (D,)`` are the answered (non-skipped) queries and their targets.
 
     Why not the sampler's own energies: its surrogate's Monte-Carlo noise is frozen for the whole
     resample and the chains drift towards draws that happen to fit it, so the draw the sampler
@@ -129,7 +130,7 @@ def update_posterior(
 
     ``queries`` and ``choices`` are aligned; "skip" answers carry no data, "equal" is y = ½.
     The returned ``log_post`` (which picks the MAP draw) is estimated on rollouts independent of
-    the sampler's when ``config.independent_map`` (see :func:`_held_out_log_posterior`).
+    the sampler's when ``config.independent_map`` (see :func:`held_out_log_posterior`).
     """
     if len(queries) != len(choices):
         raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
@@ -160,7 +161,7 @@ def update_posterior(
     samples = _from_sampler(result.samples.reshape(-1, A * F), (A, F))
     log_post = result.logdensity.reshape(-1)
     if config.independent_map and len(used):
-        log_post = _held_out_log_posterior(domain, config, used, y, samples, rng)
+        log_post = held_out_log_posterior(domain, config, used, y, samples, rng)
     return Posterior(
         samples=samples,
         log_post=log_post,

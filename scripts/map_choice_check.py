@@ -1,4 +1,4 @@
-"""How good is the MAP draw the learner reports, against two other ways of picking a policy?
+"""How good is the MAP draw, chosen two ways, against the posterior mean?
 
     python scripts/map_choice_check.py --domain acrobot --selector random --runs 0,1,2 --queries 20
 
@@ -6,13 +6,17 @@ For each run (seed = run, as ``tpq experiment --seed 0``) the session is replaye
 automated expert up to ``--queries`` answers, and three policies of posterior n are evaluated on
 the same 20 episodes:
 
-- the MAP draw: highest log posterior under the sampler's own frozen surrogate (what tpq reports);
-- the validated MAP: highest log posterior under an independent surrogate (other reference
-  draws, fresh rollouts), which the sampler could not have fitted its noise to;
-- the posterior mean θ.
+- "sampler": the draw with the highest log posterior under the sampler's own frozen surrogate
+  (what tpq reported before ``LearnerConfig.independent_map``);
+- "independent": the draw highest under an independent surrogate
+  (:func:`core.posterior.held_out_log_posterior`: other reference draws, fresh rollouts), which
+  the sampler could not have fitted its noise to; tpq now reports this choice (with another
+  stream, so the draw can differ from the one ``tpq experiment`` evaluates);
+- "mean": the posterior mean θ.
 
-The gap between the first two measures how much the MAP choice rewards draws that merely fit the
-sampler's rollouts (a winner's curse over the draws).
+The gap between the first two measures how much the sampler's choice rewards draws that merely
+fit the sampler's rollouts (a winner's curse over the draws). Choosing either way changes no query
+and no posterior, so the sessions are the same as the experiment's.
 """
 
 from __future__ import annotations
@@ -28,15 +32,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.experiment import reference_returns  # noqa: E402
 from core.domains import DOMAIN_NAMES, get_domain  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
-from core.likelihood import ISLikelihood, choice_targets, log_prior  # noqa: E402
+from core.likelihood import choice_targets  # noqa: E402
+from core.posterior import held_out_log_posterior  # noqa: E402
 from core.protocol import automated_session  # noqa: E402
 from core.rollout import episode_returns  # noqa: E402
 
 
 def check(domain_name: str, selector: str, run: int, n_queries: int) -> tuple[float, float, float]:
-    """Mean returns of (MAP, validated MAP, posterior mean) after ``n_queries`` answers."""
+    """Mean returns of (sampler's MAP, independent MAP, posterior mean) after ``n_queries``
+    answers."""
     domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain)
+    config = LearnerConfig.for_domain(domain, independent_map=False)
     expert = AutomatedExpert(domain, config, "probit")
     queries, choices = [], []
     for n, posterior_n, query, choice in automated_session(domain, config, selector, run,
@@ -48,13 +54,9 @@ def check(domain_name: str, selector: str, run: int, n_queries: int) -> tuple[fl
         choices.append(choice)
     draws = posterior.samples
     keep, y = choice_targets(choices)
-    rng = np.random.default_rng([run, 99])
-    refs = draws[rng.choice(len(draws), config.n_references, replace=False)]
-    fresh = ISLikelihood(domain, [queries[i] for i in keep], y, refs,
-                         config.n_rollouts_per_reference, config.sigma_r, rng, config.scale(domain))
-    log_lik, _ = fresh(draws)
-    log_pri, _ = log_prior(draws.reshape(len(draws), -1), config.prior_mu, config.prior_sigma2)
-    picks = np.stack([posterior.map_theta, draws[np.argmax(log_lik + log_pri)], draws.mean(axis=0)])
+    independent = held_out_log_posterior(domain, config, [queries[i] for i in keep], y, draws,
+                                         np.random.default_rng([run, 99]))
+    picks = np.stack([posterior.map_theta, draws[np.argmax(independent)], draws.mean(axis=0)])
     returns = episode_returns(domain, picks, 20, np.random.default_rng([run, 7])).mean(axis=1)
     return float(returns[0]), float(returns[1]), float(returns[2])
 
@@ -73,17 +75,17 @@ def main(argv: list[str] | None = None) -> int:
     if args.queries < 1 or any(r < 0 for r in runs):
         p.error("--queries must be >= 1 and runs >= 0")
     ref = reference_returns(args.domain, 0)
-    print(f"{'run':>4} {'MAP':>10} {'validated':>10} {'mean':>10}   ({args.domain}, "
+    print(f"{'run':>4} {'sampler':>10} {'independent':>11} {'mean':>10}   ({args.domain}, "
           f"{args.selector}, {args.queries} answers; mean return of 20 episodes)")
     scores = []
     for run in runs:
         returns = check(args.domain, args.selector, run, args.queries)
         scores.append([(r - ref["uniform"]) / (ref["target"] - ref["uniform"]) for r in returns])
-        print(f"{run:>4} " + " ".join(f"{r:>10.1f}" for r in returns), flush=True)
+        print(f"{run:>4} {returns[0]:>10.1f} {returns[1]:>11.1f} {returns[2]:>10.1f}", flush=True)
     mean, se = np.mean(scores, axis=0), np.std(scores, axis=0, ddof=1) / np.sqrt(len(scores)) \
         if len(scores) > 1 else np.zeros(3)
     print("normalised score, mean ± se: " + ", ".join(
-        f"{k} {m:.2f} ± {e:.2f}" for k, m, e in zip(("MAP", "validated", "mean"), mean, se, strict=True)))
+        f"{k} {m:.2f} ± {e:.2f}" for k, m, e in zip(("sampler", "independent", "mean"), mean, se, strict=True)))
     return 0
 
 
