@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 import zstandard
@@ -206,6 +208,29 @@ def test_policy_episode_uses_the_policy_and_the_rng() -> None:
     assert f1[-1, 0] >= dom.goal_position  # the target policy reaches the goal...
     assert secs < 0.5 * dom.T * dom.dt  # ... well within the horizon, and the replay stops there
     assert fdt == pytest.approx(dom.dt * 2)  # 0.02 s steps thinned to >= 1/30 s frames
+
+
+def test_a_recording_finished_after_its_session_was_removed_is_not_stored(tmp_path) -> None:
+    cache = ReplayCache(tmp_path)
+    started, release = threading.Event(), threading.Event()
+
+    def slow_build() -> bytes:
+        started.set()
+        release.wait(10)
+        return b"late"
+
+    path = cache.path("sess", "q1")
+    out: list[bytes] = []
+    t = threading.Thread(target=lambda: out.append(cache.get_or_build(path, slow_build)))
+    t.start()
+    assert started.wait(10)
+    cache.remove("sess")  # the session is deleted while its replay is being recorded
+    release.set()
+    t.join(10)
+    assert out == [b"late"]  # the caller still gets its bytes...
+    assert not path.parent.exists()  # ...but the deleted session's folder is not re-created
+    # a later session under the same id caches again
+    assert cache.get_or_build(path, lambda: b"new") == b"new" and path.read_bytes() == b"new"
 
 
 def test_cache_builds_once_and_rejects_bad_keys(tmp_path) -> None:

@@ -281,6 +281,8 @@ class ReplayCache:
         self.root = Path(root) / "replays" / f"viser-{VISER_VERSION}"
         self._lock = threading.Lock()
         self._building: dict[Path, threading.Lock] = {}
+        #: how often each folder was removed; a build that saw another count does not write
+        self._removals: dict[Path, int] = {}
 
     def path(self, *key: str | int) -> Path:
         parts = [str(k) for k in key]
@@ -292,23 +294,35 @@ class ReplayCache:
     def remove(self, *key: str | int) -> None:
         """Delete every recording filed under ``key`` (a session id: all of its replays)."""
         folder = self.path(*key).with_suffix("")
-        shutil.rmtree(folder, ignore_errors=True)
+        with self._lock:  # no write of a build in progress can land between these two
+            self._removals[folder] = self._removals.get(folder, 0) + 1
+            shutil.rmtree(folder, ignore_errors=True)
+
+    def _removal_counts(self, path: Path) -> tuple[int, ...]:
+        return tuple(self._removals.get(p, 0) for p in path.parents)
 
     def get_or_build(self, path: Path, build: Callable[[], bytes]) -> bytes:
-        """The cached bytes at ``path``, or ``build()`` them once (concurrent callers wait)."""
+        """The cached bytes at ``path``, or ``build()`` them once (concurrent callers wait).
+
+        A build whose folder was :meth:`remove`-d while it ran returns its bytes unstored, so a
+        deleted session's folder is not re-created by a replay that was being recorded.
+        """
         if path.exists():
             return path.read_bytes()
         with self._lock:
             key_lock = self._building.setdefault(path, threading.Lock())
+            removals = self._removal_counts(path)
         with key_lock:
             if path.exists():
                 return path.read_bytes()
             data = build()
-            path.parent.mkdir(parents=True, exist_ok=True)
-            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-            with os.fdopen(fd, "wb") as f:
-                f.write(data)
-            os.replace(tmp, path)
+            with self._lock:
+                if self._removal_counts(path) == removals:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+                    with os.fdopen(fd, "wb") as f:
+                        f.write(data)
+                    os.replace(tmp, path)
         with self._lock:
             self._building.pop(path, None)
         return data
