@@ -273,10 +273,14 @@ def regularised_covariance(draws: np.ndarray) -> np.ndarray:
 
 def effective_sample_size(samples: np.ndarray) -> np.ndarray:
     """Multi-chain effective sample size per dimension (Geyer's initial positive sequence on the
-    chain-averaged autocorrelation, as in Stan): ``samples (n, C, P)`` -> ``(P,)``."""
+    chain-averaged autocorrelation, as in Stan): ``samples (n, C, P)`` -> ``(P,)``.
+
+    With fewer than 4 draws per chain no autocorrelation can be estimated; then each chain
+    counts as one draw (C), not as n independent ones, which would overstate warm chains.
+    """
     n, C, P = samples.shape
     if n < 4:
-        return np.full(P, float(n * C))
+        return np.full(P, float(C))
     x = samples - samples.mean(axis=0)
     # autocovariance per chain by FFT, averaged over chains
     nfft = 1 << int(np.ceil(np.log2(2 * n)))

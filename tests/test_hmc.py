@@ -75,6 +75,8 @@ def test_effective_sample_size_of_known_ar1_chain():
     assert effective_sample_size(x)[0] == pytest.approx(expected, rel=0.15)
     iid = rng.standard_normal((n, C, 1))
     assert effective_sample_size(iid)[0] == pytest.approx(n * C, rel=0.15)
+    # too few draws per chain to estimate any autocorrelation: one per chain, not n per chain
+    np.testing.assert_array_equal(effective_sample_size(iid[:3]), np.full(iid.shape[2], float(C)))
 
 
 def test_accept_test_rejects_a_divergent_step():
