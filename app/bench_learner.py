@@ -21,14 +21,16 @@ from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
 from core.protocol import automated_session
 
-__all__ = ["learned_state", "bench_posterior", "bench_select"]
+__all__ = ["learned_state", "time_resample", "bench_posterior", "bench_select"]
 
 
-def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "qbd"):
+def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "qbd",
+                  **overrides: Any):
     """A session after ``n_answers − 1`` answers, run as a real one (:mod:`core.protocol`):
-    returns (domain, config, the ``n_answers`` queries, their choices, posterior n − 1)."""
+    returns (domain, config, the ``n_answers`` queries, their choices, posterior n − 1).
+    ``overrides`` change the domain's default :class:`LearnerConfig`."""
     domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain)
+    config = LearnerConfig.for_domain(domain, **overrides)
     expert = AutomatedExpert(domain, config)
     queries, choices, post = [], [], None
     for n, posterior, query, choice in automated_session(domain, config, selector, seed,
@@ -41,22 +43,27 @@ def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "
     return domain, config, queries, choices, post
 
 
+def time_resample(domain_name: str, n_answers: int, repeats: int, seed: int,
+                  **overrides: Any) -> dict[str, Any]:
+    """Median time, ESS and acceptance of ``repeats`` warm-started resamples after answer
+    ``n_answers`` of :func:`learned_state`'s session (``overrides`` as there)."""
+    domain, config, queries, choices, post = learned_state(domain_name, n_answers, seed,
+                                                           **overrides)
+    times, ess, acc = [], [], []
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        new = update_posterior(domain, config, queries, choices, post,
+                               np.random.default_rng([seed, r]))
+        times.append(time.perf_counter() - t0)
+        ess.append(new.diagnostics["ess"])
+        acc.append(new.diagnostics["acceptance"])
+    t, e = float(np.median(times)), float(np.median(ess))
+    return {"resample_s": t, "ess": e, "ess_per_s": e / t, "acceptance": float(np.median(acc)),
+            "n_answers": n_answers, "draws": int(config.n_chains * config.n_samples)}
+
+
 def bench_posterior(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for name in names:
-        domain, config, queries, choices, post = learned_state(name, n_answers, seed)
-        times, ess, acc = [], [], []
-        for r in range(repeats):
-            t0 = time.perf_counter()
-            new = update_posterior(domain, config, queries, choices, post,
-                                   np.random.default_rng([seed, r]))
-            times.append(time.perf_counter() - t0)
-            ess.append(new.diagnostics["ess"])
-            acc.append(new.diagnostics["acceptance"])
-        t, e = float(np.median(times)), float(np.median(ess))
-        out[name] = {"resample_s": t, "ess": e, "ess_per_s": e / t, "acceptance": float(np.median(acc)),
-                     "n_answers": n_answers, "draws": int(config.n_chains * config.n_samples)}
-    return out
+    return {name: time_resample(name, n_answers, repeats, seed) for name in names}
 
 
 def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
