@@ -46,6 +46,7 @@ __all__ = [
     "log_prior",
     "probit_log_likelihood",
     "expected_dissimilarity",
+    "monte_carlo_log_likelihood",
     "dissimilarity_gradient",
     "ISLikelihood",
 ]
@@ -154,6 +155,23 @@ def expected_dissimilarity(
         scale,
     )
     return f.mean(axis=2)
+
+
+def monte_carlo_log_likelihood(
+    domain: Domain,
+    thetas: np.ndarray,
+    queries: Sequence,
+    y: np.ndarray,
+    n_rollouts: int,
+    sigma_r: float,
+    rng: np.random.Generator,
+    scale: np.ndarray | None = None,
+) -> np.ndarray:
+    """log P(D|θ) with d from ``n_rollouts`` fresh rollouts of each θ itself (plain Monte Carlo,
+    no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``."""
+    starts, states, actions = _query_arrays(queries)
+    d = expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale)
+    return probit_log_likelihood((d[..., 1] - d[..., 0]) / sigma_r, y)[0]
 
 
 def dissimilarity_gradient(

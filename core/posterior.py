@@ -25,9 +25,8 @@ from core.hmc import regularised_covariance, sample
 from core.likelihood import (
     ISLikelihood,
     choice_targets,
-    expected_dissimilarity,
     log_prior,
-    probit_log_likelihood,
+    monte_carlo_log_likelihood,
 )
 from core.model import LearnerConfig, Posterior, Query
 
@@ -93,6 +92,22 @@ def log_posterior_fn(
     return fn
 
 
+def _surrogate(
+    domain: Domain,
+    config: LearnerConfig,
+    queries: Sequence[Query],
+    y: np.ndarray,
+    draws: np.ndarray,
+    rng: np.random.Generator,
+) -> ISLikelihood:
+    """The likelihood surrogate of ``queries``/``y``, its rollouts proposed by
+    ``config.n_references`` references picked at random among ``draws (M, A, F)``."""
+    refs = draws[rng.choice(len(draws), size=config.n_references,
+                            replace=len(draws) < config.n_references)]
+    return ISLikelihood(domain, queries, y, refs, config.n_rollouts_per_reference,
+                        config.sigma_r, rng, config.scale(domain))
+
+
 def held_out_log_posterior(
     domain: Domain,
     config: LearnerConfig,
@@ -110,10 +125,7 @@ def held_out_log_posterior(
     scores highest is biased towards lucky fits (a winner's curse over the draws; measured in
     docs/results.md). Noise the draws were never chosen by cannot favour them.
     """
-    refs = samples[rng.choice(len(samples), size=config.n_references,
-                              replace=len(samples) < config.n_references)]
-    held_out = ISLikelihood(domain, queries, y, refs, config.n_rollouts_per_reference,
-                            config.sigma_r, rng, config.scale(domain))
+    held_out = _surrogate(domain, config, queries, y, samples, rng)
     lp, _ = log_prior(samples.reshape(len(samples), -1), config.prior_mu, config.prior_sigma2)
     return lp + held_out.log_likelihood(samples)
 
@@ -137,13 +149,7 @@ def update_posterior(
     t0 = time.perf_counter()
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]
-    ref_idx = rng.choice(len(previous.samples), size=config.n_references,
-                         replace=len(previous.samples) < config.n_references)
-    references = previous.samples[ref_idx]
-    likelihood = ISLikelihood(
-        domain, used, y, references, config.n_rollouts_per_reference, config.sigma_r, rng,
-        config.scale(domain),
-    )
+    likelihood = _surrogate(domain, config, used, y, previous.samples, rng)
     fn = log_posterior_fn(domain, config, likelihood)
     first = previous.diagnostics.get("n_answers", 0) == 0
     result = sample(
@@ -195,11 +201,8 @@ def answer_log_likelihood(
     keep, y = choice_targets([choice])
     if not len(keep):
         return np.zeros(len(samples))
-    d = expected_dissimilarity(
-        domain, samples, query.start[None], query.states[None], query.actions[None],
-        config.reweight_rollouts, rng, config.scale(domain),
-    )  # (M, 1, 2)
-    return probit_log_likelihood((d[..., 1] - d[..., 0]) / config.sigma_r, y)[0]
+    return monte_carlo_log_likelihood(domain, samples, [query], y, config.reweight_rollouts,
+                                      config.sigma_r, rng, config.scale(domain))
 
 
 def reweight_posterior(

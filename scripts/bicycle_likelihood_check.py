@@ -29,12 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from core.domains.bicycle import Bicycle  # noqa: E402
 from core.learner import AutomatedExpert, LearnerConfig, prior_posterior, select_query  # noqa: E402
-from core.likelihood import (  # noqa: E402
-    ISLikelihood,
-    choice_targets,
-    expected_dissimilarity,
-    probit_log_likelihood,
-)
+from core.likelihood import ISLikelihood, choice_targets, monte_carlo_log_likelihood  # noqa: E402
 
 #: half-widths of P̂0 for ω, ω̇, θ, θ̇, and ψ's range
 _BOX = (np.pi / 150, 0.05, 0.05, 0.1, np.pi)
@@ -89,12 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     names = ("θ*", "0.7 θ*", "θ = 0", "a prior draw")
     points = np.stack([target, 0.7 * target, np.zeros_like(target), prior.samples[0]])
 
-    starts = np.stack([q.start for q in used])
-    states = np.stack([q.states for q in used])
-    actions = np.stack([q.actions for q in used])
-    d = expected_dissimilarity(dom, points, starts, states, actions, 32, rng, cfg.scale(dom))
-    rows = {"plain Monte Carlo (32 fresh rollouts)": probit_log_likelihood(
-        (d[..., 1] - d[..., 0]) / cfg.sigma_r, y)[0]}
+    rows = {"plain Monte Carlo (32 fresh rollouts)": monte_carlo_log_likelihood(
+        dom, points, used, y, 32, cfg.sigma_r, rng, cfg.scale(dom))}
     ess = {}
     near = 0.8 * target + 0.3 * rng.standard_normal((cfg.n_references,) + target.shape)
     for label, refs in (("surrogate, prior references", prior.samples[: cfg.n_references]),
