@@ -36,7 +36,8 @@ from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
-__all__ = ["ExperimentSpec", "run_task", "run_experiment", "eval_points", "CSV_HEADER"]
+__all__ = ["ExperimentSpec", "run_task", "run_experiment", "eval_points", "task_path", "task_csv",
+           "CSV_HEADER"]
 
 CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
@@ -108,7 +109,8 @@ def _write_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def _task_path(out: Path, domain: str, selector: str, run: int) -> Path:
+def task_path(out: Path, domain: str, selector: str, run: int) -> Path:
+    """The file of one task's rows in the experiment folder ``out``."""
     return out / "runs" / domain / f"{selector}-{run}.csv"
 
 
@@ -158,7 +160,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
             refs[d] = reference_returns(d, spec.seed)
             _write_atomic(refs_path, json.dumps(refs, indent=2))
     todo = [(d, s, r, spec) for d in spec.domains for r in range(spec.runs) for s in spec.selectors
-            if not _task_path(out, d, s, r).exists()]
+            if not task_path(out, d, s, r).exists()]
     from tqdm import tqdm
 
     total = len(spec.domains) * len(spec.selectors) * spec.runs
@@ -166,7 +168,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
                desc="tpq experiment")
 
     def finish(domain: str, selector: str, run: int, curve: list[tuple[int, float]]) -> None:
-        path = _task_path(out, domain, selector, run)
+        path = task_path(out, domain, selector, run)
         path.parent.mkdir(parents=True, exist_ok=True)
         _write_atomic(path, task_csv(domain, selector, run, curve, refs[domain]))
         bar.update(1)
@@ -192,7 +194,7 @@ def combine(out: Path, spec: ExperimentSpec) -> list[dict]:
     for d in spec.domains:
         for s in spec.selectors:
             for r in range(spec.runs):
-                path = _task_path(out, d, s, r)
+                path = task_path(out, d, s, r)
                 if path.exists():
                     rows.extend(dict(zip(CSV_HEADER, line, strict=True))
                                 for line in csv.reader(path.read_text().splitlines()))

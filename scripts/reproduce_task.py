@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.experiment import ExperimentSpec, run_task, task_csv  # noqa: E402
+from app.experiment import ExperimentSpec, run_task, task_csv, task_path  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("selector")
     p.add_argument("run", type=int)
     args = p.parse_args(argv)
-    stored_path = args.folder / "runs" / args.domain / f"{args.selector}-{args.run}.csv"
+    stored_path = task_path(args.folder, args.domain, args.selector, args.run)
     for path in (args.folder / "experiment.json", args.folder / "reference.json", stored_path):
         if not path.exists():
             p.error(f"{path} does not exist")
