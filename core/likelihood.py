@@ -246,52 +246,83 @@ class ISLikelihood:
             states[:, None], actions[:, None], scale,
         )  # (D, N, 2)
         self.f_a, self.f_b = f[..., 0], f[..., 1]
-        live = roll_actions >= 0  # (D, N, K)
-        self.phi = domain.features(roll_states[:, :, :K][live])  # (M, F)
-        self.act = roll_actions[live]  # (M,)
-        seg = np.broadcast_to(np.arange(self.D * self.N).reshape(self.D, self.N, 1), live.shape)
-        self.seg = seg[live]  # (M,) rollout of each live step, sorted
-        counts = live.reshape(self.D * self.N, K).sum(axis=1)
-        self._has_steps = counts > 0
-        self._starts = np.concatenate([[0], np.cumsum(counts)[:-1]])[self._has_steps]
-        self.phi32 = self.phi.astype(np.float32)
-        self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, M)
-        # flat index of (a_k, k) in an (A, M) block: the taken action's entry of each step
-        self._taken = self.act * len(self.act) + np.arange(len(self.act))
+        # Steps are laid out time-major, step (k, n) at k·DN + n, padded to K per rollout: a sum
+        # over each rollout's steps is then a sum of K contiguous rows and a per-rollout factor
+        # broadcasts over them (no gather or reduceat per step). A padded step (after a
+        # terminal state) has φ = 0, so it adds nothing to the gradient and log A to the
+        # log-normaliser, which is taken off again.
+        DN = self.D * self.N
+        self.K = K
+        live = np.moveaxis(roll_actions, -1, 0).reshape(K, DN) >= 0
+        act = np.moveaxis(roll_actions, -1, 0).reshape(K, DN)
+        phi = domain.features(np.moveaxis(roll_states[:, :, :K], 2, 0).reshape(K * DN, -1))
+        phi[~live.reshape(-1)] = 0.0  # (K·DN, F)
+        self._live_steps = int(live.sum())
+        self._padding_log_norm = (K - live.sum(axis=0)) * np.log(self.A)  # (DN,)
+        # Σ over each rollout's steps of onehot(a_k) ⊗ φ(s_k), (DN, A·F): the rollout's summed
+        # logits of the actions it took are θ · this, and the "taken" half of the score
+        # Σ_k (onehot(a_k) − π_k) ⊗ φ_k is this too, so neither needs a per-step pass.
+        cell = (np.arange(DN) * self.A + act)[live]
+        live_phi = phi[live.reshape(-1)]
+        self.phi_taken = np.stack(
+            [np.bincount(cell, weights=live_phi[:, j], minlength=DN * self.A)
+             for j in range(self.F)], axis=1).reshape(DN, self.A * self.F)
+        self.phi32 = phi.astype(np.float32)
+        self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, K·DN)
+        # |z| ≤ max_a ‖θ_a‖ · max_k ‖φ_k‖: below this float32's exp cannot overflow
+        self._phi_norm = float(np.linalg.norm(phi, axis=1).max())
         # log of the balance-heuristic proposal density of each rollout's actions
-        logp_refs = self._log_path_probs(refs)[0]  # (R, D*N)
+        logp_refs = self._log_path_probs(refs, with_pi=False)[0]  # (R, D*N)
         m = logp_refs.max(axis=0)
         self.log_q = m + np.log(np.exp(logp_refs - m).mean(axis=0))
 
     @property
     def n_steps(self) -> int:
-        """Live steps M held by the surrogate (its cost per evaluation is O(M · C · A · F))."""
-        return 0 if self.D == 0 else len(self.act)
+        """Live steps held by the surrogate (its cost per evaluation is O(K · D · N · C · A · F),
+        padded steps included)."""
+        return 0 if self.D == 0 else self._live_steps
 
-    def _log_path_probs(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π ``(C, A, M)``.
+    def _log_path_probs(
+        self, thetas: np.ndarray, with_pi: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π
+        ``(C, A, K·D·N)`` over the time-major padded steps (``None`` unless ``with_pi``).
 
-        Laid out ``(C, A, M)`` so that reductions over the few actions are elementwise ops on
-        long contiguous rows (numpy reduces a short last axis slowly), and computed in place.
-        The per-step arrays are float32 (exp is ~4× faster); sums per rollout and everything
-        after are float64, so the energy HMC tests stays accurate to ~1e-6 per rollout.
+        Σ_k log π(a_k|s_k) = θ · phi_taken − Σ_k log Σ_b exp(θ_b · φ_k): the first term exactly
+        in float64, the log-normaliser from float32 per-step logits laid out ``(C, A, K·D·N)``
+        so that each pass runs over long contiguous rows (numpy reduces a short last axis
+        slowly).
+        exp is ~4× faster in float32; the sums per rollout are float64, so the energy HMC tests
+        stays accurate to ~1e-6 per rollout. The logits are shifted by their maximum over actions
+        only when a bound says float32's exp could overflow.
         """
         C = len(thetas)
-        z = thetas.astype(np.float32) @ self.phi_t  # (C, A, M)
-        z -= z.max(axis=1, keepdims=True)
-        step_lp = z.reshape(C, -1)[:, self._taken]  # (C, M) logit of the action taken
+        z = thetas.astype(np.float32) @ self.phi_t  # (C, A, K·DN)
+        shift = None
+        if np.linalg.norm(thetas, axis=2).max() * self._phi_norm > 60.0:
+            shift = z.max(axis=1)  # (C, K·DN)
+            z -= shift[:, None]
         np.exp(z, out=z)
-        tot = z.sum(axis=1)  # (C, M)
-        z /= tot[:, None]  # now π
-        step_lp -= np.log(tot)
-        out = np.zeros((C, self.D * self.N))
-        if step_lp.shape[1]:
-            out[:, self._has_steps] = np.add.reduceat(step_lp, self._starts, axis=1, dtype=np.float64)
-        return out, z
+        tot = np.add(z[:, 0], z[:, 1]) if self.A > 1 else z[:, 0].copy()
+        for b in range(2, self.A):
+            tot += z[:, b]
+        log_norm = np.log(tot)
+        if shift is not None:
+            log_norm += shift
+        if with_pi:
+            z /= tot[:, None]  # now π
+        DN = self.D * self.N
+        out = thetas.reshape(C, -1) @ self.phi_taken.T  # (C, DN)
+        out -= log_norm.reshape(C, self.K, DN).sum(axis=1, dtype=np.float64)
+        out += self._padding_log_norm
+        return out, (z if with_pi else None)
 
-    def _weights(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, M)``."""
-        logp, pi = self._log_path_probs(thetas)
+    def _weights(
+        self, thetas: np.ndarray, with_pi: bool = True
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, K·D·N)`` (or
+        ``None``)."""
+        logp, pi = self._log_path_probs(thetas, with_pi)
         logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N)
         logw -= logw.max(axis=-1, keepdims=True)
         w = np.exp(logw)
@@ -300,7 +331,7 @@ class ISLikelihood:
 
     def expected_dissimilarities(self, thetas: np.ndarray) -> np.ndarray:
         """The surrogate's d(ξ_A, θ), d(ξ_B, θ) for every query: ``(C, A, F)`` -> ``(C, D, 2)``."""
-        w, _ = self._weights(thetas)
+        w, _ = self._weights(thetas, with_pi=False)
         return np.stack([(w * self.f_a).sum(axis=-1), (w * self.f_b).sum(axis=-1)], axis=-1)
 
     def log_likelihood(self, thetas: np.ndarray) -> np.ndarray:
@@ -324,15 +355,13 @@ class ISLikelihood:
         c = (dz / self.sigma_r)[..., None] * w * (
             (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
         )
-        c_step = c.reshape(C, -1).astype(np.float32)[:, self.seg]  # (C, M)
-        # weights c_step · (onehot − π), built in π's buffer
-        pi *= -c_step[:, None, :]
-        flat = pi.reshape(C, -1)
-        flat[:, self._taken] += c_step
-        grad = (pi @ self.phi32).astype(np.float64)  # (C, A, F)
+        c = c.reshape(C, -1)
+        # Σ_n c_n Σ_k (onehot(a_k) − π_k) ⊗ φ_k: the onehot half per rollout, π's per step
+        pi.reshape(C, self.A, self.K, -1)[...] *= c.astype(np.float32)[:, None, None, :]
+        grad = (c @ self.phi_taken).reshape(C, self.A, self.F) - pi @ self.phi32
         return ll, grad
 
     def importance_ess(self, thetas: np.ndarray) -> np.ndarray:
         """Kish effective sample size of the weights per query: ``(C, A, F)`` -> ``(C, D)``."""
-        w, _ = self._weights(thetas)
+        w, _ = self._weights(thetas, with_pi=False)
         return 1.0 / (w * w).sum(axis=-1)

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
+from core.domains import get_domain
 from core.learner import LearnerConfig, Query
 from core.likelihood import (
     ISLikelihood,
@@ -12,6 +13,7 @@ from core.likelihood import (
     probit_log_likelihood,
     response_probability,
 )
+from core.policy import log_probs
 from core.rollout import rollout
 from tests.tiny_domain import LineWalk, enumerate_paths, exact_d_and_grad
 
@@ -139,6 +141,56 @@ def test_is_surrogate_converges_to_exact_likelihood():
     assert lik(THETA[None])[0][0] == pytest.approx(ll_exact, abs=0.2)
     ess = lik.importance_ess(THETA[None])
     assert np.all(ess > 0.5 * lik.N)
+
+
+@pytest.mark.parametrize("gain", [1.0, 30.0])  # 30: logits large enough to need the shift
+def test_is_surrogate_matches_direct_weights_with_terminal_states(gain):
+    """On Cart-Pole (three actions, poles that fall within a query, so padded steps), the
+    surrogate's d equals self-normalised importance sampling computed step by step from the
+    same rollouts with core.policy.log_probs, and its gradient matches finite differences."""
+    dom = get_domain("cart_pole")
+    rng = np.random.default_rng(7)
+    starts = dom.sample_query_start(5, rng)
+    pair = rng.normal(0, 1.5, (2,) + dom.theta_shape)
+    made = rollout(dom, pair, starts, 1, dom.K, rng)
+    qs = [Query(starts[i], made.states[:, i, 0], made.actions[:, i, 0], pair) for i in range(5)]
+    y = np.array([1.0, 0.0, 1.0, 0.5, 0.0])
+    refs = rng.normal(0, 1.5, (3,) + dom.theta_shape)
+    thetas = gain * rng.normal(0, 1.0, (2,) + dom.theta_shape)
+    lik = ISLikelihood(dom, qs, y, refs, 6, 1.0, np.random.default_rng(11))
+    r = rollout(dom, refs, starts, 6, dom.K, np.random.default_rng(11))  # the same rollouts
+    assert (r.actions < 0).any(), "no pole fell: the padded steps go untested"
+    K, live = dom.K, r.actions >= 0
+    phi = dom.features(r.states[..., :K, :].reshape(-1, dom.state_dim)).reshape(live.shape + (-1,))
+    safe = np.where(live, r.actions, 0)
+
+    def path_logp(theta):  # (R, Q, n)
+        lp = np.take_along_axis(log_probs(phi, theta), safe[..., None], -1)[..., 0]
+        return np.where(live, lp, 0.0).sum(axis=-1)
+
+    log_q = np.log(np.mean([np.exp(path_logp(t)) for t in refs], axis=0))
+    f = dissimilarity(dom, r.states[..., None, :, :], r.actions[..., None, :],
+                      np.stack([q.states for q in qs])[None, :, None],
+                      np.stack([q.actions for q in qs])[None, :, None])  # (R, Q, n, 2)
+    got = lik.expected_dissimilarities(thetas)
+    # the per-rollout path log probabilities themselves, rollouts ordered (query, reference, n)
+    want_logp = np.stack([np.swapaxes(path_logp(t), 0, 1).reshape(-1) for t in thetas])
+    np.testing.assert_allclose(lik._log_path_probs(thetas, with_pi=False)[0], want_logp,
+                               rtol=1e-5, atol=1e-4 * gain)
+    for c, theta in enumerate(thetas):
+        logw = path_logp(theta) - log_q
+        w = np.exp(logw - logw.max(axis=(0, 2), keepdims=True))
+        w /= w.sum(axis=(0, 2), keepdims=True)
+        want = (w[..., None] * f).sum(axis=(0, 2))  # (Q, 2)
+        np.testing.assert_allclose(got[c], want, rtol=1e-4, atol=1e-4 * gain)
+    _, grad = lik(thetas)
+    h = 1e-3 * gain
+    for idx in [(0, 0), (1, 2), (2, 3)]:
+        tp, tm = thetas.copy(), thetas.copy()
+        tp[:, idx[0], idx[1]] += h
+        tm[:, idx[0], idx[1]] -= h
+        fd = (lik(tp)[0] - lik(tm)[0]) / (2 * h)
+        np.testing.assert_allclose(grad[:, idx[0], idx[1]], fd, rtol=2e-2, atol=1e-2)
 
 
 def test_is_surrogate_with_no_data_is_flat():
