@@ -267,6 +267,7 @@ class ISLikelihood:
         self.phi_taken = np.stack(
             [np.bincount(cell, weights=live_phi[:, j], minlength=DN * self.A)
              for j in range(self.F)], axis=1).reshape(DN, self.A * self.F)
+        self.phi_sum = phi.reshape(K, DN, self.F).sum(axis=0)  # (DN, F): Σ_k φ(s_k)
         self.phi32 = phi.astype(np.float32)
         self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, K·DN)
         # |z| ≤ max_a ‖θ_a‖ · max_k ‖φ_k‖: below this float32's exp cannot overflow
@@ -285,43 +286,47 @@ class ISLikelihood:
     def _log_path_probs(
         self, thetas: np.ndarray, with_pi: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)`` and π
-        ``(C, A, K·D·N)`` over the time-major padded steps (``None`` unless ``with_pi``).
+        """Σ_k log π(a_k|s_k,θ) per rollout: ``(C, A, F)`` -> ``(C, D·N)``, and π_b of the
+        actions b ≥ 1 at the time-major padded steps, ``(C, A−1, K·D·N)`` (``None`` unless
+        ``with_pi``; π_0 = 1 − Σ_b π_b).
 
-        Σ_k log π(a_k|s_k) = θ · phi_taken − Σ_k log Σ_b exp(θ_b · φ_k): the first term exactly
-        in float64, the log-normaliser from float32 per-step logits laid out ``(C, A, K·D·N)``
-        so that each pass runs over long contiguous rows (numpy reduces a short last axis
-        slowly).
-        exp is ~4× faster in float32; the sums per rollout are float64, so the energy HMC tests
-        stays accurate to ~1e-6 per rollout. The logits are shifted by their maximum over actions
-        only when a bound says float32's exp could overflow.
+        Logits are taken relative to action 0's: with e_bk = exp((θ_b − θ_0) · φ_k),
+        Σ_k log π(a_k|s_k) = θ · phi_taken − θ_0 · phi_sum − Σ_k log(1 + Σ_{b≥1} e_bk). The
+        first two terms are exact float64 products per rollout; only the A − 1 exponentials per
+        step are float32 (exp is ~4× faster there), laid out so that each pass runs over long
+        contiguous rows (numpy reduces a short last axis slowly), and summed per rollout in
+        float64, so the energy HMC tests stays accurate to ~1e-6 per rollout. The exponents are
+        shifted by their maximum (or 0) only when a bound says float32's exp could overflow.
         """
-        C = len(thetas)
-        z = thetas.astype(np.float32) @ self.phi_t  # (C, A, K·DN)
+        C, A = len(thetas), self.A
+        delta = thetas[:, 1:] - thetas[:, :1]  # (C, A−1, F)
+        e = (delta.reshape(-1, self.F).astype(np.float32) @ self.phi_t).reshape(C, A - 1, -1)
         shift = None
-        if np.linalg.norm(thetas, axis=2).max() * self._phi_norm > 60.0:
-            shift = z.max(axis=1)  # (C, K·DN)
-            z -= shift[:, None]
-        np.exp(z, out=z)
-        tot = np.add(z[:, 0], z[:, 1]) if self.A > 1 else z[:, 0].copy()
-        for b in range(2, self.A):
-            tot += z[:, b]
+        if A > 1 and np.linalg.norm(delta, axis=2).max() * self._phi_norm > 60.0:
+            shift = np.maximum(e.max(axis=1), 0.0)  # (C, K·DN)
+            e -= shift[:, None]
+            tot = np.exp(-shift)  # action 0's share
+        else:
+            tot = np.ones((C, e.shape[2]), dtype=np.float32)
+        np.exp(e, out=e)
+        for b in range(A - 1):
+            tot += e[:, b]
         log_norm = np.log(tot)
         if shift is not None:
             log_norm += shift
         if with_pi:
-            z /= tot[:, None]  # now π
+            e /= tot[:, None]  # now π_b, b ≥ 1
         DN = self.D * self.N
-        out = thetas.reshape(C, -1) @ self.phi_taken.T  # (C, DN)
+        out = thetas.reshape(C, -1) @ self.phi_taken.T - thetas[:, 0] @ self.phi_sum.T  # (C, DN)
         out -= log_norm.reshape(C, self.K, DN).sum(axis=1, dtype=np.float64)
         out += self._padding_log_norm
-        return out, (z if with_pi else None)
+        return out, (e if with_pi else None)
 
     def _weights(
         self, thetas: np.ndarray, with_pi: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
-        """Self-normalised importance weights ``(C, D, N)`` and π ``(C, A, K·D·N)`` (or
-        ``None``)."""
+        """Self-normalised importance weights ``(C, D, N)`` and π_b of the actions b ≥ 1,
+        ``(C, A−1, K·D·N)`` (or ``None``)."""
         logp, pi = self._log_path_probs(thetas, with_pi)
         logw = (logp - self.log_q).reshape(len(thetas), self.D, self.N)
         logw -= logw.max(axis=-1, keepdims=True)
@@ -356,10 +361,14 @@ class ISLikelihood:
             (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
         )
         c = c.reshape(C, -1)
-        # Σ_n c_n Σ_k (onehot(a_k) − π_k) ⊗ φ_k: the onehot half per rollout, π's per step
-        pi.reshape(C, self.A, self.K, -1)[...] *= c.astype(np.float32)[:, None, None, :]
-        grad = (c @ self.phi_taken).reshape(C, self.A, self.F) - pi @ self.phi32
-        return ll, grad
+        # Σ_n c_n Σ_k (onehot(a_k) − π_k) ⊗ φ_k: the onehot half per rollout; π's half per step
+        # for b ≥ 1, and for b = 0 from π_0 = 1 − Σ_b π_b
+        A, F = self.A, self.F
+        pi.reshape(C, A - 1, self.K, -1)[...] *= c.astype(np.float32)[:, None, None, :]
+        expect = np.empty((C, A, F))
+        expect[:, 1:] = (pi.reshape(C * (A - 1), -1) @ self.phi32).reshape(C, A - 1, F)
+        expect[:, 0] = c @ self.phi_sum - expect[:, 1:].sum(axis=1)
+        return ll, (c @ self.phi_taken).reshape(C, A, F) - expect
 
     def importance_ess(self, thetas: np.ndarray) -> np.ndarray:
         """Kish effective sample size of the weights per query: ``(C, A, F)`` -> ``(C, D)``."""
