@@ -35,7 +35,7 @@ def test_probit_posterior_matches_exact_reference():
     cfg = LearnerConfig(n_chains=16, n_samples=40, n_warmup=20, n_references=8,
                         n_rollouts_per_reference=60)
     runs = []
-    for seed in (1, 2):  # two independent sessions, pooled: short chains are correlated
+    for seed in (1, 2, 3, 4):  # independent sessions, pooled: short chains are correlated
         rng = np.random.default_rng(seed)
         post = prior_posterior(DOM, cfg, rng)
         for n in range(1, len(qs) + 1):  # one answer at a time, warm-started
