@@ -258,7 +258,8 @@ class ISLikelihood:
         phi = domain.features(np.moveaxis(roll_states[:, :, :K], 2, 0).reshape(K * DN, -1))
         phi[~live.reshape(-1)] = 0.0  # (K·DN, F)
         self._live_steps = int(live.sum())
-        self._padding_log_norm = (K - live.sum(axis=0)) * np.log(self.A)  # (DN,)
+        # float32's log A, as the padded steps add it
+        self._padding_log_norm = (K - live.sum(axis=0)) * float(np.log(np.float32(self.A)))
         # Σ over each rollout's steps of onehot(a_k) ⊗ φ(s_k), (DN, A·F): the rollout's summed
         # logits of the actions it took are θ · this, and the "taken" half of the score
         # Σ_k (onehot(a_k) − π_k) ⊗ φ_k is this too, so neither needs a per-step pass.
@@ -295,8 +296,9 @@ class ISLikelihood:
         first two terms are exact float64 products per rollout; only the A − 1 exponentials per
         step are float32 (exp is ~4× faster there), laid out so that each pass runs over long
         contiguous rows (numpy reduces a short last axis slowly), and summed per rollout in
-        float64, so the energy HMC tests stays accurate to ~1e-6 per rollout. The exponents are
-        shifted by their maximum (or 0) only when a bound says float32's exp could overflow.
+        float64, so each step of the energy HMC tests carries only float32 rounding of its
+        log-normaliser (a relative 6e-8). The exponents are shifted by their maximum (or 0)
+        only when a bound says float32's exp could overflow.
         """
         C, A = len(thetas), self.A
         delta = thetas[:, 1:] - thetas[:, :1]  # (C, A−1, F)
