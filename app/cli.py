@@ -7,8 +7,17 @@ exit code. Bad values are reported by argparse-style errors naming the value (ex
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from importlib import import_module
+
+# One BLAS thread per process unless the caller sets otherwise. tpq runs in parallel by
+# processes (``--jobs``, the service's compute workers), and BLAS threads on top oversubscribe the
+# cores: with two experiment workers on two cores, OpenBLAS's second threads spun at ~50 % each.
+# A product's rounding may also depend on the thread count, which "same seed, same CSV" must not.
+# Set before anything imports numpy; spawned workers inherit the environment.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
 # each module defines register(subparsers); keep this list sorted
 _COMMAND_MODULES = (
