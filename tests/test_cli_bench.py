@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -87,3 +90,16 @@ def test_every_benchmark_is_a_subcommand(capsys: pytest.CaptureFixture[str]) -> 
     assert exc.value.code == 0
     help_text = capsys.readouterr().out
     assert all(name in help_text for name in BENCHMARKS)
+
+
+@pytest.mark.parametrize("given, expected", [(None, "1"), ("3", "3")])
+def test_the_cli_limits_blas_threads_unless_told_otherwise(given, expected) -> None:
+    """A fresh interpreter that loads the CLI before numpy gets one BLAS thread (parallelism is
+    by processes), and keeps a value the caller set."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    code = "import app.cli, os; import numpy; print(os.environ['OPENBLAS_NUM_THREADS'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).resolve().parents[1])
+    assert out.stdout.strip() == expected
