@@ -253,8 +253,8 @@ class ISLikelihood:
         # log-normaliser, which is taken off again.
         DN = self.D * self.N
         self.K = K
-        live = np.moveaxis(roll_actions, -1, 0).reshape(K, DN) >= 0
         act = np.moveaxis(roll_actions, -1, 0).reshape(K, DN)
+        live = act >= 0
         phi = domain.features(np.moveaxis(roll_states[:, :, :K], 2, 0).reshape(K * DN, -1))
         phi[~live.reshape(-1)] = 0.0  # (K·DN, F)
         self._live_steps = int(live.sum())
@@ -271,7 +271,7 @@ class ISLikelihood:
         self.phi_sum = phi.reshape(K, DN, self.F).sum(axis=0)  # (DN, F): Σ_k φ(s_k)
         self.phi32 = phi.astype(np.float32)
         self.phi_t = np.ascontiguousarray(self.phi32.T)  # (F, K·DN)
-        # |z| ≤ max_a ‖θ_a‖ · max_k ‖φ_k‖: below this float32's exp cannot overflow
+        # |(θ_b − θ_0) · φ_k| ≤ ‖θ_b − θ_0‖ · max_k ‖φ_k‖, the bound that decides the shift
         self._phi_norm = float(np.linalg.norm(phi, axis=1).max())
         # log of the balance-heuristic proposal density of each rollout's actions
         logp_refs = self._log_path_probs(refs, with_pi=False)[0]  # (R, D*N)
@@ -280,8 +280,8 @@ class ISLikelihood:
 
     @property
     def n_steps(self) -> int:
-        """Live steps held by the surrogate (its cost per evaluation is O(K · D · N · C · A · F),
-        padded steps included)."""
+        """Live steps held by the surrogate (its cost per evaluation is
+        O(K · D · N · C · (A − 1) · F), padded steps included)."""
         return 0 if self.D == 0 else self._live_steps
 
     def _log_path_probs(
