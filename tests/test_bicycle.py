@@ -10,7 +10,7 @@ import pytest
 from core.domains import get_domain
 from core.domains.bicycle import Bicycle
 from core.policy import logits
-from core.rollout import rollout
+from core.rollout import episode_returns, rollout
 
 BIG = 9999999.0
 
@@ -132,7 +132,24 @@ def test_fall_is_terminal_and_penalised(bike: Bicycle) -> None:
     assert r[2] == pytest.approx(-0.1 / limit)
     # the fall costs more than any K-step run of the per-step penalty
     assert 1000.0 > bike.K * 1.0
-    np.testing.assert_array_equal(bike.terminal_reward(s), 0.0)
+    # a fallen step earns the worst a live one can, so staying up longer always pays
+    np.testing.assert_array_equal(bike.terminal_reward(s), -1.0)
+
+
+def test_episode_return_counts_every_step_after_the_fall(bike: Bicycle) -> None:
+    # uniform random falls within 300 steps; over a 600-step horizon each episode's return is
+    # its live steps' rewards (the fall's −1000 included) plus −1 for every step spent fallen
+    H, n = 600, 12
+    got = episode_returns(bike, np.zeros(bike.theta_shape), n, np.random.default_rng(9),
+                          horizon=H)[0]
+    runs = rollout(bike, np.zeros(bike.theta_shape), bike.sample_start(n, None), 1, H,
+                   np.random.default_rng(9))
+    s, alive = runs.states[0, :, 0], runs.alive[0, :, 0]  # (n, H+1, 5), (n, H)
+    lived = alive.sum(-1)
+    assert lived.max() < H
+    want = [bike.reward(s[i, :k], s[i, 1:k + 1]).sum() - (H - k) for i, k in enumerate(lived)]
+    np.testing.assert_allclose(got, want, rtol=1e-12)
+    assert np.all(got < -1000.0 - (H - 300))
 
 
 def test_features(bike: Bicycle) -> None:

@@ -26,11 +26,13 @@ index  name    bounds                 meaning
   θ = 0 all are 9999999 (straight ahead).
 - The bicycle falls (absorbing) when |ω| > π/15. Reward (ours, in the paper's spirit): −|ω'|/(π/15)
   per step, ω' the tilt after the step, so at most 1 in size while alive; the step that falls
-  adds −1000, more than any K = 300 step sum of the per-step penalty, so that within a query
-  falling never pays. 0 per step once fallen. Horizon T = 30000 steps (5 min of riding, paper).
-  Over T the penalty is small against the per-step sum: the target earns about −335, a fall at
-  once about −1020, so a policy that balances while tilting three times as much as the target
-  scores like an immediate fall: read returns together with the time balanced.
+  adds the paper's fixed penalty, −1000, more than any K = 300 step sum of the per-step
+  penalty. Every step after the fall earns −1, the worst a live step can earn (as Cart-Pole's
+  failed steps do), so that over the horizon T = 30000 steps (5 min of riding, paper) the return
+  measures mainly how long the bicycle stayed up: the target earns about −335, a fall at once
+  about −31 000, and a policy that balances throughout while tilting three times as much as the
+  target about −1000. (With 0 after the fall, as until the fifth session, that last policy
+  scored like an immediate fall.)
 - P0: the upright bicycle, all zeros. P̂0 (query starts, ours): close to balanced, as the paper
   asks: ω, ω̇, θ, θ̇ uniform in ±(π/150, 0.05, 0.05, 0.1), a tenth of the fall angle and rates
   from which the target recovered in 4000 of 4000 draws (at ±0.1 it fell in 3 %, so such
@@ -213,6 +215,9 @@ class Bicycle(Domain):
         check_states(self, states)
         tilt = np.abs(check_states(self, next_states, "next_states")[:, 0]) / self.fall_angle
         return -tilt - self.fall_penalty * (tilt > 1.0)
+
+    def terminal_reward(self, states: np.ndarray) -> np.ndarray:
+        return np.full(len(check_states(self, states)), -1.0)
 
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return np.zeros((n, 5))
