@@ -129,6 +129,12 @@ def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
     cache[key] = value
 
 
+def _prepared_from(cached: tuple[Posterior, Query] | None, m: int) -> bool:
+    """Whether a prepared provisional step exists and was reweighted from posterior m, the
+    newest one (a step prepared from an older posterior is stale)."""
+    return cached is not None and cached[0].diagnostics["reweighted_from"] == m
+
+
 def _query_of(row: QueryRow) -> Query:
     return Query.from_dict(
         {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
@@ -607,7 +613,7 @@ class Service:
         elif 0 < n < spec.max_queries:
             assert base is not None
             cached = self._provisional.pop(self._step_key(sid, n, choices), None)
-            if cached is None or cached[0].diagnostics["reweighted_from"] != m:
+            if not _prepared_from(cached, m):
                 cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
                                                  given=n - m)
             reweighted, query = cached
@@ -732,9 +738,7 @@ class Service:
             self._submit_step(row, spec, [_query_of(q) for q in queries], after, base)
         key = self._step_key(session_id, n + 1, after)
         cached = self._provisional.get(key)
-        if n + 1 < spec.max_queries and (
-            cached is None or cached[0].diagnostics["reweighted_from"] != m
-        ):
+        if n + 1 < spec.max_queries and not _prepared_from(cached, m):
             _bounded_put(self._provisional, key, self._provisional_query(
                 spec, session_id, base, queries[m:], after[m:], given=n - m))
 
