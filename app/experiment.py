@@ -54,6 +54,8 @@ class ExperimentSpec:
     seed: int
     noise: str = "probit"
     eval_every: int = 5
+    #: f in the paper's raw units (state scale 1) for the learner and the automated expert
+    raw_distance: bool = False
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -81,7 +83,7 @@ def run_task(domain_name: str, selector: str, run: int,
     then cost one simulation per run instead of one per point.
     """
     domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain)
+    config = LearnerConfig.for_domain(domain, scaled_distance=not spec.raw_distance)
     expert = AutomatedExpert(domain, config, spec.noise)
     seed = spec.seed + run
     points = set(eval_points(spec.n_queries, spec.eval_every))
@@ -142,7 +144,11 @@ def check_output_dir(out: Path, spec: ExperimentSpec) -> None:
     meta = out / "experiment.json"
     if meta.exists():
         old = json.loads(meta.read_text())
-        if old != spec.to_dict():
+        try:  # through the spec, so that a folder from before a field existed has its default
+            same = ExperimentSpec.from_dict(old) == spec
+        except TypeError:
+            same = False
+        if not same:
             raise ValueError(
                 f"{str(out)!r} holds a different experiment ({old}); use another --out to start anew"
             )

@@ -65,6 +65,34 @@ def test_different_experiment_in_same_dir_refused(tmp_path):
         run_experiment(tmp_path, _spec(selectors=("random",), runs=1, n_queries=2), progress=False)
 
 
+def test_raw_distance_is_recorded_and_changes_the_learner(tmp_path):
+    import json
+
+    from app.experiment import run_task
+
+    spec = _spec(selectors=("ebc",), runs=1, n_queries=2)
+    raw = _spec(selectors=("ebc",), runs=1, n_queries=2, raw_distance=True)
+    assert run_task("mountain_car", "ebc", 0, raw) != run_task("mountain_car", "ebc", 0, spec)
+    assert main(["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "1",
+                 "--runs", "1", "--raw-distance", "--no-progress", "--out", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "experiment.json").read_text())["raw_distance"] is True
+    with pytest.raises(SystemExit):  # the same folder without the flag is another experiment
+        main(["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "1",
+              "--runs", "1", "--no-progress", "--out", str(tmp_path)])
+
+
+def test_folder_from_before_a_spec_field_resumes(tmp_path):
+    import json
+
+    spec = _spec(selectors=("random",), runs=1, n_queries=1)
+    run_experiment(tmp_path, spec, progress=False)
+    meta = tmp_path / "experiment.json"
+    old = json.loads(meta.read_text())
+    del old["raw_distance"]
+    meta.write_text(json.dumps(old))
+    run_experiment(tmp_path, spec, progress=False)  # no "holds a different experiment"
+
+
 @pytest.mark.parametrize("args, message", [
     (["--domain", "moon"], "unknown domain 'moon'"),
     (["--domain", "mountain_car", "--selectors", "random,best"], "unknown selector 'best'"),

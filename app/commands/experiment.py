@@ -42,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     if args.quick:
         queries, runs = 20, 3
     spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
-                          min(args.eval_every, queries))
+                          min(args.eval_every, queries), raw_distance=args.raw_distance)
     csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress)
     print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
     return 0
@@ -65,5 +65,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the automated expert's answer noise")
     p.add_argument("--eval-every", type=positive_int, default=5,
                    help="evaluate the MAP policy every this many queries")
+    p.add_argument("--raw-distance", action="store_true",
+                   help="trajectory distances in the paper's raw units (state scale 1) for the "
+                        "learner and the automated expert, instead of each domain's state scale")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
