@@ -17,6 +17,10 @@ the same 20 episodes:
 The gap between the first two measures how much the sampler's choice rewards draws that merely
 fit the sampler's rollouts (a winner's curse over the draws). Choosing either way changes no query
 and no posterior, so the sessions are the same as the experiment's.
+
+With ``--all-draws`` every draw of posterior n is evaluated on the same episodes too, and each run
+also reports the best and the median draw's score and the correlation, over the draws, between
+the independent log posterior and the return: how much any choice among these draws could gain.
 """
 
 from __future__ import annotations
@@ -38,9 +42,11 @@ from core.protocol import automated_session  # noqa: E402
 from core.rollout import episode_returns  # noqa: E402
 
 
-def check(domain_name: str, selector: str, run: int, n_queries: int) -> tuple[float, float, float]:
-    """Mean returns of (sampler's MAP, independent MAP, posterior mean) after ``n_queries``
-    answers."""
+def check(domain_name: str, selector: str, run: int, n_queries: int,
+          all_draws: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean returns ``(3,)`` of (sampler's MAP, independent MAP, posterior mean) after
+    ``n_queries`` answers; with ``all_draws`` also every draw's ``(M,)`` and its independent log
+    posterior ``(M,)`` (else empty)."""
     domain = get_domain(domain_name)
     config = LearnerConfig.for_domain(domain, independent_map=False)
     expert = AutomatedExpert(domain, config, "probit")
@@ -57,8 +63,12 @@ def check(domain_name: str, selector: str, run: int, n_queries: int) -> tuple[fl
     independent = held_out_log_posterior(domain, config, [queries[i] for i in keep], y, draws,
                                          np.random.default_rng([run, 99]))
     picks = np.stack([posterior.map_theta, draws[np.argmax(independent)], draws.mean(axis=0)])
+    if all_draws:
+        picks = np.concatenate([picks, draws])
     returns = episode_returns(domain, picks, 20, np.random.default_rng([run, 7])).mean(axis=1)
-    return float(returns[0]), float(returns[1]), float(returns[2])
+    if not all_draws:
+        return returns, np.empty(0), np.empty(0)
+    return returns[:3], returns[3:], independent
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -67,6 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--selector", choices=SELECTOR_NAMES, default="random")
     p.add_argument("--runs", default="0,1,2", help="comma-separated run numbers (seeds)")
     p.add_argument("--queries", type=int, default=20)
+    p.add_argument("--all-draws", action="store_true",
+                   help="also evaluate every draw: best, median, corr(log posterior, return)")
     args = p.parse_args(argv)
     try:
         runs = [int(r) for r in args.runs.split(",")]
@@ -77,15 +89,29 @@ def main(argv: list[str] | None = None) -> int:
     ref = reference_returns(args.domain, 0)
     print(f"{'run':>4} {'sampler':>10} {'independent':>11} {'mean':>10}   ({args.domain}, "
           f"{args.selector}, {args.queries} answers; mean return of 20 episodes)")
-    scores = []
+    def score(r: np.ndarray) -> np.ndarray:
+        return (r - ref["uniform"]) / (ref["target"] - ref["uniform"])
+
+    scores, spread = [], []
     for run in runs:
-        returns = check(args.domain, args.selector, run, args.queries)
-        scores.append([(r - ref["uniform"]) / (ref["target"] - ref["uniform"]) for r in returns])
-        print(f"{run:>4} {returns[0]:>10.1f} {returns[1]:>11.1f} {returns[2]:>10.1f}", flush=True)
+        returns, each, log_post = check(args.domain, args.selector, run, args.queries,
+                                        args.all_draws)
+        scores.append(score(returns))
+        line = f"{run:>4} {returns[0]:>10.1f} {returns[1]:>11.1f} {returns[2]:>10.1f}"
+        if args.all_draws:
+            s = score(each)
+            spread.append([s.max(), np.median(s), np.corrcoef(log_post, each)[0, 1]])
+            line += (f"   draws' score: best {s.max():.3f}, median {np.median(s):.3f}; "
+                     f"corr(log posterior, return) {spread[-1][2]:+.2f}")
+        print(line, flush=True)
     mean, se = np.mean(scores, axis=0), np.std(scores, axis=0, ddof=1) / np.sqrt(len(scores)) \
         if len(scores) > 1 else np.zeros(3)
     print("normalised score, mean ± se: " + ", ".join(
         f"{k} {m:.2f} ± {e:.2f}" for k, m, e in zip(("sampler", "independent", "mean"), mean, se, strict=True)))
+    if spread:
+        best, median, corr = np.mean(spread, axis=0)
+        print(f"draws, mean over runs: best {best:.3f}, median {median:.3f}, "
+              f"corr(log posterior, return) {corr:+.2f}")
     return 0
 
 
