@@ -25,7 +25,7 @@ import multiprocessing
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -54,8 +54,9 @@ class ExperimentSpec:
     seed: int
     noise: str = "probit"
     eval_every: int = 5
-    #: f in the paper's raw units (state scale 1) for the learner and the automated expert
-    raw_distance: bool = False
+    #: overrides of every domain's ``LearnerConfig`` (learner and automated expert), e.g.
+    #: ``{"scaled_distance": False}`` for f in the paper's raw units
+    settings: dict[str, bool | int | float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -83,7 +84,7 @@ def run_task(domain_name: str, selector: str, run: int,
     then cost one simulation per run instead of one per point.
     """
     domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain, scaled_distance=not spec.raw_distance)
+    config = LearnerConfig.for_domain(domain, **spec.settings)
     expert = AutomatedExpert(domain, config, spec.noise)
     seed = spec.seed + run
     points = set(eval_points(spec.n_queries, spec.eval_every))

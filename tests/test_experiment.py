@@ -65,20 +65,35 @@ def test_different_experiment_in_same_dir_refused(tmp_path):
         run_experiment(tmp_path, _spec(selectors=("random",), runs=1, n_queries=2), progress=False)
 
 
-def test_raw_distance_is_recorded_and_changes_the_learner(tmp_path):
+def test_learner_settings_are_recorded_and_change_the_learner(tmp_path):
     import json
 
     from app.experiment import run_task
 
     spec = _spec(selectors=("ebc",), runs=1, n_queries=2)
-    raw = _spec(selectors=("ebc",), runs=1, n_queries=2, raw_distance=True)
+    raw = _spec(selectors=("ebc",), runs=1, n_queries=2, settings={"scaled_distance": False})
     assert run_task("mountain_car", "ebc", 0, raw) != run_task("mountain_car", "ebc", 0, spec)
-    assert main(["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "1",
-                 "--runs", "1", "--raw-distance", "--no-progress", "--out", str(tmp_path)]) == 0
-    assert json.loads((tmp_path / "experiment.json").read_text())["raw_distance"] is True
-    with pytest.raises(SystemExit):  # the same folder without the flag is another experiment
-        main(["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "1",
-              "--runs", "1", "--no-progress", "--out", str(tmp_path)])
+    args = ["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "1",
+            "--runs", "1", "--no-progress", "--out", str(tmp_path)]
+    assert main([*args, "--set", "scaled_distance=false"]) == 0
+    meta = json.loads((tmp_path / "experiment.json").read_text())
+    assert meta["settings"] == {"scaled_distance": False}
+    with pytest.raises(SystemExit):  # the same folder without the setting is another experiment
+        main(args)
+
+
+@pytest.mark.parametrize("setting, message", [
+    ("n_chainz=4", "unknown learner setting 'n_chainz'"),
+    ("n_chains=two", "value of 'n_chains' is not a number or true/false: 'two'"),
+    ("scaled_distance=1", "learner setting 'scaled_distance' must be bool, got 1"),
+    ("sigma_r=-1", "LearnerConfig.sigma_r must be positive and finite, got -1"),
+])
+def test_bad_learner_setting_refused_before_work(tmp_path, setting, message):
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "app.cli", "experiment", "--domain", "mountain_car",
+                           "--set", setting, "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 2 and message in proc.stderr, proc.stderr
+    assert not out.exists()
 
 
 def test_folder_from_before_a_spec_field_resumes(tmp_path):
@@ -88,7 +103,7 @@ def test_folder_from_before_a_spec_field_resumes(tmp_path):
     run_experiment(tmp_path, spec, progress=False)
     meta = tmp_path / "experiment.json"
     old = json.loads(meta.read_text())
-    del old["raw_distance"]
+    del old["settings"]
     meta.write_text(json.dumps(old))
     run_experiment(tmp_path, spec, progress=False)  # no "holds a different experiment"
 

@@ -5,6 +5,8 @@
 
 Writes DIR/curves.csv (domain,selector,run,n_queries,map_return,normalized_score) and
 DIR/curves.png; a half-done DIR is resumed; the same seed gives the same CSV.
+``--set NAME=VALUE`` (repeatable) overrides a field of every domain's ``LearnerConfig``, as in
+``tpq run``; the overrides are recorded in DIR/experiment.json.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands._args import non_negative_int, positive_int
+from app.commands._args import learner_setting, non_negative_int, positive_int, session_body
 from app.experiment import ExperimentSpec, run_experiment
 from core.domains import DOMAIN_NAMES, PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
@@ -41,8 +43,11 @@ def run(args: argparse.Namespace) -> int:
     queries, runs = args.queries, args.runs
     if args.quick:
         queries, runs = 20, 3
+    settings = dict(args.settings)
+    for domain in args.domain:  # refuse a bad setting before any work, naming it
+        session_body(domain=domain, expert="automated", max_queries=queries, settings=settings)
     spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
-                          min(args.eval_every, queries), raw_distance=args.raw_distance)
+                          min(args.eval_every, queries), settings)
     csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress)
     print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
     return 0
@@ -65,8 +70,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="the automated expert's answer noise")
     p.add_argument("--eval-every", type=positive_int, default=5,
                    help="evaluate the MAP policy every this many queries")
-    p.add_argument("--raw-distance", action="store_true",
-                   help="trajectory distances in the paper's raw units (state scale 1) for the "
-                        "learner and the automated expert, instead of each domain's state scale")
+    p.add_argument("--set", dest="settings", action="append", type=learner_setting, default=[],
+                   metavar="NAME=VALUE",
+                   help="override a LearnerConfig field for learner and expert in every domain, "
+                        "e.g. scaled_distance=false for the paper's raw units (repeatable)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -17,20 +17,12 @@ import json
 import time
 from typing import Any
 
+from app.commands._args import learner_setting, session_body
+
 __all__ = ["register", "run"]
 
 #: the longest a single step may take before tpq run gives up (seconds)
 STEP_TIMEOUT = 3600.0
-
-
-def _setting(text: str) -> tuple[str, Any]:
-    name, sep, value = text.partition("=")
-    if not sep or not name:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
-    try:
-        return name, json.loads(value)
-    except json.JSONDecodeError:
-        raise argparse.ArgumentTypeError(f"value of {name!r} is not a number or true/false: {value!r}") from None
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -47,28 +39,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, required=True, help="seed of every random choice")
     p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL (default: as tpq serve)")
     p.add_argument("--noise", default="probit", choices=NOISE_PRESETS, help="the expert's answer noise")
-    p.add_argument("--set", dest="settings", action="append", type=_setting, default=[],
+    p.add_argument("--set", dest="settings", action="append", type=learner_setting, default=[],
                    metavar="NAME=VALUE", help="override a LearnerConfig field")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from pydantic import ValidationError
-
-    from app.schemas import SessionCreate
     from app.service import Service
     from app.settings import Settings
     from db import crud
     from db.engine import make_engine
     from db.migrate import upgrade
 
-    try:
-        body = SessionCreate(
-            domain=args.domain, selector=args.selector, expert="automated", expert_noise=args.noise,
-            seed=args.seed, max_queries=args.queries, settings=dict(args.settings),
-        )
-    except ValidationError as exc:
-        raise ValueError("; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())) from None
+    body = session_body(
+        domain=args.domain, selector=args.selector, expert="automated", expert_noise=args.noise,
+        seed=args.seed, max_queries=args.queries, settings=dict(args.settings),
+    )
 
     settings = Settings.from_env(database_url=args.db)
     engine = make_engine(settings.database_url)
