@@ -89,6 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     ref = reference_returns(args.domain, 0)
     print(f"{'run':>4} {'sampler':>10} {'independent':>11} {'mean':>10}   ({args.domain}, "
           f"{args.selector}, {args.queries} answers; mean return of 20 episodes)")
+
     def score(r: np.ndarray) -> np.ndarray:
         return (r - ref["uniform"]) / (ref["target"] - ref["uniform"])
 

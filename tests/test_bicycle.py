@@ -142,8 +142,8 @@ def test_episode_return_counts_every_step_after_the_fall(bike: Bicycle) -> None:
     H, n = 600, 12
     got = episode_returns(bike, np.zeros(bike.theta_shape), n, np.random.default_rng(9),
                           horizon=H)[0]
-    runs = rollout(bike, np.zeros(bike.theta_shape), bike.sample_start(n, None), 1, H,
-                   np.random.default_rng(9))
+    upright = np.zeros((n, 5))  # P0, which episode_returns draws without using the generator
+    runs = rollout(bike, np.zeros(bike.theta_shape), upright, 1, H, np.random.default_rng(9))
     s, alive = runs.states[0, :, 0], runs.alive[0, :, 0]  # (n, H+1, 5), (n, H)
     lived = alive.sum(-1)
     assert lived.max() < H

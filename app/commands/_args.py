@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from app.schemas import SessionCreate
 
 __all__ = ["positive_int", "non_negative_int", "learner_setting", "session_body"]
 
@@ -41,7 +44,7 @@ def learner_setting(text: str) -> tuple[str, Any]:
         raise argparse.ArgumentTypeError(f"value of {name!r} is not a number or true/false: {value!r}") from None
 
 
-def session_body(**fields: Any) -> Any:
+def session_body(**fields: Any) -> SessionCreate:
     """An :class:`app.schemas.SessionCreate` of ``fields``, or a ``ValueError`` that names each
     bad field and value (the CLI prints it and exits 2 before any work)."""
     from pydantic import ValidationError
