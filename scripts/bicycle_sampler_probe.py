@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
         seconds = time.perf_counter() - t0
         if i % args.every == 0 or i == 1:
             r = rollout(dom, post.map_theta, np.zeros((1, 5)), 16, 3000, np.random.default_rng(1))
-            balance = np.median((r.actions[0, 0] >= 0).sum(axis=1))
+            balance = np.median(r.alive[0, 0].sum(axis=1))
             print(f"{i:7d}  {seconds:7.1f}  {evals:11d}  {lp.max():12.1f}  {np.median(lp):15.1f}"
                   f"  {balance:20.0f}", flush=True)
     return 0
