@@ -1,18 +1,36 @@
 """The learner's work as picklable module-level calls, run in the learner thread or in worker
-processes (``Settings.compute_workers``).
+processes (``Settings.compute_workers``), and :class:`Compute`, which shares those processes
+fairly between sessions.
 
 In worker processes the numerical work never competes with the web server's threads for the
 interpreter lock, and the two speculative branches (answers A and B) run side by side. Domains
 travel by name and are built once per process. Every function is pure: the same arguments give
 bit-identical results in any process.
+
+Sharing: jobs wait in :class:`Compute`, not in the process pool, and a worker that frees up takes
+the waiting job of the most urgent class (a person waiting before a speculation before an
+automated session) whose session has used the least worker time lately (decaying with
+``USAGE_HALF_LIFE``). A session that asks for heavy work therefore waits behind every lighter
+session for its next turn, and a fresh session's first query overtakes every busy one; no job
+waits behind more than one running job per worker.
+
+Worker processes ignore SIGINT and SIGTERM (Ctrl+C or a stop signal sent to the whole process
+group is the server's to handle: it stops them in order, so a stop never looks like a failed
+computation), and exit by themselves within ``ORPHAN_POLL_S`` once their parent is gone (a
+SIGKILLed server leaves no learner processes behind).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
+import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
 from functools import cache
 from typing import Any, TypeVar
 
@@ -22,7 +40,8 @@ from core.domains import Domain, get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
-__all__ = ["Compute", "step", "provisional", "answer", "evaluate", "references"]
+__all__ = ["Compute", "WorkerLost", "step", "provisional", "answer", "evaluate", "references",
+           "exit_with_parent", "PRIORITIES"]
 
 T = TypeVar("T")
 
@@ -63,6 +82,13 @@ def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int
 #: niceness added to worker processes: their resamples are throughput work, while the server
 #: process answers requests and poses provisional queries, which a person waits for
 WORKER_NICENESS = 10
+#: seconds between a worker's checks that its parent still lives
+ORPHAN_POLL_S = 0.5
+#: worker time a session used counts half after this many seconds (fair sharing)
+USAGE_HALF_LIFE = 30.0
+#: job classes, most urgent first: a person (or a fresh session) waits for this result; the
+#: posterior behind a provisional query; a speculation; an automated session; an evaluation
+PRIORITIES = {"waiting": 0, "behind": 1, "speculate": 2, "automated": 3, "evaluate": 4}
 
 
 def references(domain: str) -> dict[str, float]:
@@ -73,7 +99,27 @@ def references(domain: str) -> dict[str, float]:
     return reference_returns(domain, 0)
 
 
+def exit_with_parent(poll_s: float = ORPHAN_POLL_S) -> None:
+    """In a worker process: a daemon thread that ends the process once its parent is gone.
+
+    A SIGKILLed parent runs no clean-up, and an idle worker would wait on its task queue for
+    ever with PPID 1; polling ``getppid`` is portable and needs no cooperation from the parent.
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(poll_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="tpq-orphan-guard", daemon=True).start()
+
+
 def _init_worker() -> None:
+    # the server stops its workers itself, in order, when it is told to stop
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    exit_with_parent()
     os.nice(WORKER_NICENESS)
     import core.learner  # noqa: F401  (imports numpy/scipy before the first real task)
 
@@ -82,32 +128,138 @@ def _ready() -> None:
     pass
 
 
-class Compute:
-    """Runs the functions above inline (``workers == 0``) or in a pool of worker processes."""
+class WorkerLost(Exception):
+    """The worker process running a job died (killed, out of memory) or the pool was shut down
+    under it: no verdict on the job itself, which may be submitted again."""
 
-    def __init__(self, workers: int = 0) -> None:
+
+@dataclass
+class _Job:
+    priority: int
+    seq: int
+    owner: str
+    fn: Callable[..., Any]
+    args: tuple[Any, ...]
+    future: Future[Any] = field(default_factory=Future)
+
+
+class Compute:
+    """Runs the functions above inline (``workers == 0``) or in a pool of worker processes,
+    shared fairly between owners (sessions): see the module docstring."""
+
+    def __init__(self, workers: int = 0, half_life: float = USAGE_HALF_LIFE) -> None:
         if workers < 0:
             raise ValueError(f"compute workers must be >= 0, got {workers}")
-        # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
-        self._pool = (
-            ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                initializer=_init_worker)
-            if workers else None
-        )
-        if self._pool is not None:
-            for f in [self._pool.submit(_ready) for _ in range(workers)]:
-                f.result()
+        self.workers, self._half_life = workers, half_life
+        self._lock = threading.Lock()
+        self._waiting: list[_Job] = []
+        self._running = 0
+        self._seq = 0
+        #: owner -> (worker seconds used, when that was last brought up to date)
+        self._usage: dict[str, tuple[float, float]] = {}
+        self._closed = False
+        self._pool = self._new_pool() if workers else None
 
-    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
-        if self._pool is not None:
-            return self._pool.submit(fn, *args)
-        future: Future[T] = Future()
-        try:
-            future.set_result(fn(*args))
-        except Exception as exc:
-            future.set_exception(exc)
-        return future
+    def _new_pool(self) -> ProcessPoolExecutor:
+        # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
+        pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_init_worker)
+        for f in [pool.submit(_ready) for _ in range(self.workers)]:
+            f.result()
+        return pool
+
+    def submit(self, fn: Callable[..., T], *args: Any, owner: str = "",
+               priority: str = "waiting") -> Future[T]:
+        """Run ``fn(*args)``: at once in this thread without workers, else when a worker is
+        free and no more urgent or fairer job waits. A lost worker sets :class:`WorkerLost`."""
+        if self._pool is None:
+            future: Future[T] = Future()
+            try:
+                future.set_result(fn(*args))
+            except Exception as exc:
+                future.set_exception(exc)
+            return future
+        with self._lock:
+            if self._closed:
+                raise WorkerLost("the compute workers are shut down")
+            self._seq += 1
+            job = _Job(PRIORITIES[priority], self._seq, owner, fn, args)
+            self._waiting.append(job)
+        self._dispatch()
+        return job.future
+
+    def prioritise(self, future: Future[Any], priority: str) -> None:
+        """Move a waiting job up to ``priority`` (a speculation that the answer made needed)."""
+        with self._lock:
+            for job in self._waiting:
+                if job.future is future:
+                    job.priority = min(job.priority, PRIORITIES[priority])
+
+    def usage(self, owner: str) -> float:
+        """Worker seconds ``owner`` used, decayed with the half-life."""
+        with self._lock:
+            return self._used(owner, time.monotonic())
+
+    def _used(self, owner: str, now: float) -> float:
+        seconds, at = self._usage.get(owner, (0.0, now))
+        return seconds * 0.5 ** ((now - at) / self._half_life)
+
+    def _dispatch(self) -> None:
+        """Hand waiting jobs to free workers, most urgent class first, then least-used owner."""
+        started: list[tuple[_Job, Future[Any], float]] = []
+        with self._lock:
+            while self._running < self.workers and self._waiting and not self._closed:
+                now = time.monotonic()
+                job = min(self._waiting,
+                          key=lambda j: (j.priority, self._used(j.owner, now), j.seq))
+                self._waiting.remove(job)
+                if not job.future.set_running_or_notify_cancel():
+                    continue
+                assert self._pool is not None
+                try:
+                    inner = self._pool.submit(job.fn, *job.args)
+                except (BrokenProcessPool, RuntimeError) as exc:
+                    job.future.set_exception(WorkerLost(f"no compute worker: {exc}"))
+                    self._replace_pool()
+                    continue
+                self._running += 1
+                started.append((job, inner, now))
+        # callbacks outside the lock: one may run at once, in this thread, and dispatch again
+        for job, inner, t0 in started:
+            inner.add_done_callback(lambda f, job=job, t0=t0: self._finished(job, f, t0))
+
+    def _finished(self, job: _Job, inner: Future[Any], t0: float) -> None:
+        with self._lock:
+            self._running -= 1
+            now = time.monotonic()
+            self._usage[job.owner] = (self._used(job.owner, now) + (now - t0), now)
+            lost = inner.cancelled() or isinstance(inner.exception(), BrokenProcessPool)
+            if lost and not self._closed:
+                self._replace_pool()
+        if lost:
+            job.future.set_exception(WorkerLost(
+                "the compute worker running this job died or was stopped"))
+        elif inner.exception() is not None:
+            job.future.set_exception(inner.exception())  # type: ignore[arg-type]
+        else:
+            job.future.set_result(inner.result())
+        self._dispatch()
+
+    def _replace_pool(self) -> None:
+        """Under the lock: a broken pool takes no jobs again; start a fresh one (once)."""
+        assert self._pool is not None
+        if getattr(self._pool, "_broken", False):
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = ProcessPoolExecutor(
+                self.workers, mp_context=multiprocessing.get_context("spawn"),
+                initializer=_init_worker)
 
     def shutdown(self) -> None:
+        """Refuse new jobs, cancel the waiting ones, wait for the running ones to end."""
+        with self._lock:
+            self._closed = True
+            waiting, self._waiting = self._waiting, []
+        for job in waiting:
+            job.future.cancel()
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)

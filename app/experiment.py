@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.compute import exit_with_parent
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns
@@ -185,7 +186,8 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
             finish(*_task_worker(task))
     else:
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(jobs, mp_context=ctx) as pool:
+        # the task processes end with this one, even when it is SIGKILLed
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=exit_with_parent) as pool:
             for fut in as_completed([pool.submit(_task_worker, t) for t in todo]):
                 finish(*fut.result())
     bar.close()

@@ -10,6 +10,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 
 from core.domains import DOMAIN_NAMES, get_domain
 from core.learner import CHOICES, NOISE_PRESETS, SELECTOR_NAMES, LearnerConfig
+from core.model import SETTING_RANGES
 
 __all__ = [
     "SessionCreate",
@@ -37,8 +38,11 @@ def _as_utc(value: datetime) -> datetime:
 UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
 Choice = Literal["A", "B", "equal", "skip"]
-#: bound of every integer learner setting (counts of chains, samples, rollouts...)
-MAX_INT_SETTING = 1_000_000
+#: the most work one learning step of a session may ask for, in policy evaluations
+#: (:meth:`core.model.LearnerConfig.step_work`): about 15-25 s of one core at the 2-3e9 per
+#: second measured here (``tpq bench posterior``: Bicycle's default resample at 50 answers is
+#: 1.1e10 in 3.3 s), so that no session holds a learner process for longer than that
+MAX_STEP_WORK = 50_000_000_000
 #: bound of the elements of any one array a session's learner builds (float64: 800 MB), so that
 #: settings cannot make the server run out of memory
 MAX_ARRAY_ELEMENTS = 100_000_000
@@ -58,7 +62,13 @@ class SessionCreate(BaseModel):
     #: seed of every random choice of the session; drawn by the server if omitted
     seed: Annotated[int, Field(ge=0, le=2**63 - 1)] | None = None
     max_queries: Annotated[int, Field(ge=1, le=10_000)] = 50
-    settings: dict[str, bool | int | FiniteNumber] = Field(default_factory=dict)
+    settings: dict[str, bool | int | FiniteNumber] = Field(
+        default_factory=dict,
+        description="overrides of the domain's learner defaults, each within its range; "
+        f"together they may ask for at most {MAX_STEP_WORK:.0e} policy evaluations in any "
+        "part of one learning step (the 422 names the part and the settings that raised it)",
+        json_schema_extra=lambda schema: schema.update(_settings_schema()),
+    )
 
     @field_validator("domain")
     @classmethod
@@ -83,14 +93,25 @@ class SessionCreate(BaseModel):
 
     @model_validator(mode="after")
     def _valid_settings(self) -> SessionCreate:
+        domain = get_domain(self.domain)
         config = self.learner_config()
-        sizes = config.array_sizes(get_domain(self.domain), self.max_queries)
+        sizes = config.array_sizes(domain, self.max_queries)
         for part, size in sizes.items():
             if size > MAX_ARRAY_ELEMENTS:
                 raise ValueError(
                     f"these settings make {part} hold {size:.3g} numbers, more than the "
                     f"{MAX_ARRAY_ELEMENTS:.0e} one session may use; lower the counts involved "
                     f"(or max_queries)"
+                )
+        for part, work in config.step_work(domain, self.max_queries).items():
+            if work > MAX_STEP_WORK:
+                defaults = LearnerConfig.for_domain(domain)
+                raised = [f"{k}={v}" for k, v in self.settings.items()
+                          if not isinstance(v, bool) and v > getattr(defaults, k)]
+                raise ValueError(
+                    f"these settings make {part} {work:.3g} policy evaluations, more than the "
+                    f"{MAX_STEP_WORK:.0e} one learning step of a session may use; lower "
+                    + (", ".join(raised) + " or " if raised else "") + f"max_queries={self.max_queries}"
                 )
         return self
 
@@ -109,10 +130,11 @@ class SessionCreate(BaseModel):
             )
             if not ok:
                 raise ValueError(f"learner setting {name!r} must be {want.__name__}, got {value!r}")
-            if want is int and not -MAX_INT_SETTING <= value <= MAX_INT_SETTING:
+            low, high, _ = SETTING_RANGES[name]
+            if want is not bool and not low <= value <= high:
                 # also keeps numpy from seeing ints beyond 64 bits (was a 500)
                 raise ValueError(
-                    f"learner setting {name!r} must lie within ±{MAX_INT_SETTING}, got {value!r}"
+                    f"learner setting {name!r} must lie in [{low:g}, {high:g}], got {value!r}"
                 )
             if want is float and not isinstance(value, float):
                 try:  # an integer for a real setting: numpy cannot take one beyond 64 bits
@@ -121,6 +143,21 @@ class SessionCreate(BaseModel):
                     raise ValueError(f"learner setting {name!r} is too large: {value!r}") from None
             overrides[name] = value
         return LearnerConfig.for_domain(get_domain(self.domain), **overrides)
+
+
+def _settings_schema() -> dict[str, Any]:
+    """The JSON schema of ``SessionCreate.settings``: every learner setting with its type, range
+    and meaning (the defaults depend on the domain: ``LearnerConfig.for_domain``)."""
+    types = {bool: "boolean", int: "integer", float: "number"}
+    props: dict[str, Any] = {}
+    for f in fields(LearnerConfig):
+        low, high, what = SETTING_RANGES[f.name]
+        prop: dict[str, Any] = {"type": types[type(f.default)], "description": what,
+                                "default": f.default}
+        if type(f.default) is not bool:
+            prop |= {"minimum": low, "maximum": high}
+        props[f.name] = prop
+    return {"type": "object", "properties": props, "additionalProperties": False}
 
 
 class SessionPublic(BaseModel):

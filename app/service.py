@@ -39,18 +39,18 @@ import threading
 import time
 import uuid
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
 from sqlalchemy import Engine
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
 from app import compute
-from app.compute import Compute
+from app.compute import Compute, WorkerLost
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -88,6 +88,13 @@ _STOP = ("stop",)
 _TaskQueue = queue.PriorityQueue[tuple[int, int, tuple[Any, ...]]]
 #: speculative steps kept in memory (2 per session waiting for a person)
 MAX_SPECULATED = 512
+#: a step whose computation raised is computed once more before the session is failed; one whose
+#: worker process died (killed, out of memory) this many times in a row fails the session
+MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
+#: seconds before a task that met a passing fault (database busy, worker lost) is tried again
+RETRY_DELAY_S = 1.0
+#: faults of the machinery, not of a session's computation: never a reason to fail a session
+_PASSING = (WorkerLost, CancelledError, OperationalError)
 
 
 class ServiceError(Exception):
@@ -242,12 +249,18 @@ class Service:
         self._changed = threading.Condition()
         self._generation = 0  # bumped after every worker write, under ``_changed``
         self._threads: list[threading.Thread] = []
+        #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
+        self._stopping = False
+        #: (session id, n answers, last choice) -> how often that step's computation raised, and
+        #: how often its worker died
+        self._errors: dict[tuple[str, int, str], list[int]] = {}
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
         """Start the worker; with ``resume``, continue every active session where it stood."""
         if self._threads:
             return
+        self._stopping = False
         self._compute = Compute(self._compute_workers)
         if resume:
             with self.reader() as db:
@@ -264,7 +277,12 @@ class Service:
             thread.start()
 
     def stop(self, timeout: float | None = 60.0) -> None:
-        """Finish the running task, drop the rest (they are recomputed on the next start)."""
+        """Finish the running task, drop the rest (they are recomputed on the next start).
+
+        Nothing that fails from here on marks a session failed: a stop of any kind leaves every
+        session as the database says it stands, to be resumed by the next start.
+        """
+        self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, next(self._seq), _STOP))
         for thread in self._threads:
@@ -339,6 +357,20 @@ class Service:
         crud.delete_session(db, row.id)
         db.commit()
         self._specs.pop(row.id, None)
+
+    def retry(self, db: Session, row: SessionRow) -> SessionPublic:
+        """Make a failed session active again and let the learner take it up where it stood;
+        :class:`Conflict` unless it failed."""
+        if row.status != "failed":
+            raise Conflict(f"session {row.id!r} is {row.status}; only a failed session is retried")
+        row.status, row.error = "active", None
+        db.flush()
+        view = session_public(db, row)
+        db.commit()
+        for key in [k for k in self._errors if k[0] == row.id]:
+            del self._errors[key]
+        self._schedule_advance(row.id, row.expert)
+        return view
 
     # Read-only requests end their transaction as soon as the view is built, so that the
     # database's write lock (SQLite) is never held while a response is sent.
@@ -526,11 +558,38 @@ class Service:
                     self._speculate(session_id, *args)
                 elif kind == "evaluate":
                     self._evaluate(session_id, *args)
-            except Exception as exc:  # the learner failed: record it on the session, go on
-                log.exception("task %s failed", task)
-                if kind != "speculate":
-                    self._fail(session_id, f"{type(exc).__name__}: {exc}")
+            except (Exception, CancelledError) as exc:
+                self._task_failed(task, exc)
             self._notify()
+
+    def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
+        """A task raised. Only a session's own computation failing again fails the session
+        (:meth:`_catch_up` raises then); a stop, a lost worker or a busy database never does:
+        the task is tried again (the database says what is missing), or left to the next start.
+        """
+        kind, session_id, *_ = task
+        if self._stopping:
+            log.info("task %s ended by the stop (%s); resumed at the next start", task, exc)
+        elif isinstance(exc, _PASSING):
+            log.warning("task %s met a passing fault, tried again: %r", task, exc)
+            if kind == "advance":
+                timer = threading.Timer(RETRY_DELAY_S, self._retry_advance, args=(session_id,))
+                timer.daemon = True
+                timer.start()
+        elif kind == "advance":  # the learner failed: record it on the session, go on
+            log.exception("task %s failed", task)
+            self._fail(session_id, f"{type(exc).__name__}: {exc}")
+        else:  # a speculation is redone after the answer; an evaluation is only an estimate
+            log.exception("task %s failed", task)
+
+    def _retry_advance(self, session_id: str) -> None:
+        if self._stopping:
+            return
+        with self.reader() as db:
+            row = crud.get_session(db, session_id)
+            expert = row.expert if row is not None else None
+        if expert is not None:
+            self._schedule_advance(session_id, expert)
 
     def _fail(self, session_id: str, message: str) -> None:
         with self.sessionmaker.begin() as db:
@@ -587,10 +646,10 @@ class Service:
         for k in sorted((k for k, f in futures.items() if f is not None and f.done()), reverse=True):
             future = futures[k]
             assert future is not None
-            if future.exception() is not None:  # pure and deterministic: computing again fails too
-                exc = future.exception()
-                del self._speculated[self._step_key(sid, k, choices)]
-                raise RuntimeError(f"resampling after {k} answers failed: {exc}") from exc
+            exc = CancelledError() if future.cancelled() else future.exception()
+            if exc is not None:
+                self._step_failed(row, self._step_key(sid, k, choices), exc)
+                return
             posterior, query = future.result()
             with self.sessionmaker.begin() as db:
                 self._write_posterior(db, sid, k, posterior)
@@ -602,8 +661,16 @@ class Service:
             self._schedule_advance(sid, row.expert)
             return
         base = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
-        if not any(f is not None for f in futures.values()):  # nothing running: start posterior n
-            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, base).done():
+        # who waits for posterior n: the automated expert; the person, for the first query; or
+        # nobody yet, once a provisional query n is shown
+        priority = "automated" if spec.expert_noise is not None else "waiting" if n == 0 else "behind"
+        running = [f for f in futures.values() if f is not None]
+        for f in running:  # a speculation the answer made real is needed now
+            assert self._compute is not None
+            self._compute.prioritise(f, priority)
+        if not running:  # nothing running: start posterior n
+            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, base,
+                                 priority).done():
                 return  # computed in this thread (no compute workers): the next advance writes it
         if spec.expert_noise is not None:
             return
@@ -624,6 +691,34 @@ class Service:
             self._notify()
             self._schedule_advance(sid, row.expert)
 
+    def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:
+        """The resample ``key`` raised ``exc``: compute it again (a lost worker up to
+        ``MAX_WORKER_LOSSES`` times, a raised error once more); raise if that was the last try.
+
+        The computation is pure, so an error that comes back is the session's own, and the
+        session fails with it (its owner may retry it); a lost worker says nothing about the job
+        unless it keeps happening to this one.
+        """
+        del self._speculated[key]
+        counts = self._errors.setdefault(key, [0, 0])
+        lost = isinstance(exc, WorkerLost | CancelledError)
+        counts[lost] += 1
+        if self._stopping:
+            return
+        if lost and counts[1] >= MAX_WORKER_LOSSES:
+            raise RuntimeError(
+                f"the learner process computing the resample after {key[1]} answers died "
+                f"{counts[1]} times in a row (out of memory, or killed): {exc}"
+            ) from exc
+        if not lost and counts[0] >= MAX_ERRORS:
+            raise RuntimeError(
+                f"resampling after {key[1]} answers failed {counts[0]} times: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+        log.warning("the resample after %d answers of session %s raised %r; computing it again",
+                    key[1], key[0], exc)
+        self._schedule_advance(row.id, row.expert)
+
     @staticmethod
     def _step_key(session_id: str, n: int, choices: list[str]) -> tuple[str, int, str]:
         """Key of the resample after n answers whose last one is ``choices[n - 1]``."""
@@ -631,16 +726,19 @@ class Service:
 
     def _submit_step(
         self, row: SessionRow, spec: _Spec, queries: list[Query], choices: list[str],
-        previous: Posterior | None,
+        previous: Posterior | None, priority: str,
     ) -> Future[tuple[Posterior, Query | None]]:
-        """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``."""
+        """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``.
+
+        ``priority``: the job's class in the fair share of the workers (``compute.PRIORITIES``).
+        """
         key = self._step_key(row.id, len(choices), choices)
         if key in self._speculated:
             return self._speculated[key]
         assert self._compute is not None
         future = self._compute.submit(
             compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
-            previous, spec.max_queries,
+            previous, spec.max_queries, owner=row.id, priority=priority,
         )
         _bounded_put(self._speculated, key, future)
         sid, expert = row.id, row.expert
@@ -668,7 +766,7 @@ class Service:
 
     def _forget(self, session_id: str, n: int) -> None:
         """Drop what was prepared for steps up to n, and weights of draws older than posterior n."""
-        for cache in (self._speculated, self._provisional):
+        for cache in (self._speculated, self._provisional, self._errors):
             for stale in [k for k in cache if k[0] == session_id and k[1] <= n]:
                 del cache[stale]
         for stale in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
@@ -735,7 +833,7 @@ class Service:
         queries, after = [*answered, pending], [*choices, choice]
         base, m = Posterior.from_dict(snapshot.posterior), snapshot.n_answers
         if m == n:
-            self._submit_step(row, spec, [_query_of(q) for q in queries], after, base)
+            self._submit_step(row, spec, [_query_of(q) for q in queries], after, base, "speculate")
         key = self._step_key(session_id, n + 1, after)
         cached = self._provisional.get(key)
         if n + 1 < spec.max_queries and not _prepared_from(cached, m):
@@ -752,7 +850,8 @@ class Service:
             posterior = Posterior.from_dict(snap.posterior)
         assert self._compute is not None
         returns = self._compute.submit(
-            compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n
+            compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,
+            owner=session_id, priority="evaluate",
         ).result()
         with self.sessionmaker.begin() as db:
             snap = crud.get_snapshot(db, session_id, n)
@@ -761,4 +860,4 @@ class Service:
                 snap.return_std = float(np.std(returns))
         if spec.domain not in self._references:  # once per domain: the scale of the plot
             self._references[spec.domain] = self._compute.submit(
-                compute.references, spec.domain).result()
+                compute.references, spec.domain, priority="evaluate").result()

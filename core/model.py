@@ -13,7 +13,7 @@ import numpy as np
 
 from core.domains.base import Domain
 
-__all__ = ["LearnerConfig", "Query", "Posterior"]
+__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES"]
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,33 @@ class LearnerConfig:
             "an evaluation's episodes": self.eval_episodes * A * F,
         }
 
+    def step_work(self, domain: Domain, max_queries: int) -> dict[str, int]:
+        """Work of each part of one learning step of a session of ``max_queries`` answers on
+        ``domain``, in policy evaluations (one rollout step of one θ: A·F multiply-adds), at
+        its largest (the first resample warms up longest, the last one sees every answer).
+
+        What the time of a step grows with: the resample is the gradient of the likelihood
+        over every reference rollout of every answered query, for every leapfrog step of every
+        chain and transition (:mod:`core.posterior`).
+        """
+        A, F = domain.theta_shape
+        per_step = A * F
+        rollouts = self.n_references * self.n_rollouts_per_reference * domain.K * per_step
+        transitions = max(
+            (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
+        )  # × answered queries: 1 in the first resample, max_queries in the last
+        draws = self.n_chains * self.n_samples
+        return {
+            "one resample": self.n_chains * transitions * (self.n_leapfrog + 1) * rollouts,
+            "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * per_step,
+            "EBC's selection": self.n_candidates * self.ebc_samples * self.ebc_rollouts
+            * domain.K * per_step,
+            "a provisional query's reweighting": draws * self.reweight_rollouts * domain.K
+            * per_step,
+            "the expert's answer": 2 * self.expert_rollouts * domain.K * per_step,
+            "an evaluation": self.eval_episodes * domain.T * per_step,
+        }
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -110,6 +137,33 @@ class LearnerConfig:
     def scale(self, domain: Domain) -> np.ndarray:
         """The per-dimension state scale used in f."""
         return domain.state_scale if self.scaled_distance else np.ones(domain.state_dim)
+
+
+#: the range of every setting that a person would ever need, ``(low, high, what it is)``: the
+#: REST API and the CLI refuse values outside it (``LearnerConfig`` itself takes any valid value)
+SETTING_RANGES: dict[str, tuple[float, float, str]] = {
+    "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
+    "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
+    "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
+    "scaled_distance": (0, 1, "state differences in f divided by the domain's scale "
+                              "(false: the paper's raw units)"),
+    "n_chains": (1, 64, "HMC chains of the sampler"),
+    "n_warmup": (0, 200, "warm-up transitions of every resample after the first"),
+    "n_samples": (1, 200, "kept draws per chain"),
+    "n_warmup_first": (1, 1000, "warm-up transitions of the first resample (from prior draws)"),
+    "n_leapfrog": (1, 100, "leapfrog steps per HMC transition"),
+    "de_jump": (0.0, 1.0, "probability of a differential-evolution jump per transition"),
+    "n_references": (1, 64, "reference policies proposing the likelihood's rollouts"),
+    "n_rollouts_per_reference": (1, 64, "rollouts of each reference policy per query"),
+    "independent_map": (0, 1, "choose the MAP draw on an independent likelihood surrogate"),
+    "n_candidates": (1, 2000, "candidate start states of QBD and EBC"),
+    "qbd_rollouts": (1, 256, "rollout pairs per candidate for QBD's disagreement"),
+    "ebc_samples": (1, 1024, "posterior samples for EBC's P(y|q,θ)"),
+    "ebc_rollouts": (1, 64, "rollouts per sample for EBC"),
+    "reweight_rollouts": (1, 256, "rollouts per draw and answer that reweight a provisional query"),
+    "expert_rollouts": (1, 4096, "rollouts of the automated expert's target policy per answer"),
+    "eval_episodes": (1, 1000, "episodes for the MAP policy's estimated return"),
+}
 
 
 def _arr(x: Any, dtype: Any = np.float64) -> np.ndarray:

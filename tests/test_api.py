@@ -190,10 +190,19 @@ def test_wrong_token_is_403(c):
         ({"settings": {"n_chains": 0}}, "n_chains"),
         ({"settings": {"sigma_r": float("inf")}}, "finite"),
         # each count is allowed, but together they would not fit in memory
-        ({"settings": TINY | {"n_chains": 2000, "n_references": 10,
-                              "n_rollouts_per_reference": 10}}, "the sampler's kernel"),
+        ({"settings": TINY | {"n_chains": 64, "n_references": 64,
+                              "n_rollouts_per_reference": 64}}, "the sampler's kernel"),
+        # every setting has a range a person would need (issue 13: these stalled the learner)
+        ({"settings": TINY | {"n_leapfrog": 1_000_000}}, "'n_leapfrog' must lie in [1, 100]"),
+        ({"settings": TINY | {"n_warmup_first": 1_000_000}},
+         "'n_warmup_first' must lie in [1, 1000]"),
         ({"settings": TINY | {"expert_rollouts": 1_000_000}, "domain": "bicycle"},
-         "the expert's rollouts"),
+         "'expert_rollouts' must lie in [1, 4096]"),
+        # each within its range, but together more work per step than one session may ask for
+        ({"settings": {"n_chains": 64, "n_leapfrog": 100, "n_references": 16}},
+         "one resample 5.3e+10 policy evaluations, more than the 5e+10"),
+        ({"settings": {"n_leapfrog": 100}, "domain": "bicycle", "max_queries": 100},
+         "lower n_leapfrog=100 or max_queries=100"),
         ({"colour": "red"}, "colour"),
     ],
 )

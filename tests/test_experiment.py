@@ -86,7 +86,7 @@ def test_learner_settings_are_recorded_and_change_the_learner(tmp_path):
     ("n_chainz=4", "unknown learner setting 'n_chainz'"),
     ("n_chains=two", "value of 'n_chains' is not a number or true/false: 'two'"),
     ("scaled_distance=1", "learner setting 'scaled_distance' must be bool, got 1"),
-    ("sigma_r=-1", "LearnerConfig.sigma_r must be positive and finite, got -1"),
+    ("sigma_r=-1", "learner setting 'sigma_r' must lie in [0.001, 1000], got -1"),
 ])
 def test_bad_learner_setting_refused_before_work(tmp_path, setting, message):
     out = tmp_path / "out"

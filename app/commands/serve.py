@@ -10,7 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-__all__ = ["register", "run"]
+__all__ = ["register", "run", "GRACEFUL_SHUTDOWN_S"]
+
+#: seconds a stop (SIGINT, SIGTERM) waits for open requests before closing them
+GRACEFUL_SHUTDOWN_S = 5
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -48,5 +51,8 @@ def run(args: argparse.Namespace) -> int:
     from app.main import create_app
 
     print(f"tpq serve: database {settings.database_url}; http://{args.host}:{args.port}/docs", flush=True)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    # a stop waits this long for open requests (a replay held open for the next query may wait
+    # for minutes), then the learner finishes its task and the worker processes exit
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
     return 0

@@ -111,3 +111,10 @@ def export_session(
     posterior: Annotated[bool, Query(description="include every Posterior.to_dict()")] = False,
 ) -> ExportPublic:
     return service.export(db, session, with_posterior=posterior)
+
+
+@router.post("/{session_id}/retry")
+def retry_session(session: OwnerOrAdminSession, db: DbDep, service: ServiceDep) -> SessionPublic:
+    """Take a failed session up again where it stood (its token or the admin's); 409 unless it
+    failed. A session fails only when its own computation raised twice (``error`` says how)."""
+    return service.retry(db, session)

@@ -1,0 +1,207 @@
+"""Stops and failures: what may mark a session failed, and what a stop of any kind leaves.
+
+- In process: a lost worker or a stop is never a session failure; an error of the session's own
+  computation that comes back fails it with a message, and its owner can retry it.
+- For real: ``tpq serve --workers 2`` in its own process group, stopped with SIGINT (Ctrl+C)
+  and SIGTERM (systemd, Docker) sent to the whole group mid-resample, restarted on the same
+  database: the session goes on from the same query. SIGKILL of the server alone leaves no
+  learner process behind.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+import app.compute
+from app.compute import WorkerLost
+from tests.server_support import Server
+from tests.sessions_support import DEADLINE, TINY, client, current_query, new_session, poll
+
+API = "/api/v1/sessions"
+
+
+def _failing_step(monkeypatch, exc: Exception, times: int) -> list[int]:
+    """``compute.step`` raises ``exc`` on its first ``times`` calls; returns the number of
+    answers of every call, in order."""
+    real, calls = app.compute.step, []
+
+    def step(*args, **kwargs):
+        calls.append(len(args[5]))  # the choices
+        if len(calls) <= times:
+            raise exc
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(app.compute, "step", step)
+    return calls
+
+
+def _status(c, sid, h, until):
+    return poll(c, f"{API}/{sid}", h, lambda r: until(r.json())).json()
+
+
+def test_a_lost_worker_is_not_a_session_failure(tmp_path, monkeypatch):
+    calls = _failing_step(monkeypatch, WorkerLost("the worker died"), times=2)
+    with client(tmp_path) as c:
+        sid, h, _ = new_session(c)
+        q = current_query(c, sid, h)  # the first step was tried again until it ran
+        assert q["index"] == 0 and calls[:3] == [0, 0, 0]
+        assert c.get(f"{API}/{sid}", headers=h).json()["status"] == "active"
+
+
+def test_an_error_that_comes_back_fails_the_session_and_its_owner_retries(tmp_path, monkeypatch):
+    calls = _failing_step(monkeypatch, ValueError("the likelihood is NaN"), times=2)
+    with client(tmp_path) as c:
+        sid, h, _ = new_session(c)
+        s = _status(c, sid, h, lambda s: s["status"] != "active")
+        assert s["status"] == "failed" and calls == [0, 0]  # computed twice before failing
+        assert s["error"] == ("RuntimeError: resampling after 0 answers failed 2 times: "
+                              "ValueError: the likelihood is NaN")
+        assert c.get(f"{API}/{sid}/query", headers=h).status_code == 409
+        other = new_session(c)[1]
+        assert c.post(f"{API}/{sid}/retry", headers=other).status_code == 403
+        r = c.post(f"{API}/{sid}/retry", headers=h)
+        assert r.status_code == 200 and r.json()["status"] == "active" and r.json()["error"] is None
+        q = current_query(c, sid, h)  # the third computation succeeds
+        assert q["index"] == 0
+        assert c.post(f"{API}/{sid}/retry", headers=h).status_code == 409  # it is not failed
+
+
+def test_retry_of_an_unknown_session_is_404(tmp_path):
+    with client(tmp_path) as c:
+        _, h, _ = new_session(c)
+        assert c.post(f"{API}/{'0' * 32}/retry", headers=h).status_code == 404
+
+
+# ---- real processes ----------------------------------------------------------------------------
+
+SLOW = TINY | {"n_chains": 8, "n_samples": 20, "n_warmup": 20, "n_leapfrog": 8,
+               "n_references": 8, "n_rollouts_per_reference": 8}
+
+
+class GroupServer(Server):
+    """``tpq serve`` as the leader of its own process group, as a terminal or systemd runs it."""
+
+    def spawn(self) -> subprocess.Popen[bytes]:
+        log = self.log_path.open("ab")
+        env = os.environ | {"PYTHONUNBUFFERED": "1"} | self.env
+        root = Path(__file__).resolve().parents[1]
+        self.proc = subprocess.Popen(self.command(), stdout=log, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, env=env, cwd=root,
+                                     start_new_session=True)
+        log.close()
+        self.starts += 1
+        return self.proc
+
+
+def _children(pid: int) -> list[int]:
+    """Live processes whose parent is ``pid`` (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid and fields[0] != "Z":
+            found.append(int(entry.name))
+    return found
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _wait_gone(pids: list[int], timeout: float) -> list[int]:
+    deadline = time.monotonic() + timeout
+    while (left := [p for p in pids if _alive(p)]) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stop_of_the_process_group_mid_resample_leaves_the_session_resumable(tmp_path, sig):
+    server = GroupServer(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2)
+    server.start()
+    try:
+        with httpx.Client(base_url=server.url, timeout=30) as c:
+            r = c.post(API, json={"domain": "cart_pole", "selector": "qbd", "seed": 3,
+                                  "max_queries": 6, "settings": SLOW})
+            assert r.status_code == 201, r.text
+            sid, h = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+            for trial in range(2):
+                q = _wait_query(c, sid, h)
+                r = c.post(f"{API}/{sid}/queries/{q['id']}/answer", headers=h,
+                           json={"choice": "A", "response_ms": 5})
+                assert r.status_code == 200, r.text
+                shown = _wait_query(c, sid, h)  # the provisional query; the resample runs on
+                workers = _children(server.proc.pid)
+                assert len(workers) >= 2, "the learner processes are running"
+                os.killpg(server.proc.pid, sig)
+                assert server.proc.wait(60) is not None
+                assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+                server.start()
+                s = c.get(f"{API}/{sid}", headers=h).json()
+                assert s["status"] == "active" and s["error"] is None, s
+                assert s["answers"] == trial + 1
+                assert _wait_query(c, sid, h)["id"] == shown["id"]  # the same query goes on
+    finally:
+        if server.running():
+            os.killpg(server.proc.pid, signal.SIGKILL)
+            server.proc.wait()
+    assert "BrokenProcessPool" not in server.log()
+
+
+def _wait_query(c: httpx.Client, sid: str, h: dict[str, str]) -> dict:
+    deadline = time.monotonic() + DEADLINE
+    while (r := c.get(f"{API}/{sid}/query", headers=h)).status_code == 202:
+        assert time.monotonic() < deadline, "no query"
+        time.sleep(0.02)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+@pytest.mark.slow
+def test_sigkill_of_the_server_leaves_no_learner_process(tmp_path):
+    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2)
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=30) as c:  # a session: the workers are busy
+        r = c.post(API, json={"domain": "cart_pole", "expert": "automated", "seed": 1,
+                              "max_queries": 50, "settings": SLOW})
+        assert r.status_code == 201
+    time.sleep(1.0)
+    # the workers and multiprocessing's resource tracker
+    children = _children(server.proc.pid)
+    assert len(children) >= 3, children
+    server.kill()
+    assert _wait_gone(children, 5) == [], "orphaned learner processes"
+
+
+def test_experiment_workers_exit_with_their_parent(tmp_path):
+    """``tpq experiment --jobs 2`` SIGKILLed: its task processes end too."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "experiment", "--domain", "cart_pole", "--selectors",
+         "qbd", "--queries", "50", "--runs", "2", "--jobs", "2", "--no-progress",
+         "--out", str(tmp_path / "out")],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[1])
+    deadline = time.monotonic() + 60
+    while len(children := _children(proc.pid)) < 3 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert len(children) >= 3, children
+    time.sleep(1.0)  # the workers are in their tasks
+    proc.kill()
+    proc.wait()
+    assert _wait_gone(children, 5) == [], "orphaned experiment processes"
