@@ -200,6 +200,11 @@ class QueryPublic(BaseModel):
     #: trajectory 0 is A, 1 is B
     trajectories: list[TrajectoryPublic]
     created_at: UtcDatetime
+    #: a signed link (``…/replay.viser?exp=…&sig=…``, minutes long) to this query's replay,
+    #: for clients that cannot send headers (the viser client); ``null`` in the export
+    replay_url: str | None = None
+    #: the same for the replay of the query after this one (held open until it exists)
+    next_replay_url: str | None = None
 
 
 class AnswerCreate(BaseModel):
@@ -249,6 +254,8 @@ class PolicyPublic(BaseModel):
     #: ``null`` until estimated (once per domain and server, after the first evaluation)
     reference_returns: ReferenceReturns | None = None
     diagnostics: Diagnostics
+    #: a signed link (minutes long) to an episode of this policy (``…/policy/replay.viser``)
+    replay_url: str | None = None
 
 
 class SnapshotPublic(BaseModel):

@@ -101,8 +101,10 @@ function sessionUrl() {
   return `${location.origin}/sessions/${state.id}#token=${encodeURIComponent(state.token)}`;
 }
 
-function replaySrc(path) {
-  const url = `${API}${path}?token=${encodeURIComponent(state.token)}`;
+// A viser client playing `url`: a signed, minutes-long link to one replay, as the API hands it
+// out (replay_url, next_replay_url). The token never goes into a URL: it stays in the fragment
+// and the Authorization header, so it never reaches the server's access log.
+function replaySrc(url) {
   return `/viser-client/index.html?playbackPath=${encodeURIComponent(url)}&hideViserLogo`;
 }
 
@@ -174,7 +176,7 @@ function showQuery(q) {
     current.classList.remove("leaving");
     shown = spare;
   } else {
-    current.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/replay.viser`);
+    current.src = replaySrc(q.replay_url);
     current.classList.remove("leaving");
   }
   state.query = q;
@@ -186,7 +188,7 @@ function showQuery(q) {
   state.spareTimer = setTimeout(() => {
     if (state.query !== q || q.index + 1 >= state.session.max_queries) return;
     const next = document.querySelector("#replay iframe.spare");
-    next.src = replaySrc(`/sessions/${state.id}/queries/${q.id}/next/replay.viser`);
+    next.src = replaySrc(q.next_replay_url);
     state.spareAfter = q.id;
   }, 700);
   $("replay-wait").hidden = true;
@@ -260,8 +262,13 @@ async function refreshLearned() {
       retryLearned();
       return;
     }
-    const src = replaySrc(`/sessions/${state.id}/policy/replay.viser`) + `&n=${pol.data.n_answers}`;
-    if ($("policy-frame").getAttribute("src") !== src) $("policy-frame").src = src;
+    // a new replay only for a new posterior (each read signs a new link to the same one)
+    const frame = $("policy-frame");
+    const shown = `${state.id}/${pol.data.n_answers}`;
+    if (frame.dataset.shown !== shown) {
+      frame.src = replaySrc(pol.data.replay_url);
+      frame.dataset.shown = shown;
+    }
     const exp = await api("GET", `/sessions/${state.id}/export`);
     const points = exp.data.snapshots
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)

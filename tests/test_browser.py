@@ -1,6 +1,8 @@
 """The page in a real browser: Debian's chromium driven by Playwright against a real server.
 
-The app runs under uvicorn in a subprocess on a free loopback port with a fresh SQLite file.
+The app runs under uvicorn in a subprocess on a free loopback port with a fresh SQLite file,
+at uvicorn's info level (every request line is logged, as in production) and with an admin
+token, so that a test can search the log and every URL the page asked for for a secret.
 Screenshots of the query view of every domain go to ``test-artifacts/`` (gitignored); the
 answer-to-next-replay times are printed and written to ``test-artifacts/latency.json``.
 """
@@ -10,9 +12,11 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from urllib.parse import unquote
 
 import httpx
 import numpy as np
@@ -30,7 +34,7 @@ if not os.path.exists(CHROMIUM):
                 "(scripts/test.sh does it)", allow_module_level=True)
 
 from PIL import Image  # noqa: E402  (after the skip: only needed with a browser)
-from playwright.sync_api import Browser, Page, sync_playwright  # noqa: E402
+from playwright.sync_api import Browser, Page, Request, sync_playwright  # noqa: E402
 
 from tests.server_support import Server  # noqa: E402
 
@@ -39,17 +43,27 @@ ARTIFACTS = ROOT / "test-artifacts"
 LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                "--disable-component-update", "--disable-sync", "--no-first-run"]
 VIEWPORT = {"width": 1200, "height": 1000}
+ADMIN = "browser-test-admin-token-0123456789"
+
+
+class _InfoServer(Server):
+    """``tpq serve`` at its default log level, ``info``: uvicorn logs every request line."""
+
+    def command(self) -> list[str]:
+        cmd = super().command()
+        cmd[cmd.index("--log-level") + 1] = "info"
+        return cmd
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
     """``tpq serve`` as a person starts it (its default 2 learner processes)."""
     data = tmp_path_factory.mktemp("tpq-browser")
-    srv = Server(data / "tpq.sqlite3", data / "server.log", workers=2,
-                 env={"TPQ_DATA_DIR": str(data)})
+    srv = _InfoServer(data / "tpq.sqlite3", data / "server.log", workers=2,
+                      env={"TPQ_DATA_DIR": str(data), "TPQ_ADMIN_TOKEN": ADMIN})
     srv.start()
     try:
-        yield {"base": srv.url, "db_url": f"sqlite:///{srv.db_path}"}
+        yield {"base": srv.url, "db_url": f"sqlite:///{srv.db_path}", "log": srv.log}
     finally:
         srv.stop()
 
@@ -235,6 +249,57 @@ def test_what_it_has_learned_shows_the_policy_and_a_plot(server: dict, page: Pag
     page.wait_for_timeout(1500)
     page.locator("#learned").screenshot(path=str(ARTIFACTS / "learned-mountain_car.png"))
     assert page.locator("#plot circle.dot").count() >= 1
+
+
+def test_no_secret_in_any_url_the_page_asks_for_or_in_the_server_log(
+        server: dict, page: Page) -> None:
+    """A whole session in the page (start, answers that show the spare "next" replay, the
+    policy replay): neither the session's token nor the admin token appears in any URL a frame
+    of the page requested (the fragment stripped: it never leaves the browser), in any Referer,
+    or in the server's log of request lines."""
+    asked: list[str] = []
+
+    def record(req: Request) -> None:
+        asked.append(req.url.split("#", 1)[0])
+        asked.append(req.headers.get("referer", ""))
+
+    page.on("request", record)  # every frame of the page, the viser iframes included
+    page.on("websocket", lambda ws: asked.append(ws.url))
+    page.goto(server["base"] + "/")
+    page.check("input[name=domain][value=mountain_car]")
+    page.check("input[name=selector][value=random]")
+    page.fill("input[name=max_queries]", "10")
+    page.click("#start-form button[type=submit]")
+    first = qid = _wait_new_query(page, None)
+    m = re.search(r"/sessions/([0-9a-f]+)#token=([^&]+)$", page.url)
+    assert m is not None, page.url
+    sid, token = m.group(1), unquote(m.group(2))
+    _wait_drawn(page)
+    for key in ("ArrowRight", "ArrowLeft"):
+        page.wait_for_timeout(1000)  # the spare client has asked for the next replay
+        page.keyboard.press(key)
+        qid = _wait_new_query(page, qid)
+        _wait_drawn(page)
+    page.click("#learned summary")
+    page.frame_locator("#policy-frame").locator("canvas").first.wait_for(timeout=30000)
+    # the admin token as it should travel: in a header
+    r = httpx.get(server["base"] + "/api/v1/sessions", timeout=30,
+                  headers={"Authorization": f"Bearer {ADMIN}"})
+    assert r.status_code == 200
+    page.wait_for_timeout(500)  # the last request lines reach the log
+    log = server["log"]()
+    # what was searched: the replays (query, next, policy) were asked for, and logged
+    for part in (f"/sessions/{sid}/queries/{first}/replay.viser", "/next/replay.viser",
+                 f"/sessions/{sid}/policy/replay.viser"):
+        assert any(part in unquote(u) for u in asked), part
+    assert f"GET /api/v1/sessions/{sid}/query HTTP/1.1" in log
+    assert "replay.viser" in log and "GET /api/v1/sessions HTTP/1.1" in log
+    for name, secret in (("session token", token), ("admin token", ADMIN)):
+        in_urls = [u for u in asked if secret in u or secret in unquote(unquote(u))]
+        in_log = [line for line in log.splitlines() if secret in line or secret in unquote(line)]
+        assert not in_urls and not in_log, (
+            f"the {name} is in {len(in_urls)} URLs the page asked for, e.g. {in_urls[:2]}, "
+            f"and in {len(in_log)} lines of the server's log, e.g. {in_log[:2]}")
 
 
 def test_bad_links_are_explained(server: dict, page: Page) -> None:

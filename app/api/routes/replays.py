@@ -15,9 +15,13 @@ and the HTML page of a session.
 - ``GET /`` and ``GET /sessions/{id}``: the page (``static/index.html``); the token travels in
   the URL fragment ``#token=...``, which browsers never send to the server.
 
-Authentication is that of the session routes (``Authorization: Bearer <token>``) with one
-addition: the viser client fetches ``playbackPath`` itself and cannot send headers, so replay URLs
-ALSO accept ``?token=<token>``. Such a token does reach access logs; it only opens that session.
+Authentication: either the session routes' ``Authorization: Bearer <token>`` (API clients), or
+a signed link ``?exp=<unix s>&sig=<hex>`` (:mod:`app.api.signing`), because the viser client
+fetches ``playbackPath`` itself and cannot send headers. A link opens exactly one of these
+paths for :data:`~app.api.signing.LINK_SECONDS`; the JSON the page already reads with its
+header hands them out (``replay_url`` and ``next_replay_url`` of ``GET .../query``,
+``replay_url`` of ``GET .../policy``: :func:`query_replay_url` and friends). No token is ever
+accepted in a URL (``?token=`` was: it reached the access log).
 """
 
 from __future__ import annotations
@@ -37,17 +41,22 @@ from fastapi.staticfiles import StaticFiles
 from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
+from app.api import signing
 from app.api.deps import DbDep, QueryId, ServiceDep, open_session
 from app.replay.record import Recorder, ReplayCache, policy_episode, record_episode, record_pair
-from app.service import Service
+from app.service import NotFound, Service
 from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
 from db.models import QueryRow, SessionRow
 
-__all__ = ["router", "VISER_CLIENT_DIR", "replays_of"]
+__all__ = ["router", "VISER_CLIENT_DIR", "replays_of", "query_replay_url", "next_replay_url",
+           "policy_replay_url"]
 
 API = "/api/v1/sessions"
+QUERY_REPLAY = API + "/{session_id}/queries/{query_id}/replay.viser"
+NEXT_REPLAY = API + "/{session_id}/queries/{query_id}/next/replay.viser"
+POLICY_REPLAY = API + "/{session_id}/policy/replay.viser"
 VISER_CLIENT_DIR = Path(viser.__file__).resolve().parent / "client" / "build"
 STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 _VISER_MEDIA = "application/octet-stream"
@@ -77,35 +86,74 @@ def replays_of(request: Request) -> _Replays:
     return state.replays
 
 
+def query_replay_url(session: SessionRow, query_id: int) -> str:
+    """A signed link to the replay of query ``query_id`` (see :mod:`app.api.signing`)."""
+    path = QUERY_REPLAY.format(session_id=session.id, query_id=query_id)
+    return signing.signed_url(session.token_hash, path)
+
+
+def next_replay_url(session: SessionRow, query_id: int) -> str:
+    """A signed link to the replay of the query that follows ``query_id``."""
+    path = NEXT_REPLAY.format(session_id=session.id, query_id=query_id)
+    return signing.signed_url(session.token_hash, path)
+
+
+def policy_replay_url(session: SessionRow, n_answers: int) -> str:
+    """A signed link to the MAP policy's replay; ``n`` (unsigned) names the posterior, so the
+    browser never serves an older policy's recording from its cache."""
+    path = POLICY_REPLAY.format(session_id=session.id)
+    return signing.signed_url(session.token_hash, path, extra={"n": str(n_answers)})
+
+
 def replay_session(
     session_id: str,
+    request: Request,
     db: DbDep,
     service: ServiceDep,
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
-    token: Annotated[str | None, Query(description="the bearer token, for clients that cannot "
-                                              "send headers (the viser client's playbackPath)")] = None,
+    exp: Annotated[int | None, Query(ge=0, le=2**62, description="a signed link's expiry (Unix "
+                                     "seconds), from replay_url")] = None,
+    sig: Annotated[str | None, Query(max_length=128, description="a signed link's HMAC "
+                                     "(hex), from replay_url")] = None,
 ) -> SessionRow:
-    """The session ``session_id`` opened by a bearer header or ``?token=``; 401 / 403 / 404."""
-    given = credentials.credentials if credentials is not None else token
-    if not given:
+    """The session ``session_id``, opened by a bearer header or a signed link to this very path.
+
+    401 without either, 404 for an unknown session, 403 for a wrong token, a signature made
+    for another path or session, or an expired link.
+    """
+    if credentials is not None:
+        return open_session(service, db, session_id, credentials.credentials)
+    if exp is None or sig is None:
+        hint = (" (?token= is no longer accepted: a token in a URL reaches access logs)"
+                if "token" in request.query_params else "")
         raise HTTPException(
             status.HTTP_401_UNAUTHORIZED,
-            "missing token: send 'Authorization: Bearer <token>' or add '?token=<token>'",
+            "missing credentials: send 'Authorization: Bearer <token>', or use the signed "
+            "replay_url (…?exp=…&sig=…) that GET /sessions/{id}/query or /policy returns"
+            + hint,
             headers={"WWW-Authenticate": "Bearer"},
         )
-    return open_session(service, db, session_id, given)
+    try:
+        row = service.get_session(db, session_id)
+    except NotFound as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+    try:
+        signing.verify(row.token_hash, request.url.path, exp, sig)
+    except PermissionError as exc:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
+    return row
 
 
 ReplaySession = Annotated[SessionRow, Depends(replay_session)]
 
 
 def _viser(data: bytes) -> Response:
-    # private: the URL may carry the token; a recording never changes once made
+    # private: a session's own replay; a recording never changes once made
     return Response(data, media_type=_VISER_MEDIA,
                     headers={"Cache-Control": "private, max-age=86400"})
 
 
-@router.get(API + "/{session_id}/queries/{query_id}/replay.viser", tags=["replays"],
+@router.get(QUERY_REPLAY, tags=["replays"],
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"}})
 def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
@@ -146,7 +194,7 @@ def _query_after(service: Service, session_id: str, query_id: int) -> tuple[int,
         return None
 
 
-@router.get(API + "/{session_id}/queries/{query_id}/next/replay.viser", tags=["replays"],
+@router.get(NEXT_REPLAY, tags=["replays"],
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"},
                        408: {"description": "no next query within max_wait seconds"}})
@@ -189,7 +237,7 @@ async def next_query_replay(
     return resp
 
 
-@router.get(API + "/{session_id}/policy/replay.viser", tags=["replays"],
+@router.get(POLICY_REPLAY, tags=["replays"],
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"},
                        202: {"description": "no posterior yet; poll again"}})

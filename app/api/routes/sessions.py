@@ -15,7 +15,12 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import JSONResponse
 
 from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
-from app.api.routes.replays import replays_of
+from app.api.routes.replays import (
+    next_replay_url,
+    policy_replay_url,
+    query_replay_url,
+    replays_of,
+)
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
@@ -64,9 +69,16 @@ def read_session(session: AuthedSession, db: DbDep, service: ServiceDep) -> Sess
 def read_current_query(
     session: AuthedSession, db: DbDep, service: ServiceDep
 ) -> QueryPublic | JSONResponse:
-    """The query waiting for an answer; 202 while it is prepared; 409 once the session ended."""
+    """The query waiting for an answer; 202 while it is prepared; 409 once the session ended.
+
+    ``replay_url`` and ``next_replay_url`` are signed links to its replays, made afresh on
+    every read (they expire after minutes; see :mod:`app.api.signing`).
+    """
     query = service.current_query(db, session)
-    return query if query is not None else _preparing("the next query is being prepared")
+    if query is None:
+        return _preparing("the next query is being prepared")
+    return query.model_copy(update={"replay_url": query_replay_url(session, query.id),
+                                    "next_replay_url": next_replay_url(session, query.id)})
 
 
 @router.post("/{session_id}/queries/{query_id}/answer")
@@ -86,9 +98,14 @@ def answer_query(
 def read_policy(
     session: AuthedSession, db: DbDep, service: ServiceDep
 ) -> PolicyPublic | JSONResponse:
-    """The MAP policy of the newest posterior; 202 before the first posterior exists."""
+    """The MAP policy of the newest posterior; 202 before the first posterior exists.
+
+    ``replay_url`` is a signed link to an episode of it (minutes long).
+    """
     policy = service.policy(db, session)
-    return policy if policy is not None else _preparing("the first posterior is being sampled")
+    if policy is None:
+        return _preparing("the first posterior is being sampled")
+    return policy.model_copy(update={"replay_url": policy_replay_url(session, policy.n_answers)})
 
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
