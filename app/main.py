@@ -5,27 +5,24 @@ every unfinished session; at shutdown the worker finishes its current task and s
 
 Around every request: bodies above ``settings.max_body_bytes`` get 413
 (:class:`app.api.limits.BodySizeLimit`); CORS is closed (no CORS headers at all) unless
-``settings.cors_origins`` names origins.
+``settings.cors_origins`` names origins. Every error is a JSON ``{"detail": ...}`` that encodes
+whatever the request held, with long echoed values cut (:mod:`app.api.errors`).
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any
 
-from fastapi import FastAPI, Request, status
-from fastapi.encoders import jsonable_encoder
-from fastapi.exceptions import RequestValidationError
+from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
-from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
+from app.api.errors import install_error_handlers
 from app.api.limits import BodySizeLimit
 from app.api.routes import health, replays, sessions
-from app.service import Conflict, NotFound, Service
+from app.service import Service
 from app.settings import Settings
 from db.engine import make_engine
 from db.migrate import upgrade
@@ -34,17 +31,6 @@ __all__ = ["create_app", "STATIC_DIR"]
 
 API_PREFIX = "/api/v1"
 STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
-
-
-def _json_safe(value: Any) -> Any:
-    """``value`` with non-finite floats as strings: a 422 echoes the bad input, NaN included."""
-    if isinstance(value, float) and not math.isfinite(value):
-        return str(value)
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    return value
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -77,18 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
 
-    @app.exception_handler(NotFound)
-    async def _not_found(_: Request, exc: NotFound) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_404_NOT_FOUND)
-
-    @app.exception_handler(Conflict)
-    async def _conflict(_: Request, exc: Conflict) -> JSONResponse:
-        return JSONResponse({"detail": str(exc)}, status_code=status.HTTP_409_CONFLICT)
-
-    @app.exception_handler(RequestValidationError)
-    async def _invalid(_: Request, exc: RequestValidationError) -> JSONResponse:
-        detail = _json_safe(jsonable_encoder(exc.errors()))
-        return JSONResponse({"detail": detail}, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
+    install_error_handlers(app)  # every error body JSON that encodes (app.api.errors)
 
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)

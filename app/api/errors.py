@@ -1,0 +1,158 @@
+"""Error responses that are always JSON and always encodable, however bad the request was.
+
+A 4xx message may echo what the client sent (a 422 names the bad value; a 404 names the id).
+:func:`safe_echo` makes any such value safe to send back: lone surrogates (``"\\ud800"``, valid
+JSON but not encodable as UTF-8) are written as the escape ``\\ud800``, non-finite floats as
+strings, bytes decoded with escapes, exceptions as their message; strings and keys longer than
+:data:`ECHO_CHARS` are cut with a marker saying how long they were, containers beyond
+:data:`ECHO_ITEMS` items or :data:`ECHO_DEPTH` levels likewise. :func:`safe_message` does the
+same to a message that embeds such values.
+
+:func:`install_error_handlers` puts this in front of every error the app answers: 422
+(validation), the service's :class:`~app.service.NotFound` (404) and
+:class:`~app.service.Conflict` (409), and every ``HTTPException``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Iterator, Mapping
+from enum import Enum
+from typing import Any
+
+from fastapi import FastAPI, Request, status
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.service import Conflict, NotFound
+
+__all__ = ["ECHO_CHARS", "MESSAGE_CHARS", "ECHO_ITEMS", "ECHO_DEPTH", "safe_echo", "safe_text",
+           "safe_message", "install_error_handlers"]
+
+#: the longest string (value, key, id) echoed whole
+ECHO_CHARS = 200
+#: the longest message sent whole (the app's own messages are far shorter)
+MESSAGE_CHARS = 2000
+#: items of a list or keys of an object echoed; the rest are counted
+ECHO_ITEMS = 20
+#: levels of nesting echoed; deeper ones are replaced by a marker
+ECHO_DEPTH = 6
+
+
+def safe_text(text: str, limit: int = ECHO_CHARS, length: int | None = None) -> str:
+    """``text`` with lone surrogates escaped, cut to ``limit`` characters followed by a marker
+    naming its length (``length`` if given: that of the value ``text`` stands for)."""
+    n = len(text) if length is None else length
+    if len(text) > limit:
+        text = f"{text[:limit]}…[{n} characters, cut]"
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def safe_echo(value: Any, depth: int = 0) -> Any:
+    """``value`` as JSON that always encodes (see the module docstring)."""
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, Enum):
+        value = value.value
+    if isinstance(value, int):
+        digits = str(value)
+        return value if len(digits) <= ECHO_CHARS else safe_text(digits)
+    if isinstance(value, float):
+        return value if math.isfinite(value) else str(value)
+    if isinstance(value, str):
+        return safe_text(value)
+    if isinstance(value, bytes | bytearray):
+        return safe_text(bytes(value).decode("utf-8", "backslashreplace"))
+    if isinstance(value, BaseException):
+        return safe_text(str(value), MESSAGE_CHARS)
+    if depth >= ECHO_DEPTH and isinstance(value, Mapping | list | tuple | set | frozenset):
+        return f"…[{len(value)} items nested deeper, cut]"
+    if isinstance(value, Mapping):
+        out = {safe_text(str(k)): safe_echo(v, depth + 1)
+               for k, v in list(value.items())[:ECHO_ITEMS]}
+        if len(value) > ECHO_ITEMS:
+            out["…"] = f"{len(value) - ECHO_ITEMS} more keys, cut"
+        return out
+    if isinstance(value, list | tuple | set | frozenset):
+        items = list(value)
+        out_list = [safe_echo(v, depth + 1) for v in items[:ECHO_ITEMS]]
+        if len(items) > ECHO_ITEMS:
+            out_list.append(f"…[{len(items) - ECHO_ITEMS} more items, cut]")
+        return out_list
+    return safe_text(str(value))
+
+
+def _long_strings(value: Any, depth: int = 0) -> Iterator[str]:
+    """Strings (values and keys) in ``value`` longer than :data:`ECHO_CHARS`."""
+    if isinstance(value, str):
+        if len(value) > ECHO_CHARS:
+            yield value
+    elif depth < ECHO_DEPTH and isinstance(value, Mapping):
+        for k, v in value.items():
+            yield from _long_strings(k, depth + 1)
+            yield from _long_strings(v, depth + 1)
+    elif depth < ECHO_DEPTH and isinstance(value, list | tuple):
+        for v in value:
+            yield from _long_strings(v, depth + 1)
+
+
+def safe_message(message: str, echoed: Iterable[Any] = ()) -> str:
+    """``message`` with every long string of ``echoed`` that it quotes (as is or as its
+    ``repr``) cut as :func:`safe_text` cuts it, then the whole bounded by :data:`MESSAGE_CHARS`."""
+    for s in sorted({s for v in echoed for s in _long_strings(v)}, key=len, reverse=True):
+        for form in (repr(s)[1:-1], s):
+            if form in message:
+                message = message.replace(form, safe_text(form, length=len(s)))
+    return safe_text(message, MESSAGE_CHARS)
+
+
+def _detail(request: Request, detail: Any) -> Any:
+    if isinstance(detail, str):
+        echoed = [*request.path_params.values(), *request.query_params.values()]
+        return safe_message(detail, echoed)
+    return safe_echo(detail)
+
+
+def _validation_error(error: Mapping[str, Any]) -> dict[str, Any]:
+    """One of pydantic's error dicts, safe: its message and its context's exceptions (the
+    ``ValueError`` of a validator) with the long strings of its input cut inside them."""
+    echoed = [error.get("input")]
+    out: dict[str, Any] = {}
+    for key, value in error.items():
+        if key == "msg":
+            out[key] = safe_message(str(value), echoed)
+        elif key == "ctx" and isinstance(value, Mapping):
+            out[key] = {safe_text(str(k)): safe_message(str(v), echoed)
+                        if isinstance(v, BaseException) else safe_echo(v)
+                        for k, v in value.items()}
+        else:
+            out[key] = safe_echo(value)
+    return out
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """JSON error bodies ``{"detail": ...}`` that always encode, for every error of ``app``."""
+
+    @app.exception_handler(NotFound)
+    async def _not_found(request: Request, exc: NotFound) -> JSONResponse:
+        return JSONResponse({"detail": _detail(request, str(exc))},
+                            status_code=status.HTTP_404_NOT_FOUND)
+
+    @app.exception_handler(Conflict)
+    async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
+        return JSONResponse({"detail": _detail(request, str(exc))},
+                            status_code=status.HTTP_409_CONFLICT)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code in (204, 304):  # no body allowed (as FastAPI's own handler)
+            return Response(status_code=exc.status_code, headers=exc.headers)
+        return JSONResponse({"detail": _detail(request, exc.detail)},
+                            status_code=exc.status_code, headers=exc.headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        detail = [_validation_error(error) for error in exc.errors()]
+        return JSONResponse({"detail": detail},
+                            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
