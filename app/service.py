@@ -29,6 +29,7 @@ commit, and no transaction stays open during a computation.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import hmac
 import itertools
@@ -48,6 +49,7 @@ import numpy as np
 from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from app import compute
 from app.compute import Compute, WorkerLost
@@ -393,6 +395,34 @@ class Service:
         view = None if latest is None or latest.response is not None else query_public(latest)
         db.commit()
         return view
+
+    async def wait_for_query(self, row: SessionRow, wait: float,
+                             disconnected: Callable[[], Any]) -> QueryPublic | None:
+        """:meth:`current_query`, waiting up to ``wait`` seconds for it to exist (a long poll).
+
+        Holds no thread and no transaction while it waits: the database is read again in a
+        worker thread only after the learner wrote something (or once a second, should another
+        process write to the same database). ``disconnected``: an awaitable check that the
+        client went away (the wait then ends).
+        """
+        deadline = time.monotonic() + wait
+
+        def read() -> QueryPublic | None:
+            with self.reader() as db:
+                current = crud.get_session(db, row.id)
+                if current is None:
+                    raise NotFound(f"no session {row.id!r}")
+                return self.current_query(db, current)
+
+        while True:
+            seen, read_at = self._generation, time.monotonic()
+            view = await run_in_threadpool(read)
+            if view is not None or time.monotonic() >= deadline:
+                return view
+            while self._generation == seen and time.monotonic() - read_at < 1.0:
+                if time.monotonic() >= deadline or await disconnected():
+                    return None
+                await asyncio.sleep(0.01)
 
     def answer(
         self, db: Session, row: SessionRow, query_id: int, choice: str, response_ms: int

@@ -5,7 +5,8 @@
 
 Starts ``tpq serve`` on a free 127.0.0.1 port over a fresh SQLite file, creates one session per
 expert (Mountain Car, QBD, small learner settings: ``--settings``), and lets every expert answer
-each query as soon as it appears (it polls ``GET /query`` every ``--poll-ms``) until
+each query as soon as it appears (it asks ``GET /query?wait=20``, which the server answers the
+moment the query is stored, as the page does; ``--poll-ms`` apart after a 202) until
 ``--duration`` seconds are over or it has given ``--max-answers``. An expert answers "A" or "B"
 at random (its own seeded generator); the learner's work per answer does not depend on which.
 
@@ -14,10 +15,14 @@ Measured, over all experts:
 - answers per second (acknowledged answers / duration);
 - latency of the answer call (``POST .../answer`` until its 200);
 - next-query readiness: from an answer's 200 until ``GET /query`` returns the next query (the
-  time a person would wait; its resolution is the poll interval);
+  time a person would wait);
 - lost answers: every 200 is compared with the session's export (admin token) after the run;
 - how many queries were provisional (posed from reweighted draws because the answer came before
-  the sampler had finished, see ``app/service.py``).
+  the sampler had finished, see ``app/service.py``);
+- with ``--fresh N``: a fresh session's first query while the experts keep the server busy.
+  After ``--fresh-after`` seconds of load, N sessions are created one after another (same
+  domain, selector and settings), each timed from its POST until ``GET /query`` returns its
+  first query, then deleted (so the load stays that of the experts).
 
 The result is printed and written to ``<out>/<name>.json``. Bounded in count and time: the run
 stops by itself, and the server is stopped (SIGTERM, then SIGKILL) whatever happens.
@@ -50,6 +55,11 @@ from core.selectors import SELECTOR_NAMES  # noqa: E402
 from tests.server_support import Server  # noqa: E402  (the same server harness as the fault tests)
 
 API = "/api/v1/sessions"
+#: seconds each ``GET /query`` waits for the query server-side (as the page does)
+LONG_POLL_S = 20
+#: creation limits high enough for one client that opens every session of the run
+LIMITS_OFF = {"TPQ_MAX_ACTIVE_SESSIONS": "100000", "TPQ_SESSION_RATE": "100000",
+              "TPQ_SESSION_BURST": "100000"}
 SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
             "expert_rollouts": 8, "eval_episodes": 2}
 
@@ -86,7 +96,8 @@ def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[flo
         answered_at: float | None = None  # when the previous answer got its 200
         try:
             while time.monotonic() < stop_at[0] and len(e.acked) < max_answers:
-                r = c.get(f"{API}/{e.session_id}/query", headers=e.headers)
+                r = c.get(f"{API}/{e.session_id}/query", headers=e.headers,
+                          params={"wait": LONG_POLL_S})
                 if r.status_code == 202:
                     time.sleep(poll_s)
                     continue
@@ -113,12 +124,39 @@ def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[flo
             e.errors.append(f"{type(exc).__name__}: {exc}")
 
 
+def _probe_fresh(url: str, body: dict[str, Any], n: int, start_after: float, stop_at: list[float],
+                 poll_s: float, times: list[float], errors: list[str]) -> None:
+    """Time ``n`` fresh sessions' first queries, one after another, from ``start_after``."""
+    time.sleep(max(0.0, start_after - time.monotonic()))
+    with httpx.Client(base_url=url, timeout=60.0) as c:
+        for _ in range(n):
+            if time.monotonic() > stop_at[0]:
+                errors.append("fresh probes: the load ended first")
+                return
+            t0 = time.monotonic()
+            r = c.post(API, json=body)
+            if r.status_code != 201:
+                errors.append(f"fresh POST: {r.status_code} {r.text[:200]}")
+                return
+            sid, h = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+            while (q := c.get(f"{API}/{sid}/query", headers=h,
+                                params={"wait": LONG_POLL_S})).status_code == 202:
+                time.sleep(poll_s)
+            if q.status_code != 200:
+                errors.append(f"fresh GET query: {q.status_code} {q.text[:200]}")
+                return
+            times.append(time.monotonic() - t0)
+            c.delete(f"{API}/{sid}", headers=h)
+            time.sleep(0.5)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     settings = json.loads(args.settings)
     admin = secrets.token_urlsafe(24)
     tmp = Path(tempfile.mkdtemp(prefix="tpq-load-"))
+    # the experts and probes all come from this one client: creation limits must not refuse them
     server = Server(tmp / "tpq.sqlite3", tmp / "serve.log", workers=args.workers,
-                    env={"TPQ_ADMIN_TOKEN": admin})
+                    env={"TPQ_ADMIN_TOKEN": admin, **LIMITS_OFF})
     experts = [Expert(i) for i in range(args.experts)]
     load_before = os.getloadavg()
     try:
@@ -137,9 +175,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                     args=(e, server.url, start, stop_at, args.max_answers,
                                           args.poll_ms / 1000.0, args.seed))
                    for e in experts]
+        fresh_s: list[float] = []
+        fresh_errors: list[str] = []
+        body = {"domain": args.domain, "selector": args.selector, "expert": "human",
+                "max_queries": args.max_answers + 1, "settings": settings}
+        stop_at[0] = time.monotonic() + args.duration
+        if args.fresh:
+            threads.append(threading.Thread(
+                target=_probe_fresh, daemon=True,
+                args=(server.url, body, args.fresh, time.monotonic() + args.fresh_after, stop_at,
+                      args.poll_ms / 1000.0, fresh_s, fresh_errors)))
         for t in threads:
             t.start()
-        stop_at[0] = time.monotonic() + args.duration
         t_start = time.monotonic()
         start.wait()
         for t in threads:
@@ -177,10 +224,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "answer_call": _percentiles([x for e in experts for x in e.answer_s]),
         "next_query_ready": _percentiles([x for e in experts for x in e.ready_s]),
         "first_query": _percentiles([e.first_query_s for e in experts if e.first_query_s is not None]),
+        "fresh_session_first_query": _percentiles(fresh_s) | {"after_s": args.fresh_after},
         "provisional_queries": provisional,
         "lost_answers": lost,
         "unacknowledged_stored": extra,
-        "errors": [err for e in experts for err in e.errors][:20],
+        "errors": ([err for e in experts for err in e.errors] + fresh_errors)[:20],
         "stuck_experts": stuck,
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "loadavg_before": [round(x, 2) for x in load_before],
@@ -200,9 +248,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--settings", default=json.dumps(SETTINGS), help="learner settings, JSON")
     p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fresh", type=int, default=0,
+                   help="fresh sessions whose first query is timed under the load (default: none)")
+    p.add_argument("--fresh-after", type=float, default=10.0,
+                   help="seconds of load before the first fresh session (default: %(default)s)")
     p.add_argument("--out", type=Path, default=ROOT / "bench" / "results")
     p.add_argument("--name", default="load", help="result file <out>/<name>.json (default: %(default)s)")
     args = p.parse_args(argv)
+    if args.fresh < 0:
+        p.error(f"--fresh must be >= 0, got {args.fresh}")
     for name in ("experts", "max_answers"):
         if getattr(args, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

@@ -137,15 +137,16 @@ async function openSession(id, token) {
   await nextQuery();
 }
 
-// Poll GET .../query until the next query is ready (202 while it is being prepared).
+// Ask for the next query until it is ready: the server holds each request open until the query
+// is stored (a long poll, ?wait=), and answers 202 if it is still being prepared after that.
 async function nextQuery() {
   clearTimeout(state.pollTimer);
   setButtons(false);
-  let delay = 50;
+  let wait = 0;  // the first ask answers at once, so the "preparing" note shows without delay
   for (;;) {
     let res;
     try {
-      res = await api("GET", `/sessions/${state.id}/query`);
+      res = await api("GET", `/sessions/${state.id}/query?wait=${wait}`);
     } catch (err) {
       if (err.status === 409) { await finished(); return; }
       throw err;
@@ -153,8 +154,7 @@ async function nextQuery() {
     if (res.status === 200) { showQuery(res.data); return; }
     if (state.answered) state.answered.polls += 1;
     $("replay-wait").hidden = false;
-    await new Promise((r) => { state.pollTimer = setTimeout(r, delay); });
-    delay = Math.min(delay * 1.5, 1000);
+    wait = 20;
   }
 }
 

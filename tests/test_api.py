@@ -281,3 +281,32 @@ def test_openapi_docs_are_served(c):
     assert c.get("/docs").status_code == 200
     paths = c.get("/openapi.json").json()["paths"]
     assert "/api/v1/sessions/{session_id}/queries/{query_id}/answer" in paths
+
+
+def test_query_long_poll_answers_when_the_query_is_stored(tmp_path, monkeypatch):
+    import time
+
+    import app.compute
+
+    real = app.compute.step
+    monkeypatch.setattr(app.compute, "step", lambda *a: (time.sleep(1.0), real(*a))[1])
+    with client(tmp_path) as c:
+        sid, h, _ = new_session(c)
+        t0 = time.monotonic()
+        r = c.get(f"{API}/{sid}/query?wait=0.2", headers=h)  # still sampling after 0.2 s
+        assert r.status_code == 202 and time.monotonic() - t0 >= 0.2
+        r = c.get(f"{API}/{sid}/query?wait=30", headers=h)  # held until it is stored
+        assert r.status_code == 200 and r.json()["index"] == 0
+        assert time.monotonic() - t0 < 30
+        for bad in ("-1", "61", "soon"):
+            assert c.get(f"{API}/{sid}/query?wait={bad}", headers=h).status_code == 422
+        c.delete(f"{API}/{sid}", headers=h)
+        assert c.get(f"{API}/{sid}/query?wait=1", headers=h).status_code == 404
+
+
+def test_query_long_poll_of_a_finished_session_is_409(c):
+    sid, h, _ = new_session(c, max_queries=1)
+    q = current_query(c, sid, h)
+    answer(c, sid, h, q["id"], "A")
+    r = c.get(f"{API}/{sid}/query?wait=30", headers=h)
+    assert r.status_code == 409 and "finished" in r.json()["detail"]

@@ -35,6 +35,9 @@ from app.schemas import (
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
 
+#: the longest long poll of ``GET /sessions/{id}/query?wait=`` (seconds)
+MAX_WAIT_S = 60.0
+
 _PREPARING = {202: {"model": Preparing, "description": "being computed; poll again"}}
 
 
@@ -66,15 +69,23 @@ def read_session(session: AuthedSession, db: DbDep, service: ServiceDep) -> Sess
 
 
 @router.get("/{session_id}/query", response_model=QueryPublic, responses=_PREPARING)
-def read_current_query(
-    session: AuthedSession, db: DbDep, service: ServiceDep
+async def read_current_query(
+    session: AuthedSession,
+    db: DbDep,
+    service: ServiceDep,
+    request: Request,
+    wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description=(
+        "seconds to wait for the query if it is still being prepared (a long poll: the "
+        "answer comes the moment it is stored); 0: answer at once"))] = 0,
 ) -> QueryPublic | JSONResponse:
-    """The query waiting for an answer; 202 while it is prepared; 409 once the session ended.
+    """The query waiting for an answer; 202 while it is prepared (after ``wait`` seconds);
+    409 once the session ended.
 
     ``replay_url`` and ``next_replay_url`` are signed links to its replays, made afresh on
     every read (they expire after minutes; see :mod:`app.api.signing`).
     """
-    query = service.current_query(db, session)
+    db.close()  # hold no transaction while waiting
+    query = await service.wait_for_query(session, wait, request.is_disconnected)
     if query is None:
         return _preparing("the next query is being prepared")
     return query.model_copy(update={"replay_url": query_replay_url(session, query.id),
