@@ -363,6 +363,7 @@ class Service:
     def retry(self, db: Session, row: SessionRow) -> SessionPublic:
         """Make a failed session active again and let the learner take it up where it stood;
         :class:`Conflict` unless it failed."""
+        row = self._reload(db, row)
         if row.status != "failed":
             raise Conflict(f"session {row.id!r} is {row.status}; only a failed session is retried")
         row.status, row.error = "active", None
@@ -432,6 +433,7 @@ class Service:
         Answering an answered query again with the same choice returns the stored answer;
         another choice, or a query that is not the current one, raises :class:`Conflict`.
         """
+        row = self._reload(db, row)
         query = crud.get_query(db, row.id, query_id)
         if query is None:
             raise NotFound(f"session {row.id!r} has no query {query_id}")
@@ -455,6 +457,14 @@ class Service:
             return self._repeat(query, query.response, choice)
         self._schedule_advance(row.id, row.expert)
         return answer_public(query, response)
+
+    @staticmethod
+    def _reload(db: Session, row: SessionRow) -> SessionRow:
+        """``row`` as this transaction sees it (a route's row was read before it began)."""
+        current = crud.get_session(db, row.id)
+        if current is None:
+            raise NotFound(f"no session {row.id!r}")
+        return current
 
     @staticmethod
     def _repeat(query: QueryRow, response: ResponseRow, choice: str) -> AnswerPublic:

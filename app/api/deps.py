@@ -58,10 +58,20 @@ def _token(credentials: HTTPAuthorizationCredentials | None) -> str:
 
 
 def authenticated_session(
-    session_id: SessionIdPath, db: DbDep, service: ServiceDep, credentials: CredentialsDep
+    session_id: SessionIdPath, service: ServiceDep, credentials: CredentialsDep
 ) -> SessionRow:
-    """The session ``session_id``: 401 without a bearer token, 404 unknown, 403 wrong token."""
-    return open_session(service, db, session_id, _token(credentials))
+    """The session ``session_id``: 401 without a bearer token, 404 unknown, 403 wrong token.
+
+    Read in a transaction of its own, ended before the route runs: a route's write transaction
+    (SQLite's write lock) then begins and ends within the route's one worker thread. Were it
+    begun here, it would be held while the route waited for a free thread, and with every
+    thread waiting for that lock the server stood still (50 answers at once: 30 s, then 500s).
+    """
+    token = _token(credentials)
+    with service.reader() as db:
+        row = open_session(service, db, session_id, token)
+        db.commit()
+    return row
 
 
 def open_session(service: Service, db: Session, session_id: str, token: str) -> SessionRow:
@@ -75,15 +85,18 @@ def open_session(service: Service, db: Session, session_id: str, token: str) -> 
 
 
 def owner_or_admin_session(
-    session_id: SessionIdPath, db: DbDep, service: ServiceDep, credentials: CredentialsDep
+    session_id: SessionIdPath, service: ServiceDep, credentials: CredentialsDep
 ) -> SessionRow:
     """As :func:`authenticated_session`, but the admin token opens every session too."""
     if service.is_admin(_token(credentials)):
-        try:
-            return service.get_session(db, session_id)
-        except NotFound as exc:
-            raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
-    return authenticated_session(session_id, db, service, credentials)
+        with service.reader() as db:
+            try:
+                return service.get_session(db, session_id)
+            except NotFound as exc:
+                raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
+            finally:
+                db.commit()
+    return authenticated_session(session_id, service, credentials)
 
 
 def admin(service: ServiceDep, credentials: CredentialsDep) -> None:
