@@ -3,7 +3,9 @@
 At start-up the database is migrated to the newest revision and the learning worker resumes
 every unfinished session; at shutdown the worker finishes its current task and stops.
 
-Around every request: bodies above ``settings.max_body_bytes`` get 413
+Around every request: every response gets the security headers and its Content-Security-Policy
+(:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,
+:mod:`app.api.docs`); bodies above ``settings.max_body_bytes`` get 413
 (:class:`app.api.limits.BodySizeLimit`); CORS is closed (no CORS headers at all) unless
 ``settings.cors_origins`` names origins. Every error is a JSON ``{"detail": ...}`` that encodes
 whatever the request held, with long echoed values cut (:mod:`app.api.errors`).
@@ -19,9 +21,13 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
+from app.api.docs import DOCS_URL, docs_router
 from app.api.errors import install_error_handlers
+from app.api.headers import SecurityHeaders, policy
+from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.routes import health, replays, sessions
+from app.api.routes.replays import VISER_CLIENT_DIR
 from app.service import Service
 from app.settings import Settings
 from db.engine import make_engine
@@ -61,10 +67,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         summary="Learn a policy from trajectory preference queries",
         version="0.1.0",
         lifespan=lifespan,
+        docs_url=None,  # served from installed files below, not from a CDN
+        redoc_url=None,
     )
 
     install_error_handlers(app)  # every error body JSON that encodes (app.api.errors)
 
+    docs, docs_sources = docs_router(app.title, app.openapi_url or "/openapi.json")
+    app.include_router(docs)
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
     app.include_router(replays.router)  # replays, the viser client and the page routes
@@ -78,5 +88,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             allow_methods=["GET", "POST", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
-    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)  # outermost
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(  # outermost: every response gets the headers, a 413 too
+        SecurityHeaders,
+        default=policy(),
+        by_prefix={
+            "/viser-client": policy(viser_client_sources(VISER_CLIENT_DIR / "index.html")),
+            DOCS_URL: policy(docs_sources),
+        },
+    )
     return app

@@ -3,14 +3,23 @@ sends, and what the app promises in return (``docs/security.md``).
 
 - input: any bad body gets a 4xx that encodes (lone surrogates, bytes that are not UTF-8, deep
   nesting) and echoes long values cut short; the keep-alive connection survives it.
+- headers: every response has the security headers and a Content-Security-Policy; the docs
+  load nothing from another host; in a real browser, no page breaks the policy.
 """
 
 from __future__ import annotations
 
 import http.client
+import io
 import json
+import os
+import re
+import time
 from collections.abc import Iterator
+from typing import Any
+from urllib.parse import urlsplit
 
+import numpy as np
 import pytest
 
 from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, safe_text
@@ -188,4 +197,195 @@ def test_unknown_paths_and_methods_are_json_4xx(c):
     assert c.get("/no-such-page").status_code == 404
     r = c.put(API)
     assert r.status_code == 405 and r.json()["detail"] and "allow" in r.headers
+
+
+
+# ---- headers: every response, and a Content-Security-Policy that allows only what is used ----
+
+#: every response gets these (app.api.headers.STATIC_HEADERS)
+_HEADERS = {
+    "x-content-type-options": "nosniff",
+    "x-frame-options": "SAMEORIGIN",
+    "referrer-policy": "no-referrer",
+    "cross-origin-opener-policy": "same-origin",
+}
+
+
+def _csp(value: str) -> dict[str, list[str]]:
+    out: dict[str, list[str]] = {}
+    for part in value.split(";"):
+        name, *sources = part.split()
+        out[name] = sources
+    return out
+
+
+def _requests(c, sid, h):
+    yield "page", c.get("/")
+    yield "session page", c.get("/sessions/x")
+    yield "viser client", c.get("/viser-client/index.html")
+    yield "docs", c.get("/docs")
+    yield "docs asset", c.get("/docs-assets/swagger-ui-bundle.js")
+    yield "api", c.get(f"{API}/{sid}", headers=h)
+    yield "api 404", c.get(f"{API}/nope", headers=h)
+    yield "api 422", c.post(API, json={"domain": "nope"})
+    yield "api 401", c.get(f"{API}/{sid}")
+    yield "api 405", c.put(API)
+    yield "static 404", c.get("/no-such-file.js")
+    yield "413", c.post(API, content=b"x" * 70_000, headers=JSON)
+
+
+def test_every_response_has_the_security_headers(c):
+    sid, h, _ = new_session(c)
+    for what, r in _requests(c, sid, h):
+        for name, value in _HEADERS.items():
+            assert r.headers.get(name) == value, (what, r.status_code, name, r.headers)
+        assert "camera=()" in r.headers.get("permissions-policy", ""), what
+        csp = _csp(r.headers["content-security-policy"])
+        assert csp["default-src"] == ["'self'"], what
+        assert csp["frame-ancestors"] == ["'self'"], what
+        assert csp["object-src"] == ["'none'"], what
+        assert csp["base-uri"] == ["'self'"] and csp["form-action"] == ["'self'"], what
+        # no page may run inline script by 'unsafe-inline': every inline script has its hash
+        assert "'unsafe-inline'" not in csp.get("script-src", []), what
+
+
+def test_only_the_viser_client_has_its_extra_sources(c):
+    page = _csp(c.get("/").headers["content-security-policy"])
+    assert "script-src" not in page  # default-src 'self': the page runs no inline script
+    viser = _csp(c.get("/viser-client/").headers["content-security-policy"])
+    assert "'wasm-unsafe-eval'" in viser["script-src"]
+    assert viser["connect-src"] == ["'self'", "data:"]
+
+
+def test_inline_scripts_are_allowed_by_their_hashes(c):
+    from app.api.inline import inline_scripts, source_hash, viser_client_payload
+    from app.api.routes.replays import VISER_CLIENT_DIR
+
+    docs = c.get("/docs")
+    scripts = inline_scripts(docs.text)
+    assert scripts, "the docs page has its init script inline"
+    allowed = _csp(docs.headers["content-security-policy"])["script-src"]
+    assert all(source_hash(text) in allowed for _, text in scripts)
+
+    r = c.get("/viser-client/index.html")
+    bootstrap, style, code = viser_client_payload(r.text)  # unpacks with the installed viser
+    assert r.text == (VISER_CLIENT_DIR / "index.html").read_text(encoding="utf-8")
+    assert "mantine" in style and len(code) > 100_000
+    allowed = _csp(r.headers["content-security-policy"])["script-src"]
+    assert source_hash(bootstrap) in allowed and source_hash(code) in allowed
+
+
+def test_the_docs_load_nothing_from_another_host(c):
+    r = c.get("/docs")
+    assert r.status_code == 200 and "SwaggerUIBundle" in r.text
+    urls = re.findall(r'(?:src|href)="([^"]+)"', r.text)
+    assert urls and all(u.startswith("/") and not u.startswith("//") for u in urls), urls
+    assert "http://" not in r.text and "https://" not in r.text
+    for url in urls:
+        assert c.get(url).status_code == 200, url
+    assert c.get("/redoc").status_code == 404  # ReDoc would load from a CDN: not served
+
+
+# ---- headers, in a real browser (Debian's chromium) ------------------------------------------
+
+CHROMIUM = "/usr/bin/chromium"
+needs_chromium = pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                                    reason=f"{CHROMIUM} is missing (scripts/test.sh installs it)")
+#: every frame reports each policy violation to the console, where the test collects it
+_REPORT_VIOLATIONS = """document.addEventListener('securitypolicyviolation', e =>
+  console.error(`CSP violation: ${e.violatedDirective} blocked ${e.blockedURI} in ${location.href}`));"""
+
+
+@pytest.fixture(scope="module")
+def chromium() -> Iterator[Any]:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM,
+                              args=["--no-sandbox", "--disable-gpu", "--no-first-run",
+                                    "--disable-background-networking", "--disable-sync",
+                                    "--disable-component-update"])
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def watched(chromium: Any) -> Iterator[tuple[Any, dict[str, list[str]]]]:
+    """A page whose policy violations, uncaught errors (in any of its frames) and requests to
+    any host but 127.0.0.1 (refused) are collected."""
+    seen: dict[str, list[str]] = {"violations": [], "errors": [], "foreign": []}
+    ctx = chromium.new_context(viewport={"width": 1200, "height": 1000})
+    ctx.add_init_script(_REPORT_VIOLATIONS)
+
+    def route(r: Any) -> None:
+        url = r.request.url
+        if url.startswith(("data:", "blob:")) or urlsplit(url).hostname == "127.0.0.1":
+            r.continue_()
+        else:
+            seen["foreign"].append(url)
+            r.abort()
+
+    ctx.route("**/*", route)
+    page = ctx.new_page()
+    page.on("console", lambda m: seen["violations"].append(m.text[:300])
+            if "Content Security Policy" in m.text or "CSP violation" in m.text else None)
+    page.on("pageerror", lambda e: seen["errors"].append(str(e)[:300]))
+    yield page, seen
+    ctx.close()
+
+
+def _painted(png: bytes) -> bool:
+    """The replay shows more than its blank background."""
+    from PIL import Image
+
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("L")).astype(float)
+    return bool((img < 128).mean() > 0.002)
+
+
+def _wait_painted(locator: Any, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not _painted(locator.screenshot()):
+        assert time.monotonic() < deadline, "the replay never drew"
+        time.sleep(0.2)
+
+
+def _wait_query(page: Any, old: str | None) -> str:
+    page.wait_for_function(
+        "old => { const f = document.getElementById('replay');"
+        " return f.dataset.queryId && f.dataset.queryId !== old"
+        " && !document.getElementById('btn-a').disabled; }", arg=old, timeout=120000)
+    return page.locator("#replay").get_attribute("data-query-id")
+
+
+@pytest.mark.browser
+@needs_chromium
+def test_the_docs_render_from_this_server_alone(server, watched):
+    page, seen = watched
+    page.goto(server.url + "/docs")
+    page.wait_for_selector(".opblock-summary-path", timeout=30000)
+    paths = page.locator(".opblock-summary-path").all_inner_texts()
+    assert "/api/v1/sessions" in paths and "/api/v1/sessions/{session_id}" in paths, paths
+    assert seen == {"violations": [], "errors": [], "foreign": []}
+
+
+@pytest.mark.browser
+@needs_chromium
+def test_a_session_in_the_page_breaks_no_policy(server, watched):
+    """The page, its replay frames (the viser client) and the learned policy's frame, under
+    their policies: the replays draw, and nothing is refused or thrown."""
+    page, seen = watched
+    page.goto(server.url + "/")
+    page.check("input[name=domain][value=mountain_car]")
+    page.fill("input[name=max_queries]", "5")
+    page.click("#start-form button[type=submit]")
+    q = _wait_query(page, None)
+    _wait_painted(page.locator("#replay"))
+    page.keyboard.press("ArrowRight")
+    q = _wait_query(page, q)
+    _wait_painted(page.locator("#replay"))
+    page.click("#learned summary")
+    page.frame_locator("#policy-frame").locator("canvas").first.wait_for(timeout=60000)
+    _wait_painted(page.locator("#policy-frame"))
+    page.wait_for_timeout(1000)
+    assert seen == {"violations": [], "errors": [], "foreign": []}
 
