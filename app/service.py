@@ -68,7 +68,7 @@ from app.schemas import (
 from core.domains import get_domain
 from core.learner import LearnerConfig, Posterior, Query
 from db import crud
-from db.engine import make_sessionmaker, read_only
+from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
 __all__ = [
@@ -232,6 +232,8 @@ class Service:
         self._compute_workers = compute_workers
         self._compute: Compute | None = None
         self.sessionmaker = make_sessionmaker(engine)
+        #: the learner's writes: only what it can compute again from the answers (db.engine)
+        self._learner_writes = make_sessionmaker(derived(engine))
         #: sessions for transactions that only read: they never block the worker's writes
         self.reader = make_sessionmaker(read_only(engine))
         self._learner_tasks: _TaskQueue = queue.PriorityQueue()
@@ -250,6 +252,9 @@ class Service:
         self._references: dict[str, dict[str, float]] = {}
         self._changed = threading.Condition()
         self._generation = 0  # bumped after every worker write, under ``_changed``
+        #: session id -> bumped after every worker write for that session (a long poll wakes
+        #: for its own session only, not for each of the others' writes)
+        self._session_generations: dict[str, int] = {}
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False
@@ -359,6 +364,7 @@ class Service:
         crud.delete_session(db, row.id)
         db.commit()
         self._specs.pop(row.id, None)
+        self._session_generations.pop(row.id, None)
 
     def retry(self, db: Session, row: SessionRow) -> SessionPublic:
         """Make a failed session active again and let the learner take it up where it stood;
@@ -416,11 +422,11 @@ class Service:
                 return self.current_query(db, current)
 
         while True:
-            seen, read_at = self._generation, time.monotonic()
+            seen, read_at = self.session_generation(row.id), time.monotonic()
             view = await run_in_threadpool(read)
             if view is not None or time.monotonic() >= deadline:
                 return view
-            while self._generation == seen and time.monotonic() - read_at < 1.0:
+            while self.session_generation(row.id) == seen and time.monotonic() - read_at < 1.0:
                 if time.monotonic() >= deadline or await disconnected():
                     return None
                 await asyncio.sleep(0.01)
@@ -546,6 +552,10 @@ class Service:
         """Bumped after every write of the learner: no change, no new query to look for."""
         return self._generation
 
+    def session_generation(self, session_id: str) -> int:
+        """Bumped after every write of the learner for ``session_id``."""
+        return self._session_generations.get(session_id, 0)
+
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) steps of a session prepared ahead of the answer."""
         return {
@@ -566,9 +576,10 @@ class Service:
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
 
-    def _notify(self) -> None:
+    def _notify(self, session_id: str) -> None:
         with self._changed:
             self._generation += 1
+            self._session_generations[session_id] = self._session_generations.get(session_id, 0) + 1
             self._changed.notify_all()
 
     def _spec(self, row: SessionRow) -> _Spec:
@@ -600,7 +611,7 @@ class Service:
                     self._evaluate(session_id, *args)
             except (Exception, CancelledError) as exc:
                 self._task_failed(task, exc)
-            self._notify()
+            self._notify(session_id)
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
         """A task raised. Only a session's own computation failing again fails the session
@@ -632,7 +643,7 @@ class Service:
             self._schedule_advance(session_id, expert)
 
     def _fail(self, session_id: str, message: str) -> None:
-        with self.sessionmaker.begin() as db:
+        with self._learner_writes.begin() as db:
             row = crud.get_session(db, session_id)
             if row is not None and row.status == "active":
                 row.status, row.error = "failed", message[:2000]
@@ -691,12 +702,12 @@ class Service:
                 self._step_failed(row, self._step_key(sid, k, choices), exc)
                 return
             posterior, query = future.result()
-            with self.sessionmaker.begin() as db:
+            with self._learner_writes.begin() as db:
                 self._write_posterior(db, sid, k, posterior)
                 if k == n:
                     self._write_query(db, sid, n, query)
             self._forget(sid, k)
-            self._notify()
+            self._notify(sid)
             self._put(P_EVALUATE, ("evaluate", sid, k))
             self._schedule_advance(sid, row.expert)
             return
@@ -724,11 +735,11 @@ class Service:
                 cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
                                                  given=n - m)
             reweighted, query = cached
-            with self.sessionmaker.begin() as db:
+            with self._learner_writes.begin() as db:
                 self._write_query(db, sid, n, query, provisional={
                     "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
                 })
-            self._notify()
+            self._notify(sid)
             self._schedule_advance(sid, row.expert)
 
     def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:
@@ -853,7 +864,7 @@ class Service:
             spec.domain, spec.config, spec.expert_noise, _query_of(pending), spec.seed, pending.index
         )
         ms = int(round(1000 * (time.perf_counter() - t0)))
-        with self.sessionmaker.begin() as db:
+        with self._learner_writes.begin() as db:
             query = crud.get_query(db, row.id, pending.id)
             if query is None or query.response is not None:
                 return
@@ -893,7 +904,7 @@ class Service:
             compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,
             owner=session_id, priority="evaluate",
         ).result()
-        with self.sessionmaker.begin() as db:
+        with self._learner_writes.begin() as db:
             snap = crud.get_snapshot(db, session_id, n)
             if snap is not None:
                 snap.estimated_return = float(np.mean(returns))

@@ -5,7 +5,11 @@ created, the journal is WAL (readers never block the writer), foreign keys are e
 every transaction starts with ``BEGIN IMMEDIATE`` so that a read-then-write transaction never
 fails half-way on a lock upgrade when several threads write (it waits ``busy_timeout`` instead).
 Transactions on a :func:`read_only` engine start with a plain ``BEGIN``: in WAL mode they never
-block a writer, nor wait for one.
+block a writer, nor wait for one. Transactions on a :func:`derived` engine write only what can
+be computed again from the rest (posteriors, queries, the automated expert's answers), so they
+commit with ``synchronous=NORMAL``: no fsync per commit (the learner's commits were a third of
+its time under load), still safe against a crash of the process; only a power cut may lose the
+last of them, and the next commit with the default ``FULL`` (a person's answer) syncs them too.
 
 Before an existing SQLite file is opened for writing it is checked read-only
 (:func:`check_sqlite_file`): a corrupted file, or another program's database, is refused with a
@@ -26,11 +30,14 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from db.models import Base
 
-__all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only", "check_sqlite_file"]
+__all__ = ["default_url", "make_engine", "make_sessionmaker", "read_only", "derived",
+           "check_sqlite_file"]
 
 BUSY_TIMEOUT_MS = 30_000
 #: execution option marking transactions that only read (other backends ignore it)
 READ_ONLY_OPTION = "tpq_read_only"
+#: execution option marking transactions that write only recomputable rows (SQLite only)
+DERIVED_OPTION = "tpq_derived"
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 #: tables of SQLite and Alembic that a tpq database holds besides :mod:`db.models`'
 _BOOKKEEPING_TABLES = {"sqlite_sequence", "sqlite_stat1", "alembic_version"}
@@ -115,8 +122,13 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection: Any) -> None:
-        read_only = connection.get_execution_options().get(READ_ONLY_OPTION, False)
-        connection.exec_driver_sql("BEGIN" if read_only else "BEGIN IMMEDIATE")
+        options = connection.get_execution_options()
+        if options.get(READ_ONLY_OPTION, False):
+            connection.exec_driver_sql("BEGIN")
+            return
+        sync = "NORMAL" if options.get(DERIVED_OPTION, False) else "FULL"
+        connection.exec_driver_sql(f"PRAGMA synchronous={sync}")  # outside a transaction only
+        connection.exec_driver_sql("BEGIN IMMEDIATE")
 
     return engine
 
@@ -124,6 +136,11 @@ def make_engine(url: str, **kwargs: Any) -> Engine:
 def read_only(engine: Engine) -> Engine:
     """The same engine (same pool) for transactions that only read."""
     return engine.execution_options(**{READ_ONLY_OPTION: True})
+
+
+def derived(engine: Engine) -> Engine:
+    """The same engine (same pool) for transactions that write only recomputable rows."""
+    return engine.execution_options(**{DERIVED_OPTION: True})
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:

@@ -10,7 +10,7 @@ from sqlalchemy import inspect, text
 from sqlalchemy.exc import IntegrityError
 
 from db import crud
-from db.engine import make_engine, make_sessionmaker
+from db.engine import derived, make_engine, make_sessionmaker, read_only
 from db.migrate import current_revision, head_revision, upgrade
 from db.models import Base, SessionRow
 
@@ -86,6 +86,16 @@ def test_sqlite_runs_in_wal_mode_with_foreign_keys(engine):
         assert conn.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
     with pytest.raises(IntegrityError), make_sessionmaker(engine).begin() as db:
         crud.add_query(db, "no-such-session", 0, **_arrays())
+
+
+def test_only_recomputable_writes_skip_the_fsync(engine):
+    # PRAGMA synchronous: 1 NORMAL (no fsync per commit, safe against a process crash), 2 FULL
+    def sync(e) -> int:
+        with make_sessionmaker(e).begin() as db:
+            return db.execute(text("PRAGMA synchronous")).scalar_one()
+
+    assert [sync(engine), sync(derived(engine)), sync(engine)] == [2, 1, 2]
+    assert sync(read_only(engine)) in (1, 2)  # reads commit nothing
 
 
 def test_one_response_per_query_and_only_known_choices(engine):

@@ -215,16 +215,16 @@ async def next_query_replay(
     deadline = time.monotonic() + max_wait
     # the database is read again only after the learner wrote something (or once a second,
     # should another process write to the same database), not on every tick
-    seen, read_at = service.generation, time.monotonic()
+    seen, read_at = service.session_generation(sid), time.monotonic()
     while (found := await run_in_threadpool(_query_after, service, sid, query_id)) is None:
         while True:
             if time.monotonic() > deadline or await request.is_disconnected():
                 raise HTTPException(status.HTTP_408_REQUEST_TIMEOUT,
                                     f"no query after {query_id} within {max_wait:g} s")
-            if service.generation != seen or time.monotonic() - read_at >= 1.0:
+            if service.session_generation(sid) != seen or time.monotonic() - read_at >= 1.0:
                 break
             await asyncio.sleep(0.01)
-        seen, read_at = service.generation, time.monotonic()  # before the read: no write missed
+        seen, read_at = service.session_generation(sid), time.monotonic()  # before the read: no write missed
     next_id, states_list = found
     replays = replays_of(request)
     states = np.asarray(states_list, dtype=np.float64)
