@@ -6,7 +6,8 @@ every unfinished session; at shutdown the worker finishes its current task and s
 Around every request: every response gets the security headers and its Content-Security-Policy
 (:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,
 :mod:`app.api.docs`); bodies above ``settings.max_body_bytes`` get 413
-(:class:`app.api.limits.BodySizeLimit`); CORS is closed (no CORS headers at all) unless
+(:class:`app.api.limits.BodySizeLimit`); creating sessions is limited per client address and in
+total (429, :mod:`app.api.ratelimit`); CORS is closed (no CORS headers at all) unless
 ``settings.cors_origins`` names origins. Every error is a JSON ``{"detail": ...}`` that encodes
 whatever the request held, with long echoed values cut (:mod:`app.api.errors`).
 """
@@ -26,6 +27,7 @@ from app.api.errors import install_error_handlers
 from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
+from app.api.ratelimit import CreationLimits
 from app.api.routes import health, replays, sessions
 from app.api.routes.replays import VISER_CLIENT_DIR
 from app.service import Service
@@ -72,6 +74,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
 
     install_error_handlers(app)  # every error body JSON that encodes (app.api.errors)
+    app.state.creation_limits = CreationLimits(  # POST /api/v1/sessions: 429 beyond these
+        session_rate=settings.session_rate,
+        session_burst=settings.session_burst,
+        max_active_sessions=settings.max_active_sessions,
+    )
 
     docs, docs_sources = docs_router(app.title, app.openapi_url or "/openapi.json")
     app.include_router(docs)

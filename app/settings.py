@@ -7,6 +7,11 @@
 - ``TPQ_CORS_ORIGINS``: comma-separated origins allowed to call the API from a browser page of
   another origin (unset: none, no CORS headers are sent)
 - ``TPQ_MAX_BODY_BYTES``: the largest request body accepted (default 64 KiB; larger ones get 413)
+- ``TPQ_MAX_ACTIVE_SESSIONS``: no new session while this many sessions are active (default 1000;
+  ``0``: no cap); a refused creation gets 429 with ``Retry-After``
+- ``TPQ_SESSION_RATE``, ``TPQ_SESSION_BURST``: new sessions one client address may create, per
+  minute on average and at once (a token bucket; defaults 30 and 30; a rate of ``0``: no limit);
+  beyond them 429 with ``Retry-After`` (:mod:`app.api.ratelimit`)
 """
 
 from __future__ import annotations
@@ -18,13 +23,19 @@ from typing import Any
 
 from db.engine import default_url
 
-__all__ = ["Settings", "DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BODY_BYTES"]
+__all__ = ["Settings", "DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BODY_BYTES",
+           "DEFAULT_MAX_ACTIVE_SESSIONS", "DEFAULT_SESSION_RATE", "DEFAULT_SESSION_BURST"]
 
 #: ``tpq serve`` listens on the loopback interface only unless told otherwise
 DEFAULT_HOST = "127.0.0.1"
 DEFAULT_PORT = 8000
 #: request bodies are tiny JSON objects (an answer, a session's settings)
 DEFAULT_MAX_BODY_BYTES = 64 * 1024
+#: sessions active at once: each waits for its expert and keeps a little learner state
+DEFAULT_MAX_ACTIVE_SESSIONS = 1000
+#: new sessions per client address: a person starts a few; the load test starts 20 at once
+DEFAULT_SESSION_RATE = 30.0  # a minute, on average
+DEFAULT_SESSION_BURST = 30  # at once
 
 
 @dataclass(frozen=True)
@@ -44,6 +55,11 @@ class Settings:
     #: origins allowed cross-origin requests (empty: CORS closed, no CORS headers)
     cors_origins: tuple[str, ...] = ()
     max_body_bytes: int = DEFAULT_MAX_BODY_BYTES
+    #: no new session while this many are active (0: no cap)
+    max_active_sessions: int = DEFAULT_MAX_ACTIVE_SESSIONS
+    #: new sessions per client address and minute (0: no limit), and how many at once
+    session_rate: float = DEFAULT_SESSION_RATE
+    session_burst: int = DEFAULT_SESSION_BURST
 
     def __post_init__(self) -> None:
         if not self.database_url:
@@ -56,6 +72,12 @@ class Settings:
             )
         if self.max_body_bytes < 1024:
             raise ValueError(f"max_body_bytes must be >= 1024, got {self.max_body_bytes}")
+        if self.max_active_sessions < 0:
+            raise ValueError(f"max_active_sessions must be >= 0, got {self.max_active_sessions}")
+        if not self.session_rate >= 0 or self.session_rate == float("inf"):
+            raise ValueError(f"session_rate must be a finite number >= 0, got {self.session_rate}")
+        if self.session_burst < 1:
+            raise ValueError(f"session_burst must be >= 1, got {self.session_burst}")
 
     @classmethod
     def from_env(
@@ -71,10 +93,16 @@ class Settings:
             flags["cors_origins"] = tuple(
                 o.strip() for o in env["TPQ_CORS_ORIGINS"].split(",") if o.strip()
             )
-        if "max_body_bytes" not in flags and env.get("TPQ_MAX_BODY_BYTES"):
-            raw = env["TPQ_MAX_BODY_BYTES"]
-            try:
-                flags["max_body_bytes"] = int(raw)
-            except ValueError:
-                raise ValueError(f"TPQ_MAX_BODY_BYTES must be an integer, got {raw!r}") from None
+        for field, var, kind in (("max_body_bytes", "TPQ_MAX_BODY_BYTES", int),
+                                 ("max_active_sessions", "TPQ_MAX_ACTIVE_SESSIONS", int),
+                                 ("session_rate", "TPQ_SESSION_RATE", float),
+                                 ("session_burst", "TPQ_SESSION_BURST", int)):
+            if field not in flags and env.get(var):
+                try:
+                    flags[field] = kind(env[var])
+                except ValueError:
+                    raise ValueError(
+                        f"{var} must be {'an integer' if kind is int else 'a number'}, "
+                        f"got {env[var]!r}"
+                    ) from None
         return cls(data_dir=data, database_url=url, **flags)

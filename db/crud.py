@@ -17,6 +17,7 @@ from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 __all__ = [
     "get_session",
     "list_sessions",
+    "count_sessions",
     "delete_session",
     "unfinished_session_ids",
     "list_queries",
@@ -46,6 +47,14 @@ def list_sessions(db: Session, limit: int, offset: int = 0) -> Sequence[SessionR
         .offset(offset)
     )
     return db.scalars(stmt).all()
+
+
+def count_sessions(db: Session, status: str | None = None) -> int:
+    """How many sessions there are (with status ``status``, if given)."""
+    stmt = select(func.count()).select_from(SessionRow)
+    if status is not None:
+        stmt = stmt.where(SessionRow.status == status)
+    return int(db.scalar(stmt) or 0)
 
 
 def delete_session(db: Session, session_id: str) -> None:

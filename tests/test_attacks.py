@@ -5,6 +5,8 @@ sends, and what the app promises in return (``docs/security.md``).
   nesting) and echoes long values cut short; the keep-alive connection survives it.
 - headers: every response has the security headers and a Content-Security-Policy; the docs
   load nothing from another host; in a real browser, no page breaks the policy.
+- limits: creating sessions beyond a client's rate or the cap of active sessions gets 429 with
+  ``Retry-After``, writes nothing, and is accepted again once the limit allows it.
 """
 
 from __future__ import annotations
@@ -21,10 +23,19 @@ from urllib.parse import urlsplit
 
 import numpy as np
 import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, text
 
 from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, safe_text
+from app.api.ratelimit import TokenBuckets
+from app.settings import (
+    DEFAULT_MAX_ACTIVE_SESSIONS,
+    DEFAULT_SESSION_BURST,
+    DEFAULT_SESSION_RATE,
+    Settings,
+)
 from tests.server_support import Server
-from tests.sessions_support import client, new_session
+from tests.sessions_support import TINY, client, db_url, finished, new_session
 
 API = "/api/v1/sessions"
 JSON = {"content-type": "application/json"}
@@ -389,3 +400,108 @@ def test_a_session_in_the_page_breaks_no_policy(server, watched):
     page.wait_for_timeout(1000)
     assert seen == {"violations": [], "errors": [], "foreign": []}
 
+
+# ---- limits on creating sessions --------------------------------------------------------------
+
+
+def _session_count(tmp_path) -> int:
+    e = create_engine(db_url(tmp_path))
+    try:
+        with e.connect() as conn:
+            return int(conn.execute(text("SELECT COUNT(*) FROM sessions")).scalar())
+    finally:
+        e.dispose()
+
+
+_SMALL = {"domain": "mountain_car", "selector": "random", "seed": 1, "max_queries": 1,
+          "settings": TINY}
+
+
+def test_a_burst_beyond_the_rate_gets_429_then_is_accepted_after_the_wait(tmp_path):
+    with client(tmp_path, run_worker=False, session_rate=60, session_burst=3,
+                max_active_sessions=0) as c:
+        for _ in range(3):
+            assert c.post(API, json=_SMALL).status_code == 201
+        r = c.post(API, json=_SMALL)
+        assert r.status_code == 429
+        assert r.headers["retry-after"] == "1"
+        detail = r.json()["detail"]
+        assert "at most 3 at once and 60 a minute" in detail and "TPQ_SESSION_RATE" in detail
+        assert _session_count(tmp_path) == 3  # nothing written
+        # another address has its own bucket
+        other = TestClient(c.app, client=("192.0.2.7", 50000))
+        assert other.post(API, json=_SMALL).status_code == 201
+        time.sleep(int(r.headers["retry-after"]))
+        assert c.post(API, json=_SMALL).status_code == 201
+        assert c.post(API, json=_SMALL).status_code == 429
+        assert _session_count(tmp_path) == 5
+
+
+def test_the_active_cap_refuses_until_a_session_is_deleted(tmp_path):
+    with client(tmp_path, run_worker=False, session_rate=0, max_active_sessions=2) as c:
+        ids = [new_session(c, **_SMALL) for _ in range(2)]
+        r = c.post(API, json=_SMALL)
+        assert r.status_code == 429 and r.headers["retry-after"] == "60"
+        assert "TPQ_MAX_ACTIVE_SESSIONS" in r.json()["detail"] and "is 2" in r.json()["detail"]
+        assert _session_count(tmp_path) == 2  # nothing written
+        sid, h, _ = ids[0]
+        assert c.delete(f"{API}/{sid}", headers=h).status_code == 204
+        assert c.post(API, json=_SMALL).status_code == 201
+        assert c.post(API, json=_SMALL).status_code == 429
+
+
+def test_the_active_cap_accepts_again_once_a_session_has_finished(tmp_path):
+    with client(tmp_path, session_rate=0, max_active_sessions=1) as c:
+        sid, h, _ = new_session(c, **_SMALL, expert="automated")
+        assert c.post(API, json=_SMALL).status_code == 429
+        assert finished(c, sid, h)["status"] == "finished"
+        assert c.post(API, json=_SMALL).status_code == 201
+
+
+def test_by_default_a_flood_from_one_client_is_cut_at_the_burst(tmp_path):
+    """The issue's attack: 300 creations at once from one client were all accepted."""
+    with client(tmp_path, run_worker=False) as c:
+        codes = [c.post(API, json=_SMALL).status_code for _ in range(300)]
+    accepted = codes.count(201)
+    assert DEFAULT_SESSION_BURST <= accepted <= DEFAULT_SESSION_BURST + 5, accepted
+    assert set(codes) == {201, 429} and codes[:DEFAULT_SESSION_BURST] == [201] * DEFAULT_SESSION_BURST
+    assert _session_count(tmp_path) == accepted
+
+
+def test_the_429_is_in_the_schema(c):
+    responses = c.get("/openapi.json").json()["paths"][API]["post"]["responses"]
+    assert "429" in responses
+
+
+def test_limits_from_the_environment(monkeypatch, tmp_path):
+    monkeypatch.setenv("TPQ_MAX_ACTIVE_SESSIONS", "5")
+    monkeypatch.setenv("TPQ_SESSION_RATE", "2.5")
+    monkeypatch.setenv("TPQ_SESSION_BURST", "4")
+    s = Settings.from_env(data_dir=tmp_path)
+    assert (s.max_active_sessions, s.session_rate, s.session_burst) == (5, 2.5, 4)
+    defaults = Settings(data_dir=tmp_path)
+    assert (defaults.max_active_sessions, defaults.session_rate, defaults.session_burst) == (
+        DEFAULT_MAX_ACTIVE_SESSIONS, DEFAULT_SESSION_RATE, DEFAULT_SESSION_BURST)
+    monkeypatch.setenv("TPQ_SESSION_BURST", "many")
+    with pytest.raises(ValueError, match="TPQ_SESSION_BURST must be an integer"):
+        Settings.from_env(data_dir=tmp_path)
+    for bad in ({"session_burst": 0}, {"session_rate": -1.0}, {"max_active_sessions": -1},
+                {"session_rate": float("nan")}):
+        with pytest.raises(ValueError):
+            Settings(data_dir=tmp_path, **bad)
+
+
+def test_token_buckets():
+    now = [0.0]
+    b = TokenBuckets(per_minute=30, burst=2, max_keys=2, clock=lambda: now[0])
+    assert [b.take("a"), b.take("a")] == [0.0, 0.0]
+    assert b.take("a") == pytest.approx(2.0)  # 30 a minute: a token every 2 s
+    assert b.take("b") == 0.0  # its own bucket
+    now[0] = 1.0
+    assert b.take("a") == pytest.approx(1.0)
+    now[0] = 2.0
+    assert b.take("a") == 0.0 and b.take("a") == pytest.approx(2.0)
+    now[0] = 100.0
+    assert [b.take("a"), b.take("a"), b.take("a") > 0] == [0.0, 0.0, True]  # refilled to 2 only
+    b.take("c")  # a third key: the least recently used ("b") is forgotten
+    assert set(b._buckets) == {"a", "c"}

@@ -35,7 +35,9 @@ _DIR = Path(tempfile.mkdtemp(prefix="tpq-fuzz-"))
 atexit.register(shutil.rmtree, _DIR, ignore_errors=True)
 _URL = f"sqlite:///{_DIR / 'tpq.sqlite3'}"
 
-app = create_app(Settings(data_dir=_DIR, database_url=_URL, admin_token=ADMIN, run_worker=False))
+# the fuzzer creates sessions as fast as it can, on purpose: no per-client creation limit
+app = create_app(Settings(data_dir=_DIR, database_url=_URL, admin_token=ADMIN, run_worker=False,
+                          session_rate=0))
 schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(tag="replays")
 
 

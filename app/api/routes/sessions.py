@@ -4,7 +4,8 @@ Routes are thin: validate (schemas), call :class:`app.service.Service`, return a
 Each session opens with its own token; the admin token (``TPQ_ADMIN_TOKEN``) lists every
 session and exports or deletes any (see :mod:`app.api.deps`).
 The service's :class:`~app.service.NotFound` and :class:`~app.service.Conflict` become 404 and
-409 (handlers in :mod:`app.main`).
+409 (handlers in :mod:`app.api.errors`). Creating a session is limited per client and in total
+(429, :mod:`app.api.ratelimit`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import JSONResponse
 
 from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
+from app.api.ratelimit import TOO_MANY, LimitCreation
 from app.api.routes.replays import (
     next_replay_url,
     policy_replay_url,
@@ -56,7 +58,8 @@ def list_sessions(
     return service.list_sessions(db, limit, offset)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED)
+@router.post("", status_code=status.HTTP_201_CREATED, dependencies=[LimitCreation],
+             responses=TOO_MANY)
 def create_session(body: SessionCreate, db: DbDep, service: ServiceDep) -> SessionCreated:
     """Start a session; the first query is prepared in the background (poll ``/query``)."""
     view, token = service.create_session(db, body)
