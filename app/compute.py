@@ -40,7 +40,7 @@ from core.domains import Domain, get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
-__all__ = ["Compute", "WorkerLost", "step", "provisional", "answer", "evaluate", "references",
+__all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate", "references",
            "exit_with_parent", "PRIORITIES"]
 
 T = TypeVar("T")
@@ -128,6 +128,35 @@ def _ready() -> None:
     pass
 
 
+class FairShare:
+    """Time each owner (session) used lately: seconds, halved every ``half_life`` seconds.
+
+    Thread-safe. The learner thread and :class:`Compute` both serve the least-used owner first.
+    """
+
+    def __init__(self, half_life: float = USAGE_HALF_LIFE) -> None:
+        self._half_life = half_life
+        self._lock = threading.Lock()
+        #: owner -> (seconds used, when that was last brought up to date)
+        self._usage: dict[str, tuple[float, float]] = {}
+
+    def used(self, owner: str, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        with self._lock:
+            seconds, at = self._usage.get(owner, (0.0, now))
+        return seconds * 0.5 ** ((now - at) / self._half_life)
+
+    def charge(self, owner: str, seconds: float) -> None:
+        now = time.monotonic()
+        used = self.used(owner, now)
+        with self._lock:
+            self._usage[owner] = (used + seconds, now)
+            if len(self._usage) > 4096:  # forget owners whose use has decayed to nothing
+                for key in [k for k, (sec, at) in self._usage.items()
+                            if sec * 0.5 ** ((now - at) / self._half_life) < 1e-6]:
+                    del self._usage[key]
+
+
 class WorkerLost(Exception):
     """The worker process running a job died (killed, out of memory) or the pool was shut down
     under it: no verdict on the job itself, which may be submitted again."""
@@ -150,13 +179,13 @@ class Compute:
     def __init__(self, workers: int = 0, half_life: float = USAGE_HALF_LIFE) -> None:
         if workers < 0:
             raise ValueError(f"compute workers must be >= 0, got {workers}")
-        self.workers, self._half_life = workers, half_life
+        self.workers = workers
         self._lock = threading.Lock()
         self._waiting: list[_Job] = []
         self._running = 0
         self._seq = 0
-        #: owner -> (worker seconds used, when that was last brought up to date)
-        self._usage: dict[str, tuple[float, float]] = {}
+        #: worker time of each owner
+        self._share = FairShare(half_life)
         self._closed = False
         self._pool = self._new_pool() if workers else None
 
@@ -197,12 +226,7 @@ class Compute:
 
     def usage(self, owner: str) -> float:
         """Worker seconds ``owner`` used, decayed with the half-life."""
-        with self._lock:
-            return self._used(owner, time.monotonic())
-
-    def _used(self, owner: str, now: float) -> float:
-        seconds, at = self._usage.get(owner, (0.0, now))
-        return seconds * 0.5 ** ((now - at) / self._half_life)
+        return self._share.used(owner)
 
     def _dispatch(self) -> None:
         """Hand waiting jobs to free workers, most urgent class first, then least-used owner."""
@@ -211,7 +235,7 @@ class Compute:
             while self._running < self.workers and self._waiting and not self._closed:
                 now = time.monotonic()
                 job = min(self._waiting,
-                          key=lambda j: (j.priority, self._used(j.owner, now), j.seq))
+                          key=lambda j: (j.priority, self._share.used(j.owner, now), j.seq))
                 self._waiting.remove(job)
                 if not job.future.set_running_or_notify_cancel():
                     continue
@@ -231,8 +255,7 @@ class Compute:
     def _finished(self, job: _Job, inner: Future[Any], t0: float) -> None:
         with self._lock:
             self._running -= 1
-            now = time.monotonic()
-            self._usage[job.owner] = (self._used(job.owner, now) + (now - t0), now)
+            self._share.charge(job.owner, time.monotonic() - t0)
             lost = inner.cancelled() or isinstance(inner.exception(), BrokenProcessPool)
             if lost and not self._closed:
                 self._replace_pool()

@@ -52,7 +52,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app import compute
-from app.compute import Compute, WorkerLost
+from app.compute import Compute, FairShare, WorkerLost
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -87,7 +87,8 @@ log = logging.getLogger(__name__)
 P_HUMAN, P_SPECULATE, P_AUTOMATED = 0, 1, 2
 P_EVALUATE = 0  # on the evaluator's own queue
 _STOP = ("stop",)
-_TaskQueue = queue.PriorityQueue[tuple[int, int, tuple[Any, ...]]]
+#: (priority, the session's learner time used when queued, sequence number, task)
+_TaskQueue = queue.PriorityQueue[tuple[int, float, int, tuple[Any, ...]]]
 #: speculative steps kept in memory (2 per session waiting for a person)
 MAX_SPECULATED = 512
 #: a step whose computation raised is computed once more before the session is failed; one whose
@@ -239,6 +240,9 @@ class Service:
         self._learner_tasks: _TaskQueue = queue.PriorityQueue()
         self._evaluator_tasks: _TaskQueue = queue.PriorityQueue()
         self._seq = itertools.count()
+        #: learner-thread time of each session: among tasks of one priority, the session that
+        #: used least goes first (a fresh session's first query overtakes every busy session)
+        self._share = FairShare()
         self._lock = threading.Lock()
         self._queued: set[tuple[Any, ...]] = set()
         # (session id, n answers, last choice) -> future (posterior n, query n | None)
@@ -291,7 +295,7 @@ class Service:
         """
         self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
-            tasks.put((-1, next(self._seq), _STOP))
+            tasks.put((-1, 0.0, next(self._seq), _STOP))
         for thread in self._threads:
             thread.join(timeout)
         self._threads = []
@@ -571,7 +575,7 @@ class Service:
                 return
             self._queued.add(task)
         tasks = self._evaluator_tasks if task[0] == "evaluate" else self._learner_tasks
-        tasks.put((priority, next(self._seq), task))
+        tasks.put((priority, self._share.used(task[1]), next(self._seq), task))
 
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
@@ -596,9 +600,10 @@ class Service:
     # ---- the worker ------------------------------------------------------------------------
     def _work(self, tasks: _TaskQueue) -> None:
         while True:
-            _, _, task = tasks.get()
+            _, _, _, task = tasks.get()
             if task == _STOP:
                 return
+            t0 = time.monotonic()
             with self._lock:
                 self._queued.discard(task)
             kind, session_id, *args = task
@@ -611,6 +616,7 @@ class Service:
                     self._evaluate(session_id, *args)
             except (Exception, CancelledError) as exc:
                 self._task_failed(task, exc)
+            self._share.charge(session_id, time.monotonic() - t0)
             self._notify(session_id)
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
