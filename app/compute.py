@@ -9,10 +9,10 @@ bit-identical results in any process.
 
 Sharing: jobs wait in :class:`Compute`, not in the process pool, and a worker that frees up takes
 the waiting job of the most urgent class (a person waiting before a speculation before an
-automated session) whose session has used the least worker time lately (decaying with
-``USAGE_HALF_LIFE``). A session that asks for heavy work therefore waits behind every lighter
-session for its next turn, and a fresh session's first query overtakes every busy one; no job
-waits behind more than one running job per worker.
+automated session), and within it the one first in start-time fair queuing over sessions
+(:class:`FairShare`). A session that asks for heavy work waits in proportion to the worker time
+it used, and a fresh session's first query overtakes every busy one; no job waits behind more
+than one running job per worker.
 
 Worker processes ignore SIGINT and SIGTERM (Ctrl+C or a stop signal sent to the whole process
 group is the server's to handle: it stops them in order, so a stop never looks like a failed
@@ -84,8 +84,6 @@ def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int
 WORKER_NICENESS = 10
 #: seconds between a worker's checks that its parent still lives
 ORPHAN_POLL_S = 0.5
-#: worker time a session used counts half after this many seconds (fair sharing)
-USAGE_HALF_LIFE = 30.0
 #: job classes, most urgent first: a person (or a fresh session) waits for this result; the
 #: posterior behind a provisional query; a speculation; an automated session; an evaluation
 PRIORITIES = {"waiting": 0, "behind": 1, "speculate": 2, "automated": 3, "evaluate": 4}
@@ -129,32 +127,54 @@ def _ready() -> None:
 
 
 class FairShare:
-    """Time each owner (session) used lately: seconds, halved every ``half_life`` seconds.
+    """Start-time fair queuing over owners (sessions): the order in which to serve their work.
 
-    Thread-safe. The learner thread and :class:`Compute` both serve the least-used owner first.
+    Every owner has a finish tag, the virtual time up to which it has been served; a task gets
+    the start tag ``max(virtual time, owner's finish tag)`` when it is queued and moves the
+    finish tag on by the owner's last task's duration (an estimate, corrected once the task's
+    real duration is known); the lowest start tag is served first, and serving it moves the
+    virtual time up to its tag. So an owner that used more waits
+    longer for its next turn, in proportion to what it used, and an owner that used nothing
+    (a fresh session) starts at the current virtual time, ahead of every owner with work
+    queued, but never starves anyone: tags only grow with an owner's own use. Thread-safe.
     """
 
-    def __init__(self, half_life: float = USAGE_HALF_LIFE) -> None:
-        self._half_life = half_life
-        self._lock = threading.Lock()
-        #: owner -> (seconds used, when that was last brought up to date)
-        self._usage: dict[str, tuple[float, float]] = {}
+    #: the estimated duration of a new owner's first task (seconds)
+    FIRST_ESTIMATE = 0.01
 
-    def used(self, owner: str, now: float | None = None) -> float:
-        now = time.monotonic() if now is None else now
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._virtual = 0.0
+        self._finish: dict[str, float] = {}
+        self._estimate: dict[str, float] = {}
+
+    def start_tag(self, owner: str) -> float:
+        """The start tag of a task of ``owner`` queued now."""
         with self._lock:
-            seconds, at = self._usage.get(owner, (0.0, now))
-        return seconds * 0.5 ** ((now - at) / self._half_life)
+            tag = max(self._virtual, self._finish.get(owner, 0.0))
+            self._finish[owner] = tag + self._estimate.get(owner, self.FIRST_ESTIMATE)
+            return tag
+
+    def serve(self, tag: float) -> None:
+        """A task with start tag ``tag`` is being served."""
+        with self._lock:
+            self._virtual = max(self._virtual, tag)
 
     def charge(self, owner: str, seconds: float) -> None:
-        now = time.monotonic()
-        used = self.used(owner, now)
+        """``owner``'s task took ``seconds``: its finish tag moves on by what the estimate missed."""
         with self._lock:
-            self._usage[owner] = (used + seconds, now)
-            if len(self._usage) > 4096:  # forget owners whose use has decayed to nothing
-                for key in [k for k, (sec, at) in self._usage.items()
-                            if sec * 0.5 ** ((now - at) / self._half_life) < 1e-6]:
-                    del self._usage[key]
+            estimate = self._estimate.get(owner, self.FIRST_ESTIMATE)
+            self._finish[owner] = self._finish.get(owner, self._virtual) + seconds - estimate
+            self._estimate[owner] = seconds
+            if len(self._finish) > 4096:  # forget owners that have been served past
+                for key in [k for k, t in self._finish.items() if t <= self._virtual]:
+                    del self._finish[key]
+                    self._estimate.pop(key, None)
+
+    def used(self, owner: str) -> float:
+        """How far ``owner`` is ahead of the virtual time (0: it would be served next)."""
+        with self._lock:
+            return max(0.0, self._finish.get(owner, 0.0) - self._virtual)
 
 
 class WorkerLost(Exception):
@@ -165,6 +185,7 @@ class WorkerLost(Exception):
 @dataclass
 class _Job:
     priority: int
+    tag: float
     seq: int
     owner: str
     fn: Callable[..., Any]
@@ -176,7 +197,7 @@ class Compute:
     """Runs the functions above inline (``workers == 0``) or in a pool of worker processes,
     shared fairly between owners (sessions): see the module docstring."""
 
-    def __init__(self, workers: int = 0, half_life: float = USAGE_HALF_LIFE) -> None:
+    def __init__(self, workers: int = 0) -> None:
         if workers < 0:
             raise ValueError(f"compute workers must be >= 0, got {workers}")
         self.workers = workers
@@ -185,7 +206,7 @@ class Compute:
         self._running = 0
         self._seq = 0
         #: worker time of each owner
-        self._share = FairShare(half_life)
+        self._share = FairShare()
         self._closed = False
         self._pool = self._new_pool() if workers else None
 
@@ -212,7 +233,8 @@ class Compute:
             if self._closed:
                 raise WorkerLost("the compute workers are shut down")
             self._seq += 1
-            job = _Job(PRIORITIES[priority], self._seq, owner, fn, args)
+            job = _Job(PRIORITIES[priority], self._share.start_tag(owner), self._seq, owner, fn,
+                       args)
             self._waiting.append(job)
         self._dispatch()
         return job.future
@@ -225,7 +247,7 @@ class Compute:
                     job.priority = min(job.priority, PRIORITIES[priority])
 
     def usage(self, owner: str) -> float:
-        """Worker seconds ``owner`` used, decayed with the half-life."""
+        """Worker seconds by which ``owner`` is ahead of its fair share (:class:`FairShare`)."""
         return self._share.used(owner)
 
     def _dispatch(self) -> None:
@@ -234,9 +256,9 @@ class Compute:
         with self._lock:
             while self._running < self.workers and self._waiting and not self._closed:
                 now = time.monotonic()
-                job = min(self._waiting,
-                          key=lambda j: (j.priority, self._share.used(j.owner, now), j.seq))
+                job = min(self._waiting, key=lambda j: (j.priority, j.tag, j.seq))
                 self._waiting.remove(job)
+                self._share.serve(job.tag)
                 if not job.future.set_running_or_notify_cancel():
                     continue
                 assert self._pool is not None

@@ -87,7 +87,7 @@ log = logging.getLogger(__name__)
 P_HUMAN, P_SPECULATE, P_AUTOMATED = 0, 1, 2
 P_EVALUATE = 0  # on the evaluator's own queue
 _STOP = ("stop",)
-#: (priority, the session's learner time used when queued, sequence number, task)
+#: (priority, the task's start tag in the fair queue, sequence number, task)
 _TaskQueue = queue.PriorityQueue[tuple[int, float, int, tuple[Any, ...]]]
 #: speculative steps kept in memory (2 per session waiting for a person)
 MAX_SPECULATED = 512
@@ -240,9 +240,10 @@ class Service:
         self._learner_tasks: _TaskQueue = queue.PriorityQueue()
         self._evaluator_tasks: _TaskQueue = queue.PriorityQueue()
         self._seq = itertools.count()
-        #: learner-thread time of each session: among tasks of one priority, the session that
-        #: used least goes first (a fresh session's first query overtakes every busy session)
-        self._share = FairShare()
+        #: fair queuing of the learner thread's time over sessions: among tasks of one priority,
+        #: the lowest start tag goes first (a fresh session's first query overtakes every busy
+        #: session; app.compute.FairShare)
+        self._shares = {"learner": FairShare(), "evaluator": FairShare()}
         self._lock = threading.Lock()
         self._queued: set[tuple[Any, ...]] = set()
         # (session id, n answers, last choice) -> future (posterior n, query n | None)
@@ -280,9 +281,10 @@ class Service:
                 assert row is not None
                 self._schedule_advance(sid, row.expert)
         self._threads = [
-            threading.Thread(target=self._work, args=(tasks,), name=name, daemon=True)
-            for name, tasks in (("tpq-learner", self._learner_tasks),
-                                ("tpq-evaluator", self._evaluator_tasks))
+            threading.Thread(target=self._work, args=(tasks, self._shares[name]), name=f"tpq-{name}",
+                             daemon=True)
+            for name, tasks in (("learner", self._learner_tasks),
+                                ("evaluator", self._evaluator_tasks))
         ]
         for thread in self._threads:
             thread.start()
@@ -574,8 +576,9 @@ class Service:
             if task in self._queued:
                 return
             self._queued.add(task)
-        tasks = self._evaluator_tasks if task[0] == "evaluate" else self._learner_tasks
-        tasks.put((priority, self._share.used(task[1]), next(self._seq), task))
+        thread = "evaluator" if task[0] == "evaluate" else "learner"
+        tasks = self._evaluator_tasks if thread == "evaluator" else self._learner_tasks
+        tasks.put((priority, self._shares[thread].start_tag(task[1]), next(self._seq), task))
 
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
@@ -598,11 +601,12 @@ class Service:
         return spec
 
     # ---- the worker ------------------------------------------------------------------------
-    def _work(self, tasks: _TaskQueue) -> None:
+    def _work(self, tasks: _TaskQueue, share: FairShare) -> None:
         while True:
-            _, _, _, task = tasks.get()
+            _, tag, _, task = tasks.get()
             if task == _STOP:
                 return
+            share.serve(tag)
             t0 = time.monotonic()
             with self._lock:
                 self._queued.discard(task)
@@ -616,7 +620,7 @@ class Service:
                     self._evaluate(session_id, *args)
             except (Exception, CancelledError) as exc:
                 self._task_failed(task, exc)
-            self._share.charge(session_id, time.monotonic() - t0)
+            share.charge(session_id, time.monotonic() - t0)
             self._notify(session_id)
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:

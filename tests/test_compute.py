@@ -43,7 +43,7 @@ def test_a_fresh_owner_overtakes_a_busy_one(one_worker):
                                    ("fresh", "fresh", 0.01)])
     assert order[0] == "busy1"  # it was running already: no job is preempted
     assert order[1] == "fresh"
-    assert one_worker.usage("busy") > one_worker.usage("fresh") > 0
+    assert one_worker.usage("busy") > one_worker.usage("fresh")
 
 
 def test_heavy_owner_waits_its_turn_behind_every_lighter_one(one_worker):
@@ -93,3 +93,34 @@ def test_inline_without_workers_and_closed_after_shutdown():
     pool.shutdown()
     with pytest.raises(WorkerLost):
         pool.submit(pow, 3, 2)
+
+
+def test_fair_share_serves_time_in_equal_parts_and_a_newcomer_next():
+    """One server, always-backlogged owners: a heavy one (1 s tasks) and a light one (0.1 s):
+    each gets about half the server's time, and an owner arriving late is served next."""
+    from app.compute import FairShare
+
+    share, queue, served, t = FairShare(), [], {"heavy": 0.0, "light": 0.0, "late": 0.0}, 0.0
+    cost = {"heavy": 1.0, "light": 0.1, "late": 0.1}
+    seq = 0
+    for owner in ("heavy", "light"):
+        queue.append((share.start_tag(owner), seq, owner))
+        seq += 1
+    order = []
+    while t < 100.0:
+        if t >= 50.0 and "late" not in order:
+            queue.append((share.start_tag("late"), seq, "late"))
+            seq += 1
+        queue.sort()
+        tag, _, owner = queue.pop(0)
+        share.serve(tag)
+        t += cost[owner]
+        share.charge(owner, cost[owner])
+        served[owner] += cost[owner]
+        order.append(owner)
+        if owner != "late":  # backlogged: the next task is queued at once
+            queue.append((share.start_tag(owner), seq, owner))
+            seq += 1
+    assert abs(served["heavy"] - served["light"]) < 2.0, served
+    i = order.index("late")
+    assert sum(cost[o] for o in order[:i]) <= 50.0 + 1.0  # at most one running task before it
