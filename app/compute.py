@@ -223,12 +223,7 @@ class Compute:
         """Run ``fn(*args)``: at once in this thread without workers, else when a worker is
         free and no more urgent or fairer job waits. A lost worker sets :class:`WorkerLost`."""
         if self._pool is None:
-            future: Future[T] = Future()
-            try:
-                future.set_result(fn(*args))
-            except Exception as exc:
-                future.set_exception(exc)
-            return future
+            return self.run_here(fn, *args)
         with self._lock:
             if self._closed:
                 raise WorkerLost("the compute workers are shut down")
@@ -238,6 +233,17 @@ class Compute:
             self._waiting.append(job)
         self._dispatch()
         return job.future
+
+    @staticmethod
+    def run_here(fn: Callable[..., T], *args: Any) -> Future[T]:
+        """Run ``fn(*args)`` now, in this thread: a done future (for milliseconds of work that a
+        person waits for, which must not wait for a worker to free up)."""
+        future: Future[T] = Future()
+        try:
+            future.set_result(fn(*args))
+        except Exception as exc:
+            future.set_exception(exc)
+        return future
 
     def prioritise(self, future: Future[Any], priority: str) -> None:
         """Move a waiting job up to ``priority`` (a speculation that the answer made needed)."""

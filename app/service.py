@@ -792,15 +792,18 @@ class Service:
         """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``.
 
         ``priority``: the job's class in the fair share of the workers (``compute.PRIORITIES``).
+        A person's first query is computed here in the learner thread: prior draws and one
+        selection, the work of a provisional query (milliseconds), which must not wait for a
+        worker to finish someone else's resample.
         """
         key = self._step_key(row.id, len(choices), choices)
         if key in self._speculated:
             return self._speculated[key]
         assert self._compute is not None
-        future = self._compute.submit(
-            compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
-            previous, spec.max_queries, owner=row.id, priority=priority,
-        )
+        args = (compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
+                previous, spec.max_queries)
+        future = (self._compute.run_here(*args) if priority == "waiting" else
+                  self._compute.submit(*args, owner=row.id, priority=priority))
         _bounded_put(self._speculated, key, future)
         sid, expert = row.id, row.expert
         future.add_done_callback(lambda _: self._schedule_advance(sid, expert))

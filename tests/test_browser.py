@@ -292,7 +292,7 @@ def test_no_secret_in_any_url_the_page_asks_for_or_in_the_server_log(
     for part in (f"/sessions/{sid}/queries/{first}/replay.viser", "/next/replay.viser",
                  f"/sessions/{sid}/policy/replay.viser"):
         assert any(part in unquote(u) for u in asked), part
-    assert f"GET /api/v1/sessions/{sid}/query HTTP/1.1" in log
+    assert f"GET /api/v1/sessions/{sid}/query?wait=" in log
     assert "replay.viser" in log and "GET /api/v1/sessions HTTP/1.1" in log
     for name, secret in (("session token", token), ("admin token", ADMIN)):
         in_urls = [u for u in asked if secret in u or secret in unquote(unquote(u))]
