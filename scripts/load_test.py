@@ -22,7 +22,9 @@ Measured, over all experts:
 - with ``--fresh N``: a fresh session's first query while the experts keep the server busy.
   After ``--fresh-after`` seconds of load, N sessions are created one after another (same
   domain, selector and settings), each timed from its POST until ``GET /query`` returns its
-  first query, then deleted (so the load stays that of the experts).
+  first query, then deleted (so the load stays that of the experts). With ``--heavy N``, the
+  first N experts' sessions ask for ``--heavy-settings`` (near the per-session work limit), to
+  see that a heavy session delays the others by no more than its share.
 
 The result is printed and written to ``<out>/<name>.json``. Bounded in count and time: the run
 stops by itself, and the server is stopped (SIGTERM, then SIGKILL) whatever happens.
@@ -57,6 +59,9 @@ from tests.server_support import Server  # noqa: E402  (the same server harness 
 API = "/api/v1/sessions"
 #: seconds each ``GET /query`` waits for the query server-side (as the page does)
 LONG_POLL_S = 20
+#: settings near the per-session work limit (one resample at 100 answers: 4.5e10 of 5e10)
+HEAVY = {"n_chains": 64, "n_warmup": 20, "n_samples": 20, "n_leapfrog": 16, "n_references": 16}
+HEAVY_MAX_QUERIES = 100
 #: creation limits high enough for one client that opens every session of the run
 LIMITS_OFF = {"TPQ_MAX_ACTIVE_SESSIONS": "100000", "TPQ_SESSION_RATE": "100000",
               "TPQ_SESSION_BURST": "100000"}
@@ -152,6 +157,7 @@ def _probe_fresh(url: str, body: dict[str, Any], n: int, start_after: float, sto
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     settings = json.loads(args.settings)
+    heavy = json.loads(args.heavy_settings)
     admin = secrets.token_urlsafe(24)
     tmp = Path(tempfile.mkdtemp(prefix="tpq-load-"))
     # the experts and probes all come from this one client: creation limits must not refuse them
@@ -165,7 +171,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             for e in experts:
                 r = c.post(API, json={"domain": args.domain, "selector": args.selector,
                                       "expert": "human", "seed": args.seed + e.index,
-                                      "max_queries": args.max_answers + 1, "settings": settings})
+                                      **({"max_queries": HEAVY_MAX_QUERIES, "settings": heavy}
+                                         if e.index < args.heavy else
+                                         {"max_queries": args.max_answers + 1,
+                                          "settings": settings})})
                 r.raise_for_status()
                 e.session_id = r.json()["id"]
                 e.headers = {"Authorization": f"Bearer {r.json()['token']}"}
@@ -217,6 +226,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "server": {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
                    "database": "sqlite (fresh file)"},
         "session": {"domain": args.domain, "selector": args.selector, "settings": settings},
+        "heavy_sessions": {"n": args.heavy, "settings": heavy} if args.heavy else None,
         "poll_ms": args.poll_ms,
         "answers": answers,
         "answers_per_s": round(answers / elapsed, 2),
@@ -246,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--domain", default="mountain_car", choices=DOMAIN_NAMES)
     p.add_argument("--selector", default="qbd", choices=SELECTOR_NAMES)
     p.add_argument("--settings", default=json.dumps(SETTINGS), help="learner settings, JSON")
+    p.add_argument("--heavy", type=int, default=0, help="experts whose sessions ask for heavy work")
+    p.add_argument("--heavy-settings", default=json.dumps(HEAVY),
+                   help="their learner settings, JSON (default: %(default)s)")
     p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fresh", type=int, default=0,

@@ -4,7 +4,8 @@ Every operation gets up to 25 generated requests (valid and invalid ones), in-pr
 on a real SQLite file. Properties: no 5xx, and every 4xx is JSON with a non-empty ``detail``.
 Most requests are sent with the path ids and the token of a real session that has a query
 waiting, so they get past authentication into the handlers; the others keep their generated ids.
-The replay routes (``tags=["replays"]``) are left out: they are under construction elsewhere.
+Long polls (``GET /query?wait=``, ``next/replay.viser?max_wait=``) are cut to half a second: this
+app computes no query, so a generated wait would only be waited out.
 
 The app under test runs without the learning worker, so generated sessions are stored but no
 posterior is ever computed for them.
@@ -38,7 +39,9 @@ _URL = f"sqlite:///{_DIR / 'tpq.sqlite3'}"
 # the fuzzer creates sessions as fast as it can, on purpose: no per-client creation limit
 app = create_app(Settings(data_dir=_DIR, database_url=_URL, admin_token=ADMIN, run_worker=False,
                           session_rate=0))
-schema = schemathesis.openapi.from_asgi("/openapi.json", app).exclude(tag="replays")
+schema = schemathesis.openapi.from_asgi("/openapi.json", app)
+#: query parameters that hold a request open, and the longest wait let through
+_WAITS, _MAX_WAIT = ("wait", "max_wait"), 0.5
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +71,19 @@ def test_no_server_errors_and_every_4xx_says_why(case, real):
                 case.path_parameters[name] = real[name]
     elif case.path == "/api/v1/sessions" and case.method == "GET":
         headers = {"Authorization": f"Bearer {ADMIN}"}
+    for name in _WAITS:
+        value = (case.query or {}).get(name)
+        try:  # generated as a number or as its text
+            too_long = not isinstance(value, bool) and float(value) > _MAX_WAIT
+        except (TypeError, ValueError):
+            too_long = False
+        # the next replay waits 30 minutes when max_wait is not given
+        if too_long or (value is None and name == "max_wait" and case.path.endswith("/next/replay.viser")):
+            case.query = {**(case.query or {}), name: _MAX_WAIT}
     response = case.call(headers=headers)
-    where = f"{case.method} {case.formatted_path} -> {response.status_code}: {response.text[:500]}"
+    # replays are binary .viser recordings: decode what is shown leniently
+    shown = response.content[:500].decode("utf-8", "replace")
+    where = f"{case.method} {case.formatted_path} -> {response.status_code}: {shown}"
     assert response.status_code < 500, where
     if 400 <= response.status_code < 500:
         body = response.json()
