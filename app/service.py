@@ -145,6 +145,11 @@ def _prepared_from(cached: tuple[Posterior, Query] | None, m: int) -> bool:
     return cached is not None and cached[0].diagnostics["reweighted_from"] == m
 
 
+def _wake(waiter: asyncio.Future[None]) -> None:
+    if not waiter.done():
+        waiter.set_result(None)
+
+
 def _query_of(row: QueryRow) -> Query:
     return Query.from_dict(
         {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
@@ -260,6 +265,8 @@ class Service:
         #: session id -> bumped after every worker write for that session (a long poll wakes
         #: for its own session only, not for each of the others' writes)
         self._session_generations: dict[str, int] = {}
+        #: session id -> the long polls waiting for its next write: (event loop, future)
+        self._waiters: dict[str, set[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]]] = {}
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False
@@ -428,14 +435,35 @@ class Service:
                 return self.current_query(db, current)
 
         while True:
-            seen, read_at = self.session_generation(row.id), time.monotonic()
+            seen = self.session_generation(row.id)
             view = await run_in_threadpool(read)
-            if view is not None or time.monotonic() >= deadline:
+            left = deadline - time.monotonic()
+            if view is not None or left <= 0 or await disconnected():
                 return view
-            while self.session_generation(row.id) == seen and time.monotonic() - read_at < 1.0:
-                if time.monotonic() >= deadline or await disconnected():
-                    return None
-                await asyncio.sleep(0.01)
+            await self.session_changed(row.id, seen, min(1.0, left))
+
+    async def session_changed(self, session_id: str, seen: int, timeout: float) -> None:
+        """Return once the learner wrote for ``session_id`` since its generation was ``seen``
+        (:meth:`session_generation`), or after ``timeout`` seconds. Woken by the write itself,
+        through the event loop, not by polling."""
+        loop = asyncio.get_running_loop()
+        waiter: asyncio.Future[None] = loop.create_future()
+        entry = (loop, waiter)
+        with self._changed:
+            if self._session_generations.get(session_id, 0) != seen:
+                return
+            self._waiters.setdefault(session_id, set()).add(entry)
+        try:
+            await asyncio.wait_for(waiter, timeout)
+        except TimeoutError:
+            pass
+        finally:
+            with self._changed:
+                waiting = self._waiters.get(session_id)
+                if waiting is not None:
+                    waiting.discard(entry)
+                    if not waiting:
+                        del self._waiters[session_id]
 
     def answer(
         self, db: Session, row: SessionRow, query_id: int, choice: str, response_ms: int
@@ -588,6 +616,12 @@ class Service:
             self._generation += 1
             self._session_generations[session_id] = self._session_generations.get(session_id, 0) + 1
             self._changed.notify_all()
+            waiting = self._waiters.pop(session_id, set())
+        for loop, waiter in waiting:
+            try:
+                loop.call_soon_threadsafe(_wake, waiter)
+            except RuntimeError:  # its event loop is closed: nobody waits any more
+                pass
 
     def _spec(self, row: SessionRow) -> _Spec:
         spec = self._specs.get(row.id)

@@ -26,7 +26,6 @@ accepted in a URL (``?token=`` was: it reached the access log).
 
 from __future__ import annotations
 
-import asyncio
 import threading
 import time
 from pathlib import Path
@@ -213,18 +212,18 @@ async def next_query_replay(
     sid, domain_name = session.id, session.domain
     db.commit()  # hold no transaction while waiting
     deadline = time.monotonic() + max_wait
-    # the database is read again only after the learner wrote something (or once a second,
-    # should another process write to the same database), not on every tick
-    seen, read_at = service.session_generation(sid), time.monotonic()
-    while (found := await run_in_threadpool(_query_after, service, sid, query_id)) is None:
-        while True:
-            if time.monotonic() > deadline or await request.is_disconnected():
-                raise HTTPException(status.HTTP_408_REQUEST_TIMEOUT,
-                                    f"no query after {query_id} within {max_wait:g} s")
-            if service.session_generation(sid) != seen or time.monotonic() - read_at >= 1.0:
-                break
-            await asyncio.sleep(0.01)
-        seen, read_at = service.session_generation(sid), time.monotonic()  # before the read: no write missed
+    # the database is read again only after the learner wrote for this session (or once a
+    # second, should another process write to the same database), not on every tick
+    while True:
+        seen = service.session_generation(sid)  # before the read: no write is missed
+        found = await run_in_threadpool(_query_after, service, sid, query_id)
+        if found is not None:
+            break
+        left = deadline - time.monotonic()
+        if left <= 0 or await request.is_disconnected():
+            raise HTTPException(status.HTTP_408_REQUEST_TIMEOUT,
+                                f"no query after {query_id} within {max_wait:g} s")
+        await service.session_changed(sid, seen, min(1.0, left))
     next_id, states_list = found
     replays = replays_of(request)
     states = np.asarray(states_list, dtype=np.float64)
