@@ -9,8 +9,9 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from core.domains import DOMAIN_NAMES, get_domain
-from core.learner import CHOICES, NOISE_PRESETS, SELECTOR_NAMES, LearnerConfig
+from core.learner import NOISE_PRESETS, SELECTOR_NAMES, LearnerConfig
 from core.model import SETTING_RANGES
+from core.vocabulary import Choice, ExpertKind, SessionStatus
 
 __all__ = [
     "SessionCreate",
@@ -37,7 +38,6 @@ def _as_utc(value: datetime) -> datetime:
 
 UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
-Choice = Literal["A", "B", "equal", "skip"]
 #: the most work one learning step of a session may ask for, in policy evaluations
 #: (:meth:`core.model.LearnerConfig.step_work`): about 15-25 s of one core at the 2-3e9 per
 #: second measured here (``tpq bench posterior``: Bicycle's default resample at 50 answers is
@@ -46,7 +46,6 @@ MAX_STEP_WORK = 50_000_000_000
 #: bound of the elements of any one array a session's learner builds (float64: 800 MB), so that
 #: settings cannot make the server run out of memory
 MAX_ARRAY_ELEMENTS = 100_000_000
-assert set(CHOICES) == {"A", "B", "equal", "skip"}
 
 
 class SessionCreate(BaseModel):
@@ -56,7 +55,7 @@ class SessionCreate(BaseModel):
 
     domain: str
     selector: str = "qbd"
-    expert: Literal["human", "automated"] = "human"
+    expert: ExpertKind = "human"
     #: the automated expert's answer noise (one of ``core.expert.NOISE_PRESETS``)
     expert_noise: str = "probit"
     #: seed of every random choice of the session; drawn by the server if omitted
@@ -164,12 +163,12 @@ class SessionPublic(BaseModel):
     id: str
     domain: str
     selector: str
-    expert: Literal["human", "automated"]
+    expert: ExpertKind
     expert_noise: str
     seed: int
     max_queries: int
     #: ``active`` | ``finished`` | ``failed`` (then ``error`` says why)
-    status: str
+    status: SessionStatus
     #: how many queries have been answered (skips included)
     answers: int
     #: the query waiting for an answer; ``null`` while the next one is being prepared or at the end

@@ -18,6 +18,7 @@ from core.posterior import (
     update_posterior,
 )
 from core.selectors import SELECTOR_NAMES, make_selector
+from core.vocabulary import CHOICES
 
 __all__ = [
     "CHOICES",
@@ -34,7 +35,6 @@ __all__ = [
     "update_posterior",
 ]
 
-CHOICES = ("A", "B", "equal", "skip")
 
 
 def select_query(

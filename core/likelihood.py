@@ -37,6 +37,7 @@ from scipy.special import log_ndtr, ndtr
 from core.domains.base import Domain
 from core.policy import check_theta
 from core.rollout import Rollouts, rollout
+from core.vocabulary import CHOICES
 
 __all__ = [
     "CHOICE_VALUES",
@@ -53,6 +54,7 @@ __all__ = [
 
 #: y of each answer; "skip" carries no data
 CHOICE_VALUES = {"A": 1.0, "B": 0.0, "equal": 0.5}
+assert set(CHOICE_VALUES) | {"skip"} == set(CHOICES)
 
 _LOG_SQRT_2PI = 0.5 * np.log(2.0 * np.pi)
 

@@ -24,6 +24,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from core.vocabulary import CHOICES, EXPERT_KINDS, SESSION_STATUSES
+
 __all__ = [
     "Base",
     "SessionRow",
@@ -35,11 +37,8 @@ __all__ = [
     "CHOICE_NAMES",
 ]
 
-EXPERT_KINDS = ("human", "automated")
-#: active: queries are being asked (or prepared); finished: max_queries answered;
-#: failed: the learner raised, ``error`` says why
-SESSION_STATUSES = ("active", "finished", "failed")
-CHOICE_NAMES = ("A", "B", "equal", "skip")
+#: the session's vocabulary (core.vocabulary), as table constraints
+CHOICE_NAMES = CHOICES
 
 
 def utcnow() -> datetime:

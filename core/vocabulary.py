@@ -1,0 +1,20 @@
+"""The words a session is made of, defined once: the answers a person can give, a session's
+statuses and who answers it. ``app/schemas.py`` (the API), ``db/models.py`` (the table
+constraints) and ``core/likelihood.py`` (what each answer means) all take them from here."""
+
+from __future__ import annotations
+
+from typing import Literal, get_args
+
+__all__ = ["Choice", "CHOICES", "SessionStatus", "SESSION_STATUSES", "ExpertKind", "EXPERT_KINDS"]
+
+#: A better, B better, can't tell (y = ½), skip (no data)
+Choice = Literal["A", "B", "equal", "skip"]
+CHOICES: tuple[str, ...] = get_args(Choice)
+#: active: queries are being asked (or prepared); finished: max_queries answered;
+#: failed: the learner's own computation raised twice, ``error`` says why
+SessionStatus = Literal["active", "finished", "failed"]
+SESSION_STATUSES: tuple[str, ...] = get_args(SessionStatus)
+#: a person (the page, the REST API) or the automated expert of ``core.expert``
+ExpertKind = Literal["human", "automated"]
+EXPERT_KINDS: tuple[str, ...] = get_args(ExpertKind)
