@@ -16,7 +16,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.domains.acrobot import Acrobot
 from core.domains.bicycle import Bicycle
+from core.domains.cart_pole import CartPole
+from core.domains.mountain_car import MountainCar
 
 __all__ = [
     "Part",
@@ -104,8 +107,9 @@ def _segment(start: np.ndarray, end: np.ndarray) -> tuple[np.ndarray, np.ndarray
 
 
 # ---- Cart-Pole -------------------------------------------------------------------------------
-CART_POLE_LIMIT = 2.4  # m, |x| beyond this is a failure (Gymnasium)
-CART_POLE_POLE_LENGTH = 1.0  # m, twice Gymnasium's half-length 0.5
+# the drawings' sizes are the domains' own constants (one home for each)
+CART_POLE_LIMIT = CartPole.x_threshold  # m, |x| beyond this is a failure (Gymnasium)
+CART_POLE_POLE_LENGTH = 2 * CartPole.length  # m, twice Gymnasium's half-length
 _CART_W, _CART_H = 0.5, 0.3
 
 
@@ -135,7 +139,7 @@ def cart_pole_drawing(states: np.ndarray, color: RGB) -> Drawing:
 
 
 # ---- Acrobot ---------------------------------------------------------------------------------
-ACROBOT_TARGET_HEIGHT = 2.0  # m above the pivot: the foot target of the handstand
+ACROBOT_TARGET_HEIGHT = Acrobot.link_length_1 + Acrobot.link_length_2  # m above the pivot: the handstand's foot target
 
 
 def acrobot_drawing(states: np.ndarray, color: RGB) -> Drawing:
@@ -166,8 +170,8 @@ def acrobot_drawing(states: np.ndarray, color: RGB) -> Drawing:
 
 
 # ---- Mountain Car ----------------------------------------------------------------------------
-MOUNTAIN_CAR_RANGE = (-1.2, 0.6)
-MOUNTAIN_CAR_GOAL = 0.5
+MOUNTAIN_CAR_RANGE = (MountainCar.min_position, MountainCar.max_position)
+MOUNTAIN_CAR_GOAL = MountainCar.goal_position
 _CAR_L, _CAR_H = 0.26, 0.12
 
 
@@ -208,8 +212,8 @@ BICYCLE_FALL_ANGLE = Bicycle.fall_angle  # rad, |ω| beyond this is a fall
 #: how a fallen bicycle is drawn: lying almost flat (the stored lean stops at the fall angle,
 #: a mere 12°, since a fall ends the run)
 BICYCLE_FALLEN_LEAN = np.deg2rad(80.0)
-_BIKE_H = 0.94  # m, height of the centre of mass (Randløv & Alstrøm)
-_BIKE_L = 1.11  # m, wheel base
+_BIKE_H = Bicycle.h  # m, height of the centre of mass (Randløv & Alstrøm)
+_BIKE_L = Bicycle.wheelbase  # m
 _TOP_VIEW_U = 1.6  # m, where the top view sits to the right of the rear view
 _BIKE_FALL_LINE = 1.05  # m, length of the fall-angle marks
 
@@ -235,7 +239,7 @@ def bicycle_drawing(states: np.ndarray, color: RGB) -> Drawing:
     u0 = _TOP_VIEW_U
     rear_hub = np.tile([u0, 0.0], (n, 1))
     head = np.tile([u0, _BIKE_L], (n, 1))
-    wheel_r = 0.34  # m, wheel radius: wheels drawn as boxes of length 2R
+    wheel_r = Bicycle.tyre_radius  # m: wheels drawn as boxes of length 2R
     # the front wheel points forward (+z, angle π/2) turned by θ
     front_a = np.pi / 2 + theta
     f = _BIKE_FALL_LINE
