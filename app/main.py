@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -28,8 +27,10 @@ from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.ratelimit import CreationLimits
-from app.api.routes import health, replays, sessions
+from app.api.routes import health, pages, replays, sessions
+from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
+from app.replay.record import Replays
 from app.service import Service
 from app.settings import Settings
 from db.engine import make_engine
@@ -38,7 +39,6 @@ from db.migrate import upgrade
 __all__ = ["create_app", "STATIC_DIR"]
 
 API_PREFIX = "/api/v1"
-STATIC_DIR = Path(__file__).resolve().parents[1] / "static"
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -53,15 +53,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token
         )
         app.state.settings, app.state.service = settings, service
+        app.state.replays = Replays(settings.data_dir)
         if settings.run_worker:
             service.start(resume=settings.resume)
         try:
             yield
         finally:
             service.stop()
-            replays = getattr(app.state, "replays", None)  # made on the first replay request
-            if replays is not None:
-                replays.recorder.close()
+            app.state.replays.close()
             engine.dispose()
 
     app = FastAPI(
@@ -84,7 +83,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(docs)
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
-    app.include_router(replays.router)  # replays, the viser client and the page routes
+    app.include_router(replays.router)  # replays and the viser client
+    app.include_router(pages.router)
     # a catch-all mount goes last, after every route
     if STATIC_DIR.is_dir():
         app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")

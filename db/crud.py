@@ -23,6 +23,7 @@ __all__ = [
     "list_queries",
     "get_query",
     "latest_query",
+    "query_at",
     "answered_history",
     "count_answers",
     "latest_snapshot",
@@ -77,6 +78,12 @@ def get_query(db: Session, session_id: str, query_id: int) -> QueryRow | None:
     """The query ``query_id`` if it belongs to session ``session_id``."""
     row = db.get(QueryRow, query_id)
     return row if row is not None and row.session_id == session_id else None
+
+
+def query_at(db: Session, session_id: str, index: int) -> QueryRow | None:
+    """Query number ``index`` (0-based) of session ``session_id``, if it was posed."""
+    stmt = select(QueryRow).where(QueryRow.session_id == session_id, QueryRow.index == index)
+    return db.scalars(stmt).first()
 
 
 def latest_query(db: Session, session_id: str) -> QueryRow | None:

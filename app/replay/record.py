@@ -29,6 +29,7 @@ from core.rollout import rollout
 __all__ = [
     "Recorder",
     "ReplayCache",
+    "Replays",
     "COLOR_A",
     "COLOR_B",
     "record_pair",
@@ -269,6 +270,18 @@ def record_episode(recorder: Recorder, domain: str, dt: float, states: np.ndarra
     """One recording of a single run, ``states (n, S)``, one frame per ``dt`` seconds."""
     return recorder.record([("", drawing(domain, states, COLOR_A))], dt, caption=caption,
                            hold=1.0)
+
+
+class Replays:
+    """The app's replay state: one recorder and the on-disk cache under ``data_dir``. Built in the
+    app's lifespan (the recorder starts its viser server on first use), closed at shutdown."""
+
+    def __init__(self, data_dir: str | os.PathLike[str]) -> None:
+        self.recorder = Recorder()
+        self.cache = ReplayCache(data_dir)
+
+    def close(self) -> None:
+        self.recorder.close()
 
 
 class ReplayCache:

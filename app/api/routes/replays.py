@@ -1,5 +1,4 @@
-"""Replays and the page: ``.viser`` recordings of queries and of the MAP policy, the viser client,
-and the HTML page of a session.
+"""Replays: ``.viser`` recordings of queries and of the MAP policy, and the viser client.
 
 - ``GET /api/v1/sessions/{id}/queries/{query_id}/replay.viser``: both runs of a query side by
   side (A left, B right), recorded once from the stored states and cached on disk.
@@ -12,8 +11,10 @@ and the HTML page of a session.
   episode every time for the same posterior).
 - ``/viser-client/``: the client page shipped in the viser wheel, which plays a recording given
   as ``?playbackPath=<url>``.
-- ``GET /`` and ``GET /sessions/{id}``: the page (``static/index.html``); the token travels in
-  the URL fragment ``#token=...``, which browsers never send to the server.
+
+The routes are thin: the replay state (:class:`app.replay.record.Replays`) is built in the app's
+lifespan and injected (:data:`ReplaysDep`), the reads are :mod:`db.crud`'s, the recording is
+:mod:`app.replay.record`'s. The page itself is :mod:`app.api.routes.pages`'.
 
 Authentication: either the session routes' ``Authorization: Bearer <token>`` (API clients), or
 a signed link ``?exp=<unix s>&sig=<hex>`` (:mod:`app.api.signing`), because the viser client
@@ -26,7 +27,6 @@ accepted in a URL (``?token=`` was: it reached the access log).
 
 from __future__ import annotations
 
-import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -34,22 +34,21 @@ from typing import Annotated
 import numpy as np
 import viser
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
-from fastapi.responses import FileResponse, Response
+from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy import select
 from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
 from app.api.deps import DbDep, QueryId, ServiceDep, open_session
-from app.replay.record import Recorder, ReplayCache, policy_episode, record_episode, record_pair
+from app.replay.record import Replays, policy_episode, record_episode, record_pair
 from app.service import NotFound, Service
 from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
-from db.models import QueryRow, SessionRow
+from db.models import SessionRow
 
-__all__ = ["router", "VISER_CLIENT_DIR", "replays_of", "query_replay_url", "next_replay_url",
+__all__ = ["router", "VISER_CLIENT_DIR", "ReplaysDep", "query_replay_url", "next_replay_url",
            "policy_replay_url"]
 
 API = "/api/v1/sessions"
@@ -57,7 +56,6 @@ QUERY_REPLAY = API + "/{session_id}/queries/{query_id}/replay.viser"
 NEXT_REPLAY = API + "/{session_id}/queries/{query_id}/next/replay.viser"
 POLICY_REPLAY = API + "/{session_id}/policy/replay.viser"
 VISER_CLIENT_DIR = Path(viser.__file__).resolve().parent / "client" / "build"
-STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
 _VISER_MEDIA = "application/octet-stream"
 
 router = APIRouter()
@@ -65,24 +63,14 @@ router.mount("/viser-client", StaticFiles(directory=VISER_CLIENT_DIR, html=True)
              name="viser-client")
 
 _bearer = HTTPBearer(auto_error=False)
-_state_lock = threading.Lock()
 
 
-class _Replays:
-    """The app's recorder and replay cache, made on first use."""
-
-    def __init__(self, data_dir: Path) -> None:
-        self.recorder = Recorder()
-        self.cache = ReplayCache(data_dir)
+def get_replays(request: Request) -> Replays:
+    """The app's replay state (``app.state.replays``, built in the lifespan)."""
+    return request.app.state.replays
 
 
-def replays_of(request: Request) -> _Replays:
-    """The recorder and cache of this app (``app.state.replays``), created on first use."""
-    state = request.app.state
-    with _state_lock:
-        if getattr(state, "replays", None) is None:
-            state.replays = _Replays(Path(state.settings.data_dir))
-    return state.replays
+ReplaysDep = Annotated[Replays, Depends(get_replays)]
 
 
 def query_replay_url(session: SessionRow, query_id: int) -> str:
@@ -156,9 +144,8 @@ def _viser(data: bytes) -> Response:
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"}})
 def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
-                 request: Request) -> Response:
+                 replays: ReplaysDep) -> Response:
     """Both runs of query ``query_id`` side by side, A left and B right, at real-time speed."""
-    replays = replays_of(request)
     path = replays.cache.path(session.id, f"q{query_id}")
     if path.exists():  # no database read needed
         db.commit()
@@ -177,13 +164,12 @@ def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
 
 def _query_after(service: Service, session_id: str, query_id: int) -> tuple[int, list] | None:
     """``(id, states)`` of the query after ``query_id`` once stored, else ``None``; 404 / 409."""
-    with service.sessionmaker() as db:
+    with service.reader() as db:
         q = crud.get_query(db, session_id, query_id)
         if q is None:
             raise HTTPException(status.HTTP_404_NOT_FOUND,
                                 f"session {session_id!r} has no query {query_id}")
-        nxt = db.scalars(select(QueryRow).where(QueryRow.session_id == session_id,
-                                                QueryRow.index == q.index + 1)).first()
+        nxt = crud.query_at(db, session_id, q.index + 1)
         if nxt is not None:
             return nxt.id, nxt.states
         row = crud.get_session(db, session_id)
@@ -202,6 +188,7 @@ async def next_query_replay(
     query_id: QueryId,
     db: DbDep,
     service: ServiceDep,
+    replays: ReplaysDep,
     request: Request,
     max_wait: Annotated[float, Query(ge=0, le=3600, description="seconds to wait")] = 1800,
 ) -> Response:
@@ -225,7 +212,6 @@ async def next_query_replay(
                                 f"no query after {query_id} within {max_wait:g} s")
         await service.session_changed(sid, seen, min(1.0, left))
     next_id, states_list = found
-    replays = replays_of(request)
     states = np.asarray(states_list, dtype=np.float64)
     dt = get_domain(domain_name).dt
     data = await run_in_threadpool(
@@ -240,7 +226,7 @@ async def next_query_replay(
             response_class=Response,
             responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"},
                        202: {"description": "no posterior yet; poll again"}})
-def policy_replay(session: ReplaySession, db: DbDep, request: Request) -> Response:
+def policy_replay(session: ReplaySession, db: DbDep, replays: ReplaysDep) -> Response:
     """One episode of the newest MAP policy from P0 (at most a minute of simulated time)."""
     snap = crud.latest_snapshot(db, session.id)
     if snap is None:
@@ -250,7 +236,6 @@ def policy_replay(session: ReplaySession, db: DbDep, request: Request) -> Respon
     n, theta = snap.n_answers, np.asarray(snap.map_theta, dtype=np.float64)
     domain_name, seed, sid = session.domain, session.seed, session.id
     db.commit()
-    replays = replays_of(request)
     path = replays.cache.path(sid, f"policy-n{n}")
 
     def build() -> bytes:
@@ -260,14 +245,3 @@ def policy_replay(session: ReplaySession, db: DbDep, request: Request) -> Respon
         return record_episode(replays.recorder, domain_name, frame_dt, frames, caption=caption)
 
     return _viser(replays.cache.get_or_build(path, build))
-
-
-@router.get("/", include_in_schema=False)
-def page_root() -> FileResponse:
-    return FileResponse(STATIC_DIR / "index.html")
-
-
-@router.get("/sessions/{session_id}", include_in_schema=False)
-def page_session(session_id: str) -> FileResponse:
-    """The same page; it reads the token from the URL fragment and the id from the path."""
-    return FileResponse(STATIC_DIR / "index.html")

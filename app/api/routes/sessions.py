@@ -18,10 +18,10 @@ from fastapi.responses import JSONResponse
 from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
 from app.api.ratelimit import TOO_MANY, LimitCreation
 from app.api.routes.replays import (
+    ReplaysDep,
     next_replay_url,
     policy_replay_url,
     query_replay_url,
-    replays_of,
 )
 from app.schemas import (
     AnswerCreate,
@@ -124,13 +124,13 @@ def read_policy(
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_session(
-    session: OwnerOrAdminSession, db: DbDep, service: ServiceDep, request: Request
+    session: OwnerOrAdminSession, db: DbDep, service: ServiceDep, replays: ReplaysDep
 ) -> Response:
     """Delete the session with its queries, answers, posteriors and cached replays (its token
     or the admin's)."""
     sid = session.id
     service.delete_session(db, session)
-    replays_of(request).cache.remove(sid)
+    replays.cache.remove(sid)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
