@@ -53,6 +53,18 @@ from starlette.concurrency import run_in_threadpool
 
 from app import compute
 from app.compute import Compute, FairShare, WorkerLost
+from app.decide import (
+    ExpertAnswers,
+    Prioritise,
+    Speculate,
+    Standing,
+    StartStep,
+    StepFailed,
+    StepState,
+    WriteProvisional,
+    WriteStep,
+    next_actions,
+)
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -143,6 +155,12 @@ def _prepared_from(cached: tuple[Posterior, Query] | None, m: int) -> bool:
     """Whether a prepared provisional step exists and was reweighted from posterior m, the
     newest one (a step prepared from an older posterior is stale)."""
     return cached is not None and cached[0].diagnostics["reweighted_from"] == m
+
+
+def _step_state(future: Future[Any]) -> StepState:
+    if not future.done():
+        return "running"
+    return "failed" if future.cancelled() or future.exception() is not None else "done"
 
 
 def _wake(waiter: asyncio.Future[None]) -> None:
@@ -659,7 +677,7 @@ class Service:
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
         """A task raised. Only a session's own computation failing again fails the session
-        (:meth:`_catch_up` raises then); a stop, a lost worker or a busy database never does:
+        (:meth:`_step_failed` raises then); a stop, a lost worker or a busy database never does:
         the task is tried again (the database says what is missing), or left to the next start.
         """
         kind, session_id, *_ = task
@@ -708,83 +726,81 @@ class Service:
             return row, [q for q, _ in history], [r.choice for _, r in history], pending, snapshot
 
     def _advance(self, session_id: str) -> None:
-        """Move the session one step on from where the database says it stands."""
-        state = self._load(session_id)
-        if state is None:
-            return
-        row, answered, choices, pending, snapshot = state
-        spec = self._spec(row)
-        n = len(choices)
-        if snapshot is None or snapshot.n_answers < n:  # posterior n is not written yet
-            self._catch_up(row, spec, answered, choices, pending, snapshot)
-        elif pending is not None:  # query n is waiting for its answer
-            if spec.expert_noise is not None:
-                self._expert_answers(row, spec, pending)
-            else:
-                for choice in ("A", "B"):
-                    self._put(P_SPECULATE, ("speculate", session_id, n, choice))
-
-    def _catch_up(
-        self, row: SessionRow, spec: _Spec, answered: list[QueryRow], choices: list[str],
-        pending: QueryRow | None, snapshot: SnapshotRow | None,
-    ) -> None:
-        """Posterior n is missing: write the newest finished resample, or start one.
+        """Move the session one step on from where the database says it stands: what to do is
+        :func:`app.decide.next_actions`'s; this carries it out.
 
         The learner thread never waits for a resample: each runs as a future whose completion
         queues another ``advance``. A person who answers before it finishes gets a provisional
         query at once (:func:`core.protocol.provisional_query`); posterior n, and the queries
         after it, follow from the sampler as usual.
         """
+        state = self._load(session_id)
+        if state is None:
+            return
+        row, answered, choices, pending, snapshot = state
+        spec = self._spec(row)
         sid, n = row.id, len(choices)
         m = snapshot.n_answers if snapshot is not None else -1
-        futures = {k: self._speculated.get(self._step_key(sid, k, choices)) for k in range(m + 1, n + 1)}
-        for k in sorted((k for k, f in futures.items() if f is not None and f.done()), reverse=True):
-            future = futures[k]
-            assert future is not None
-            exc = CancelledError() if future.cancelled() else future.exception()
-            if exc is not None:
-                self._step_failed(row, self._step_key(sid, k, choices), exc)
-                return
-            posterior, query = future.result()
-            with self._learner_writes.begin() as db:
-                self._write_posterior(db, sid, k, posterior)
-                if k == n:
-                    self._write_query(db, sid, n, query)
-            self._forget(sid, k)
-            self._notify(sid)
-            self._put(P_EVALUATE, ("evaluate", sid, k))
-            self._schedule_advance(sid, row.expert)
-            return
+        futures = {k: f for k in range(m + 1, n + 1)
+                   if (f := self._speculated.get(self._step_key(sid, k, choices))) is not None}
+        standing = Standing(n=n, m=m, pending=pending is not None,
+                            automated=spec.expert_noise is not None,
+                            max_queries=spec.max_queries,
+                            steps={k: _step_state(f) for k, f in futures.items()})
         base = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
-        # who waits for posterior n: the automated expert; the person, for the first query; or
-        # nobody yet, once a provisional query n is shown
-        priority = "automated" if spec.expert_noise is not None else "waiting" if n == 0 else "behind"
-        running = [f for f in futures.values() if f is not None]
-        for f in running:  # a speculation the answer made real is needed now
-            assert self._compute is not None
-            self._compute.prioritise(f, priority)
-        if not running:  # nothing running: start posterior n
-            if self._submit_step(row, spec, [_query_of(q) for q in answered], choices, base,
-                                 priority).done():
-                return  # computed in this thread (no compute workers): the next advance writes it
-        if spec.expert_noise is not None:
-            return
-        if pending is not None:  # a provisional query n is shown: prepare provisional n+1
-            for choice in ("A", "B"):
-                self._put(P_SPECULATE, ("speculate", sid, n, choice))
-        elif 0 < n < spec.max_queries:
-            assert base is not None
-            cached = self._provisional.pop(self._step_key(sid, n, choices), None)
-            if not _prepared_from(cached, m):
-                cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
-                                                 given=n - m)
-            reweighted, query = cached
-            with self._learner_writes.begin() as db:
-                self._write_query(db, sid, n, query, provisional={
-                    "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
-                })
-            self._notify(sid)
-            self._schedule_advance(sid, row.expert)
+        for action in next_actions(standing):
+            match action:
+                case WriteStep(k):
+                    posterior, query = futures[k].result()
+                    with self._learner_writes.begin() as db:
+                        self._write_posterior(db, sid, k, posterior)
+                        if k == n:
+                            self._write_query(db, sid, n, query)
+                    self._forget(sid, k)
+                    self._notify(sid)
+                    self._put(P_EVALUATE, ("evaluate", sid, k))
+                    self._schedule_advance(sid, row.expert)
+                case StepFailed(k):
+                    future = futures[k]
+                    exc = CancelledError() if future.cancelled() else future.exception()
+                    assert exc is not None
+                    self._step_failed(row, self._step_key(sid, k, choices), exc)
+                case Prioritise(ks, priority):
+                    assert self._compute is not None
+                    for k in ks:
+                        self._compute.prioritise(futures[k], priority)
+                case StartStep(priority):
+                    if self._submit_step(row, spec, [_query_of(q) for q in answered], choices,
+                                         base, priority).done():
+                        return  # computed in this thread: the next advance writes it
+                case Speculate():
+                    for choice in ("A", "B"):
+                        self._put(P_SPECULATE, ("speculate", sid, n, choice))
+                case ExpertAnswers():
+                    assert pending is not None
+                    self._expert_answers(row, spec, pending)
+                case WriteProvisional():
+                    assert base is not None
+                    self._write_provisional(row, spec, base, answered, choices, m)
+
+    def _write_provisional(
+        self, row: SessionRow, spec: _Spec, base: Posterior, answered: list[QueryRow],
+        choices: list[str], m: int,
+    ) -> None:
+        """Pose query n at once from posterior m reweighted by answers m..n-1 (prepared by a
+        speculation if it matched the answer), then advance again."""
+        sid, n = row.id, len(choices)
+        cached = self._provisional.pop(self._step_key(sid, n, choices), None)
+        if not _prepared_from(cached, m):
+            cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
+                                             given=n - m)
+        reweighted, query = cached
+        with self._learner_writes.begin() as db:
+            self._write_query(db, sid, n, query, provisional={
+                "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
+            })
+        self._notify(sid)
+        self._schedule_advance(sid, row.expert)
 
     def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:
         """The resample ``key`` raised ``exc``: compute it again (a lost worker up to
