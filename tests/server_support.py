@@ -25,11 +25,14 @@ def free_port() -> int:
 
 
 class Server:
-    """``python -m app.cli serve`` (the ``tpq`` entry point) over the SQLite file ``db_path``."""
+    """``python -m app.cli serve`` (the ``tpq`` entry point) over the SQLite file ``db_path``, or
+    over the database ``database`` (any SQLAlchemy URL) when it is given."""
 
     def __init__(self, db_path: Path, log_path: Path, *, workers: int = 0,
-                 port: int | None = None, env: dict[str, str] | None = None) -> None:
+                 port: int | None = None, env: dict[str, str] | None = None,
+                 database: str | None = None) -> None:
         self.db_path, self.log_path, self.workers = Path(db_path), Path(log_path), workers
+        self.database = database or f"sqlite:///{self.db_path}"
         self.port = port if port is not None else free_port()
         self.env = env or {}
         self.proc: subprocess.Popen[bytes] | None = None
@@ -42,7 +45,7 @@ class Server:
     def command(self) -> list[str]:
         # no --host: the default (loopback) is what is served
         return [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port),
-                "--db", f"sqlite:///{self.db_path}", "--workers", str(self.workers),
+                "--db", self.database, "--workers", str(self.workers),
                 "--log-level", "warning"]
 
     def spawn(self) -> subprocess.Popen[bytes]:

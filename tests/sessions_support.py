@@ -28,8 +28,13 @@ TINY: dict[str, Any] = dict(
 DEADLINE = 60.0
 
 
+#: tmp_path -> the database URL of a test that runs on PostgreSQL (``tests/conftest.py``)
+BACKEND_URLS: dict[Path, str] = {}
+
+
 def db_url(tmp_path: Path) -> str:
-    return f"sqlite:///{tmp_path / 'tpq.sqlite3'}"
+    """The test's database: a SQLite file in ``tmp_path``, or its PostgreSQL database."""
+    return BACKEND_URLS.get(Path(tmp_path), f"sqlite:///{tmp_path / 'tpq.sqlite3'}")
 
 
 @contextlib.contextmanager

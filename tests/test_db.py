@@ -13,11 +13,17 @@ from db import crud
 from db.engine import derived, make_engine, make_sessionmaker, read_only
 from db.migrate import current_revision, head_revision, upgrade
 from db.models import Base, SessionRow
+from tests.sessions_support import db_url
+
+
+def _url(tmp_path, backend: str, name: str) -> str:
+    """A new database: a SQLite file ``name`` in ``tmp_path``, or the test's PostgreSQL one."""
+    return db_url(tmp_path) if backend == "postgresql" else f"sqlite:///{tmp_path / name}"
 
 
 @pytest.fixture
-def engine(tmp_path):
-    e = make_engine(f"sqlite:///{tmp_path / 'sub' / 'db.sqlite3'}")
+def engine(tmp_path, backend):
+    e = make_engine(_url(tmp_path, backend, "sub/db.sqlite3"))
     upgrade(e)
     yield e
     e.dispose()
@@ -33,10 +39,9 @@ def _arrays() -> dict:
                 thetas=[[[0.0]]] * 2)
 
 
-def test_migrations_upgrade_an_empty_file_to_head(tmp_path):
-    path = tmp_path / "empty.sqlite3"
-    path.touch()
-    e = make_engine(f"sqlite:///{path}")
+def test_migrations_upgrade_an_empty_file_to_head(tmp_path, backend):
+    (tmp_path / "empty.sqlite3").touch()
+    e = make_engine(_url(tmp_path, backend, "empty.sqlite3"))
     assert current_revision(e) is None
     upgrade(e)
     assert current_revision(e) == head_revision()
@@ -48,10 +53,10 @@ def test_migrations_upgrade_an_empty_file_to_head(tmp_path):
     e.dispose()
 
 
-def test_a_database_of_the_first_schema_upgrades_with_its_queries_intact(tmp_path):
+def test_a_database_of_the_first_schema_upgrades_with_its_queries_intact(tmp_path, backend):
     """A file written by revision 0001 (before queries had ``provisional``) opens after the
     upgrade: its rows are all there, and its queries read as selected from their posterior."""
-    e = make_engine(f"sqlite:///{tmp_path / 'old.sqlite3'}")
+    e = make_engine(_url(tmp_path, backend, "old.sqlite3"))
     upgrade(e, "0001")
     with e.begin() as conn:
         conn.execute(text(
@@ -80,6 +85,7 @@ def test_upgrade_again_keeps_the_data(engine):
         assert crud.get_session(db, "s1") is not None
 
 
+@pytest.mark.sqlite_only
 def test_sqlite_runs_in_wal_mode_with_foreign_keys(engine):
     with engine.connect() as conn:
         assert conn.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
@@ -88,6 +94,7 @@ def test_sqlite_runs_in_wal_mode_with_foreign_keys(engine):
         crud.add_query(db, "no-such-session", 0, **_arrays())
 
 
+@pytest.mark.sqlite_only
 def test_only_recomputable_writes_skip_the_fsync(engine):
     # PRAGMA synchronous: 1 NORMAL (no fsync per commit, safe against a process crash), 2 FULL
     def sync(e) -> int:

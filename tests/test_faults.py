@@ -19,11 +19,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
+from sqlalchemy import create_engine, text
 
 from db.engine import make_engine
 from db.migrate import upgrade
 from tests.server_support import Server
-from tests.sessions_support import replay_export
+from tests.sessions_support import db_url, replay_export
 
 API = "/api/v1/sessions"
 SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
@@ -44,8 +45,14 @@ def _create(server: Server, **body: Any) -> tuple[str, dict[str, str]]:
     return r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
 
 
-def _ro(path: Path) -> sqlite3.Connection:
-    return sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True)
+def _rows(url: str, sql: str, **params: Any) -> list[tuple]:
+    """The rows of ``sql`` in the database at ``url`` (either backend), read apart from the server."""
+    engine = create_engine(url)
+    try:
+        with engine.connect() as conn:
+            return [tuple(r) for r in conn.execute(text(sql), params)]
+    finally:
+        engine.dispose()
 
 
 class _Client:
@@ -95,15 +102,12 @@ class _Client:
         raise AssertionError("the session did not finish in time")
 
 
-def _state(db: Path, sid: str) -> tuple[int, int]:
+def _state(url: str, sid: str) -> tuple[int, int]:
     """(answers stored, answers the newest stored posterior is conditioned on)."""
-    with _ro(db) as conn:
-        answers = conn.execute(
-            "SELECT COUNT(*) FROM responses JOIN queries ON responses.query_id = queries.id "
-            "WHERE queries.session_id = ?", (sid,)).fetchone()[0]
-        snap = conn.execute("SELECT MAX(n_answers) FROM posterior_snapshots WHERE session_id = ?",
-                            (sid,)).fetchone()[0]
-    conn.close()
+    answers = _rows(url, "SELECT COUNT(*) FROM responses JOIN queries ON responses.query_id = "
+                         "queries.id WHERE queries.session_id = :sid", sid=sid)[0][0]
+    snap = _rows(url, "SELECT MAX(n_answers) FROM posterior_snapshots WHERE session_id = :sid",
+                 sid=sid)[0][0]
     return answers, -1 if snap is None else snap
 
 
@@ -112,8 +116,8 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, worker
     """In a thread every resample finishes before the next query; with worker processes the
     instant answers get provisional queries, and kills land between them and their resamples."""
     rng = np.random.default_rng(20261214)
-    db = tmp_path / "tpq.sqlite3"
-    server = Server(db, tmp_path / "serve.log", workers=workers)
+    url = db_url(tmp_path)
+    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=workers, database=url)
     deadline = time.monotonic() + DEADLINE
     kills = mid_step = 0
     try:
@@ -148,7 +152,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, worker
             if outcome == "killed" or fired_now:
                 server.kill()
                 kills += 1
-                answers, posterior_n = _state(db, sid)
+                answers, posterior_n = _state(url, sid)
                 mid_step += answers > posterior_n  # killed while posterior n was computed
         server.kill()
         server.start()  # once more, on the finished session
@@ -169,9 +173,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, worker
     assert len(client.acked) == MAX_QUERIES and set(client.acked) == set(by_id)
     for qid, body in client.acked.items():
         assert by_id[qid] == body
-    with _ro(db) as conn:
-        per_query = conn.execute("SELECT query_id, COUNT(*) FROM responses GROUP BY query_id").fetchall()
-    conn.close()
+    per_query = _rows(url, "SELECT query_id, COUNT(*) FROM responses GROUP BY query_id")
     assert sorted(per_query) == sorted((qid, 1) for qid in client.acked)
     provisional = replay_export(export)
     print(f"{provisional} provisional queries")
@@ -183,7 +185,7 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, worker
 
 
 def test_two_clients_answering_one_query_at_once_count_once(tmp_path):
-    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log")
+    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", database=db_url(tmp_path))
     rounds = [("A", "A"), ("A", "B"), ("B", "B"), ("equal", "skip"), ("B", "A"), ("skip", "skip")]
     try:
         server.start()
@@ -221,10 +223,8 @@ def test_two_clients_answering_one_query_at_once_count_once(tmp_path):
                 assert repr(won[qid]) in lost.json()["detail"]
         for c in (*clients, poller):
             c.close()
-        with _ro(server.db_path) as conn:
-            stored = dict(conn.execute("SELECT query_id, choice FROM responses").fetchall())
-            counts = conn.execute("SELECT COUNT(*), COUNT(DISTINCT query_id) FROM responses").fetchone()
-        conn.close()
+        stored = dict(_rows(server.database, "SELECT query_id, choice FROM responses"))
+        counts = _rows(server.database, "SELECT COUNT(*), COUNT(DISTINCT query_id) FROM responses")[0]
     finally:
         server.kill()
     assert stored == won and counts == (len(rounds), len(rounds))
@@ -291,6 +291,7 @@ def _unchanged(path: Path, digest: str) -> None:
     assert not any(Path(f"{path}-{x}").exists() for x in ("wal", "shm", "journal"))
 
 
+@pytest.mark.sqlite_only
 def test_corrupted_or_foreign_database_files_are_refused_and_left_unchanged(tmp_path):
     files = _bad_files(tmp_path)
     before = {name: _digest(path) for name, (path, _) in files.items()}
@@ -315,12 +316,14 @@ def test_corrupted_or_foreign_database_files_are_refused_and_left_unchanged(tmp_
         _unchanged(path, before[name])
 
 
+@pytest.mark.sqlite_only
 def test_a_sound_tpq_database_file_is_accepted(tmp_path):
     path = tmp_path / "tpq.sqlite3"
     _tpq_database(path)
     make_engine(f"sqlite:///{path}").dispose()  # no ValueError
 
 
+@pytest.mark.sqlite_only
 @pytest.mark.parametrize("content", [b"", None], ids=["empty", "absent"])
 def test_an_empty_or_absent_file_is_a_new_database(tmp_path, content):
     path = tmp_path / "new.sqlite3"

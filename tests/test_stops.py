@@ -23,7 +23,7 @@ import pytest
 import app.compute
 from app.compute import WorkerLost
 from tests.server_support import Server
-from tests.sessions_support import DEADLINE, TINY, client, current_query, new_session, poll
+from tests.sessions_support import DEADLINE, TINY, client, current_query, db_url, new_session, poll
 
 API = "/api/v1/sessions"
 
@@ -134,7 +134,8 @@ def _wait_gone(pids: list[int], timeout: float) -> list[int]:
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_stop_of_the_process_group_mid_resample_leaves_the_session_resumable(tmp_path, sig):
-    server = GroupServer(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2)
+    server = GroupServer(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2,
+                         database=db_url(tmp_path))
     server.start()
     try:
         with httpx.Client(base_url=server.url, timeout=30) as c:
@@ -176,7 +177,8 @@ def _wait_query(c: httpx.Client, sid: str, h: dict[str, str]) -> dict:
 
 @pytest.mark.slow
 def test_sigkill_of_the_server_leaves_no_learner_process(tmp_path):
-    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2)
+    server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=2,
+                    database=db_url(tmp_path))
     server.start()
     with httpx.Client(base_url=server.url, timeout=30) as c:  # a session: the workers are busy
         r = c.post(API, json={"domain": "cart_pole", "expert": "automated", "seed": 1,
@@ -190,6 +192,7 @@ def test_sigkill_of_the_server_leaves_no_learner_process(tmp_path):
     assert _wait_gone(children, 5) == [], "orphaned learner processes"
 
 
+@pytest.mark.sqlite_only  # no database
 def test_experiment_workers_exit_with_their_parent(tmp_path):
     """``tpq experiment --jobs 2`` SIGKILLed: its task processes end too."""
     proc = subprocess.Popen(

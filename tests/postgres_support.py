@@ -1,0 +1,81 @@
+"""A real PostgreSQL server for the tests, from Debian's ``postgresql`` package: started once per
+test run on a unix socket in a temporary folder (no TCP port), with a fresh database for each
+test that asks, and thrown away at the end.
+
+``scripts/test.sh`` installs the package. Without it the PostgreSQL variants are skipped with
+the reason, except under CI (``CI`` set), where a missing server is an error.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import pwd
+import shutil
+import subprocess
+import tempfile
+import uuid
+from pathlib import Path
+
+__all__ = ["PostgresServer", "find_bin_dir"]
+
+
+def find_bin_dir() -> Path | None:
+    """The folder of ``initdb`` and ``pg_ctl`` (Debian keeps them out of PATH), or ``None``."""
+    found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if found:
+        return Path(found[-1]).parent
+    initdb = shutil.which("initdb")
+    return Path(initdb).resolve().parent if initdb else None
+
+
+class PostgresServer:
+    """``initdb`` + ``pg_ctl start`` in a temporary folder, listening on a unix socket only.
+
+    As root (here and in CI) the server runs as the package's ``postgres`` user, which initdb
+    requires. Durability is off (``fsync=off``): the folder is thrown away anyway.
+    """
+
+    def __init__(self) -> None:
+        bin_dir = find_bin_dir()
+        if bin_dir is None:
+            raise FileNotFoundError("PostgreSQL's initdb was not found (apt-get install postgresql)")
+        self.bin = bin_dir
+        self.root = Path(tempfile.mkdtemp(prefix="tpq-pg-"))
+        self.data, self.socket = self.root / "data", self.root / "socket"
+        self.socket.mkdir()
+        self._as: list[str] = []
+        if os.geteuid() == 0:
+            user = pwd.getpwnam("postgres")
+            os.chown(self.root, user.pw_uid, user.pw_gid)
+            os.chown(self.socket, user.pw_uid, user.pw_gid)
+            self._as = ["runuser", "-u", "postgres", "--"]
+        self._run("initdb", "-D", str(self.data), "-U", "postgres", "--auth=trust", "-E", "UTF8",
+                  "--locale=C.UTF-8")
+        self._run("pg_ctl", "-D", str(self.data), "-l", str(self.root / "server.log"), "-w",
+                  "-o", f"-k {self.socket} -c listen_addresses='' -c fsync=off "
+                  "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200",
+                  "start")
+
+    def _run(self, tool: str, *args: str) -> None:
+        subprocess.run([*self._as, str(self.bin / tool), *args], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=self.root)
+
+    def url(self, database: str = "postgres") -> str:
+        return f"postgresql+psycopg://postgres@/{database}?host={self.socket}"
+
+    def new_database(self) -> str:
+        """A fresh, empty database; its SQLAlchemy URL."""
+        import psycopg
+
+        name = "t_" + uuid.uuid4().hex[:16]
+        with psycopg.connect(host=str(self.socket), user="postgres", dbname="postgres",
+                             autocommit=True) as conn:
+            conn.execute(f'CREATE DATABASE "{name}"')
+        return self.url(name)
+
+    def stop(self) -> None:
+        try:
+            self._run("pg_ctl", "-D", str(self.data), "-m", "immediate", "-w", "stop")
+        finally:
+            shutil.rmtree(self.root, ignore_errors=True)
