@@ -40,8 +40,8 @@ from core.domains import Domain, get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
-__all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate", "references",
-           "exit_with_parent", "PRIORITIES"]
+__all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate",
+           "references", "exit_with_parent", "PRIORITIES"]
 
 T = TypeVar("T")
 
@@ -210,12 +210,14 @@ class Compute:
         self._closed = False
         self._pool = self._new_pool() if workers else None
 
-    def _new_pool(self) -> ProcessPoolExecutor:
+    def _new_pool(self, wait_ready: bool = True) -> ProcessPoolExecutor:
+        """A pool of ``workers`` processes; with ``wait_ready``, once every one has started."""
         # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
         pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
                                    initializer=_init_worker)
-        for f in [pool.submit(_ready) for _ in range(self.workers)]:
-            f.result()
+        if wait_ready:
+            for f in [pool.submit(_ready) for _ in range(self.workers)]:
+                f.result()
         return pool
 
     def submit(self, fn: Callable[..., T], *args: Any, owner: str = "",
@@ -257,7 +259,8 @@ class Compute:
         return self._share.used(owner)
 
     def _dispatch(self) -> None:
-        """Hand waiting jobs to free workers, most urgent class first, then least-used owner."""
+        """Hand waiting jobs to free workers: the most urgent class first, then the lowest
+        start tag (:class:`FairShare`)."""
         started: list[tuple[_Job, Future[Any], float]] = []
         with self._lock:
             while self._running < self.workers and self._waiting and not self._closed:
@@ -297,13 +300,12 @@ class Compute:
         self._dispatch()
 
     def _replace_pool(self) -> None:
-        """Under the lock: a broken pool takes no jobs again; start a fresh one (once)."""
+        """Under the lock: a broken pool takes no jobs again; start a fresh one (once; not
+        waited for, as the lock is held)."""
         assert self._pool is not None
         if getattr(self._pool, "_broken", False):
             self._pool.shutdown(wait=False, cancel_futures=True)
-            self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn"),
-                initializer=_init_worker)
+            self._pool = self._new_pool(wait_ready=False)
 
     def shutdown(self) -> None:
         """Refuse new jobs, cancel the waiting ones, wait for the running ones to end."""

@@ -29,7 +29,6 @@ commit, and no transaction stays open during a computation.
 
 from __future__ import annotations
 
-import asyncio
 import hashlib
 import hmac
 import itertools
@@ -52,6 +51,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app import compute
+from app.changes import SessionChanges
 from app.compute import Compute, FairShare, WorkerLost
 from app.decide import (
     ExpertAnswers,
@@ -157,15 +157,15 @@ def _prepared_from(cached: tuple[Posterior, Query] | None, m: int) -> bool:
     return cached is not None and cached[0].diagnostics["reweighted_from"] == m
 
 
+def _step_error(future: Future[Any]) -> BaseException | None:
+    """What a finished resample raised (a cancelled one: ``CancelledError``), else ``None``."""
+    return CancelledError() if future.cancelled() else future.exception()
+
+
 def _step_state(future: Future[Any]) -> StepState:
     if not future.done():
         return "running"
-    return "failed" if future.cancelled() or future.exception() is not None else "done"
-
-
-def _wake(waiter: asyncio.Future[None]) -> None:
-    if not waiter.done():
-        waiter.set_result(None)
+    return "failed" if _step_error(future) is not None else "done"
 
 
 def _query_of(row: QueryRow) -> Query:
@@ -278,13 +278,8 @@ class Service:
         self._specs: dict[str, _Spec] = {}
         #: domain -> mean returns of its target and of uniform random, filled by the evaluator
         self._references: dict[str, dict[str, float]] = {}
-        self._changed = threading.Condition()
-        self._generation = 0  # bumped after every worker write, under ``_changed``
-        #: session id -> bumped after every worker write for that session (a long poll wakes
-        #: for its own session only, not for each of the others' writes)
-        self._session_generations: dict[str, int] = {}
-        #: session id -> the long polls waiting for its next write: (event loop, future)
-        self._waiters: dict[str, set[tuple[asyncio.AbstractEventLoop, asyncio.Future[None]]]] = {}
+        #: told after every write of the learner, per session (long polls, :meth:`wait`)
+        self.changes = SessionChanges()
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False
@@ -373,7 +368,7 @@ class Service:
         return self._admin_hash is not None
 
     def get_session(self, db: Session, session_id: str) -> SessionRow:
-        """The session ``session_id`` (for the admin); :class:`NotFound` if there is none."""
+        """The session ``session_id``, as ``db`` sees it; :class:`NotFound` if there is none."""
         row = crud.get_session(db, session_id)
         if row is None:
             raise NotFound(f"no session {session_id!r}")
@@ -395,12 +390,12 @@ class Service:
         crud.delete_session(db, row.id)
         db.commit()
         self._specs.pop(row.id, None)
-        self._session_generations.pop(row.id, None)
+        self.changes.forget(row.id)
 
     def retry(self, db: Session, row: SessionRow) -> SessionPublic:
         """Make a failed session active again and let the learner take it up where it stood;
         :class:`Conflict` unless it failed."""
-        row = self._reload(db, row)
+        row = self.get_session(db, row.id)  # as this transaction sees it
         if row.status != "failed":
             raise Conflict(f"session {row.id!r} is {row.status}; only a failed session is retried")
         row.status, row.error = "active", None
@@ -447,41 +442,15 @@ class Service:
 
         def read() -> QueryPublic | None:
             with self.reader() as db:
-                current = crud.get_session(db, row.id)
-                if current is None:
-                    raise NotFound(f"no session {row.id!r}")
-                return self.current_query(db, current)
+                return self.current_query(db, self.get_session(db, row.id))
 
         while True:
-            seen = self.session_generation(row.id)
+            seen = self.changes.generation(row.id)  # before the read: no write is missed
             view = await run_in_threadpool(read)
             left = deadline - time.monotonic()
             if view is not None or left <= 0 or await disconnected():
                 return view
-            await self.session_changed(row.id, seen, min(1.0, left))
-
-    async def session_changed(self, session_id: str, seen: int, timeout: float) -> None:
-        """Return once the learner wrote for ``session_id`` since its generation was ``seen``
-        (:meth:`session_generation`), or after ``timeout`` seconds. Woken by the write itself,
-        through the event loop, not by polling."""
-        loop = asyncio.get_running_loop()
-        waiter: asyncio.Future[None] = loop.create_future()
-        entry = (loop, waiter)
-        with self._changed:
-            if self._session_generations.get(session_id, 0) != seen:
-                return
-            self._waiters.setdefault(session_id, set()).add(entry)
-        try:
-            await asyncio.wait_for(waiter, timeout)
-        except TimeoutError:
-            pass
-        finally:
-            with self._changed:
-                waiting = self._waiters.get(session_id)
-                if waiting is not None:
-                    waiting.discard(entry)
-                    if not waiting:
-                        del self._waiters[session_id]
+            await self.changes.wait(row.id, seen, min(1.0, left))
 
     def answer(
         self, db: Session, row: SessionRow, query_id: int, choice: str, response_ms: int
@@ -491,7 +460,7 @@ class Service:
         Answering an answered query again with the same choice returns the stored answer;
         another choice, or a query that is not the current one, raises :class:`Conflict`.
         """
-        row = self._reload(db, row)
+        row = self.get_session(db, row.id)  # as this transaction sees it (read before it began)
         query = crud.get_query(db, row.id, query_id)
         if query is None:
             raise NotFound(f"session {row.id!r} has no query {query_id}")
@@ -515,14 +484,6 @@ class Service:
             return self._repeat(query, query.response, choice)
         self._schedule_advance(row.id, row.expert)
         return answer_public(query, response)
-
-    @staticmethod
-    def _reload(db: Session, row: SessionRow) -> SessionRow:
-        """``row`` as this transaction sees it (a route's row was read before it began)."""
-        current = crud.get_session(db, row.id)
-        if current is None:
-            raise NotFound(f"no session {row.id!r}")
-        return current
 
     @staticmethod
     def _repeat(query: QueryRow, response: ResponseRow, choice: str) -> AnswerPublic:
@@ -584,29 +545,12 @@ class Service:
         """
         deadline = time.monotonic() + timeout
         while True:
-            with self._changed:
-                generation = self._generation
+            seen = self.changes.generation(session_id)
             with self.reader() as db:
-                row = crud.get_session(db, session_id)
-                if row is None:
-                    raise NotFound(f"no session {session_id!r}")
-                if predicate(db, row):
+                if predicate(db, self.get_session(db, session_id)):
                     return True
-            with self._changed:
-                while self._generation == generation:
-                    left = deadline - time.monotonic()
-                    if left <= 0:
-                        return False
-                    self._changed.wait(left)
-
-    @property
-    def generation(self) -> int:
-        """Bumped after every write of the learner: no change, no new query to look for."""
-        return self._generation
-
-    def session_generation(self, session_id: str) -> int:
-        """Bumped after every write of the learner for ``session_id``."""
-        return self._session_generations.get(session_id, 0)
+            if not self.changes.block(session_id, seen, deadline):
+                return False
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) steps of a session prepared ahead of the answer."""
@@ -628,18 +572,6 @@ class Service:
 
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
-
-    def _notify(self, session_id: str) -> None:
-        with self._changed:
-            self._generation += 1
-            self._session_generations[session_id] = self._session_generations.get(session_id, 0) + 1
-            self._changed.notify_all()
-            waiting = self._waiters.pop(session_id, set())
-        for loop, waiter in waiting:
-            try:
-                loop.call_soon_threadsafe(_wake, waiter)
-            except RuntimeError:  # its event loop is closed: nobody waits any more
-                pass
 
     def _spec(self, row: SessionRow) -> _Spec:
         spec = self._specs.get(row.id)
@@ -673,7 +605,7 @@ class Service:
             except (Exception, CancelledError) as exc:
                 self._task_failed(task, exc)
             share.charge(session_id, time.monotonic() - t0)
-            self._notify(session_id)
+            self.changes.notify(session_id)
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
         """A task raised. Only a session's own computation failing again fails the session
@@ -757,12 +689,11 @@ class Service:
                         if k == n:
                             self._write_query(db, sid, n, query)
                     self._forget(sid, k)
-                    self._notify(sid)
+                    self.changes.notify(sid)
                     self._put(P_EVALUATE, ("evaluate", sid, k))
                     self._schedule_advance(sid, row.expert)
                 case StepFailed(k):
-                    future = futures[k]
-                    exc = CancelledError() if future.cancelled() else future.exception()
+                    exc = _step_error(futures[k])
                     assert exc is not None
                     self._step_failed(row, self._step_key(sid, k, choices), exc)
                 case Prioritise(ks, priority):
@@ -799,7 +730,7 @@ class Service:
             self._write_query(db, sid, n, query, provisional={
                 "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
             })
-        self._notify(sid)
+        self.changes.notify(sid)
         self._schedule_advance(sid, row.expert)
 
     def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:

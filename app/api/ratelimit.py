@@ -88,23 +88,23 @@ class CreationLimits:
             wait = self.buckets.take(client)
             if wait > 0:
                 retry = max(1, math.ceil(wait))
-                raise HTTPException(
-                    status.HTTP_429_TOO_MANY_REQUESTS,
+                raise _too_many(
                     f"too many new sessions from this address: at most {self.session_burst} at "
                     f"once and {self.session_rate:g} a minute (TPQ_SESSION_BURST, "
-                    f"TPQ_SESSION_RATE); try again in {retry} s",
-                    headers={"Retry-After": str(retry)},
-                )
+                    f"TPQ_SESSION_RATE); try again in {retry} s", retry)
         if self.max_active > 0:
             active = count_active()
             if active >= self.max_active:
-                raise HTTPException(
-                    status.HTTP_429_TOO_MANY_REQUESTS,
+                raise _too_many(
                     f"this server has {active} active sessions, its limit "
                     f"(TPQ_MAX_ACTIVE_SESSIONS) is {self.max_active}: try again when a "
-                    f"session has finished or been deleted",
-                    headers={"Retry-After": str(ACTIVE_RETRY_S)},
-                )
+                    f"session has finished or been deleted", ACTIVE_RETRY_S)
+
+
+def _too_many(detail: str, retry_after_s: int) -> HTTPException:
+    """A 429 with ``detail`` and a ``Retry-After`` of ``retry_after_s`` seconds."""
+    return HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, detail,
+                         headers={"Retry-After": str(retry_after_s)})
 
 
 def limit_creation(request: Request, service: ServiceDep) -> None:

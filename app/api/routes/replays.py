@@ -202,7 +202,7 @@ async def next_query_replay(
     # the database is read again only after the learner wrote for this session (or once a
     # second, should another process write to the same database), not on every tick
     while True:
-        seen = service.session_generation(sid)  # before the read: no write is missed
+        seen = service.changes.generation(sid)  # before the read: no write is missed
         found = await run_in_threadpool(_query_after, service, sid, query_id)
         if found is not None:
             break
@@ -210,7 +210,7 @@ async def next_query_replay(
         if left <= 0 or await request.is_disconnected():
             raise HTTPException(status.HTTP_408_REQUEST_TIMEOUT,
                                 f"no query after {query_id} within {max_wait:g} s")
-        await service.session_changed(sid, seen, min(1.0, left))
+        await service.changes.wait(sid, seen, min(1.0, left))
     next_id, states_list = found
     states = np.asarray(states_list, dtype=np.float64)
     dt = get_domain(domain_name).dt

@@ -74,7 +74,6 @@ def read_session(session: AuthedSession, db: DbDep, service: ServiceDep) -> Sess
 @router.get("/{session_id}/query", response_model=QueryPublic, responses=_PREPARING)
 async def read_current_query(
     session: AuthedSession,
-    db: DbDep,
     service: ServiceDep,
     request: Request,
     wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description=(
@@ -87,7 +86,6 @@ async def read_current_query(
     ``replay_url`` and ``next_replay_url`` are signed links to its replays, made afresh on
     every read (they expire after minutes; see :mod:`app.api.signing`).
     """
-    db.close()  # hold no transaction while waiting
     query = await service.wait_for_query(session, wait, request.is_disconnected)
     if query is None:
         return _preparing("the next query is being prepared")
