@@ -35,7 +35,15 @@ from app.settings import (
     Settings,
 )
 from tests.server_support import Server
-from tests.sessions_support import TINY, client, db_url, finished, new_session
+from tests.sessions_support import (
+    TINY,
+    answer,
+    client,
+    current_query,
+    db_url,
+    finished,
+    new_session,
+)
 
 API = "/api/v1/sessions"
 JSON = {"content-type": "application/json"}
@@ -451,9 +459,12 @@ def test_the_active_cap_refuses_until_a_session_is_deleted(tmp_path):
 
 
 def test_the_active_cap_accepts_again_once_a_session_has_finished(tmp_path):
+    # a person's session: it stays active until answered (an automated one could finish
+    # before the second request, and that request then got 201)
     with client(tmp_path, session_rate=0, max_active_sessions=1) as c:
-        sid, h, _ = new_session(c, **_SMALL, expert="automated")
+        sid, h, _ = new_session(c, **_SMALL)
         assert c.post(API, json=_SMALL).status_code == 429
+        answer(c, sid, h, current_query(c, sid, h)["id"], "A")
         assert finished(c, sid, h)["status"] == "finished"
         assert c.post(API, json=_SMALL).status_code == 201
 
