@@ -59,17 +59,22 @@ def time_resample(domain_name: str, n_answers: int, repeats: int, seed: int,
         acc.append(new.diagnostics["acceptance"])
     t, e = float(np.median(times)), float(np.median(ess))
     return {"resample_s": t, "ess": e, "ess_per_s": e / t, "acceptance": float(np.median(acc)),
-            "n_answers": n_answers, "draws": int(config.n_chains * config.n_samples)}
+            "n_answers": n_answers, "draws": int(config.n_draws),
+            "engine": "smc" if config.smc else "hmc"}
 
 
-def bench_posterior(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
-    return {name: time_resample(name, n_answers, repeats, seed) for name in names}
+def bench_posterior(names: tuple[str, ...], n_answers: int, repeats: int, seed: int,
+                    **overrides: Any) -> dict[str, Any]:
+    """:func:`time_resample` per domain; ``overrides`` change every domain's defaults."""
+    return {name: time_resample(name, n_answers, repeats, seed, **overrides) for name in names}
 
 
-def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int) -> dict[str, Any]:
+def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int,
+                 **overrides: Any) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for name in names:
-        domain, config, queries, choices, post = learned_state(name, n_answers, seed)
+        domain, config, queries, choices, post = learned_state(name, n_answers, seed,
+                                                               **overrides)
         row: dict[str, Any] = {"candidates": config.n_candidates}
         for sel in ("random", "qbd", "ebc"):
             times = []

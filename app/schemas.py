@@ -223,7 +223,14 @@ class AnswerPublic(BaseModel):
 
 
 class Diagnostics(BaseModel):
+    """How the posterior of ``n_answers`` answers was computed."""
+
+    #: ``hmc`` (HMC on the importance-sampling surrogate) or ``smc`` (sequential Monte Carlo)
+    engine: str
+    #: mean acceptance of HMC's transitions or of SMC's rejuvenating moves
     acceptance: float
+    #: HMC: effective sample size of the draws; SMC: effective number of particles after the
+    #: reweighting by the new answers (1 … n_particles)
     ess: float
     seconds: float
     n_answers: int

@@ -512,7 +512,7 @@ class Service:
             eval_episodes=spec.config.eval_episodes,
             reference_returns=self._references.get(row.domain),
             diagnostics=Diagnostics(
-                acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
+                engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
                 n_answers=snap.n_answers,
             ),
         )

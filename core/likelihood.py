@@ -98,28 +98,42 @@ def dissimilarity(
     return ds + da
 
 
-def response_probability(d_a: np.ndarray, d_b: np.ndarray, sigma_r: float) -> np.ndarray:
-    """P(y = 1 | q, θ) = Φ((d_B − d_A) / σ_r), elementwise."""
-    return ndtr((np.asarray(d_b) - np.asarray(d_a)) / sigma_r)
+def response_probability(
+    d_a: np.ndarray, d_b: np.ndarray, sigma_r: float, lapse: float = 0.0
+) -> np.ndarray:
+    """P(y = 1 | q, θ) = λ/2 + (1 − λ) Φ((d_B − d_A) / σ_r), elementwise (λ = ``lapse``)."""
+    return 0.5 * lapse + (1.0 - lapse) * ndtr((np.asarray(d_b) - np.asarray(d_a)) / sigma_r)
 
 
-def probit_log_likelihood(z: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Σ over the last axis of y log Φ(z) + (1 − y) log Φ(−z), and its derivative in z.
+def probit_log_likelihood(
+    z: np.ndarray, y: np.ndarray, lapse: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Σ over the last axis of y log P(z) + (1 − y) log P(−z), and its derivative in z, with
+    P(z) = λ/2 + (1 − λ) Φ(z) (λ = ``lapse``: the share of answers that are guesses; the paper's
+    probit is λ = 0).
 
-    ``z``: ``(..., D)``, ``y``: ``(D,)`` -> ``((...), (..., D))``. Stable for large |z|.
+    ``z``: ``(..., D)``, ``y``: ``(D,)`` -> ``((...), (..., D))``. Stable for large |z|. A lapse
+    bounds what one answer can cost, log(λ/2), where the probit's cost grows as z²/2.
     """
     lp, lm = log_ndtr(z), log_ndtr(-z)
     log_pdf = -0.5 * z * z - _LOG_SQRT_2PI
+    if lapse > 0.0:
+        guess, sure = np.log(0.5 * lapse), np.log1p(-lapse)
+        lp, lm = np.logaddexp(guess, sure + lp), np.logaddexp(guess, sure + lm)
+        log_pdf = log_pdf + sure
     dz = y * np.exp(log_pdf - lp) - (1.0 - y) * np.exp(log_pdf - lm)
     return (y * lp + (1.0 - y) * lm).sum(axis=-1), dz
 
 
 def log_prior(
-    thetas: np.ndarray, mu: float, sigma2: float
+    thetas: np.ndarray, mu: float | np.ndarray, sigma2: float | np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """log N(θ; μ, σ² I) up to a constant and its gradient: ``(..., P)`` -> ``(...), (..., P)``."""
+    """log N(θ; μ, diag σ²) up to a constant and its gradient: ``(..., P)`` -> ``(...), (..., P)``;
+    ``mu`` and ``sigma2`` are scalars or ``(P,)``."""
     diff = thetas - mu
-    return -0.5 * (diff * diff).sum(axis=-1) / sigma2, -diff / sigma2
+    if np.ndim(sigma2) == 0:  # one variance: divide once (the arithmetic of earlier results)
+        return -0.5 * (diff * diff).sum(axis=-1) / sigma2, -diff / sigma2
+    return -0.5 * (diff * diff / sigma2).sum(axis=-1), -diff / sigma2
 
 
 def _query_arrays(queries: Sequence) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -138,15 +152,17 @@ def expected_dissimilarity(
     n_rollouts: int,
     rng: np.random.Generator,
     scale: np.ndarray | None = None,
+    live_only: bool = False,
 ) -> np.ndarray:
     """Monte-Carlo d(ξ, θ) for every policy and every trajectory of every query.
 
     ``thetas (P, A, F)``, ``starts (Q, S)``, ``states (Q, J, K+1, S)``, ``actions (Q, J, K)``
     (J trajectories per query, all starting at ``starts``) -> ``(P, Q, J)``. One batch of
-    ``n_rollouts`` rollouts per policy and query serves all J trajectories.
+    ``n_rollouts`` rollouts per policy and query serves all J trajectories. ``live_only`` as
+    in :func:`core.rollout.rollout`.
     """
     K = states.shape[-2] - 1
-    r = rollout(domain, thetas, starts, n_rollouts, K, rng)
+    r = rollout(domain, thetas, starts, n_rollouts, K, rng, live_only=live_only)
     # (P, Q, N, 1, K+1, S) against (1, Q, 1, J, K+1, S)
     f = dissimilarity(
         domain,
@@ -168,12 +184,17 @@ def monte_carlo_log_likelihood(
     sigma_r: float,
     rng: np.random.Generator,
     scale: np.ndarray | None = None,
+    lapse: float = 0.0,
+    live_only: bool = False,
 ) -> np.ndarray:
     """log P(D|θ) with d from ``n_rollouts`` fresh rollouts of each θ itself (plain Monte Carlo,
-    no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``."""
+    no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``.
+    ``lapse`` as in :func:`probit_log_likelihood`, ``live_only`` as in
+    :func:`core.rollout.rollout`."""
     starts, states, actions = _query_arrays(queries)
-    d = expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale)
-    return probit_log_likelihood((d[..., 1] - d[..., 0]) / sigma_r, y)[0]
+    d = expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale,
+                               live_only)
+    return probit_log_likelihood((d[..., 1] - d[..., 0]) / sigma_r, y, lapse)[0]
 
 
 def dissimilarity_gradient(
@@ -223,11 +244,12 @@ class ISLikelihood:
         sigma_r: float,
         rng: np.random.Generator,
         scale: np.ndarray | None = None,
+        lapse: float = 0.0,
     ) -> None:
         """``queries``: D objects with ``start (S,)``, ``states (2, K+1, S)``, ``actions (2, K)``;
         ``y (D,)`` in [0, 1]; ``references (R, A, F)``."""
         refs = check_theta(references, domain.theta_shape, "references")
-        self.domain, self.sigma_r = domain, float(sigma_r)
+        self.domain, self.sigma_r, self.lapse = domain, float(sigma_r), float(lapse)
         self.y = np.asarray(y, dtype=np.float64)
         self.D = len(queries)
         if self.D != len(self.y):
@@ -348,7 +370,8 @@ class ISLikelihood:
         if self.D == 0:
             return np.zeros(len(thetas))
         d = self.expected_dissimilarities(thetas)
-        return probit_log_likelihood((d[..., 1] - d[..., 0]) / self.sigma_r, self.y)[0]
+        return probit_log_likelihood((d[..., 1] - d[..., 0]) / self.sigma_r, self.y,
+                                     self.lapse)[0]
 
     def __call__(self, thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """log P(D|θ) and its gradient: ``thetas (C, A, F)`` -> ``(C,), (C, A, F)``."""
@@ -359,7 +382,7 @@ class ISLikelihood:
         d_a = (w * self.f_a).sum(axis=-1)
         d_b = (w * self.f_b).sum(axis=-1)
         z = (d_b - d_a) / self.sigma_r
-        ll, dz = probit_log_likelihood(z, self.y)
+        ll, dz = probit_log_likelihood(z, self.y, self.lapse)
         # ∂f*/∂ log P(ξ_n|θ) = w̃_n [(f_Bn − d_B) − (f_An − d_A)]
         c = (dz / self.sigma_r)[..., None] * w * (
             (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])

@@ -20,14 +20,31 @@ __all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES"]
 class LearnerConfig:
     """Settings of the model, the sampler and the selectors (paper defaults where it has them)."""
 
-    #: response noise σ_r (paper: σ_r² = 1)
+    #: response noise σ_r (paper: σ_r² = 1); the automated expert answers with it
     sigma_r: float = 1.0
+    #: the learner assumes response noise σ_r · noise_scale (paper: 1). Above 1 it tempers the
+    #: probit: over K = 300 steps d differs between policies by hundreds, and Φ(f*/1) is a cliff
+    noise_scale: float = 1.0
+    #: the learner takes this share of answers for guesses: P(y) = λ/2 + (1 − λ) Φ(f*/σ)
+    #: (paper: 0). It bounds what one answer the model cannot explain costs at log(λ/2)
+    lapse: float = 0.0
     #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
     prior_sigma2: float = 2.0
     prior_mu: float = 0.0
+    #: the prior is on the weights of the features divided by ``Domain.feature_scale`` (their
+    #: spread over P̂0), i.e. θ_af ~ N(μ / s_f, σ² / s_f²); False: the paper's raw features
+    feature_scaling: bool = False
     #: divide state differences by the domain's per-dimension scale (False = the paper's raw units)
     scaled_distance: bool = True
-    # ---- posterior sampler
+    # ---- posterior engine
+    #: sequential Monte Carlo over the answers with fresh rollouts (:mod:`core.smc`); False:
+    #: HMC on the importance-sampling surrogate (:mod:`core.posterior`, the paper's sampler)
+    smc: bool = False
+    #: SMC: particles, rejuvenating moves per answer, rollouts per particle and query
+    n_particles: int = 48
+    smc_moves: int = 3
+    smc_rollouts: int = 2
+    # ---- HMC sampler
     n_chains: int = 16
     n_warmup: int = 6
     n_samples: int = 10
@@ -63,7 +80,8 @@ class LearnerConfig:
             v = getattr(self, f.name)
             if isinstance(v, bool):
                 continue
-            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump")):
+            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump",
+                                                                 "smc_moves", "lapse")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
 
     @classmethod
@@ -74,6 +92,11 @@ class LearnerConfig:
             base = dict(n_chains=8, n_references=4, n_rollouts_per_reference=2,
                         n_leapfrog=6, ebc_samples=16, ebc_rollouts=2, qbd_rollouts=4,
                         expert_rollouts=16, eval_episodes=8, reweight_rollouts=2)
+        if domain.K >= 100:
+            # long queries (docs/learner.md, "Long horizons"): the SMC engine, the prior on
+            # scaled features, a tempered probit with a lapse; chosen by measurement
+            base |= dict(smc=True, feature_scaling=True, noise_scale=5.0, lapse=0.05,
+                         n_particles=32, smc_rollouts=4, smc_moves=3)
         base.update(overrides)
         return cls(**base)
 
@@ -82,12 +105,20 @@ class LearnerConfig:
         ``max_queries`` answers on ``domain`` (what the memory needed grows with)."""
         A, F = domain.theta_shape
         steps = (domain.K + 1) * domain.state_dim  # one stored rollout
-        draws = self.n_chains * self.n_samples
+        draws = self.n_draws
+        if self.smc:  # a block of answered queries at a time (core.smc), rollouts and f
+            engine = {"the likelihood's rollouts": 3 * self.n_particles * self.smc_rollouts
+                      * steps * min(max_queries, max(1, 8_000_000 // (
+                          self.n_particles * self.smc_rollouts * steps)))}
+        else:
+            engine = {
+                "the likelihood's rollouts": max_queries * self.n_references
+                * self.n_rollouts_per_reference * steps,
+                "the sampler's kernel": self.n_chains * A * max_queries * self.n_references
+                * self.n_rollouts_per_reference * domain.K,
+            }
         return {
-            "the likelihood's rollouts": max_queries * self.n_references
-            * self.n_rollouts_per_reference * steps,
-            "the sampler's kernel": self.n_chains * A * max_queries * self.n_references
-            * self.n_rollouts_per_reference * domain.K,
+            **engine,
             "the posterior draws": draws * A * F,
             "QBD's candidate rollouts": self.n_candidates * 2 * self.qbd_rollouts * steps,
             "EBC's rollouts": self.n_candidates * self.ebc_samples * self.ebc_rollouts * steps,
@@ -103,7 +134,8 @@ class LearnerConfig:
 
         What the time of a step grows with: the resample is the gradient of the likelihood
         over every reference rollout of every answered query, for every leapfrog step of every
-        chain and transition (:mod:`core.posterior`).
+        chain and transition (:mod:`core.posterior`); with ``smc``, fresh rollouts of every
+        particle for every answered query, twice per move (:mod:`core.smc`).
         """
         A, F = domain.theta_shape
         per_step = A * F
@@ -111,9 +143,13 @@ class LearnerConfig:
         transitions = max(
             (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
         )  # × answered queries: 1 in the first resample, max_queries in the last
-        draws = self.n_chains * self.n_samples
+        draws = self.n_draws
+        resample = self.n_chains * transitions * (self.n_leapfrog + 1) * rollouts
+        if self.smc:  # reweighting, two evaluations per move, the MAP's: all rollouts of all answers
+            resample = ((2 * self.smc_moves + 2) * self.n_particles * max_queries
+                        * self.smc_rollouts * domain.K * per_step)
         return {
-            "one resample": self.n_chains * transitions * (self.n_leapfrog + 1) * rollouts,
+            "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * per_step,
             "EBC's selection": self.n_candidates * self.ebc_samples * self.ebc_rollouts
             * domain.K * per_step,
@@ -122,6 +158,28 @@ class LearnerConfig:
             "the expert's answer": 2 * self.expert_rollouts * domain.K * per_step,
             "an evaluation": self.eval_episodes * domain.T * per_step,
         }
+
+    @property
+    def learner_sigma_r(self) -> float:
+        """The response noise the learner assumes, σ_r · ``noise_scale``."""
+        return self.sigma_r * self.noise_scale
+
+    @property
+    def n_draws(self) -> int:
+        """Draws a posterior holds: SMC's particles, or HMC's chains × kept draws."""
+        return self.n_particles if self.smc else self.n_chains * self.n_samples
+
+    def prior_moments(self, domain: Domain) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and standard deviation of every weight under the prior, each ``(A, F)``."""
+        s = domain.feature_scale if self.feature_scaling else np.ones(domain.n_features)
+        shape = domain.theta_shape
+        return (np.broadcast_to(self.prior_mu / s, shape).copy(),
+                np.broadcast_to(np.sqrt(self.prior_sigma2) / s, shape).copy())
+
+    def sample_prior(self, domain: Domain, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` draws of θ from the prior -> ``(n, A, F)``."""
+        mean, sd = self.prior_moments(domain)
+        return mean + sd * rng.standard_normal((n, *domain.theta_shape))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -143,8 +201,17 @@ class LearnerConfig:
 #: REST API and the CLI refuse values outside it (``LearnerConfig`` itself takes any valid value)
 SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
+    "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1)"),
+    "lapse": (0.0, 0.5, "share of answers the learner takes for guesses (paper: 0)"),
     "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
     "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
+    "feature_scaling": (0, 1, "prior on the weights of features divided by their spread over "
+                              "the query starts (false: the paper's raw features)"),
+    "smc": (0, 1, "sequential Monte Carlo with fresh rollouts (false: HMC on the "
+                  "importance-sampling surrogate, the paper's)"),
+    "n_particles": (2, 1024, "SMC particles"),
+    "smc_moves": (0, 100, "SMC rejuvenating moves per answer"),
+    "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
     "scaled_distance": (0, 1, "state differences in f divided by the domain's scale "
                               "(false: the paper's raw units)"),
     "n_chains": (1, 64, "HMC chains of the sampler"),

@@ -29,6 +29,7 @@ from core.likelihood import (
     monte_carlo_log_likelihood,
 )
 from core.model import LearnerConfig, Posterior, Query
+from core.smc import smc_update, systematic_resample
 
 __all__ = ["prior_posterior", "update_posterior", "held_out_log_posterior", "answer_log_likelihood",
            "reweight_posterior", "log_posterior_fn", "helmert_basis"]
@@ -57,19 +58,38 @@ def _from_sampler(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return h.T @ x.reshape(len(x), *shape)
 
 
+def flat_prior(domain: Domain, config: LearnerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The prior's mean and variance of every weight, flattened ``(A·F,)`` each."""
+    mean, sd = config.prior_moments(domain)
+    return mean.reshape(-1), (sd * sd).reshape(-1)
+
+
+def prior_log_density(domain: Domain, config: LearnerConfig,
+                      thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """log prior (up to a constant) of ``thetas (C, A, F)`` -> ``(C,)``, and its gradient
+    ``(C, A·F)``."""
+    flat = thetas.reshape(len(thetas), -1)
+    if not config.feature_scaling:
+        return log_prior(flat, config.prior_mu, config.prior_sigma2)
+    mean, var = flat_prior(domain, config)
+    return log_prior(flat, mean, var)
+
+
 def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
-    """Draws from the prior, standing in for the posterior before any answer."""
-    A, F = domain.theta_shape
-    n = config.n_chains * config.n_samples
-    sd = np.sqrt(config.prior_sigma2)
-    samples = config.prior_mu + sd * rng.standard_normal((n, A, F))
-    lp, _ = log_prior(samples.reshape(n, A * F), config.prior_mu, config.prior_sigma2)
+    """Draws from the prior, standing in for the posterior before any answer (``n_particles``
+    of them for SMC, else ``n_chains × n_samples``)."""
+    n = config.n_draws
+    samples = config.sample_prior(domain, n, rng)
+    lp, _ = prior_log_density(domain, config, samples)
+    # per feature the prior variance is the same for every action, so the Helmert rotation of
+    # the sampler's coordinates leaves the diagonal unchanged
+    var = flat_prior(domain, config)[1]
     return Posterior(
         samples=samples,
         log_post=lp,
         chain_positions=_to_sampler(samples[-config.n_chains :]),
-        step_size=0.3 * sd,
-        inv_mass=np.full(A * F, config.prior_sigma2),
+        step_size=0.3 * float(np.sqrt(config.prior_sigma2)),
+        inv_mass=var,
         diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
                      "seconds": 0.0},
     )
@@ -84,7 +104,7 @@ def log_posterior_fn(
 
     def fn(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         theta = h.T @ x.reshape(len(x), A, F)
-        lp, glp = log_prior(theta.reshape(len(x), A * F), config.prior_mu, config.prior_sigma2)
+        lp, glp = prior_log_density(domain, config, theta)
         ll, gll = likelihood(theta)
         grad = glp.reshape(len(x), A, F) + gll
         return lp + ll, (h @ grad).reshape(len(x), A * F)
@@ -105,7 +125,7 @@ def _surrogate(
     refs = draws[rng.choice(len(draws), size=config.n_references,
                             replace=len(draws) < config.n_references)]
     return ISLikelihood(domain, queries, y, refs, config.n_rollouts_per_reference,
-                        config.sigma_r, rng, config.scale(domain))
+                        config.learner_sigma_r, rng, config.scale(domain), config.lapse)
 
 
 def held_out_log_posterior(
@@ -126,7 +146,7 @@ def held_out_log_posterior(
     docs/results.md). Noise the draws were never chosen by cannot favour them.
     """
     held_out = _surrogate(domain, config, queries, y, samples, rng)
-    lp, _ = log_prior(samples.reshape(len(samples), -1), config.prior_mu, config.prior_sigma2)
+    lp, _ = prior_log_density(domain, config, samples)
     return lp + held_out.log_likelihood(samples)
 
 
@@ -144,6 +164,8 @@ def update_posterior(
     The returned ``log_post`` (which picks the MAP draw) is estimated on rollouts independent of
     the sampler's when ``config.independent_map`` (see :func:`held_out_log_posterior`).
     """
+    if config.smc:
+        return smc_update(domain, config, queries, choices, previous, rng)
     if len(queries) != len(choices):
         raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
     t0 = time.perf_counter()
@@ -202,7 +224,8 @@ def answer_log_likelihood(
     if not len(keep):
         return np.zeros(len(samples))
     return monte_carlo_log_likelihood(domain, samples, [query], y, config.reweight_rollouts,
-                                      config.sigma_r, rng, config.scale(domain))
+                                      config.learner_sigma_r, rng, config.scale(domain),
+                                      config.lapse)
 
 
 def reweight_posterior(
@@ -225,8 +248,7 @@ def reweight_posterior(
         raise ValueError(f"log_lik must have shape ({M},), got {np.shape(log_lik)}")
     w = np.exp(log_lik - log_lik.max())
     w /= w.sum()
-    positions = (rng.random() + np.arange(M)) / M
-    idx = np.minimum(np.searchsorted(np.cumsum(w), positions), M - 1)
+    idx = systematic_resample(w, rng)
     n_base = int(base.diagnostics.get("n_answers", 0))
     return Posterior(
         samples=base.samples[idx],

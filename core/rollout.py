@@ -130,6 +130,7 @@ def rollout(
     rng: np.random.Generator,
     *,
     with_score: bool = False,
+    live_only: bool = False,
 ) -> Rollouts:
     """Roll out every policy from every start state ``n_samples`` times for ``steps`` steps.
 
@@ -137,7 +138,14 @@ def rollout(
     policies or ``(P, Q, S)`` one set per policy. Returns :class:`Rollouts` with batch shape
     ``(P, Q, n_samples)``. The same ``rng`` state gives the same rollouts: each step draws one
     uniform per system (policy-major order), then calls ``domain.step`` with ``rng``.
+
+    ``live_only``: once a quarter of the systems have reached a terminal state, step only the
+    live ones (the same distribution of rollouts, about twice as fast where most policies fail
+    early, as on Bicycle; but fewer random numbers are drawn, so the rollouts differ from the
+    default's for the same ``rng``). Not with ``with_score``.
     """
+    if live_only and with_score:
+        raise ValueError("live_only rollouts carry no score")
     N = _check_count(n_samples, "n_samples", 1)
     K = _check_count(steps, "steps", 0)
     thetas, starts = _as_batch(domain, thetas, starts)
@@ -161,6 +169,10 @@ def rollout(
         chunk = max(1, min(P, _CHUNK_ITEMS // max(1, F * R)))
         tmp = np.empty((chunk, F, R))
     for k in range(K):
+        if live_only and not all_live and 4 * np.count_nonzero(live) < 3 * n:
+            _step_live(domain, run, thetas, s, live, actions[:, k], rng)
+            states_rows[:, k + 1] = run.rows(s)
+            continue
         a, p = run.act(s, rng)
         if with_score:
             w = np.negative(p[:, : A - 1], out=p[:, : A - 1])  # −π_b for b < A−1 (p is spent)
@@ -199,6 +211,23 @@ def rollout(
         # every call (about 15% of a Mountain Car batch of 10⁴ rollouts)
         score = acc.transpose(0, 3, 1, 2).reshape(P, Q, N, A, F)
     return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
+
+
+def _step_live(domain: Domain, run: _Stepper, thetas: np.ndarray, s: np.ndarray,
+               live: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
+    """One step of the ``live`` systems only, in place: states ``s (n, S)``, ``live (n,)``,
+    and this step's ``actions (n,)`` (``-1`` for the others)."""
+    idx = np.flatnonzero(live)
+    actions[:] = -1
+    if not len(idx):
+        return
+    s_live = s[idx]
+    z = np.einsum("nf,naf->na", domain.features(s_live), thetas[idx // run.R])
+    a = sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
+    s_next = run.step(s_live, a, rng)
+    s[idx] = s_next
+    actions[idx] = a
+    live[idx] = ~domain.terminal(s_next)
 
 
 def episode_returns(

@@ -62,7 +62,7 @@ class RandomSelector:
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
         d, c = self.domain, self.config
         start = d.sample_query_start(1, rng)
-        thetas = c.prior_mu + np.sqrt(c.prior_sigma2) * rng.standard_normal((2,) + d.theta_shape)
+        thetas = c.sample_prior(d, 2, rng)
         r = rollout(d, thetas, start, 1, d.K, rng)
         return _query(start[0], r.states[:, 0, 0], r.actions[:, 0, 0], thetas)
 
@@ -88,7 +88,7 @@ class QBDSelector:
         starts, thetas, states, actions = _candidates(d, c, posterior, rng, c.qbd_rollouts)
         g = dissimilarity(d, states[:, 0], actions[:, 0], states[:, 1], actions[:, 1],
                           c.scale(d)).mean(axis=1)  # (M,)
-        m = qbd_choice(g, qbd_threshold(c.sigma_r))
+        m = qbd_choice(g, qbd_threshold(c.learner_sigma_r))
         return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
 
 
@@ -118,7 +118,7 @@ class EBCSelector:
                           replace=len(posterior.samples) < c.ebc_samples)
         dd = expected_dissimilarity(d, posterior.samples[pick], starts, states, actions,
                                     c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
-        p = response_probability(dd[..., 0], dd[..., 1], c.sigma_r)  # (S, M)
+        p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
         m = int(np.argmax(ebc_scores(p)))
         return _query(starts[m], states[m], actions[m], thetas[m])
 

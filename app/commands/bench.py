@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from app.bench_learner import bench_posterior, bench_select
-from app.commands._args import positive_int
+from app.commands._args import learner_setting, positive_int
 from core.domains import DOMAIN_NAMES, get_domain
 from core.rollout import rollout
 
@@ -196,6 +196,9 @@ def _configure_learner(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=positive_int, default=3, metavar="R",
                         help="timed repeats; the median counts (default 3)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
+    parser.add_argument("--set", dest="settings", action="append", type=learner_setting,
+                        default=[], metavar="NAME=VALUE",
+                        help="override a LearnerConfig field, e.g. smc=false (repeatable)")
 
 
 def _table_learner(result: dict[str, Any], keys: tuple[str, ...]) -> str:
@@ -218,13 +221,15 @@ BENCHMARKS: dict[str, Benchmark] = {
     "posterior": Benchmark(
         help="one warm-started posterior resample after the 50th answer, per domain",
         configure=lambda p: _configure_learner(p),
-        measure=lambda a: bench_posterior(tuple(a.domains), a.answers, a.repeats, a.seed),
+        measure=lambda a: bench_posterior(tuple(a.domains), a.answers, a.repeats, a.seed,
+                                          **dict(a.settings)),
         table=lambda r: _table_learner(r, ("resample_s", "ess", "ess_per_s", "acceptance")),
     ),
     "select": Benchmark(
         help="time of Random, QBD and EBC query selection with the same candidates, per domain",
         configure=lambda p: _configure_learner(p),
-        measure=lambda a: bench_select(tuple(a.domains), a.answers, a.repeats, a.seed),
+        measure=lambda a: bench_select(tuple(a.domains), a.answers, a.repeats, a.seed,
+                                       **dict(a.settings)),
         table=lambda r: _table_learner(r, ("random_s", "qbd_s", "ebc_s", "ebc_over_qbd")),
     ),
 }

@@ -106,6 +106,19 @@ class Domain(ABC):
         """``n`` TPQ start states from P̂0 -> ``(n, S)``. Defaults to P0."""
         return self.sample_start(n, rng)
 
+    @property
+    def feature_scale(self) -> np.ndarray:
+        """``(F,)`` float64: the standard deviation of each feature over P̂0's query starts (1
+        for a feature that does not vary there, such as the constant).
+
+        Measured on 4096 starts from a fixed seed, so it is a constant of the domain. A learner
+        with ``feature_scaling`` puts its prior on the weights of φ_f / scale_f: in those units a
+        weight of 1 moves a logit by one spread of its feature where queries start.
+        """
+        phi = self.features(self.sample_query_start(4096, np.random.default_rng(0)))
+        sd = phi.std(axis=0)
+        return np.where(sd > 0.0, sd, 1.0)
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
 

@@ -1,0 +1,195 @@
+"""Sequential Monte Carlo over the answers: the posterior engine for long horizons.
+
+The target after n answers is the model's posterior itself (MODEL.md),
+
+    π_n(θ) ∝ N(θ; μ, Σ_0) Π_{j<n} Φ(z_j)^{y_j} Φ(−z_j)^{1−y_j},  z_j = (d(ξ_B^j, θ) − d(ξ_A^j, θ)) / c,
+
+with c the learner's response noise (``LearnerConfig.learner_sigma_r``). Unlike the HMC engine
+(:mod:`core.posterior`) nothing rests on a shared set of reference rollouts: every evaluation of
+d(ξ, θ) rolls θ itself out afresh (plain Monte Carlo, :func:`core.likelihood.monte_carlo_log_likelihood`).
+Over K = 300 steps importance weights between policies collapse, but a policy's own rollouts
+are always representative of it.
+
+One update, from an equal-weight particle set for the first m answers to one for n ≥ m:
+
+1. **Reweight** every particle by the likelihood of answers m..n−1 (fresh rollouts).
+2. **Resample** systematically to N equal-weight particles.
+3. **Rejuvenate** with ``smc_moves`` Metropolis–Hastings moves per particle that leave π_n
+   invariant up to the Monte-Carlo error of its likelihood: a random walk scaled by the
+   particles' own (shrunk) covariance, or with probability ``de_jump`` a differential-evolution
+   jump θ + (θ_a − θ_b) between two other particles (mode swapping). Current and proposed θ
+   are evaluated on the same fresh random numbers (common random numbers: similar policies
+   then act alike, so the noise of the difference in log likelihood is much smaller than that
+   of either), and the current particle is re-estimated at every move (Monte Carlo within
+   Metropolis), so a particle cannot stick on one lucky over-estimate. The step scale adapts
+   to an acceptance near 0.25 and carries over to the next update.
+
+Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood, so
+the moves target a smoothed π_n (roughly with c² increased by the variance of the estimated
+f*), not π_n exactly; and a few moves per answer do not mix a 100-dimensional posterior, they
+keep the particles on the region the answers allow, which is what the selectors and the MAP
+choice read. ``log_post`` is estimated once more on rollouts independent of the moves, so the
+MAP particle is not chosen by the noise that accepted it.
+
+Everything runs in prior-whitened coordinates u = (θ − μ) / σ, where the prior is N(0, I).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from core.domains.base import Domain
+from core.hmc import regularised_covariance
+from core.likelihood import choice_targets, monte_carlo_log_likelihood
+from core.model import LearnerConfig, Posterior, Query
+
+__all__ = ["systematic_resample", "smc_update", "TARGET_ACCEPTANCE"]
+
+#: the random walk's step scale is adapted towards this acceptance
+TARGET_ACCEPTANCE = 0.25
+
+
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Indices ``(M,)`` of a systematic resample of normalised ``weights (M,)``: one uniform,
+    M evenly spaced points on the cumulative weights (lowest variance of the usual schemes)."""
+    M = len(weights)
+    positions = (rng.random() + np.arange(M)) / M
+    return np.minimum(np.searchsorted(np.cumsum(weights), positions), M - 1)
+
+
+#: stored rollout numbers per block of answered queries (states: 64 MB)
+_BLOCK_ITEMS = 8_000_000
+
+
+def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
+                    queries: Sequence[Query], y: np.ndarray, seed: int) -> np.ndarray:
+    """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``.
+    The same seed and batch shape give every policy index the same random numbers. The
+    queries go in blocks, so memory stays bounded however many answers there are."""
+    total = np.zeros(len(thetas))
+    per_query = len(thetas) * config.smc_rollouts * (domain.K + 1) * domain.state_dim
+    block = max(1, _BLOCK_ITEMS // per_query)
+    rng = np.random.default_rng(seed)
+    for lo in range(0, len(queries), block):
+        total += monte_carlo_log_likelihood(
+            domain, thetas, queries[lo : lo + block], y[lo : lo + block], config.smc_rollouts,
+            config.learner_sigma_r, rng, config.scale(domain), config.lapse, live_only=True)
+    return total
+
+
+def smc_update(
+    domain: Domain,
+    config: LearnerConfig,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    previous: Posterior,
+    rng: np.random.Generator,
+) -> Posterior:
+    """Posterior after all ``choices`` from ``previous`` (equal-weight particles after its
+    ``diagnostics["n_answers"]`` first answers): reweight, resample, rejuvenate.
+
+    ``queries``/``choices`` are aligned and hold every answer so far ("skip" carries no data,
+    "equal" is y = ½). Returns ``samples (N, A, F)``, N = ``config.n_particles``, with
+    ``log_post (N,)`` estimated on independent rollouts, ``step_size`` the random walk's scale,
+    ``inv_mass`` the particles' covariance in whitened coordinates ``(A·F, A·F)``, and
+    ``diagnostics``: ``weight_ess`` (of the reweighting, 1 … N), ``acceptance`` (of the moves),
+    ``unique`` (distinct particles after them), ``ess`` (= weight_ess, for the engines' common
+    reports), ``n_answers``, ``warm_start``, ``seconds``.
+    """
+    if len(queries) != len(choices):
+        raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
+    t0 = time.perf_counter()
+    A, F = domain.theta_shape
+    N, dim = config.n_particles, A * F
+    m = int(previous.diagnostics.get("n_answers", 0))
+    keep, y = choice_targets(choices)
+    used = [queries[i] for i in keep]
+    new = keep >= m
+    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
+
+    theta = previous.samples
+    if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
+        theta = theta[rng.choice(len(theta), size=N, replace=len(theta) < N)]
+    # 1-2: reweight by the answers the particles have not seen, resample
+    logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
+                           int(rng.integers(2**63)))
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    weight_ess = float(1.0 / np.sum(w * w))
+    theta = theta[systematic_resample(w, rng)]
+
+    # 3: rejuvenate in whitened coordinates
+    u = (theta.reshape(N, dim) - mean) / sd
+    scale = previous.step_size if m else 2.38 / np.sqrt(dim)
+    u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
+    theta = (u * sd + mean).reshape(N, A, F)
+    log_post = -0.5 * (u * u).sum(1) + _log_likelihood(domain, config, theta, used, y,
+                                                        int(rng.integers(2**63)))
+    return Posterior(
+        samples=theta,
+        log_post=log_post,
+        chain_positions=u.copy(),
+        step_size=float(scale),
+        inv_mass=regularised_covariance(u),
+        diagnostics={
+            "acceptance": acceptance,
+            "ess": weight_ess,
+            "weight_ess": weight_ess,
+            "unique": float(len(np.unique(u, axis=0))),
+            "divergences": 0,
+            "n_answers": len(choices),
+            "warm_start": m,
+            "seconds": time.perf_counter() - t0,
+        },
+    )
+
+
+def rejuvenate(
+    domain: Domain,
+    config: LearnerConfig,
+    u: np.ndarray,
+    queries: Sequence[Query],
+    y: np.ndarray,
+    scale: float,
+    n_moves: int,
+    rng: np.random.Generator,
+    power: float = 1.0,
+) -> tuple[np.ndarray, float, float]:
+    """``n_moves`` Metropolis–Hastings moves of every particle ``u (N, A·F)`` (prior-whitened)
+    targeting π(θ | ``queries``, ``y``)^``power``; returns the particles, the adapted random-walk
+    scale and the mean acceptance (NaN without moves)."""
+    A, F = domain.theta_shape
+    N = len(u)
+    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
+    accepted = []
+    for _ in range(n_moves):
+        chol = np.linalg.cholesky(regularised_covariance(u))
+        step = scale * rng.standard_normal(u.shape) @ chol.T
+        a, b = _two_others(N, rng)
+        jump = rng.random(N) < config.de_jump
+        proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
+        seed = int(rng.integers(2**63))
+        # the same seed for both: particle i and its proposal share their random numbers
+        ll_now = _log_likelihood(domain, config, (u * sd + mean).reshape(N, A, F), queries, y, seed)
+        ll_new = _log_likelihood(domain, config, (proposal * sd + mean).reshape(N, A, F), queries,
+                                 y, seed)
+        log_alpha = power * ((ll_new - 0.5 * (proposal * proposal).sum(1))
+                             - (ll_now - 0.5 * (u * u).sum(1)))
+        ok = np.log(rng.random(N)) < log_alpha
+        u = np.where(ok[:, None], proposal, u)
+        rate = float(ok[~jump].mean()) if (~jump).any() else TARGET_ACCEPTANCE
+        accepted.append(float(ok.mean()))
+        scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
+    return u, scale, float(np.mean(accepted)) if accepted else float("nan")
+
+
+def _two_others(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """For each i < ``n`` (≥ 3) two distinct indices a_i, b_i, both ≠ i -> ``(n,), (n,)``."""
+    r1 = rng.integers(1, n, size=n)
+    r2 = rng.integers(1, n - 1, size=n)
+    r2 = np.where(r2 >= r1, r2 + 1, r2)
+    i = np.arange(n)
+    return (i + r1) % n, (i + r2) % n

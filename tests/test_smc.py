@@ -1,0 +1,182 @@
+"""The long-horizon pieces: the SMC engine, the lapse, the scaled-feature prior, live-only
+rollouts, and the learner's own noise scale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from core.domains import get_domain
+from core.expert import AutomatedExpert
+from core.likelihood import probit_log_likelihood, response_probability
+from core.model import LearnerConfig, Posterior
+from core.posterior import prior_log_density, prior_posterior, update_posterior
+from core.protocol import automated_session
+from core.rollout import rollout
+from core.smc import rejuvenate, systematic_resample
+from tests.tiny_domain import LineWalk
+
+DOM = LineWalk()
+
+
+def _answers(domain, config, n, seed=0):
+    expert = AutomatedExpert(domain, config)
+    qs, cs = [], []
+    for _, _, q, c in automated_session(domain, config, "random", seed, n, expert):
+        if q is not None:
+            qs.append(q)
+            cs.append(c)
+    return qs, cs
+
+
+def test_systematic_resample_keeps_each_index_floor_or_ceil_of_its_share():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w = rng.dirichlet(np.full(37, 0.3))
+        counts = np.bincount(systematic_resample(w, rng), minlength=37)
+        assert counts.sum() == 37
+        assert np.all(counts >= np.floor(37 * w) - 1e-9) and np.all(counts <= np.ceil(37 * w) + 1e-9)
+
+
+def test_lapse_bounds_what_an_answer_costs_and_matches_the_closed_form():
+    z = np.array([[-7.0, -2.0, 0.0, 1.5, 7.0]])
+    y = np.ones(5)
+    for lapse in (0.0, 0.05, 0.2):
+        ll, dz = probit_log_likelihood(z, y, lapse)
+        p = 0.5 * lapse + (1 - lapse) * ndtr(z[0])
+        np.testing.assert_allclose(ll, np.log(p).sum(), rtol=1e-10)
+        np.testing.assert_allclose(response_probability(0.0, z[0], 1.0, lapse), p, rtol=1e-12)
+        # derivative against central differences (each answer alone)
+        h = 1e-5
+        num = (probit_log_likelihood(z + h, y, lapse)[0] - probit_log_likelihood(z - h, y, lapse)[0])
+        assert np.isclose(dz.sum(), num / (2 * h), rtol=1e-5, atol=1e-9)
+    # an answer the policy calls impossible costs at most log(λ/2) with a lapse, z²/2 without
+    assert probit_log_likelihood(np.array([-40.0]), np.ones(1), 0.05)[0] == pytest.approx(np.log(0.025), rel=1e-9)
+    assert probit_log_likelihood(np.array([-40.0]), np.ones(1), 0.0)[0] < -800
+
+
+def test_scaled_prior_puts_the_bicycle_target_within_a_few_standard_deviations():
+    bike = get_domain("bicycle")
+    scaled = LearnerConfig(feature_scaling=True)
+    raw = LearnerConfig(feature_scaling=False)
+    s = bike.feature_scale
+    assert s[0] == 1.0  # the constant feature does not vary
+    # ω over P̂0 is uniform on ±π/150: its standard deviation is (π/150)/√3
+    assert s[1] == pytest.approx(np.pi / 150 / np.sqrt(3), rel=0.03)
+    target = bike.target_theta[None]
+    lp_scaled = prior_log_density(bike, scaled, target)[0][0]
+    lp_raw = prior_log_density(bike, raw, target)[0][0]
+    assert -10.0 < lp_scaled < -7.5  # the issue's prototype: −8.7
+    assert lp_raw < -1e4
+    assert np.abs(bike.target_theta * s).max() == pytest.approx(3.66, abs=0.1)
+    # the prior's draws have the stated moments
+    draws = scaled.sample_prior(bike, 4000, np.random.default_rng(1))
+    mean, sd = scaled.prior_moments(bike)
+    np.testing.assert_allclose(draws.std(axis=0) / sd, 1.0, atol=0.1)
+    np.testing.assert_allclose(mean, 0.0)
+
+
+def test_without_answers_the_moves_leave_the_prior_invariant_and_reach_it_from_elsewhere():
+    """With no data π = N(0, I) in whitened coordinates: draws from it stay distributed so, and
+    a population started ten times too narrow spreads out to it."""
+    cfg = LearnerConfig(n_particles=400, de_jump=0.1)
+    rng = np.random.default_rng(2)
+    dim = np.prod(DOM.theta_shape)
+    u = rng.standard_normal((400, dim))
+    u, _, acc = rejuvenate(DOM, cfg, u, [], np.zeros(0), 2.38 / np.sqrt(dim), 30, rng)
+    assert 0.1 < acc < 0.9
+    assert abs(u.mean()) < 0.05 and 0.9 < u.var(axis=0).mean() < 1.1
+    narrow = 0.1 * rng.standard_normal((400, dim))
+    spread, _, _ = rejuvenate(DOM, cfg, narrow, [], np.zeros(0), 0.2, 200, rng)
+    assert 0.8 < spread.var(axis=0).mean() < 1.2
+
+
+def test_smc_concentrates_on_policies_that_explain_the_answers():
+    """On the enumerable line walk, after 12 answers the particles explain them far better
+    than the prior's draws do (exact likelihood, not the sampler's estimate)."""
+    from tests.tiny_domain import exact_log_likelihood
+
+    cfg = LearnerConfig(smc=True, n_particles=64, smc_moves=4, smc_rollouts=8)
+    qs, cs = _answers(DOM, cfg, 12)
+    y = np.array([{"A": 1.0, "B": 0.0, "equal": 0.5}[c] for c in cs])
+    prior = prior_posterior(DOM, cfg, np.random.default_rng(3))
+    post = prior
+    for n in range(1, 13):  # one answer at a time, as a session runs
+        post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, np.random.default_rng([4, n]))
+    assert post.samples.shape == (64, *DOM.theta_shape)
+    assert post.diagnostics["n_answers"] == 12 and 1 <= post.diagnostics["ess"] <= 64
+    ll_post = exact_log_likelihood(DOM, post.samples, qs, y)
+    ll_prior = exact_log_likelihood(DOM, prior.samples, qs, y)
+    assert np.median(ll_post) > np.median(ll_prior) + 2.0
+
+
+def test_smc_is_reproducible_resumes_exactly_and_warm_starts_from_an_older_posterior():
+    cfg = LearnerConfig(smc=True, n_particles=16, smc_moves=2, smc_rollouts=2)
+    qs, cs = _answers(DOM, cfg, 4)
+    prior = prior_posterior(DOM, cfg, np.random.default_rng(5))
+    a = update_posterior(DOM, cfg, qs[:2], cs[:2], prior, np.random.default_rng(6))
+    b = update_posterior(DOM, cfg, qs[:2], cs[:2], prior, np.random.default_rng(6))
+    np.testing.assert_array_equal(a.samples, b.samples)
+    back = Posterior.from_dict(a.to_dict())
+    c1 = update_posterior(DOM, cfg, qs, cs, a, np.random.default_rng(7))
+    c2 = update_posterior(DOM, cfg, qs, cs, back, np.random.default_rng(7))
+    np.testing.assert_array_equal(c1.samples, c2.samples)
+    np.testing.assert_array_equal(c1.log_post, c2.log_post)
+    assert c1.diagnostics["warm_start"] == 2 and c1.diagnostics["n_answers"] == 4
+    # skips carry no data: the target stays the prior, and log_post is the log prior
+    skipped = update_posterior(DOM, cfg, qs, ["skip"] * 4, prior, np.random.default_rng(8))
+    np.testing.assert_allclose(skipped.log_post, prior_log_density(DOM, cfg, skipped.samples)[0])
+
+
+def test_live_only_rollouts_step_only_live_systems_with_the_same_distribution():
+    bike = get_domain("bicycle")
+    cfg = LearnerConfig(feature_scaling=True)
+    thetas = cfg.sample_prior(bike, 8, np.random.default_rng(9))  # they fall within ~100 steps
+    starts = bike.sample_query_start(4, np.random.default_rng(10))
+    full = rollout(bike, thetas, starts, 64, 300, np.random.default_rng(11))
+    live = rollout(bike, thetas, starts, 64, 300, np.random.default_rng(12), live_only=True)
+    fall_full = (full.actions >= 0).sum(-1)  # steps taken before the fall, (P, Q, N)
+    fall_live = (live.actions >= 0).sum(-1)
+    assert fall_full.mean() < 250  # most systems did fall, so live-only stepping was used
+    se = np.sqrt((fall_full.var() + fall_live.var()) / fall_full.size)
+    assert abs(fall_full.mean() - fall_live.mean()) < 4 * se
+    # per policy, the mean fall time agrees too
+    per_full, per_live = fall_full.mean(axis=(1, 2)), fall_live.mean(axis=(1, 2))
+    assert np.corrcoef(per_full, per_live)[0, 1] > 0.9
+    # a fallen bicycle stays where it fell, and its later actions are -1
+    k = fall_live.reshape(-1)
+    states = live.states.reshape(-1, 301, 5)
+    acts = live.actions.reshape(-1, 300)
+    for i in np.flatnonzero(k < 290)[:20]:
+        assert np.all(acts[i, k[i]:] == -1) and np.all(acts[i, : k[i]] >= 0)
+        np.testing.assert_array_equal(states[i, k[i] + 1 :], np.broadcast_to(states[i, k[i]], (300 - k[i], 5)))
+    # while every system is live the two paths are one: the target never falls from P̂0
+    a = rollout(bike, bike.target_theta, starts, 4, 300, np.random.default_rng(13))
+    b = rollout(bike, bike.target_theta, starts, 4, 300, np.random.default_rng(13), live_only=True)
+    np.testing.assert_array_equal(a.states, b.states)
+    with pytest.raises(ValueError, match="no score"):
+        rollout(bike, bike.target_theta, starts, 1, 3, np.random.default_rng(0), live_only=True,
+                with_score=True)
+
+
+def test_the_learner_noise_scale_tempers_the_learner_but_not_the_automated_expert():
+    cfg = LearnerConfig(noise_scale=5.0)
+    assert cfg.learner_sigma_r == 5.0
+    qs, _ = _answers(DOM, LearnerConfig(), 3)
+    a = AutomatedExpert(DOM, cfg)
+    b = AutomatedExpert(DOM, LearnerConfig())
+    for i, q in enumerate(qs):  # the expert's answers do not depend on the learner's scale
+        assert a.answer(q, np.random.default_rng(i)) == b.answer(q, np.random.default_rng(i))
+
+
+def test_bicycle_defaults_use_the_long_horizon_learner_and_the_others_the_papers():
+    bike = LearnerConfig.for_domain(get_domain("bicycle"))
+    assert bike.smc and bike.feature_scaling and bike.noise_scale > 1 and bike.lapse > 0
+    for name in ("mountain_car", "cart_pole", "acrobot"):
+        c = LearnerConfig.for_domain(get_domain(name))
+        assert not c.smc and not c.feature_scaling and c.noise_scale == 1 and c.lapse == 0
+    # the paper's configuration is one set of overrides away
+    paper = LearnerConfig.for_domain(get_domain("bicycle"), smc=False, feature_scaling=False,
+                                     noise_scale=1.0, lapse=0.0)
+    assert not paper.smc and paper.learner_sigma_r == 1.0
