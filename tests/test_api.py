@@ -201,8 +201,10 @@ def test_wrong_token_is_403(c):
         # each within its range, but together more work per step than one session may ask for
         ({"settings": {"n_chains": 64, "n_leapfrog": 100, "n_references": 16}},
          "one resample 5.3e+10 policy evaluations, more than the 5e+10"),
-        ({"settings": {"n_leapfrog": 100}, "domain": "bicycle", "max_queries": 100},
-         "lower n_leapfrog=100 or max_queries=100"),
+        ({"settings": {"smc": False, "n_leapfrog": 100}, "domain": "bicycle",
+          "max_queries": 100}, "lower n_leapfrog=100 or max_queries=100"),
+        ({"settings": {"n_particles": 1024, "smc_moves": 20}, "domain": "bicycle",
+          "max_queries": 100}, "lower n_particles=1024, smc_moves=20 or max_queries=100"),
         ({"colour": "red"}, "colour"),
     ],
 )
