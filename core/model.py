@@ -44,6 +44,15 @@ class LearnerConfig:
     n_particles: int = 48
     smc_moves: int = 3
     smc_rollouts: int = 2
+    #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
+    #: the reported policy (False: the best particle); candidates, elites, iterations per answer
+    mode_search: bool = False
+    mode_candidates: int = 48
+    mode_elites: int = 12
+    mode_iterations: int = 3
+    #: the selectors draw their policy pairs (and EBC its P(y|q,θ)) from the search's elites
+    #: instead of the posterior draws
+    select_from_search: bool = False
     # ---- HMC sampler
     n_chains: int = 16
     n_warmup: int = 6
@@ -81,7 +90,8 @@ class LearnerConfig:
             if isinstance(v, bool):
                 continue
             if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump",
-                                                                 "smc_moves", "lapse")):
+                                                                 "smc_moves", "lapse",
+                                                                 "mode_iterations")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
 
     @classmethod
@@ -96,7 +106,8 @@ class LearnerConfig:
             # long queries (docs/learner.md, "Long horizons"): the SMC engine, the prior on
             # scaled features, a tempered probit with a lapse; chosen by measurement
             base |= dict(smc=True, feature_scaling=True, noise_scale=5.0, lapse=0.05,
-                         n_particles=32, smc_rollouts=4, smc_moves=3)
+                         n_particles=32, smc_rollouts=4, smc_moves=3, mode_search=True,
+                         select_from_search=True)
         base.update(overrides)
         return cls(**base)
 
@@ -146,8 +157,10 @@ class LearnerConfig:
         draws = self.n_draws
         resample = self.n_chains * transitions * (self.n_leapfrog + 1) * rollouts
         if self.smc:  # reweighting, two evaluations per move, the MAP's: all rollouts of all answers
-            resample = ((2 * self.smc_moves + 2) * self.n_particles * max_queries
-                        * self.smc_rollouts * domain.K * per_step)
+            evaluations = (2 * self.smc_moves + 2) * self.n_particles
+            if self.mode_search:
+                evaluations += self.mode_iterations * self.mode_candidates
+            resample = evaluations * max_queries * self.smc_rollouts * domain.K * per_step
         return {
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * per_step,
@@ -212,6 +225,12 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "n_particles": (2, 1024, "SMC particles"),
     "smc_moves": (0, 100, "SMC rejuvenating moves per answer"),
     "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
+    "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
+                          "MAP policy"),
+    "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),
+    "mode_elites": (2, 1024, "elites the mode search keeps"),
+    "mode_iterations": (0, 100, "iterations of the mode search per answer"),
+    "select_from_search": (0, 1, "the selectors draw policy pairs from the mode search's elites"),
     "scaled_distance": (0, 1, "state differences in f divided by the domain's scale "
                               "(false: the paper's raw units)"),
     "n_chains": (1, 64, "HMC chains of the sampler"),
@@ -269,6 +288,8 @@ class Posterior:
       estimated log posterior (up to a constant; see :func:`core.posterior.update_posterior`)
     - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass`` (``(A·F,)`` or ``(A·F, A·F)``)
     - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
+    - ``search (E, A, F)`` or ``None``: the elites of the SMC engine's search for the mode
+      (:func:`core.smc.search_mode`); their mean is then the reported policy
     """
 
     samples: np.ndarray
@@ -277,10 +298,14 @@ class Posterior:
     step_size: float
     inv_mass: np.ndarray
     diagnostics: dict[str, float] = field(default_factory=dict)
+    search: np.ndarray | None = None
 
     @property
     def map_theta(self) -> np.ndarray:
-        """The draw with the highest log posterior (the paper's policy choice), ``(A, F)``."""
+        """The reported policy ``(A, F)``: the mean of the mode search's elites when there is
+        a search, else the draw with the highest log posterior (the paper's policy choice)."""
+        if self.search is not None:
+            return self.search.mean(axis=0)
         return self.samples[int(np.argmax(self.log_post))]
 
     @property
@@ -296,9 +321,11 @@ class Posterior:
             "step_size": float(self.step_size),
             "inv_mass": self.inv_mass.tolist(),
             "diagnostics": dict(self.diagnostics),
+            **({} if self.search is None else {"search": self.search.tolist()}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Posterior:
         return cls(_arr(d["samples"]), _arr(d["log_post"]), _arr(d["chain_positions"]),
-                   float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})))
+                   float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})),
+                   None if d.get("search") is None else _arr(d["search"]))

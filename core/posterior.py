@@ -264,4 +264,5 @@ def reweight_posterior(
             "reweighted_from": n_base,
             "seconds": 0.0,
         },
+        search=base.search,
     )

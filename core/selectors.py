@@ -31,6 +31,14 @@ def _query(start: np.ndarray, states: np.ndarray, actions: np.ndarray, thetas: n
     return Query(start.copy(), states.copy(), actions.copy(), thetas.copy())
 
 
+def _pool(config: LearnerConfig, posterior: Posterior) -> np.ndarray:
+    """The policies queries are built from, ``(M, A, F)``: the posterior draws, or the mode
+    search's elites with ``select_from_search``."""
+    if config.select_from_search and posterior.search is not None:
+        return posterior.search
+    return posterior.samples
+
+
 def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
                 rng: np.random.Generator, n_rollouts: int):
     """M start states, M pairs of posterior draws, and ``n_rollouts`` rollouts of each.
@@ -40,8 +48,9 @@ def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
     """
     M = config.n_candidates
     starts = domain.sample_query_start(M, rng)
-    idx = rng.integers(len(posterior.samples), size=(M, 2))
-    thetas = posterior.samples[idx]  # (M, 2, A, F)
+    pool = _pool(config, posterior)
+    idx = rng.integers(len(pool), size=(M, 2))
+    thetas = pool[idx]  # (M, 2, A, F)
     A, F = domain.theta_shape
     # policy (m, j) rolls out from start m only: P = 2M policies, each with its own start
     own_starts = np.repeat(starts, 2, axis=0)[:, None]  # (2M, 1, S)
@@ -114,9 +123,9 @@ class EBCSelector:
         d, c = self.domain, self.config
         starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1)
         states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
-        pick = rng.choice(len(posterior.samples), size=c.ebc_samples,
-                          replace=len(posterior.samples) < c.ebc_samples)
-        dd = expected_dissimilarity(d, posterior.samples[pick], starts, states, actions,
+        pool = _pool(c, posterior)
+        pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
+        dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
                                     c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
         p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
         m = int(np.argmax(ebc_scores(p)))

@@ -128,6 +128,9 @@ def smc_update(
     theta = (u * sd + mean).reshape(N, A, F)
     log_post = -0.5 * (u * u).sum(1) + _log_likelihood(domain, config, theta, used, y,
                                                         int(rng.integers(2**63)))
+    search = None
+    if config.mode_search:
+        search = search_mode(domain, config, previous.search, theta, log_post, used, y, rng)
     return Posterior(
         samples=theta,
         log_post=log_post,
@@ -144,7 +147,56 @@ def smc_update(
             "warm_start": m,
             "seconds": time.perf_counter() - t0,
         },
+        search=search,
     )
+
+
+def search_mode(
+    domain: Domain,
+    config: LearnerConfig,
+    elites: np.ndarray | None,
+    particles: np.ndarray,
+    log_post: np.ndarray,
+    queries: Sequence[Query],
+    y: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """Continue the cross-entropy search for the mode of π(θ | ``queries``, ``y``) from its
+    ``elites (E, A, F)`` (``None``: start from the prior) -> the new elites ``(E, A, F)``.
+
+    Each of ``mode_iterations`` iterations draws ``mode_candidates`` candidates from a Gaussian
+    fitted to the elites (in whitened coordinates, covariance shrunk towards its diagonal), puts
+    the elites' mean and the four best ``particles (N, A, F)`` (by ``log_post (N,)``) among them,
+    scores all on fresh rollouts and keeps the ``mode_elites`` best. The search only ranks
+    candidates, so a likelihood that falls off a cliff misleads it less than it misleads a
+    Metropolis step; and it persists across answers, as the mode moves little per answer.
+
+    Why a search at all: in 100 dimensions posterior draws lie in the typical set, about d/2
+    log units below the mode, and the best of a few dozen draws is still a typical one.
+    """
+    A, F = domain.theta_shape
+    dim = A * F
+    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
+    E, M = config.mode_elites, config.mode_candidates
+    if elites is None:
+        centre, cov = np.zeros(dim), np.eye(dim)
+        el = None
+    else:
+        el = (elites.reshape(len(elites), dim) - mean) / sd
+    seeds = (particles.reshape(len(particles), dim)[np.argsort(-log_post)[:4]] - mean) / sd
+    for _ in range(config.mode_iterations):
+        if el is not None:
+            centre, cov = el.mean(axis=0), _elite_covariance(el)
+        cand = centre + rng.standard_normal((M, dim)) @ np.linalg.cholesky(cov).T
+        k = min(len(seeds), M - 1)
+        cand[:k], cand[k] = seeds[:k], centre
+        score = -0.5 * (cand * cand).sum(1) + _log_likelihood(
+            domain, config, (cand * sd + mean).reshape(M, A, F), queries, y,
+            int(rng.integers(2**63)))
+        el = cand[np.argsort(-score)[:E]]
+    if el is None:  # no iterations: the search stands where it stood
+        return elites if elites is not None else config.sample_prior(domain, E, rng)
+    return (el * sd + mean).reshape(E, A, F)
 
 
 def rejuvenate(
@@ -184,6 +236,14 @@ def rejuvenate(
         accepted.append(float(ok.mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
     return u, scale, float(np.mean(accepted)) if accepted else float("nan")
+
+
+def _elite_covariance(elites: np.ndarray) -> np.ndarray:
+    """The elites' covariance ``(P, P)`` from ``elites (E, P)``, E < P: 30 % of it replaced by
+    its diagonal and a ridge of 1e-3, so that the next candidates also explore outside the
+    few directions E points span (the weights of the prototype this search was measured with)."""
+    c = np.cov(elites, rowvar=False)
+    return 0.7 * c + 0.3 * np.diag(np.diag(c)) + 1e-3 * np.eye(elites.shape[1])
 
 
 def _two_others(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

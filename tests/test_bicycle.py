@@ -256,3 +256,23 @@ def test_registry() -> None:
     bike = get_domain("bicycle")
     assert isinstance(bike, Bicycle) and bike.name == "bicycle"
     assert (bike.K, bike.T, bike.dt) == (300, 30000, 0.01)
+
+
+def test_feature_scale_is_the_spread_at_the_query_starts_and_of_products_along_runs():
+    """Bicycle.feature_scale's rounded values, measured again: the linear features' spread over
+    P̂0, the products' and squares' over the states uniform-random policies visit in K steps."""
+    from core.domains.base import Domain
+    from core.rollout import rollout
+
+    bike = Bicycle()
+    rng = np.random.default_rng(0)
+    at_start = Domain.feature_scale.fget(bike)  # the base class's rule: P̂0 only
+    starts = bike.sample_query_start(256, rng)
+    r = rollout(bike, np.zeros((1, *bike.theta_shape)), starts, 1, bike.K, rng)
+    states = r.states[0, :, 0].reshape(-1, 5)
+    live = np.concatenate([np.ones((256, 1), bool), r.actions[0, :, 0] >= 0], axis=1).reshape(-1)
+    along = bike.features(states[live]).std(axis=0)
+    linear = [0, 1, 2, 6, 7, 14, 17]
+    expected = np.maximum(at_start, along)
+    expected[linear] = at_start[linear]
+    np.testing.assert_allclose(bike.feature_scale, expected, rtol=0.25)

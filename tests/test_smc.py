@@ -180,3 +180,35 @@ def test_bicycle_defaults_use_the_long_horizon_learner_and_the_others_the_papers
     paper = LearnerConfig.for_domain(get_domain("bicycle"), smc=False, feature_scaling=False,
                                      noise_scale=1.0, lapse=0.0)
     assert not paper.smc and paper.learner_sigma_r == 1.0
+
+
+def test_the_mode_search_climbs_the_exact_log_posterior_and_is_what_is_reported():
+    from core.posterior import reweight_posterior
+    from core.selectors import make_selector
+    from tests.tiny_domain import exact_log_likelihood
+
+    cfg = LearnerConfig(smc=True, n_particles=32, smc_moves=2, smc_rollouts=8, mode_search=True,
+                        mode_candidates=32, mode_elites=8, mode_iterations=3,
+                        select_from_search=True)
+    qs, cs = _answers(DOM, cfg, 10, seed=1)
+    y = np.array([{"A": 1.0, "B": 0.0, "equal": 0.5}[c] for c in cs])
+
+    def exact(thetas):
+        return prior_log_density(DOM, cfg, thetas)[0] + exact_log_likelihood(DOM, thetas, qs, y)
+
+    post = prior_posterior(DOM, cfg, np.random.default_rng(2))
+    assert post.search is None
+    for n in range(1, 11):
+        post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, np.random.default_rng([3, n]))
+    assert post.search.shape == (8, *DOM.theta_shape)
+    # the reported policy is the elites' mean, and it is near the mode: better than the median
+    # posterior draw by the exact log posterior
+    np.testing.assert_array_equal(post.map_theta, post.search.mean(axis=0))
+    assert exact(post.map_theta[None])[0] > np.median(exact(post.samples))
+    # restored from its dict, a provisional reweighting, and the selectors all keep the search
+    back = Posterior.from_dict(post.to_dict())
+    np.testing.assert_array_equal(back.search, post.search)
+    rew = reweight_posterior(post, np.zeros(32), 1, np.random.default_rng(4))
+    np.testing.assert_array_equal(rew.search, post.search)
+    q = make_selector("ebc", DOM, cfg).select(post, np.random.default_rng(5))
+    assert all(any(np.array_equal(t, e) for e in post.search) for t in q.thetas)

@@ -132,6 +132,20 @@ class Bicycle(Domain):
         return np.array([0.2, 1.0, 1.0, 5.0, 1.0])
 
     @property
+    def feature_scale(self) -> np.ndarray:
+        # The features linear in the state (1, ω, ω̇, θ, θ̇, ψ, ψ̂) by their spread over P̂0, as
+        # Domain.feature_scale does; the products and squares by their spread over the states
+        # the uniform policy visits within K steps from P̂0. At P̂0's starts the products are
+        # tiny (ω²θ about 1e-5) while in a fall they reach 1e-2: scaled by P̂0 alone, a weight
+        # of 1 on them moves a logit by thousands once the bicycle tilts, prior draws are ruled
+        # by them, and the learner must learn ten weights to within 1e-4 of zero before any
+        # answer speaks of balancing (measured in docs/learner.md). θ* uses only the linear
+        # features, so its prior log density is the same −8.8 either way.
+        # tests/test_bicycle.py measures every value again (rounded to two digits here).
+        return np.array([1.0, 0.012, 0.029, 0.010, 0.25, 0.048, 0.029, 0.058, 0.30, 6.2,
+                         1.4, 0.052, 0.059, 0.010, 1.8, 3.0, 0.71, 4.8, 8.7, 1.9])
+
+    @property
     def target_theta(self) -> np.ndarray:
         u = np.zeros(20)
         u[list(_LINEAR)] = (30.0, 5.0, -5.0, -0.5)  # u = 30ω + 5ω̇ − 5θ − 0.5θ̇
