@@ -166,10 +166,11 @@ def search_mode(
 
     Each of ``mode_iterations`` iterations draws ``mode_candidates`` candidates from a Gaussian
     fitted to the elites (in whitened coordinates, covariance shrunk towards its diagonal), puts
-    the elites' mean and the four best ``particles (N, A, F)`` (by ``log_post (N,)``) among them,
-    scores all on fresh rollouts and keeps the ``mode_elites`` best. The search only ranks
-    candidates, so a likelihood that falls off a cliff misleads it less than it misleads a
-    Metropolis step; and it persists across answers, as the mode moves little per answer.
+    the elites themselves, their mean and the four best ``particles (N, A, F)`` (by
+    ``log_post (N,)``) among them, scores all on fresh rollouts and keeps the ``mode_elites``
+    best. The search ranks candidates, so a likelihood that falls off a cliff misleads it less
+    than it misleads a Metropolis step; and it persists across answers, as the mode moves
+    little per answer.
 
     Why a search at all: in 100 dimensions posterior draws lie in the typical set, about d/2
     log units below the mode, and the best of a few dozen draws is still a typical one.
@@ -188,8 +189,11 @@ def search_mode(
         if el is not None:
             centre, cov = el.mean(axis=0), _elite_covariance(el)
         cand = centre + rng.standard_normal((M, dim)) @ np.linalg.cholesky(cov).T
-        k = min(len(seeds), M - 1)
-        cand[:k], cand[k] = seeds[:k], centre
+        # the elites compete again on fresh rollouts (a good policy is kept while it keeps
+        # scoring well, not lost to one lucky estimate), with their mean and the best particles
+        old = [] if el is None else list(el)
+        keep = np.array(old + [centre] + list(seeds))[: M - 1]
+        cand[: len(keep)] = keep
         score = -0.5 * (cand * cand).sum(1) + _log_likelihood(
             domain, config, (cand * sd + mean).reshape(M, A, F), queries, y,
             int(rng.integers(2**63)))
