@@ -212,3 +212,14 @@ def test_the_mode_search_climbs_the_exact_log_posterior_and_is_what_is_reported(
     np.testing.assert_array_equal(rew.search, post.search)
     q = make_selector("ebc", DOM, cfg).select(post, np.random.default_rng(5))
     assert all(any(np.array_equal(t, e) for e in post.search) for t in q.thetas)
+
+
+def test_without_feature_scaling_the_prior_is_the_papers_to_the_last_bit():
+    """The HMC engine's first mass matrix is exactly σ² (√2² is not 2 in floating point, and
+    one ulp there changes every later chain and the documented results)."""
+    cfg = LearnerConfig()
+    post = prior_posterior(DOM, cfg, np.random.default_rng(0))
+    assert np.all(post.inv_mass == cfg.prior_sigma2)
+    again = cfg.prior_mu + np.sqrt(cfg.prior_sigma2) * np.random.default_rng(0).standard_normal(
+        (cfg.n_draws, *DOM.theta_shape))
+    np.testing.assert_array_equal(post.samples, again)
