@@ -60,11 +60,10 @@ def _from_sampler(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 
 def flat_prior(domain: Domain, config: LearnerConfig) -> tuple[np.ndarray, np.ndarray]:
     """The prior's mean and variance of every weight, flattened ``(A·F,)`` each."""
-    mean, _ = config.prior_moments(domain)
-    s = domain.feature_scale if config.feature_scaling else np.ones(domain.n_features)
-    # σ² / s², not sd²: √2² is not 2 in floating point, and the first mass matrix of HMC
-    # must stay exactly the prior variance the earlier results were computed with
-    var = np.broadcast_to(config.prior_sigma2 / (s * s), domain.theta_shape)
+    mean, sd = config.prior_moments(domain)
+    # unscaled, exactly σ²: √2² is not 2 in floating point, and HMC's first mass matrix must
+    # stay the prior variance the paper-configuration results were computed with
+    var = sd * sd if config.feature_scaling else np.full(sd.shape, config.prior_sigma2)
     return mean.reshape(-1), var.reshape(-1)
 
 
