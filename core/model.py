@@ -13,7 +13,11 @@ import numpy as np
 
 from core.domains.base import Domain
 
-__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES"]
+__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES", "SMC_BLOCK_ITEMS"]
+
+#: stored rollout numbers per block of answered queries the SMC engine evaluates at once
+#: (the states of one block: 64 MB), so its memory does not grow with the answers
+SMC_BLOCK_ITEMS = 8_000_000
 
 
 @dataclass(frozen=True)
@@ -119,7 +123,7 @@ class LearnerConfig:
         draws = self.n_draws
         if self.smc:  # a block of answered queries at a time (core.smc), rollouts and f
             engine = {"the likelihood's rollouts": 3 * self.n_particles * self.smc_rollouts
-                      * steps * min(max_queries, max(1, 8_000_000 // (
+                      * steps * min(max_queries, max(1, SMC_BLOCK_ITEMS // (
                           self.n_particles * self.smc_rollouts * steps)))}
         else:
             engine = {

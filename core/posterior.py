@@ -67,15 +67,25 @@ def flat_prior(domain: Domain, config: LearnerConfig) -> tuple[np.ndarray, np.nd
     return mean.reshape(-1), var.reshape(-1)
 
 
+def prior_density_fn(domain: Domain, config: LearnerConfig):
+    """``thetas (C, A, F)`` -> (log prior up to a constant ``(C,)``, its gradient ``(C, A·F)``),
+    with the prior's moments computed once (the sampler calls it at every leapfrog step)."""
+    if config.feature_scaling:
+        mean, var = flat_prior(domain, config)
+    else:  # scalars: the arithmetic of the paper-configuration results
+        mean, var = config.prior_mu, config.prior_sigma2
+
+    def fn(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return log_prior(thetas.reshape(len(thetas), -1), mean, var)
+
+    return fn
+
+
 def prior_log_density(domain: Domain, config: LearnerConfig,
                       thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """log prior (up to a constant) of ``thetas (C, A, F)`` -> ``(C,)``, and its gradient
     ``(C, A·F)``."""
-    flat = thetas.reshape(len(thetas), -1)
-    if not config.feature_scaling:
-        return log_prior(flat, config.prior_mu, config.prior_sigma2)
-    mean, var = flat_prior(domain, config)
-    return log_prior(flat, mean, var)
+    return prior_density_fn(domain, config)(thetas)
 
 
 def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
@@ -104,10 +114,11 @@ def log_posterior_fn(
     """η = H θ flattened ``(C, A·F)`` -> (log posterior ``(C,)``, gradient in η ``(C, A·F)``)."""
     A, F = domain.theta_shape
     h = helmert_basis(A)
+    prior = prior_density_fn(domain, config)
 
     def fn(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         theta = h.T @ x.reshape(len(x), A, F)
-        lp, glp = prior_log_density(domain, config, theta)
+        lp, glp = prior(theta)
         ll, gll = likelihood(theta)
         grad = glp.reshape(len(x), A, F) + gll
         return lp + ll, (h @ grad).reshape(len(x), A * F)
@@ -167,10 +178,10 @@ def update_posterior(
     The returned ``log_post`` (which picks the MAP draw) is estimated on rollouts independent of
     the sampler's when ``config.independent_map`` (see :func:`held_out_log_posterior`).
     """
-    if config.smc:
-        return smc_update(domain, config, queries, choices, previous, rng)
     if len(queries) != len(choices):
         raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
+    if config.smc:
+        return smc_update(domain, config, queries, choices, previous, rng)
     t0 = time.perf_counter()
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]

@@ -44,7 +44,7 @@ import numpy as np
 from core.domains.base import Domain
 from core.hmc import regularised_covariance
 from core.likelihood import choice_targets, monte_carlo_log_likelihood
-from core.model import LearnerConfig, Posterior, Query
+from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query
 
 __all__ = ["systematic_resample", "smc_update", "TARGET_ACCEPTANCE"]
 
@@ -60,8 +60,23 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
     return np.minimum(np.searchsorted(np.cumsum(weights), positions), M - 1)
 
 
-#: stored rollout numbers per block of answered queries (states: 64 MB)
-_BLOCK_ITEMS = 8_000_000
+class _Whitening:
+    """θ ``(n, A, F)`` <-> u ``(n, A·F)`` = (θ − μ) / σ, the coordinates where the prior is
+    N(0, I) and its log density, up to a constant, is −|u|²/2."""
+
+    def __init__(self, domain: Domain, config: LearnerConfig) -> None:
+        mean, sd = config.prior_moments(domain)
+        self.mean, self.sd, self.shape = mean.reshape(-1), sd.reshape(-1), domain.theta_shape
+
+    def to_u(self, theta: np.ndarray) -> np.ndarray:
+        return (theta.reshape(len(theta), -1) - self.mean) / self.sd
+
+    def to_theta(self, u: np.ndarray) -> np.ndarray:
+        return (u * self.sd + self.mean).reshape(len(u), *self.shape)
+
+    @staticmethod
+    def log_prior(u: np.ndarray) -> np.ndarray:
+        return -0.5 * (u * u).sum(1)
 
 
 def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
@@ -71,7 +86,7 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
     queries go in blocks, so memory stays bounded however many answers there are."""
     total = np.zeros(len(thetas))
     per_query = len(thetas) * config.smc_rollouts * (domain.K + 1) * domain.state_dim
-    block = max(1, _BLOCK_ITEMS // per_query)
+    block = max(1, SMC_BLOCK_ITEMS // per_query)
     rng = np.random.default_rng(seed)
     for lo in range(0, len(queries), block):
         total += monte_carlo_log_likelihood(
@@ -94,21 +109,20 @@ def smc_update(
     ``queries``/``choices`` are aligned and hold every answer so far ("skip" carries no data,
     "equal" is y = ½). Returns ``samples (N, A, F)``, N = ``config.n_particles``, with
     ``log_post (N,)`` estimated on independent rollouts, ``step_size`` the random walk's scale,
-    ``inv_mass`` the particles' covariance in whitened coordinates ``(A·F, A·F)``, and
+    ``inv_mass`` the particles' variances in whitened coordinates ``(A·F,)`` (for reports: the
+    moves take the covariance from the particles themselves), and
     ``diagnostics``: ``weight_ess`` (of the reweighting, 1 … N), ``acceptance`` (of the moves),
     ``unique`` (distinct particles after them), ``ess`` (= weight_ess, for the engines' common
-    reports), ``n_answers``, ``warm_start``, ``seconds``.
+    reports), ``n_answers``, ``warm_start``, ``seconds``. Called by
+    :func:`core.posterior.update_posterior`, which checks the arguments.
     """
-    if len(queries) != len(choices):
-        raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
     t0 = time.perf_counter()
-    A, F = domain.theta_shape
-    N, dim = config.n_particles, A * F
+    N, dim = config.n_particles, int(np.prod(domain.theta_shape))
     m = int(previous.diagnostics.get("n_answers", 0))
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]
     new = keep >= m
-    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
+    white = _Whitening(domain, config)
 
     theta = previous.samples
     if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
@@ -122,12 +136,12 @@ def smc_update(
     theta = theta[systematic_resample(w, rng)]
 
     # 3: rejuvenate in whitened coordinates
-    u = (theta.reshape(N, dim) - mean) / sd
+    u = white.to_u(theta)
     scale = previous.step_size if m else 2.38 / np.sqrt(dim)
     u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
-    theta = (u * sd + mean).reshape(N, A, F)
-    log_post = -0.5 * (u * u).sum(1) + _log_likelihood(domain, config, theta, used, y,
-                                                        int(rng.integers(2**63)))
+    theta = white.to_theta(u)
+    log_post = white.log_prior(u) + _log_likelihood(domain, config, theta, used, y,
+                                                    int(rng.integers(2**63)))
     search = None
     if config.mode_search:
         search = search_mode(domain, config, previous.search, theta, log_post, used, y, rng)
@@ -136,7 +150,7 @@ def smc_update(
         log_post=log_post,
         chain_positions=u.copy(),
         step_size=float(scale),
-        inv_mass=regularised_covariance(u),
+        inv_mass=u.var(axis=0),
         diagnostics={
             "acceptance": acceptance,
             "ess": weight_ess,
@@ -175,16 +189,15 @@ def search_mode(
     Why a search at all: in 100 dimensions posterior draws lie in the typical set, about d/2
     log units below the mode, and the best of a few dozen draws is still a typical one.
     """
-    A, F = domain.theta_shape
-    dim = A * F
-    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
+    white = _Whitening(domain, config)
+    dim = len(white.mean)
     E, M = config.mode_elites, config.mode_candidates
     if elites is None:
         centre, cov = np.zeros(dim), np.eye(dim)
         el = None
     else:
-        el = (elites.reshape(len(elites), dim) - mean) / sd
-    seeds = (particles.reshape(len(particles), dim)[np.argsort(-log_post)[:4]] - mean) / sd
+        el = white.to_u(elites)
+    seeds = white.to_u(particles[np.argsort(-log_post)[:4]])
     for _ in range(config.mode_iterations):
         if el is not None:
             centre, cov = el.mean(axis=0), _elite_covariance(el)
@@ -194,13 +207,12 @@ def search_mode(
         old = [] if el is None else list(el)
         keep = np.array(old + [centre] + list(seeds))[: M - 1]
         cand[: len(keep)] = keep
-        score = -0.5 * (cand * cand).sum(1) + _log_likelihood(
-            domain, config, (cand * sd + mean).reshape(M, A, F), queries, y,
-            int(rng.integers(2**63)))
+        score = white.log_prior(cand) + _log_likelihood(
+            domain, config, white.to_theta(cand), queries, y, int(rng.integers(2**63)))
         el = cand[np.argsort(-score)[:E]]
     if el is None:  # no iterations: the search stands where it stood
         return elites if elites is not None else config.sample_prior(domain, E, rng)
-    return (el * sd + mean).reshape(E, A, F)
+    return white.to_theta(el)
 
 
 def rejuvenate(
@@ -212,14 +224,12 @@ def rejuvenate(
     scale: float,
     n_moves: int,
     rng: np.random.Generator,
-    power: float = 1.0,
 ) -> tuple[np.ndarray, float, float]:
     """``n_moves`` Metropolis–Hastings moves of every particle ``u (N, A·F)`` (prior-whitened)
-    targeting π(θ | ``queries``, ``y``)^``power``; returns the particles, the adapted random-walk
-    scale and the mean acceptance (NaN without moves)."""
-    A, F = domain.theta_shape
+    targeting π(θ | ``queries``, ``y``); returns the particles, the adapted random-walk scale
+    and the mean acceptance (NaN without moves)."""
+    white = _Whitening(domain, config)
     N = len(u)
-    mean, sd = (a.reshape(-1) for a in config.prior_moments(domain))
     accepted = []
     for _ in range(n_moves):
         chol = np.linalg.cholesky(regularised_covariance(u))
@@ -229,11 +239,9 @@ def rejuvenate(
         proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
         seed = int(rng.integers(2**63))
         # the same seed for both: particle i and its proposal share their random numbers
-        ll_now = _log_likelihood(domain, config, (u * sd + mean).reshape(N, A, F), queries, y, seed)
-        ll_new = _log_likelihood(domain, config, (proposal * sd + mean).reshape(N, A, F), queries,
-                                 y, seed)
-        log_alpha = power * ((ll_new - 0.5 * (proposal * proposal).sum(1))
-                             - (ll_now - 0.5 * (u * u).sum(1)))
+        ll_now = _log_likelihood(domain, config, white.to_theta(u), queries, y, seed)
+        ll_new = _log_likelihood(domain, config, white.to_theta(proposal), queries, y, seed)
+        log_alpha = (ll_new + white.log_prior(proposal)) - (ll_now + white.log_prior(u))
         ok = np.log(rng.random(N)) < log_alpha
         u = np.where(ok[:, None], proposal, u)
         rate = float(ok[~jump].mean()) if (~jump).any() else TARGET_ACCEPTANCE
