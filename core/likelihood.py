@@ -72,10 +72,12 @@ def choice_targets(choices: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(keep, dtype=np.int64), np.array(ys, dtype=np.float64)
 
 
-def _action_table(domain: Domain) -> np.ndarray:
-    """``(A + 1, U)``: action vectors with a zero row last, so index ``-1`` means no action."""
+def _action_distances(domain: Domain) -> np.ndarray:
+    """``(A + 1, A + 1)``: ‖u(a) − u(b)‖ for every pair of actions, where index ``-1`` (the
+    last) is the zero vector of a terminal system's "no action"."""
     vals = domain.action_values
-    return np.vstack([vals, np.zeros((1, vals.shape[1]))])
+    table = np.vstack([vals, np.zeros((1, vals.shape[1]))])
+    return np.linalg.norm(table[:, None] - table[None, :], axis=-1)
 
 
 def dissimilarity(
@@ -92,9 +94,16 @@ def dissimilarity(
     ``scale`` defaults to ``domain.state_scale``; pass ``np.ones(S)`` for the paper's raw units.
     """
     scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
-    ds = np.linalg.norm((states_a - states_b) / scale, axis=-1).sum(axis=-1)
-    table = _action_table(domain)
-    da = np.linalg.norm(table[actions_a] - table[actions_b], axis=-1).sum(axis=-1)
+    d = np.subtract(states_a, states_b, dtype=np.float64)
+    d /= scale
+    d *= d
+    # the norm over the short state axis as a sum of S strided slices: the same additions in
+    # the same order as np.linalg.norm's reduction, several times faster for S = 2..5
+    sq = d[..., 0].copy()
+    for i in range(1, d.shape[-1]):
+        sq += d[..., i]
+    ds = np.sqrt(sq, out=sq).sum(axis=-1)
+    da = _action_distances(domain)[actions_a, actions_b].sum(axis=-1)
     return ds + da
 
 
@@ -163,15 +172,13 @@ def expected_dissimilarity(
     """
     K = states.shape[-2] - 1
     r = rollout(domain, thetas, starts, n_rollouts, K, rng, live_only=live_only)
-    # (P, Q, N, 1, K+1, S) against (1, Q, 1, J, K+1, S)
-    f = dissimilarity(
-        domain,
-        r.states[:, :, :, None],
-        r.actions[:, :, :, None],
-        states[None, :, None],
-        actions[None, :, None],
-        scale,
-    )
+    P, Q, N, J = len(r.states), len(starts), n_rollouts, states.shape[1]
+    f = np.empty((P, Q, N, J))
+    # one query at a time, (P, N, 1, K+1, S) against (J, K+1, S): the temporaries of a whole
+    # batch (P·Q·N·J·(K+1)·S, 126 MB for a Bicycle block) would stream through memory 4 times
+    for q in range(Q):
+        f[:, q] = dissimilarity(domain, r.states[:, q, :, None], r.actions[:, q, :, None],
+                                states[q], actions[q], scale)
     return f.mean(axis=2)
 
 
