@@ -175,26 +175,28 @@ class Bicycle(Domain):
         states = check_states(self, states)
         w, wd, t, td, psi = states.T
         psi_hat = np.where(psi > 0.0, -np.pi - psi, np.pi - psi)
-        out = np.empty((len(states), 20))
-        out[:, 0] = 1.0
-        out[:, 1:3] = states[:, :2]
-        out[:, 3] = w * w
-        out[:, 4] = wd * wd
-        out[:, 5] = w * wd
-        out[:, 6:8] = states[:, 2:4]
-        out[:, 8] = t * t
-        out[:, 9] = td * td
-        out[:, 10] = t * td
-        out[:, 11] = w * t
-        out[:, 12] = out[:, 11] * t
-        out[:, 13] = out[:, 11] * w
-        out[:, 14] = psi
-        out[:, 15] = psi * psi
-        out[:, 16] = psi * t
-        out[:, 17] = psi_hat
-        out[:, 18] = psi_hat * psi_hat
-        out[:, 19] = psi_hat * t
-        return out
+        # built feature-major, (20, n), and returned as its (n, 20) transpose: each feature is
+        # one contiguous row, and the rollout reads (P, F, R) without a copy
+        out = np.empty((20, len(states)))
+        out[0] = 1.0
+        out[1], out[2] = w, wd
+        out[3] = w * w
+        out[4] = wd * wd
+        out[5] = w * wd
+        out[6], out[7] = t, td
+        out[8] = t * t
+        out[9] = td * td
+        out[10] = t * td
+        out[11] = w * t
+        out[12] = out[11] * t
+        out[13] = out[11] * w
+        out[14] = psi
+        out[15] = psi * psi
+        out[16] = psi * t
+        out[17] = psi_hat
+        out[18] = psi_hat * psi_hat
+        out[19] = psi_hat * t
+        return out.T
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         states = check_states(self, states)
