@@ -40,8 +40,9 @@ UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
 #: the most work one learning step of a session may ask for, in policy evaluations
 #: (:meth:`core.model.LearnerConfig.step_work`): about 15-25 s of one core at the 2-3e9 per
-#: second measured here (``tpq bench posterior``: Bicycle's default resample at 50 answers is
-#: 1.1e10 in 3.3 s), so that no session holds a learner process for longer than that
+#: second measured here (``tpq bench posterior``: Bicycle's resample at 50 answers is 1.1e10 in
+#: 3.3 s with the paper's HMC, 1.4e10 in 5.5 s with its default SMC engine), so that no session
+#: holds a learner process for longer than that; Bicycle's defaults pass up to 173 queries
 MAX_STEP_WORK = 50_000_000_000
 #: bound of the elements of any one array a session's learner builds (float64: 800 MB), so that
 #: settings cannot make the server run out of memory

@@ -13,11 +13,17 @@ import numpy as np
 
 from core.domains.base import Domain
 
-__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES", "SMC_BLOCK_ITEMS"]
+__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES", "SMC_BLOCK_ITEMS",
+           "FRESH_ROLLOUT_STEP_WORK"]
 
 #: stored rollout numbers per block of answered queries the SMC engine evaluates at once
 #: (the states of one block: 64 MB), so its memory does not grow with the answers
 SMC_BLOCK_ITEMS = 8_000_000
+#: the time of one step of a fresh rollout of one θ (the dynamics, the features, the action's
+#: draw and its part of f) in policy evaluations, the unit of :meth:`LearnerConfig.step_work`:
+#: Bicycle's SMC resample at 50 answers runs 2.4e9 rollout steps x A·F in 5.5 s where HMC's
+#: 1.1e10 policy evaluations take 3.3 s, a ratio of 5.7 (``tpq bench posterior``, 2026-12-16)
+FRESH_ROLLOUT_STEP_WORK = 6
 
 
 @dataclass(frozen=True)
@@ -144,8 +150,9 @@ class LearnerConfig:
 
     def step_work(self, domain: Domain, max_queries: int) -> dict[str, int]:
         """Work of each part of one learning step of a session of ``max_queries`` answers on
-        ``domain``, in policy evaluations (one rollout step of one θ: A·F multiply-adds), at
-        its largest (the first resample warms up longest, the last one sees every answer).
+        ``domain``, in policy evaluations (A·F multiply-adds: one step of one θ over a stored
+        rollout; a step of a fresh rollout counts ``FRESH_ROLLOUT_STEP_WORK`` of them), at its
+        largest (the first resample warms up longest, the last one sees every answer).
 
         What the time of a step grows with: the resample is the gradient of the likelihood
         over every reference rollout of every answered query, for every leapfrog step of every
@@ -154,6 +161,7 @@ class LearnerConfig:
         """
         A, F = domain.theta_shape
         per_step = A * F
+        fresh = FRESH_ROLLOUT_STEP_WORK * per_step  # one step of a new rollout of one θ
         rollouts = self.n_references * self.n_rollouts_per_reference * domain.K * per_step
         transitions = max(
             (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
@@ -164,16 +172,16 @@ class LearnerConfig:
             evaluations = (2 * self.smc_moves + 2) * self.n_particles
             if self.mode_search:
                 evaluations += self.mode_iterations * self.mode_candidates
-            resample = evaluations * max_queries * self.smc_rollouts * domain.K * per_step
+            resample = evaluations * max_queries * self.smc_rollouts * domain.K * fresh
         return {
             "one resample": resample,
-            "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * per_step,
+            "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
             "EBC's selection": self.n_candidates * self.ebc_samples * self.ebc_rollouts
-            * domain.K * per_step,
+            * domain.K * fresh,
             "a provisional query's reweighting": draws * self.reweight_rollouts * domain.K
-            * per_step,
-            "the expert's answer": 2 * self.expert_rollouts * domain.K * per_step,
-            "an evaluation": self.eval_episodes * domain.T * per_step,
+            * fresh,
+            "the expert's answer": 2 * self.expert_rollouts * domain.K * fresh,
+            "an evaluation": self.eval_episodes * domain.T * fresh,
         }
 
     @property

@@ -177,6 +177,18 @@ def test_wrong_token_is_403(c):
                   json={"choice": "A", "response_ms": 1}).status_code == 403
 
 
+def test_bicycle_defaults_fit_the_step_budget_to_173_queries():
+    """The SMC resample counts a fresh rollout step as FRESH_ROLLOUT_STEP_WORK policy
+    evaluations, so Bicycle's defaults fit the issue's 150-query curve but not 200 queries."""
+    from pydantic import ValidationError
+
+    from app.schemas import SessionCreate
+
+    SessionCreate(domain="bicycle", selector="ebc", max_queries=173)
+    with pytest.raises(ValidationError, match="one resample 5.0.e\\+10 policy evaluations"):
+        SessionCreate(domain="bicycle", selector="ebc", max_queries=174)
+
+
 @pytest.mark.parametrize(
     ("body", "needle"),
     [
