@@ -158,8 +158,17 @@ def check_output_dir(out: Path, spec: ExperimentSpec) -> None:
         _write_atomic(meta, json.dumps(spec.to_dict(), indent=2))
 
 
-def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: bool = True) -> Path:
-    """Run every missing task (resuming a half-done DIR), then write curves.csv and curves.png."""
+def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: bool = True,
+                   db: str | None = None, poll_s: float = 1.0) -> Path:
+    """Run every missing task (resuming a half-done DIR), then write curves.csv and curves.png.
+
+    With ``db`` (a PostgreSQL URL) the tasks are not run here: each becomes a job for the
+    ``tpq worker --db`` processes (:mod:`app.jobs`), and this waits for their results, polling
+    every ``poll_s`` seconds; ``jobs`` is then unused."""
+    if db is not None:
+        from app.jobs import conninfo
+
+        conninfo(db)  # not PostgreSQL: refused before any work
     check_output_dir(out, spec)
     refs_path = out / "reference.json"
     refs = json.loads(refs_path.read_text()) if refs_path.exists() else {}
@@ -181,7 +190,9 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
         _write_atomic(path, task_csv(domain, selector, run, curve, refs[domain]))
         bar.update(1)
 
-    if jobs <= 1:
+    if db is not None:
+        _gather_from_workers(db, spec, [(d, s, r) for d, s, r, _ in todo], finish, poll_s)
+    elif jobs <= 1:
         for task in todo:
             finish(*_task_worker(task))
     else:
@@ -195,6 +206,45 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     plot_curves(curves, out / "curves.png", refs)
     _write_atomic(out / "summary.md", summary_markdown(curves, refs))
     return out / "curves.csv"
+
+
+def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str, str, int]],
+                         finish, poll_s: float) -> None:
+    """Queue a job per missing run (unless one waits or runs already: a resumed or parallel
+    driver), then write each run's file as its row appears in ``sweep_runs``. A run whose job
+    failed on its worker is an error naming it; a worker that died is another worker's job."""
+    import time
+
+    from sqlalchemy.orm import Session
+
+    from app import jobs as job_queue
+    from db import crud
+    from db.engine import make_engine, read_only
+
+    job_queue.prepare_database(db_url)
+    sweep = job_queue.sweep_id(spec.to_dict())
+    engine = make_engine(db_url)
+    app = job_queue.job_app(db_url)
+    waiting = set(todo)
+    try:
+        with app.open():
+            job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting))
+            while waiting:
+                with Session(read_only(engine)) as session:
+                    done = crud.sweep_runs(session, sweep)
+                for key in sorted(waiting & set(done)):
+                    finish(*key, [(int(n), float(r)) for n, r in done[key]])
+                    waiting.discard(key)
+                failed = job_queue.failed_runs(app, sweep, sorted(waiting))
+                if failed:
+                    d, s, r = failed[0]
+                    raise RuntimeError(
+                        f"run {r} of {s} on {d} failed on its worker (sweep {sweep}; the "
+                        f"worker's log has the traceback); {len(failed)} run(s) failed")
+                if waiting:
+                    time.sleep(poll_s)
+    finally:
+        engine.dispose()
 
 
 def combine(out: Path, spec: ExperimentSpec) -> list[dict]:

@@ -12,7 +12,7 @@ from typing import Any
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
+from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow, SweepRunRow
 
 __all__ = [
     "get_session",
@@ -32,6 +32,8 @@ __all__ = [
     "add_query",
     "add_response",
     "add_snapshot",
+    "sweep_runs",
+    "add_sweep_run",
 ]
 
 
@@ -162,3 +164,25 @@ def add_snapshot(db: Session, session_id: str, n_answers: int, **fields: Any) ->
     db.add(row)
     db.flush()
     return row
+
+
+def sweep_runs(db: Session, sweep: str) -> dict[tuple[str, str, int], list[Any]]:
+    """The finished runs of ``sweep``: ``{(domain, selector, run): curve}``."""
+    rows = db.scalars(select(SweepRunRow).where(SweepRunRow.sweep == sweep)).all()
+    return {(r.domain, r.selector, r.run): r.curve for r in rows}
+
+
+def add_sweep_run(db: Session, sweep: str, domain: str, selector: str, run: int,
+                  curve: list[Any], worker: str, seconds: float) -> bool:
+    """Record one finished run unless it is recorded already (a redone job of a worker that
+    died after writing): returns whether this call added it. The unique constraint decides
+    between two workers writing at once; the caller retries on its IntegrityError."""
+    exists = db.scalar(select(SweepRunRow.id).where(
+        SweepRunRow.sweep == sweep, SweepRunRow.domain == domain,
+        SweepRunRow.selector == selector, SweepRunRow.run == run))
+    if exists is not None:
+        return False
+    db.add(SweepRunRow(sweep=sweep, domain=domain, selector=selector, run=run, curve=curve,
+                       worker=worker, seconds=seconds))
+    db.flush()
+    return True

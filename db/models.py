@@ -32,6 +32,7 @@ __all__ = [
     "QueryRow",
     "ResponseRow",
     "SnapshotRow",
+    "SweepRunRow",
     "EXPERT_KINDS",
     "SESSION_STATUSES",
     "CHOICE_NAMES",
@@ -171,3 +172,27 @@ class SnapshotRow(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
     session: Mapped[SessionRow] = relationship(back_populates="snapshots")
+
+
+class SweepRunRow(Base):
+    """One finished task of an experiment sweep fanned out to workers (``tpq experiment --db``):
+    one run of one selector on one domain.
+
+    ``sweep`` names the experiment (a digest of its ``experiment.json``), so a resumed sweep finds
+    its finished runs; ``curve`` is ``[[n_queries, mean MAP return], ...]`` at every evaluation
+    point; ``worker`` is the worker process that computed it (``host:pid``).
+    """
+
+    __tablename__ = "sweep_runs"
+    __table_args__ = (UniqueConstraint("sweep", "domain", "selector", "run"),
+                      CheckConstraint("run >= 0", name="run"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    sweep: Mapped[str] = mapped_column(String(64), index=True)
+    domain: Mapped[str] = mapped_column(String(64))
+    selector: Mapped[str] = mapped_column(String(16))
+    run: Mapped[int] = mapped_column(Integer)
+    curve: Mapped[list[Any]]
+    worker: Mapped[str] = mapped_column(String(128))
+    seconds: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

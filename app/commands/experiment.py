@@ -3,6 +3,8 @@
     tpq experiment --domain mountain_car --selectors random,qbd,ebc --queries 50 --runs 20 \
         --seed 0 --out runs/mc --jobs 2
 
+    tpq experiment ... --db postgresql+psycopg://tpq@dbhost/tpq   # runs on `tpq worker`s
+
 Writes DIR/curves.csv (domain,selector,run,n_queries,map_return,normalized_score) and
 DIR/curves.png; a half-done DIR is resumed; the same seed gives the same CSV.
 ``--set NAME=VALUE`` (repeatable) overrides a field of every domain's ``LearnerConfig``, as in
@@ -48,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
         session_body(domain=domain, expert="automated", max_queries=queries, settings=settings)
     spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
                           min(args.eval_every, queries), settings)
-    csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress)
+    csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress,
+                              db=args.db)
     print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
     return 0
 
@@ -74,5 +77,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    metavar="NAME=VALUE",
                    help="override a LearnerConfig field for learner and expert in every domain, "
                         "e.g. scaled_distance=false for the paper's raw units (repeatable)")
+    p.add_argument("--db", metavar="URL", default=None,
+                   help="fan the runs out as jobs to the `tpq worker --db URL` processes of this "
+                        "PostgreSQL database (postgresql+psycopg://...) instead of running them "
+                        "here; --jobs is then unused")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)

@@ -1,0 +1,56 @@
+"""``tpq worker --db URL``: a process that runs tpq's jobs from a PostgreSQL database.
+
+    tpq worker --db postgresql+psycopg://tpq@dbhost/tpq          # one per core, any machine
+
+Start as many as there are cores, on any machine that reaches the database; each runs one job
+at a time (they are CPU-bound). Today's jobs: the runs of ``tpq experiment --db URL``. A stop
+(SIGINT, SIGTERM) lets the running job finish; a worker that dies (SIGKILL, a lost machine) is
+noticed ``--stalled-after`` seconds after its last heartbeat, and another worker redoes its job.
+The URL may also come from ``TPQ_DATABASE_URL``. See docs/deploy.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+
+__all__ = ["register", "run"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from app.jobs import EXPERIMENTS_QUEUE, STALLED_AFTER_S
+
+    p = subparsers.add_parser("worker", help="run jobs from a PostgreSQL database",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--db", metavar="URL", default=None,
+                   help="PostgreSQL URL, postgresql+psycopg://... (default: $TPQ_DATABASE_URL)")
+    p.add_argument("--queues", default=EXPERIMENTS_QUEUE,
+                   help="comma-separated queues to take jobs from (default: %(default)s)")
+    p.add_argument("--stalled-after", type=float, default=STALLED_AFTER_S, metavar="S",
+                   help="seconds without a heartbeat after which a worker's job is redone "
+                        "(default: %(default)s)")
+    p.add_argument("--log-level", default="info", choices=("error", "warning", "info", "debug"))
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from app.jobs import EXPERIMENTS_QUEUE, conninfo, run_worker
+
+    url = args.db or os.environ.get("TPQ_DATABASE_URL")
+    if not url:
+        raise ValueError("--db URL (or TPQ_DATABASE_URL) is required: the PostgreSQL database "
+                         "holding the jobs")
+    conninfo(url)  # not PostgreSQL: an error naming the URL
+    queues = [q.strip() for q in args.queues.split(",") if q.strip()]
+    known = (EXPERIMENTS_QUEUE,)
+    bad = [q for q in queues if q not in known]
+    if bad or not queues:
+        raise ValueError(f"unknown queue {bad[0] if bad else args.queues!r}; known: "
+                         f"{', '.join(known)}")
+    if not args.stalled_after > 0:
+        raise ValueError(f"--stalled-after must be > 0 seconds, got {args.stalled_after}")
+    logging.basicConfig(level=args.log_level.upper(),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    run_worker(url, queues, args.stalled_after)
+    return 0

@@ -1,0 +1,205 @@
+"""Work fanned out to ``tpq worker`` processes on any machine, as durable jobs in PostgreSQL.
+
+The engine is procrastinate (https://procrastinate.readthedocs.io), a job queue that lives in
+PostgreSQL itself: the database tpq already needs for several machines is also the queue, so a
+deployment has no broker to run, and a job is a row that survives any process. ``docs/deploy.md``
+says why it was chosen over Celery, Dramatiq, Ray and Dask, and what it guarantees.
+
+What runs here today: the runs of an experiment sweep (``tpq experiment --db URL``), one job per
+(domain, selector, run), queue ``experiments``. A job's result is a row of ``sweep_runs`` written
+by the worker (procrastinate stores no results); writing it twice is harmless, so a job redone
+after its worker died cannot duplicate a run.
+
+Crashes: a worker sends a heartbeat every ``stalled_after / 3`` seconds; every worker also looks,
+every ``stalled_after / 2`` seconds, for jobs held by workers whose heartbeat is older than
+``stalled_after`` (SIGKILLed, lost machine) and puts them back in the queue
+(``JobManager.get_stalled_jobs`` / ``retry_job``, procrastinate's own recovery API), so another
+worker redoes them.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import json
+import logging
+import os
+import socket
+import time
+from collections.abc import Iterable
+
+import procrastinate
+from procrastinate.exceptions import AlreadyEnqueued
+from sqlalchemy import text
+from sqlalchemy.engine import make_url
+from sqlalchemy.orm import Session
+
+from db import crud
+from db.engine import make_engine
+from db.migrate import upgrade
+
+__all__ = [
+    "EXPERIMENTS_QUEUE",
+    "EXPERIMENT_RUN_TASK",
+    "STALLED_AFTER_S",
+    "conninfo",
+    "job_app",
+    "prepare_database",
+    "sweep_id",
+    "run_key",
+    "defer_runs",
+    "failed_runs",
+    "run_worker",
+]
+
+log = logging.getLogger("tpq.jobs")
+
+EXPERIMENTS_QUEUE = "experiments"
+#: a worker silent for this long is taken for dead and its jobs are redone elsewhere
+STALLED_AFTER_S = 30.0
+#: the name of the task of one experiment run in procrastinate's jobs table
+EXPERIMENT_RUN_TASK = "tpq.experiment_run"
+_SCHEMA_LOCK = 0x7470_7173  # "tpqs": serialises the schema's creation between processes
+
+
+def conninfo(db_url: str) -> str:
+    """The libpq connection string of a SQLAlchemy PostgreSQL URL
+    (``postgresql+psycopg://user@host/db`` -> ``postgresql://user@host/db``)."""
+    url = make_url(db_url)
+    if url.get_backend_name() != "postgresql":
+        raise ValueError(f"workers need a PostgreSQL database (postgresql+psycopg://...), "
+                         f"got {url.render_as_string(hide_password=True)!r}")
+    return url.set(drivername="postgresql").render_as_string(hide_password=False)
+
+
+def job_app(db_url: str) -> procrastinate.App:
+    """A procrastinate app on the database at ``db_url`` with tpq's tasks (not yet opened)."""
+    app = procrastinate.App(connector=procrastinate.PsycopgConnector(conninfo=conninfo(db_url)))
+    app.task(name=EXPERIMENT_RUN_TASK, queue=EXPERIMENTS_QUEUE, pass_context=True)(experiment_run)
+    return app
+
+
+def prepare_database(db_url: str) -> None:
+    """Bring tpq's tables to the newest migration and create procrastinate's schema once, under
+    an advisory lock: workers and drivers starting together would otherwise race to create the
+    same tables."""
+    engine = make_engine(db_url)
+    try:
+        with engine.connect() as lock:
+            lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _SCHEMA_LOCK})
+            lock.commit()
+            try:
+                upgrade(engine)
+                with engine.connect() as conn:
+                    exists = conn.scalar(text("SELECT to_regclass('procrastinate_jobs')"))
+                if exists is None:
+                    app = job_app(db_url)
+                    with app.open():
+                        app.schema_manager.apply_schema()
+            finally:
+                lock.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _SCHEMA_LOCK})
+                lock.commit()
+    finally:
+        engine.dispose()
+
+
+def sweep_id(spec: dict) -> str:
+    """The name of a sweep: a digest of its ``experiment.json`` (``ExperimentSpec.to_dict()``),
+    so the same experiment asked again finds its finished runs."""
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:32]
+
+
+def run_key(sweep: str, domain: str, selector: str, run: int) -> str:
+    """The job's lock and queueing lock: one job per run may wait, and one may run."""
+    return f"sweep:{sweep}:{domain}:{selector}:{run}"
+
+
+def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, domain: str,
+                   selector: str, run: int) -> None:
+    """The task of one run of an experiment sweep (:data:`EXPERIMENT_RUN_TASK`); its curve
+    goes to ``sweep_runs``."""
+    from app.experiment import ExperimentSpec, run_task  # the worker's import, not the app's
+
+    t0 = time.perf_counter()
+    curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
+    engine = make_engine(context.additional_context["db_url"])
+    try:
+        with Session(engine) as db, db.begin():
+            added = crud.add_sweep_run(db, sweep, domain, selector, run,
+                                       [[n, r] for n, r in curve], _worker_name(),
+                                       time.perf_counter() - t0)
+    finally:
+        engine.dispose()
+    log.info("%s %s run %d of sweep %s: %s", domain, selector, run, sweep,
+             "recorded" if added else "already recorded")
+
+
+def defer_runs(app: procrastinate.App, sweep: str, spec: dict,
+               runs: Iterable[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
+    """Queue a job for each run ``(domain, selector, run)`` that has none waiting or running;
+    returns the runs queued now. ``app`` must be open (``app.open()``)."""
+    task = app.tasks[EXPERIMENT_RUN_TASK]
+    queued = []
+    for domain, selector, run in runs:
+        key = run_key(sweep, domain, selector, run)
+        if any(j.status in ("todo", "doing") for j in app.job_manager.list_jobs(lock=key)):
+            continue
+        try:
+            task.configure(lock=key, queueing_lock=key).defer(
+                sweep=sweep, spec=spec, domain=domain, selector=selector, run=run)
+        except AlreadyEnqueued:  # another driver of the same sweep queued it meanwhile
+            continue
+        queued.append((domain, selector, run))
+    return queued
+
+
+def failed_runs(app: procrastinate.App, sweep: str,
+                runs: Iterable[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
+    """The runs whose newest job ended in failure (the task raised on its worker)."""
+    out = []
+    for domain, selector, run in runs:
+        jobs = app.job_manager.list_jobs(lock=run_key(sweep, domain, selector, run))
+        if jobs and max(jobs, key=lambda j: j.id or 0).status in ("failed", "aborted"):
+            out.append((domain, selector, run))
+    return out
+
+
+def _worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+async def _redo_stalled(app: procrastinate.App, stalled_after: float) -> None:
+    """Put the jobs of workers silent for ``stalled_after`` seconds back in the queue."""
+    while True:
+        await asyncio.sleep(stalled_after / 2)
+        try:
+            for job in await app.job_manager.get_stalled_jobs(
+                    seconds_since_heartbeat=stalled_after):
+                log.warning("job %s (%s) was held by a silent worker; queued again",
+                            job.id, job.task_name)
+                await app.job_manager.retry_job(job)
+        except Exception:  # a lost connection: try again next round
+            log.exception("looking for stalled jobs failed")
+
+
+def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S) -> None:
+    """Run one worker until SIGINT/SIGTERM (which let the running job finish): one job at a
+    time, as tpq's jobs are CPU-bound; start one worker per core."""
+    if stalled_after <= 0:
+        raise ValueError(f"stalled_after must be > 0 seconds, got {stalled_after}")
+    prepare_database(db_url)
+    app = job_app(db_url)
+
+    async def work() -> None:
+        async with app.open_async():
+            redo = asyncio.create_task(_redo_stalled(app, stalled_after))
+            try:
+                await app.run_worker_async(
+                    queues=queues, name=_worker_name(), concurrency=1,
+                    additional_context={"db_url": db_url},
+                    update_heartbeat_interval=stalled_after / 3,
+                    stalled_worker_timeout=stalled_after)
+            finally:
+                redo.cancel()
+
+    asyncio.run(work())
