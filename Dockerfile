@@ -20,8 +20,9 @@ COPY core ./core
 COPY db ./db
 COPY static ./static
 
-# editable: the app finds static/ and db/migrations/ beside its sources in /app
-RUN pip install --no-cache-dir -e . \
+# editable: the app finds static/ and db/migrations/ beside its sources in /app; [postgres]: the
+# PostgreSQL driver and the job queue of `tpq worker` (docker-compose.yml)
+RUN pip install --no-cache-dir -e '.[postgres]' \
     && groupadd --system --gid 10001 tpq \
     && useradd --system --uid 10001 --gid tpq --home-dir /app --shell /usr/sbin/nologin tpq \
     && mkdir -p /data \

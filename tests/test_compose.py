@@ -1,0 +1,74 @@
+"""docker-compose.yml without a Docker engine: every command it runs parses with tpq's own CLI,
+every TPQ_ variable it sets is one tpq reads, the services wire together (the database URL's
+host is the database service, which is healthy before the others start), and the image it
+builds installs the PostgreSQL driver and the job queue."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import pytest
+import yaml
+
+from app.cli import build_parser
+from app.settings import DEFAULT_PORT
+
+ROOT = Path(__file__).resolve().parents[1]
+COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
+SERVICES = COMPOSE["services"]
+#: every TPQ_ variable the code reads
+READ_BY_TPQ = set(re.findall(r"TPQ_[A-Z_]+", "".join(
+    p.read_text() for p in (ROOT / "app").rglob("*.py"))))
+
+
+def _tpq_services() -> list[str]:
+    return [name for name, s in SERVICES.items() if s.get("build") == "."]
+
+
+def test_the_services_are_the_database_the_web_app_and_workers():
+    assert set(SERVICES) == {"db", "web", "worker"}
+    assert SERVICES["db"]["image"].startswith("postgres:")
+    assert sorted(_tpq_services()) == ["web", "worker"]
+    assert SERVICES["worker"]["deploy"]["replicas"] >= 2
+
+
+@pytest.mark.parametrize("service", ["web", "worker"])
+def test_each_command_is_one_the_tpq_cli_accepts(service):
+    command = SERVICES[service]["command"]
+    assert command[0] == "tpq"
+    args = build_parser().parse_args(command[1:])
+    assert args.command == {"web": "serve", "worker": "worker"}[service]
+
+
+@pytest.mark.parametrize("service", ["web", "worker"])
+def test_every_variable_set_is_read_and_the_database_is_the_db_service(service):
+    env = SERVICES[service]["environment"]
+    assert set(env) <= READ_BY_TPQ, set(env) - READ_BY_TPQ
+    url = env["TPQ_DATABASE_URL"]
+    assert url.startswith("postgresql+psycopg://") and "@db/" in url
+    assert SERVICES[service]["depends_on"]["db"]["condition"] == "service_healthy"
+    assert "pg_isready" in " ".join(SERVICES["db"]["healthcheck"]["test"])
+
+
+def test_the_web_port_is_the_default_port_published_on_loopback_only():
+    args = build_parser().parse_args(SERVICES["web"]["command"][1:])
+    assert args.port == DEFAULT_PORT
+    assert SERVICES["web"]["ports"] == [f"127.0.0.1:{DEFAULT_PORT}:{DEFAULT_PORT}"]
+
+
+def test_secrets_come_from_the_environment_and_are_required():
+    text = (ROOT / "docker-compose.yml").read_text()
+    for name in ("TPQ_DB_PASSWORD", "TPQ_ADMIN_TOKEN"):
+        assert f"${{{name}:?" in text  # compose refuses to start without it
+    assert "POSTGRES_PASSWORD: ${TPQ_DB_PASSWORD:?" in text
+
+
+def test_the_image_installs_the_postgres_extra_the_workers_need():
+    import tomllib
+
+    extras = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]["postgres"]
+    assert any(e.startswith("psycopg") for e in extras)
+    assert any(e.startswith("procrastinate") for e in extras)
+    assert "pip install --no-cache-dir -e '.[postgres]'" in (ROOT / "Dockerfile").read_text()
