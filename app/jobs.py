@@ -155,11 +155,16 @@ def defer_runs(app: procrastinate.App, sweep: str, spec: dict,
 
 def failed_runs(app: procrastinate.App, sweep: str,
                 runs: Iterable[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
-    """The runs whose newest job ended in failure (the task raised on its worker)."""
+    """The runs whose newest job ended in failure (the task raised on its worker), from one
+    listing of the jobs."""
+    newest: dict[str, procrastinate.jobs.Job] = {}
+    for job in app.job_manager.list_jobs(task=EXPERIMENT_RUN_TASK):
+        if job.lock and (job.lock not in newest or (job.id or 0) > (newest[job.lock].id or 0)):
+            newest[job.lock] = job
     out = []
     for domain, selector, run in runs:
-        jobs = app.job_manager.list_jobs(lock=run_key(sweep, domain, selector, run))
-        if jobs and max(jobs, key=lambda j: j.id or 0).status in ("failed", "aborted"):
+        job = newest.get(run_key(sweep, domain, selector, run))
+        if job is not None and job.status in ("failed", "aborted"):
             out.append((domain, selector, run))
     return out
 

@@ -112,12 +112,19 @@ class LearnerConfig:
             base = dict(n_chains=8, n_references=4, n_rollouts_per_reference=2,
                         n_leapfrog=6, ebc_samples=16, ebc_rollouts=2, qbd_rollouts=4,
                         expert_rollouts=16, eval_episodes=8, reweight_rollouts=2)
+        if domain.vectorised:
+            # the SMC engine wherever rollouts are cheap: on Mountain Car, Cart-Pole and Acrobot
+            # better than HMC in AUC and at 50 queries (20 runs each, docs/results.md) and 2-6x
+            # faster per resample; the paper's HMC stays one --set smc=false away
+            base |= dict(smc=True)
         if domain.K >= 100:
-            # long queries (docs/learner.md, "Long horizons"): the SMC engine, the prior on
-            # scaled features, a tempered probit with a lapse; chosen by measurement
-            base |= dict(smc=True, feature_scaling=True, noise_scale=5.0, lapse=0.05,
-                         n_particles=32, smc_rollouts=4, smc_moves=3, mode_search=True,
-                         select_from_search=True)
+            # long queries (docs/learner.md, "Long horizons"): the mode search (whose elites
+            # pose the queries), the prior on scaled features, a tempered probit with a lapse,
+            # more rollouts per particle; chosen by measurement. (The search did not help on
+            # the small domains: AUC 0.78/0.73/0.86 with it, 0.81/0.75/0.88 without.)
+            base |= dict(mode_search=True, select_from_search=True, feature_scaling=True,
+                         noise_scale=5.0, lapse=0.05, n_particles=32, smc_rollouts=4,
+                         smc_moves=3)
         base.update(overrides)
         return cls(**base)
 
@@ -234,7 +241,7 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
                               "the query starts (false: the paper's raw features)"),
     "smc": (0, 1, "sequential Monte Carlo with fresh rollouts (false: HMC on the "
                   "importance-sampling surrogate, the paper's)"),
-    "n_particles": (2, 1024, "SMC particles"),
+    "n_particles": (3, 1024, "SMC particles (a differential-evolution move needs two others)"),
     "smc_moves": (0, 100, "SMC rejuvenating moves per answer"),
     "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "

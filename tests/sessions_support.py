@@ -24,6 +24,7 @@ TINY: dict[str, Any] = dict(
     n_chains=2, n_warmup=2, n_samples=3, n_warmup_first=3, n_leapfrog=2, n_references=2,
     n_rollouts_per_reference=2, n_candidates=3, qbd_rollouts=2, ebc_samples=3, ebc_rollouts=2,
     expert_rollouts=4, eval_episodes=2,
+    n_particles=4, smc_moves=1, mode_candidates=6, mode_elites=3, mode_iterations=1,
 )
 DEADLINE = 60.0
 

@@ -202,7 +202,7 @@ def test_bicycle_defaults_fit_the_step_budget_to_173_queries():
         ({"settings": {"n_chains": 0}}, "n_chains"),
         ({"settings": {"sigma_r": float("inf")}}, "finite"),
         # each count is allowed, but together they would not fit in memory
-        ({"settings": TINY | {"n_chains": 64, "n_references": 64,
+        ({"settings": TINY | {"smc": False, "n_chains": 64, "n_references": 64,
                               "n_rollouts_per_reference": 64}}, "the sampler's kernel"),
         # every setting has a range a person would need (issue 13: these stalled the learner)
         ({"settings": TINY | {"n_leapfrog": 1_000_000}}, "'n_leapfrog' must lie in [1, 100]"),
@@ -210,8 +210,10 @@ def test_bicycle_defaults_fit_the_step_budget_to_173_queries():
          "'n_warmup_first' must lie in [1, 1000]"),
         ({"settings": TINY | {"expert_rollouts": 1_000_000}, "domain": "bicycle"},
          "'expert_rollouts' must lie in [1, 4096]"),
+        # two particles passed and then crashed the first move (it needs two others)
+        ({"settings": TINY | {"n_particles": 2}}, "'n_particles' must lie in [3, 1024]"),
         # each within its range, but together more work per step than one session may ask for
-        ({"settings": {"n_chains": 64, "n_leapfrog": 100, "n_references": 16}},
+        ({"settings": {"smc": False, "n_chains": 64, "n_leapfrog": 100, "n_references": 16}},
          "one resample 5.3e+10 policy evaluations, more than the 5e+10"),
         ({"settings": {"smc": False, "n_leapfrog": 100}, "domain": "bicycle",
           "max_queries": 100}, "lower n_leapfrog=100 or max_queries=100"),
@@ -282,7 +284,9 @@ def test_export_holds_queries_answers_and_snapshots(c):
     assert [s["n_answers"] for s in e["snapshots"]] == [0, 1, 2]
     assert all(s["posterior"] is None for s in e["snapshots"])
     full = c.get(f"{API}/{sid}/export?posterior=true", headers=h).json()
-    assert np.asarray(full["snapshots"][2]["posterior"]["samples"]).shape[0] == TINY["n_chains"] * TINY["n_samples"]
+    # Mountain Car's default engine is SMC: the posterior is the particles
+    post = full["snapshots"][2]["posterior"]
+    assert np.asarray(post["samples"]).shape[0] == TINY["n_particles"]
 
 
 def test_automated_session_runs_to_completion_on_the_server(c):

@@ -170,12 +170,17 @@ def test_the_learner_noise_scale_tempers_the_learner_but_not_the_automated_exper
         assert a.answer(q, np.random.default_rng(i)) == b.answer(q, np.random.default_rng(i))
 
 
-def test_bicycle_defaults_use_the_long_horizon_learner_and_the_others_the_papers():
+def test_defaults_one_engine_where_rollouts_are_cheap_and_the_long_horizon_model_on_bicycle():
     bike = LearnerConfig.for_domain(get_domain("bicycle"))
-    assert bike.smc and bike.feature_scaling and bike.noise_scale > 1 and bike.lapse > 0
+    assert bike.smc and bike.mode_search and bike.select_from_search
+    assert bike.feature_scaling and bike.noise_scale > 1 and bike.lapse > 0
     for name in ("mountain_car", "cart_pole", "acrobot"):
         c = LearnerConfig.for_domain(get_domain(name))
-        assert not c.smc and not c.feature_scaling and c.noise_scale == 1 and c.lapse == 0
+        assert c.smc and not c.mode_search  # the engine measured better; the search did not help
+        assert not c.feature_scaling and c.noise_scale == 1 and c.lapse == 0  # the paper's model
+        assert not LearnerConfig.for_domain(get_domain(name), smc=False).smc
+    for name in ("cart_pole_pymunk", "acrobot_pymunk"):  # rollouts ~70x dearer: HMC
+        assert not LearnerConfig.for_domain(get_domain(name)).smc
     # the paper's configuration is one set of overrides away
     paper = LearnerConfig.for_domain(get_domain("bicycle"), smc=False, feature_scaling=False,
                                      noise_scale=1.0, lapse=0.0)

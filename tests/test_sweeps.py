@@ -59,6 +59,11 @@ def test_a_sweep_on_two_workers_writes_the_rows_of_the_local_run(postgres, tmp_p
     workers = [_worker(url, tmp_path / f"w{i}.log") for i in range(2)]
     try:
         fanned = run_experiment(tmp_path / "fanned", spec, progress=False, db=url, poll_s=0.2)
+        # a run whose task raises on its worker is an error naming the run, not a wait forever
+        broken = ExperimentSpec(("mountain_car",), ("random",), 2, 1, 0, settings={"bogus": 1})
+        with pytest.raises(RuntimeError, match="run 0 of random on mountain_car failed on its "
+                                               "worker"):
+            run_experiment(tmp_path / "broken", broken, progress=False, db=url, poll_s=0.2)
     finally:
         _stop(workers)
     assert fanned.read_text() == local.read_text()

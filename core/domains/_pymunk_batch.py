@@ -31,6 +31,7 @@ import threading
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
+from typing import ClassVar
 
 import numpy as np
 import pymunk
@@ -223,6 +224,8 @@ class PooledSpaces:
 
     substeps: int
     iterations: int
+    #: pymunk steps the systems one space at a time (see ``Domain.vectorised``)
+    vectorised: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         if self.substeps < 1 or self.iterations < 1:

@@ -39,6 +39,11 @@ class Domain(ABC):
     T: ClassVar[int]
     #: seconds of simulated time per step (used for real-time replay)
     dt: ClassVar[float]
+    #: steps a whole batch with array operations. False for a domain that steps its systems one
+    #: by one (the pymunk domains, 65-70x slower per state-step, ``bench/results/rollouts.json``):
+    #: the learner's defaults then keep HMC, whose likelihood reuses a few reference rollouts,
+    #: where the SMC engine rolls out every candidate afresh (``LearnerConfig.for_domain``)
+    vectorised: ClassVar[bool] = True
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
