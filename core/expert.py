@@ -8,6 +8,13 @@ Presets after B-Pref (Lee et al. 2021), with d standing in for B-Pref's segment 
 - ``"equal"``: noiseless, but "equal" when |f*| < 0.1 σ_r (the runs are about as close);
 - ``"skip"``: noiseless, but "skip" when both runs are far from the target's behaviour
   (min(d_A, d_B) above the 90th percentile of what two runs of θ* itself differ by).
+
+and a judge that ignores θ*, as a person who prefers what looks better:
+
+- ``"reward"``: the run with the higher task reward over the query's K steps
+  (:func:`core.rollout.trajectory_returns`; B-Pref's oracle), "equal" when both earn the same.
+  The learner still models answers as comparisons with a target policy's runs, so this is a
+  misspecified expert.
 """
 
 from __future__ import annotations
@@ -19,11 +26,11 @@ import numpy as np
 from core.domains.base import Domain
 from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
 from core.model import LearnerConfig, Query
-from core.rollout import rollout
+from core.rollout import rollout, trajectory_returns
 
 __all__ = ["NOISE_PRESETS", "AutomatedExpert"]
 
-NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip")
+NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip", "reward")
 
 
 @dataclass(frozen=True)
@@ -52,6 +59,9 @@ class AutomatedExpert:
 
     def answer(self, query: Query, rng: np.random.Generator) -> str:
         """One of "A", "B", "equal", "skip"."""
+        if self.noise == "reward":
+            r_a, r_b = trajectory_returns(self.domain, query.states, query.actions)
+            return "A" if r_a > r_b else "B" if r_b > r_a else "equal"
         d_a, d_b = self.distances(query, rng)
         f_star = d_b - d_a
         if self.noise == "probit":

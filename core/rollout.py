@@ -18,7 +18,7 @@ import numpy as np
 from core.domains.base import Domain, check_states
 from core.policy import check_theta, sample_actions, softmax
 
-__all__ = ["Rollouts", "rollout", "episode_returns"]
+__all__ = ["Rollouts", "rollout", "episode_returns", "trajectory_returns"]
 
 #: float64 items (256 KiB) per block of the score's product buffer: fits in L2
 _CHUNK_ITEMS = 32768
@@ -269,3 +269,23 @@ def episode_returns(
             s = run.freeze(~live, s_next, s)
         live &= ~domain.terminal(s)
     return total.reshape(P, n_episodes)
+
+
+def trajectory_returns(domain: Domain, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Undiscounted return of stored trajectories, with :func:`episode_returns`' accounting: a
+    step from a live state earns ``domain.reward(s_k, s_{k+1})``, a step spent absorbed (action
+    ``-1``) earns ``domain.terminal_reward(s_k)``.
+
+    ``states (..., K+1, S)``, ``actions (..., K)`` -> ``(...)`` float64.
+    """
+    states = np.asarray(states, dtype=np.float64)
+    actions = np.asarray(actions)
+    K, S = actions.shape[-1], states.shape[-1]
+    if states.shape[:-2] != actions.shape[:-1] or states.shape[-2] != K + 1:
+        raise ValueError(f"states (..., K+1, S) and actions (..., K) disagree: {states.shape}, "
+                         f"{actions.shape}")
+    s = states[..., :-1, :].reshape(-1, S)
+    s_next = states[..., 1:, :].reshape(-1, S)
+    live = actions.reshape(-1) >= 0
+    r = np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
+    return r.reshape(actions.shape).sum(axis=-1)

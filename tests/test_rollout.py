@@ -11,7 +11,7 @@ import pytest
 
 from core.domains import PAPER_DOMAINS, get_domain
 from core.policy import probs, score
-from core.rollout import Rollouts, episode_returns, rollout
+from core.rollout import Rollouts, episode_returns, rollout, trajectory_returns
 
 
 @pytest.fixture(scope="module")
@@ -236,3 +236,28 @@ def test_episode_returns_bad_input(mc) -> None:
         episode_returns(mc, mc.target_theta, 3, rng, horizon=0)
     with pytest.raises(ValueError, match="thetas"):
         episode_returns(mc, np.zeros((8, 2)), 3, rng)
+
+
+@pytest.mark.parametrize("name", ["cart_pole", "acrobot", "bicycle"])
+def test_trajectory_returns_of_stored_rollouts_are_their_episode_returns(name: str) -> None:
+    # the same episodes replayed by rollout (see the test above) and scored afterwards: the
+    # accounting of falls (a penalty, then terminal_reward per absorbed step) must agree
+    dom = get_domain(name)
+    thetas = np.stack([dom.target_theta, np.zeros(dom.theta_shape)])
+    H, n = min(dom.K, 200), 16
+    ret = episode_returns(dom, thetas, n, np.random.default_rng(12), horizon=H)
+    rng = np.random.default_rng(12)
+    starts = dom.sample_start(2 * n, rng).reshape(2, n, dom.state_dim)
+    r = rollout(dom, thetas, starts, 1, H, rng)
+    got = trajectory_returns(dom, r.states[:, :, 0], r.actions[:, :, 0])
+    np.testing.assert_allclose(got, ret, rtol=1e-12, atol=1e-9)
+    # step by step, by hand, for one trajectory that ends absorbed, if there is one
+    fell = np.argwhere(~r.alive[:, :, 0].all(axis=-1))
+    if len(fell):
+        p, q = fell[0]
+        s, a = r.states[p, q, 0], r.actions[p, q, 0]
+        total = sum(float(dom.reward(s[k : k + 1], s[k + 1 : k + 2])[0]) if a[k] >= 0
+                    else float(dom.terminal_reward(s[k : k + 1])[0]) for k in range(H))
+        assert got[p, q] == pytest.approx(total)
+    with pytest.raises(ValueError, match="disagree"):
+        trajectory_returns(dom, r.states[:, :, 0, :-1], r.actions[:, :, 0])

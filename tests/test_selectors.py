@@ -116,6 +116,32 @@ def test_expert_prefers_the_target_run():
     assert AutomatedExpert(dom, cfg, noise="equal").answer(equal, rng) == "equal"
 
 
+def test_the_reward_judge_prefers_the_run_that_earns_more_over_the_query():
+    """The `reward` preset ignores θ*: on Cart-Pole it prefers the run that keeps the pole
+    nearer upright and centred (each step costs the squared angle and position, a fallen step
+    the most), whichever policy drove it."""
+    from core.rollout import rollout, trajectory_returns
+
+    dom = get_domain("cart_pole")
+    judge = AutomatedExpert(dom, LearnerConfig(), noise="reward")
+    rng = np.random.default_rng(9)
+    starts = dom.sample_query_start(20, rng)
+    thetas = np.stack([dom.target_theta, np.zeros(dom.theta_shape)])
+    r = rollout(dom, thetas, starts, 1, dom.K, rng)
+    seen = set()
+    for i in range(20):
+        q = Query(starts[i], r.states[:, i, 0], r.actions[:, i, 0], thetas)
+        r_a, r_b = trajectory_returns(dom, q.states, q.actions)
+        want = "A" if r_a > r_b else "B" if r_b > r_a else "equal"
+        assert judge.answer(q, np.random.default_rng(i)) == want
+        seen.add(want)
+        swapped = Query(starts[i], q.states[::-1], q.actions[::-1], thetas[::-1])
+        assert judge.answer(swapped, rng) == {"A": "B", "B": "A", "equal": "equal"}[want]
+    assert "A" in seen  # the target's run earned more at least once
+    same = Query(starts[0], r.states[[0, 0], 0, 0], r.actions[[0, 0], 0, 0], thetas[[0, 0]])
+    assert judge.answer(same, rng) == "equal"
+
+
 def test_unknown_expert_noise_refused():
     with pytest.raises(ValueError, match="unknown expert noise 'loud'"):
         AutomatedExpert(get_domain("mountain_car"), LearnerConfig(), noise="loud")

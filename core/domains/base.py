@@ -96,7 +96,8 @@ class Domain(ABC):
     def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         """Reward of a step from live ``states (n, S)`` to ``next_states (n, S)`` -> ``(n,)``.
 
-        Used ONLY for evaluation, never shown to the learner.
+        Used for evaluation and by the automated expert's ``reward`` judge; never shown to
+        the learner.
         """
 
     def terminal_reward(self, states: np.ndarray) -> np.ndarray:
