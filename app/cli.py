@@ -39,12 +39,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from app.commands._args import CommandFailed
+
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ValueError as exc:  # bad values found after parsing: name them, exit 2 like argparse
         parser.exit(2, f"tpq {args.command}: error: {exc}\n")
+    except CommandFailed as exc:  # the work itself failed (not the arguments): exit 1
+        parser.exit(1, f"tpq {args.command}: error: {exc}\n")
+
 
 
 if __name__ == "__main__":

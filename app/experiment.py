@@ -38,7 +38,7 @@ from core.rollout import episode_returns
 from core.seeding import session_rng
 
 __all__ = ["ExperimentSpec", "run_task", "run_experiment", "eval_points", "task_path", "task_csv",
-           "CSV_HEADER"]
+           "CSV_HEADER", "SweepFailed"]
 
 CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
@@ -208,6 +208,10 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     return out / "curves.csv"
 
 
+class SweepFailed(RuntimeError):
+    """A run of a sweep fanned out to workers ended without success."""
+
+
 def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str, str, int]],
                          finish, poll_s: float) -> None:
     """Queue a job per missing run (unless one waits or runs already: a resumed or parallel
@@ -228,7 +232,9 @@ def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str
     waiting = set(todo)
     try:
         with app.open():
-            job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting))
+            with Session(read_only(engine)) as session:
+                recorded = crud.sweep_runs(session, sweep)
+            job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting), recorded)
             while waiting:
                 with Session(read_only(engine)) as session:
                     done = crud.sweep_runs(session, sweep)
@@ -238,7 +244,7 @@ def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str
                 failed = job_queue.failed_runs(app, sweep, sorted(waiting))
                 if failed:
                     d, s, r = failed[0]
-                    raise RuntimeError(
+                    raise SweepFailed(
                         f"run {r} of {s} on {d} failed on its worker (sweep {sweep}; the "
                         f"worker's log has the traceback); {len(failed)} run(s) failed")
                 if waiting:

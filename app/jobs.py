@@ -10,11 +10,13 @@ What runs here today: the runs of an experiment sweep (``tpq experiment --db URL
 by the worker (procrastinate stores no results); writing it twice is harmless, so a job redone
 after its worker died cannot duplicate a run.
 
-Crashes: a worker sends a heartbeat every ``stalled_after / 3`` seconds; every worker also looks,
-every ``stalled_after / 2`` seconds, for jobs held by workers whose heartbeat is older than
-``stalled_after`` (SIGKILLed, lost machine) and puts them back in the queue
-(``JobManager.get_stalled_jobs`` / ``retry_job``, procrastinate's own recovery API), so another
-worker redoes them.
+Crashes: a worker's heartbeat is refreshed every ``stalled_after / 3`` seconds (by procrastinate,
+and by a thread of the running job, so that a stop, which ends procrastinate's heartbeat first,
+does not make the job look abandoned); every worker also looks, every ``stalled_after / 2``
+seconds, for jobs held by workers whose heartbeat is older than ``stalled_after`` (SIGKILLed,
+lost machine) and puts them back in the queue (``JobManager.get_stalled_jobs`` /
+``retry_job``, procrastinate's own recovery API), so another worker redoes them; a job that
+has taken down :data:`MAX_ATTEMPTS` workers is failed instead.
 """
 
 from __future__ import annotations
@@ -25,13 +27,17 @@ import json
 import logging
 import os
 import socket
+import threading
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 
 import procrastinate
+import procrastinate.jobs
 from procrastinate.exceptions import AlreadyEnqueued
-from sqlalchemy import text
+from sqlalchemy import Engine, text
 from sqlalchemy.engine import make_url
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from db import crud
@@ -42,6 +48,7 @@ __all__ = [
     "EXPERIMENTS_QUEUE",
     "EXPERIMENT_RUN_TASK",
     "STALLED_AFTER_S",
+    "MAX_ATTEMPTS",
     "conninfo",
     "job_app",
     "prepare_database",
@@ -57,9 +64,12 @@ log = logging.getLogger("tpq.jobs")
 EXPERIMENTS_QUEUE = "experiments"
 #: a worker silent for this long is taken for dead and its jobs are redone elsewhere
 STALLED_AFTER_S = 30.0
+#: a job is tried on at most this many workers that die under it, then failed
+MAX_ATTEMPTS = 3
+_UNSUCCESSFUL = ("failed", "aborted", "cancelled")
 #: the name of the task of one experiment run in procrastinate's jobs table
 EXPERIMENT_RUN_TASK = "tpq.experiment_run"
-_SCHEMA_LOCK = 0x7470_7173  # "tpqs": serialises the schema's creation between processes
+_SCHEMA_LOCK = 0x7470_7173  # "tpqs": serialises procrastinate's schema's creation
 
 
 def conninfo(db_url: str) -> str:
@@ -80,16 +90,16 @@ def job_app(db_url: str) -> procrastinate.App:
 
 
 def prepare_database(db_url: str) -> None:
-    """Bring tpq's tables to the newest migration and create procrastinate's schema once, under
-    an advisory lock: workers and drivers starting together would otherwise race to create the
-    same tables."""
+    """Bring tpq's tables to the newest migration (:func:`db.migrate.upgrade`, which locks)
+    and create procrastinate's schema once, under an advisory lock of its own: workers and
+    drivers starting together would otherwise race to create the same tables."""
     engine = make_engine(db_url)
     try:
+        upgrade(engine)
         with engine.connect() as lock:
             lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _SCHEMA_LOCK})
             lock.commit()
             try:
-                upgrade(engine)
                 with engine.connect() as conn:
                     exists = conn.scalar(text("SELECT to_regclass('procrastinate_jobs')"))
                 if exists is None:
@@ -117,30 +127,73 @@ def run_key(sweep: str, domain: str, selector: str, run: int) -> str:
 def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, domain: str,
                    selector: str, run: int) -> None:
     """The task of one run of an experiment sweep (:data:`EXPERIMENT_RUN_TASK`); its curve
-    goes to ``sweep_runs``."""
+    goes to ``sweep_runs``. A run already recorded (a job redone after its worker wrote the
+    row, or queued twice by two drivers) is not computed again."""
     from app.experiment import ExperimentSpec, run_task  # the worker's import, not the app's
 
-    t0 = time.perf_counter()
-    curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
     engine = make_engine(context.additional_context["db_url"])
     try:
-        with Session(engine) as db, db.begin():
-            added = crud.add_sweep_run(db, sweep, domain, selector, run,
-                                       [[n, r] for n, r in curve], _worker_name(),
-                                       time.perf_counter() - t0)
+        with Session(engine) as db:
+            if (domain, selector, run) in crud.sweep_runs(db, sweep):
+                log.info("%s %s run %d of sweep %s: already recorded", domain, selector, run,
+                         sweep)
+                return
+        t0 = time.perf_counter()
+        with _heartbeat(engine, context.job.worker_id,
+                        context.additional_context["heartbeat_s"]):
+            curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
+        try:
+            with Session(engine) as db, db.begin():
+                crud.add_sweep_run(db, sweep, domain, selector, run, [[n, r] for n, r in curve],
+                                   _worker_name(), time.perf_counter() - t0)
+        except IntegrityError:  # another worker recorded the same run a moment ago
+            pass
     finally:
         engine.dispose()
-    log.info("%s %s run %d of sweep %s: %s", domain, selector, run, sweep,
-             "recorded" if added else "already recorded")
+    log.info("%s %s run %d of sweep %s: recorded", domain, selector, run, sweep)
+
+
+@contextmanager
+def _heartbeat(engine: Engine, worker_id: int | None, every_s: float) -> Iterator[None]:
+    """Keep the worker's heartbeat fresh from a thread while a job computes. procrastinate's
+    own heartbeat is a task of the worker's event loop, which a stop cancels before it waits
+    for the running job; without this, other workers would take a job that is still running
+    for stalled and run it a second time."""
+    if worker_id is None:
+        yield
+        return
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(every_s):
+            try:
+                with engine.begin() as conn:
+                    conn.execute(text("SELECT procrastinate_update_heartbeat_v1(:w)"),
+                                 {"w": worker_id})
+            except Exception:  # the next beat tries again; a long outage makes the job stall
+                log.exception("heartbeat of worker %s failed", worker_id)
+
+    thread = threading.Thread(target=beat, name="tpq-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
 
 
 def defer_runs(app: procrastinate.App, sweep: str, spec: dict,
-               runs: Iterable[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
-    """Queue a job for each run ``(domain, selector, run)`` that has none waiting or running;
-    returns the runs queued now. ``app`` must be open (``app.open()``)."""
+               runs: Iterable[tuple[str, str, int]],
+               recorded: Iterable[tuple[str, str, int]] = ()) -> list[tuple[str, str, int]]:
+    """Queue a job for each run ``(domain, selector, run)`` that is neither ``recorded`` (in
+    ``sweep_runs``) nor has a job waiting or running; returns the runs queued now. ``app``
+    must be open (``app.open()``)."""
     task = app.tasks[EXPERIMENT_RUN_TASK]
+    done = set(recorded)
     queued = []
     for domain, selector, run in runs:
+        if (domain, selector, run) in done:
+            continue
         key = run_key(sweep, domain, selector, run)
         if any(j.status in ("todo", "doing") for j in app.job_manager.list_jobs(lock=key)):
             continue
@@ -155,17 +208,17 @@ def defer_runs(app: procrastinate.App, sweep: str, spec: dict,
 
 def failed_runs(app: procrastinate.App, sweep: str,
                 runs: Iterable[tuple[str, str, int]]) -> list[tuple[str, str, int]]:
-    """The runs whose newest job ended in failure (the task raised on its worker), from one
-    listing of the jobs."""
-    newest: dict[str, procrastinate.jobs.Job] = {}
-    for job in app.job_manager.list_jobs(task=EXPERIMENT_RUN_TASK):
-        if job.lock and (job.lock not in newest or (job.id or 0) > (newest[job.lock].id or 0)):
-            newest[job.lock] = job
+    """The runs whose newest job ended without success (the task raised on its worker, the
+    run killed :data:`MAX_ATTEMPTS` workers, or someone cancelled it)."""
+    ended = {j.lock for status in _UNSUCCESSFUL
+             for j in app.job_manager.list_jobs(task=EXPERIMENT_RUN_TASK, status=status)}
     out = []
     for domain, selector, run in runs:
-        job = newest.get(run_key(sweep, domain, selector, run))
-        if job is not None and job.status in ("failed", "aborted"):
-            out.append((domain, selector, run))
+        key = run_key(sweep, domain, selector, run)
+        if key in ended:
+            newest = max(app.job_manager.list_jobs(lock=key), key=lambda j: j.id or 0)
+            if newest.status in _UNSUCCESSFUL:  # not queued again since (a resumed sweep)
+                out.append((domain, selector, run))
     return out
 
 
@@ -174,17 +227,34 @@ def _worker_name() -> str:
 
 
 async def _redo_stalled(app: procrastinate.App, stalled_after: float) -> None:
-    """Put the jobs of workers silent for ``stalled_after`` seconds back in the queue."""
+    """Put the jobs of workers silent for ``stalled_after`` seconds back in the queue; a job
+    whose run has taken down :data:`MAX_ATTEMPTS` workers is failed instead (an
+    out-of-memory run would otherwise kill every worker in turn)."""
     while True:
         await asyncio.sleep(stalled_after / 2)
         try:
-            for job in await app.job_manager.get_stalled_jobs(
-                    seconds_since_heartbeat=stalled_after):
-                log.warning("job %s (%s) was held by a silent worker; queued again",
-                            job.id, job.task_name)
-                await app.job_manager.retry_job(job)
+            stalled = await app.job_manager.get_stalled_jobs(
+                seconds_since_heartbeat=stalled_after)
         except Exception:  # a lost connection: try again next round
             log.exception("looking for stalled jobs failed")
+            continue
+        for job in stalled:
+            try:
+                now = await app.job_manager.list_jobs_async(id=job.id)
+                # another worker's round may have requeued it and a third taken it since
+                if not now or now[0].status != "doing" or now[0].worker_id != job.worker_id:
+                    continue
+                if job.attempts + 1 >= MAX_ATTEMPTS:
+                    log.error("job %s (%s) was held by %d workers that all went silent; "
+                              "failed", job.id, job.task_name, job.attempts + 1)
+                    await app.job_manager.finish_job_by_id_async(
+                        job.id, status=procrastinate.jobs.Status.FAILED, delete_job=False)
+                else:
+                    log.warning("job %s (%s) was held by a silent worker; queued again",
+                                job.id, job.task_name)
+                    await app.job_manager.retry_job(job)
+            except Exception:
+                log.exception("requeueing job %s failed", job.id)
 
 
 def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S) -> None:
@@ -201,7 +271,7 @@ def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AF
             try:
                 await app.run_worker_async(
                     queues=queues, name=_worker_name(), concurrency=1,
-                    additional_context={"db_url": db_url},
+                    additional_context={"db_url": db_url, "heartbeat_s": stalled_after / 3},
                     update_heartbeat_interval=stalled_after / 3,
                     stalled_worker_timeout=stalled_after)
             finally:

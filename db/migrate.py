@@ -15,11 +15,13 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import Engine
+from sqlalchemy import Engine, text
 
 __all__ = ["alembic_config", "upgrade", "head_revision", "current_revision"]
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+#: PostgreSQL advisory lock key held while migrating ("tpqm")
+MIGRATION_LOCK = 0x7470_716D
 
 
 def alembic_config(engine: Engine | None = None) -> Config:
@@ -35,8 +37,22 @@ def alembic_config(engine: Engine | None = None) -> Config:
 
 
 def upgrade(engine: Engine, revision: str = "head") -> None:
-    """Migrate the database behind ``engine`` to ``revision`` (default: the newest)."""
-    command.upgrade(alembic_config(engine), revision)
+    """Migrate the database behind ``engine`` to ``revision`` (default: the newest).
+
+    On PostgreSQL under an advisory lock: processes that start together on one database (the
+    web app and its workers) would otherwise race to create the same tables. (SQLite's write
+    lock already serialises them.)"""
+    if engine.dialect.name != "postgresql":
+        command.upgrade(alembic_config(engine), revision)
+        return
+    with engine.connect() as lock:
+        lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": MIGRATION_LOCK})
+        lock.commit()
+        try:
+            command.upgrade(alembic_config(engine), revision)
+        finally:
+            lock.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": MIGRATION_LOCK})
+            lock.commit()
 
 
 def head_revision() -> str:

@@ -25,7 +25,7 @@ from db.engine import make_engine
 from db.models import SweepRunRow
 
 
-def _worker(url: str, log: Path, stalled_after: float = 2.0) -> subprocess.Popen[bytes]:
+def _worker(url: str, log: Path, stalled_after: float = 5.0) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
          str(stalled_after)], stdout=log.open("wb"), stderr=subprocess.STDOUT)
@@ -52,6 +52,19 @@ def _sweep_rows(url: str) -> list[tuple[str, str, int, str]]:
         engine.dispose()
 
 
+def _jobs(url: str) -> list:
+    app = jobs.job_app(url)
+    with app.open():
+        return app.job_manager.list_jobs()
+
+
+def _wait_for_a_running_job(app, log: Path) -> None:
+    deadline = time.monotonic() + 60
+    while not any(j.status == "doing" for j in app.job_manager.list_jobs()):
+        assert time.monotonic() < deadline, log.read_text()
+        time.sleep(0.05)
+
+
 def test_a_sweep_on_two_workers_writes_the_rows_of_the_local_run(postgres, tmp_path):
     url = postgres.new_database()
     spec = ExperimentSpec(("mountain_car",), ("random", "qbd"), 6, 3, 4, eval_every=3)
@@ -70,10 +83,12 @@ def test_a_sweep_on_two_workers_writes_the_rows_of_the_local_run(postgres, tmp_p
     rows = _sweep_rows(url)
     assert sorted((d, s, r) for d, s, r, _ in rows) == sorted(
         ("mountain_car", s, r) for s in ("random", "qbd") for r in range(3))
-    # asked again, the sweep finds its runs in the database and queues nothing
+    # asked again (to resume, or from another machine), the sweep finds its runs in the
+    # database and queues nothing: no worker is running, so a queued job would wait forever
+    n_jobs = len(_jobs(url))
     again = run_experiment(tmp_path / "again", spec, progress=False, db=url, poll_s=0.2)
     assert again.read_text() == local.read_text()
-    assert len(_sweep_rows(url)) == 6
+    assert len(_sweep_rows(url)) == 6 and len(_jobs(url)) == n_jobs
 
 
 def test_the_run_of_a_sigkilled_worker_is_redone_by_another_once(postgres, tmp_path):
@@ -81,7 +96,7 @@ def test_the_run_of_a_sigkilled_worker_is_redone_by_another_once(postgres, tmp_p
     spec = ExperimentSpec(("mountain_car",), ("qbd",), 30, 1, 7, eval_every=10)
     local = run_experiment(tmp_path / "local", spec, progress=False)
     jobs.prepare_database(url)
-    first = _worker(url, tmp_path / "first.log")
+    first = _worker(url, tmp_path / "first.log", stalled_after=3)
     second = None
     result: dict[str, object] = {}
 
@@ -96,14 +111,11 @@ def test_the_run_of_a_sigkilled_worker_is_redone_by_another_once(postgres, tmp_p
     driver.start()
     try:
         app = jobs.job_app(url)
-        deadline = time.monotonic() + 60
         with app.open():
-            while not any(j.status == "doing" for j in app.job_manager.list_jobs()):
-                assert time.monotonic() < deadline, (tmp_path / "first.log").read_text()
-                time.sleep(0.05)
+            _wait_for_a_running_job(app, tmp_path / "first.log")
             first.send_signal(signal.SIGKILL)  # mid-run: no result, no goodbye to the queue
             first.wait(10)
-            second = _worker(url, tmp_path / "second.log")
+            second = _worker(url, tmp_path / "second.log", stalled_after=3)
             driver.join(120)
             statuses = sorted(j.status for j in app.job_manager.list_jobs())
     finally:
@@ -114,6 +126,52 @@ def test_the_run_of_a_sigkilled_worker_is_redone_by_another_once(postgres, tmp_p
     assert len(rows) == 1 and rows[0][3].endswith(f":{second.pid}")
     assert statuses == ["succeeded"]  # the killed attempt was retried, not duplicated
     assert "held by a silent worker; queued again" in (tmp_path / "second.log").read_text()
+
+
+def test_a_stopped_worker_finishes_its_run_and_no_other_worker_redoes_it(postgres, tmp_path):
+    """SIGTERM ends procrastinate's heartbeat before the running job; the job's own heartbeat
+    must keep it from looking abandoned to a watching worker with a short --stalled-after."""
+    url = postgres.new_database()
+    spec = ExperimentSpec(("mountain_car",), ("qbd",), 80, 1, 8, eval_every=40)
+    jobs.prepare_database(url)
+    first = _worker(url, tmp_path / "first.log", stalled_after=1.5)
+    watcher = _worker(url, tmp_path / "watcher.log", stalled_after=1.5)
+    driver = threading.Thread(target=run_experiment, args=(tmp_path / "out", spec),
+                              kwargs=dict(progress=False, db=url, poll_s=0.2), daemon=True)
+    driver.start()
+    try:
+        app = jobs.job_app(url)
+        with app.open():
+            _wait_for_a_running_job(app, tmp_path / "first.log")
+            holder = next(j for j in app.job_manager.list_jobs() if j.status == "doing")
+            # stop whichever worker holds it; the other keeps watching for stalled jobs
+            ran_on, other = (first, watcher) if "Starting job" in (
+                tmp_path / "first.log").read_text() else (watcher, first)
+            ran_on.send_signal(signal.SIGTERM)
+            assert ran_on.wait(120) == 0
+            driver.join(120)
+            final = app.job_manager.list_jobs()
+    finally:
+        _stop([first, watcher])
+    assert not driver.is_alive()
+    # one job, tried once (procrastinate counts the attempt when the job finishes)
+    assert [(j.id, j.status, j.attempts) for j in final] == [(holder.id, "succeeded", 1)]
+    rows = _sweep_rows(url)
+    assert len(rows) == 1 and rows[0][3].endswith(f":{ran_on.pid}")
+    assert "queued again" not in (tmp_path / "first.log").read_text() + (
+        tmp_path / "watcher.log").read_text()
+    assert other.pid != ran_on.pid
+
+
+def test_a_sweep_names_a_database_it_cannot_reach(tmp_path):
+    bad = f"postgresql+psycopg://tpq:secret@/tpq?host={tmp_path}"
+    p = subprocess.run([sys.executable, "-m", "app.cli", "experiment", "--domain", "mountain_car",
+                        "--selectors", "random", "--queries", "2", "--runs", "1", "--out",
+                        str(tmp_path / "out"), "--db", bad, "--no-progress"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert "tpq experiment: error: cannot use the database postgresql+psycopg://tpq:***@" in p.stderr
+    assert "secret" not in p.stderr and "Traceback" not in p.stderr
 
 
 def test_workers_refuse_what_they_cannot_use(tmp_path):

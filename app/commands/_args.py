@@ -3,13 +3,39 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from app.schemas import SessionCreate
 
-__all__ = ["positive_int", "non_negative_int", "learner_setting", "session_body"]
+__all__ = ["positive_int", "non_negative_int", "learner_setting", "session_body", "CommandFailed",
+           "database_errors"]
+
+
+class CommandFailed(RuntimeError):
+    """A command's work failed for a reason it can name (a run that failed on its worker, a
+    database that cannot be reached): ``tpq`` reports it in one line, exit status 1."""
+
+
+@contextlib.contextmanager
+def database_errors(url: str) -> Iterator[None]:
+    """Turn a database that cannot be reached (SQLAlchemy's or procrastinate's connection
+    errors) into a :class:`CommandFailed` naming the URL without its password."""
+    from procrastinate.exceptions import ConnectorException
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import OperationalError
+
+    try:
+        yield
+    except (OperationalError, ConnectorException) as exc:
+        cause = exc.__cause__ or exc.__context__ or exc
+        shown = make_url(url).render_as_string(hide_password=True)
+        first = str(getattr(exc, "orig", None) or cause).strip().splitlines()
+        raise CommandFailed(f"cannot use the database {shown}: "
+                            f"{first[0] if first else type(cause).__name__}") from None
 
 
 def _integer(text: str, minimum: int) -> int:

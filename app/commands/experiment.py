@@ -16,8 +16,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from app.commands._args import learner_setting, non_negative_int, positive_int, session_body
-from app.experiment import ExperimentSpec, run_experiment
+from app.commands._args import (
+    CommandFailed,
+    database_errors,
+    learner_setting,
+    non_negative_int,
+    positive_int,
+    session_body,
+)
+from app.experiment import ExperimentSpec, SweepFailed, run_experiment
 from core.domains import DOMAIN_NAMES, PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
 from core.selectors import SELECTOR_NAMES
@@ -50,8 +57,16 @@ def run(args: argparse.Namespace) -> int:
         session_body(domain=domain, expert="automated", max_queries=queries, settings=settings)
     spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
                           min(args.eval_every, queries), settings)
-    csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs, progress=not args.no_progress,
-                              db=args.db)
+    if args.db is None:
+        csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs,
+                                  progress=not args.no_progress)
+    else:
+        try:
+            with database_errors(args.db):
+                csv_path = run_experiment(Path(args.out), spec, progress=not args.no_progress,
+                                          db=args.db)
+        except SweepFailed as exc:
+            raise CommandFailed(str(exc)) from None
     print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
     return 0
 

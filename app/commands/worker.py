@@ -35,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from app.commands._args import database_errors
     from app.jobs import EXPERIMENTS_QUEUE, conninfo, run_worker
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
@@ -52,5 +53,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--stalled-after must be > 0 seconds, got {args.stalled_after}")
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    run_worker(url, queues, args.stalled_after)
+    with database_errors(url):
+        run_worker(url, queues, args.stalled_after)
     return 0
