@@ -24,6 +24,9 @@ SMC_BLOCK_ITEMS = 8_000_000
 #: Bicycle's SMC resample at 50 answers runs 2.4e9 rollout steps x A·F in 5.5 s where HMC's
 #: 1.1e10 policy evaluations take 3.3 s, a ratio of 5.7 (``tpq bench posterior``, 2026-12-16)
 FRESH_ROLLOUT_STEP_WORK = 6
+#: how much dearer a state-step is where the domain steps its systems one by one
+#: (``Domain.vectorised`` false, the pymunk domains): 65-70x (``bench/results/rollouts.json``)
+SEQUENTIAL_STEP_FACTOR = 70
 
 
 @dataclass(frozen=True)
@@ -169,6 +172,8 @@ class LearnerConfig:
         A, F = domain.theta_shape
         per_step = A * F
         fresh = FRESH_ROLLOUT_STEP_WORK * per_step  # one step of a new rollout of one θ
+        if not domain.vectorised:
+            fresh *= SEQUENTIAL_STEP_FACTOR
         rollouts = self.n_references * self.n_rollouts_per_reference * domain.K * per_step
         transitions = max(
             (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
