@@ -94,6 +94,14 @@ def dissimilarity(
     ``scale`` defaults to ``domain.state_scale``; pass ``np.ones(S)`` for the paper's raw units.
     """
     scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
+    return _dissimilarity(states_a, actions_a, states_b, actions_b, scale,
+                          _action_distances(domain))
+
+
+def _dissimilarity(states_a: np.ndarray, actions_a: np.ndarray, states_b: np.ndarray,
+                   actions_b: np.ndarray, scale: np.ndarray, distances: np.ndarray) -> np.ndarray:
+    """:func:`dissimilarity` with the state ``scale (S,)`` and the action-distance table
+    ``distances (A+1, A+1)`` given, for callers that evaluate f many times."""
     d = np.subtract(states_a, states_b, dtype=np.float64)
     d /= scale
     d *= d
@@ -103,7 +111,7 @@ def dissimilarity(
     for i in range(1, d.shape[-1]):
         sq += d[..., i]
     ds = np.sqrt(sq, out=sq).sum(axis=-1)
-    da = _action_distances(domain)[actions_a, actions_b].sum(axis=-1)
+    da = distances[actions_a, actions_b].sum(axis=-1)
     return ds + da
 
 
@@ -174,11 +182,13 @@ def expected_dissimilarity(
     r = rollout(domain, thetas, starts, n_rollouts, K, rng, live_only=live_only)
     P, Q, N, J = len(r.states), len(starts), n_rollouts, states.shape[1]
     f = np.empty((P, Q, N, J))
+    scale = domain.state_scale if scale is None else np.asarray(scale, dtype=np.float64)
+    distances = _action_distances(domain)
     # one query at a time, (P, N, 1, K+1, S) against (J, K+1, S): the temporaries of a whole
     # batch (P·Q·N·J·(K+1)·S, 126 MB for a Bicycle block) would stream through memory 4 times
     for q in range(Q):
-        f[:, q] = dissimilarity(domain, r.states[:, q, :, None], r.actions[:, q, :, None],
-                                states[q], actions[q], scale)
+        f[:, q] = _dissimilarity(r.states[:, q, :, None], r.actions[:, q, :, None], states[q],
+                                 actions[q], scale, distances)
     return f.mean(axis=2)
 
 
