@@ -233,22 +233,23 @@ def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str
     try:
         with app.open():
             with Session(read_only(engine)) as session:
-                recorded = crud.sweep_runs(session, sweep)
-            job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting), recorded)
-            while waiting:
-                with Session(read_only(engine)) as session:
-                    done = crud.sweep_runs(session, sweep)
+                done = crud.sweep_runs(session, sweep)
+            job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting), done)
+            while True:
                 for key in sorted(waiting & set(done)):
                     finish(*key, [(int(n), float(r)) for n, r in done[key]])
                     waiting.discard(key)
+                if not waiting:
+                    break
                 failed = job_queue.failed_runs(app, sweep, sorted(waiting))
                 if failed:
                     d, s, r = failed[0]
                     raise SweepFailed(
                         f"run {r} of {s} on {d} failed on its worker (sweep {sweep}; the "
                         f"worker's log has the traceback); {len(failed)} run(s) failed")
-                if waiting:
-                    time.sleep(poll_s)
+                time.sleep(poll_s)
+                with Session(read_only(engine)) as session:
+                    done = crud.sweep_runs(session, sweep)
     finally:
         engine.dispose()
 

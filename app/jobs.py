@@ -42,7 +42,7 @@ from sqlalchemy.orm import Session
 
 from db import crud
 from db.engine import make_engine
-from db.migrate import upgrade
+from db.migrate import advisory_lock, upgrade
 
 __all__ = [
     "EXPERIMENTS_QUEUE",
@@ -96,19 +96,13 @@ def prepare_database(db_url: str) -> None:
     engine = make_engine(db_url)
     try:
         upgrade(engine)
-        with engine.connect() as lock:
-            lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": _SCHEMA_LOCK})
-            lock.commit()
-            try:
-                with engine.connect() as conn:
-                    exists = conn.scalar(text("SELECT to_regclass('procrastinate_jobs')"))
-                if exists is None:
-                    app = job_app(db_url)
-                    with app.open():
-                        app.schema_manager.apply_schema()
-            finally:
-                lock.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": _SCHEMA_LOCK})
-                lock.commit()
+        with advisory_lock(engine, _SCHEMA_LOCK):
+            with engine.connect() as conn:
+                exists = conn.scalar(text("SELECT to_regclass('procrastinate_jobs')"))
+            if exists is None:
+                app = job_app(db_url)
+                with app.open():
+                    app.schema_manager.apply_schema()
     finally:
         engine.dispose()
 
@@ -134,23 +128,23 @@ def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, do
     engine = make_engine(context.additional_context["db_url"])
     try:
         with Session(engine) as db:
-            if (domain, selector, run) in crud.sweep_runs(db, sweep):
-                log.info("%s %s run %d of sweep %s: already recorded", domain, selector, run,
-                         sweep)
-                return
-        t0 = time.perf_counter()
-        with _heartbeat(engine, context.job.worker_id,
-                        context.additional_context["heartbeat_s"]):
-            curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
-        try:
-            with Session(engine) as db, db.begin():
-                crud.add_sweep_run(db, sweep, domain, selector, run, [[n, r] for n, r in curve],
-                                   _worker_name(), time.perf_counter() - t0)
-        except IntegrityError:  # another worker recorded the same run a moment ago
-            pass
+            added = not crud.sweep_run_recorded(db, sweep, domain, selector, run)
+        if added:
+            t0 = time.perf_counter()
+            with _heartbeat(engine, context.job.worker_id,
+                            context.additional_context["heartbeat_s"]):
+                curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
+            try:
+                with Session(engine) as db, db.begin():
+                    added = crud.add_sweep_run(db, sweep, domain, selector, run,
+                                               [[n, r] for n, r in curve], _worker_name(),
+                                               time.perf_counter() - t0)
+            except IntegrityError:  # another worker recorded the same run a moment ago
+                added = False
     finally:
         engine.dispose()
-    log.info("%s %s run %d of sweep %s: recorded", domain, selector, run, sweep)
+    log.info("%s %s run %d of sweep %s: %s", domain, selector, run, sweep,
+             "recorded" if added else "already recorded")
 
 
 @contextmanager
@@ -259,9 +253,8 @@ async def _redo_stalled(app: procrastinate.App, stalled_after: float) -> None:
 
 def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S) -> None:
     """Run one worker until SIGINT/SIGTERM (which let the running job finish): one job at a
-    time, as tpq's jobs are CPU-bound; start one worker per core."""
-    if stalled_after <= 0:
-        raise ValueError(f"stalled_after must be > 0 seconds, got {stalled_after}")
+    time, as tpq's jobs are CPU-bound; start one worker per core. ``stalled_after`` > 0 (the
+    command checks it, naming its flag)."""
     prepare_database(db_url)
     app = job_app(db_url)
 

@@ -33,6 +33,7 @@ __all__ = [
     "add_response",
     "add_snapshot",
     "sweep_runs",
+    "sweep_run_recorded",
     "add_sweep_run",
 ]
 
@@ -172,15 +173,19 @@ def sweep_runs(db: Session, sweep: str) -> dict[tuple[str, str, int], list[Any]]
     return {(r.domain, r.selector, r.run): r.curve for r in rows}
 
 
+def sweep_run_recorded(db: Session, sweep: str, domain: str, selector: str, run: int) -> bool:
+    """Whether ``sweep`` has recorded this run."""
+    return db.scalar(select(SweepRunRow.id).where(
+        SweepRunRow.sweep == sweep, SweepRunRow.domain == domain,
+        SweepRunRow.selector == selector, SweepRunRow.run == run)) is not None
+
+
 def add_sweep_run(db: Session, sweep: str, domain: str, selector: str, run: int,
                   curve: list[Any], worker: str, seconds: float) -> bool:
     """Record one finished run unless it is recorded already (a redone job of a worker that
-    died after writing): returns whether this call added it. The unique constraint decides
-    between two workers writing at once; the caller retries on its IntegrityError."""
-    exists = db.scalar(select(SweepRunRow.id).where(
-        SweepRunRow.sweep == sweep, SweepRunRow.domain == domain,
-        SweepRunRow.selector == selector, SweepRunRow.run == run))
-    if exists is not None:
+    died after writing): returns whether this call added it. Between two workers writing at
+    once the unique constraint decides: the second one's flush raises IntegrityError."""
+    if sweep_run_recorded(db, sweep, domain, selector, run):
         return False
     db.add(SweepRunRow(sweep=sweep, domain=domain, selector=selector, run=run, curve=curve,
                        worker=worker, seconds=seconds))

@@ -9,6 +9,8 @@ app calls it at start-up. To write a new revision after changing :mod:`db.models
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from alembic import command
@@ -17,7 +19,7 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine, text
 
-__all__ = ["alembic_config", "upgrade", "head_revision", "current_revision"]
+__all__ = ["alembic_config", "upgrade", "advisory_lock", "head_revision", "current_revision"]
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 #: PostgreSQL advisory lock key held while migrating ("tpqm")
@@ -45,13 +47,21 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
     if engine.dialect.name != "postgresql":
         command.upgrade(alembic_config(engine), revision)
         return
+    with advisory_lock(engine, MIGRATION_LOCK):
+        command.upgrade(alembic_config(engine), revision)
+
+
+@contextmanager
+def advisory_lock(engine: Engine, key: int) -> Iterator[None]:
+    """Hold PostgreSQL's session advisory lock ``key`` on a connection of its own for the
+    block, so that processes doing the same one-time setup take turns."""
     with engine.connect() as lock:
-        lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": MIGRATION_LOCK})
+        lock.execute(text("SELECT pg_advisory_lock(:k)"), {"k": key})
         lock.commit()
         try:
-            command.upgrade(alembic_config(engine), revision)
+            yield
         finally:
-            lock.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": MIGRATION_LOCK})
+            lock.execute(text("SELECT pg_advisory_unlock(:k)"), {"k": key})
             lock.commit()
 
 
