@@ -102,14 +102,18 @@ def _dissimilarity(states_a: np.ndarray, actions_a: np.ndarray, states_b: np.nda
                    actions_b: np.ndarray, scale: np.ndarray, distances: np.ndarray) -> np.ndarray:
     """:func:`dissimilarity` with the state ``scale (S,)`` and the action-distance table
     ``distances (A+1, A+1)`` given, for callers that evaluate f many times."""
-    d = np.subtract(states_a, states_b, dtype=np.float64)
-    d /= scale
-    d *= d
-    # the norm over the short state axis as a sum of S strided slices: the same additions in
-    # the same order as np.linalg.norm's reduction, several times faster for S = 2..5
-    sq = d[..., 0].copy()
-    for i in range(1, d.shape[-1]):
-        sq += d[..., i]
+    # the norm over the short state axis built one state variable at a time: the same
+    # operations in the same order per element as np.linalg.norm's reduction, but the
+    # temporaries are S times smaller (1.5x faster on a Bicycle query's (P, N, J, K+1, S))
+    sq = None
+    for i in range(states_a.shape[-1]):
+        t = np.subtract(states_a[..., i], states_b[..., i], dtype=np.float64)
+        t /= scale[i]
+        t *= t
+        if sq is None:
+            sq = t
+        else:
+            sq += t
     ds = np.sqrt(sq, out=sq).sum(axis=-1)
     da = distances[actions_a, actions_b].sum(axis=-1)
     return ds + da

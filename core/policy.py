@@ -42,26 +42,39 @@ def logits(features: np.ndarray, theta: np.ndarray) -> np.ndarray:
     return features @ np.swapaxes(theta, -1, -2)
 
 
+def _slices(z: np.ndarray, axis: int) -> list[np.ndarray]:
+    """The ``z.shape[axis]`` slices of ``z`` along ``axis``, as views (plain indexing: a
+    softmax over a few thousand systems is called every step, and np.moveaxis's checks
+    cost as much as its arithmetic)."""
+    pre = (slice(None),) * (axis % z.ndim)
+    return [z[pre + (j,)] for j in range(z.shape[axis])]
+
+
+def _keep_axis(m: np.ndarray, axis: int, ndim: int) -> np.ndarray:
+    """``m`` with a length-1 ``axis`` put back (``np.expand_dims`` without its checks)."""
+    return m[(slice(None),) * (axis % ndim) + (None,)]
+
+
 def _max_over(z: np.ndarray, axis: int) -> np.ndarray:
     """``z.max(axis, keepdims=True)``, fast for a short axis."""
     if z.shape[axis] > _SLICE_LOOP_MAX_A:
         return z.max(axis=axis, keepdims=True)
-    zs = np.moveaxis(z, axis, 0)
+    zs = _slices(z, axis)
     m = zs[0].copy()
     for j in range(1, len(zs)):
         np.maximum(m, zs[j], out=m)
-    return np.expand_dims(m, axis)
+    return _keep_axis(m, axis, z.ndim)
 
 
 def _sum_over(z: np.ndarray, axis: int) -> np.ndarray:
     """``z.sum(axis, keepdims=True)``, fast for a short axis."""
     if z.shape[axis] > _SLICE_LOOP_MAX_A:
         return z.sum(axis=axis, keepdims=True)
-    zs = np.moveaxis(z, axis, 0)
+    zs = _slices(z, axis)
     t = zs[0].copy()
     for j in range(1, len(zs)):
         t += zs[j]
-    return np.expand_dims(t, axis)
+    return _keep_axis(t, axis, z.ndim)
 
 
 def softmax(z: np.ndarray, axis: int = -1, out: np.ndarray | None = None) -> np.ndarray:
@@ -98,12 +111,14 @@ def sample_actions(p: np.ndarray, rng: np.random.Generator, *, axis: int = -1) -
     the A − 1 inner thresholds are compared, so rounding in the cumulative sum can never yield
     an index ≥ A.
     """
-    ps = np.moveaxis(p, axis, 0)
-    A = len(ps)
-    u = rng.random(ps.shape[1:])
+    A = p.shape[axis]
     if A > _SLICE_LOOP_MAX_A:
+        ps = np.moveaxis(p, axis, 0)
+        u = rng.random(ps.shape[1:])
         cdf = np.cumsum(ps[:-1], axis=0)
         return (u >= cdf).sum(axis=0, dtype=np.int64)
+    ps = _slices(p, axis)
+    u = rng.random(ps[0].shape)
     a = np.zeros(u.shape, dtype=np.int64)
     if A == 1:
         return a

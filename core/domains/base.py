@@ -136,7 +136,9 @@ def check_states(domain: Domain, states: np.ndarray, what: str = "states") -> np
         raise ValueError(
             f"{what} for {domain.name} must have shape (n, {domain.state_dim}), got {arr.shape}"
         )
-    if not np.all(np.isfinite(arr)):
+    # one pass without a temporary: any inf or NaN makes the sum non-finite (a finite sum
+    # that overflows only sends us to the exact test)
+    if not np.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
         bad = arr[~np.all(np.isfinite(arr), axis=1)][0]
         raise ValueError(f"{what} for {domain.name} must be finite, got {bad.tolist()}")
     return np.ascontiguousarray(arr)

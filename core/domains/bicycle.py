@@ -162,6 +162,10 @@ class Bicycle(Domain):
         """
         l = self.wheelbase  # noqa: E741
         straight = theta == 0.0
+        if not straight.any():  # the usual case: no masking needed
+            tan = np.tan(theta)
+            return (np.sqrt((l - self.c) ** 2 + l**2 / tan**2), l / np.abs(np.sin(theta)),
+                    l / np.abs(tan))
         safe = np.where(straight, 1.0, theta)
         tan = np.tan(safe)
         r_cm = np.sqrt((l - self.c) ** 2 + l**2 / tan**2)
@@ -222,7 +226,9 @@ class Bicycle(Domain):
         theta = np.clip(theta + self.dt * theta_d, -self.max_handlebar, self.max_handlebar)
         psi = psi + self.dt * sign * v / r_b
         psi = (psi + np.pi) % (2.0 * np.pi) - np.pi
-        return np.stack([omega, omega_d, theta, theta_d, psi], axis=1)
+        out = np.empty((len(states), 5))
+        out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] = omega, omega_d, theta, theta_d, psi
+        return out
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return np.abs(check_states(self, states)[:, 0]) > self.fall_angle
