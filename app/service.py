@@ -40,8 +40,6 @@ import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future
-from dataclasses import dataclass
-from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
@@ -77,8 +75,19 @@ from app.schemas import (
     SnapshotPublic,
     TrajectoryPublic,
 )
-from core.domains import get_domain
-from core.learner import LearnerConfig, Posterior, Query
+from app.session_store import (
+    SessionSpec,
+    SessionState,
+    fail_session,
+    load_state,
+    query_of,
+    spec_of,
+    write_evaluation,
+    write_expert_answer,
+    write_posterior,
+    write_query,
+)
+from core.learner import Posterior, Query
 from db import crud
 from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
@@ -129,20 +138,6 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode()).hexdigest()
 
 
-@dataclass(frozen=True)
-class _Spec:
-    """The immutable parts of a session the learner needs."""
-
-    domain: str
-    config: LearnerConfig
-    selector: str
-    seed: int
-    max_queries: int
-    #: the automated expert's answer noise; ``None`` for a human
-    expert_noise: str | None
-    action_names: tuple[str, ...]
-
-
 def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
     """``cache[key] = value``, first dropping the oldest entries beyond ``MAX_SPECULATED`` (those
     of abandoned sessions: a session in use forgets its own entries as it moves on)."""
@@ -166,16 +161,6 @@ def _step_state(future: Future[Any]) -> StepState:
     if not future.done():
         return "running"
     return "failed" if _step_error(future) is not None else "done"
-
-
-def _query_of(row: QueryRow) -> Query:
-    return Query.from_dict(
-        {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
-    )
-
-
-def _float(x: Any) -> float:
-    return float(np.asarray(x, dtype=np.float64))
 
 
 # ---- public views of rows ------------------------------------------------------------------
@@ -275,7 +260,7 @@ class Service:
         self._provisional: dict[tuple[str, int, str], tuple[Posterior, Query]] = {}
         # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
         self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
-        self._specs: dict[str, _Spec] = {}
+        self._specs: dict[str, SessionSpec] = {}
         #: domain -> mean returns of its target and of uniform random, filled by the evaluator
         self._references: dict[str, dict[str, float]] = {}
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
@@ -573,15 +558,10 @@ class Service:
     def _schedule_advance(self, session_id: str, expert: str) -> None:
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
 
-    def _spec(self, row: SessionRow) -> _Spec:
+    def _spec(self, row: SessionRow) -> SessionSpec:
         spec = self._specs.get(row.id)
         if spec is None:
-            noise = row.settings["expert_noise"] if row.expert == "automated" else None
-            spec = _Spec(
-                row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
-                row.seed, row.max_queries, noise, get_domain(row.domain).action_names,
-            )
-            self._specs[row.id] = spec
+            spec = self._specs[row.id] = spec_of(row)
         return spec
 
     # ---- the worker ------------------------------------------------------------------------
@@ -638,24 +618,11 @@ class Service:
 
     def _fail(self, session_id: str, message: str) -> None:
         with self._learner_writes.begin() as db:
-            row = crud.get_session(db, session_id)
-            if row is not None and row.status == "active":
-                row.status, row.error = "failed", message[:2000]
+            fail_session(db, session_id, message)
 
-    def _load(
-        self, session_id: str
-    ) -> tuple[SessionRow, list[QueryRow], list[str], QueryRow | None, SnapshotRow | None] | None:
-        """Where an active session stands: its answered queries, their choices, the pending
-        (unanswered) query and the newest posterior snapshot; ``None`` if it is not active."""
+    def _load(self, session_id: str) -> SessionState | None:
         with self.reader() as db:
-            row = crud.get_session(db, session_id)
-            if row is None or row.status != "active":
-                return None
-            history = crud.answered_history(db, session_id)
-            latest = crud.latest_query(db, session_id)
-            pending = latest if latest is not None and latest.response is None else None
-            snapshot = crud.latest_snapshot(db, session_id)
-            return row, [q for q, _ in history], [r.choice for _, r in history], pending, snapshot
+            return load_state(db, session_id)
 
     def _advance(self, session_id: str) -> None:
         """Move the session one step on from where the database says it stands: what to do is
@@ -669,25 +636,24 @@ class Service:
         state = self._load(session_id)
         if state is None:
             return
-        row, answered, choices, pending, snapshot = state
+        row, answered, choices, pending = state.row, state.answered, state.choices, state.pending
         spec = self._spec(row)
-        sid, n = row.id, len(choices)
-        m = snapshot.n_answers if snapshot is not None else -1
+        sid, n, m = row.id, state.n, state.m
         futures = {k: f for k in range(m + 1, n + 1)
                    if (f := self._speculated.get(self._step_key(sid, k, choices))) is not None}
         standing = Standing(n=n, m=m, pending=pending is not None,
                             automated=spec.expert_noise is not None,
                             max_queries=spec.max_queries,
                             steps={k: _step_state(f) for k, f in futures.items()})
-        base = Posterior.from_dict(snapshot.posterior) if snapshot is not None else None
+        base = state.posterior()
         for action in next_actions(standing):
             match action:
                 case WriteStep(k):
                     posterior, query = futures[k].result()
                     with self._learner_writes.begin() as db:
-                        self._write_posterior(db, sid, k, posterior)
+                        write_posterior(db, sid, k, posterior)
                         if k == n:
-                            self._write_query(db, sid, n, query)
+                            write_query(db, sid, n, query)
                     self._forget(sid, k)
                     self.changes.notify(sid)
                     self._put(P_EVALUATE, ("evaluate", sid, k))
@@ -701,7 +667,7 @@ class Service:
                     for k in ks:
                         self._compute.prioritise(futures[k], priority)
                 case StartStep(priority):
-                    if self._submit_step(row, spec, [_query_of(q) for q in answered], choices,
+                    if self._submit_step(row, spec, [query_of(q) for q in answered], choices,
                                          base, priority).done():
                         return  # computed in this thread: the next advance writes it
                 case Speculate():
@@ -715,7 +681,7 @@ class Service:
                     self._write_provisional(row, spec, base, answered, choices, m)
 
     def _write_provisional(
-        self, row: SessionRow, spec: _Spec, base: Posterior, answered: list[QueryRow],
+        self, row: SessionRow, spec: SessionSpec, base: Posterior, answered: list[QueryRow],
         choices: list[str], m: int,
     ) -> None:
         """Pose query n at once from posterior m reweighted by answers m..n-1 (prepared by a
@@ -727,7 +693,7 @@ class Service:
                                              given=n - m)
         reweighted, query = cached
         with self._learner_writes.begin() as db:
-            self._write_query(db, sid, n, query, provisional={
+            write_query(db, sid, n, query, provisional={
                 "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
             })
         self.changes.notify(sid)
@@ -767,7 +733,7 @@ class Service:
         return session_id, n, choices[n - 1] if n else ""
 
     def _submit_step(
-        self, row: SessionRow, spec: _Spec, queries: list[Query], choices: list[str],
+        self, row: SessionRow, spec: SessionSpec, queries: list[Query], choices: list[str],
         previous: Posterior | None, priority: str,
     ) -> Future[tuple[Posterior, Query | None]]:
         """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``.
@@ -791,7 +757,7 @@ class Service:
         return future
 
     def _provisional_query(
-        self, spec: _Spec, session_id: str, base: Posterior, queries: list[QueryRow],
+        self, spec: SessionSpec, session_id: str, base: Posterior, queries: list[QueryRow],
         choices: list[str], given: int,
     ) -> tuple[Posterior, Query]:
         """Computed here in the learner thread: milliseconds, and the compute workers are busy.
@@ -803,7 +769,7 @@ class Service:
         known = self._log_liks.get(key, [])
         reweighted, query, log_liks = compute.provisional(
             spec.domain, spec.config, spec.selector, spec.seed, base,
-            [_query_of(q) for q in queries], choices, known[:given],
+            [query_of(q) for q in queries], choices, known[:given],
         )
         if given > len(known):
             _bounded_put(self._log_liks, key, log_liks[:given])
@@ -817,52 +783,18 @@ class Service:
         for stale in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
             del self._log_liks[stale]
 
-    @staticmethod
-    def _write_posterior(db: Session, session_id: str, n: int, posterior: Posterior) -> None:
-        diag = posterior.diagnostics
-        crud.add_snapshot(
-            db, session_id, n,
-            map_theta=posterior.map_theta.tolist(),
-            acceptance=_float(diag.get("acceptance", np.nan)),
-            ess=_float(diag.get("ess", np.nan)),
-            seconds=_float(diag.get("seconds", 0.0)),
-            posterior=posterior.to_dict(),
-        )
-
-    @staticmethod
-    def _write_query(
-        db: Session, session_id: str, n: int, query: Query | None,
-        provisional: dict[str, Any] | None = None,
-    ) -> None:
-        """Query n, unless it exists already; ``None`` ends the session."""
-        if query is None:
-            row = crud.get_session(db, session_id)
-            assert row is not None
-            row.status, row.finished_at = "finished", datetime.now(UTC)
-            return
-        latest = crud.latest_query(db, session_id)
-        if latest is not None and latest.index >= n:  # posed provisionally before the resample
-            return
-        crud.add_query(
-            db, session_id, n,
-            start_state=query.start.tolist(), states=query.states.tolist(),
-            actions=query.actions.tolist(), thetas=query.thetas.tolist(), provisional=provisional,
-        )
-
-    def _expert_answers(self, row: SessionRow, spec: _Spec, pending: QueryRow) -> None:
+    def _expert_answers(self, row: SessionRow, spec: SessionSpec, pending: QueryRow) -> None:
         """The automated expert's answer, computed here: a few rollouts, never queued behind a
         resample in the compute workers."""
         assert spec.expert_noise is not None
         t0 = time.perf_counter()
         choice = compute.answer(
-            spec.domain, spec.config, spec.expert_noise, _query_of(pending), spec.seed, pending.index
+            spec.domain, spec.config, spec.expert_noise, query_of(pending), spec.seed, pending.index
         )
         ms = int(round(1000 * (time.perf_counter() - t0)))
         with self._learner_writes.begin() as db:
-            query = crud.get_query(db, row.id, pending.id)
-            if query is None or query.response is not None:
+            if not write_expert_answer(db, row.id, pending.id, choice, ms):
                 return
-            crud.add_response(db, query, choice, ms)
         self._schedule_advance(row.id, row.expert)
 
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
@@ -871,14 +803,14 @@ class Service:
         state = self._load(session_id)
         if state is None:
             return
-        row, answered, choices, pending, snapshot = state
-        if pending is None or pending.index != n or snapshot is None:
+        row, pending, base = state.row, state.pending, state.posterior()
+        if pending is None or pending.index != n or base is None:
             return  # answered meanwhile: the advance computes it
         spec = self._spec(row)
-        queries, after = [*answered, pending], [*choices, choice]
-        base, m = Posterior.from_dict(snapshot.posterior), snapshot.n_answers
+        queries, after = [*state.answered, pending], [*state.choices, choice]
+        m = state.m
         if m == n:
-            self._submit_step(row, spec, [_query_of(q) for q in queries], after, base, "speculate")
+            self._submit_step(row, spec, [query_of(q) for q in queries], after, base, "speculate")
         key = self._step_key(session_id, n + 1, after)
         cached = self._provisional.get(key)
         if n + 1 < spec.max_queries and not _prepared_from(cached, m):
@@ -899,10 +831,7 @@ class Service:
             owner=session_id, priority="evaluate",
         ).result()
         with self._learner_writes.begin() as db:
-            snap = crud.get_snapshot(db, session_id, n)
-            if snap is not None:
-                snap.estimated_return = float(np.mean(returns))
-                snap.return_std = float(np.std(returns))
+            write_evaluation(db, session_id, n, returns)
         if spec.domain not in self._references:  # once per domain: the scale of the plot
             self._references[spec.domain] = self._compute.submit(
                 compute.references, spec.domain, priority="evaluate").result()

@@ -1,0 +1,157 @@
+"""What the learner reads and writes of one session, for whoever carries its work out: the
+embedded service's learner thread (:mod:`app.service`) and the jobs of ``tpq worker``
+processes (:mod:`app.learner_jobs`).
+
+Every write here is something the learner can compute again from the answers, and each one
+is idempotent: a posterior or a query that exists already (written by another worker, or
+provisionally before its resample finished) is left as it is, so a job redone after its
+worker died, or two workers racing on one step, cannot duplicate or change a row. The
+callers own the transactions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from core.domains import get_domain
+from core.learner import LearnerConfig, Posterior, Query
+from db import crud
+from db.models import QueryRow, SessionRow, SnapshotRow
+
+__all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
+           "write_query", "write_expert_answer", "fail_session", "write_evaluation"]
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """The immutable parts of a session the learner needs."""
+
+    domain: str
+    config: LearnerConfig
+    selector: str
+    seed: int
+    max_queries: int
+    #: the automated expert's answer noise; ``None`` for a human
+    expert_noise: str | None
+    action_names: tuple[str, ...]
+
+
+def spec_of(row: SessionRow) -> SessionSpec:
+    noise = row.settings["expert_noise"] if row.expert == "automated" else None
+    return SessionSpec(row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
+                       row.seed, row.max_queries, noise, get_domain(row.domain).action_names)
+
+
+def query_of(row: QueryRow) -> Query:
+    return Query.from_dict(
+        {"start": row.start_state, "states": row.states, "actions": row.actions, "thetas": row.thetas}
+    )
+
+
+@dataclass(frozen=True)
+class SessionState:
+    """Where an active session stands, as the database says."""
+
+    row: SessionRow
+    #: the answered queries, in order, and their choices
+    answered: list[QueryRow]
+    choices: list[str]
+    #: the posed query waiting for its answer
+    pending: QueryRow | None
+    #: the newest posterior
+    snapshot: SnapshotRow | None
+
+    @property
+    def n(self) -> int:
+        """Answers given (skips included)."""
+        return len(self.choices)
+
+    @property
+    def m(self) -> int:
+        """Answers the newest posterior has seen; -1 before posterior 0."""
+        return self.snapshot.n_answers if self.snapshot is not None else -1
+
+    def posterior(self) -> Posterior | None:
+        return Posterior.from_dict(self.snapshot.posterior) if self.snapshot is not None else None
+
+
+def load_state(db: Session, session_id: str) -> SessionState | None:
+    """The session's :class:`SessionState`; ``None`` if it is gone or not active."""
+    row = crud.get_session(db, session_id)
+    if row is None or row.status != "active":
+        return None
+    history = crud.answered_history(db, session_id)
+    latest = crud.latest_query(db, session_id)
+    pending = latest if latest is not None and latest.response is None else None
+    return SessionState(row, [q for q, _ in history], [r.choice for _, r in history], pending,
+                        crud.latest_snapshot(db, session_id))
+
+
+def _float(x: Any) -> float:
+    return float(np.asarray(x, dtype=np.float64))
+
+
+def write_posterior(db: Session, session_id: str, n: int, posterior: Posterior) -> bool:
+    """Posterior n, unless it exists already; returns whether it was written."""
+    if crud.get_snapshot(db, session_id, n) is not None:
+        return False
+    diag = posterior.diagnostics
+    crud.add_snapshot(
+        db, session_id, n,
+        map_theta=posterior.map_theta.tolist(),
+        acceptance=_float(diag.get("acceptance", np.nan)),
+        ess=_float(diag.get("ess", np.nan)),
+        seconds=_float(diag.get("seconds", 0.0)),
+        posterior=posterior.to_dict(),
+    )
+    return True
+
+
+def write_query(db: Session, session_id: str, n: int, query: Query | None,
+                provisional: dict[str, Any] | None = None) -> None:
+    """Query n, unless it exists already; ``None`` ends the session."""
+    if query is None:
+        row = crud.get_session(db, session_id)
+        assert row is not None
+        if row.status == "active":
+            row.status, row.finished_at = "finished", datetime.now(UTC)
+        return
+    latest = crud.latest_query(db, session_id)
+    if latest is not None and latest.index >= n:  # posed provisionally before the resample
+        return
+    crud.add_query(
+        db, session_id, n,
+        start_state=query.start.tolist(), states=query.states.tolist(),
+        actions=query.actions.tolist(), thetas=query.thetas.tolist(), provisional=provisional,
+    )
+
+
+def write_expert_answer(db: Session, session_id: str, query_id: int, choice: str,
+                        response_ms: int) -> bool:
+    """The automated expert's answer to query ``query_id``, unless it is answered; returns
+    whether it was written."""
+    query = crud.get_query(db, session_id, query_id)
+    if query is None or query.response is not None:
+        return False
+    crud.add_response(db, query, choice, response_ms)
+    return True
+
+
+def fail_session(db: Session, session_id: str, message: str) -> None:
+    """Mark an active session failed with ``message`` (its owner may retry it)."""
+    row = crud.get_session(db, session_id)
+    if row is not None and row.status == "active":
+        row.status, row.error = "failed", message[:2000]
+
+
+def write_evaluation(db: Session, session_id: str, n: int, returns: np.ndarray) -> None:
+    """The estimated return of posterior n's MAP policy from its episodes' ``returns (E,)``."""
+    snap = crud.get_snapshot(db, session_id, n)
+    if snap is not None:
+        snap.estimated_return = float(np.mean(returns))
+        snap.return_std = float(np.std(returns))
