@@ -57,6 +57,7 @@ __all__ = [
     "defer_runs",
     "failed_runs",
     "run_worker",
+    "job_heartbeat",
 ]
 
 log = logging.getLogger("tpq.jobs")
@@ -64,6 +65,9 @@ log = logging.getLogger("tpq.jobs")
 EXPERIMENTS_QUEUE = "experiments"
 #: a worker silent for this long is taken for dead and its jobs are redone elsewhere
 STALLED_AFTER_S = 30.0
+#: seconds between a worker's looks for jobs besides the wake-up on each defer (NOTIFY): how late
+#: a job deferred to run later (a provisional query) may start
+FETCH_POLL_S = 0.25
 #: a job is tried on at most this many workers that die under it, then failed
 MAX_ATTEMPTS = 3
 _UNSUCCESSFUL = ("failed", "aborted", "cancelled")
@@ -86,6 +90,9 @@ def job_app(db_url: str) -> procrastinate.App:
     """A procrastinate app on the database at ``db_url`` with tpq's tasks (not yet opened)."""
     app = procrastinate.App(connector=procrastinate.PsycopgConnector(conninfo=conninfo(db_url)))
     app.task(name=EXPERIMENT_RUN_TASK, queue=EXPERIMENTS_QUEUE, pass_context=True)(experiment_run)
+    from app.learner_jobs import register_tasks  # it builds on this module
+
+    register_tasks(app)
     return app
 
 
@@ -131,7 +138,7 @@ def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, do
             added = not crud.sweep_run_recorded(db, sweep, domain, selector, run)
         if added:
             t0 = time.perf_counter()
-            with _heartbeat(engine, context.job.worker_id,
+            with job_heartbeat(engine, context.job.worker_id,
                             context.additional_context["heartbeat_s"]):
                 curve = run_task(domain, selector, run, ExperimentSpec.from_dict(spec))
             try:
@@ -148,7 +155,7 @@ def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, do
 
 
 @contextmanager
-def _heartbeat(engine: Engine, worker_id: int | None, every_s: float) -> Iterator[None]:
+def job_heartbeat(engine: Engine, worker_id: int | None, every_s: float) -> Iterator[None]:
     """Keep the worker's heartbeat fresh from a thread while a job computes. procrastinate's
     own heartbeat is a task of the worker's event loop, which a stop cancels before it waits
     for the running job; without this, other workers would take a job that is still running
@@ -257,6 +264,7 @@ def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AF
     command checks it, naming its flag)."""
     prepare_database(db_url)
     app = job_app(db_url)
+    engine = make_engine(db_url)
 
     async def work() -> None:
         async with app.open_async():
@@ -264,10 +272,15 @@ def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AF
             try:
                 await app.run_worker_async(
                     queues=queues, name=_worker_name(), concurrency=1,
-                    additional_context={"db_url": db_url, "heartbeat_s": stalled_after / 3},
+                    additional_context={"db_url": db_url, "engine": engine,
+                                        "heartbeat_s": stalled_after / 3},
+                    fetch_job_polling_interval=FETCH_POLL_S,
                     update_heartbeat_interval=stalled_after / 3,
                     stalled_worker_timeout=stalled_after)
             finally:
                 redo.cancel()
 
-    asyncio.run(work())
+    try:
+        asyncio.run(work())
+    finally:
+        engine.dispose()

@@ -49,8 +49,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.database_url)
         upgrade(engine)
+        jobs = None
+        if settings.learner_jobs:
+            from app.jobs import conninfo, job_app, prepare_database
+            from app.learner_jobs import JobScheduler
+
+            prepare_database(settings.database_url)
+            jobs = JobScheduler(job_app(settings.database_url))
         service = Service(
-            engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token
+            engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token,
+            jobs=jobs, listen=conninfo(settings.database_url) if jobs is not None else None,
         )
         app.state.settings, app.state.service = settings, service
         app.state.replays = Replays(settings.data_dir)

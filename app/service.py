@@ -63,6 +63,7 @@ from app.decide import (
     WriteStep,
     next_actions,
 )
+from app.learner_jobs import ChangeListener, JobScheduler
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -233,9 +234,14 @@ class Service:
     """Sessions, answers and the background learning worker over one database."""
 
     def __init__(
-        self, engine: Engine, compute_workers: int = 0, admin_token: str | None = None
+        self, engine: Engine, compute_workers: int = 0, admin_token: str | None = None,
+        jobs: JobScheduler | None = None, listen: str | None = None,
     ) -> None:
+        """``jobs``: run no learner here; defer its work to ``tpq worker`` processes instead
+        (:mod:`app.learner_jobs`), whose writes are heard on the PostgreSQL connection
+        ``listen`` (a libpq conninfo) and reported to :attr:`changes`."""
         self.engine = engine
+        self._jobs = jobs
         #: sha256 of the admin token (``None``: no admin); compared like session tokens
         self._admin_hash = hash_token(admin_token) if admin_token else None
         self._compute_workers = compute_workers
@@ -265,6 +271,7 @@ class Service:
         self._references: dict[str, dict[str, float]] = {}
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
         self.changes = SessionChanges()
+        self._listener = ChangeListener(listen, self.changes) if listen else None
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False
@@ -278,6 +285,11 @@ class Service:
         if self._threads:
             return
         self._stopping = False
+        if self._jobs is not None:  # the workers resume the sessions (their re-derivation)
+            self._jobs.open()
+            if self._listener is not None:
+                self._listener.start()
+            return
         self._compute = Compute(self._compute_workers)
         if resume:
             with self.reader() as db:
@@ -301,6 +313,11 @@ class Service:
         session as the database says it stands, to be resumed by the next start.
         """
         self._stopping = True
+        if self._jobs is not None:
+            if self._listener is not None:
+                self._listener.stop()
+            self._jobs.close()
+            return
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, 0.0, next(self._seq), _STOP))
         for thread in self._threads:
@@ -330,7 +347,7 @@ class Service:
         db.flush()
         view = session_public(db, row)
         db.commit()
-        self._schedule_advance(row.id, row.expert)
+        self._schedule_advance(row.id, row.expert, 0)
         return view, token
 
     def authenticate(self, db: Session, session_id: str, token: str) -> SessionRow:
@@ -467,7 +484,7 @@ class Service:
             if query.response is None:
                 raise
             return self._repeat(query, query.response, choice)
-        self._schedule_advance(row.id, row.expert)
+        self._schedule_advance(row.id, row.expert, query.index + 1)
         return answer_public(query, response)
 
     @staticmethod
@@ -495,12 +512,28 @@ class Service:
             estimated_return=snap.estimated_return,
             return_std=snap.return_std,
             eval_episodes=spec.config.eval_episodes,
-            reference_returns=self._references.get(row.domain),
+            reference_returns=self._reference_returns(row.domain),
             diagnostics=Diagnostics(
                 engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
                 n_answers=snap.n_answers,
             ),
         )
+
+    def _reference_returns(self, domain: str) -> dict[str, float] | None:
+        """The plot's scale for ``domain``; without a learner here it is computed once per
+        process in a thread of its own (a cache any replica rebuilds), ``None`` until then."""
+        known = self._references.get(domain)
+        if known is None and self._jobs is not None:
+            with self._lock:
+                if domain in self._queued:
+                    return None
+                self._queued.add(domain)
+
+            def fill() -> None:
+                self._references[domain] = compute.references(domain)
+
+            threading.Thread(target=fill, name=f"tpq-references-{domain}", daemon=True).start()
+        return known
 
     def export(self, db: Session, row: SessionRow, with_posterior: bool = False) -> ExportPublic:
         """The whole session: queries with their answers, and every posterior snapshot."""
@@ -555,7 +588,14 @@ class Service:
         tasks = self._evaluator_tasks if thread == "evaluator" else self._learner_tasks
         tasks.put((priority, self._shares[thread].start_tag(task[1]), next(self._seq), task))
 
-    def _schedule_advance(self, session_id: str, expert: str) -> None:
+    def _schedule_advance(self, session_id: str, expert: str, n: int | None = None) -> None:
+        """Move the session on: here, or in a worker (``n``: the answers given, when known)."""
+        if self._jobs is not None:
+            if n is None:
+                with self.reader() as db:
+                    n = crud.count_answers(db, session_id)
+            self._jobs.advance(session_id, expert, n)
+            return
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
 
     def _spec(self, row: SessionRow) -> SessionSpec:

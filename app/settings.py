@@ -4,6 +4,8 @@
 - ``TPQ_DATABASE_URL``: any SQLAlchemy URL (default ``sqlite:///<data dir>/tpq.sqlite3``)
 - ``TPQ_ADMIN_TOKEN``: the bearer token that lists, exports and deletes every session (unset: no
   admin, listing is refused)
+- ``TPQ_NO_WORKERS``: ``1`` runs no learner in this process (``tpq serve --no-workers``): its work
+  goes to ``tpq worker`` processes through the PostgreSQL database (``docs/deploy.md``)
 - ``TPQ_CORS_ORIGINS``: comma-separated origins allowed to call the API from a browser page of
   another origin (unset: none, no CORS headers are sent)
 - ``TPQ_MAX_BODY_BYTES``: the largest request body accepted (default 64 KiB; larger ones get 413)
@@ -50,6 +52,9 @@ class Settings:
     #: the numerical work from competing with the request threads for the interpreter lock and
     #: compute the two speculative branches side by side.
     compute_workers: int = 0
+    #: no learner in this process: its work goes as jobs to ``tpq worker`` processes through
+    #: the (PostgreSQL) database (``tpq serve --no-workers``; ``TPQ_NO_WORKERS=1``)
+    learner_jobs: bool = False
     #: lists, exports and deletes every session; ``None``: nobody can list sessions
     admin_token: str | None = None
     #: origins allowed cross-origin requests (empty: CORS closed, no CORS headers)
@@ -76,6 +81,10 @@ class Settings:
             raise ValueError(f"max_active_sessions must be >= 0, got {self.max_active_sessions}")
         if not self.session_rate >= 0 or self.session_rate == float("inf"):
             raise ValueError(f"session_rate must be a finite number >= 0, got {self.session_rate}")
+        if self.learner_jobs and not self.database_url.startswith("postgresql"):
+            raise ValueError("an API process without a learner (--no-workers) needs the "
+                             "PostgreSQL database its workers read, got "
+                             f"{self.database_url.split('://')[0]}://...")
         if self.session_burst < 1:
             raise ValueError(f"session_burst must be >= 1, got {self.session_burst}")
 
@@ -89,6 +98,8 @@ class Settings:
         env = os.environ
         if "admin_token" not in flags and env.get("TPQ_ADMIN_TOKEN"):
             flags["admin_token"] = env["TPQ_ADMIN_TOKEN"]
+        if "learner_jobs" not in flags and env.get("TPQ_NO_WORKERS", "") not in ("", "0"):
+            flags["learner_jobs"] = True
         if "cors_origins" not in flags and env.get("TPQ_CORS_ORIGINS"):
             flags["cors_origins"] = tuple(
                 o.strip() for o in env["TPQ_CORS_ORIGINS"].split(",") if o.strip()

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, or_, select
 from sqlalchemy.orm import Session
 
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow, SweepRunRow
@@ -20,6 +20,7 @@ __all__ = [
     "count_sessions",
     "delete_session",
     "unfinished_session_ids",
+    "learner_due",
     "list_queries",
     "get_query",
     "latest_query",
@@ -70,6 +71,23 @@ def unfinished_session_ids(db: Session) -> list[str]:
     """Ids of the active sessions, oldest first."""
     stmt = select(SessionRow.id).where(SessionRow.status == "active").order_by(SessionRow.created_at)
     return list(db.scalars(stmt))
+
+
+def learner_due(db: Session) -> list[tuple[str, str]]:
+    """(id, expert) of the active sessions the learner owes something, oldest first: every
+    automated session (it waits only on the learner), and a person's session whose newest
+    posterior has not seen every answer or whose next query is not posed."""
+    of_session = QueryRow.session_id == SessionRow.id
+    answers = (select(func.count(ResponseRow.id)).join(QueryRow, ResponseRow.query_id == QueryRow.id)
+               .where(of_session).scalar_subquery())
+    posed = select(func.count(QueryRow.id)).where(of_session).scalar_subquery()
+    newest = (select(func.coalesce(func.max(SnapshotRow.n_answers), -1))
+              .where(SnapshotRow.session_id == SessionRow.id).scalar_subquery())
+    stmt = (select(SessionRow.id, SessionRow.expert)
+            .where(SessionRow.status == "active",
+                   or_(SessionRow.expert == "automated", newest < answers, posed <= answers))
+            .order_by(SessionRow.created_at))
+    return [(sid, expert) for sid, expert in db.execute(stmt)]
 
 
 def list_queries(db: Session, session_id: str) -> Sequence[QueryRow]:

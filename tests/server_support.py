@@ -30,8 +30,10 @@ class Server:
 
     def __init__(self, db_path: Path, log_path: Path, *, workers: int = 0,
                  port: int | None = None, env: dict[str, str] | None = None,
-                 database: str | None = None) -> None:
+                 database: str | None = None, args: tuple[str, ...] = ()) -> None:
+        """``args``: more ``tpq serve`` flags (e.g. ``("--no-workers",)``)."""
         self.db_path, self.log_path, self.workers = Path(db_path), Path(log_path), workers
+        self.args = tuple(args)
         self.database = database or f"sqlite:///{self.db_path}"
         self.port = port if port is not None else free_port()
         self.env = env or {}
@@ -46,7 +48,7 @@ class Server:
         # no --host: the default (loopback) is what is served
         return [sys.executable, "-m", "app.cli", "serve", "--port", str(self.port),
                 "--db", self.database, "--workers", str(self.workers),
-                "--log-level", "warning"]
+                "--log-level", "warning", *self.args]
 
     def spawn(self) -> subprocess.Popen[bytes]:
         """Start the process without waiting for it (see :meth:`start`)."""

@@ -1,4 +1,5 @@
-"""``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR] [--workers N]``: the web app.
+"""``tpq serve [--host H] [--port P] [--db URL] [--data-dir DIR] [--workers N] [--no-workers]``:
+the web app.
 
 The database is any SQLAlchemy URL (``--db`` > ``TPQ_DATABASE_URL`` > a SQLite file in the data
 folder); it is migrated to the newest schema at start-up, and unfinished sessions resume. A file
@@ -27,6 +28,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", metavar="DIR", help="folder of the default SQLite file (./data)")
     p.add_argument("--workers", type=int, default=2, metavar="N",
                    help="processes for the learner's computations, 0 = a thread (default: %(default)s)")
+    p.add_argument("--no-workers", action="store_true",
+                   help="run no learner here: defer its work to `tpq worker` processes through "
+                        "the PostgreSQL database (--db); any number of such API processes serve "
+                        "the same sessions (docs/deploy.md)")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=run)
 
@@ -39,8 +44,9 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--port must lie in 1..65535, got {args.port}")
     if args.workers < 0:
         raise ValueError(f"--workers must be >= 0, got {args.workers}")
+    flags = {"learner_jobs": True} if args.no_workers else {}
     settings = Settings.from_env(
-        data_dir=args.data_dir, database_url=args.db, compute_workers=args.workers
+        data_dir=args.data_dir, database_url=args.db, compute_workers=args.workers, **flags
     )
     # a bad URL or a database file that is not tpq's fails here, naming itself, before the
     # (slow) import of the web app

@@ -3,7 +3,9 @@
     tpq worker --db postgresql+psycopg://tpq@dbhost/tpq          # one per core, any machine
 
 Start as many as there are cores, on any machine that reaches the database; each runs one job
-at a time (they are CPU-bound). Today's jobs: the runs of ``tpq experiment --db URL``. A stop
+at a time (they are CPU-bound). The jobs: the learner's work for the sessions of API processes
+started with ``tpq serve --no-workers`` (queue ``learner``), and the runs of
+``tpq experiment --db URL`` (queue ``experiments``). A stop
 (SIGINT, SIGTERM) lets the running job finish; a worker that dies (SIGKILL, a lost machine) is
 noticed ``--stalled-after`` seconds after its last heartbeat, and another worker redoes its job.
 The URL may also come from ``TPQ_DATABASE_URL``. See docs/deploy.md.
@@ -20,12 +22,13 @@ __all__ = ["register", "run"]
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from app.jobs import EXPERIMENTS_QUEUE, STALLED_AFTER_S
+    from app.learner_jobs import LEARNER_QUEUE
 
     p = subparsers.add_parser("worker", help="run jobs from a PostgreSQL database",
                               description=__doc__.splitlines()[0])
     p.add_argument("--db", metavar="URL", default=None,
                    help="PostgreSQL URL, postgresql+psycopg://... (default: $TPQ_DATABASE_URL)")
-    p.add_argument("--queues", default=EXPERIMENTS_QUEUE,
+    p.add_argument("--queues", default=f"{LEARNER_QUEUE},{EXPERIMENTS_QUEUE}",
                    help="comma-separated queues to take jobs from (default: %(default)s)")
     p.add_argument("--stalled-after", type=float, default=STALLED_AFTER_S, metavar="S",
                    help="seconds without a heartbeat after which a worker's job is redone "
@@ -37,6 +40,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.commands._args import database_errors
     from app.jobs import EXPERIMENTS_QUEUE, conninfo, run_worker
+    from app.learner_jobs import LEARNER_QUEUE
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
     if not url:
@@ -44,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
                          "holding the jobs")
     conninfo(url)  # not PostgreSQL: an error naming the URL
     queues = [q.strip() for q in args.queues.split(",") if q.strip()]
-    known = (EXPERIMENTS_QUEUE,)
+    known = (LEARNER_QUEUE, EXPERIMENTS_QUEUE)
     bad = [q for q in queues if q not in known]
     if bad or not queues:
         raise ValueError(f"unknown queue {bad[0] if bad else args.queues!r}; known: "

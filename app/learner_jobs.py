@@ -1,0 +1,342 @@
+"""The learner's work for sessions as procrastinate jobs, for API replicas without a learner
+(``tpq serve --no-workers``) and any number of ``tpq worker`` processes.
+
+What runs where: an API replica only stores answers and defers jobs (:class:`JobScheduler`);
+workers run them and write their results to the database, which every replica reads. Jobs,
+on queue :data:`LEARNER_QUEUE`:
+
+- ``tpq.advance(session_id)``: one step of :func:`app.decide.next_actions` for the session as
+  the database says it stands: the automated expert's answer, or posterior n with query n
+  (:func:`core.protocol.learning_step`, the same call as ``tpq run`` and the embedded server,
+  so the same seeds give the same rows). Its lock is the session: one session's steps run one
+  at a time, in order, on whichever worker; another session's run beside it.
+- ``tpq.provisional(session_id, n)``: query n posed at once from the newest posterior
+  reweighted by the answers since (:func:`core.protocol.provisional_query`) when the person
+  answered before the resample is written. No lock: it must not wait behind its own session's
+  resample. Deferred :data:`PROVISIONAL_AFTER_S` after the answer, so that a resample that is
+  quick (the small domains) poses the real query first and the provisional job finds it.
+- ``tpq.evaluate(session_id, n)``: the return of posterior n's MAP policy, for the plots.
+- ``tpq.rederive`` (periodic, every :data:`REDERIVE_EVERY_S` s): defers ``advance`` for every
+  active session the learner owes something (``db.crud.learner_due``) that has no learner job
+  waiting or running. An answer is committed before its job is deferred; an API process that
+  dies between the two, a job lost with the database, or a job failed by a passing fault are
+  all re-derived from the database this way, so no acknowledged answer stays without its next
+  query.
+
+Priorities (higher runs first, :data:`PRIORITIES`): a person looking at a provisional-query
+gap, then a person's first query, then a person's resample behind a provisional query, then
+automated sessions, then evaluations. There are no speculative jobs on this path: with the
+learner on other machines, a free worker starts the resample when the answer arrives, and the
+provisional job covers a person who answers faster than it.
+
+Every write is idempotent (:mod:`app.session_store`), so a job redone after its worker was
+SIGKILLed (``app.jobs``' stalled-job recovery) writes nothing twice. After each write the
+worker sends PostgreSQL ``NOTIFY tpq_session, '<id>'`` in the same transaction; replicas LISTEN
+(:class:`ChangeListener`) and wake their long polls at once instead of at their next poll.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from contextlib import contextmanager
+
+import procrastinate
+import psycopg
+from procrastinate.exceptions import AlreadyEnqueued
+from sqlalchemy import Engine, text
+from sqlalchemy.exc import IntegrityError, OperationalError
+from sqlalchemy.orm import Session
+
+from app import compute
+from app.changes import SessionChanges
+from app.decide import ExpertAnswers, Standing, StartStep, next_actions
+from app.jobs import job_heartbeat
+from app.session_store import (
+    SessionSpec,
+    SessionState,
+    fail_session,
+    load_state,
+    query_of,
+    spec_of,
+    write_evaluation,
+    write_expert_answer,
+    write_posterior,
+    write_query,
+)
+from db import crud
+
+__all__ = ["LEARNER_QUEUE", "PRIORITIES", "PROVISIONAL_AFTER_S", "REDERIVE_EVERY_S",
+           "NOTIFY_CHANNEL", "register_tasks", "JobScheduler", "ChangeListener", "session_lock"]
+
+log = logging.getLogger("tpq.learner_jobs")
+
+LEARNER_QUEUE = "learner"
+ADVANCE_TASK, PROVISIONAL_TASK, EVALUATE_TASK, REDERIVE_TASK = (
+    "tpq.advance", "tpq.provisional", "tpq.evaluate", "tpq.rederive")
+#: procrastinate priorities of the learner's jobs: higher runs first
+PRIORITIES = {"provisional": 40, "waiting": 30, "behind": 20, "automated": 10, "evaluate": 0}
+#: seconds after an answer before a provisional query is computed (if the resample has not
+#: posed the real one by then)
+PROVISIONAL_AFTER_S = 0.5
+#: seconds between two re-derivations of the learner's work from the database
+REDERIVE_EVERY_S = 5
+#: a resample that raises is tried this many times, then its session is failed with the error
+MAX_STEP_ATTEMPTS = 2
+NOTIFY_CHANNEL = "tpq_session"
+
+
+def session_lock(session_id: str) -> str:
+    """The procrastinate lock of a session's steps (one runs at a time)."""
+    return f"session:{session_id}"
+
+
+def _priority(expert: str, n: int) -> int:
+    if expert == "automated":
+        return PRIORITIES["automated"]
+    return PRIORITIES["waiting" if n == 0 else "behind"]
+
+
+# ---- deferring ---------------------------------------------------------------------------
+
+
+def _defer_advance(app: procrastinate.App, session_id: str, priority: int) -> bool:
+    """Queue a step of the session unless one is already waiting; returns whether queued."""
+    try:
+        app.configure_task(ADVANCE_TASK, lock=session_lock(session_id),
+                           queueing_lock=f"advance:{session_id}", priority=priority,
+                           queue=LEARNER_QUEUE).defer(session_id=session_id)
+    except AlreadyEnqueued:
+        return False
+    return True
+
+
+class JobScheduler:
+    """What an API replica without a learner does instead of computing: defer jobs.
+
+    ``app``: the procrastinate app (:func:`app.jobs.job_app`), opened synchronously for the
+    replica's lifetime (:meth:`open`/:meth:`close`); its calls are thread-safe.
+    """
+
+    def __init__(self, app: procrastinate.App) -> None:
+        self.app = app
+
+    def open(self) -> None:
+        self.app.open()
+
+    def close(self) -> None:
+        self.app.close()
+
+    def advance(self, session_id: str, expert: str, n: int) -> None:
+        """After an answer (``n`` given) or a retry: the session's next step."""
+        _defer_advance(self.app, session_id, _priority(expert, n))
+        if expert == "human" and n > 0:
+            try:
+                self.app.configure_task(
+                    PROVISIONAL_TASK, queueing_lock=f"provisional:{session_id}:{n}",
+                    priority=PRIORITIES["provisional"], queue=LEARNER_QUEUE,
+                    schedule_in={"seconds": PROVISIONAL_AFTER_S},
+                ).defer(session_id=session_id, n=n)
+            except AlreadyEnqueued:
+                pass
+
+
+# ---- the tasks (run by tpq worker) ---------------------------------------------------------
+
+
+def register_tasks(app: procrastinate.App) -> None:
+    """Add the learner's tasks and the periodic re-derivation to ``app``."""
+    app.task(name=ADVANCE_TASK, queue=LEARNER_QUEUE, pass_context=True,
+             retry=procrastinate.RetryStrategy(max_attempts=MAX_STEP_ATTEMPTS, wait=1))(advance)
+    app.task(name=PROVISIONAL_TASK, queue=LEARNER_QUEUE, pass_context=True)(provisional)
+    app.task(name=EVALUATE_TASK, queue=LEARNER_QUEUE, pass_context=True)(evaluate)
+    rederive_task = app.task(name=REDERIVE_TASK, queue=LEARNER_QUEUE, pass_context=True,
+                             priority=PRIORITIES["automated"])(rederive)
+    app.periodic(cron=f"* * * * * */{REDERIVE_EVERY_S}", periodic_id="learner")(rederive_task)
+
+
+def _engine(context: procrastinate.JobContext) -> Engine:
+    engine = context.additional_context.get("engine")
+    if engine is None:
+        raise RuntimeError("the worker was started without a database engine")
+    return engine
+
+
+@contextmanager
+def _writes(engine: Engine, session_id: str):
+    """A transaction for the learner's writes that tells the replicas about them on commit."""
+    with Session(engine) as db, db.begin():
+        yield db
+        if engine.dialect.name == "postgresql":
+            db.execute(text("SELECT pg_notify(:c, :p)"), {"c": NOTIFY_CHANNEL, "p": session_id})
+
+
+def advance(context: procrastinate.JobContext, session_id: str) -> None:
+    """One step of the session (module doc); queues the next one when there is more to do."""
+    engine = _engine(context)
+    with Session(engine) as db:
+        state = load_state(db, session_id)
+    if state is None:
+        return
+    spec = spec_of(state.row)
+    standing = Standing(n=state.n, m=state.m, pending=state.pending is not None,
+                        automated=spec.expert_noise is not None, max_queries=spec.max_queries)
+    for action in next_actions(standing):
+        match action:
+            case ExpertAnswers():
+                assert state.pending is not None and spec.expert_noise is not None
+                t0 = time.perf_counter()
+                choice = compute.answer(spec.domain, spec.config, spec.expert_noise,
+                                        query_of(state.pending), spec.seed, state.pending.index)
+                ms = int(round(1000 * (time.perf_counter() - t0)))
+                with _writes(engine, session_id) as db:
+                    write_expert_answer(db, session_id, state.pending.id, choice, ms)
+                _defer_advance(context.app, session_id, PRIORITIES["automated"])
+            case StartStep():
+                _step(context, engine, state, spec)
+            # the embedded server's in-memory speculations and provisional queries have their
+            # own jobs here (module doc): nothing else to carry out
+            case _:
+                pass
+
+
+def _step(context: procrastinate.JobContext, engine: Engine, state: SessionState,
+          spec: SessionSpec) -> None:
+    """Compute posterior n and query n and write them; a session whose step keeps raising is
+    failed with the error, a passing database fault is left to the re-derivation."""
+    sid, n = state.row.id, state.n
+    with _heartbeat_of(context):
+        try:
+            posterior, query = compute.step(
+                spec.domain, spec.config, spec.selector, spec.seed,
+                [query_of(q) for q in state.answered], state.choices, state.posterior(),
+                spec.max_queries)
+        except Exception as exc:
+            attempts = int(context.job.attempts or 0) + 1
+            if attempts < MAX_STEP_ATTEMPTS:  # the task's retry strategy runs it once more
+                log.warning("the resample after %d answers of session %s raised %r; once more",
+                            n, sid, exc)
+                raise
+            log.exception("the resample after %d answers of session %s failed %d times",
+                          n, sid, attempts)
+            with _writes(engine, sid) as db:
+                fail_session(db, sid, f"resampling after {n} answers failed {attempts} times: "
+                                      f"{type(exc).__name__}: {exc}")
+            return
+    try:
+        with _writes(engine, sid) as db:
+            write_posterior(db, sid, n, posterior)
+            write_query(db, sid, n, query)
+    except IntegrityError:  # another worker wrote this step a moment ago
+        log.info("step %d of session %s was written by another worker", n, sid)
+        return
+    _defer_evaluation(context.app, sid, n)
+    if query is not None and spec.expert_noise is not None:  # the automated expert answers
+        _defer_advance(context.app, sid, PRIORITIES["automated"])
+
+
+def _defer_evaluation(app: procrastinate.App, session_id: str, n: int) -> None:
+    try:
+        app.configure_task(EVALUATE_TASK, queueing_lock=f"evaluate:{session_id}:{n}",
+                           priority=PRIORITIES["evaluate"], queue=LEARNER_QUEUE
+                           ).defer(session_id=session_id, n=n)
+    except AlreadyEnqueued:
+        pass
+
+
+@contextmanager
+def _heartbeat_of(context: procrastinate.JobContext):
+    with job_heartbeat(_engine(context), context.job.worker_id,
+                       context.additional_context["heartbeat_s"]):
+        yield
+
+
+def provisional(context: procrastinate.JobContext, session_id: str, n: int) -> None:
+    """Pose query n from the newest posterior reweighted by the answers since, if the
+    session still waits for it after ``n`` answers."""
+    engine = _engine(context)
+    with Session(engine) as db:
+        state = load_state(db, session_id)
+    if state is None or state.n != n or state.pending is not None or n >= state.row.max_queries:
+        return
+    base, m = state.posterior(), state.m
+    if base is None or m >= n:  # no posterior yet, or posterior n is written: the step poses it
+        return
+    spec = spec_of(state.row)
+    reweighted, query, _ = compute.provisional(
+        spec.domain, spec.config, spec.selector, spec.seed, base,
+        [query_of(q) for q in state.answered[m:]], state.choices[m:])
+    try:
+        with _writes(engine, session_id) as db:
+            write_query(db, session_id, n, query, provisional={
+                "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"]})
+    except IntegrityError:  # the resample posed query n meanwhile
+        pass
+
+
+def evaluate(context: procrastinate.JobContext, session_id: str, n: int) -> None:
+    """Estimate the return of posterior n's MAP policy, once."""
+    engine = _engine(context)
+    with Session(engine) as db:
+        row = crud.get_session(db, session_id)
+        snap = crud.get_snapshot(db, session_id, n)
+        if row is None or snap is None or snap.estimated_return is not None:
+            return
+        spec = spec_of(row)
+        from core.learner import Posterior
+
+        posterior = Posterior.from_dict(snap.posterior)
+    returns = compute.evaluate(spec.domain, spec.config, posterior, spec.seed, n)
+    with _writes(engine, session_id) as db:
+        write_evaluation(db, session_id, n, returns)
+
+
+def rederive(context: procrastinate.JobContext, timestamp: int) -> None:
+    """Queue a step for every session the learner owes something and no job serves."""
+    with Session(_engine(context)) as db:
+        due = crud.learner_due(db)
+    if not due:
+        return
+    served = {j.lock for status in ("todo", "doing")
+              for j in context.app.job_manager.list_jobs(queue=LEARNER_QUEUE, status=status)}
+    for sid, expert in due:
+        if session_lock(sid) not in served and _defer_advance(context.app, sid,
+                                                               _priority(expert, 1)):
+            log.info("re-derived a step of session %s from the database", sid)
+
+
+# ---- the replicas' wake-ups ----------------------------------------------------------------
+
+
+class ChangeListener:
+    """LISTENs on :data:`NOTIFY_CHANNEL` in a thread and tells ``changes`` about every session
+    a worker wrote to, so long polls answer at once. Reconnects after a lost connection (the
+    polls read the database once a second meanwhile)."""
+
+    def __init__(self, conninfo: str, changes: SessionChanges,
+                 on_error: Callable[[BaseException], None] | None = None) -> None:
+        self.conninfo, self.changes = conninfo, changes
+        self._stop = threading.Event()
+        self._conn: psycopg.Connection | None = None
+        self._thread = threading.Thread(target=self._run, name="tpq-listen", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(5)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                with psycopg.connect(self.conninfo, autocommit=True) as conn:
+                    conn.execute(f"LISTEN {NOTIFY_CHANNEL}")
+                    while not self._stop.is_set():
+                        for note in conn.notifies(timeout=1.0):
+                            self.changes.notify(note.payload)
+            except (psycopg.Error, OperationalError) as exc:
+                log.warning("listening for the workers' writes failed (%s); again in 1 s", exc)
+                self._stop.wait(1.0)

@@ -1,0 +1,228 @@
+"""API replicas without a learner (``tpq serve --no-workers``) and ``tpq worker`` processes on a
+real PostgreSQL server: every piece is a real process, the queue is procrastinate's.
+
+A person whose requests alternate between two replicas must see one consistent session whose
+every posterior and query replays bit for bit from the answers; an automated session must
+give the rows of the embedded server for the same seed; a SIGKILLed worker's step must be
+redone by another, a SIGKILLed replica must lose nothing, and an answer stored without its job
+(a replica killed between the two) must still get its next query.
+"""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from app import jobs
+from db import crud
+from db.engine import make_engine
+from db.models import QueryRow, ResponseRow, SnapshotRow
+from tests.server_support import Server
+from tests.sessions_support import TINY, client, replay_export
+
+DEADLINE = 120.0
+
+
+def _worker(url: str, log: Path, stalled_after: float = 3.0) -> subprocess.Popen[bytes]:
+    return subprocess.Popen(
+        [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
+         str(stalled_after)], stdout=log.open("wb"), stderr=subprocess.STDOUT)
+
+
+def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
+def _replica(url: str, tmp_path: Path, name: str) -> Server:
+    server = Server(tmp_path / "unused.sqlite3", tmp_path / f"{name}.log", database=url,
+                    args=("--no-workers",))
+    server.start()
+    return server
+
+
+def _body(**kw: Any) -> dict[str, Any]:
+    return {"domain": "mountain_car", "selector": "qbd", "expert": "human", "seed": 5,
+            "max_queries": 4, "settings": TINY} | kw
+
+
+def _current_query(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
+    deadline = time.monotonic() + DEADLINE
+    while True:
+        r = c.get(f"/api/v1/sessions/{sid}/query", headers=headers, params={"wait": 5})
+        if r.status_code == 200:
+            return r.json()
+        assert r.status_code == 202, r.text
+        assert time.monotonic() < deadline, "no query came"
+
+
+def _finished(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
+    deadline = time.monotonic() + DEADLINE
+    while (s := c.get(f"/api/v1/sessions/{sid}", headers=headers).json())["status"] == "active":
+        assert time.monotonic() < deadline, s
+        time.sleep(0.1)
+    return s
+
+
+def _counts(url: str, sid: str) -> tuple[int, int, int]:
+    """(queries, answers, posteriors) stored for the session, duplicates included."""
+    engine = make_engine(url)
+    try:
+        with Session(engine) as db:
+            q = db.scalar(select(func.count(QueryRow.id)).where(QueryRow.session_id == sid))
+            a = db.scalar(select(func.count(ResponseRow.id)).join(QueryRow).where(
+                QueryRow.session_id == sid))
+            p = db.scalar(select(func.count(SnapshotRow.id)).where(SnapshotRow.session_id == sid))
+            return int(q or 0), int(a or 0), int(p or 0)
+    finally:
+        engine.dispose()
+
+
+def test_a_person_alternating_between_two_replicas_sees_one_session(postgres, tmp_path):
+    url = postgres.new_database()
+    jobs.prepare_database(url)
+    workers = [_worker(url, tmp_path / f"w{i}.log") for i in range(2)]
+    replicas = []
+    try:
+        replicas = [_replica(url, tmp_path, f"api{i}") for i in range(2)]
+        cs = [httpx.Client(base_url=r.url, timeout=30) for r in replicas]
+        r = cs[0].post("/api/v1/sessions", json=_body(max_queries=5))
+        assert r.status_code == 201, r.text
+        sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        for n, choice in enumerate(["A", "B", "equal", "A", "B"]):
+            q = _current_query(cs[n % 2], sid, headers)  # read from one replica ...
+            assert q["index"] == n
+            r = cs[(n + 1) % 2].post(  # ... answered through the other
+                f"/api/v1/sessions/{sid}/queries/{q['id']}/answer", headers=headers,
+                json={"choice": choice, "response_ms": 900})
+            assert r.status_code == 200, r.text
+            # the same answer again through the first replica is the stored one, not a second
+            again = cs[n % 2].post(f"/api/v1/sessions/{sid}/queries/{q['id']}/answer",
+                                   headers=headers, json={"choice": choice, "response_ms": 5})
+            assert again.status_code == 200 and again.json()["response_ms"] == 900
+        assert _finished(cs[1], sid, headers)["status"] == "finished"
+        deadline = time.monotonic() + DEADLINE
+        while (policy := cs[0].get(f"/api/v1/sessions/{sid}/policy", headers=headers).json()
+               )["n_answers"] != 5:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        export = cs[1].get(f"/api/v1/sessions/{sid}/export", headers=headers,
+                           params={"posterior": "true"}).json()
+    finally:
+        for server in replicas:
+            server.stop()
+        _stop(workers)
+    assert policy["diagnostics"]["engine"] == "smc"
+    # every posterior and query is what the learner computes from the answers, bit for bit
+    replay_export(export)
+    assert _counts(url, sid) == (5, 5, 6)  # no query, answer or posterior twice
+
+
+def test_an_automated_session_on_workers_gives_the_embedded_servers_rows(postgres, tmp_path):
+    url = postgres.new_database()
+    body = _body(expert="automated", selector="ebc", max_queries=6, seed=21)
+    with client(tmp_path / "embedded") as c:  # the embedded default, SQLite, learner in-process
+        r = c.post("/api/v1/sessions", json=body)
+        sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        deadline = time.monotonic() + DEADLINE
+        while c.get(f"/api/v1/sessions/{sid}", headers=headers).json()["status"] == "active":
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        embedded = c.get(f"/api/v1/sessions/{sid}/export", headers=headers).json()
+    jobs.prepare_database(url)
+    workers = [_worker(url, tmp_path / f"w{i}.log") for i in range(2)]
+    replica = None
+    try:
+        replica = _replica(url, tmp_path, "api")
+        with httpx.Client(base_url=replica.url, timeout=30) as c:
+            r = c.post("/api/v1/sessions", json=body)
+            sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+            assert _finished(c, sid, headers)["status"] == "finished"
+            fanned = c.get(f"/api/v1/sessions/{sid}/export", headers=headers).json()
+    finally:
+        if replica is not None:
+            replica.stop()
+        _stop(workers)
+
+    def rows(e: dict[str, Any]) -> list[Any]:
+        return [(q["index"], q["start_state"], q["trajectories"], q["thetas"],
+                 q["answer"]["choice"]) for q in e["queries"]]
+
+    assert rows(fanned) == rows(embedded)
+    assert [s["map_theta"] for s in fanned["snapshots"]] == [
+        s["map_theta"] for s in embedded["snapshots"]]
+
+
+def test_killed_workers_and_replicas_lose_nothing_and_stored_answers_get_their_query(
+        postgres, tmp_path):
+    url = postgres.new_database()
+    jobs.prepare_database(url)
+    # steps slow enough (about a second) that a worker is killed in the middle of one
+    slow = TINY | {"n_particles": 64, "smc_moves": 3, "n_candidates": 40}
+    first = _worker(url, tmp_path / "first.log")
+    others: list[subprocess.Popen[bytes]] = []
+    replicas = []
+    try:
+        replicas = [_replica(url, tmp_path, f"api{i}") for i in range(2)]
+        c0, c1 = (httpx.Client(base_url=r.url, timeout=30) for r in replicas)
+        r = c0.post("/api/v1/sessions", json=_body(expert="automated", max_queries=8,
+                                                   settings=slow, domain="cart_pole"))
+        auto, auto_h = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        app = jobs.job_app(url)
+        with app.open():
+            deadline = time.monotonic() + DEADLINE
+            while not any(j.status == "doing" and j.task_name == "tpq.advance"
+                          for j in app.job_manager.list_jobs()):
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+        first.send_signal(signal.SIGKILL)  # mid-step: no result, no goodbye to the queue
+        first.wait(10)
+        replicas[0].kill()  # and one API process, with its connections
+        others = [_worker(url, tmp_path / f"w{i}.log") for i in range(2)]
+        assert _finished(c1, auto, auto_h)["status"] == "finished"
+
+        # a person's answer committed without its job (as if the replica died between the
+        # two): the workers' re-derivation from the database must pose the next query
+        r = c1.post("/api/v1/sessions", json=_body())
+        sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+        q = _current_query(c1, sid, headers)
+        engine = make_engine(url)
+        try:
+            with Session(engine) as db, db.begin():
+                row = crud.get_query(db, sid, q["id"])
+                assert row is not None
+                crud.add_response(db, row, "A", 700)
+        finally:
+            engine.dispose()
+        assert _current_query(c1, sid, headers)["index"] == 1
+    finally:
+        for server in replicas:
+            server.stop()
+        _stop([first, *others])
+    assert _counts(url, auto) == (8, 8, 9)
+    logs = "".join((tmp_path / f"w{i}.log").read_text() for i in range(2))
+    assert "held by a silent worker; queued again" in logs
+    assert "re-derived a step of session" in logs
+
+
+@pytest.mark.parametrize("url", ["sqlite:///x.sqlite3"])
+def test_a_replica_without_a_learner_needs_postgresql(url, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "app.cli", "serve", "--db", url, "--no-workers"],
+                       capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert r.returncode != 0
+    assert "needs the PostgreSQL database its workers read" in r.stderr
