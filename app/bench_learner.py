@@ -20,6 +20,7 @@ import numpy as np
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
 from core.protocol import automated_session
+from core.selectors import SELECTOR_NAMES
 
 __all__ = ["learned_state", "time_resample", "bench_posterior", "bench_select"]
 
@@ -75,8 +76,9 @@ def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int
     for name in names:
         domain, config, queries, choices, post = learned_state(name, n_answers, seed,
                                                                **overrides)
-        row: dict[str, Any] = {"candidates": config.n_candidates}
-        for sel in ("random", "qbd", "ebc"):
+        row: dict[str, Any] = {"candidates": config.n_candidates,
+                               "bald_candidates": config.bald_candidates}
+        for sel in SELECTOR_NAMES:
             times = []
             for r in range(repeats):
                 t0 = time.perf_counter()
@@ -84,5 +86,6 @@ def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int
                 times.append(time.perf_counter() - t0)
             row[f"{sel}_s"] = float(np.median(times))
         row["ebc_over_qbd"] = row["ebc_s"] / row["qbd_s"]
+        row["bald_over_ebc"] = row["bald_s"] / row["ebc_s"]
         out[name] = row
     return out

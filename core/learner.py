@@ -41,5 +41,5 @@ def select_query(
     domain: Domain, config: LearnerConfig, selector: str, posterior: Posterior,
     rng: np.random.Generator,
 ) -> Query:
-    """The next query by the selector called ``selector`` ("random", "qbd" or "ebc")."""
+    """The next query by the selector called ``selector`` (one of ``core.selectors.SELECTOR_NAMES``)."""
     return make_selector(selector, domain, config).select(posterior, rng)

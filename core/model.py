@@ -89,6 +89,8 @@ class LearnerConfig:
     #: posterior samples and rollouts per sample for EBC's P(y|q,θ)
     ebc_samples: int = 32
     ebc_rollouts: int = 4
+    #: candidates BALD scores (with EBC's samples and rollouts for P(y|q,θ))
+    bald_candidates: int = 100
     #: rollouts per draw and query that weight the draws by answers the sampler has not seen yet
     #: (:func:`core.posterior.reweight_posterior`, the stand-in while a resample runs)
     reweight_rollouts: int = 8
@@ -153,6 +155,8 @@ class LearnerConfig:
             "the posterior draws": draws * A * F,
             "QBD's candidate rollouts": self.n_candidates * 2 * self.qbd_rollouts * steps,
             "EBC's rollouts": self.n_candidates * self.ebc_samples * self.ebc_rollouts * steps,
+            "BALD's rollouts": self.bald_candidates * self.ebc_samples * self.ebc_rollouts
+            * steps,
             "the expert's rollouts": self.expert_rollouts * steps,
             "a provisional query's rollouts": draws * self.reweight_rollouts * steps,
             "an evaluation's episodes": self.eval_episodes * A * F,
@@ -189,6 +193,8 @@ class LearnerConfig:
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
             "EBC's selection": self.n_candidates * self.ebc_samples * self.ebc_rollouts
+            * domain.K * fresh,
+            "BALD's selection": self.bald_candidates * self.ebc_samples * self.ebc_rollouts
             * domain.K * fresh,
             "a provisional query's reweighting": draws * self.reweight_rollouts * domain.K
             * fresh,
@@ -270,6 +276,7 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "qbd_rollouts": (1, 256, "rollout pairs per candidate for QBD's disagreement"),
     "ebc_samples": (1, 1024, "posterior samples for EBC's P(y|q,θ)"),
     "ebc_rollouts": (1, 64, "rollouts per sample for EBC"),
+    "bald_candidates": (1, 2000, "candidate queries BALD scores"),
     "reweight_rollouts": (1, 256, "rollouts per draw and answer that reweight a provisional query"),
     "expert_rollouts": (1, 4096, "rollouts of the automated expert's target policy per answer"),
     "eval_episodes": (1, 1000, "episodes for the MAP policy's estimated return"),

@@ -1,4 +1,5 @@
-"""Query selection: Random, Query by Disagreement (QBD) and Expected Belief Change (EBC).
+"""Query selection: Random, Query by Disagreement (QBD), Expected Belief Change (EBC) and
+Bayesian Active Learning by Disagreement (BALD, the mutual information; beyond the paper).
 
 Each selector is a small frozen object with one method ``select(posterior, rng) -> Query``.
 Candidates are built for all start states at once (one batched rollout), never one by one.
@@ -9,17 +10,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtri
+from scipy.special import ndtri, xlogy
 
 from core.domains.base import Domain
 from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
 from core.model import LearnerConfig, Posterior, Query
 from core.rollout import rollout
 
-__all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "make_selector",
-           "ebc_scores", "qbd_choice", "qbd_threshold"]
+__all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "BALDSelector",
+           "make_selector", "ebc_scores", "bald_scores", "qbd_choice", "qbd_threshold"]
 
-SELECTOR_NAMES = ("random", "qbd", "ebc")
+SELECTOR_NAMES = ("random", "qbd", "ebc", "bald")
 
 
 def qbd_threshold(sigma_r: float, confidence: float = 0.95) -> float:
@@ -40,13 +41,14 @@ def _pool(config: LearnerConfig, posterior: Posterior) -> np.ndarray:
 
 
 def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
-                rng: np.random.Generator, n_rollouts: int):
-    """M start states, M pairs of posterior draws, and ``n_rollouts`` rollouts of each.
+                rng: np.random.Generator, n_rollouts: int, M: int | None = None):
+    """M (default ``config.n_candidates``) start states, M pairs of posterior draws, and
+    ``n_rollouts`` rollouts of each.
 
     Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, rollout states ``(M, 2, N, K+1, S)``
     and actions ``(M, 2, N, K)``.
     """
-    M = config.n_candidates
+    M = config.n_candidates if M is None else M
     starts = domain.sample_query_start(M, rng)
     pool = _pool(config, posterior)
     idx = rng.integers(len(pool), size=(M, 2))
@@ -111,6 +113,25 @@ def ebc_scores(p_theta: np.ndarray) -> np.ndarray:
     return 2.0 * np.abs(p_theta - p_bar).mean(axis=0)
 
 
+def _answer_probabilities(domain: Domain, config: LearnerConfig, posterior: Posterior,
+                          rng: np.random.Generator, M: int):
+    """M candidate queries (one rollout of each policy of a pair of draws) and P(y=1|q,θ_s)
+    of each for ``ebc_samples`` posterior draws θ_s, from ``ebc_rollouts`` rollouts of each draw.
+
+    Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, ``states (M, 2, K+1, S)``,
+    ``actions (M, 2, K)`` and ``p (S, M)``: every draw on every candidate in one batch.
+    """
+    d, c = domain, config
+    starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M)
+    states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
+    pool = _pool(c, posterior)
+    pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
+    dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
+                                c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
+    p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
+    return starts, thetas, states, actions, p
+
+
 @dataclass(frozen=True)
 class EBCSelector:
     """Expected belief change: of M candidates (as in QBD, one rollout each), the one whose
@@ -120,21 +141,50 @@ class EBCSelector:
     config: LearnerConfig
 
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
-        d, c = self.domain, self.config
-        starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1)
-        states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
-        pool = _pool(c, posterior)
-        pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
-        dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
-                                    c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
-        p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
+        starts, thetas, states, actions, p = _answer_probabilities(
+            self.domain, self.config, posterior, rng, self.config.n_candidates)
         m = int(np.argmax(ebc_scores(p)))
+        return _query(starts[m], states[m], actions[m], thetas[m])
+
+
+def _binary_entropy(p: np.ndarray) -> np.ndarray:
+    """H(p) = −p log p − (1 − p) log(1 − p) in nats, elementwise, 0 at p ∈ {0, 1}."""
+    p = np.clip(p, 0.0, 1.0)
+    return -(xlogy(p, p) + xlogy(1.0 - p, 1.0 - p))
+
+
+def bald_scores(p_theta: np.ndarray) -> np.ndarray:
+    """The mutual information between the answer y and θ for each candidate, in nats, from
+    P(y=1|q,θ_s) of each posterior draw, ``(S, M)`` -> ``(M,)``:
+
+        I(y; θ | q, D) = H[E_θ P(y|q,θ)] − E_θ H[P(y|q,θ)]
+
+    (Houlsby et al. 2011, "BALD"): large where the draws are each confident but disagree, so
+    the answer is informative about θ rather than about the expert's noise.
+    """
+    return _binary_entropy(p_theta.mean(axis=0)) - _binary_entropy(p_theta).mean(axis=0)
+
+
+@dataclass(frozen=True)
+class BALDSelector:
+    """Bayesian active learning by disagreement: of ``bald_candidates`` candidates (start
+    states and pairs of draws, one rollout each, all simulated in one batch), the one whose
+    answer carries the most information about θ (:func:`bald_scores`)."""
+
+    domain: Domain
+    config: LearnerConfig
+
+    def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
+        starts, thetas, states, actions, p = _answer_probabilities(
+            self.domain, self.config, posterior, rng, self.config.bald_candidates)
+        m = int(np.argmax(bald_scores(p)))
         return _query(starts[m], states[m], actions[m], thetas[m])
 
 
 def make_selector(name: str, domain: Domain, config: LearnerConfig):
     """The selector called ``name`` (one of :data:`SELECTOR_NAMES`)."""
-    classes = {"random": RandomSelector, "qbd": QBDSelector, "ebc": EBCSelector}
+    classes = {"random": RandomSelector, "qbd": QBDSelector, "ebc": EBCSelector,
+               "bald": BALDSelector}
     if name not in classes:
         raise ValueError(f"unknown selector {name!r}; known selectors: {', '.join(SELECTOR_NAMES)}")
     return classes[name](domain, config)

@@ -7,7 +7,7 @@ from scipy.stats import norm
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Query, prior_posterior, select_query
 from core.likelihood import dissimilarity
-from core.selectors import ebc_scores, make_selector, qbd_choice, qbd_threshold
+from core.selectors import bald_scores, ebc_scores, make_selector, qbd_choice, qbd_threshold
 
 
 def _brute_force_ebc(p_theta):
@@ -34,15 +34,62 @@ def test_ebc_score_matches_brute_force():
     assert ebc_scores(np.array([[1.0], [1.0], [0.0], [0.0]]))[0] == pytest.approx(1.0)
 
 
+def _brute_force_mutual_information(p_theta):
+    """I(y; θ) = Σ_s Σ_y P(s) P(y|s) log(P(y|s) / P(y)) over the equally weighted draws s, by
+    enumeration of the joint distribution of (draw, answer)."""
+    S, M = p_theta.shape
+    out = np.zeros(M)
+    for m in range(M):
+        pred = {1: sum(p_theta[:, m]) / S, 0: sum(1 - p_theta[:, m]) / S}
+        for s in range(S):
+            for y in (1, 0):
+                lik = p_theta[s, m] if y == 1 else 1 - p_theta[s, m]
+                if lik > 0:
+                    out[m] += lik / S * np.log(lik / pred[y])
+    return out
+
+
+def test_bald_score_is_the_mutual_information_by_enumeration():
+    rng = np.random.default_rng(0)
+    p = rng.uniform(0, 1, (9, 6))
+    p[:, 0] = 0.3  # all draws agree: the answer says nothing about θ
+    p[:, 1] = [0.0, 1.0] * 4 + [1.0]  # certain draws, split 4 : 5
+    np.testing.assert_allclose(bald_scores(p), _brute_force_mutual_information(p),
+                               rtol=1e-12, atol=1e-15)
+    assert bald_scores(p)[0] == pytest.approx(0.0, abs=1e-15)
+    # draws certain and split evenly: one bit (log 2 nats), the most a binary answer carries
+    assert bald_scores(np.array([[1.0], [0.0]]))[0] == pytest.approx(np.log(2.0))
+    # BALD and EBC differ: disagreeing but unsure draws carry less information than sure ones
+    unsure, sure = np.array([[0.3], [0.7]]), np.array([[0.0], [0.4]])
+    assert ebc_scores(unsure)[0] == pytest.approx(ebc_scores(sure)[0])
+    assert bald_scores(sure)[0] > bald_scores(unsure)[0]
+
+
+def test_bald_finds_the_disagreeing_pair_among_its_candidates():
+    """As QBD below: draws of θ* and of its opposite; the answer is informative only about a
+    pair of opposite policies, and BALD scores its bald_candidates in one batch."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(n_chains=2, n_samples=3, bald_candidates=12, ebc_samples=6,
+                        ebc_rollouts=2)
+    post = prior_posterior(dom, cfg, np.random.default_rng(3))
+    strong = 10.0 * dom.target_theta
+    samples = np.stack([strong] * 3 + [-strong] * 3)
+    post = dataclasses.replace(post, samples=samples, log_post=np.zeros(6))
+    for seed in range(5):
+        q = make_selector("bald", dom, cfg).select(post, np.random.default_rng(seed))
+        assert not np.array_equal(q.thetas[0], q.thetas[1])
+
+
 def test_qbd_threshold():
     assert norm.cdf(qbd_threshold(1.0)) == pytest.approx(0.95)
     assert qbd_threshold(2.0) == pytest.approx(2 * qbd_threshold(1.0))
 
 
-@pytest.mark.parametrize("name", ["random", "qbd", "ebc"])
+@pytest.mark.parametrize("name", ["random", "qbd", "ebc", "bald"])
 def test_selectors_pose_valid_queries(name):
     dom = get_domain("mountain_car")
-    cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=6, ebc_samples=8)
+    cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=6, ebc_samples=8,
+                        bald_candidates=10)
     post = prior_posterior(dom, cfg, np.random.default_rng(1))
     q = select_query(dom, cfg, name, post, np.random.default_rng(2))
     assert q.start.shape == (2,) and q.states.shape == (2, dom.K + 1, 2)

@@ -226,11 +226,12 @@ BENCHMARKS: dict[str, Benchmark] = {
         table=lambda r: _table_learner(r, ("resample_s", "ess", "ess_per_s", "acceptance")),
     ),
     "select": Benchmark(
-        help="time of Random, QBD and EBC query selection with the same candidates, per domain",
+        help="time of Random, QBD, EBC and BALD query selection, per domain",
         configure=lambda p: _configure_learner(p),
         measure=lambda a: bench_select(tuple(a.domains), a.answers, a.repeats, a.seed,
                                        **dict(a.settings)),
-        table=lambda r: _table_learner(r, ("random_s", "qbd_s", "ebc_s", "ebc_over_qbd")),
+        table=lambda r: _table_learner(r, ("random_s", "qbd_s", "ebc_s", "bald_s",
+                                           "ebc_over_qbd", "bald_over_ebc")),
     ),
 }
 
