@@ -23,9 +23,8 @@ on queue :data:`LEARNER_QUEUE`:
   all re-derived from the database this way, so no acknowledged answer stays without its next
   query.
 
-Priorities (higher runs first, :data:`PRIORITIES`): a person looking at a provisional-query
-gap, then a person's first query, then a person's resample behind a provisional query, then
-automated sessions, then evaluations. There are no speculative jobs on this path: with the
+Priorities (higher runs first, :data:`PRIORITIES`): what a person waits for (the step after an
+answer, then its provisional query), then automated sessions, then evaluations. There are no speculative jobs on this path: with the
 learner on other machines, a free worker starts the resample when the answer arrives, and the
 provisional job covers a person who answers faster than it.
 
@@ -76,8 +75,13 @@ log = logging.getLogger("tpq.learner_jobs")
 LEARNER_QUEUE = "learner"
 ADVANCE_TASK, PROVISIONAL_TASK, EVALUATE_TASK, REDERIVE_TASK = (
     "tpq.advance", "tpq.provisional", "tpq.evaluate", "tpq.rederive")
-#: procrastinate priorities of the learner's jobs: higher runs first
-PRIORITIES = {"provisional": 40, "waiting": 30, "behind": 20, "automated": 10, "evaluate": 0}
+#: procrastinate priorities of the learner's jobs (higher runs first; equal ones in the order
+#: they were queued). Everything a person waits for shares the top class: the step after an
+#: answer is queued at once and the provisional query 0.5 s later, so under load a worker
+#: computes the step first and the provisional job finds its query posed; with the provisional
+#: query above the steps, a busy queue would pose only provisional queries and the posterior
+#: would stop following the answers (measured: 3014 of 3067 queries provisional).
+PRIORITIES = {"waiting": 30, "automated": 10, "evaluate": 0}
 #: seconds after an answer before a provisional query is computed (if the resample has not
 #: posed the real one by then)
 PROVISIONAL_AFTER_S = 0.5
@@ -93,10 +97,8 @@ def session_lock(session_id: str) -> str:
     return f"session:{session_id}"
 
 
-def _priority(expert: str, n: int) -> int:
-    if expert == "automated":
-        return PRIORITIES["automated"]
-    return PRIORITIES["waiting" if n == 0 else "behind"]
+def _priority(expert: str) -> int:
+    return PRIORITIES["automated" if expert == "automated" else "waiting"]
 
 
 # ---- deferring ---------------------------------------------------------------------------
@@ -122,25 +124,36 @@ class JobScheduler:
 
     def __init__(self, app: procrastinate.App) -> None:
         self.app = app
+        self._open = False
 
     def open(self) -> None:
-        self.app.open()
+        if not self._open:
+            self.app.open()
+            self._open = True
 
     def close(self) -> None:
-        self.app.close()
+        if self._open:
+            self.app.close()
+            self._open = False
 
     def advance(self, session_id: str, expert: str, n: int) -> None:
-        """After an answer (``n`` given) or a retry: the session's next step."""
-        _defer_advance(self.app, session_id, _priority(expert, n))
-        if expert == "human" and n > 0:
-            try:
-                self.app.configure_task(
-                    PROVISIONAL_TASK, queueing_lock=f"provisional:{session_id}:{n}",
-                    priority=PRIORITIES["provisional"], queue=LEARNER_QUEUE,
-                    schedule_in={"seconds": PROVISIONAL_AFTER_S},
-                ).defer(session_id=session_id, n=n)
-            except AlreadyEnqueued:
-                pass
+        """After an answer (``n`` given) or a retry: the session's next step. A failure to
+        queue is logged, not raised: the answer is stored, and the workers' re-derivation
+        queues its step within :data:`REDERIVE_EVERY_S` seconds."""
+        try:
+            _defer_advance(self.app, session_id, _priority(expert))
+            if expert == "human" and n > 0:
+                try:
+                    self.app.configure_task(
+                        PROVISIONAL_TASK, queueing_lock=f"provisional:{session_id}:{n}",
+                        priority=PRIORITIES["waiting"], queue=LEARNER_QUEUE,
+                        schedule_in={"seconds": PROVISIONAL_AFTER_S},
+                    ).defer(session_id=session_id, n=n)
+                except AlreadyEnqueued:
+                    pass
+        except Exception:
+            log.exception("queueing the step of session %s failed; the workers re-derive it",
+                          session_id)
 
 
 # ---- the tasks (run by tpq worker) ---------------------------------------------------------
@@ -258,6 +271,9 @@ def provisional(context: procrastinate.JobContext, session_id: str, n: int) -> N
     session still waits for it after ``n`` answers."""
     engine = _engine(context)
     with Session(engine) as db:
+        latest = crud.latest_query_head(db, session_id)
+        if latest is None or latest[1] >= n:  # the step posed it first (the usual case)
+            return
         state = load_state(db, session_id)
     if state is None or state.n != n or state.pending is not None or n >= state.row.max_queries:
         return
@@ -303,7 +319,7 @@ def rederive(context: procrastinate.JobContext, timestamp: int) -> None:
               for j in context.app.job_manager.list_jobs(queue=LEARNER_QUEUE, status=status)}
     for sid, expert in due:
         if session_lock(sid) not in served and _defer_advance(context.app, sid,
-                                                               _priority(expert, 1)):
+                                                               _priority(expert)):
             log.info("re-derived a step of session %s from the database", sid)
 
 

@@ -73,8 +73,6 @@ from app.schemas import (
     QueryPublic,
     SessionCreate,
     SessionPublic,
-    SnapshotPublic,
-    TrajectoryPublic,
 )
 from app.session_store import (
     SessionSpec,
@@ -88,10 +86,11 @@ from app.session_store import (
     write_posterior,
     write_query,
 )
+from app.views import answer_public, query_public, session_public, snapshot_public
 from core.learner import Posterior, Query
 from db import crud
 from db.engine import derived, make_sessionmaker, read_only
-from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
+from db.models import QueryRow, ResponseRow, SessionRow
 
 __all__ = [
     "Service",
@@ -99,8 +98,6 @@ __all__ = [
     "NotFound",
     "Conflict",
     "hash_token",
-    "query_public",
-    "answer_public",
 ]
 
 log = logging.getLogger(__name__)
@@ -162,69 +159,6 @@ def _step_state(future: Future[Any]) -> StepState:
     if not future.done():
         return "running"
     return "failed" if _step_error(future) is not None else "done"
-
-
-# ---- public views of rows ------------------------------------------------------------------
-
-
-def session_public(db: Session, row: SessionRow) -> SessionPublic:
-    answers = crud.count_answers(db, row.id)
-    latest = crud.latest_query(db, row.id)
-    waiting = (
-        row.status == "active" and latest is not None and latest.index == answers
-    )  # the newest query is unanswered
-    return SessionPublic(
-        id=row.id,
-        domain=row.domain,
-        selector=row.selector,
-        expert=row.expert,  # type: ignore[arg-type]
-        expert_noise=row.settings["expert_noise"],
-        seed=row.seed,
-        max_queries=row.max_queries,
-        status=row.status,
-        answers=answers,
-        current_query_id=latest.id if waiting and latest is not None else None,
-        settings=row.settings["learner"],
-        error=row.error,
-        created_at=row.created_at,
-        finished_at=row.finished_at,
-    )
-
-
-def query_public(row: QueryRow) -> QueryPublic:
-    return QueryPublic(
-        id=row.id,
-        index=row.index,
-        start_state=row.start_state,
-        trajectories=[
-            TrajectoryPublic(states=row.states[i], actions=row.actions[i]) for i in range(2)
-        ],
-        created_at=row.created_at,
-    )
-
-
-def answer_public(query: QueryRow, response: ResponseRow) -> AnswerPublic:
-    return AnswerPublic(
-        query_id=query.id,
-        index=query.index,
-        choice=response.choice,  # type: ignore[arg-type]
-        response_ms=response.response_ms,
-        answered_at=response.created_at,
-    )
-
-
-def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotPublic:
-    return SnapshotPublic(
-        n_answers=row.n_answers,
-        map_theta=row.map_theta,
-        acceptance=row.acceptance,
-        ess=row.ess,
-        seconds=row.seconds,
-        estimated_return=row.estimated_return,
-        return_std=row.return_std,
-        created_at=row.created_at,
-        posterior=row.posterior if with_posterior else None,
-    )
 
 
 # ---- the service ---------------------------------------------------------------------------
@@ -426,8 +360,11 @@ class Service:
                 f"session {row.id!r} is {row.status}; it asks no more queries"
                 + (f" ({row.error})" if row.error else "")
             )
-        latest = crud.latest_query(db, row.id)
-        view = None if latest is None or latest.response is not None else query_public(latest)
+        head = crud.latest_query_head(db, row.id)
+        view = None
+        if head is not None and not head[2]:  # posed and unanswered: load it
+            latest = crud.get_query(db, row.id, head[0])
+            view = query_public(latest) if latest is not None else None
         db.commit()
         return view
 
@@ -472,8 +409,8 @@ class Service:
             raise Conflict(f"session {row.id!r} is answered by the automated expert")
         if row.status != "active":
             raise Conflict(f"session {row.id!r} is {row.status}; it takes no more answers")
-        latest = crud.latest_query(db, row.id)
-        if latest is None or latest.id != query.id:
+        latest = crud.latest_query_head(db, row.id)
+        if latest is None or latest[0] != query.id:
             raise Conflict(f"query {query_id} is not the current query of session {row.id!r}")
         try:
             response = crud.add_response(db, query, choice, response_ms)

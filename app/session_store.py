@@ -121,8 +121,8 @@ def write_query(db: Session, session_id: str, n: int, query: Query | None,
         if row.status == "active":
             row.status, row.finished_at = "finished", datetime.now(UTC)
         return
-    latest = crud.latest_query(db, session_id)
-    if latest is not None and latest.index >= n:  # posed provisionally before the resample
+    latest = crud.latest_query_head(db, session_id)
+    if latest is not None and latest[1] >= n:  # posed provisionally before the resample
         return
     crud.add_query(
         db, session_id, n,

@@ -24,6 +24,7 @@ __all__ = [
     "list_queries",
     "get_query",
     "latest_query",
+    "latest_query_head",
     "query_at",
     "answered_history",
     "count_answers",
@@ -105,6 +106,20 @@ def query_at(db: Session, session_id: str, index: int) -> QueryRow | None:
     """Query number ``index`` (0-based) of session ``session_id``, if it was posed."""
     stmt = select(QueryRow).where(QueryRow.session_id == session_id, QueryRow.index == index)
     return db.scalars(stmt).first()
+
+
+def latest_query_head(db: Session, session_id: str) -> tuple[int, int, bool] | None:
+    """(id, index, answered) of the session's newest query, without loading its trajectories
+    (the long polls ask this every second; most of a query row is its JSON)."""
+    stmt = (
+        select(QueryRow.id, QueryRow.index, ResponseRow.id.is_not(None))
+        .outerjoin(ResponseRow, ResponseRow.query_id == QueryRow.id)
+        .where(QueryRow.session_id == session_id)
+        .order_by(QueryRow.index.desc())
+        .limit(1)
+    )
+    row = db.execute(stmt).first()
+    return (int(row[0]), int(row[1]), bool(row[2])) if row is not None else None
 
 
 def latest_query(db: Session, session_id: str) -> QueryRow | None:

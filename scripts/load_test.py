@@ -37,6 +37,8 @@ import json
 import os
 import platform
 import secrets
+import signal
+import subprocess
 import sys
 import tempfile
 import threading
@@ -54,11 +56,14 @@ sys.path.insert(0, str(ROOT))
 
 from core.domains import DOMAIN_NAMES  # noqa: E402
 from core.selectors import SELECTOR_NAMES  # noqa: E402
+from tests.postgres_support import PostgresServer  # noqa: E402
 from tests.server_support import Server  # noqa: E402  (the same server harness as the fault tests)
 
 API = "/api/v1/sessions"
 #: seconds each ``GET /query`` waits for the query server-side (as the page does)
 LONG_POLL_S = 20
+#: seconds the end of a run with --max-queries waits for the sessions' last steps
+FINISH_WAIT_S = 120.0
 #: settings near the per-session work limit (one resample at 100 answers: 4.5e10 of 5e10)
 HEAVY = {"n_chains": 64, "n_warmup": 20, "n_samples": 20, "n_leapfrog": 16, "n_references": 16}
 HEAVY_MAX_QUERIES = 100
@@ -92,10 +97,42 @@ def _percentiles(xs: list[float]) -> dict[str, float | None]:
             "mean_ms": round(float(a.mean()), 2)}
 
 
-def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[float],
+class _Replicas:
+    """An expert's clients of the API processes: each request goes to the next one in turn (a
+    round-robin load balancer), and one that refuses connections (killed) is dropped and the
+    request sent to the next. One process: a plain client."""
+
+    def __init__(self, urls: list[str]) -> None:
+        self.clients = [httpx.Client(base_url=u, timeout=30.0) for u in urls]
+        self.turn = 0
+
+    def request(self, method: str, url: str, **kw: Any) -> httpx.Response:
+        while True:
+            c = self.clients[self.turn % len(self.clients)]
+            self.turn += 1
+            try:
+                return c.request(method, url, **kw)
+            except httpx.TransportError:
+                if len(self.clients) == 1:
+                    raise
+                self.clients.remove(c)  # a dead process: the balancer takes it out
+
+    def get(self, url: str, **kw: Any) -> httpx.Response:
+        return self.request("GET", url, **kw)
+
+    def post(self, url: str, **kw: Any) -> httpx.Response:
+        return self.request("POST", url, **kw)
+
+    def close(self) -> None:
+        for c in self.clients:
+            c.close()
+
+
+def _run_expert(e: Expert, urls: list[str], start: threading.Barrier, stop_at: list[float],
                 max_answers: int, poll_s: float, seed: int) -> None:
     rng = np.random.default_rng([seed, e.index])
-    with httpx.Client(base_url=url, timeout=30.0) as c:
+    c = _Replicas(urls)
+    try:
         start.wait()
         created = time.monotonic()
         answered_at: float | None = None  # when the previous answer got its 200
@@ -106,6 +143,8 @@ def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[flo
                 if r.status_code == 202:
                     time.sleep(poll_s)
                     continue
+                if r.status_code == 409 and len(e.acked) == max_answers:  # finished
+                    break
                 if r.status_code != 200:
                     e.errors.append(f"GET query: {r.status_code} {r.text[:200]}")
                     break
@@ -127,6 +166,8 @@ def _run_expert(e: Expert, url: str, start: threading.Barrier, stop_at: list[flo
                 e.acked[q["id"]] = choice
         except httpx.HTTPError as exc:
             e.errors.append(f"{type(exc).__name__}: {exc}")
+    finally:
+        c.close()
 
 
 def _probe_fresh(url: str, body: dict[str, Any], n: int, start_after: float, stop_at: list[float],
@@ -160,20 +201,43 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     heavy = json.loads(args.heavy_settings)
     admin = secrets.token_urlsafe(24)
     tmp = Path(tempfile.mkdtemp(prefix="tpq-load-"))
-    # the experts and probes all come from this one client: creation limits must not refuse them
-    server = Server(tmp / "tpq.sqlite3", tmp / "serve.log", workers=args.workers,
-                    env={"TPQ_ADMIN_TOKEN": admin, **LIMITS_OFF})
+    env = {"TPQ_ADMIN_TOKEN": admin, **LIMITS_OFF}
+    postgres = None
+    learners: list[subprocess.Popen[bytes]] = []
+    if args.postgres:  # the multi-machine shape: replicas without a learner, tpq workers
+        postgres = PostgresServer()
+        db_url = postgres.new_database()
+        servers = [Server(tmp / "unused.sqlite3", tmp / f"serve{i}.log", database=db_url,
+                          args=("--no-workers",), env=env) for i in range(args.replicas)]
+    else:
+        # the experts and probes all come from this one client: creation limits must not
+        # refuse them
+        servers = [Server(tmp / "tpq.sqlite3", tmp / "serve.log", workers=args.workers,
+                          env=env)]
+    server = servers[-1]  # never killed: it reads the exports at the end
+    max_queries = args.max_queries or args.max_answers + 1
     experts = [Expert(i) for i in range(args.experts)]
     load_before = os.getloadavg()
+    killed: dict[str, float] = {}
     try:
-        server.start()
+        if postgres is not None:
+            from app.jobs import prepare_database
+
+            prepare_database(db_url)
+            learners = [subprocess.Popen(
+                [sys.executable, "-m", "app.cli", "worker", "--db", db_url, "--stalled-after",
+                 str(args.stalled_after), "--log-level", "warning"],
+                stdout=(tmp / f"worker{i}.log").open("wb"), stderr=subprocess.STDOUT, cwd=ROOT)
+                for i in range(args.learner_workers)]
+        for srv in servers:
+            srv.start()
         with httpx.Client(base_url=server.url, timeout=30.0) as c:
             for e in experts:
                 r = c.post(API, json={"domain": args.domain, "selector": args.selector,
                                       "expert": "human", "seed": args.seed + e.index,
                                       **({"max_queries": HEAVY_MAX_QUERIES, "settings": heavy}
                                          if e.index < args.heavy else
-                                         {"max_queries": args.max_answers + 1,
+                                         {"max_queries": max_queries,
                                           "settings": settings})})
                 r.raise_for_status()
                 e.session_id = r.json()["id"]
@@ -181,7 +245,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         start = threading.Barrier(len(experts) + 1)
         stop_at = [0.0]
         threads = [threading.Thread(target=_run_expert, daemon=True,
-                                    args=(e, server.url, start, stop_at, args.max_answers,
+                                    args=(e, [x.url for x in servers], start, stop_at,
+                                          min(args.max_answers, max_queries),
                                           args.poll_ms / 1000.0, args.seed))
                    for e in experts]
         fresh_s: list[float] = []
@@ -194,6 +259,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 target=_probe_fresh, daemon=True,
                 args=(server.url, body, args.fresh, time.monotonic() + args.fresh_after, stop_at,
                       args.poll_ms / 1000.0, fresh_s, fresh_errors)))
+        if args.kill_at:
+            def kill() -> None:  # a learner worker and an API process, mid-run
+                time.sleep(args.kill_at)
+                if learners:
+                    learners[0].send_signal(signal.SIGKILL)
+                    killed["worker_at_s"] = round(time.monotonic() - t_start, 2)
+                if len(servers) > 1:
+                    servers[0].kill()
+                    killed["api_at_s"] = round(time.monotonic() - t_start, 2)
+
+            threads.append(threading.Thread(target=kill, daemon=True))
         for t in threads:
             t.start()
         t_start = time.monotonic()
@@ -203,9 +279,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         elapsed = time.monotonic() - t_start
         stuck = sum(t.is_alive() for t in threads)
         # lost answers: every acknowledged answer must be in the export, as acknowledged
-        lost = extra = provisional = 0
+        lost = extra = provisional = duplicates = unfinished = 0
         with httpx.Client(base_url=server.url, timeout=60.0,
                           headers={"Authorization": f"Bearer {admin}"}) as c:
+            if args.max_queries:  # the last answers' steps end the sessions: wait for them
+                deadline = time.monotonic() + FINISH_WAIT_S
+                while time.monotonic() < deadline and any(
+                        c.get(f"{API}/{e.session_id}/export").json()["session"]["status"]
+                        == "active"
+                        for e in experts):
+                    time.sleep(0.5)
             for e in experts:
                 export = c.get(f"{API}/{e.session_id}/export")
                 export.raise_for_status()
@@ -214,8 +297,22 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 lost += sum(stored.get(qid) != ch for qid, ch in e.acked.items())
                 extra += len(set(stored) - set(e.acked))
                 provisional += sum(q["provisional"] is not None for q in queries)
+                indices = [q["index"] for q in queries]
+                duplicates += len(indices) - len(set(indices))
+                unfinished += export.json()["session"]["status"] != "finished"
     finally:
-        server.stop()
+        for srv in servers:
+            srv.stop()
+        for w in learners:
+            if w.poll() is None:
+                w.send_signal(signal.SIGTERM)
+        for w in learners:
+            try:
+                w.wait(30)
+            except subprocess.TimeoutExpired:
+                w.kill()
+        if postgres is not None:
+            postgres.stop()
     answers = sum(len(e.acked) for e in experts)
     per_expert = [len(e.acked) for e in experts]
     result = {
@@ -223,8 +320,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "when": datetime.now(UTC).isoformat(timespec="seconds"),
         "experts": args.experts,
         "duration_s": round(elapsed, 2),
-        "server": {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
-                   "database": "sqlite (fresh file)"},
+        "server": ({"command": "tpq serve --no-workers", "replicas": args.replicas,
+                    "learner_workers": args.learner_workers, "host": "127.0.0.1",
+                    "database": "postgresql (tests/postgres_support.py: unix socket, fsync off)"}
+                   if args.postgres else
+                   {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
+                    "database": "sqlite (fresh file)"}),
+        "max_queries": max_queries,
+        "killed": killed or None,
+        "sessions_not_finished": unfinished if args.max_queries else None,
+        "duplicate_queries": duplicates,
         "session": {"domain": args.domain, "selector": args.selector, "settings": settings},
         "heavy_sessions": {"n": args.heavy, "settings": heavy} if args.heavy else None,
         "poll_ms": args.poll_ms,
@@ -259,6 +364,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--heavy", type=int, default=0, help="experts whose sessions ask for heavy work")
     p.add_argument("--heavy-settings", default=json.dumps(HEAVY),
                    help="their learner settings, JSON (default: %(default)s)")
+    p.add_argument("--postgres", action="store_true",
+                   help="a fresh PostgreSQL server, --replicas API processes without a learner "
+                        "(tpq serve --no-workers) and --learner-workers tpq worker processes")
+    p.add_argument("--replicas", type=int, default=2, help="with --postgres (default: %(default)s)")
+    p.add_argument("--learner-workers", type=int, default=1,
+                   help="tpq worker processes, with --postgres (default: %(default)s)")
+    p.add_argument("--stalled-after", type=float, default=5.0,
+                   help="tpq worker --stalled-after, with --postgres (default: %(default)s)")
+    p.add_argument("--kill-at", type=float, default=0.0,
+                   help="seconds into the run to SIGKILL one worker and one API process (0: none)")
+    p.add_argument("--max-queries", type=int, default=0,
+                   help="queries per session (0: one more than --max-answers, never finishing)")
     p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fresh", type=int, default=0,

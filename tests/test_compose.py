@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from app.cli import build_parser
+from app.api.routes.sessions import MAX_WAIT_S
 from app.settings import DEFAULT_PORT
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,11 +27,21 @@ def _tpq_services() -> list[str]:
     return [name for name, s in SERVICES.items() if s.get("build") == "."]
 
 
-def test_the_services_are_the_database_the_web_app_and_workers():
-    assert set(SERVICES) == {"db", "web", "worker"}
+def _uvicorn_reads(variable: str) -> bool:
+    import uvicorn.config
+
+    return variable in Path(uvicorn.config.__file__).read_text()
+
+
+def test_the_services_are_the_database_api_replicas_a_proxy_and_workers():
+    assert set(SERVICES) == {"db", "web", "proxy", "worker"}
     assert SERVICES["db"]["image"].startswith("postgres:")
+    assert SERVICES["proxy"]["image"].startswith("nginx:")
     assert sorted(_tpq_services()) == ["web", "worker"]
     assert SERVICES["worker"]["deploy"]["replicas"] >= 2
+    assert SERVICES["web"]["deploy"]["replicas"] >= 2
+    # replicas run no learner: their work goes to the workers through the database
+    assert build_parser().parse_args(SERVICES["web"]["command"][1:]).no_workers
 
 
 @pytest.mark.parametrize("service", ["web", "worker"])
@@ -44,17 +55,27 @@ def test_each_command_is_one_the_tpq_cli_accepts(service):
 @pytest.mark.parametrize("service", ["web", "worker"])
 def test_every_variable_set_is_read_and_the_database_is_the_db_service(service):
     env = SERVICES[service]["environment"]
-    assert set(env) <= READ_BY_TPQ, set(env) - READ_BY_TPQ
+    others = {v for v in set(env) - READ_BY_TPQ if not _uvicorn_reads(v)}
+    assert not others, others
     url = env["TPQ_DATABASE_URL"]
     assert url.startswith("postgresql+psycopg://") and "@db/" in url
     assert SERVICES[service]["depends_on"]["db"]["condition"] == "service_healthy"
     assert "pg_isready" in " ".join(SERVICES["db"]["healthcheck"]["test"])
 
 
-def test_the_web_port_is_the_default_port_published_on_loopback_only():
+def test_the_proxy_spreads_requests_over_the_replicas_on_loopback_only():
     args = build_parser().parse_args(SERVICES["web"]["command"][1:])
-    assert args.port == DEFAULT_PORT
-    assert SERVICES["web"]["ports"] == [f"127.0.0.1:{DEFAULT_PORT}:{DEFAULT_PORT}"]
+    assert args.port == DEFAULT_PORT and "ports" not in SERVICES["web"]
+    assert SERVICES["proxy"]["ports"] == [f"127.0.0.1:{DEFAULT_PORT}:{DEFAULT_PORT}"]
+    nginx = COMPOSE["configs"][SERVICES["proxy"]["configs"][0]["source"]]["content"]
+    upstream = re.search(r"upstream (\w+) \{\s*server ([\w.]+):(\d+);", nginx)
+    assert upstream and upstream.group(2) == "web" and int(upstream.group(3)) == args.port
+    assert f"proxy_pass http://{upstream.group(1)};" in nginx
+    # a long poll of the next query outlives neither the proxy's read timeout
+    timeout = int(re.search(r"proxy_read_timeout (\d+)s;", nginx).group(1))
+    assert timeout > MAX_WAIT_S
+    # compose's escape for nginx's own variables
+    assert "$$host" in nginx and "$host" not in nginx.replace("$$", "")
 
 
 def test_secrets_come_from_the_environment_and_are_required():

@@ -180,7 +180,8 @@ def test_workers_refuse_what_they_cannot_use(tmp_path):
     for args, needle in [
         ([], "--db URL (or TPQ_DATABASE_URL) is required"),
         (["--db", f"sqlite:///{tmp_path}/x.sqlite3"], "workers need a PostgreSQL database"),
-        (["--db", "postgresql+psycopg://u@/d", "--queues", "learner"], "unknown queue 'learner'"),
+        (["--db", "postgresql+psycopg://u@/d", "--queues", "learner,speculate"],
+         "unknown queue 'speculate'; known: learner, experiments"),
         (["--db", "postgresql+psycopg://u@/d", "--stalled-after", "0"], "--stalled-after must"),
     ]:
         p = subprocess.run(run + args, capture_output=True, text=True, env=env, timeout=60)

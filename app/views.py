@@ -1,0 +1,72 @@
+"""The public views (``app.schemas``) of stored rows, as the API returns them."""
+
+from __future__ import annotations
+
+from sqlalchemy.orm import Session
+
+from app.schemas import AnswerPublic, QueryPublic, SessionPublic, SnapshotPublic, TrajectoryPublic
+from db import crud
+from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
+
+__all__ = ["session_public", "query_public", "answer_public", "snapshot_public"]
+
+
+
+def session_public(db: Session, row: SessionRow) -> SessionPublic:
+    answers = crud.count_answers(db, row.id)
+    latest = crud.latest_query_head(db, row.id)
+    waiting = (
+        row.status == "active" and latest is not None and latest[1] == answers
+    )  # the newest query is unanswered
+    return SessionPublic(
+        id=row.id,
+        domain=row.domain,
+        selector=row.selector,
+        expert=row.expert,  # type: ignore[arg-type]
+        expert_noise=row.settings["expert_noise"],
+        seed=row.seed,
+        max_queries=row.max_queries,
+        status=row.status,
+        answers=answers,
+        current_query_id=latest[0] if waiting and latest is not None else None,
+        settings=row.settings["learner"],
+        error=row.error,
+        created_at=row.created_at,
+        finished_at=row.finished_at,
+    )
+
+
+def query_public(row: QueryRow) -> QueryPublic:
+    return QueryPublic(
+        id=row.id,
+        index=row.index,
+        start_state=row.start_state,
+        trajectories=[
+            TrajectoryPublic(states=row.states[i], actions=row.actions[i]) for i in range(2)
+        ],
+        created_at=row.created_at,
+    )
+
+
+def answer_public(query: QueryRow, response: ResponseRow) -> AnswerPublic:
+    return AnswerPublic(
+        query_id=query.id,
+        index=query.index,
+        choice=response.choice,  # type: ignore[arg-type]
+        response_ms=response.response_ms,
+        answered_at=response.created_at,
+    )
+
+
+def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotPublic:
+    return SnapshotPublic(
+        n_answers=row.n_answers,
+        map_theta=row.map_theta,
+        acceptance=row.acceptance,
+        ess=row.ess,
+        seconds=row.seconds,
+        estimated_return=row.estimated_return,
+        return_std=row.return_std,
+        created_at=row.created_at,
+        posterior=row.posterior if with_posterior else None,
+    )
