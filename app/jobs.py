@@ -34,7 +34,7 @@ from contextlib import contextmanager
 
 import procrastinate
 import procrastinate.jobs
-from procrastinate.exceptions import AlreadyEnqueued
+from procrastinate.exceptions import AlreadyEnqueued, UniqueViolation
 from sqlalchemy import Engine, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
@@ -58,6 +58,7 @@ __all__ = [
     "failed_runs",
     "run_worker",
     "job_heartbeat",
+    "redo_stalled_jobs",
 ]
 
 log = logging.getLogger("tpq.jobs")
@@ -228,34 +229,47 @@ def _worker_name() -> str:
 
 
 async def _redo_stalled(app: procrastinate.App, stalled_after: float) -> None:
-    """Put the jobs of workers silent for ``stalled_after`` seconds back in the queue; a job
-    whose run has taken down :data:`MAX_ATTEMPTS` workers is failed instead (an
-    out-of-memory run would otherwise kill every worker in turn)."""
+    """Every ``stalled_after / 2`` seconds, :func:`redo_stalled_jobs`."""
     while True:
         await asyncio.sleep(stalled_after / 2)
+        await redo_stalled_jobs(app, stalled_after)
+
+
+async def redo_stalled_jobs(app: procrastinate.App, stalled_after: float) -> None:
+    """Put the jobs of workers silent for ``stalled_after`` seconds back in the queue; a job
+    whose run has taken down :data:`MAX_ATTEMPTS` workers is failed instead (an
+    out-of-memory run would otherwise kill every worker in turn), and one whose twin (the same
+    queueing lock) already waits is ended, as the twin does its work."""
+    try:
+        stalled = await app.job_manager.get_stalled_jobs(seconds_since_heartbeat=stalled_after)
+    except Exception:  # a lost connection: try again next round
+        log.exception("looking for stalled jobs failed")
+        return
+    for job in stalled:
         try:
-            stalled = await app.job_manager.get_stalled_jobs(
-                seconds_since_heartbeat=stalled_after)
-        except Exception:  # a lost connection: try again next round
-            log.exception("looking for stalled jobs failed")
-            continue
-        for job in stalled:
+            now = await app.job_manager.list_jobs_async(id=job.id)
+            # another worker's round may have requeued it and a third taken it since
+            if not now or now[0].status != "doing" or now[0].worker_id != job.worker_id:
+                continue
+            if job.attempts + 1 >= MAX_ATTEMPTS:
+                log.error("job %s (%s) was held by %d workers that all went silent; failed",
+                          job.id, job.task_name, job.attempts + 1)
+                await app.job_manager.finish_job_by_id_async(
+                    job.id, status=procrastinate.jobs.Status.FAILED, delete_job=False)
+                continue
             try:
-                now = await app.job_manager.list_jobs_async(id=job.id)
-                # another worker's round may have requeued it and a third taken it since
-                if not now or now[0].status != "doing" or now[0].worker_id != job.worker_id:
-                    continue
-                if job.attempts + 1 >= MAX_ATTEMPTS:
-                    log.error("job %s (%s) was held by %d workers that all went silent; "
-                              "failed", job.id, job.task_name, job.attempts + 1)
-                    await app.job_manager.finish_job_by_id_async(
-                        job.id, status=procrastinate.jobs.Status.FAILED, delete_job=False)
-                else:
-                    log.warning("job %s (%s) was held by a silent worker; queued again",
-                                job.id, job.task_name)
-                    await app.job_manager.retry_job(job)
-            except Exception:
-                log.exception("requeueing job %s failed", job.id)
+                await app.job_manager.retry_job(job)
+                log.warning("job %s (%s) was held by a silent worker; queued again",
+                            job.id, job.task_name)
+            except UniqueViolation:
+                # the twin was queued after the worker fell silent; left "doing", this job
+                # would hold its lock for ever and keep the twin from running
+                await app.job_manager.finish_job_by_id_async(
+                    job.id, status=procrastinate.jobs.Status.ABORTED, delete_job=False)
+                log.warning("job %s (%s) was held by a silent worker; its twin (%s) waits "
+                            "already and redoes it", job.id, job.task_name, job.queueing_lock)
+        except Exception:
+            log.exception("requeueing job %s failed", job.id)
 
 
 def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S) -> None:

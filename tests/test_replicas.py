@@ -226,3 +226,36 @@ def test_a_replica_without_a_learner_needs_postgresql(url, tmp_path):
                        capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert r.returncode != 0
     assert "needs the PostgreSQL database its workers read" in r.stderr
+
+
+def test_a_stalled_step_whose_twin_waits_is_ended_so_the_twin_runs(postgres):
+    """A person answered while a killed worker held their session's step: the step queued by
+    the answer (same queueing lock) waits. Requeueing the stalled one would break the lock's
+    uniqueness; left "doing" it would hold the session's lock for ever (measured: one session
+    of 100 never finished). It must end, and the twin must be free to run."""
+    import asyncio
+
+    import psycopg
+
+    from app.learner_jobs import LEARNER_QUEUE, _defer_advance
+
+    url = postgres.new_database()
+    jobs.prepare_database(url)
+    app = jobs.job_app(url)
+
+    async def scenario() -> dict[int, str]:
+        async with app.open_async():
+            await asyncio.to_thread(_defer_advance, app, "s1", 30)
+            with psycopg.connect(jobs.conninfo(url), autocommit=True) as conn:
+                worker = conn.execute("SELECT procrastinate_register_worker_v1()").fetchone()[0]
+            held = await app.job_manager.fetch_job([LEARNER_QUEUE], worker)
+            assert held is not None and held.queueing_lock == "advance:s1"
+            with psycopg.connect(jobs.conninfo(url), autocommit=True) as conn:  # it falls silent
+                conn.execute("UPDATE procrastinate_workers SET last_heartbeat = now() - "
+                             "interval '1 hour' WHERE id = %s", (worker,))
+            assert await asyncio.to_thread(_defer_advance, app, "s1", 30)  # the twin
+            await jobs.redo_stalled_jobs(app, stalled_after=30)
+            return {j.id: j.status for j in await app.job_manager.list_jobs_async()}
+
+    statuses = asyncio.run(scenario())
+    assert sorted(statuses.values()) == ["aborted", "todo"], statuses
