@@ -10,11 +10,14 @@ on queue :data:`LEARNER_QUEUE`:
   (:func:`core.protocol.learning_step`, the same call as ``tpq run`` and the embedded server,
   so the same seeds give the same rows). Its lock is the session: one session's steps run one
   at a time, in order, on whichever worker; another session's run beside it.
-- ``tpq.provisional(session_id, n)``: query n posed at once from the newest posterior
-  reweighted by the answers since (:func:`core.protocol.provisional_query`) when the person
-  answered before the resample is written. No lock: it must not wait behind its own session's
-  resample. Deferred :data:`PROVISIONAL_AFTER_S` after the answer, so that a resample that is
-  quick (the small domains) poses the real query first and the provisional job finds it.
+- ``tpq.provisional(session_id, n)``: query n posed from the newest posterior reweighted by
+  the answers since (:func:`core.protocol.provisional_query`) when the person answered before
+  the resample is written. No lock: it must not wait behind its own session's resample.
+  Deferred :data:`PROVISIONAL_AFTER_S` after the answer, and only for a session whose last
+  resample took at least that long (Bicycle): a quick resample poses the real query as soon as
+  a worker takes it, and a provisional job would only keep a second worker from someone else
+  (measured: with it for every answer, 941 of 1485 queries were provisional and a second
+  worker added 15 % instead of its share).
 - ``tpq.evaluate(session_id, n)``: the return of posterior n's MAP policy, for the plots.
 - ``tpq.rederive`` (periodic, every :data:`REDERIVE_EVERY_S` s): defers ``advance`` for every
   active session the learner owes something (``db.crud.learner_due``) that has no learner job
@@ -136,13 +139,18 @@ class JobScheduler:
             self.app.close()
             self._open = False
 
-    def advance(self, session_id: str, expert: str, n: int) -> None:
-        """After an answer (``n`` given) or a retry: the session's next step. A failure to
-        queue is logged, not raised: the answer is stored, and the workers' re-derivation
-        queues its step within :data:`REDERIVE_EVERY_S` seconds."""
+    def advance(self, session_id: str, expert: str, n: int,
+                resample_s: float | None = None) -> None:
+        """After an answer (``n`` given) or a retry: the session's next step, and a provisional
+        query if the session's last resample took ``resample_s`` >= :data:`PROVISIONAL_AFTER_S`
+        (a quick one poses the real query as soon as a worker takes it; a provisional job
+        would only take a second worker from another person). A failure to queue is logged,
+        not raised: the answer is stored, and the workers' re-derivation queues its step
+        within :data:`REDERIVE_EVERY_S` seconds."""
         try:
             _defer_advance(self.app, session_id, _priority(expert))
-            if expert == "human" and n > 0:
+            slow = resample_s is not None and resample_s >= PROVISIONAL_AFTER_S
+            if expert == "human" and n > 0 and slow:
                 try:
                     self.app.configure_task(
                         PROVISIONAL_TASK, queueing_lock=f"provisional:{session_id}:{n}",

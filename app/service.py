@@ -528,10 +528,11 @@ class Service:
     def _schedule_advance(self, session_id: str, expert: str, n: int | None = None) -> None:
         """Move the session on: here, or in a worker (``n``: the answers given, when known)."""
         if self._jobs is not None:
-            if n is None:
-                with self.reader() as db:
+            with self.reader() as db:
+                if n is None:
                     n = crud.count_answers(db, session_id)
-            self._jobs.advance(session_id, expert, n)
+                resample_s = crud.latest_resample_seconds(db, session_id)
+            self._jobs.advance(session_id, expert, n, resample_s)
             return
         self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
 

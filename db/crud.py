@@ -30,6 +30,7 @@ __all__ = [
     "count_answers",
     "latest_snapshot",
     "get_snapshot",
+    "latest_resample_seconds",
     "list_snapshots",
     "add_query",
     "add_response",
@@ -160,6 +161,14 @@ def latest_snapshot(db: Session, session_id: str) -> SnapshotRow | None:
         .limit(1)
     )
     return db.scalars(stmt).first()
+
+
+def latest_resample_seconds(db: Session, session_id: str) -> float | None:
+    """How long the newest posterior's resample took (without loading the posterior)."""
+    stmt = (select(SnapshotRow.seconds).where(SnapshotRow.session_id == session_id)
+            .order_by(SnapshotRow.n_answers.desc()).limit(1))
+    value = db.scalar(stmt)
+    return float(value) if value is not None else None
 
 
 def get_snapshot(db: Session, session_id: str, n_answers: int) -> SnapshotRow | None:
