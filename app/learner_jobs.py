@@ -27,9 +27,10 @@ on queue :data:`LEARNER_QUEUE`:
   query.
 
 Priorities (higher runs first, :data:`PRIORITIES`): what a person waits for (the step after an
-answer, then its provisional query), then automated sessions, then evaluations. There are no speculative jobs on this path: with the
-learner on other machines, a free worker starts the resample when the answer arrives, and the
-provisional job covers a person who answers faster than it.
+answer, then its provisional query), then automated sessions, then evaluations. There are no
+speculative jobs on this path: with the learner on other machines, a free worker starts the
+resample when the answer arrives, and the provisional job covers a person who answers faster
+than a slow resample.
 
 Every write is idempotent (:mod:`app.session_store`), so a job redone after its worker was
 SIGKILLed (``app.jobs``' stalled-job recovery) writes nothing twice. After each write the

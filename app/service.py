@@ -25,6 +25,10 @@ The database alone defines where a session stands (n answers, the posteriors wri
 queries posed), so at start-up :meth:`Service.start` re-queues every active session and the worker
 recomputes exactly what is missing. Transactions are owned here: the :mod:`db.crud` helpers never
 commit, and no transaction stays open during a computation.
+
+With ``jobs`` (``tpq serve --no-workers``) none of the above runs here: an answer is committed and
+its work deferred to ``tpq worker`` processes (:mod:`app.learner_jobs`), whose writes come back
+through the database, so any number of such processes serve the same sessions.
 """
 
 from __future__ import annotations
