@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from app.cli import build_parser
 from app.api.routes.sessions import MAX_WAIT_S
+from app.cli import build_parser
 from app.settings import DEFAULT_PORT
 
 ROOT = Path(__file__).resolve().parents[1]
