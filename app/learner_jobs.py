@@ -47,6 +47,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 
 import procrastinate
+import procrastinate.utils
 import psycopg
 from procrastinate.exceptions import AlreadyEnqueued
 from sqlalchemy import Engine, text
@@ -94,6 +95,8 @@ REDERIVE_EVERY_S = 5
 #: a resample that raises is tried this many times, then its session is failed with the error
 MAX_STEP_ATTEMPTS = 2
 NOTIFY_CHANNEL = "tpq_session"
+#: hours a succeeded learner job stays in procrastinate's table (failed ones stay for the operator)
+KEEP_JOBS_HOURS = 1
 
 
 def session_lock(session_id: str) -> str:
@@ -318,8 +321,15 @@ def evaluate(context: procrastinate.JobContext, session_id: str, n: int) -> None
         write_evaluation(db, session_id, n, returns)
 
 
-def rederive(context: procrastinate.JobContext, timestamp: int) -> None:
-    """Queue a step for every session the learner owes something and no job serves."""
+async def rederive(context: procrastinate.JobContext, timestamp: int) -> None:
+    """Queue a step for every session the learner owes something and no job serves; then
+    delete the learner's jobs that succeeded over :data:`KEEP_JOBS_HOURS` ago (their results
+    are tpq's rows; this task alone adds one job every few seconds)."""
+    await procrastinate.utils.sync_to_async(_rederive, context)
+    await context.app.job_manager.delete_old_jobs(nb_hours=KEEP_JOBS_HOURS, queue=LEARNER_QUEUE)
+
+
+def _rederive(context: procrastinate.JobContext) -> None:
     with Session(_engine(context)) as db:
         due = crud.learner_due(db)
     if not due:

@@ -55,12 +55,14 @@ def _sweep_rows(url: str) -> list[tuple[str, str, int, str]]:
 def _jobs(url: str) -> list:
     app = jobs.job_app(url)
     with app.open():
-        return app.job_manager.list_jobs()
+        return app.job_manager.list_jobs(task=jobs.EXPERIMENT_RUN_TASK)
 
 
 def _wait_for_a_running_job(app, log: Path) -> None:
     deadline = time.monotonic() + 60
-    while not any(j.status == "doing" for j in app.job_manager.list_jobs()):
+    # the sweep's run (workers also run the learner's periodic re-derivation)
+    while not any(j.status == "doing"
+                  for j in app.job_manager.list_jobs(task=jobs.EXPERIMENT_RUN_TASK)):
         assert time.monotonic() < deadline, log.read_text()
         time.sleep(0.05)
 
@@ -117,7 +119,8 @@ def test_the_run_of_a_sigkilled_worker_is_redone_by_another_once(postgres, tmp_p
             first.wait(10)
             second = _worker(url, tmp_path / "second.log", stalled_after=3)
             driver.join(120)
-            statuses = sorted(j.status for j in app.job_manager.list_jobs())
+            statuses = sorted(j.status for j in app.job_manager.list_jobs(
+                task=jobs.EXPERIMENT_RUN_TASK))
     finally:
         _stop([p for p in (first, second) if p is not None])
     assert not driver.is_alive() and "error" not in result, result
@@ -143,14 +146,15 @@ def test_a_stopped_worker_finishes_its_run_and_no_other_worker_redoes_it(postgre
         app = jobs.job_app(url)
         with app.open():
             _wait_for_a_running_job(app, tmp_path / "first.log")
-            holder = next(j for j in app.job_manager.list_jobs() if j.status == "doing")
+            holder = next(j for j in app.job_manager.list_jobs(task=jobs.EXPERIMENT_RUN_TASK)
+                          if j.status == "doing")
             # stop whichever worker holds it; the other keeps watching for stalled jobs
             ran_on, other = (first, watcher) if "Starting job" in (
                 tmp_path / "first.log").read_text() else (watcher, first)
             ran_on.send_signal(signal.SIGTERM)
             assert ran_on.wait(120) == 0
             driver.join(120)
-            final = app.job_manager.list_jobs()
+            final = app.job_manager.list_jobs(task=jobs.EXPERIMENT_RUN_TASK)
     finally:
         _stop([first, watcher])
     assert not driver.is_alive()
