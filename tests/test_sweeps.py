@@ -148,8 +148,10 @@ def test_a_stopped_worker_finishes_its_run_and_no_other_worker_redoes_it(postgre
             _wait_for_a_running_job(app, tmp_path / "first.log")
             holder = next(j for j in app.job_manager.list_jobs(task=jobs.EXPERIMENT_RUN_TASK)
                           if j.status == "doing")
-            # stop whichever worker holds it; the other keeps watching for stalled jobs
-            ran_on, other = (first, watcher) if "Starting job" in (
+            # stop whichever worker holds it (both also run the learner's periodic jobs); the
+            # other keeps watching for stalled jobs
+            started = f"{jobs.EXPERIMENT_RUN_TASK}[{holder.id}]"
+            ran_on, other = (first, watcher) if started in (
                 tmp_path / "first.log").read_text() else (watcher, first)
             ran_on.send_signal(signal.SIGTERM)
             assert ran_on.wait(120) == 0
