@@ -7,6 +7,7 @@ Candidates are built for all start states at once (one batched rollout), never o
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,14 +114,12 @@ def ebc_scores(p_theta: np.ndarray) -> np.ndarray:
     return 2.0 * np.abs(p_theta - p_bar).mean(axis=0)
 
 
-def _answer_probabilities(domain: Domain, config: LearnerConfig, posterior: Posterior,
-                          rng: np.random.Generator, M: int):
-    """M candidate queries (one rollout of each policy of a pair of draws) and P(y=1|q,θ_s)
-    of each for ``ebc_samples`` posterior draws θ_s, from ``ebc_rollouts`` rollouts of each draw.
-
-    Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, ``states (M, 2, K+1, S)``,
-    ``actions (M, 2, K)`` and ``p (S, M)``: every draw on every candidate in one batch.
-    """
+def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterior,
+                      rng: np.random.Generator, M: int,
+                      score: Callable[[np.ndarray], np.ndarray]) -> Query:
+    """Of M candidate queries (one rollout of each policy of a pair of draws), the one of
+    highest ``score(p)``, with ``p (S, M)`` = P(y=1|q,θ_s) for ``ebc_samples`` posterior draws
+    θ_s from ``ebc_rollouts`` rollouts of each: every draw on every candidate in one batch."""
     d, c = domain, config
     starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M)
     states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
@@ -129,7 +128,8 @@ def _answer_probabilities(domain: Domain, config: LearnerConfig, posterior: Post
     dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
                                 c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
     p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
-    return starts, thetas, states, actions, p
+    m = int(np.argmax(score(p)))
+    return _query(starts[m], states[m], actions[m], thetas[m])
 
 
 @dataclass(frozen=True)
@@ -141,10 +141,8 @@ class EBCSelector:
     config: LearnerConfig
 
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
-        starts, thetas, states, actions, p = _answer_probabilities(
-            self.domain, self.config, posterior, rng, self.config.n_candidates)
-        m = int(np.argmax(ebc_scores(p)))
-        return _query(starts[m], states[m], actions[m], thetas[m])
+        return _most_informative(self.domain, self.config, posterior, rng,
+                                 self.config.n_candidates, ebc_scores)
 
 
 def _binary_entropy(p: np.ndarray) -> np.ndarray:
@@ -175,10 +173,8 @@ class BALDSelector:
     config: LearnerConfig
 
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
-        starts, thetas, states, actions, p = _answer_probabilities(
-            self.domain, self.config, posterior, rng, self.config.bald_candidates)
-        m = int(np.argmax(bald_scores(p)))
-        return _query(starts[m], states[m], actions[m], thetas[m])
+        return _most_informative(self.domain, self.config, posterior, rng,
+                                 self.config.bald_candidates, bald_scores)
 
 
 def make_selector(name: str, domain: Domain, config: LearnerConfig):
