@@ -57,7 +57,11 @@ sys.path.insert(0, str(ROOT))
 from core.domains import DOMAIN_NAMES  # noqa: E402
 from core.selectors import SELECTOR_NAMES  # noqa: E402
 from tests.postgres_support import PostgresServer  # noqa: E402
-from tests.server_support import Server  # noqa: E402  (the same server harness as the fault tests)
+from tests.server_support import (  # noqa: E402  (the same harness as the fault tests)
+    Server,
+    start_worker,
+    stop_processes,
+)
 
 API = "/api/v1/sessions"
 #: seconds each ``GET /query`` waits for the query server-side (as the page does)
@@ -224,11 +228,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             from app.jobs import prepare_database
 
             prepare_database(db_url)
-            learners = [subprocess.Popen(
-                [sys.executable, "-m", "app.cli", "worker", "--db", db_url, "--stalled-after",
-                 str(args.stalled_after), "--log-level", "warning"],
-                stdout=(tmp / f"worker{i}.log").open("wb"), stderr=subprocess.STDOUT, cwd=ROOT)
-                for i in range(args.learner_workers)]
+            learners = [start_worker(db_url, tmp / f"worker{i}.log", args.stalled_after,
+                                     "--log-level", "warning")
+                        for i in range(args.learner_workers)]
         for srv in servers:
             srv.start()
         with httpx.Client(base_url=server.url, timeout=30.0) as c:
@@ -303,14 +305,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         for srv in servers:
             srv.stop()
-        for w in learners:
-            if w.poll() is None:
-                w.send_signal(signal.SIGTERM)
-        for w in learners:
-            try:
-                w.wait(30)
-            except subprocess.TimeoutExpired:
-                w.kill()
+        stop_processes(learners)
         if postgres is not None:
             postgres.stop()
     answers = sum(len(e.acked) for e in experts)

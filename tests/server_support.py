@@ -1,6 +1,7 @@
 """``tpq serve`` as a real subprocess on a free loopback port, for the fault tests and the load
 script (``scripts/load_test.py``): start, wait until healthy, SIGKILL, restart on the same
-database. Its output goes to a log file (a full pipe would stall the server)."""
+database; and ``tpq worker`` processes beside it. Output goes to log files (a full pipe would
+stall the process)."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from pathlib import Path
 
 import httpx
 
-__all__ = ["Server", "free_port"]
+__all__ = ["Server", "free_port", "start_worker", "stop_processes"]
 
 
 def free_port() -> int:
@@ -101,3 +102,25 @@ class Server:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+
+def start_worker(url: str, log_path: Path, stalled_after: float,
+                 *args: str) -> subprocess.Popen[bytes]:
+    """``tpq worker --db url --stalled-after S [args]`` writing to ``log_path``."""
+    root = Path(__file__).resolve().parents[1]
+    with Path(log_path).open("wb") as log:
+        return subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
+             str(stalled_after), *args], stdout=log, stderr=subprocess.STDOUT, cwd=root)
+
+
+def stop_processes(procs: list[subprocess.Popen[bytes]], timeout: float = 30.0) -> None:
+    """SIGTERM every process still running, then wait; SIGKILL one that takes longer."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()

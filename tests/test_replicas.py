@@ -26,27 +26,17 @@ from app import jobs
 from db import crud
 from db.engine import make_engine
 from db.models import QueryRow, ResponseRow, SnapshotRow
-from tests.server_support import Server
+from tests.server_support import Server, start_worker, stop_processes
 from tests.sessions_support import TINY, client, replay_export
 
 DEADLINE = 120.0
 
 
 def _worker(url: str, log: Path, stalled_after: float = 3.0) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
-         str(stalled_after)], stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    return start_worker(url, log, stalled_after)
 
 
-def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(30)
-        except subprocess.TimeoutExpired:
-            p.kill()
+_stop = stop_processes
 
 
 def _replica(url: str, tmp_path: Path, name: str) -> Server:

@@ -23,23 +23,14 @@ from app import jobs
 from app.experiment import ExperimentSpec, run_experiment
 from db.engine import make_engine
 from db.models import SweepRunRow
+from tests.server_support import start_worker, stop_processes
 
 
 def _worker(url: str, log: Path, stalled_after: float = 5.0) -> subprocess.Popen[bytes]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
-         str(stalled_after)], stdout=log.open("wb"), stderr=subprocess.STDOUT)
+    return start_worker(url, log, stalled_after)
 
 
-def _stop(procs: list[subprocess.Popen[bytes]]) -> None:
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(30)
-        except subprocess.TimeoutExpired:
-            p.kill()
+_stop = stop_processes
 
 
 def _sweep_rows(url: str) -> list[tuple[str, str, int, str]]:
