@@ -65,6 +65,7 @@ from app.session_store import (
     load_state,
     query_of,
     spec_of,
+    unevaluated_posterior,
     write_evaluation,
     write_expert_answer,
     write_posterior,
@@ -308,14 +309,10 @@ def evaluate(context: procrastinate.JobContext, session_id: str, n: int) -> None
     """Estimate the return of posterior n's MAP policy, once."""
     engine = _engine(context)
     with Session(engine) as db:
-        row = crud.get_session(db, session_id)
-        snap = crud.get_snapshot(db, session_id, n)
-        if row is None or snap is None or snap.estimated_return is not None:
-            return
-        spec = spec_of(row)
-        from core.learner import Posterior
-
-        posterior = Posterior.from_dict(snap.posterior)
+        due = unevaluated_posterior(db, session_id, n)
+    if due is None:
+        return
+    spec, posterior = spec_of(due[0]), due[1]
     returns = compute.evaluate(spec.domain, spec.config, posterior, spec.seed, n)
     with _writes(engine, session_id) as db:
         write_evaluation(db, session_id, n, returns)

@@ -85,6 +85,7 @@ from app.session_store import (
     load_state,
     query_of,
     spec_of,
+    unevaluated_posterior,
     write_evaluation,
     write_expert_answer,
     write_posterior,
@@ -207,6 +208,8 @@ class Service:
         self._specs: dict[str, SessionSpec] = {}
         #: domain -> mean returns of its target and of uniform random, filled by the evaluator
         self._references: dict[str, dict[str, float]] = {}
+        #: domains whose references a thread computes (without a learner here)
+        self._references_filling: set[str] = set()
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
         self.changes = SessionChanges()
         self._listener = ChangeListener(listen, self.changes) if listen else None
@@ -466,9 +469,9 @@ class Service:
         known = self._references.get(domain)
         if known is None and self._jobs is not None:
             with self._lock:
-                if domain in self._queued:
+                if domain in self._references_filling:
                     return None
-                self._queued.add(domain)
+                self._references_filling.add(domain)
 
             def fill() -> None:
                 self._references[domain] = compute.references(domain)
@@ -801,12 +804,10 @@ class Service:
 
     def _evaluate(self, session_id: str, n: int) -> None:
         with self.reader() as db:
-            row = crud.get_session(db, session_id)
-            snap = crud.get_snapshot(db, session_id, n)
-            if row is None or snap is None or snap.estimated_return is not None:
+            due = unevaluated_posterior(db, session_id, n)
+            if due is None:
                 return
-            spec = self._spec(row)
-            posterior = Posterior.from_dict(snap.posterior)
+            spec, posterior = self._spec(due[0]), due[1]
         assert self._compute is not None
         returns = self._compute.submit(
             compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,

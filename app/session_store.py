@@ -24,7 +24,8 @@ from db import crud
 from db.models import QueryRow, SessionRow, SnapshotRow
 
 __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
-           "write_query", "write_expert_answer", "fail_session", "write_evaluation"]
+           "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
+           "write_evaluation"]
 
 
 @dataclass(frozen=True)
@@ -147,6 +148,17 @@ def fail_session(db: Session, session_id: str, message: str) -> None:
     row = crud.get_session(db, session_id)
     if row is not None and row.status == "active":
         row.status, row.error = "failed", message[:2000]
+
+
+def unevaluated_posterior(db: Session, session_id: str,
+                          n: int) -> tuple[SessionRow, Posterior] | None:
+    """The session and its posterior n, if that posterior exists and has no estimated return
+    yet (an evaluation is done once)."""
+    row = crud.get_session(db, session_id)
+    snap = crud.get_snapshot(db, session_id, n)
+    if row is None or snap is None or snap.estimated_return is not None:
+        return None
+    return row, Posterior.from_dict(snap.posterior)
 
 
 def write_evaluation(db: Session, session_id: str, n: int, returns: np.ndarray) -> None:
