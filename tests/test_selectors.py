@@ -65,16 +65,21 @@ def test_bald_score_is_the_mutual_information_by_enumeration():
     assert bald_scores(sure)[0] > bald_scores(unsure)[0]
 
 
+def _opposed_posterior(dom, cfg):
+    """Posterior draws: three of a near-deterministic θ* and three of its opposite."""
+    post = prior_posterior(dom, cfg, np.random.default_rng(3))
+    strong = 10.0 * dom.target_theta
+    samples = np.stack([strong] * 3 + [-strong] * 3)
+    return dataclasses.replace(post, samples=samples, log_post=np.zeros(6))
+
+
 def test_bald_finds_the_disagreeing_pair_among_its_candidates():
     """As QBD below: draws of θ* and of its opposite; the answer is informative only about a
     pair of opposite policies, and BALD scores its bald_candidates in one batch."""
     dom = get_domain("mountain_car")
     cfg = LearnerConfig(n_chains=2, n_samples=3, bald_candidates=12, ebc_samples=6,
                         ebc_rollouts=2)
-    post = prior_posterior(dom, cfg, np.random.default_rng(3))
-    strong = 10.0 * dom.target_theta
-    samples = np.stack([strong] * 3 + [-strong] * 3)
-    post = dataclasses.replace(post, samples=samples, log_post=np.zeros(6))
+    post = _opposed_posterior(dom, cfg)
     for seed in range(5):
         q = make_selector("bald", dom, cfg).select(post, np.random.default_rng(seed))
         assert not np.array_equal(q.thetas[0], q.thetas[1])
@@ -114,10 +119,7 @@ def test_qbd_finds_the_disagreeing_pair():
     differ from the same start; QBD must pose a pair of opposite policies."""
     dom = get_domain("mountain_car")
     cfg = LearnerConfig(n_chains=2, n_samples=3, n_candidates=20)
-    post = prior_posterior(dom, cfg, np.random.default_rng(3))
-    strong = 10.0 * dom.target_theta
-    samples = np.stack([strong] * 3 + [-strong] * 3)
-    post = dataclasses.replace(post, samples=samples, log_post=np.zeros(6))
+    post = _opposed_posterior(dom, cfg)
     for seed in range(5):
         q = make_selector("qbd", dom, cfg).select(post, np.random.default_rng(seed))
         assert not np.array_equal(q.thetas[0], q.thetas[1])
