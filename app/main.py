@@ -27,12 +27,13 @@ from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.ratelimit import CreationLimits
-from app.api.routes import health, pages, replays, sessions
+from app.api.routes import health, pages, replays, sessions, studies
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
 from app.replay.record import Replays
 from app.service import Service
 from app.settings import Settings
+from app.studies import Studies
 from db.engine import make_engine
 from db.migrate import upgrade
 
@@ -61,6 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             jobs=jobs, listen=conninfo(settings.database_url) if jobs is not None else None,
         )
         app.state.settings, app.state.service = settings, service
+        app.state.studies = Studies(service)
         app.state.replays = Replays(settings.data_dir)
         if settings.run_worker:
             service.start(resume=settings.resume)
@@ -91,6 +93,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(docs)
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
+    app.include_router(studies.api_router, prefix=API_PREFIX)
+    app.include_router(studies.participant_router, prefix=API_PREFIX)
+    app.include_router(studies.pages_router)
     app.include_router(replays.router)  # replays and the viser client
     app.include_router(pages.router)
     # a catch-all mount goes last, after every route
@@ -100,7 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.cors_origins),
-            allow_methods=["GET", "POST", "DELETE"],
+            allow_methods=["GET", "POST", "PATCH", "DELETE"],
             allow_headers=["Authorization", "Content-Type"],
         )
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)

@@ -269,8 +269,14 @@ class Service:
             self._compute = None
 
     # ---- requests (each one transaction, committed here) -----------------------------------
-    def create_session(self, db: Session, body: SessionCreate) -> tuple[SessionPublic, str]:
-        """Store a new session; returns its public view and the bearer token (shown once)."""
+    def create_session(
+        self, db: Session, body: SessionCreate, link: Callable[[SessionRow], None] | None = None,
+    ) -> tuple[SessionPublic, str]:
+        """Store a new session; returns its public view and the bearer token (shown once).
+
+        ``link``: called with the new row before the commit, to add rows that belong with it
+        (a study's participant) in the same transaction.
+        """
         config = body.learner_config()
         token = secrets.token_urlsafe(32)
         row = SessionRow(
@@ -286,6 +292,9 @@ class Service:
         )
         db.add(row)
         db.flush()
+        if link is not None:
+            link(row)
+            db.flush()
         view = session_public(db, row)
         db.commit()
         self._schedule_advance(row.id, row.expert, 0)
@@ -456,14 +465,14 @@ class Service:
             estimated_return=snap.estimated_return,
             return_std=snap.return_std,
             eval_episodes=spec.config.eval_episodes,
-            reference_returns=self._reference_returns(row.domain),
+            reference_returns=self.reference_returns(row.domain),
             diagnostics=Diagnostics(
                 engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
                 n_answers=snap.n_answers,
             ),
         )
 
-    def _reference_returns(self, domain: str) -> dict[str, float] | None:
+    def reference_returns(self, domain: str) -> dict[str, float] | None:
         """The plot's scale for ``domain``; without a learner here it is computed once per
         process in a thread of its own (a cache any replica rebuilds), ``None`` until then."""
         known = self._references.get(domain)

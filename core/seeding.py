@@ -15,7 +15,10 @@ import numpy as np
 
 __all__ = ["PURPOSES", "session_rng"]
 
-PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay")
+#: the last four serve studies, with a participant's enrolment number as the step: the condition's
+#: tie-break, the participant's session seed and check positions, practice pairs, check pairs
+PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay",
+            "assign", "participant", "practice", "checks")
 
 
 def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:

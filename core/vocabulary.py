@@ -6,7 +6,9 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-__all__ = ["Choice", "CHOICES", "SessionStatus", "SESSION_STATUSES", "ExpertKind", "EXPERT_KINDS"]
+__all__ = ["Choice", "CHOICES", "SessionStatus", "SESSION_STATUSES", "ExpertKind", "EXPERT_KINDS",
+           "StudyStatus", "STUDY_STATUSES", "ParticipantStage", "PARTICIPANT_STAGES",
+           "TrialKind", "TRIAL_KINDS"]
 
 #: A better, B better, can't tell (y = ½), skip (no data)
 Choice = Literal["A", "B", "equal", "skip"]
@@ -18,3 +20,14 @@ SESSION_STATUSES: tuple[str, ...] = get_args(SessionStatus)
 #: a person (the page, the REST API) or the automated expert of ``core.expert``
 ExpertKind = Literal["human", "automated"]
 EXPERT_KINDS: tuple[str, ...] = get_args(ExpertKind)
+#: open: takes new participants; paused: takes none for now; closed: takes none ever again.
+#: Participants already enrolled go on to the end in all three.
+StudyStatus = Literal["open", "paused", "closed"]
+STUDY_STATUSES: tuple[str, ...] = get_args(StudyStatus)
+#: where a study's participant stands: consent, instructions, then the tasks (practice pairs,
+#: then the questions), then complete; declined: said no to the consent
+ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined"]
+PARTICIPANT_STAGES: tuple[str, ...] = get_args(ParticipantStage)
+#: the pairs a participant answers outside the learning (``core.checks``)
+TrialKind = Literal["practice", "target_vs_uniform", "identical"]
+TRIAL_KINDS: tuple[str, ...] = get_args(TrialKind)

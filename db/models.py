@@ -24,7 +24,14 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from core.vocabulary import CHOICES, EXPERT_KINDS, SESSION_STATUSES
+from core.vocabulary import (
+    CHOICES,
+    EXPERT_KINDS,
+    PARTICIPANT_STAGES,
+    SESSION_STATUSES,
+    STUDY_STATUSES,
+    TRIAL_KINDS,
+)
 
 __all__ = [
     "Base",
@@ -33,6 +40,9 @@ __all__ = [
     "ResponseRow",
     "SnapshotRow",
     "SweepRunRow",
+    "StudyRow",
+    "ParticipantRow",
+    "TrialRow",
     "EXPERT_KINDS",
     "SESSION_STATUSES",
     "CHOICE_NAMES",
@@ -196,3 +206,112 @@ class SweepRunRow(Base):
     worker: Mapped[str] = mapped_column(String(128))
     seconds: Mapped[float] = mapped_column(Float)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class StudyRow(Base):
+    """A study: participants join by one link and are assigned to a condition at random.
+
+    ``conditions``: ``[{"selector": str, "settings": dict | None}, ...]``, each the learner of a
+    participant's session (``settings`` as ``POST /sessions`` takes them). ``min_check_pass``:
+    participants whose attention-check pass rate is below it are left out of the analysis
+    (never out of the database).
+    """
+
+    __tablename__ = "studies"
+    __table_args__ = (
+        CheckConstraint(_in("status", STUDY_STATUSES), name="status"),
+        CheckConstraint("participants_per_condition >= 1", name="participants_per_condition"),
+        CheckConstraint("max_queries >= 1", name="max_queries"),
+        CheckConstraint("practice_queries >= 0", name="practice_queries"),
+        CheckConstraint("check_rate >= 0 AND check_rate <= 1", name="check_rate"),
+        CheckConstraint("seed >= 0", name="seed"),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    domain: Mapped[str] = mapped_column(String(64))
+    conditions: Mapped[list[Any]]
+    participants_per_condition: Mapped[int] = mapped_column(Integer)
+    max_queries: Mapped[int] = mapped_column(Integer)
+    instructions: Mapped[str] = mapped_column(Text, default="")
+    consent: Mapped[str] = mapped_column(Text, default="")
+    practice_queries: Mapped[int] = mapped_column(Integer, default=0)
+    check_rate: Mapped[float] = mapped_column(Float, default=0.0)
+    seed: Mapped[int] = mapped_column(BigInteger)
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    min_check_pass: Mapped[float] = mapped_column(Float, default=0.0)
+    #: where a participant goes after the completion page (``{code}``: the completion code)
+    completion_url: Mapped[str | None] = mapped_column(Text, default=None)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+
+class ParticipantRow(Base):
+    """One participant of a study: enrolment number, condition and their own learning session.
+
+    ``external_id``: the recruitment panel's id of the person (``?pid=``, ``PROLIFIC_PID``...),
+    unique within the study, so that the same person coming back resumes; ``panel``: the other
+    parameters the panel appended to the link. ``check_after``: before which learning query
+    (by the number of learning answers given) each attention check is shown.
+    """
+
+    __tablename__ = "participants"
+    __table_args__ = (
+        UniqueConstraint("study_id", "number", name="uq_participants_number"),
+        UniqueConstraint("study_id", "external_id", name="uq_participants_external_id"),
+        CheckConstraint(_in("stage", PARTICIPANT_STAGES), name="stage"),
+        CheckConstraint("condition >= 0", name="condition"),
+    )
+
+    id: Mapped[str] = mapped_column(String(32), primary_key=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    number: Mapped[int] = mapped_column(Integer)
+    external_id: Mapped[str | None] = mapped_column(String(128), default=None)
+    panel: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    condition: Mapped[int] = mapped_column(Integer)
+    session_id: Mapped[str] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), unique=True)
+    #: sha256 of the participant's bearer token (a new one on every return through the link)
+    token_hash: Mapped[str] = mapped_column(String(64))
+    stage: Mapped[str] = mapped_column(String(16), default="consent")
+    check_after: Mapped[list[Any]] = mapped_column(default=list)
+    #: the practice pairs and checks are stored (they are made after the enrolment commits)
+    trials_ready: Mapped[bool] = mapped_column(default=False)
+    completion_code: Mapped[str] = mapped_column(String(32))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+    completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+    trials: Mapped[list[TrialRow]] = relationship(
+        order_by="TrialRow.number", cascade="all, delete-orphan")
+
+
+class TrialRow(Base):
+    """A pair a participant answers that never reaches the learner: a practice pair, or an
+    attention check with its ``expected`` answer. Arrays as in :class:`QueryRow`;
+    ``after_answers``: shown once the learning session has this many answers (``None``: a
+    practice pair, shown before the first question)."""
+
+    __tablename__ = "trials"
+    __table_args__ = (
+        UniqueConstraint("participant_id", "number"),
+        CheckConstraint(_in("kind", TRIAL_KINDS), name="kind"),
+        CheckConstraint(f"choice IS NULL OR {_in('choice', CHOICE_NAMES)}", name="choice"),
+        CheckConstraint("response_ms IS NULL OR response_ms >= 0", name="response_ms"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    number: Mapped[int] = mapped_column(Integer)
+    kind: Mapped[str] = mapped_column(String(24))
+    after_answers: Mapped[int | None] = mapped_column(Integer, default=None)
+    expected: Mapped[str | None] = mapped_column(String(8), default=None)
+    start_state: Mapped[list[Any]]
+    states: Mapped[list[Any]]
+    actions: Mapped[list[Any]]
+    thetas: Mapped[list[Any]]
+    choice: Mapped[str | None] = mapped_column(String(8), default=None)
+    response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)

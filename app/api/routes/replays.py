@@ -49,7 +49,7 @@ from db import crud
 from db.models import SessionRow
 
 __all__ = ["router", "VISER_CLIENT_DIR", "ReplaysDep", "query_replay_url", "next_replay_url",
-           "policy_replay_url"]
+           "policy_replay_url", "viser_response"]
 
 API = "/api/v1/sessions"
 QUERY_REPLAY = API + "/{session_id}/queries/{query_id}/replay.viser"
@@ -134,7 +134,7 @@ def replay_session(
 ReplaySession = Annotated[SessionRow, Depends(replay_session)]
 
 
-def _viser(data: bytes) -> Response:
+def viser_response(data: bytes) -> Response:
     # private: a session's own replay; a recording never changes once made
     return Response(data, media_type=_VISER_MEDIA,
                     headers={"Cache-Control": "private, max-age=86400"})
@@ -149,7 +149,7 @@ def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
     path = replays.cache.path(session.id, f"q{query_id}")
     if path.exists():  # no database read needed
         db.commit()
-        return _viser(path.read_bytes())
+        return viser_response(path.read_bytes())
     row = crud.get_query(db, session.id, query_id)
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
@@ -159,7 +159,7 @@ def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
     dt = get_domain(domain_name).dt
     data = replays.cache.get_or_build(
         path, lambda: record_pair(replays.recorder, domain_name, dt, states[0], states[1]))
-    return _viser(data)
+    return viser_response(data)
 
 
 def _query_after(service: Service, session_id: str, query_id: int) -> tuple[int, list] | None:
@@ -217,7 +217,7 @@ async def next_query_replay(
     data = await run_in_threadpool(
         replays.cache.get_or_build, replays.cache.path(sid, f"q{next_id}"),
         lambda: record_pair(replays.recorder, domain_name, dt, states[0], states[1]))
-    resp = _viser(data)
+    resp = viser_response(data)
     resp.headers["X-Query-Id"] = str(next_id)
     return resp
 
@@ -244,4 +244,4 @@ def policy_replay(session: ReplaySession, db: DbDep, replays: ReplaysDep) -> Res
         caption = f"MAP policy after {n} answers: {seconds:.1f} s"
         return record_episode(replays.recorder, domain_name, frame_dt, frames, caption=caption)
 
-    return _viser(replays.cache.get_or_build(path, build))
+    return viser_response(replays.cache.get_or_build(path, build))

@@ -1,0 +1,247 @@
+"""Studies: the researcher's API (admin token), the join link, and the participant's API.
+
+- ``/api/v1/studies`` (admin token): create, list, read, pause/resume/close (``PATCH``), the
+  dashboard's results, ``answers.csv`` and the full JSON export.
+- ``GET /studies/{id}/join[?pid=…]``: enrols a new participant (or resumes the one with that
+  external id) and redirects (303) to their page, ``/participate/{participant id}#token=…``; a
+  study that takes nobody new answers a short HTML page saying why (409), an unknown one 404.
+- ``/api/v1/participants/{id}`` (the participant's token, from the fragment): their stage, the
+  consent and instructions, the current step and its answer, the replays of their trials.
+
+Routes are thin: :class:`app.studies.Studies` (built in the app's lifespan) does the work;
+its ``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
+"""
+
+from __future__ import annotations
+
+import html
+from typing import Annotated
+from urllib.parse import quote
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+
+from app.api import signing
+from app.api.deps import Admin, DbDep, ServiceDep
+from app.api.routes.pages import STATIC_DIR
+from app.api.routes.replays import ReplaysDep, next_replay_url, query_replay_url, viser_response
+from app.api.routes.sessions import MAX_WAIT_S
+from app.replay.record import record_pair
+from app.schemas import Preparing
+from app.service import Conflict, NotFound
+from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Studies
+from app.study_schemas import (
+    ConsentCreate,
+    ParticipantPublic,
+    StepAnswer,
+    StepAnswered,
+    StepPublic,
+    StudyCreate,
+    StudyPublic,
+    StudyResults,
+    StudyUpdate,
+)
+from core.domains import get_domain
+from db import studies as store
+from db.models import ParticipantRow
+
+__all__ = ["api_router", "participant_router", "pages_router"]
+
+
+def get_studies(request: Request) -> Studies:
+    return request.app.state.studies
+
+
+StudiesDep = Annotated[Studies, Depends(get_studies)]
+StudyId = Annotated[str, Path(max_length=64, description="the id returned by POST /studies")]
+ParticipantId = Annotated[str, Path(max_length=64, description="the participant's id")]
+_bearer = HTTPBearer(auto_error=False, description="the participant's token (#token= of their page)")
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+
+# ---- the researcher ------------------------------------------------------------------------
+api_router = APIRouter(prefix="/studies", tags=["studies"], dependencies=[Admin])
+
+
+@api_router.post("", status_code=status.HTTP_201_CREATED)
+def create_study(body: StudyCreate, db: DbDep, studies: StudiesDep) -> StudyPublic:
+    """A new study, open at once; its participants join at ``join_url``."""
+    return studies.create(db, body)
+
+
+@api_router.get("")
+def list_studies(db: DbDep, studies: StudiesDep) -> list[StudyPublic]:
+    """Every study, newest first."""
+    return studies.list(db)
+
+
+@api_router.get("/{study_id}")
+def read_study(study_id: StudyId, db: DbDep, studies: StudiesDep) -> StudyPublic:
+    """The study with its per-condition enrolment (``enrolled``, ``completed``, ``target``)."""
+    return studies.read(db, study_id)
+
+
+@api_router.patch("/{study_id}")
+def update_study(study_id: StudyId, body: StudyUpdate, db: DbDep, studies: StudiesDep) -> StudyPublic:
+    """Pause (no new participants for now), resume, or close (no new participants ever); set
+    the check pass rate below which participants are left out of the analysis."""
+    return studies.update(db, study_id, body)
+
+
+@api_router.get("/{study_id}/results")
+def study_results(study_id: StudyId, db: DbDep, studies: StudiesDep) -> StudyResults:
+    """Every participant (stage, answers, median response time, check pass rate, curve) and
+    each condition's mean ± s.e. of the learned policy's estimated return against answers."""
+    return studies.results(db, study_id)
+
+
+@api_router.get("/{study_id}/answers.csv", response_class=Response,
+                responses={200: {"content": {"text/csv": {}}}})
+def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
+    """One row per answer (``app.studies.CSV_COLUMNS``)."""
+    text = studies.answers_csv(db, study_id)
+    return Response(text, media_type="text/csv; charset=utf-8", headers={
+        "Content-Disposition": f'attachment; filename="study-{study_id}-answers.csv"'})
+
+
+@api_router.get("/{study_id}/export")
+def study_export(study_id: StudyId, db: DbDep, studies: StudiesDep) -> JSONResponse:
+    """The whole study: settings, participants, their trials and their sessions' exports."""
+    return JSONResponse(studies.export(db, study_id), headers={
+        "Content-Disposition": f'attachment; filename="study-{study_id}.json"'})
+
+
+# ---- the participant -----------------------------------------------------------------------
+def authenticated_participant(participant_id: ParticipantId, studies: StudiesDep,
+                              credentials: Credentials) -> ParticipantRow:
+    """The participant whose token this is: 401 without one, 404 unknown, 403 another's."""
+    if credentials is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED,
+                            "missing bearer token: send 'Authorization: Bearer <token>'",
+                            headers={"WWW-Authenticate": "Bearer"})
+    with studies.service.reader() as db:
+        try:
+            row = studies.authenticate(db, participant_id, credentials.credentials)
+        except PermissionError as exc:
+            raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
+        finally:
+            db.commit()
+    return row
+
+
+Participant = Annotated[ParticipantRow, Depends(authenticated_participant)]
+participant_router = APIRouter(prefix="/participants", tags=["participants"])
+_PREPARING = {202: {"model": Preparing, "description": "being computed; poll again"}}
+
+
+@participant_router.get("/{participant_id}")
+def read_participant(p: Participant, db: DbDep, studies: StudiesDep) -> ParticipantPublic:
+    """Where the participant stands: ``consent``, ``instructions``, ``practice``,
+    ``questions``, ``complete`` (with the completion code) or ``declined``."""
+    return studies.participant(db, p)
+
+
+@participant_router.post("/{participant_id}/consent")
+def give_consent(p: Participant, body: ConsentCreate, db: DbDep,
+                 studies: StudiesDep) -> ParticipantPublic:
+    return studies.consent(db, p, body.agree)
+
+
+@participant_router.post("/{participant_id}/begin")
+def begin_tasks(p: Participant, db: DbDep, studies: StudiesDep) -> ParticipantPublic:
+    """The instructions were read: the tasks begin."""
+    return studies.begin(db, p)
+
+
+@participant_router.get("/{participant_id}/step", response_model=StepPublic, responses=_PREPARING)
+async def read_step(
+    p: Participant, studies: StudiesDep, request: Request,
+    wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description="seconds to wait for the "
+                                 "step's pair if it is still being prepared")] = 0,
+) -> StepPublic | JSONResponse:
+    """The pair to answer now; 202 while it is prepared; 409 outside the tasks."""
+    view = await studies.wait_step(p, wait, request.is_disconnected, query_replay_url,
+                                   next_replay_url)
+    if view is None:
+        return JSONResponse(Preparing(detail="the next pair is being prepared").model_dump(),
+                            status_code=status.HTTP_202_ACCEPTED)
+    return StepPublic(**view)
+
+
+@participant_router.post("/{participant_id}/answer")
+def answer_step(p: Participant, body: StepAnswer, db: DbDep, studies: StudiesDep) -> StepAnswered:
+    """Store the answer to step ``step`` (the current one); the same answer again: 200."""
+    return studies.answer(db, p, body.step, body.choice, body.response_ms)
+
+
+@participant_router.get(TRIAL_REPLAY.removeprefix("/api/v1/participants"), tags=["replays"],
+                        response_class=Response,
+                        responses={200: {"content": {"application/octet-stream": {}}}})
+def trial_replay(
+    participant_id: ParticipantId, number: Annotated[int, Path(ge=0, le=10_000)],
+    request: Request, db: DbDep, replays: ReplaysDep, service: ServiceDep,
+    exp: Annotated[int, Query(ge=0, le=2**62)], sig: Annotated[str, Query(max_length=128)],
+) -> Response:
+    """Both runs of the participant's trial ``number``, opened by its signed link only."""
+    p = store.get_participant(db, participant_id)
+    if p is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {participant_id!r}")
+    try:
+        signing.verify(p.token_hash, request.url.path, exp, sig)
+    except PermissionError as exc:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
+    trial = next((t for t in store.list_trials(db, p.id) if t.number == number), None)
+    if trial is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"participant has no trial {number}")
+    domain_name = service.get_session(db, p.session_id).domain
+    states = np.asarray(trial.states, dtype=np.float64)
+    sid = p.session_id
+    db.commit()
+    path = replays.cache.path(sid, f"t{number}")
+    data = replays.cache.get_or_build(
+        path, lambda: record_pair(replays.recorder, domain_name, get_domain(domain_name).dt,
+                                  states[0], states[1]))
+    return viser_response(data)
+
+
+# ---- pages ---------------------------------------------------------------------------------
+pages_router = APIRouter(include_in_schema=False)
+
+
+def _notice(title: str, text: str, code: int) -> HTMLResponse:
+    body = (f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}'
+            '</title><link rel="stylesheet" href="/style.css"></head><body><main class="notice">'
+            f"<h1>{html.escape(title)}</h1><p>{html.escape(text)}</p></main></body></html>")
+    return HTMLResponse(body, status_code=code)
+
+
+@pages_router.get("/studies/{study_id}/join")
+def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Response:
+    """Enrol (or resume) and go to the participant's page; the panel's other parameters are
+    stored with the participant."""
+    params = dict(request.query_params)
+    external = next((params[k].strip() for k in PANEL_ID_PARAMS if params.get(k, "").strip()),
+                    None)
+    if external is not None and len(external) > 128:
+        return _notice("This link is not valid", "The participant id in it is too long.", 422)
+    panel = {k: v[:256] for k, v in list(params.items())[:20] if k not in PANEL_ID_PARAMS}
+    try:
+        pid, token, _ = studies.join(study_id, external, panel)
+    except NotFound:
+        return _notice("No such study", "This link does not lead to a study on this server.", 404)
+    except Conflict as exc:
+        return _notice("This study takes no new participants", str(exc), 409)
+    return RedirectResponse(f"/participate/{pid}#token={quote(token)}",
+                            status_code=status.HTTP_303_SEE_OTHER,
+                            headers={"Cache-Control": "no-store"})
+
+
+@pages_router.get("/participate/{participant_id}")
+def participant_page(participant_id: ParticipantId) -> FileResponse:
+    return FileResponse(STATIC_DIR / "study.html")
+
+
+@pages_router.get("/admin")
+def admin_page() -> FileResponse:
+    return FileResponse(STATIC_DIR / "admin.html")

@@ -1,0 +1,244 @@
+"""Request and response bodies of the study API (``/api/v1/studies``, ``/api/v1/participants``).
+
+Participants' bodies (:class:`ParticipantPublic`, :class:`StepPublic`) never name the
+condition, the selector or whether a pair is an attention check.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+from urllib.parse import urlsplit
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from app.schemas import FiniteNumber, SessionCreate, TrajectoryPublic, UtcDatetime
+from core.domains import DOMAIN_NAMES
+from core.vocabulary import Choice, StudyStatus
+
+__all__ = [
+    "ConditionCreate",
+    "StudyCreate",
+    "StudyUpdate",
+    "ConditionPublic",
+    "StudyPublic",
+    "ParticipantSummary",
+    "CurvePoint",
+    "ConditionCurve",
+    "StudyResults",
+    "ParticipantPublic",
+    "ConsentCreate",
+    "StepPublic",
+    "StepAnswer",
+    "StepAnswered",
+    "MAX_CONDITIONS",
+]
+
+#: conditions of one study (Random vs QBD vs EBC vs BALD, or a few settings of one)
+MAX_CONDITIONS = 12
+#: markdown texts (instructions, consent) up to this many characters
+MAX_TEXT = 20_000
+
+
+class ConditionCreate(BaseModel):
+    """One condition: a selector and, optionally, overrides of the learner's settings."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    selector: str
+    settings: dict[str, bool | int | FiniteNumber] | None = None
+
+
+class StudyCreate(BaseModel):
+    """A new study (``POST /api/v1/studies``, admin token)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    name: Annotated[str, Field(min_length=1, max_length=200)]
+    domain: str
+    conditions: Annotated[list[ConditionCreate], Field(min_length=1, max_length=MAX_CONDITIONS)]
+    participants_per_condition: Annotated[int, Field(ge=1, le=100_000)]
+    max_queries: Annotated[int, Field(ge=1, le=1000)]
+    instructions: Annotated[str, Field(max_length=MAX_TEXT)] = ""
+    consent: Annotated[str, Field(max_length=MAX_TEXT)] = ""
+    practice_queries: Annotated[int, Field(ge=0, le=20)] = 0
+    #: attention checks per learning query (0.1: one check for every 10 questions)
+    check_rate: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] | None = None
+    #: where the completion page sends a participant, ``{code}`` standing for their code
+    #: (e.g. a panel's ``https://app.prolific.com/submissions/complete?cc={code}``)
+    completion_url: Annotated[str, Field(max_length=2000)] | None = None
+    min_check_pass: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+
+    @field_validator("domain")
+    @classmethod
+    def _known_domain(cls, v: str) -> str:
+        if v not in DOMAIN_NAMES:
+            raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(DOMAIN_NAMES)}")
+        return v
+
+    @field_validator("completion_url")
+    @classmethod
+    def _web_url(cls, v: str | None) -> str | None:
+        if v is not None and (urlsplit(v).scheme not in ("http", "https") or not urlsplit(v).netloc):
+            raise ValueError(f"completion_url must be an http(s) URL, got {v!r}")
+        return v
+
+    @model_validator(mode="after")
+    def _valid_conditions(self) -> StudyCreate:
+        for i, c in enumerate(self.conditions):
+            try:
+                self.session_body(i)
+            except ValidationError as exc:
+                reasons = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}"
+                                    for e in exc.errors())
+                raise ValueError(f"conditions[{i}] ({c.selector}): {reasons}") from None
+        return self
+
+    def session_body(self, condition: int, seed: int | None = None) -> SessionCreate:
+        """The ``POST /sessions`` body of a participant in ``condition`` (validated as one)."""
+        c = self.conditions[condition]
+        return session_body(self.domain, c.selector, c.settings, self.max_queries, seed)
+
+
+def session_body(domain: str, selector: str, settings: dict[str, Any] | None, max_queries: int,
+                 seed: int | None) -> SessionCreate:
+    """A person's learning session of a study's condition."""
+    return SessionCreate(domain=domain, selector=selector, expert="human", seed=seed,
+                         max_queries=max_queries, settings=dict(settings or {}))
+
+
+class StudyUpdate(BaseModel):
+    """``PATCH /api/v1/studies/{id}``: pause, resume or close; change the exclusion threshold."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    status: StudyStatus | None = None
+    min_check_pass: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = None
+
+
+class ConditionPublic(BaseModel):
+    index: int
+    selector: str
+    settings: dict[str, Any] | None
+    enrolled: int
+    completed: int
+    target: int
+
+
+class StudyPublic(BaseModel):
+    id: str
+    name: str
+    domain: str
+    status: StudyStatus
+    conditions: list[ConditionPublic]
+    participants_per_condition: int
+    max_queries: int
+    practice_queries: int
+    check_rate: float
+    min_check_pass: float
+    seed: int
+    instructions: str
+    consent: str
+    completion_url: str | None
+    enrolled: int
+    completed: int
+    join_url: str
+    created_at: UtcDatetime
+    closed_at: UtcDatetime | None
+
+
+class ParticipantSummary(BaseModel):
+    """A participant as the researcher sees them (``GET /studies/{id}/results``)."""
+
+    id: str
+    number: int
+    external_id: str | None
+    condition: int
+    selector: str
+    session_id: str
+    stage: str
+    session_status: str
+    answers: int
+    practice_answered: int
+    checks_answered: int
+    checks_passed: int
+    check_pass_rate: float | None
+    median_response_ms: float | None
+    excluded: bool
+    #: ``[[n answers, estimated return of the MAP policy], ...]``
+    curve: list[tuple[int, float]]
+    created_at: UtcDatetime
+    completed_at: UtcDatetime | None
+
+
+class CurvePoint(BaseModel):
+    n_answers: int
+    mean: float
+    se: float | None
+    count: int
+
+
+class ConditionCurve(BaseModel):
+    index: int
+    selector: str
+    participants: int
+    curve: list[CurvePoint]
+
+
+class StudyResults(BaseModel):
+    """The dashboard's data: every participant and the per-condition curves (mean ± s.e. over
+    the participants not excluded, at every number of answers where some have an estimate)."""
+
+    study: StudyPublic
+    participants: list[ParticipantSummary]
+    conditions: list[ConditionCurve]
+    reference_returns: dict[str, float] | None
+
+
+class ParticipantPublic(BaseModel):
+    """What a participant's page shows (``GET /api/v1/participants/{id}``)."""
+
+    id: str
+    study_name: str
+    domain: str
+    stage: str
+    consent_html: str
+    instructions_html: str
+    practice_steps: int
+    total_steps: int
+    answered_steps: int
+    completion_code: str | None
+    completion_url: str | None
+
+
+class ConsentCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+    agree: bool
+
+
+class StepPublic(BaseModel):
+    """The pair a participant answers now: step ``step`` of ``total_steps``."""
+
+    step: int
+    total_steps: int
+    practice: bool
+    start_state: list[float]
+    trajectories: list[TrajectoryPublic]
+    replay_url: str
+    #: the next step's replay, if it can be named now (the page loads it in a spare player)
+    next_replay_url: str | None
+
+
+class StepAnswer(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    step: Annotated[int, Field(ge=0, le=100_000)]
+    choice: Choice
+    response_ms: Annotated[int, Field(ge=0, le=7 * 24 * 3600 * 1000)]
+
+
+class StepAnswered(BaseModel):
+    step: int
+    choice: Choice
+    answered_steps: int
+    stage: str

@@ -1,0 +1,153 @@
+"""Query helpers over the study tables (:class:`~db.models.StudyRow`, participants, trials).
+
+As in :mod:`db.crud`: every helper takes an open session and never commits. The per-study
+reads return plain tuples for all of a study's participants at once (a dashboard of a few
+hundred participants is three queries, not three per participant).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from datetime import datetime
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from db.models import (
+    ParticipantRow,
+    QueryRow,
+    ResponseRow,
+    SessionRow,
+    SnapshotRow,
+    StudyRow,
+    TrialRow,
+)
+
+__all__ = [
+    "get_study",
+    "lock_study",
+    "list_studies",
+    "condition_counts",
+    "count_participants",
+    "get_participant",
+    "participant_by_external_id",
+    "list_participants",
+    "list_trials",
+    "study_trials",
+    "learning_answers",
+    "estimated_returns",
+    "session_statuses",
+]
+
+
+def get_study(db: Session, study_id: str) -> StudyRow | None:
+    return db.get(StudyRow, study_id)
+
+
+def lock_study(db: Session, study_id: str) -> StudyRow | None:
+    """The study, locked for this transaction (PostgreSQL: ``FOR UPDATE``; SQLite's write
+    transactions are serialised anyway), so that two enrolments never see the same counts."""
+    return db.get(StudyRow, study_id, with_for_update=True, populate_existing=True)
+
+
+def list_studies(db: Session) -> Sequence[StudyRow]:
+    """Every study, newest first."""
+    return db.scalars(select(StudyRow).order_by(StudyRow.created_at.desc(), StudyRow.id)).all()
+
+
+def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
+    """``{condition: (enrolled, completed)}``; a declined participant counts as neither."""
+    stmt = (
+        select(ParticipantRow.condition, ParticipantRow.stage, func.count())
+        .where(ParticipantRow.study_id == study_id)
+        .group_by(ParticipantRow.condition, ParticipantRow.stage)
+    )
+    counts: dict[int, list[int]] = {}
+    for condition, stage, n in db.execute(stmt):
+        if stage == "declined":
+            continue
+        c = counts.setdefault(int(condition), [0, 0])
+        c[0] += int(n)
+        if stage == "complete":
+            c[1] += int(n)
+    return {k: (v[0], v[1]) for k, v in counts.items()}
+
+
+def count_participants(db: Session, study_id: str) -> int:
+    """Participants ever enrolled in the study (declined ones too): the next one's number."""
+    stmt = select(func.count()).select_from(ParticipantRow).where(
+        ParticipantRow.study_id == study_id)
+    return int(db.scalar(stmt) or 0)
+
+
+def get_participant(db: Session, participant_id: str) -> ParticipantRow | None:
+    return db.get(ParticipantRow, participant_id)
+
+
+def participant_by_external_id(db: Session, study_id: str, external_id: str) -> ParticipantRow | None:
+    stmt = select(ParticipantRow).where(ParticipantRow.study_id == study_id,
+                                        ParticipantRow.external_id == external_id)
+    return db.scalars(stmt).first()
+
+
+def list_participants(db: Session, study_id: str) -> Sequence[ParticipantRow]:
+    """The study's participants in enrolment order."""
+    stmt = (select(ParticipantRow).where(ParticipantRow.study_id == study_id)
+            .order_by(ParticipantRow.number))
+    return db.scalars(stmt).all()
+
+
+def list_trials(db: Session, participant_id: str) -> Sequence[TrialRow]:
+    stmt = select(TrialRow).where(TrialRow.participant_id == participant_id).order_by(TrialRow.number)
+    return db.scalars(stmt).all()
+
+
+def study_trials(db: Session, study_id: str) -> list[tuple[str, int, str, int | None, str | None,
+                                                          str | None, int | None, datetime,
+                                                          datetime | None]]:
+    """``(participant id, number, kind, after_answers, expected, choice, response_ms,
+    created_at, answered_at)`` of every trial of the study, without their trajectories."""
+    stmt = (
+        select(TrialRow.participant_id, TrialRow.number, TrialRow.kind, TrialRow.after_answers,
+               TrialRow.expected, TrialRow.choice, TrialRow.response_ms, TrialRow.created_at,
+               TrialRow.answered_at)
+        .join(ParticipantRow, ParticipantRow.id == TrialRow.participant_id)
+        .where(ParticipantRow.study_id == study_id)
+        .order_by(TrialRow.participant_id, TrialRow.number)
+    )
+    return [tuple(r) for r in db.execute(stmt)]  # type: ignore[misc]
+
+
+def learning_answers(db: Session, study_id: str) -> list[tuple[str, int, str, int, datetime,
+                                                                datetime]]:
+    """``(session id, query index, choice, response_ms, posed at, answered at)`` of every
+    answered learning query of the study's participants, in query order."""
+    stmt = (
+        select(QueryRow.session_id, QueryRow.index, ResponseRow.choice, ResponseRow.response_ms,
+               QueryRow.created_at, ResponseRow.created_at)
+        .join(ResponseRow, ResponseRow.query_id == QueryRow.id)
+        .join(ParticipantRow, ParticipantRow.session_id == QueryRow.session_id)
+        .where(ParticipantRow.study_id == study_id)
+        .order_by(QueryRow.session_id, QueryRow.index)
+    )
+    return [tuple(r) for r in db.execute(stmt)]  # type: ignore[misc]
+
+
+def estimated_returns(db: Session, study_id: str) -> list[tuple[str, int, float]]:
+    """``(session id, n answers, estimated return)`` of every evaluated posterior of the study's
+    participants (the posterior itself is not loaded)."""
+    stmt = (
+        select(SnapshotRow.session_id, SnapshotRow.n_answers, SnapshotRow.estimated_return)
+        .join(ParticipantRow, ParticipantRow.session_id == SnapshotRow.session_id)
+        .where(ParticipantRow.study_id == study_id, SnapshotRow.estimated_return.is_not(None))
+        .order_by(SnapshotRow.session_id, SnapshotRow.n_answers)
+    )
+    return [(str(s), int(n), float(r)) for s, n, r in db.execute(stmt)]
+
+
+def session_statuses(db: Session, study_id: str) -> dict[str, str]:
+    """``{session id: status}`` of the study's participants' sessions."""
+    stmt = (select(SessionRow.id, SessionRow.status)
+            .join(ParticipantRow, ParticipantRow.session_id == SessionRow.id)
+            .where(ParticipantRow.study_id == study_id))
+    return {str(i): str(s) for i, s in db.execute(stmt)}
