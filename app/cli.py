@@ -26,6 +26,7 @@ _COMMAND_MODULES = (
     "app.commands.experiment",
     "app.commands.run",
     "app.commands.serve",
+    "app.commands.study",
     "app.commands.worker",
 )
 

@@ -2,94 +2,15 @@
 // No framework, no build step. Talks to the REST API under /api/v1 (see /docs).
 "use strict";
 
-const API = "/api/v1";
-const TASKS = {
-  mountain_car: ["Mountain Car", "The car (box) should reach the green flag on the right hill. " +
-    "Its engine is too weak to drive straight up: it has to rock back and forth. " +
-    "The faint line is the path of the whole run."],
-  cart_pole: ["Cart-Pole", "The pole should stay upright on the cart, and the cart between " +
-    "the red limits. The faint line is the path of the pole's tip."],
-  cart_pole_pymunk: ["Cart-Pole (pymunk)", "The pole should stay upright on the cart, and the " +
-    "cart between the red limits. The faint line is the path of the pole's tip."],
-  acrobot: ["Acrobot", "A two-link pendulum hangs from the dark pivot; only the elbow has a " +
-    "motor. The red foot should swing up to the green target line. The faint line is the " +
-    "foot's path."],
-  acrobot_pymunk: ["Acrobot (pymunk)", "A two-link pendulum hangs from the dark pivot; only the " +
-    "elbow has a motor. The red foot should swing up to the green target line."],
-  bicycle: ["Bicycle", "Each run shows the bicycle from behind (the lean; past a red line it " +
-    "falls, and is then drawn lying on the ground) and from above (the front wheel and handlebar " +
-    "turning). The bicycle should not fall."],
-};
-
-// what the return on the "What it has learned" plot adds up
-const RETURNS = {
-  mountain_car: "−1 for every step before the car reaches the flag, so −500 means it never got there within 500 steps",
-  cart_pole: "a penalty every step for the pole's tilt and the cart's distance from the centre, the largest once the pole has fallen",
-  acrobot: "minus the foot's distance from the target point above the pivot, every step",
-  bicycle: "a penalty every step for the lean, and a large one for falling over",
-};
-RETURNS.cart_pole_pymunk = RETURNS.cart_pole;
-RETURNS.acrobot_pymunk = RETURNS.acrobot;
-
 const state = {
   id: null, token: null, session: null, query: null, shownAt: 0,
-  busy: false, pollTimer: null, spareTimer: null, spareAfter: null, learnedTimer: null,
+  busy: false, pollTimer: null, learnedTimer: null,
 };
+const player = new ReplayPlayer(document.getElementById("replay"), (choice) => answer(choice));
 
-const $ = (id) => document.getElementById(id);
 window.tpqTimings = [];
 
-// ---- errors, in words ------------------------------------------------------------------------
-function showError(message) {
-  const box = $("error");
-  box.textContent = message;
-  box.hidden = false;
-}
-function clearError() { $("error").hidden = true; }
-
-function describe(detail) {
-  if (typeof detail === "string") return detail;
-  if (Array.isArray(detail)) {  // FastAPI validation errors
-    return detail.map((d) => `${(d.loc || []).slice(1).join(".") || "request"}: ${d.msg}`).join("; ");
-  }
-  return JSON.stringify(detail);
-}
-
-class ApiError extends Error {
-  constructor(status, message) { super(message); this.status = status; }
-}
-
-const WHAT = {
-  401: "The session's key is missing from the link.",
-  403: "The key in this link does not open this session.",
-  404: "There is no such session (or query) on this server.",
-  409: "The server refused this:",
-  422: "The server could not accept the request:",
-};
-
-async function api(method, path, body) {
-  let resp;
-  try {
-    resp = await fetch(API + path, {
-      method,
-      headers: Object.assign(
-        { "Accept": "application/json" },
-        body !== undefined ? { "Content-Type": "application/json" } : {},
-        state.token ? { "Authorization": "Bearer " + state.token } : {}),
-      body: body !== undefined ? JSON.stringify(body) : undefined,
-    });
-  } catch (err) {
-    throw new ApiError(0, `Cannot reach the server (${err.message}). Check your connection and reload.`);
-  }
-  let data = null;
-  try { data = await resp.json(); } catch (_) { /* empty or non-JSON body */ }
-  if (!resp.ok) {
-    const detail = data && data.detail !== undefined ? describe(data.detail) : resp.statusText;
-    const lead = WHAT[resp.status] || `The server answered with an error (HTTP ${resp.status}):`;
-    throw new ApiError(resp.status, `${lead} ${detail}`);
-  }
-  return { status: resp.status, data };
-}
+const api = makeApi(() => state.token);
 
 // ---- views ----------------------------------------------------------------------------------
 function showStart() {
@@ -99,13 +20,6 @@ function showStart() {
 
 function sessionUrl() {
   return `${location.origin}/sessions/${state.id}#token=${encodeURIComponent(state.token)}`;
-}
-
-// A viser client playing `url`: a signed, minutes-long link to one replay, as the API hands it
-// out (replay_url, next_replay_url). The token never goes into a URL: it stays in the fragment
-// and the Authorization header, so it never reaches the server's access log.
-function replaySrc(url) {
-  return `/viser-client/index.html?playbackPath=${encodeURIComponent(url)}&hideViserLogo`;
 }
 
 function setButtons(enabled) {
@@ -158,45 +72,23 @@ async function nextQuery() {
   }
 }
 
-// Two viser clients take turns: while the person watches query q in the current one, the spare
-// one starts up (script, WebGL) with the replay of "the query after q", which the server holds
-// back until that query exists. After the answer the spare simply becomes the current one.
+// The spare player is loaded with "the query after q" (the server holds it back until that
+// query exists); the next query, q.index + 1, then plays from it (static/player.js).
 function showQuery(q) {
-  const [current, spare] = [document.querySelector("#replay iframe.current"),
-                            document.querySelector("#replay iframe.spare")];
-  let shown = current;
-  if (state.query && state.query.id === q.id) {
-    // the same query again (e.g. after an error): keep it
-  } else if (state.query && state.spareAfter === state.query.id && q.index === state.query.index + 1) {
-    spare.classList.replace("spare", "current");
-    current.classList.replace("current", "spare");
-    spare.removeAttribute("aria-hidden");
-    current.setAttribute("aria-hidden", "true");
-    current.src = "about:blank";
-    current.classList.remove("leaving");
-    shown = spare;
-  } else {
-    current.src = replaySrc(q.replay_url);
-    current.classList.remove("leaving");
-  }
+  const prev = state.query;
+  const after = prev && q.index === prev.index + 1 ? `after:${prev.id}` : null;
+  const fromSpare = player.show(q.id, q.replay_url, after);
   state.query = q;
   $("replay").dataset.queryId = String(q.id);
-  shown.dataset.queryId = String(q.id);
-  // start the spare a moment later, so that it does not slow down the replay just shown
-  clearTimeout(state.spareTimer);
-  state.spareAfter = null;
-  state.spareTimer = setTimeout(() => {
-    if (state.query !== q || q.index + 1 >= state.session.max_queries) return;
-    const next = document.querySelector("#replay iframe.spare");
-    next.src = replaySrc(q.next_replay_url);
-    state.spareAfter = q.id;
-  }, 700);
+  player.frames()[0].dataset.queryId = String(q.id);
+  player.preload(`after:${q.id}`,
+                 q.index + 1 < state.session.max_queries ? q.next_replay_url : null);
   $("replay-wait").hidden = true;
   state.shownAt = performance.now();
   if (state.answered) {  // for the browser test's latency report (ms since the key or click)
     const a = state.answered;
     window.tpqTimings.push({ at: a.t0, stored: a.stored - a.t0, shown: state.shownAt - a.t0,
-                             polls: a.polls, spare: shown !== current });
+                             polls: a.polls, spare: fromSpare });
     state.answered = null;
   }
   state.busy = false;
@@ -234,13 +126,12 @@ async function answer(choice) {
     state.session.answers += 1;
     renderProgress();
     $("replay-wait").hidden = false;
-    // stop painting the answered replay: frees the CPU for the next one (software WebGL)
-    document.querySelector("#replay iframe.current").classList.add("leaving");
+    player.leave();
     await nextQuery();
     if ($("learned").open) refreshLearned();
   } catch (err) {
     showError(err.message);
-    for (const f of document.querySelectorAll("#replay iframe")) f.classList.remove("leaving");
+    player.stay();
     state.busy = false;
     setButtons(true);
   }
@@ -381,31 +272,10 @@ for (const b of document.querySelectorAll(".choice")) {
 }
 document.addEventListener("keydown", (ev) => {
   if (ev.target instanceof HTMLInputElement || ev.altKey || ev.ctrlKey || ev.metaKey) return;
-  const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
+  const choice = ANSWER_KEYS[ev.key];
   if (choice && !$("query-view").hidden) { ev.preventDefault(); answer(choice); }
 });
-// The viser client warns about software WebGL (machines without a GPU); the person can do
-// nothing about it and it covers run A, so it is hidden (the replay is same-origin).
-function quiet(frame) {
-  try {
-    const style = frame.contentDocument.createElement("style");
-    style.textContent = "#webgl-software-rendering { display: none !important; }";
-    frame.contentDocument.head.appendChild(style);
-  } catch (_) { /* not same-origin */ }
-}
-$("policy-frame").addEventListener("load", () => quiet($("policy-frame")));
-// keys keep working after a click into the replay (the iframe would otherwise take them)
-for (const frame of document.querySelectorAll("#replay iframe")) {
-  frame.addEventListener("load", () => {
-    quiet(frame);
-    try {
-      frame.contentWindow.addEventListener("keydown", (ev) => {
-        const choice = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" }[ev.key];
-        if (choice && frame.classList.contains("current")) { ev.preventDefault(); answer(choice); }
-      });
-    } catch (_) { /* another origin: keys work only outside the replay */ }
-  });
-}
+$("policy-frame").addEventListener("load", () => quietFrame($("policy-frame")));
 $("learned").addEventListener("toggle", () => { if ($("learned").open && state.id) refreshLearned(); });
 $("learned-refresh").addEventListener("click", refreshLearned);
 window.addEventListener("popstate", route);

@@ -1,0 +1,58 @@
+"""``tpq study simulate --url URL --study ID --participants N``: rehearse a study without people.
+
+N automated participants join through the study's link and answer every pair over HTTP, as a
+person's browser would (:mod:`app.simulate`): the server assigns their conditions, shows them
+practice pairs and attention checks, and the dashboard (``/admin``) fills as for people.
+``--noise`` picks the automated expert's answers (``core.expert.NOISE_PRESETS``: e.g.
+``mistake`` flips 10 % of them). The external ids are ``sim-<seed>-<i>``: the same command
+again resumes those participants instead of enrolling new ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from app.commands._args import CommandFailed, non_negative_int, positive_int
+
+__all__ = ["register"]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from core.learner import NOISE_PRESETS
+
+    p = subparsers.add_parser("study", help="studies with participants (a rehearsal without people)",
+                              description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="study_command", required=True, metavar="ACTION")
+    s = sub.add_parser("simulate", help="run automated participants through a study over HTTP",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    s.add_argument("--url", default="http://127.0.0.1:8000", help="the server (tpq serve)")
+    s.add_argument("--study", required=True, help="the study's id (POST /api/v1/studies)")
+    s.add_argument("--participants", type=positive_int, required=True)
+    s.add_argument("--noise", default="probit", choices=NOISE_PRESETS,
+                   help="the automated participants' answer noise")
+    s.add_argument("--seed", type=non_negative_int, default=0,
+                   help="seed of the answers (and of the external ids)")
+    s.add_argument("--concurrency", type=positive_int, default=4,
+                   help="participants at once")
+    s.set_defaults(func=simulate)
+
+
+def simulate(args: argparse.Namespace) -> int:
+    import httpx
+
+    from app.simulate import SimulatedParticipant, simulate_study
+
+    def report(p: SimulatedParticipant) -> None:
+        print(f"{p.external_id}: {p.steps} answers in {p.seconds:.1f} s, completion code "
+              f"{p.completion_code}", flush=True)
+
+    try:
+        done = simulate_study(lambda: httpx.Client(base_url=args.url, timeout=60.0), args.study,
+                              args.participants, noise=args.noise, seed=args.seed,
+                              concurrency=args.concurrency, on_done=report)
+    except (httpx.HTTPError, RuntimeError) as exc:
+        raise CommandFailed(str(exc)) from None
+    print(f"{len(done)} participants finished study {args.study}", file=sys.stderr)
+    return 0

@@ -1,0 +1,125 @@
+"""Automated participants for a study's rehearsal (``tpq study simulate``).
+
+Each one goes through exactly what a person's browser does, over HTTP: the join link (with an
+external id, as a panel would append), consent, instructions, then every step's pair until the
+completion code. Answers come from :class:`core.expert.AutomatedExpert` with the chosen noise
+preset, judging the pair's runs as they are shown (it is never told the condition or which
+pairs are checks). Where both runs are the same run (an ``identical`` check), it answers
+"can't tell", as anybody who looks would; the response model itself has no such answer.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+from urllib.parse import quote, unquote, urlsplit
+
+import httpx
+import numpy as np
+
+from core.domains import get_domain
+from core.expert import AutomatedExpert
+from core.model import LearnerConfig, Query
+
+__all__ = ["SimulatedParticipant", "simulate_participant", "simulate_study"]
+
+API = "/api/v1"
+#: the longest one step's pair may take to be prepared (seconds)
+STEP_TIMEOUT_S = 600.0
+
+
+@dataclass(frozen=True)
+class SimulatedParticipant:
+    external_id: str
+    participant_id: str
+    steps: int
+    completion_code: str | None
+    seconds: float
+
+
+def _check(r: httpx.Response, what: str) -> httpx.Response:
+    if r.status_code >= 400:
+        raise RuntimeError(f"{what}: HTTP {r.status_code} {r.text[:300]}")
+    return r
+
+
+def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
+                         noise: str, rng: np.random.Generator,
+                         response_ms: int = 1500) -> SimulatedParticipant:
+    """One participant from the join link to the completion code; ``client`` has the server's
+    base URL (any ``httpx.Client``, FastAPI's ``TestClient`` too)."""
+    t0 = time.monotonic()
+    r = client.get(f"/studies/{quote(study_id)}/join", params={"pid": external_id},
+                   follow_redirects=False)
+    if r.status_code != 303:
+        raise RuntimeError(f"joining study {study_id!r}: HTTP {r.status_code} {r.text[:300]}")
+    location = urlsplit(r.headers["location"])
+    pid = location.path.rstrip("/").rsplit("/", 1)[-1]
+    token = unquote(location.fragment.split("token=", 1)[1])
+    headers = {"Authorization": f"Bearer {token}"}
+    me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading the page").json()
+    domain = get_domain(me["domain"])
+    expert = AutomatedExpert(domain, LearnerConfig.for_domain(domain), noise=noise)
+    if me["stage"] == "consent":
+        me = _check(client.post(f"{API}/participants/{pid}/consent", headers=headers,
+                                json={"agree": True}), "consenting").json()
+    if me["stage"] == "instructions":
+        me = _check(client.post(f"{API}/participants/{pid}/begin", headers=headers),
+                    "beginning").json()
+    steps = 0
+    deadline = time.monotonic() + STEP_TIMEOUT_S
+    while me["stage"] in ("practice", "questions"):
+        r = client.get(f"{API}/participants/{pid}/step", params={"wait": 20}, headers=headers)
+        if r.status_code == 202:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"participant {pid}: no pair within {STEP_TIMEOUT_S:g} s")
+            continue
+        if r.status_code == 409:  # every step answered
+            me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading").json()
+            break
+        step = _check(r, "reading the step").json()
+        choice = _answer(expert, step, rng)
+        done = _check(client.post(f"{API}/participants/{pid}/answer", headers=headers, json={
+            "step": step["step"], "choice": choice, "response_ms": response_ms}),
+            "answering").json()
+        steps += 1
+        deadline = time.monotonic() + STEP_TIMEOUT_S
+        if done["stage"] == "complete":
+            me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading").json()
+    return SimulatedParticipant(external_id, pid, steps, me.get("completion_code"),
+                                time.monotonic() - t0)
+
+
+def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Generator) -> str:
+    runs = step["trajectories"]
+    if runs[0] == runs[1]:
+        return "equal"
+    d = expert.domain
+    query = Query(np.asarray(step["start_state"], dtype=np.float64),
+                  np.asarray([t["states"] for t in runs], dtype=np.float64),
+                  np.asarray([t["actions"] for t in runs], dtype=np.int64),
+                  np.zeros((2, *d.theta_shape)))
+    return expert.answer(query, rng)
+
+
+def simulate_study(make_client: Callable[[], httpx.Client], study_id: str, participants: int,
+                   noise: str = "probit", seed: int = 0, concurrency: int = 4,
+                   prefix: str = "sim",
+                   on_done: Callable[[SimulatedParticipant], None] | None = None,
+                   ) -> list[SimulatedParticipant]:
+    """``participants`` automated participants, ``concurrency`` at a time, with external ids
+    ``{prefix}-{seed}-{i}``; participant ``i`` answers from the random stream ``(seed, i)``."""
+
+    def one(i: int) -> SimulatedParticipant:
+        with make_client() as client:
+            done = simulate_participant(client, study_id, f"{prefix}-{seed}-{i}", noise,
+                                        np.random.default_rng([seed, i]))
+        if on_done is not None:
+            on_done(done)
+        return done
+
+    with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
+        return list(pool.map(one, range(participants)))

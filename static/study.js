@@ -1,0 +1,155 @@
+// A study participant's page: consent, instructions, practice pairs, the questions, the
+// completion code. Reads the participant id from the path and the key from the fragment
+// (#token=...), which the join link's redirect put there and the browser never sends.
+// It never learns the condition, the selector or which pairs are attention checks.
+"use strict";
+
+const state = { id: null, token: null, info: null, step: null, shownAt: 0, busy: false };
+const api = makeApi(() => state.token);
+const player = new ReplayPlayer($("replay"), (choice) => answer(choice));
+const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view"];
+
+function show(view) {
+  for (const v of VIEWS) $(v).hidden = v !== view;
+}
+
+function setButtons(enabled) {
+  for (const b of document.querySelectorAll(".choice")) b.disabled = !enabled;
+}
+
+async function load() {
+  const { data } = await api("GET", `/participants/${state.id}`);
+  state.info = data;
+  const [name, note] = TASKS[data.domain] || [data.domain, ""];
+  $("study-name").textContent = data.study_name;
+  $("task-name").textContent = name;
+  $("task-note").textContent = note;
+  $("task-about").textContent = note;
+  switch (data.stage) {
+    case "consent":
+      $("consent-text").innerHTML = data.consent_html;  // safe HTML, rendered by the server
+      show("consent-view");
+      break;
+    case "instructions":
+      $("instructions-text").innerHTML = data.instructions_html;
+      if (data.practice_steps) {
+        $("practice-about").hidden = false;
+        $("practice-about").textContent = `The first ${data.practice_steps} pair` +
+          `${data.practice_steps > 1 ? "s are" : " is"} practice: ${data.practice_steps > 1 ? "they do" : "it does"} not count.`;
+      }
+      show("instructions-view");
+      break;
+    case "practice":
+    case "questions":
+      show("task-view");
+      await nextStep();
+      break;
+    case "complete":
+      $("completion-code").textContent = data.completion_code;
+      if (data.completion_url) {
+        $("completion-href").href = data.completion_url;
+        $("completion-link").hidden = false;
+      }
+      show("done-view");
+      break;
+    default:
+      show("declined-view");
+  }
+}
+
+function renderProgress() {
+  const info = state.info, st = state.step;
+  if (!info || !st) return;
+  const practice = info.practice_steps;
+  $("progress").textContent = st.practice
+    ? `Practice ${st.step + 1} of ${practice}`
+    : `Question ${st.step - practice + 1} of ${st.total_steps - practice}`;
+  $("practice-note").hidden = !st.practice;
+}
+
+// Ask for the step's pair until it is ready (a long poll: the server answers the moment the
+// learner has stored it).
+async function nextStep() {
+  setButtons(false);
+  let wait = 0;
+  for (;;) {
+    let res;
+    try {
+      res = await api("GET", `/participants/${state.id}/step?wait=${wait}`);
+    } catch (err) {
+      if (err.status === 409) { await load(); return; }
+      throw err;
+    }
+    if (res.status === 200) { showStep(res.data); return; }
+    $("replay-wait").hidden = false;
+    wait = 20;
+  }
+}
+
+function showStep(st) {
+  player.show(`${state.id}:${st.step}`, st.replay_url);
+  player.preload(`${state.id}:${st.step + 1}`, st.next_replay_url);
+  state.step = st;
+  $("replay").dataset.step = String(st.step);
+  $("replay-wait").hidden = true;
+  state.shownAt = performance.now();
+  state.busy = false;
+  setButtons(true);
+  renderProgress();
+}
+
+async function answer(choice) {
+  if (state.busy || !state.step || $("task-view").hidden) return;
+  state.busy = true;
+  setButtons(false);
+  clearError();
+  const st = state.step;
+  const response_ms = Math.max(0, Math.round(performance.now() - state.shownAt));
+  try {
+    const { data } = await api("POST", `/participants/${state.id}/answer`,
+                               { step: st.step, choice, response_ms });
+    player.leave();
+    if (data.stage === "complete") { await load(); return; }
+    $("replay-wait").hidden = false;
+    await nextStep();
+  } catch (err) {
+    showError(err.message);
+    player.stay();
+    state.busy = false;
+    setButtons(true);
+  }
+}
+
+async function act(method, path, body) {
+  clearError();
+  try {
+    await api(method, `/participants/${state.id}/${path}`, body);
+    await load();
+  } catch (err) {
+    showError(err.message);
+  }
+}
+
+$("agree").addEventListener("click", () => act("POST", "consent", { agree: true }));
+$("decline").addEventListener("click", () => act("POST", "consent", { agree: false }));
+$("begin").addEventListener("click", () => act("POST", "begin"));
+for (const b of document.querySelectorAll(".choice")) {
+  b.addEventListener("click", () => answer(b.dataset.choice));
+}
+document.addEventListener("keydown", (ev) => {
+  if (ev.target instanceof HTMLInputElement || ev.altKey || ev.ctrlKey || ev.metaKey) return;
+  const choice = ANSWER_KEYS[ev.key];
+  if (choice && !$("task-view").hidden) { ev.preventDefault(); answer(choice); }
+});
+
+(function start() {
+  const m = /^\/participate\/([^/]+)\/?$/.exec(location.pathname);
+  const t = /(?:^#|&)token=([^&]+)/.exec(location.hash);
+  if (!m || !t) {
+    showError("This link is incomplete: open the study's link again (the one you were given).");
+    return;
+  }
+  state.id = decodeURIComponent(m[1]);
+  state.token = decodeURIComponent(t[1]);
+  load().catch((err) => showError(err.message));
+})();

@@ -1,0 +1,263 @@
+"""Studies through the real app (lifespan, learner, database), on SQLite and on PostgreSQL:
+the researcher's API, balanced assignment, resuming by external id, practice pairs and checks
+kept out of the likelihood, the CSV, exclusion by check pass rate, pause/close, and that no
+participant can see the condition or another participant's data."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections import Counter
+from pathlib import Path
+from typing import Any
+from urllib.parse import unquote, urlsplit
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from app.simulate import simulate_participant
+from app.studies import CSV_COLUMNS
+from tests.sessions_support import TINY, client, poll, replay_export
+
+ADMIN = "study-test-admin-token-0123456789"
+H = {"Authorization": f"Bearer {ADMIN}"}
+
+
+def _study(c: TestClient, **body: Any) -> dict[str, Any]:
+    payload = {"name": "pilot", "domain": "mountain_car",
+               "conditions": [{"selector": s, "settings": TINY} for s in ("random", "qbd", "ebc")],
+               "participants_per_condition": 10, "max_queries": 3, "seed": 7} | body
+    r = c.post("/api/v1/studies", headers=H, json=payload)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def _join(c: TestClient, study_id: str, **params: str) -> tuple[str, dict[str, str]]:
+    r = c.get(f"/studies/{study_id}/join", params=params, follow_redirects=False)
+    assert r.status_code == 303, r.text
+    loc = urlsplit(r.headers["location"])
+    assert loc.path.startswith("/participate/") and r.headers["cache-control"] == "no-store"
+    return loc.path.rsplit("/", 1)[-1], {
+        "Authorization": f"Bearer {unquote(loc.fragment.removeprefix('token='))}"}
+
+
+def _through_intro(c: TestClient, pid: str, h: dict[str, str]) -> None:
+    me = c.get(f"/api/v1/participants/{pid}", headers=h).json()
+    if me["stage"] == "consent":
+        assert c.post(f"/api/v1/participants/{pid}/consent", headers=h,
+                      json={"agree": True}).status_code == 200
+    assert c.post(f"/api/v1/participants/{pid}/begin", headers=h).status_code == 200
+
+
+def _step(c: TestClient, pid: str, h: dict[str, str]) -> dict[str, Any]:
+    r = poll(c, f"/api/v1/participants/{pid}/step", h, lambda r: r.status_code != 202)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_creating_a_study_needs_the_admin_and_valid_settings(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN) as c:
+        good = {"name": "s", "domain": "cart_pole", "conditions": [{"selector": "qbd"}],
+                "participants_per_condition": 2, "max_queries": 5}
+        assert c.post("/api/v1/studies", json=good).status_code == 401
+        assert c.post("/api/v1/studies", json=good,
+                      headers={"Authorization": "Bearer not-the-admin"}).status_code == 403
+        for change, named in (({"domain": "pong"}, "pong"),
+                              ({"conditions": [{"selector": "best"}]}, "best"),
+                              ({"conditions": [{"selector": "qbd", "settings": {"n_chains": 0}}]},
+                               "n_chains"),
+                              ({"conditions": []}, "conditions"),
+                              ({"check_rate": 1.5}, "check_rate"),
+                              ({"completion_url": "javascript:alert(1)"}, "completion_url"),
+                              ({"participants_per_condition": 0}, "participants_per_condition")):
+            r = c.post("/api/v1/studies", headers=H, json=good | change)
+            assert r.status_code == 422 and named in r.text, (change, r.text)
+        assert c.get("/api/v1/studies", headers=H).json() == []
+        assert c.get("/api/v1/studies/nope", headers=H).status_code == 404
+
+
+def test_thirty_participants_are_balanced_and_a_returning_id_resumes(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
+        study = _study(c)
+        joined = [_join(c, study["id"], PROLIFIC_PID=f"p{i}", STUDY_ID="x") for i in range(30)]
+        view = c.get(f"/api/v1/studies/{study['id']}", headers=H).json()
+        assert [k["enrolled"] for k in view["conditions"]] == [10, 10, 10]
+        assert view["enrolled"] == 30
+        # the assignment is the study seed's: a second study of the same seed assigns the same
+        again = _study(c)
+        for i in range(30):
+            _join(c, again["id"], pid=f"p{i}")
+        results = [c.get(f"/api/v1/studies/{s['id']}/results", headers=H).json()
+                   for s in (study, again)]
+        order = [[p["condition"] for p in r["participants"]] for r in results]
+        assert order[0] == order[1]
+        assert all(sorted(Counter(order[0][k:k + 3]).values()) == [1, 1, 1]
+                   for k in range(0, 30, 3))  # balanced after every third enrolment
+        assert results[0]["participants"][4]["external_id"] == "p4"
+        # the same person again: their own participant, a new key, the old one revoked
+        pid, old = joined[4]
+        pid2, new = _join(c, study["id"], PROLIFIC_PID="p4")
+        assert pid2 == pid
+        assert c.get(f"/api/v1/participants/{pid}", headers=old).status_code == 403
+        assert c.get(f"/api/v1/participants/{pid}", headers=new).status_code == 200
+        assert c.get(f"/api/v1/studies/{study['id']}", headers=H).json()["enrolled"] == 30
+        # full: a new person is told so, a known one still resumes
+        r = c.get(f"/studies/{study['id']}/join", params={"pid": "p30"}, follow_redirects=False)
+        assert r.status_code == 409 and "all the participants it needs" in r.text
+        assert _join(c, study["id"], pid="p7")[0] == joined[7][0]
+        assert c.get("/studies/nope/join", follow_redirects=False).status_code == 404
+
+
+def test_checks_and_practice_never_reach_the_likelihood(tmp_path: Path) -> None:
+    """A simulated participant answers practice pairs, checks and queries over the API; the
+    stored posteriors and queries are recomputed bit for bit from the learning answers alone."""
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = _study(c, conditions=[{"selector": "qbd", "settings": TINY}], max_queries=4,
+                       practice_queries=2, check_rate=0.5, consent="I agree to **take part**.")
+        done = simulate_participant(c, study["id"], "sim-1", "noiseless", np.random.default_rng(3))
+        assert done.steps == 2 + 2 + 4 and done.completion_code
+        results = c.get(f"/api/v1/studies/{study['id']}/results", headers=H).json()
+        (p,) = results["participants"]
+        assert (p["answers"], p["practice_answered"], p["checks_answered"]) == (4, 2, 2)
+        assert p["stage"] == "complete" and p["check_pass_rate"] is not None
+        sid = p["session_id"]
+        poll(c, f"/api/v1/sessions/{sid}/export", H,
+             lambda r: r.json()["session"]["status"] == "finished"
+             and len(r.json()["snapshots"]) == 5)
+        export = c.get(f"/api/v1/sessions/{sid}/export?posterior=true", headers=H).json()
+        assert [q["answer"] is not None for q in export["queries"]] == [True] * 4
+        replay_export(export)  # every posterior from the 4 learning answers alone
+        everything = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()
+        trials = everything["participants"][0]["trials"]
+        assert [t["kind"] for t in trials] == ["practice", "practice", "target_vs_uniform",
+                                               "identical"]
+        assert all(t["choice"] is not None for t in trials)
+        assert trials[3]["choice"] == "equal" and trials[3]["expected"] == "equal"
+
+
+def test_answers_csv_pass_rates_and_exclusion(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = _study(c, conditions=[{"selector": "random", "settings": TINY}], max_queries=3,
+                       practice_queries=1, check_rate=0.67)
+        sid = study["id"]
+        simulate_participant(c, sid, "good", "noiseless", np.random.default_rng(0))
+        pid, h = _join(c, sid, pid="careless")  # answers A to everything
+        _through_intro(c, pid, h)
+        while True:
+            step = _step(c, pid, h)
+            r = c.post(f"/api/v1/participants/{pid}/answer", headers=h,
+                       json={"step": step["step"], "choice": "A", "response_ms": 900})
+            assert r.status_code == 200, r.text
+            if r.json()["stage"] == "complete":
+                break
+        rows = list(csv.DictReader(io.StringIO(
+            c.get(f"/api/v1/studies/{sid}/answers.csv", headers=H).text)))
+        assert tuple(rows[0]) == CSV_COLUMNS
+        careless = [r for r in rows if r["external_id"] == "careless"]
+        assert [r["step"] for r in careless] == [str(i) for i in range(1 + 2 + 3)]
+        assert [(r["practice"], r["check"]) for r in careless].count(("0", "1")) == 2
+        assert [r["query_index"] for r in careless if r["check"] == "0" and r["practice"] == "0"] \
+            == ["0", "1", "2"]
+        checks = [r for r in careless if r["check"] == "1"]
+        assert {r["check_kind"] for r in checks} == {"target_vs_uniform", "identical"}
+        assert [r["passed"] for r in checks if r["check_kind"] == "identical"] == ["0"]
+        assert all(r["answered_at"].endswith("+00:00") and r["choice"] == "A" for r in careless)
+        res = c.get(f"/api/v1/studies/{sid}/results", headers=H).json()
+        rate = {p["external_id"]: p["check_pass_rate"] for p in res["participants"]}
+        assert rate["good"] == 1.0 and rate["careless"] <= 0.5
+        assert c.patch(f"/api/v1/studies/{sid}", headers=H,
+                       json={"min_check_pass": 0.75}).status_code == 200
+        res = c.get(f"/api/v1/studies/{sid}/results", headers=H).json()
+        assert {p["external_id"]: p["excluded"] for p in res["participants"]} == {
+            "good": False, "careless": True}
+        assert res["conditions"][0]["participants"] == 1
+        rows_after = c.get(f"/api/v1/studies/{sid}/answers.csv", headers=H).text
+        assert len(list(csv.DictReader(io.StringIO(rows_after)))) == len(rows)  # nothing deleted
+
+
+def test_paused_and_closed_studies_take_nobody_new(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
+        study = _study(c)
+        sid = study["id"]
+        pid, h = _join(c, sid, pid="early")
+        for status, joins in (("paused", False), ("open", True), ("closed", False)):
+            r = c.patch(f"/api/v1/studies/{sid}", headers=H, json={"status": status})
+            assert r.status_code == 200 and r.json()["status"] == status
+            r = c.get(f"/studies/{sid}/join", params={"pid": f"new-{status}"},
+                      follow_redirects=False)
+            assert (r.status_code == 303) == joins, r.text
+            if not joins:
+                assert r.status_code == 409 and status in r.text
+        assert c.patch(f"/api/v1/studies/{sid}", headers=H,
+                       json={"status": "open"}).status_code == 409
+        assert c.get(f"/api/v1/studies/{sid}", headers=H).json()["closed_at"] is not None
+        # an enrolled participant of a closed study goes on
+        assert c.get(f"/api/v1/participants/{pid}", headers=h).status_code == 200
+        assert _join(c, sid, pid="early")[0] == pid
+
+
+def test_a_participant_sees_neither_the_condition_nor_anyone_else(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = _study(c, practice_queries=1, consent="Agree? <script>alert(1)</script> "
+                       "[x](javascript:alert(1))")
+        a, ha = _join(c, study["id"], pid="a")
+        b, hb = _join(c, study["id"], pid="b")
+        me = c.get(f"/api/v1/participants/{a}", headers=ha).json()
+        assert "<script>" not in me["consent_html"] and "&lt;script&gt;" in me["consent_html"]
+        assert "href" not in me["consent_html"]
+        assert me["stage"] == "consent"
+        shown = str(me) + str(c.get(f"/api/v1/participants/{a}/step", headers=ha).json())
+        for word in ("random", "qbd", "ebc", "selector", "condition", "check"):
+            assert word not in shown.lower(), word
+        assert c.get(f"/api/v1/participants/{b}", headers=ha).status_code == 403
+        assert c.get(f"/api/v1/participants/{b}").status_code == 401
+        assert c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                      json={"step": 0, "choice": "A", "response_ms": 1}).status_code == 409
+        _through_intro(c, a, ha)
+        step = _step(c, a, ha)
+        assert step["practice"] and step["step"] == 0 and "thetas" not in step
+        assert c.get(step["replay_url"]).status_code == 200
+        other = step["replay_url"].replace(a, b)
+        assert c.get(other).status_code == 403  # a's link opens a's trial only
+        assert c.get(step["replay_url"].split("?")[0]).status_code == 422  # no signature
+        # steps answer in order; the same answer again is the same body, another is refused
+        assert c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                      json={"step": 1, "choice": "A", "response_ms": 1}).status_code == 409
+        first = c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                       json={"step": 0, "choice": "B", "response_ms": 5})
+        assert first.status_code == 200
+        assert c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                      json={"step": 0, "choice": "B", "response_ms": 5}).json() == first.json()
+        assert c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                      json={"step": 0, "choice": "A", "response_ms": 5}).status_code == 409
+        assert c.post(f"/api/v1/participants/{a}/answer", headers=ha,
+                      json={"step": 99, "choice": "A", "response_ms": 5}).status_code == 404
+        # a participant's key opens nothing of the researcher's or of the session API
+        assert c.get(f"/api/v1/studies/{study['id']}", headers=ha).status_code == 403
+        assert c.get("/api/v1/sessions", headers=ha).status_code == 403
+
+
+def test_declining_the_consent_ends_the_participation(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
+        study = _study(c, consent="Do you agree?")
+        pid, h = _join(c, study["id"], pid="no")
+        r = c.post(f"/api/v1/participants/{pid}/consent", headers=h, json={"agree": False})
+        assert r.json()["stage"] == "declined"
+        assert c.post(f"/api/v1/participants/{pid}/consent", headers=h,
+                      json={"agree": True}).status_code == 409
+        assert c.post(f"/api/v1/participants/{pid}/begin", headers=h).status_code == 409
+        assert c.get(f"/api/v1/participants/{pid}/step", headers=h).status_code == 409
+        view = c.get(f"/api/v1/studies/{study['id']}", headers=H).json()
+        assert view["enrolled"] == 0  # a declined person takes no place in a condition
+
+
+@pytest.mark.parametrize("panel", ["pid", "PROLIFIC_PID", "workerId", "participantId"])
+def test_panel_parameters_name_the_participant(tmp_path: Path, panel: str) -> None:
+    with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
+        study = _study(c)
+        pid, _ = _join(c, study["id"], **{panel: "ext-1", "SESSION_ID": "s9"})
+        assert _join(c, study["id"], **{panel: "ext-1"})[0] == pid
+        export = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()
+        (p,) = export["participants"]
+        assert p["external_id"] == "ext-1" and p["panel"] == {"SESSION_ID": "s9"}
