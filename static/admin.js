@@ -138,13 +138,13 @@ function drawFigure(res) {
     return `<path class="band" fill="${color(c.index)}" d="${path(upper.concat(lower))}Z"/>`;
   }).join("");
   const means = res.conditions.filter((c) => c.curve.length).map((c) => `<path class="mean" data-condition="${c.index}" stroke="${color(c.index)}" d="${path(c.curve.map((pt) => [pt.n_answers, pt.mean]))}"><title>condition ${c.index} (${esc(c.selector)}): mean of ${c.participants}</title></path>`).join("");
-  const legend = res.conditions.map((c, i) => `<text x="${W - R + 10}" y="${T + 16 * i + 10}" class="legend" fill="${color(c.index)}">■ ${c.index}: ${esc(c.selector)} (n = ${c.participants})</text>`).join("");
+  const legend = res.conditions.map((c) => `<span class="legend-item">${swatch(c.index)} ${c.index}: ${esc(c.selector)} (n = ${c.participants})</span>`).join("");
   const refLines = lines.map(([v, label]) => `<line class="ref" x1="${L}" y1="${sy(v).toFixed(1)}" x2="${W - R}" y2="${sy(v).toFixed(1)}"/><text x="${W - R + 10}" y="${sy(v) + 4}">${label} (${fmt(v)})</text>`).join("");
   const ticks = [y0, (y0 + y1) / 2, y1].map((v) => `<text x="${L - 6}" y="${sy(v) + 4}" text-anchor="end">${fmt(v)}</text>`).join("");
-  box.innerHTML = `<svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Estimated return of the learned policy against answers, per participant and condition">
+  box.innerHTML = `<p class="legend">${legend}</p><svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Estimated return of the learned policy against answers, per participant and condition">
     <line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>
     <line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>
-    ${ticks}${refLines}${bands}${personLines}${means}${legend}
+    ${ticks}${refLines}${bands}${personLines}${means}
     <text x="${L}" y="${H - B + 16}" text-anchor="middle">0</text>
     <text x="${sx(x1)}" y="${H - B + 16}" text-anchor="middle">${x1}</text>
     <text x="${(L + W - R) / 2}" y="${H - 8}" text-anchor="middle">answers given</text>

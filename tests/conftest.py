@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 
@@ -55,3 +56,28 @@ def backend(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFac
         BACKEND_URLS.pop(tmp_path, None)
     else:
         yield name
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Debian's chromium under Playwright, one per browser test module
+    (``tests/browser_support.py``: the modules that use it skip without chromium)."""
+    from playwright.sync_api import sync_playwright
+
+    from tests.browser_support import CHROMIUM, LAUNCH_ARGS
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture()
+def page(browser: Any) -> Iterator[Any]:
+    """A fresh browser context (no cookies, no storage) and its page."""
+    from tests.browser_support import VIEWPORT
+
+    ctx = browser.new_context(viewport=VIEWPORT, accept_downloads=True)
+    pg = ctx.new_page()
+    yield pg
+    ctx.close()

@@ -9,13 +9,11 @@ answer-to-next-replay times are printed and written to ``test-artifacts/latency.
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import re
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from urllib.parse import unquote
 
 import httpx
@@ -28,21 +26,11 @@ from db.models import ResponseRow
 
 pytestmark = pytest.mark.browser
 
-CHROMIUM = "/usr/bin/chromium"
-if not os.path.exists(CHROMIUM):
-    pytest.skip(f"{CHROMIUM} is missing: install Debian's chromium package "
-                "(scripts/test.sh does it)", allow_module_level=True)
+from playwright.sync_api import Page, Request  # noqa: E402
 
-from PIL import Image  # noqa: E402  (after the skip: only needed with a browser)
-from playwright.sync_api import Browser, Page, Request, sync_playwright  # noqa: E402
-
+from tests.browser_support import ARTIFACTS, wait_drawn  # noqa: E402  (skips this module without chromium)
 from tests.server_support import Server  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-ARTIFACTS = ROOT / "test-artifacts"
-LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-               "--disable-component-update", "--disable-sync", "--no-first-run"]
-VIEWPORT = {"width": 1200, "height": 1000}
 ADMIN = "browser-test-admin-token-0123456789"
 
 
@@ -66,50 +54,6 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict]:
         yield {"base": srv.url, "db_url": f"sqlite:///{srv.db_path}", "log": srv.log}
     finally:
         srv.stop()
-
-
-@pytest.fixture(scope="module")
-def browser() -> Iterator[Browser]:
-    with sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
-        yield b
-        b.close()
-
-
-@pytest.fixture()
-def page(browser: Browser) -> Iterator[Page]:
-    ctx = browser.new_context(viewport=VIEWPORT)
-    pg = ctx.new_page()
-    yield pg
-    ctx.close()
-
-
-def _drawn(png: bytes) -> bool:
-    """Run A's blue parts on the left half and run B's orange parts on the right half."""
-    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    h, w, _ = img.shape
-    img = img[: int(h * 0.9)]  # above the player's bar
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
-    blue = (b > 110) & (b > r + 50) & (b > g + 20)
-    orange = (r > 130) & (r > g + 40) & (g > b + 10)
-    return bool(blue[:, : w // 2].sum() > 40 and orange[:, w // 2:].sum() > 40
-                and img.std() > 10)
-
-
-def _wait_drawn(page: Page, timeout: float = 30.0) -> tuple[float, float, bytes]:
-    """Poll screenshots of the replay until it has drawn; returns (time.monotonic() when the
-    screenshot that shows it was asked for, and when it came back, png)."""
-    deadline = time.monotonic() + timeout
-    while True:
-        asked = time.monotonic()
-        png = page.locator("#replay").screenshot()
-        now = time.monotonic()
-        if _drawn(png):
-            return asked, now, png
-        if now > deadline:
-            (ARTIFACTS / "not-drawn.png").write_bytes(png)
-            raise AssertionError("the replay did not draw (see test-artifacts/not-drawn.png)")
-        page.wait_for_timeout(30)
 
 
 #: when (page clock, ms) the recording now in front finished arriving in its viser client
@@ -163,7 +107,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     page.click("#start-form button[type=submit]")
     q1 = _wait_new_query(page, None)
     assert "/sessions/" in page.url and "#token=" in page.url
-    _wait_drawn(page)
+    wait_drawn(page)
     page.wait_for_timeout(300)
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-mountain_car.png"))
 
@@ -171,7 +115,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     q2 = _wait_new_query(page, q1)
     assert _stored_choice(server["db_url"], q1) == "B"
     assert page.inner_text("#progress").startswith("1 of 30 answered")
-    _wait_drawn(page)
+    wait_drawn(page)
 
     page.click("#btn-a")
     q3 = _wait_new_query(page, q2)
@@ -194,7 +138,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     arrived: list[float | None] = []
     qid = _query_id(page)
     for i in range(10):
-        _wait_drawn(page)
+        wait_drawn(page)
         page.wait_for_timeout(400)  # a person watches; the server speculates meanwhile
         t0 = time.monotonic()
         page.keyboard.press("ArrowLeft" if i % 2 else "ArrowRight")
@@ -205,7 +149,7 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         tf = time.monotonic()
         arrived.append(page.evaluate(_RECORDING_ARRIVED))
         # and the pixels show both runs: drawn between asking for that screenshot and getting it
-        t_asked, t1, _ = _wait_drawn(page)
+        t_asked, t1, _ = wait_drawn(page)
         times.append(t1 - t0)
         asked_times.append(t_asked - t0)
         query_times.append(tq - t0)
@@ -274,12 +218,12 @@ def test_no_secret_in_any_url_the_page_asks_for_or_in_the_server_log(
     m = re.search(r"/sessions/([0-9a-f]+)#token=([^&]+)$", page.url)
     assert m is not None, page.url
     sid, token = m.group(1), unquote(m.group(2))
-    _wait_drawn(page)
+    wait_drawn(page)
     for key in ("ArrowRight", "ArrowLeft"):
         page.wait_for_timeout(1000)  # the spare client has asked for the next replay
         page.keyboard.press(key)
         qid = _wait_new_query(page, qid)
-        _wait_drawn(page)
+        wait_drawn(page)
     page.click("#learned summary")
     page.frame_locator("#policy-frame").locator("canvas").first.wait_for(timeout=30000)
     # the admin token as it should travel: in a header
@@ -326,6 +270,6 @@ def test_query_view_screenshot(server: dict, page: Page, domain: str) -> None:
     s = _create(server, domain, "random")
     page.goto(f"{server['base']}/sessions/{s['id']}#token={s['token']}")
     _wait_new_query(page, None, timeout_ms=120000)
-    _wait_drawn(page)
+    wait_drawn(page)
     page.wait_for_timeout(600)
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / f"query-{domain}.png"))
