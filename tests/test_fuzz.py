@@ -20,6 +20,7 @@ import zlib
 from dataclasses import fields
 from pathlib import Path
 from typing import Any
+from urllib.parse import unquote
 
 import pytest
 import schemathesis
@@ -47,10 +48,18 @@ _WAITS, _MAX_WAIT = ("wait", "max_wait"), 0.5
 @pytest.fixture(scope="module")
 def real() -> dict[str, Any]:
     """A session of the fuzzed database with its first query computed (by a worker app)."""
-    with client(_DIR) as c:  # the same file: db_url(_DIR) == _URL
+    with client(_DIR, admin_token=ADMIN) as c:  # the same file: db_url(_DIR) == _URL
         sid, headers, _ = new_session(c)
         query = current_query(c, sid, headers)
-    return {"session_id": sid, "query_id": query["id"], "headers": headers}
+        study = c.post("/api/v1/studies", headers={"Authorization": f"Bearer {ADMIN}"}, json={
+            "name": "fuzzed", "domain": "mountain_car", "conditions": [{"selector": "random"}],
+            "participants_per_condition": 1000, "max_queries": 3, "practice_queries": 1,
+            "check_rate": 0.5}).json()
+        joined = c.get(f"/studies/{study['id']}/join", follow_redirects=False)
+        pid, token = joined.headers["location"].removeprefix("/participate/").split("#token=")
+    return {"session_id": sid, "query_id": query["id"], "headers": headers,
+            "study_id": study["id"], "participant_id": pid,
+            "participant_headers": {"Authorization": f"Bearer {unquote(token)}"}}
 
 
 def _use_real(case: Any) -> bool:
@@ -65,8 +74,12 @@ def _use_real(case: Any) -> bool:
                                  HealthCheck.function_scoped_fixture])
 def test_no_server_errors_and_every_4xx_says_why(case, real):
     headers = dict(real["headers"])
+    if case.path.startswith("/api/v1/studies"):
+        headers = {"Authorization": f"Bearer {ADMIN}"}
+    elif case.path.startswith("/api/v1/participants"):
+        headers = dict(real["participant_headers"])
     if case.path_parameters is not None and _use_real(case) and case.method != "DELETE":
-        for name in ("session_id", "query_id"):
+        for name in ("session_id", "query_id", "study_id", "participant_id"):
             if name in case.path_parameters:
                 case.path_parameters[name] = real[name]
     elif case.path == "/api/v1/sessions" and case.method == "GET":
