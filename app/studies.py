@@ -202,14 +202,16 @@ class Studies:
         return view
 
     # ---- joining ---------------------------------------------------------------------------
-    def join(self, study_id: str, external_id: str | None,
-             panel: dict[str, str]) -> tuple[str, str, bool]:
+    def join(self, study_id: str, external_id: str | None, panel: dict[str, str],
+             admit: Callable[[], None] = lambda: None) -> tuple[str, str, bool]:
         """Enrol a participant (or, for a known ``external_id``, resume theirs): returns
         ``(participant id, a new bearer token, resumed)``. :class:`NotFound` for an unknown
-        study, :class:`Conflict` for one that takes nobody new (paused, closed, full)."""
+        study, :class:`Conflict` for one that takes nobody new (paused, closed, full);
+        ``admit()`` is called before a new participant's session is made (it raises to refuse:
+        the server's cap of active sessions)."""
         for _ in range(2):  # a concurrent join of the same external id: the second one resumes
             try:
-                pid, token, resumed = self._enrol(study_id, external_id, panel)
+                pid, token, resumed = self._enrol(study_id, external_id, panel, admit)
                 break
             except IntegrityError:
                 if external_id is None:
@@ -219,8 +221,8 @@ class Studies:
         self.ensure_trials(pid)
         return pid, token, resumed
 
-    def _enrol(self, study_id: str, external_id: str | None,
-               panel: dict[str, str]) -> tuple[str, str, bool]:
+    def _enrol(self, study_id: str, external_id: str | None, panel: dict[str, str],
+               admit: Callable[[], None]) -> tuple[str, str, bool]:
         token = secrets.token_urlsafe(32)
         with self.service.sessionmaker() as db:
             study = store.lock_study(db, study_id)
@@ -242,6 +244,7 @@ class Studies:
                 study.participants_per_condition, session_rng(study.seed, number, "assign"))
             if condition is None:
                 raise Conflict(f"the study {study.name!r} has all the participants it needs")
+            admit()
             rng = session_rng(study.seed, number, "participant")
             seed = int(rng.integers(2**63))
             c = study.conditions[condition]

@@ -261,3 +261,15 @@ def test_panel_parameters_name_the_participant(tmp_path: Path, panel: str) -> No
         export = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()
         (p,) = export["participants"]
         assert p["external_id"] == "ext-1" and p["panel"] == {"SESSION_ID": "s9"}
+
+
+def test_the_join_link_keeps_the_servers_cap_of_active_sessions(tmp_path: Path) -> None:
+    """Not the per-address rate (a lab's participants share one address), but the cap."""
+    with client(tmp_path, admin_token=ADMIN, run_worker=False, max_active_sessions=2,
+                session_rate=1, session_burst=1) as c:
+        study = _study(c)
+        first = [_join(c, study["id"], pid=f"p{i}")[0] for i in range(2)]  # beyond the burst
+        r = c.get(f"/studies/{study['id']}/join", params={"pid": "p2"}, follow_redirects=False)
+        assert r.status_code == 429 and r.headers["retry-after"] and "try again" in r.text
+        assert _join(c, study["id"], pid="p0")[0] == first[0]  # a known one still resumes
+        assert c.get(f"/api/v1/studies/{study['id']}", headers=H).json()["enrolled"] == 2

@@ -25,9 +25,10 @@ from collections.abc import Callable
 from fastapi import Depends, HTTPException, Request, status
 
 from app.api.deps import ServiceDep
+from app.service import Service
 from db import crud
 
-__all__ = ["TokenBuckets", "CreationLimits", "limit_creation", "LimitCreation",
+__all__ = ["TokenBuckets", "CreationLimits", "limit_creation", "LimitCreation", "active_counter",
            "ACTIVE_RETRY_S", "TOO_MANY"]
 
 #: Retry-After of a creation refused by the active-sessions cap (when a session will finish is
@@ -92,6 +93,11 @@ class CreationLimits:
                     f"too many new sessions from this address: at most {self.session_burst} at "
                     f"once and {self.session_rate:g} a minute (TPQ_SESSION_BURST, "
                     f"TPQ_SESSION_RATE); try again in {retry} s", retry)
+        self.check_active(count_active)
+
+    def check_active(self, count_active: Callable[[], int]) -> None:
+        """Raise 429 while the server has its cap of active sessions (a study's join link
+        checks only this: a lab's participants may all come from one address)."""
         if self.max_active > 0:
             active = count_active()
             if active >= self.max_active:
@@ -107,16 +113,19 @@ def _too_many(detail: str, retry_after_s: int) -> HTTPException:
                          headers={"Retry-After": str(retry_after_s)})
 
 
+def active_counter(service: Service) -> Callable[[], int]:
+    """How many sessions are active, read in a transaction of its own."""
+    def count_active() -> int:
+        with service.reader() as db:
+            return crud.count_sessions(db, status="active")
+    return count_active
+
+
 def limit_creation(request: Request, service: ServiceDep) -> None:
     """The dependency of ``POST /api/v1/sessions``: 429 when a creation limit is reached."""
     limits: CreationLimits = request.app.state.creation_limits
     client = request.client.host if request.client is not None else "unknown"
-
-    def count_active() -> int:
-        with service.reader() as db:
-            return crud.count_sessions(db, status="active")
-
-    limits.check(client, count_active)
+    limits.check(client, active_counter(service))
 
 
 LimitCreation = Depends(limit_creation)

@@ -25,6 +25,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from app.api import signing
 from app.api.deps import Admin, DbDep, ServiceDep
+from app.api.ratelimit import active_counter
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import ReplaysDep, next_replay_url, query_replay_url, viser_response
 from app.api.routes.sessions import MAX_WAIT_S
@@ -226,8 +227,16 @@ def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Resp
     if external is not None and len(external) > 128:
         return _notice("This link is not valid", "The participant id in it is too long.", 422)
     panel = {k: v[:256] for k, v in list(params.items())[:20] if k not in PANEL_ID_PARAMS}
+    limits = request.app.state.creation_limits
     try:
-        pid, token, _ = studies.join(study_id, external, panel)
+        pid, token, _ = studies.join(
+            study_id, external, panel,
+            admit=lambda: limits.check_active(active_counter(studies.service)))
+    except HTTPException as exc:  # the server's cap of active sessions
+        page = _notice("The study is busy", f"{exc.detail}. Please try again in a minute.",
+                       exc.status_code)
+        page.headers.update(exc.headers or {})
+        return page
     except NotFound:
         return _notice("No such study", "This link does not lead to a study on this server.", 404)
     except Conflict as exc:
