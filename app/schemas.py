@@ -19,6 +19,8 @@ __all__ = [
     "SessionCreated",
     "TrajectoryPublic",
     "QueryPublic",
+    "BranchPublic",
+    "BranchesPublic",
     "AnswerCreate",
     "AnswerPublic",
     "PolicyPublic",
@@ -205,6 +207,26 @@ class QueryPublic(BaseModel):
     replay_url: str | None = None
     #: the same for the replay of the query after this one (held open until it exists)
     next_replay_url: str | None = None
+    #: names the pair of runs (a hash of both trajectories' states): a page that showed a
+    #: branch's replay ahead of the answer checks with it that the query stored is that one
+    digest: str = ""
+
+
+class BranchPublic(BaseModel):
+    """The next query as prepared for one answer, before it is given (a speculation)."""
+
+    #: a signed link to its replay
+    replay_url: str
+    #: its :attr:`QueryPublic.digest`, to match against the query stored after the answer
+    digest: str
+
+
+class BranchesPublic(BaseModel):
+    """The next query prepared for each of the answers "A" and "B" (``null`` while it is not,
+    or where this process does not prepare it: an API replica without a learner)."""
+
+    A: BranchPublic | None = None
+    B: BranchPublic | None = None
 
 
 class AnswerCreate(BaseModel):

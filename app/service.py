@@ -523,6 +523,25 @@ class Service:
             if not self.changes.block(session_id, seen, deadline):
                 return False
 
+    async def query_index(self, row: SessionRow, query_id: int) -> int:
+        """The index of query ``query_id`` of the session; :class:`NotFound` if it has none."""
+        def read() -> int:
+            with self.reader() as db:
+                q = crud.get_query(db, row.id, query_id)
+                if q is None:
+                    raise NotFound(f"session {row.id!r} has no query {query_id}")
+                return q.index
+        return await run_in_threadpool(read)
+
+    def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
+        """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
+        has finished (then it is the query that answer stores: bit for bit the same); ``None``
+        before, for the last query, or without a learner in this process."""
+        future = self._speculated.get((session_id, n + 1, choice))
+        if future is None or not future.done() or future.cancelled() or future.exception():
+            return None
+        return future.result()[1]
+
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) steps of a session prepared ahead of the answer."""
         return {

@@ -50,6 +50,7 @@ from app.study_schemas import (
     StudyUpdate,
     session_body,
 )
+from app.views import pair_digest
 from core.checks import KnownPair, attention_check, check_kind, practice_pair
 from core.domains import get_domain
 from core.seeding import session_rng
@@ -224,16 +225,25 @@ class Studies:
     def _enrol(self, study_id: str, external_id: str | None, panel: dict[str, str],
                admit: Callable[[], None]) -> tuple[str, str, bool]:
         token = secrets.token_urlsafe(32)
+        # No second connection is opened while the write transaction is held: a holder of
+        # SQLite's write lock that waited for a pooled connection, while the pool's connections
+        # all waited for that lock, stalled 50 joins at once for the pool's 30 s timeout.
+        with self.service.reader() as db:
+            if store.get_study(db, study_id) is None:
+                raise NotFound(f"no study {study_id!r}")
+            known = (store.participant_by_external_id(db, study_id, external_id)
+                     if external_id is not None else None)
+            db.commit()
+        if known is not None:  # coming back: their own session, a new link
+            with self.service.sessionmaker() as db:
+                db.execute(update(ParticipantRow).where(ParticipantRow.id == known.id)
+                           .values(token_hash=hash_token(token)))
+                db.commit()
+            return known.id, token, True
+        admit()
         with self.service.sessionmaker() as db:
             study = store.lock_study(db, study_id)
-            if study is None:
-                raise NotFound(f"no study {study_id!r}")
-            if external_id is not None:
-                known = store.participant_by_external_id(db, study_id, external_id)
-                if known is not None:  # coming back: their own session, a new link
-                    known.token_hash = hash_token(token)
-                    db.commit()
-                    return known.id, token, True
+            assert study is not None  # studies are never deleted
             if study.status != "open":
                 raise Conflict(f"the study {study.name!r} is {study.status} and takes no new "
                                "participants")
@@ -244,7 +254,6 @@ class Studies:
                 study.participants_per_condition, session_rng(study.seed, number, "assign"))
             if condition is None:
                 raise Conflict(f"the study {study.name!r} has all the participants it needs")
-            admit()
             rng = session_rng(study.seed, number, "participant")
             seed = int(rng.integers(2**63))
             c = study.conditions[condition]
@@ -391,23 +400,39 @@ class Studies:
                 return None
             start, states, actions = q.start_state, q.states, q.actions
             url = replay_url(session, q.id)
-        nxt = None
+        nxt, known = None, False
         if done + 1 < len(steps):
             following = steps[done + 1]
             if following.trial is not None:
-                nxt = self.trial_replay_url(p, following.trial.number)
+                nxt, known = self.trial_replay_url(p, following.trial.number), True
             else:
                 assert following.query_index is not None
                 posed = crud.query_at(db, session.id, following.query_index)
                 before = crud.query_at(db, session.id, following.query_index - 1) \
                     if following.query_index > 0 else None
+                known = posed is not None and step.query_index is None
                 nxt = (replay_url(session, posed.id) if posed is not None
                        else next_replay_url(session, before.id) if before is not None else None)
         db.commit()
         return {"step": step.number, "total_steps": len(steps),
                 "practice": step.number < study.practice_queries, "start_state": start,
                 "trajectories": [{"states": states[i], "actions": actions[i]} for i in range(2)],
-                "replay_url": url, "next_replay_url": nxt}
+                "replay_url": url, "next_replay_url": nxt, "next_known": known,
+                "digest": pair_digest(states)}
+
+    def branching_query(self, db: Session, p: ParticipantRow,
+                        number: int) -> tuple[SessionRow, int, int] | None:
+        """``(session, query id, index)`` when step ``number`` is learning query n and the step
+        after it learning query n+1 (which then depends on the answer); else ``None``."""
+        study, session, steps, _ = self._standing(db, p)
+        if not 0 <= number < len(steps) - 1:
+            return None
+        here, after = steps[number].query_index, steps[number + 1].query_index
+        if here is None or after is None:
+            return None
+        q = crud.query_at(db, session.id, here)
+        db.commit()
+        return (session, q.id, here) if q is not None else None
 
     async def wait_step(self, p: ParticipantRow, wait: float, disconnected: Callable[[], Any],
                         replay_url: Callable[[SessionRow, int], str],

@@ -225,8 +225,14 @@ class StepPublic(BaseModel):
     start_state: list[float]
     trajectories: list[TrajectoryPublic]
     replay_url: str
-    #: the next step's replay, if it can be named now (the page loads it in a spare player)
+    #: the next step's replay, if it can be named now (the page loads it in a spare player);
+    #: where the next step depends on this answer, ``…/branches`` names one per answer
     next_replay_url: str | None
+    #: the next step is that pair whatever this answer (a practice pair or check, or a posed
+    #: question after a check): the page may show it the moment the answer is given
+    next_known: bool
+    #: names the pair (:attr:`app.schemas.QueryPublic.digest`)
+    digest: str
 
 
 class StepAnswer(BaseModel):

@@ -2,15 +2,24 @@
 
 from __future__ import annotations
 
+import hashlib
+from typing import Any
+
+import numpy as np
 from sqlalchemy.orm import Session
 
 from app.schemas import AnswerPublic, QueryPublic, SessionPublic, SnapshotPublic, TrajectoryPublic
 from db import crud
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
-__all__ = ["session_public", "query_public", "answer_public", "snapshot_public"]
+__all__ = ["session_public", "query_public", "answer_public", "snapshot_public", "pair_digest"]
 
 
+def pair_digest(states: Any) -> str:
+    """A short hash of a pair's states ``(2, K+1, S)`` (stored JSON lists and the learner's
+    arrays give the same: JSON keeps every float bit for bit)."""
+    data = np.ascontiguousarray(np.asarray(states, dtype=np.float64)).tobytes()
+    return hashlib.sha256(data).hexdigest()[:20]
 
 def session_public(db: Session, row: SessionRow) -> SessionPublic:
     answers = crud.count_answers(db, row.id)
@@ -45,6 +54,7 @@ def query_public(row: QueryRow) -> QueryPublic:
             TrajectoryPublic(states=row.states[i], actions=row.actions[i]) for i in range(2)
         ],
         created_at=row.created_at,
+        digest=pair_digest(row.states),
     )
 
 

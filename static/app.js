@@ -3,7 +3,7 @@
 "use strict";
 
 const state = {
-  id: null, token: null, session: null, query: null, shownAt: 0,
+  id: null, token: null, session: null, query: null, shownAt: 0, branches: null, early: null,
   busy: false, pollTimer: null, learnedTimer: null,
 };
 const player = new ReplayPlayer(document.getElementById("replay"), (choice) => answer(choice));
@@ -56,7 +56,9 @@ async function openSession(id, token) {
 async function nextQuery() {
   clearTimeout(state.pollTimer);
   setButtons(false);
-  let wait = 0;  // the first ask answers at once, so the "preparing" note shows without delay
+  // the first ask answers at once, so the "preparing" note shows without delay (unless the
+  // answer's branch is shown already: then wait for the stored query)
+  let wait = state.early ? 20 : 0;
   for (;;) {
     let res;
     try {
@@ -67,33 +69,68 @@ async function nextQuery() {
     }
     if (res.status === 200) { showQuery(res.data); return; }
     if (state.answered) state.answered.polls += 1;
-    $("replay-wait").hidden = false;
+    if (!state.early) $("replay-wait").hidden = false;
     wait = 20;
   }
 }
 
-// The spare player is loaded with "the query after q" (the server holds it back until that
-// query exists); the next query, q.index + 1, then plays from it (static/player.js).
+// Spare players (static/player.js) hold what may come next: first "the query after q" (the
+// server holds it back until that query exists), then, once the learner has prepared them, the
+// query each answer "A" and "B" will bring (its branches), which plays the moment the person
+// answers, before the answer has reached the server. The query then stored is checked by its
+// digest: a branch that does not match is replaced by the stored query's replay.
 function showQuery(q) {
-  const prev = state.query;
-  const after = prev && q.index === prev.index + 1 ? `after:${prev.id}` : null;
-  const fromSpare = player.show(q.id, q.replay_url, after);
+  const prev = state.query, early = state.early;
+  state.early = null;
+  let fromSpare = true;
+  if (early && early.digest === q.digest) {
+    player.rename(q.id);
+  } else {
+    const after = prev && q.index === prev.index + 1 ? `after:${prev.id}` : null;
+    fromSpare = player.show(q.id, q.replay_url, after);
+  }
   state.query = q;
+  state.branches = null;
   $("replay").dataset.queryId = String(q.id);
-  player.frames()[0].dataset.queryId = String(q.id);
-  player.preload(`after:${q.id}`,
-                 q.index + 1 < state.session.max_queries ? q.next_replay_url : null);
+  player.current().dataset.queryId = String(q.id);
+  const hasNext = q.index + 1 < state.session.max_queries;
+  player.preload(0, `after:${q.id}`, hasNext ? q.next_replay_url : null);
+  if (hasNext) loadBranches(q);
   $("replay-wait").hidden = true;
-  state.shownAt = performance.now();
+  const now = performance.now();
+  state.shownAt = early && early.digest === q.digest ? early.at : now;
   if (state.answered) {  // for the browser test's latency report (ms since the key or click)
     const a = state.answered;
     window.tpqTimings.push({ at: a.t0, stored: a.stored - a.t0, shown: state.shownAt - a.t0,
-                             polls: a.polls, spare: fromSpare });
+                             confirmed: now - a.t0, polls: a.polls, spare: fromSpare,
+                             branch: !!early && early.digest === q.digest });
     state.answered = null;
   }
   state.busy = false;
   setButtons(true);
   renderProgress();
+}
+
+async function loadBranches(q) {
+  let res;
+  try {
+    res = await api("GET", `/sessions/${state.id}/queries/${q.id}/branches?wait=20`);
+  } catch (_) { return; }  // the spare with "the query after" still serves
+  if (state.query !== q) return;
+  state.branches = res.data;
+  ["A", "B"].forEach((c, slot) => {
+    if (res.data[c]) player.preload(slot, `branch:${q.id}:${c}`, res.data[c].replay_url);
+  });
+}
+
+// At the answer: the branch of this answer, if a spare has started with it, comes to the front.
+function showBranch(q, choice) {
+  const branch = state.branches && state.branches[choice];
+  const key = `branch:${q.id}:${choice}`;
+  if (!branch || !player.ready(key)) return null;
+  player.show(key, branch.replay_url);
+  $("replay-wait").hidden = true;
+  return { digest: branch.digest, at: performance.now() };
 }
 
 async function finished() {
@@ -120,17 +157,22 @@ async function answer(choice) {
   const q = state.query;
   const t0 = performance.now();
   const response_ms = Math.max(0, Math.round(t0 - state.shownAt));
+  state.early = showBranch(q, choice);
+  if (!state.early) player.leave();
   try {
     await api("POST", `/sessions/${state.id}/queries/${q.id}/answer`, { choice, response_ms });
     state.answered = { t0, stored: performance.now(), polls: 0 };
     state.session.answers += 1;
     renderProgress();
-    $("replay-wait").hidden = false;
-    player.leave();
+    if (!state.early) $("replay-wait").hidden = false;
     await nextQuery();
     if ($("learned").open) refreshLearned();
   } catch (err) {
     showError(err.message);
+    if (state.early) {  // the answer was not stored: the answered pair again
+      state.early = null;
+      player.show(q.id, q.replay_url);
+    }
     player.stay();
     state.busy = false;
     setButtons(true);

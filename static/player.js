@@ -3,8 +3,8 @@
 "use strict";
 
 // A viser client playing `url`: a signed, minutes-long link to one replay, as the API hands it
-// out (replay_url, next_replay_url). No token ever goes into a URL: it stays in the fragment
-// and the Authorization header, so it never reaches the server's access log.
+// out (replay_url, next_replay_url, branches). No token ever goes into a URL: it stays in the
+// fragment and the Authorization header, so it never reaches the server's access log.
 function replaySrc(url) {
   return `/viser-client/index.html?playbackPath=${encodeURIComponent(url)}&hideViserLogo`;
 }
@@ -20,17 +20,20 @@ function quietFrame(frame) {
 }
 
 const ANSWER_KEYS = { ArrowLeft: "A", ArrowRight: "B", ArrowDown: "equal" };
+// a replaced client is unloaded this long after the pair that replaced it came to the front
+const UNLOAD_AFTER_MS = 1500;
 
-// Two viser clients in `box` (iframes of class "current" and "spare") take turns: while the
-// person watches one pair, the spare one starts up (script, WebGL) with the replay of the next
-// pair, which the server may hold back until that pair exists. When the next pair is shown,
-// the spare simply becomes the current one: no client start-up after the answer.
+// Viser clients in `box` take turns: one iframe of class "current" in front, and spares
+// (class "spare") that start up hidden (script, WebGL, the recording) with a replay that may
+// come next: the replay of "the pair after this one", which the server holds back until it
+// exists, or, once the learner has prepared them, the pair each answer ("A", "B") will bring.
+// When a spare's pair is shown, the spare simply comes to the front: no client start-up.
 class ReplayPlayer {
   constructor(box, onAnswerKey) {
     this.box = box;
     this.shownKey = null;
-    this.spareKey = null;
-    this.timer = null;
+    this.timers = [];
+    this.staleSeq = 0;
     for (const frame of box.querySelectorAll("iframe")) {
       frame.addEventListener("load", () => {
         quietFrame(frame);
@@ -45,50 +48,67 @@ class ReplayPlayer {
     }
   }
 
-  frames() {
-    return [this.box.querySelector("iframe.current"), this.box.querySelector("iframe.spare")];
-  }
+  current() { return this.box.querySelector("iframe.current"); }
+  spares() { return Array.from(this.box.querySelectorAll("iframe.spare")); }
 
-  // Show the replay of the pair `key` (its link `url`); returns whether the spare had it ready
-  // (it was preloaded under `key`, or under `spareKey`, another name for the same pair).
-  show(key, url, spareKey = key) {
-    const [current, spare] = this.frames();
-    clearTimeout(this.timer);
+  // Whether a spare has started with the pair `key`.
+  ready(key) { return this.spares().some((f) => f.dataset.key === key); }
+
+  // Show the pair `key` (its replay at `url`): from the spare that has it (preloaded under
+  // `key` or under `alias`, another name for the same pair), else in the front client.
+  // Returns whether a spare had it. The other spares are stopped: they held what did not come.
+  show(key, url, alias = null) {
     if (this.shownKey === key) return false;  // the same pair again (e.g. after an error)
-    let fromSpare = false;
-    if (this.spareKey !== null && this.spareKey === spareKey) {
+    for (const t of this.timers) clearTimeout(t);
+    const current = this.current();
+    const spare = this.spares().find((f) => f.dataset.key === key || (alias && f.dataset.key === alias));
+    if (spare) {
       spare.classList.replace("spare", "current");
       current.classList.replace("current", "spare");
       spare.removeAttribute("aria-hidden");
       current.setAttribute("aria-hidden", "true");
-      current.src = "about:blank";
-      current.classList.remove("leaving");
-      fromSpare = true;
     } else {
       current.src = replaySrc(url);
-      current.classList.remove("leaving");
     }
+    // Unloading a viser client takes the page's main thread for a few hundred ms (its WebGL,
+    // its React tree): done at once, it held back the first frames of the pair just shown.
+    for (const f of this.spares()) {
+      delete f.dataset.key;
+      f.classList.remove("leaving");
+      f.dataset.stale = String(++this.staleSeq);
+      const seq = f.dataset.stale;
+      setTimeout(() => { if (f.dataset.stale === seq) { f.src = "about:blank"; delete f.dataset.stale; } },
+                 UNLOAD_AFTER_MS);
+    }
+    this.current().classList.remove("leaving");
+    this.current().dataset.key = key;
     this.shownKey = key;
-    this.spareKey = null;
-    (fromSpare ? spare : current).dataset.key = String(key);
-    return fromSpare;
+    return !!spare;
   }
 
-  // Start the spare with the replay of the pair `key` a moment later, so that it does not slow
-  // down the replay just shown.
-  preload(key, url, delayMs = 700) {
-    clearTimeout(this.timer);
-    this.spareKey = null;
+  // The pair shown is known under another name from now on (a branch shown at the answer
+  // turned out to be the query the server stored).
+  rename(key) {
+    this.shownKey = key;
+    this.current().dataset.key = key;
+  }
+
+  // Start spare number `slot` with the pair `key` (replay `url`), `delayMs` from now, so that
+  // it does not slow down the replay just shown; nothing if the pair shown changes meanwhile.
+  preload(slot, key, url, delayMs = 700) {
+    clearTimeout(this.timers[slot]);
     if (!url) return;
     const shown = this.shownKey;
-    this.timer = setTimeout(() => {
-      if (this.shownKey !== shown) return;
-      this.frames()[1].src = replaySrc(url);
-      this.spareKey = key;
+    this.timers[slot] = setTimeout(() => {
+      const frame = this.spares()[slot];
+      if (this.shownKey !== shown || !frame) return;
+      delete frame.dataset.stale;
+      frame.src = replaySrc(url);
+      frame.dataset.key = key;
     }, delayMs);
   }
 
   // Stop painting the answered replay: frees the CPU for the next one (software WebGL).
-  leave() { this.frames()[0].classList.add("leaving"); }
+  leave() { this.current().classList.add("leaving"); }
   stay() { for (const f of this.box.querySelectorAll("iframe")) f.classList.remove("leaving"); }
 }

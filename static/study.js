@@ -4,9 +4,32 @@
 // It never learns the condition, the selector or which pairs are attention checks.
 "use strict";
 
-const state = { id: null, token: null, info: null, step: null, shownAt: 0, busy: false };
+const state = { id: null, token: null, info: null, step: null, shownAt: 0, busy: false,
+                branches: null, early: null, answeredAt: null };
 const api = makeApi(() => state.token);
 const player = new ReplayPlayer($("replay"), (choice) => answer(choice));
+// answer -> next pair in front, and -> two frames of its viser client painted (ms), for the
+// browser benchmark (scripts/browser_latency.py)
+window.tpqTimings = [];
+window.tpqPaints = [];
+
+function notePaint(t0, early) {
+  // the replay now in front, once its recording has arrived: two of its frames painted since
+  const f = player.current(), src = f.src;
+  const path = new URL(decodeURIComponent(new URL(src).searchParams.get("playbackPath") || ""),
+                       location.origin).pathname;
+  const poll = () => {
+    if (player.current() !== f || f.src !== src) return;  // replaced meanwhile
+    let w = null;
+    try { w = f.contentWindow; } catch (_) { return; }
+    const arrived = w && w.location.href === src && w.performance.getEntriesByType("resource")
+      .some((e) => e.name.includes(path) && e.responseEnd > 0);
+    if (!arrived) { setTimeout(poll, 5); return; }
+    w.requestAnimationFrame(() => w.requestAnimationFrame(
+      () => window.tpqPaints.push({ ms: performance.now() - t0, early })));
+  };
+  poll();
+}
 const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view"];
 
 function show(view) {
@@ -71,7 +94,7 @@ function renderProgress() {
 // learner has stored it).
 async function nextStep() {
   setButtons(false);
-  let wait = 0;
+  let wait = state.early ? 20 : 0;
   for (;;) {
     let res;
     try {
@@ -81,21 +104,67 @@ async function nextStep() {
       throw err;
     }
     if (res.status === 200) { showStep(res.data); return; }
-    $("replay-wait").hidden = false;
+    if (!state.early) $("replay-wait").hidden = false;
     wait = 20;
   }
 }
 
+const stepKey = (step) => `${state.id}:${step}`;
+
+// The next pair plays the moment the participant answers where it is known already: the next
+// step's pair when it does not depend on the answer (next_known), or the answer's branch (the
+// question the learner prepared for "A" or "B"), checked by its digest once the step arrives.
 function showStep(st) {
-  player.show(`${state.id}:${st.step}`, st.replay_url);
-  player.preload(`${state.id}:${st.step + 1}`, st.next_replay_url);
+  const early = state.early;
+  state.early = null;
+  const key = stepKey(st.step);
+  const matched = early && (early.key === key || early.digest === st.digest);
+  if (matched) player.rename(key); else player.show(key, st.replay_url);
   state.step = st;
+  state.branches = null;
   $("replay").dataset.step = String(st.step);
+  player.preload(0, stepKey(st.step + 1), st.next_replay_url);
+  if (st.step + 1 < st.total_steps && !st.next_known) loadBranches(st);
   $("replay-wait").hidden = true;
-  state.shownAt = performance.now();
+  const now = performance.now();
+  state.shownAt = matched ? early.at : now;
+  if (state.answeredAt !== null) {
+    if (!matched) notePaint(state.answeredAt, false);
+    window.tpqTimings.push({ at: state.answeredAt, shown: state.shownAt - state.answeredAt,
+                             confirmed: now - state.answeredAt, early: !!matched,
+                             step: st.step });
+    state.answeredAt = null;
+  }
   state.busy = false;
   setButtons(true);
   renderProgress();
+}
+
+async function loadBranches(st) {
+  let res;
+  try {
+    res = await api("GET", `/participants/${state.id}/branches?step=${st.step}&wait=20`);
+  } catch (_) { return; }
+  if (state.step !== st) return;
+  state.branches = res.data;
+  ["A", "B"].forEach((c, slot) => {
+    if (res.data[c]) player.preload(slot, `branch:${st.step}:${c}`, res.data[c].replay_url);
+  });
+}
+
+function showEarly(st, choice) {
+  const next = stepKey(st.step + 1), at = performance.now();
+  if (st.next_known && player.ready(next)) {
+    player.show(next, null);
+    return { key: next, at };
+  }
+  const branch = state.branches && state.branches[choice];
+  const key = `branch:${st.step}:${choice}`;
+  if (branch && player.ready(key)) {
+    player.show(key, null);
+    return { digest: branch.digest, at };
+  }
+  return null;
 }
 
 async function answer(choice) {
@@ -104,16 +173,22 @@ async function answer(choice) {
   setButtons(false);
   clearError();
   const st = state.step;
-  const response_ms = Math.max(0, Math.round(performance.now() - state.shownAt));
+  state.answeredAt = window.tpqAnswerAt = performance.now();
+  const response_ms = Math.max(0, Math.round(state.answeredAt - state.shownAt));
+  state.early = st.step + 1 < st.total_steps ? showEarly(st, choice) : null;
+  if (state.early) notePaint(state.answeredAt, true); else player.leave();
   try {
     const { data } = await api("POST", `/participants/${state.id}/answer`,
                                { step: st.step, choice, response_ms });
-    player.leave();
     if (data.stage === "complete") { await load(); return; }
-    $("replay-wait").hidden = false;
+    if (!state.early) $("replay-wait").hidden = false;
     await nextStep();
   } catch (err) {
     showError(err.message);
+    if (state.early) {  // the answer was not stored: the answered pair again
+      state.early = null;
+      player.show(stepKey(st.step), st.replay_url);
+    }
     player.stay();
     state.busy = false;
     setButtons(true);

@@ -6,6 +6,11 @@
   that follows ``query_id``, held open until that query exists. The page loads it into a spare,
   already started viser client while the person watches ``query_id``, so the next replay plays
   the moment the next query is stored (no client start-up after the answer).
+- ``GET /api/v1/sessions/{id}/queries/{query_id}/branches/{choice}/replay.viser``: the replay of
+  the query that the answer ``choice`` ("A" or "B") to ``query_id`` will store, as the learner
+  prepared it ahead of the answer (its speculation). The page plays it the moment the person
+  answers, before the answer has even reached the server, and checks the query then stored by
+  its ``digest`` (:func:`wait_branches` hands out the links and digests).
 - ``GET /api/v1/sessions/{id}/policy/replay.viser``: one full episode of the newest MAP policy
   from a start state of P0 (drawn from the session's "replay" random stream, so it is the same
   episode every time for the same posterior).
@@ -27,9 +32,11 @@ accepted in a URL (``?token=`` was: it reached the access log).
 
 from __future__ import annotations
 
+import asyncio
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import viser
@@ -42,18 +49,21 @@ from starlette.concurrency import run_in_threadpool
 from app.api import signing
 from app.api.deps import DbDep, QueryId, ServiceDep, open_session
 from app.replay.record import Replays, policy_episode, record_episode, record_pair
+from app.schemas import BranchesPublic, BranchPublic
 from app.service import NotFound, Service
+from app.views import pair_digest
 from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
 from db.models import SessionRow
 
 __all__ = ["router", "VISER_CLIENT_DIR", "ReplaysDep", "query_replay_url", "next_replay_url",
-           "policy_replay_url", "viser_response"]
+           "policy_replay_url", "branch_replay_url", "wait_branches", "viser_response"]
 
 API = "/api/v1/sessions"
 QUERY_REPLAY = API + "/{session_id}/queries/{query_id}/replay.viser"
 NEXT_REPLAY = API + "/{session_id}/queries/{query_id}/next/replay.viser"
+BRANCH_REPLAY = API + "/{session_id}/queries/{query_id}/branches/{choice}/replay.viser"
 POLICY_REPLAY = API + "/{session_id}/policy/replay.viser"
 VISER_CLIENT_DIR = Path(viser.__file__).resolve().parent / "client" / "build"
 _VISER_MEDIA = "application/octet-stream"
@@ -83,6 +93,33 @@ def next_replay_url(session: SessionRow, query_id: int) -> str:
     """A signed link to the replay of the query that follows ``query_id``."""
     path = NEXT_REPLAY.format(session_id=session.id, query_id=query_id)
     return signing.signed_url(session.token_hash, path)
+
+
+def branch_replay_url(session: SessionRow, query_id: int, choice: str) -> str:
+    """A signed link to the replay of the query that answering ``choice`` to ``query_id`` gives."""
+    path = BRANCH_REPLAY.format(session_id=session.id, query_id=query_id, choice=choice)
+    return signing.signed_url(session.token_hash, path)
+
+
+#: how often a wait for the branches looks at the learner's speculations (in memory: no I/O)
+_BRANCH_POLL_S = 0.05
+
+
+async def wait_branches(service: Service, session: SessionRow, query_id: int, index: int,
+                        wait: float, disconnected: Callable[[], Any]) -> BranchesPublic:
+    """The next query prepared for "A" and for "B" to query ``query_id`` (number ``index``),
+    waiting up to ``wait`` seconds until both are (or the client goes away)."""
+    deadline = time.monotonic() + wait
+    while True:
+        found = {c: service.branch_query(session.id, index, c) for c in ("A", "B")}
+        if all(q is not None for q in found.values()) or time.monotonic() >= deadline \
+                or await disconnected():
+            break
+        await asyncio.sleep(_BRANCH_POLL_S)
+    return BranchesPublic(**{
+        c: BranchPublic(replay_url=branch_replay_url(session, query_id, c),
+                        digest=pair_digest(q.states))
+        for c, q in found.items() if q is not None})
 
 
 def policy_replay_url(session: SessionRow, n_answers: int) -> str:
@@ -159,6 +196,33 @@ def query_replay(session: ReplaySession, query_id: QueryId, db: DbDep,
     dt = get_domain(domain_name).dt
     data = replays.cache.get_or_build(
         path, lambda: record_pair(replays.recorder, domain_name, dt, states[0], states[1]))
+    return viser_response(data)
+
+
+@router.get(BRANCH_REPLAY, tags=["replays"],
+            response_class=Response,
+            responses={200: {"content": {_VISER_MEDIA: {}}, "description": "a .viser recording"}})
+def branch_replay(session: ReplaySession, query_id: QueryId,
+                  choice: Literal["A", "B"], db: DbDep, service: ServiceDep,
+                  replays: ReplaysDep) -> Response:
+    """The replay of the query the answer ``choice`` to ``query_id`` will store, as prepared
+    ahead of it; 404 when it is not (yet) prepared in this process."""
+    row = crud.get_query(db, session.id, query_id)
+    if row is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"session {session.id!r} has no query {query_id}")
+    index, sid, domain_name = row.index, session.id, session.domain
+    db.commit()
+    query = service.branch_query(sid, index, choice)
+    if query is None:
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"the query after answering {choice!r} to query {query_id} is not "
+                            "prepared (yet, or in this process)")
+    states = query.states
+    path = replays.cache.path(sid, f"b{pair_digest(states)}")
+    data = replays.cache.get_or_build(
+        path, lambda: record_pair(replays.recorder, domain_name, get_domain(domain_name).dt,
+                                  states[0], states[1]))
     return viser_response(data)
 
 

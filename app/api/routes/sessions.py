@@ -22,10 +22,12 @@ from app.api.routes.replays import (
     next_replay_url,
     policy_replay_url,
     query_replay_url,
+    wait_branches,
 )
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
+    BranchesPublic,
     ExportPublic,
     PolicyPublic,
     Preparing,
@@ -91,6 +93,23 @@ async def read_current_query(
         return _preparing("the next query is being prepared")
     return query.model_copy(update={"replay_url": query_replay_url(session, query.id),
                                     "next_replay_url": next_replay_url(session, query.id)})
+
+
+@router.get("/{session_id}/queries/{query_id}/branches")
+async def read_branches(
+    session: AuthedSession,
+    query_id: QueryId,
+    service: ServiceDep,
+    request: Request,
+    wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description=(
+        "seconds to wait until the next query is prepared for both answers"))] = 0,
+) -> BranchesPublic:
+    """The query that each answer "A" and "B" to ``query_id`` will bring, as the learner
+    prepared it ahead of the answer: a signed ``replay_url`` and the ``digest`` of each (``null``
+    until prepared; always ``null`` on an API replica without a learner). A page plays the
+    answer's branch at once and checks it by ``digest`` against the query then stored."""
+    index = await service.query_index(session, query_id)
+    return await wait_branches(service, session, query_id, index, wait, request.is_disconnected)
 
 
 @router.post("/{session_id}/queries/{query_id}/answer")

@@ -22,15 +22,22 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
 from app.api.deps import Admin, DbDep, ServiceDep
 from app.api.ratelimit import active_counter
 from app.api.routes.pages import STATIC_DIR
-from app.api.routes.replays import ReplaysDep, next_replay_url, query_replay_url, viser_response
+from app.api.routes.replays import (
+    ReplaysDep,
+    next_replay_url,
+    query_replay_url,
+    viser_response,
+    wait_branches,
+)
 from app.api.routes.sessions import MAX_WAIT_S
 from app.replay.record import record_pair
-from app.schemas import Preparing
+from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
 from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Studies
 from app.study_schemas import (
@@ -46,7 +53,7 @@ from app.study_schemas import (
 )
 from core.domains import get_domain
 from db import studies as store
-from db.models import ParticipantRow
+from db.models import ParticipantRow, SessionRow
 
 __all__ = ["api_router", "participant_router", "pages_router"]
 
@@ -168,6 +175,27 @@ async def read_step(
         return JSONResponse(Preparing(detail="the next pair is being prepared").model_dump(),
                             status_code=status.HTTP_202_ACCEPTED)
     return StepPublic(**view)
+
+
+@participant_router.get("/{participant_id}/branches")
+async def read_branches(
+    p: Participant, studies: StudiesDep, request: Request,
+    step: Annotated[int, Query(ge=0, le=100_000, description="the step being answered")],
+    wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S)] = 0,
+) -> BranchesPublic:
+    """The next pair prepared for each answer "A" and "B" to step ``step``, where it depends
+    on the answer (a question followed by a question); all ``null`` where it does not (the
+    step's ``next_replay_url`` names it) or while it is not prepared."""
+    def read() -> tuple[SessionRow, int, int] | None:
+        with studies.service.reader() as db:
+            return studies.branching_query(db, p, step)
+
+    found = await run_in_threadpool(read)
+    if found is None:
+        return BranchesPublic()
+    session, query_id, index = found
+    return await wait_branches(studies.service, session, query_id, index, wait,
+                               request.is_disconnected)
 
 
 @participant_router.post("/{participant_id}/answer")
