@@ -48,7 +48,8 @@ def _check(r: httpx.Response, what: str) -> httpx.Response:
 
 def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
                          noise: str, rng: np.random.Generator, response_ms: int = 1500,
-                         think_s: tuple[float, float] = (0.0, 0.0)) -> SimulatedParticipant:
+                         think_s: tuple[float, float] = (0.0, 0.0),
+                         coin: bool = False) -> SimulatedParticipant:
     """One participant from the join link to the completion code; ``client`` has the server's
     base URL (any ``httpx.Client``, FastAPI's ``TestClient`` too). ``think_s``: before each
     answer it waits a time drawn uniformly from this range, as a person watching the runs."""
@@ -82,7 +83,7 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
             me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading").json()
             break
         step = _check(r, "reading the step").json()
-        choice = _answer(expert, step, rng)
+        choice = str(rng.choice(["A", "B"])) if coin else _answer(expert, step, rng)
         if think_s[1] > 0:
             time.sleep(float(rng.uniform(*think_s)))
         done = _check(client.post(f"{API}/participants/{pid}/answer", headers=headers, json={
@@ -111,6 +112,7 @@ def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Genera
 def simulate_study(make_client: Callable[[], httpx.Client], study_id: str, participants: int,
                    noise: str = "probit", seed: int = 0, concurrency: int = 4,
                    prefix: str = "sim", think_s: tuple[float, float] = (0.0, 0.0),
+                   coin: bool = False,
                    on_done: Callable[[SimulatedParticipant], None] | None = None,
                    ) -> list[SimulatedParticipant]:
     """``participants`` automated participants, ``concurrency`` at a time, with external ids
@@ -119,7 +121,8 @@ def simulate_study(make_client: Callable[[], httpx.Client], study_id: str, parti
     def one(i: int) -> SimulatedParticipant:
         with make_client() as client:
             done = simulate_participant(client, study_id, f"{prefix}-{seed}-{i}", noise,
-                                        np.random.default_rng([seed, i]), think_s=think_s)
+                                        np.random.default_rng([seed, i]), think_s=think_s,
+                                        coin=coin)
         if on_done is not None:
             on_done(done)
         return done

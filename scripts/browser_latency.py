@@ -7,7 +7,8 @@ Starts ``tpq serve`` (SQLite, its default 2 learner processes) in a subprocess, 
 and takes one participant through it in Debian's chromium (Playwright), answering each pair
 ``--think`` seconds after it is drawn (a person watches the runs first). ``--others N`` runs N
 automated participants over HTTP through the same study at the same time (``app.simulate``,
-each waiting ``--others-think`` seconds, 2-8 by default, before an answer), so the server serves N + 1 people.
+each waiting ``--others-think`` seconds, 2-8 by default, before an answer "A" or "B" at
+random: a person's answer costs the server's machine nothing, so theirs do not either), so the server serves N + 1 people.
 
 For every answer it records, in the page's own clock: ``shown`` (``window.tpqTimings`` of
 ``static/study.js``), from the key press to the next pair in front; ``painted``, to the second
@@ -91,7 +92,7 @@ def run(args: argparse.Namespace) -> dict:
             thread = threading.Thread(target=lambda: others.extend(simulate_study(
                 lambda: httpx.Client(base_url=srv.url, timeout=120.0), study["id"], args.others,
                 noise="probit", seed=args.seed, concurrency=args.others,
-                think_s=tuple(args.others_think))),
+                think_s=tuple(args.others_think), coin=True)),
                 daemon=True)
             thread.start()
             time.sleep(args.warmup)  # the others are under way

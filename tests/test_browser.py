@@ -233,9 +233,11 @@ def test_no_secret_in_any_url_the_page_asks_for_or_in_the_server_log(
     page.wait_for_timeout(500)  # the last request lines reach the log
     log = server["log"]()
     # what was searched: the replays (query, next, policy) were asked for, and logged
-    for part in (f"/sessions/{sid}/queries/{first}/replay.viser", "/next/replay.viser",
+    for part in (f"/sessions/{sid}/queries/{first}/replay.viser",
                  f"/sessions/{sid}/policy/replay.viser"):
         assert any(part in unquote(u) for u in asked), part
+    # the spare players' replays: the query after (held until it exists) or the answers' branches
+    assert any("/next/replay.viser" in unquote(u) or "/branches/" in unquote(u) for u in asked)
     assert f"GET /api/v1/sessions/{sid}/query?wait=" in log
     assert "replay.viser" in log and "GET /api/v1/sessions HTTP/1.1" in log
     for name, secret in (("session token", token), ("admin token", ADMIN)):
