@@ -226,5 +226,7 @@ document.addEventListener("keydown", (ev) => {
   }
   state.id = decodeURIComponent(m[1]);
   state.token = decodeURIComponent(t[1]);
+  $("own-link").href = location.href;
+  $("own-link").textContent = location.href;
   load().catch((err) => showError(err.message));
 })();

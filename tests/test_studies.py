@@ -18,7 +18,15 @@ from fastapi.testclient import TestClient
 
 from app.simulate import simulate_participant
 from app.studies import CSV_COLUMNS
-from tests.sessions_support import TINY, client, poll, replay_export
+from tests.sessions_support import (
+    TINY,
+    answer,
+    client,
+    current_query,
+    new_session,
+    poll,
+    replay_export,
+)
 
 ADMIN = "study-test-admin-token-0123456789"
 H = {"Authorization": f"Bearer {ADMIN}"}
@@ -273,3 +281,37 @@ def test_the_join_link_keeps_the_servers_cap_of_active_sessions(tmp_path: Path) 
         assert r.status_code == 429 and r.headers["retry-after"] and "try again" in r.text
         assert _join(c, study["id"], pid="p0")[0] == first[0]  # a known one still resumes
         assert c.get(f"/api/v1/studies/{study['id']}", headers=H).json()["enrolled"] == 2
+
+
+def test_the_branch_of_an_answer_is_the_query_that_answer_stores(tmp_path: Path) -> None:
+    """The next query prepared for "A" and for "B" (shown at the key press by the pages) is
+    the query the answer then stores, by digest, through the session API and a participant's."""
+    with client(tmp_path, admin_token=ADMIN) as c:
+        sid, h, _ = new_session(c, max_queries=4)
+        for choice in ("A", "B", "A"):
+            q = current_query(c, sid, h)
+            r = c.get(f"/api/v1/sessions/{sid}/queries/{q['id']}/branches?wait=30", headers=h)
+            branches = r.json()
+            assert set(branches) == {"A", "B"} and all(branches.values()), branches
+            replay = c.get(branches[choice]["replay_url"])
+            assert replay.status_code == 200 and replay.content
+            assert c.get(branches[choice]["replay_url"].replace("/A/", "/B/")
+                         .replace("/B/", "/A/" if choice == "B" else "/B/")).status_code == 403
+            assert answer(c, sid, h, q["id"], choice).status_code == 200
+            assert current_query(c, sid, h)["digest"] == branches[choice]["digest"]
+        last = current_query(c, sid, h)  # the last query has no next one
+        assert c.get(f"/api/v1/sessions/{sid}/queries/{last['id']}/branches",
+                     headers=h).json() == {"A": None, "B": None}
+        # a participant's: where the next step is a question
+        study = _study(c, conditions=[{"selector": "qbd", "settings": TINY}], max_queries=3)
+        pid, ph = _join(c, study["id"], pid="b")
+        _through_intro(c, pid, ph)
+        step = _step(c, pid, ph)
+        assert not step["next_known"]
+        got = c.get(f"/api/v1/participants/{pid}/branches?step=0&wait=30", headers=ph).json()
+        assert all(got.values()), got
+        c.post(f"/api/v1/participants/{pid}/answer", headers=ph,
+               json={"step": 0, "choice": "B", "response_ms": 10})
+        assert _step(c, pid, ph)["digest"] == got["B"]["digest"]
+        assert c.get(f"/api/v1/participants/{pid}/branches?step=2", headers=ph).json() == {
+            "A": None, "B": None}  # the last step
