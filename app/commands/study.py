@@ -36,7 +36,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="seed of the answers (and of the external ids)")
     s.add_argument("--concurrency", type=positive_int, default=4,
                    help="participants at once")
+    s.add_argument("--think", type=_think_range, default=(0.0, 0.0), metavar="LOW,HIGH",
+                   help="seconds each participant waits before an answer, drawn uniformly "
+                        "(e.g. 2,8; default 0,0: at once)")
     s.set_defaults(func=simulate)
+
+
+def _think_range(text: str) -> tuple[float, float]:
+    try:
+        low, high = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH in seconds, got {text!r}") from None
+    if not 0 <= low <= high <= 600:
+        raise argparse.ArgumentTypeError(f"expected 0 <= LOW <= HIGH <= 600, got {text!r}")
+    return low, high
 
 
 def simulate(args: argparse.Namespace) -> int:
@@ -51,7 +64,8 @@ def simulate(args: argparse.Namespace) -> int:
     try:
         done = simulate_study(lambda: httpx.Client(base_url=args.url, timeout=60.0), args.study,
                               args.participants, noise=args.noise, seed=args.seed,
-                              concurrency=args.concurrency, on_done=report)
+                              concurrency=args.concurrency, think_s=args.think,
+                              on_done=report)
     except (httpx.HTTPError, RuntimeError) as exc:
         raise CommandFailed(str(exc)) from None
     print(f"{len(done)} participants finished study {args.study}", file=sys.stderr)
