@@ -206,6 +206,8 @@ class Service:
         # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
         self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
         self._specs: dict[str, SessionSpec] = {}
+        # the same key -> query n of a finished speculation, kept after its step was written
+        self._branches: dict[tuple[str, int, str], Query | None] = {}
         #: domain -> mean returns of its target and of uniform random, filled by the evaluator
         self._references: dict[str, dict[str, float]] = {}
         #: domains whose references a thread computes (without a learner here)
@@ -537,9 +539,10 @@ class Service:
         """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
         has finished (then it is the query that answer stores: bit for bit the same); ``None``
         before, for the last query, or without a learner in this process."""
-        future = self._speculated.get((session_id, n + 1, choice))
+        key = (session_id, n + 1, choice)
+        future = self._speculated.get(key)
         if future is None or not future.done() or future.cancelled() or future.exception():
-            return None
+            return self._branches.get(key)
         return future.result()[1]
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
@@ -789,7 +792,14 @@ class Service:
         return reweighted, query
 
     def _forget(self, session_id: str, n: int) -> None:
-        """Drop what was prepared for steps up to n, and weights of draws older than posterior n."""
+        """Drop what was prepared for steps up to n, and weights of draws older than posterior n.
+
+        The queries of finished speculations stay a while in :attr:`_branches`: a page's hidden
+        client may fetch a branch's recording after the answer (:meth:`branch_query`)."""
+        for key in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
+            future = self._speculated[key]
+            if future.done() and not future.cancelled() and future.exception() is None:
+                _bounded_put(self._branches, key, future.result()[1])
         for cache in (self._speculated, self._provisional, self._errors):
             for stale in [k for k in cache if k[0] == session_id and k[1] <= n]:
                 del cache[stale]

@@ -291,3 +291,52 @@ def test_a_stalled_step_whose_twin_waits_is_ended_so_the_twin_runs(postgres):
 
     statuses = asyncio.run(scenario())
     assert sorted(statuses.values()) == ["aborted", "todo"], statuses
+
+
+def test_a_study_runs_through_replicas_and_a_worker(postgres, tmp_path):
+    """A study created on one replica, a participant joining and answering through the other
+    (practice pair and check included), the learning done by a ``tpq worker``: the dashboard's
+    results on the first replica, and the session replays bit for bit from its answers."""
+    import numpy as np
+
+    from app.simulate import simulate_participant
+
+    admin = "replica-study-admin-token-0123456789"
+    url = postgres.new_database()
+    jobs.prepare_database(url)
+    workers = [_worker(url, tmp_path / "w0.log")]
+    replicas = []
+    try:
+        for i in range(2):
+            server = Server(tmp_path / "unused.sqlite3", tmp_path / f"api{i}.log", database=url,
+                            args=("--no-workers",), env={"TPQ_ADMIN_TOKEN": admin})
+            server.start()
+            replicas.append(server)
+        h = {"Authorization": f"Bearer {admin}"}
+        with httpx.Client(base_url=replicas[0].url, timeout=60) as c0, \
+                httpx.Client(base_url=replicas[1].url, timeout=60) as c1:
+            r = c0.post("/api/v1/studies", headers=h, json={
+                "name": "replicas", "domain": "mountain_car",
+                "conditions": [{"selector": "qbd", "settings": TINY}],
+                "participants_per_condition": 5, "max_queries": 3, "practice_queries": 1,
+                "check_rate": 0.34, "seed": 4})
+            assert r.status_code == 201, r.text
+            study = r.json()
+            done = simulate_participant(c1, study["id"], "r-1", "noiseless",
+                                        np.random.default_rng(0))
+            assert done.steps == 1 + 1 + 3 and done.completion_code
+            results = c0.get(f"/api/v1/studies/{study['id']}/results", headers=h).json()
+            (p,) = results["participants"]
+            assert (p["stage"], p["answers"], p["checks_answered"]) == ("complete", 3, 1)
+            sid = p["session_id"]
+            deadline = time.monotonic() + DEADLINE
+            while (export := c0.get(f"/api/v1/sessions/{sid}/export", headers=h,
+                                    params={"posterior": "true"}).json()
+                   )["session"]["status"] == "active" or len(export["snapshots"]) < 4:
+                assert time.monotonic() < deadline, export["session"]
+                time.sleep(0.2)
+    finally:
+        for server in replicas:
+            server.stop()
+        _stop(workers)
+    replay_export(export)

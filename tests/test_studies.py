@@ -299,6 +299,9 @@ def test_the_branch_of_an_answer_is_the_query_that_answer_stores(tmp_path: Path)
                          .replace("/B/", "/A/" if choice == "B" else "/B/")).status_code == 403
             assert answer(c, sid, h, q["id"], choice).status_code == 200
             assert current_query(c, sid, h)["digest"] == branches[choice]["digest"]
+            # a hidden client may fetch its recording only after the answer: both still open
+            for link in branches.values():
+                assert c.get(link["replay_url"]).status_code == 200
         last = current_query(c, sid, h)  # the last query has no next one
         assert c.get(f"/api/v1/sessions/{sid}/queries/{last['id']}/branches",
                      headers=h).json() == {"A": None, "B": None}

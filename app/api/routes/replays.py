@@ -206,19 +206,27 @@ def branch_replay(session: ReplaySession, query_id: QueryId,
                   choice: Literal["A", "B"], db: DbDep, service: ServiceDep,
                   replays: ReplaysDep) -> Response:
     """The replay of the query the answer ``choice`` to ``query_id`` will store, as prepared
-    ahead of it; 404 when it is not (yet) prepared in this process."""
+    ahead of it; once that answer is given, the query it stored (the prepared one is then
+    forgotten, and a hidden viser client may fetch its recording only later); 404 when it is
+    neither prepared in this process nor stored."""
     row = crud.get_query(db, session.id, query_id)
     if row is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"session {session.id!r} has no query {query_id}")
     index, sid, domain_name = row.index, session.id, session.domain
+    answered = row.response.choice if row.response is not None else None
+    after = crud.query_at(db, sid, index + 1) if answered == choice else None
+    stored = np.asarray(after.states, dtype=np.float64) if after is not None else None
     db.commit()
     query = service.branch_query(sid, index, choice)
-    if query is None:
+    if query is not None:
+        states = query.states
+    elif stored is not None:
+        states = stored
+    else:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"the query after answering {choice!r} to query {query_id} is not "
                             "prepared (yet, or in this process)")
-    states = query.states
     path = replays.cache.path(sid, f"b{pair_digest(states)}")
     data = replays.cache.get_or_build(
         path, lambda: record_pair(replays.recorder, domain_name, get_domain(domain_name).dt,
