@@ -38,8 +38,20 @@ def _as_utc(value: datetime) -> datetime:
     return value if value.tzinfo is not None else value.replace(tzinfo=UTC)
 
 
+def _known_domain(v: str) -> str:
+    if v not in DOMAIN_NAMES:
+        raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(DOMAIN_NAMES)}")
+    return v
+
+
 UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
+#: the name of one of ``core.domains.DOMAIN_NAMES`` (a session's, a study's)
+DomainName = Annotated[str, AfterValidator(_known_domain)]
+#: the seed of every random choice (a session's, a study's)
+Seed = Annotated[int, Field(ge=0, le=2**63 - 1)]
+#: milliseconds from showing a pair to its answer (at most a week)
+ResponseMs = Annotated[int, Field(ge=0, le=7 * 24 * 3600 * 1000)]
 #: the most work one learning step of a session may ask for, in policy evaluations
 #: (:meth:`core.model.LearnerConfig.step_work`): about 15-25 s of one core at the 2-3e9 per
 #: second measured here (``tpq bench posterior``: Bicycle's resample at 50 answers is 1.1e10 in
@@ -56,13 +68,13 @@ class SessionCreate(BaseModel):
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
-    domain: str
+    domain: DomainName
     selector: str = "qbd"
     expert: ExpertKind = "human"
     #: the automated expert's answer noise (one of ``core.expert.NOISE_PRESETS``)
     expert_noise: str = "probit"
     #: seed of every random choice of the session; drawn by the server if omitted
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] | None = None
+    seed: Seed | None = None
     max_queries: Annotated[int, Field(ge=1, le=10_000)] = 50
     settings: dict[str, bool | int | FiniteNumber] = Field(
         default_factory=dict,
@@ -71,13 +83,6 @@ class SessionCreate(BaseModel):
         "part of one learning step (the 422 names the part and the settings that raised it)",
         json_schema_extra=lambda schema: schema.update(_settings_schema()),
     )
-
-    @field_validator("domain")
-    @classmethod
-    def _known_domain(cls, v: str) -> str:
-        if v not in DOMAIN_NAMES:
-            raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(DOMAIN_NAMES)}")
-        return v
 
     @field_validator("selector")
     @classmethod
@@ -234,7 +239,7 @@ class AnswerCreate(BaseModel):
 
     choice: Choice
     #: milliseconds from showing the query to the answer
-    response_ms: Annotated[int, Field(ge=0, le=7 * 24 * 3600 * 1000)]
+    response_ms: ResponseMs
 
 
 class AnswerPublic(BaseModel):

@@ -11,8 +11,15 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from app.schemas import FiniteNumber, SessionCreate, TrajectoryPublic, UtcDatetime
-from core.domains import DOMAIN_NAMES
+from app.schemas import (
+    DomainName,
+    FiniteNumber,
+    ResponseMs,
+    Seed,
+    SessionCreate,
+    TrajectoryPublic,
+    UtcDatetime,
+)
 from core.vocabulary import Choice, StudyStatus
 
 __all__ = [
@@ -54,7 +61,7 @@ class StudyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     name: Annotated[str, Field(min_length=1, max_length=200)]
-    domain: str
+    domain: DomainName
     conditions: Annotated[list[ConditionCreate], Field(min_length=1, max_length=MAX_CONDITIONS)]
     participants_per_condition: Annotated[int, Field(ge=1, le=100_000)]
     max_queries: Annotated[int, Field(ge=1, le=1000)]
@@ -63,18 +70,11 @@ class StudyCreate(BaseModel):
     practice_queries: Annotated[int, Field(ge=0, le=20)] = 0
     #: attention checks per learning query (0.1: one check for every 10 questions)
     check_rate: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
-    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] | None = None
+    seed: Seed | None = None
     #: where the completion page sends a participant, ``{code}`` standing for their code
     #: (e.g. a panel's ``https://app.prolific.com/submissions/complete?cc={code}``)
     completion_url: Annotated[str, Field(max_length=2000)] | None = None
     min_check_pass: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
-
-    @field_validator("domain")
-    @classmethod
-    def _known_domain(cls, v: str) -> str:
-        if v not in DOMAIN_NAMES:
-            raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(DOMAIN_NAMES)}")
-        return v
 
     @field_validator("completion_url")
     @classmethod
@@ -240,7 +240,7 @@ class StepAnswer(BaseModel):
 
     step: Annotated[int, Field(ge=0, le=100_000)]
     choice: Choice
-    response_ms: Annotated[int, Field(ge=0, le=7 * 24 * 3600 * 1000)]
+    response_ms: ResponseMs
 
 
 class StepAnswered(BaseModel):
