@@ -103,6 +103,7 @@ __all__ = [
     "NotFound",
     "Conflict",
     "hash_token",
+    "token_matches",
 ]
 
 log = logging.getLogger(__name__)
@@ -139,6 +140,11 @@ class Conflict(ServiceError):
 def hash_token(token: str) -> str:
     """sha256 hex digest of a bearer token (only the digest is stored)."""
     return hashlib.sha256(token.encode()).hexdigest()
+
+
+def token_matches(token: str, digest: str) -> bool:
+    """Whether ``token`` hashes to the stored ``digest`` (a constant-time comparison)."""
+    return hmac.compare_digest(hash_token(token), digest)
 
 
 def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
@@ -307,15 +313,13 @@ class Service:
         row = crud.get_session(db, session_id)
         if row is None:
             raise NotFound(f"no session {session_id!r}")
-        if not hmac.compare_digest(hash_token(token), row.token_hash):
+        if not token_matches(token, row.token_hash):
             raise PermissionError(f"the token is not valid for session {session_id!r}")
         return row
 
     def is_admin(self, token: str) -> bool:
         """Whether ``token`` is the admin token (constant-time comparison of the digests)."""
-        return self._admin_hash is not None and hmac.compare_digest(
-            hash_token(token), self._admin_hash
-        )
+        return self._admin_hash is not None and token_matches(token, self._admin_hash)
 
     @property
     def has_admin(self) -> bool:
