@@ -16,14 +16,10 @@ participant's session seed, where the checks go, and the practice and check pair
 
 from __future__ import annotations
 
-import csv
-import hmac
-import io
 import secrets
-import statistics
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -36,17 +32,13 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
-from app.service import Conflict, NotFound, Service, hash_token
+from app.service import Conflict, NotFound, Service, hash_token, token_matches
 from app.study_schemas import (
-    ConditionCurve,
     ConditionPublic,
-    CurvePoint,
     ParticipantPublic,
-    ParticipantSummary,
     StepAnswered,
     StudyCreate,
     StudyPublic,
-    StudyResults,
     StudyUpdate,
     session_body,
 )
@@ -58,8 +50,8 @@ from db import crud
 from db import studies as store
 from db.models import ParticipantRow, SessionRow, StudyRow, TrialRow
 
-__all__ = ["Studies", "Step", "assign_condition", "check_positions", "render_markdown",
-           "PANEL_ID_PARAMS", "TRIAL_REPLAY", "CSV_COLUMNS"]
+__all__ = ["Studies", "Step", "step_order", "assign_condition", "check_positions",
+           "render_markdown", "PANEL_ID_PARAMS", "TRIAL_REPLAY"]
 
 #: the query parameters that carry a recruitment panel's participant id, in the order they are
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings
@@ -107,16 +99,25 @@ class Step:
     query_index: int | None = None
 
 
-def _steps(participant: ParticipantRow, trials: list[TrialRow], max_queries: int) -> list[Step]:
-    practice = [t for t in trials if t.after_answers is None]
-    checks = [t for t in trials if t.after_answers is not None]
-    steps = [Step(i, trial=t) for i, t in enumerate(practice)]
+def step_order(trials: Sequence[tuple[int, int | None]],
+               max_queries: int) -> list[tuple[int | None, int | None]]:
+    """The order of a participant's steps from their trials' ``(number, after_answers)``:
+    ``[(trial number, None) or (None, learning query index), ...]``, the practice pairs first
+    (``after_answers`` None), then before each query n the checks due at n, by number."""
+    ordered = sorted(trials)
+    order: list[tuple[int | None, int | None]] = [
+        (number, None) for number, after in ordered if after is None]
     for n in range(max_queries):
-        for t in checks:
-            if t.after_answers == n:
-                steps.append(Step(len(steps), trial=t))
-        steps.append(Step(len(steps), query_index=n))
-    return steps
+        order += [(number, None) for number, after in ordered if after == n]
+        order.append((None, n))
+    return order
+
+
+def _steps(trials: Sequence[TrialRow], max_queries: int) -> list[Step]:
+    by_number = {t.number: t for t in trials}
+    return [Step(i, trial=by_number[number] if number is not None else None, query_index=q)
+            for i, (number, q) in enumerate(
+                step_order([(t.number, t.after_answers) for t in trials], max_queries))]
 
 
 def _now() -> datetime:
@@ -310,10 +311,9 @@ class Studies:
 
     # ---- the participant -------------------------------------------------------------------
     def authenticate(self, db: Session, participant_id: str, token: str) -> ParticipantRow:
-        row = store.get_participant(db, participant_id)
-        if row is None:
-            raise NotFound(f"no participant {participant_id!r}")
-        if not hmac.compare_digest(hash_token(token), row.token_hash):
+        """The participant if ``token`` is theirs; :class:`NotFound` or ``PermissionError``."""
+        row = self._row(db, participant_id)
+        if not token_matches(token, row.token_hash):
             raise PermissionError(f"the token is not valid for participant {participant_id!r}")
         return row
 
@@ -322,7 +322,7 @@ class Studies:
         """The study, the session, the steps and how many of them are answered."""
         study = self.get(db, p.study_id)
         session = self.service.get_session(db, p.session_id)
-        steps = _steps(p, list(store.list_trials(db, p.id)), study.max_queries)
+        steps = _steps(store.list_trials(db, p.id), study.max_queries)
         answers = crud.count_answers(db, p.session_id)
         done = sum(1 for s in steps if (s.trial is not None and s.trial.choice is not None)
                    or (s.query_index is not None and s.query_index < answers))
@@ -503,141 +503,3 @@ class Studies:
     def trial_replay_url(self, p: ParticipantRow, number: int) -> str:
         path = TRIAL_REPLAY.format(participant_id=p.id, number=number)
         return signing.signed_url(p.token_hash, path)
-
-    # ---- results ---------------------------------------------------------------------------
-    def results(self, db: Session, study_id: str) -> StudyResults:
-        study = self.get(db, study_id)
-        participants = list(store.list_participants(db, study_id))
-        by_session: dict[str, list[tuple[int, str, int, datetime, datetime]]] = {}
-        for sid, index, choice, ms, posed, answered in store.learning_answers(db, study_id):
-            by_session.setdefault(sid, []).append((index, choice, ms, posed, answered))
-        curves: dict[str, list[tuple[int, float]]] = {}
-        for sid, n, ret in store.estimated_returns(db, study_id):
-            curves.setdefault(sid, []).append((n, ret))
-        trials: dict[str, list[tuple]] = {}
-        for row in store.study_trials(db, study_id):
-            trials.setdefault(row[0], []).append(row)
-        statuses = store.session_statuses(db, study_id)
-        summaries = []
-        for p in participants:
-            answers = by_session.get(p.session_id, [])
-            mine = trials.get(p.id, [])
-            checks = [t for t in mine if t[2] != "practice" and t[5] is not None]
-            passed = sum(1 for t in checks if t[5] == t[4])
-            rate = passed / len(checks) if checks else None
-            times = [a[2] for a in answers] + [t[6] for t in checks]
-            summaries.append(ParticipantSummary(
-                id=p.id, number=p.number, external_id=p.external_id, condition=p.condition,
-                selector=study.conditions[p.condition]["selector"], session_id=p.session_id,
-                stage=p.stage, session_status=statuses.get(p.session_id, "active"),
-                answers=len(answers),
-                practice_answered=sum(1 for t in mine if t[2] == "practice" and t[5] is not None),
-                checks_answered=len(checks), checks_passed=passed, check_pass_rate=rate,
-                median_response_ms=float(statistics.median(times)) if times else None,
-                excluded=rate is not None and rate < study.min_check_pass,
-                curve=curves.get(p.session_id, []), created_at=p.created_at,
-                completed_at=p.completed_at,
-            ))
-        conditions = []
-        for i, c in enumerate(study.conditions):
-            kept = [s for s in summaries if s.condition == i and not s.excluded]
-            at: dict[int, list[float]] = {}
-            for s in kept:
-                for n, ret in s.curve:
-                    at.setdefault(n, []).append(ret)
-            points = [CurvePoint(n_answers=n, mean=float(np.mean(v)),
-                                 se=float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None,
-                                 count=len(v)) for n, v in sorted(at.items())]
-            conditions.append(ConditionCurve(index=i, selector=c["selector"],
-                                             participants=len(kept), curve=points))
-        view = self.view(db, study)
-        db.commit()
-        return StudyResults(study=view, participants=summaries, conditions=conditions,
-                            reference_returns=self.service.reference_returns(study.domain))
-
-    # ---- downloads -------------------------------------------------------------------------
-    def answers_csv(self, db: Session, study_id: str) -> str:
-        """One row per answer of every participant, in enrolment and step order (see
-        :data:`CSV_COLUMNS`); times in UTC (ISO 8601)."""
-        study = self.get(db, study_id)
-        participants = list(store.list_participants(db, study_id))
-        answers: dict[str, dict[int, tuple]] = {}
-        for sid, index, choice, ms, posed, answered in store.learning_answers(db, study_id):
-            answers.setdefault(sid, {})[index] = (choice, ms, posed, answered)
-        returns: dict[tuple[str, int], float] = {
-            (sid, n): r for sid, n, r in store.estimated_returns(db, study_id)}
-        trials: dict[str, list] = {}
-        for t in store.study_trials(db, study_id):
-            trials.setdefault(t[0], []).append(t)
-        out = io.StringIO()
-        writer = csv.writer(out, lineterminator="\n")
-        writer.writerow(CSV_COLUMNS)
-        for p in participants:
-            mine = {t[1]: t for t in trials.get(p.id, [])}
-            practice = sorted(n for n, t in mine.items() if t[3] is None)
-            checks = sorted((t[3], n) for n, t in mine.items() if t[3] is not None)
-            order: list[tuple[str, int]] = [("trial", n) for n in practice]
-            for q in range(study.max_queries):
-                order += [("trial", n) for after, n in checks if after == q]
-                order.append(("query", q))
-            base = [study.id, study.name, p.condition,
-                    study.conditions[p.condition]["selector"], p.id, p.external_id or "",
-                    p.session_id]
-            for step, (what, key) in enumerate(order):
-                if what == "trial":
-                    t = mine[key]
-                    if t[5] is None:
-                        continue
-                    is_check = t[2] != "practice"
-                    writer.writerow(base + [
-                        step, "", int(not is_check), int(is_check), t[2] if is_check else "",
-                        t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
-                        _iso(t[7]), _iso(t[8]), ""])
-                else:
-                    a = answers.get(p.session_id, {}).get(key)
-                    if a is None:
-                        continue
-                    ret = returns.get((p.session_id, key + 1))
-                    writer.writerow(base + [step, key, 0, 0, "", "", "", a[0], a[1], _iso(a[2]),
-                                            _iso(a[3]), "" if ret is None else repr(ret)])
-        db.commit()
-        return out.getvalue()
-
-    def export(self, db: Session, study_id: str) -> dict[str, Any]:
-        """The whole study: its settings, every participant with their trials (with the runs)
-        and their session's full export (queries, answers, posterior snapshots)."""
-        study = self.view(db, self.get(db, study_id))
-        people = []
-        for p in store.list_participants(db, study_id):
-            session = self.service.get_session(db, p.session_id)
-            people.append({
-                "id": p.id, "number": p.number, "external_id": p.external_id, "panel": p.panel,
-                "condition": p.condition, "stage": p.stage, "check_after": p.check_after,
-                "completion_code": p.completion_code, "created_at": _iso(p.created_at),
-                "consented_at": _iso(p.consented_at), "completed_at": _iso(p.completed_at),
-                "trials": [{
-                    "number": t.number, "kind": t.kind, "after_answers": t.after_answers,
-                    "expected": t.expected, "choice": t.choice, "response_ms": t.response_ms,
-                    "start_state": t.start_state, "states": t.states, "actions": t.actions,
-                    "thetas": t.thetas, "created_at": _iso(t.created_at),
-                    "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
-                "session": self.service.export(db, session).model_dump(mode="json"),
-            })
-        db.commit()
-        return {"study": study.model_dump(mode="json"), "participants": people}
-
-
-#: the columns of ``GET /studies/{id}/answers.csv``: ``step`` counts from 0 over everything the
-#: participant answered; ``query_index`` is the learning query's (empty for practice and
-#: checks); ``passed`` only for checks; ``estimated_return_after``: the MAP policy's estimated
-#: return after this answer (empty until evaluated, and for practice and checks)
-CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
-               "session", "step", "query_index", "practice", "check", "check_kind", "expected",
-               "passed", "choice", "response_ms", "posed_at", "answered_at",
-               "estimated_return_after")
-
-
-def _iso(value: datetime | None) -> str:
-    if value is None:
-        return ""
-    return (value if value.tzinfo is not None else value.replace(tzinfo=UTC)).isoformat()

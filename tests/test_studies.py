@@ -17,7 +17,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from app.simulate import simulate_participant
-from app.studies import CSV_COLUMNS
+from app.study_results import CSV_COLUMNS
 from tests.sessions_support import (
     TINY,
     answer,

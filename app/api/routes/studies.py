@@ -40,6 +40,7 @@ from app.replay.record import record_pair
 from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
 from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Studies
+from app.study_results import answers_csv, export, results
 from app.study_schemas import (
     ConsentCreate,
     ParticipantPublic,
@@ -101,14 +102,14 @@ def update_study(study_id: StudyId, body: StudyUpdate, db: DbDep, studies: Studi
 def study_results(study_id: StudyId, db: DbDep, studies: StudiesDep) -> StudyResults:
     """Every participant (stage, answers, median response time, check pass rate, curve) and
     each condition's mean ± s.e. of the learned policy's estimated return against answers."""
-    return studies.results(db, study_id)
+    return results(studies, db, study_id)
 
 
 @api_router.get("/{study_id}/answers.csv", response_class=Response,
                 responses={200: {"content": {"text/csv": {}}}})
 def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
-    """One row per answer (``app.studies.CSV_COLUMNS``)."""
-    text = studies.answers_csv(db, study_id)
+    """One row per answer (``app.study_results.CSV_COLUMNS``)."""
+    text = answers_csv(studies, db, study_id)
     return Response(text, media_type="text/csv; charset=utf-8", headers={
         "Content-Disposition": f'attachment; filename="study-{study_id}-answers.csv"'})
 
@@ -116,7 +117,7 @@ def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Resp
 @api_router.get("/{study_id}/export")
 def study_export(study_id: StudyId, db: DbDep, studies: StudiesDep) -> JSONResponse:
     """The whole study: settings, participants, their trials and their sessions' exports."""
-    return JSONResponse(studies.export(db, study_id), headers={
+    return JSONResponse(export(studies, db, study_id), headers={
         "Content-Disposition": f'attachment; filename="study-{study_id}.json"'})
 
 

@@ -1,0 +1,166 @@
+"""What a study's participants gave, for the researcher: the dashboard's results, the answers
+as CSV and the whole study as JSON (``GET /api/v1/studies/{id}/results``, ``/answers.csv``,
+``/export``). Read only; the participants' path is :mod:`app.studies`."""
+
+from __future__ import annotations
+
+import csv
+import io
+import statistics
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from app.studies import Studies, step_order
+from app.study_schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
+from db import studies as store
+from db.models import ParticipantRow, StudyRow
+
+__all__ = ["results", "answers_csv", "export", "CSV_COLUMNS"]
+
+#: the columns of ``GET /studies/{id}/answers.csv``: ``step`` counts from 0 over everything the
+#: participant answered; ``query_index`` is the learning query's (empty for practice and
+#: checks); ``passed`` only for checks; ``estimated_return_after``: the MAP policy's estimated
+#: return after this answer (empty until evaluated, and for practice and checks)
+CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
+               "session", "step", "query_index", "practice", "check", "check_kind", "expected",
+               "passed", "choice", "response_ms", "posed_at", "answered_at",
+               "estimated_return_after")
+
+
+@dataclass(frozen=True)
+class _Given:
+    """Everything the study's participants gave, read at once (three queries for all of them),
+    grouped: learning answers ``(index, choice, ms, posed, answered)`` and estimated returns
+    ``(n answers, return)`` by session, trials (``db.studies.study_trials`` rows) by participant."""
+
+    study: StudyRow
+    participants: list[ParticipantRow]
+    answers: dict[str, list[tuple[int, str, int, datetime, datetime]]]
+    returns: dict[str, list[tuple[int, float]]]
+    trials: dict[str, list[tuple]]
+
+
+def _given(studies: Studies, db: Session, study_id: str) -> _Given:
+    study = studies.get(db, study_id)
+    answers: dict[str, list[tuple[int, str, int, datetime, datetime]]] = {}
+    for sid, *answer in store.learning_answers(db, study_id):
+        answers.setdefault(sid, []).append(tuple(answer))  # type: ignore[arg-type]
+    returns: dict[str, list[tuple[int, float]]] = {}
+    for sid, n, ret in store.estimated_returns(db, study_id):
+        returns.setdefault(sid, []).append((n, ret))
+    trials: dict[str, list[tuple]] = {}
+    for row in store.study_trials(db, study_id):
+        trials.setdefault(row[0], []).append(row)
+    return _Given(study, list(store.list_participants(db, study_id)), answers, returns, trials)
+
+
+def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
+    """Every participant's summary and curve, and each condition's mean ± s.e. curve over the
+    participants not excluded by their check pass rate."""
+    given = _given(studies, db, study_id)
+    study = given.study
+    statuses = store.session_statuses(db, study_id)
+    summaries = []
+    for p in given.participants:
+        answers = given.answers.get(p.session_id, [])
+        mine = given.trials.get(p.id, [])
+        checks = [t for t in mine if t[2] != "practice" and t[5] is not None]
+        passed = sum(1 for t in checks if t[5] == t[4])
+        rate = passed / len(checks) if checks else None
+        times = [a[2] for a in answers] + [t[6] for t in checks]
+        summaries.append(ParticipantSummary(
+            id=p.id, number=p.number, external_id=p.external_id, condition=p.condition,
+            selector=study.conditions[p.condition]["selector"], session_id=p.session_id,
+            stage=p.stage, session_status=statuses.get(p.session_id, "active"),
+            answers=len(answers),
+            practice_answered=sum(1 for t in mine if t[2] == "practice" and t[5] is not None),
+            checks_answered=len(checks), checks_passed=passed, check_pass_rate=rate,
+            median_response_ms=float(statistics.median(times)) if times else None,
+            excluded=rate is not None and rate < study.min_check_pass,
+            curve=given.returns.get(p.session_id, []), created_at=p.created_at,
+            completed_at=p.completed_at,
+        ))
+    conditions = []
+    for i, c in enumerate(study.conditions):
+        kept = [s for s in summaries if s.condition == i and not s.excluded]
+        at: dict[int, list[float]] = {}
+        for s in kept:
+            for n, ret in s.curve:
+                at.setdefault(n, []).append(ret)
+        points = [CurvePoint(n_answers=n, mean=float(np.mean(v)),
+                             se=float(np.std(v, ddof=1) / np.sqrt(len(v))) if len(v) > 1 else None,
+                             count=len(v)) for n, v in sorted(at.items())]
+        conditions.append(ConditionCurve(index=i, selector=c["selector"],
+                                         participants=len(kept), curve=points))
+    view = studies.view(db, study)
+    db.commit()
+    return StudyResults(study=view, participants=summaries, conditions=conditions,
+                        reference_returns=studies.service.reference_returns(study.domain))
+
+
+def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
+    """One row per answer of every participant, in enrolment and step order (see
+    :data:`CSV_COLUMNS`); times in UTC (ISO 8601)."""
+    given = _given(studies, db, study_id)
+    study = given.study
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(CSV_COLUMNS)
+    for p in given.participants:
+        mine = {t[1]: t for t in given.trials.get(p.id, [])}
+        answers = {a[0]: a for a in given.answers.get(p.session_id, [])}
+        returns = dict(given.returns.get(p.session_id, []))
+        base = [study.id, study.name, p.condition, study.conditions[p.condition]["selector"],
+                p.id, p.external_id or "", p.session_id]
+        order = step_order([(number, t[3]) for number, t in mine.items()], study.max_queries)
+        for step, (number, q) in enumerate(order):
+            if number is not None:
+                t = mine[number]
+                if t[5] is None:
+                    continue
+                is_check = t[2] != "practice"
+                writer.writerow(base + [
+                    step, "", int(not is_check), int(is_check), t[2] if is_check else "",
+                    t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
+                    _iso(t[7]), _iso(t[8]), ""])
+            elif (a := answers.get(q)) is not None:
+                ret = returns.get(q + 1)
+                writer.writerow(base + [step, q, 0, 0, "", "", "", a[1], a[2], _iso(a[3]),
+                                        _iso(a[4]), "" if ret is None else repr(ret)])
+    db.commit()
+    return out.getvalue()
+
+
+def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
+    """The whole study: its settings, every participant with their trials (with the runs)
+    and their session's full export (queries, answers, posterior snapshots)."""
+    service = studies.service
+    study = studies.view(db, studies.get(db, study_id))
+    people = []
+    for p in store.list_participants(db, study_id):
+        session = service.get_session(db, p.session_id)
+        people.append({
+            "id": p.id, "number": p.number, "external_id": p.external_id, "panel": p.panel,
+            "condition": p.condition, "stage": p.stage, "check_after": p.check_after,
+            "completion_code": p.completion_code, "created_at": _iso(p.created_at),
+            "consented_at": _iso(p.consented_at), "completed_at": _iso(p.completed_at),
+            "trials": [{
+                "number": t.number, "kind": t.kind, "after_answers": t.after_answers,
+                "expected": t.expected, "choice": t.choice, "response_ms": t.response_ms,
+                "start_state": t.start_state, "states": t.states, "actions": t.actions,
+                "thetas": t.thetas, "created_at": _iso(t.created_at),
+                "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
+            "session": service.export(db, session).model_dump(mode="json"),
+        })
+    db.commit()
+    return {"study": study.model_dump(mode="json"), "participants": people}
+
+
+def _iso(value: datetime | None) -> str:
+    if value is None:
+        return ""
+    return (value if value.tzinfo is not None else value.replace(tzinfo=UTC)).isoformat()
