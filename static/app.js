@@ -3,7 +3,7 @@
 "use strict";
 
 const state = {
-  id: null, token: null, session: null, query: null, shownAt: 0, branches: null, early: null,
+  id: null, token: null, session: null, query: null, shownAt: 0, early: null,
   busy: false, pollTimer: null, learnedTimer: null,
 };
 const player = new ReplayPlayer(document.getElementById("replay"), (choice) => answer(choice));
@@ -90,7 +90,6 @@ function showQuery(q) {
     fromSpare = player.show(q.id, q.replay_url, after);
   }
   state.query = q;
-  state.branches = null;
   $("replay").dataset.queryId = String(q.id);
   player.current().dataset.queryId = String(q.id);
   const hasNext = q.index + 1 < state.session.max_queries;
@@ -116,21 +115,7 @@ async function loadBranches(q) {
   try {
     res = await api("GET", `/sessions/${state.id}/queries/${q.id}/branches?wait=20`);
   } catch (_) { return; }  // the spare with "the query after" still serves
-  if (state.query !== q) return;
-  state.branches = res.data;
-  ["A", "B"].forEach((c, slot) => {
-    if (res.data[c]) player.preload(slot, `branch:${q.id}:${c}`, res.data[c].replay_url);
-  });
-}
-
-// At the answer: the branch of this answer, if a spare has started with it, comes to the front.
-function showBranch(q, choice) {
-  const branch = state.branches && state.branches[choice];
-  const key = `branch:${q.id}:${choice}`;
-  if (!branch || !player.ready(key)) return null;
-  player.show(key, branch.replay_url);
-  $("replay-wait").hidden = true;
-  return { digest: branch.digest, at: performance.now() };
+  if (state.query === q) player.preloadBranches(res.data, q.id);
 }
 
 async function finished() {
@@ -157,8 +142,8 @@ async function answer(choice) {
   const q = state.query;
   const t0 = performance.now();
   const response_ms = Math.max(0, Math.round(t0 - state.shownAt));
-  state.early = showBranch(q, choice);
-  if (!state.early) player.leave();
+  state.early = player.showBranch(choice);
+  if (state.early) $("replay-wait").hidden = true; else player.leave();
   try {
     await api("POST", `/sessions/${state.id}/queries/${q.id}/answer`, { choice, response_ms });
     state.answered = { t0, stored: performance.now(), polls: 0 };

@@ -34,6 +34,7 @@ class ReplayPlayer {
     this.shownKey = null;
     this.timers = [];
     this.staleSeq = 0;
+    this.branches = null;  // {data: {A, B} as the API gives them, of: the pair they follow}
     for (const frame of box.querySelectorAll("iframe")) {
       frame.addEventListener("load", () => {
         quietFrame(frame);
@@ -83,6 +84,7 @@ class ReplayPlayer {
     this.current().classList.remove("leaving");
     this.current().dataset.key = key;
     this.shownKey = key;
+    this.branches = null;
     return !!spare;
   }
 
@@ -91,6 +93,26 @@ class ReplayPlayer {
   rename(key) {
     this.shownKey = key;
     this.current().dataset.key = key;
+    this.branches = null;
+  }
+
+  // Start the spares with the pair each answer "A" and "B" will bring (`branches`, as
+  // GET …/branches gives them: {A: {replay_url, digest} | null, B: …}) to the pair `of`.
+  preloadBranches(branches, of) {
+    this.branches = { data: branches, of };
+    ["A", "B"].forEach((c, slot) => {
+      if (branches[c]) this.preload(slot, `branch:${of}:${c}`, branches[c].replay_url);
+    });
+  }
+
+  // At the answer `choice`: its branch comes to the front if a spare has started with it.
+  // Returns {digest, at} (to check against the pair the server then stores), else null.
+  showBranch(choice) {
+    const b = this.branches, branch = b && b.data[choice];
+    const key = b && `branch:${b.of}:${choice}`;
+    if (!branch || !this.ready(key)) return null;
+    this.show(key, branch.replay_url);
+    return { digest: branch.digest, at: performance.now() };
   }
 
   // Start spare number `slot` with the pair `key` (replay `url`), `delayMs` from now, so that

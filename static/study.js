@@ -5,7 +5,7 @@
 "use strict";
 
 const state = { id: null, token: null, info: null, step: null, shownAt: 0, busy: false,
-                branches: null, early: null, answeredAt: null };
+                early: null, answeredAt: null };
 const api = makeApi(() => state.token);
 const player = new ReplayPlayer($("replay"), (choice) => answer(choice));
 // answer -> next pair in front, and -> two frames of its viser client painted (ms), for the
@@ -121,7 +121,6 @@ function showStep(st) {
   const matched = early && (early.key === key || early.digest === st.digest);
   if (matched) player.rename(key); else player.show(key, st.replay_url);
   state.step = st;
-  state.branches = null;
   $("replay").dataset.step = String(st.step);
   player.preload(0, stepKey(st.step + 1), st.next_replay_url);
   if (st.step + 1 < st.total_steps && !st.next_known) loadBranches(st);
@@ -145,26 +144,16 @@ async function loadBranches(st) {
   try {
     res = await api("GET", `/participants/${state.id}/branches?step=${st.step}&wait=20`);
   } catch (_) { return; }
-  if (state.step !== st) return;
-  state.branches = res.data;
-  ["A", "B"].forEach((c, slot) => {
-    if (res.data[c]) player.preload(slot, `branch:${st.step}:${c}`, res.data[c].replay_url);
-  });
+  if (state.step === st) player.preloadBranches(res.data, st.step);
 }
 
 function showEarly(st, choice) {
-  const next = stepKey(st.step + 1), at = performance.now();
+  const next = stepKey(st.step + 1);
   if (st.next_known && player.ready(next)) {
     player.show(next, null);
-    return { key: next, at };
+    return { key: next, at: performance.now() };
   }
-  const branch = state.branches && state.branches[choice];
-  const key = `branch:${st.step}:${choice}`;
-  if (branch && player.ready(key)) {
-    player.show(key, null);
-    return { digest: branch.digest, at };
-  }
-  return null;
+  return player.showBranch(choice);
 }
 
 async function answer(choice) {

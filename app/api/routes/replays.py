@@ -214,15 +214,15 @@ def branch_replay(session: ReplaySession, query_id: QueryId,
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"session {session.id!r} has no query {query_id}")
     index, sid, domain_name = row.index, session.id, session.domain
-    answered = row.response.choice if row.response is not None else None
-    after = crud.query_at(db, sid, index + 1) if answered == choice else None
-    stored = np.asarray(after.states, dtype=np.float64) if after is not None else None
-    db.commit()
     query = service.branch_query(sid, index, choice)
+    after = None
+    if query is None and row.response is not None and row.response.choice == choice:
+        after = crud.query_at(db, sid, index + 1)  # the answer was given: what it stored
+    db.commit()
     if query is not None:
         states = query.states
-    elif stored is not None:
-        states = stored
+    elif after is not None:
+        states = np.asarray(after.states, dtype=np.float64)
     else:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"the query after answering {choice!r} to query {query_id} is not "
