@@ -25,7 +25,7 @@ import multiprocessing
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -37,8 +37,8 @@ from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
-__all__ = ["ExperimentSpec", "run_task", "run_experiment", "eval_points", "task_path", "task_csv",
-           "CSV_HEADER", "SweepFailed"]
+__all__ = ["ExperimentSpec", "run_task", "run_experiment", "run_noise_sweep", "noise_dir",
+           "eval_points", "task_path", "task_csv", "CSV_HEADER", "SweepFailed"]
 
 CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
@@ -205,6 +205,45 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     curves = combine(out, spec)
     plot_curves(curves, out / "curves.png", refs)
     _write_atomic(out / "summary.md", summary_markdown(curves, refs))
+    return out / "curves.csv"
+
+
+def noise_dir(out: Path, noise: str) -> Path:
+    """The experiment folder of one answer-noise preset in a noise sweep's folder ``out``."""
+    return out / f"noise-{noise.replace(':', '-')}"
+
+
+def run_noise_sweep(out: Path, spec: ExperimentSpec, noises: Sequence[str], **kwargs) -> Path:
+    """:func:`run_experiment` once per answer-noise preset of ``noises``, each a resumable
+    experiment of its own in :func:`noise_dir` with ``spec``'s seeds (every arm sees the same
+    prior draws, start states and expert streams as far as its answers allow), then
+
+    - ``DIR/curves.csv``: every arm's rows with a ``noise`` column after :data:`CSV_HEADER`;
+    - ``DIR/curves-<domain>.png``: every selector at every noise level, one figure per domain;
+    - ``DIR/summary.md``: the tables, a row per selector and noise level.
+
+    ``kwargs`` go to :func:`run_experiment` (``jobs``, ``progress``, ``db``)."""
+    check_output_dir(out, replace(spec, noise=",".join(noises)))
+    rows: list[dict] = []
+    refs: dict = {}
+    for noise in noises:
+        sub = noise_dir(out, noise)
+        if refs and not (sub / "reference.json").exists():  # the same seed: the same references
+            sub.mkdir(parents=True, exist_ok=True)
+            _write_atomic(sub / "reference.json", json.dumps(refs, indent=2))
+        run_experiment(sub, replace(spec, noise=noise), **kwargs)
+        refs = json.loads((sub / "reference.json").read_text())
+        with open(sub / "curves.csv", newline="") as f:
+            rows += [{**row, "noise": noise} for row in csv.DictReader(f)]
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, (*CSV_HEADER, "noise"), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(out / "curves.csv", buf.getvalue())
+    arms = [{**row, "selector": f"{row['selector']}, {row['noise']}"} for row in rows]
+    for d in spec.domains:
+        plot_curves([r for r in arms if r["domain"] == d], out / f"curves-{d}.png", refs)
+    _write_atomic(out / "summary.md", summary_markdown(arms, refs))
     return out / "curves.csv"
 
 

@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from core.domains import DOMAIN_NAMES, get_domain
-from core.learner import NOISE_PRESETS, SELECTOR_NAMES, LearnerConfig
+from core.learner import SELECTOR_NAMES, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
 from core.vocabulary import Choice, ExpertKind, SessionStatus
 
@@ -71,7 +71,8 @@ class SessionCreate(BaseModel):
     domain: DomainName
     selector: str = "qbd"
     expert: ExpertKind = "human"
-    #: the automated expert's answer noise (one of ``core.expert.NOISE_PRESETS``)
+    #: the automated expert's answer noise: a name of ``core.expert.NOISE_PRESETS``, or
+    #: ``name:value`` with its parameter (``core.expert.parse_noise``)
     expert_noise: str = "probit"
     #: seed of every random choice of the session; drawn by the server if omitted
     seed: Seed | None = None
@@ -94,8 +95,7 @@ class SessionCreate(BaseModel):
     @field_validator("expert_noise")
     @classmethod
     def _known_noise(cls, v: str) -> str:
-        if v not in NOISE_PRESETS:
-            raise ValueError(f"unknown expert noise {v!r}; known: {', '.join(NOISE_PRESETS)}")
+        parse_noise(v)
         return v
 
     @model_validator(mode="after")
@@ -250,6 +250,15 @@ class AnswerPublic(BaseModel):
     answered_at: UtcDatetime
 
 
+class InferredNoise(BaseModel):
+    """The response noise c the learner infers with θ (``noise_log_sd`` > 0), over the draws:
+    in units of f, as σ_r is (the automated expert's ``probit:σ`` answers with c = σ)."""
+
+    median: float
+    q10: float
+    q90: float
+
+
 class Diagnostics(BaseModel):
     """How the posterior of ``n_answers`` answers was computed."""
 
@@ -262,6 +271,8 @@ class Diagnostics(BaseModel):
     ess: float
     seconds: float
     n_answers: int
+    #: the inferred response noise; None where the learner's c is fixed (the default)
+    noise: InferredNoise | None = None
 
 
 class ReferenceReturns(BaseModel):
@@ -301,6 +312,8 @@ class SnapshotPublic(BaseModel):
     estimated_return: float | None
     return_std: float | None
     created_at: UtcDatetime
+    #: the inferred response noise; None where the learner's c is fixed (the default)
+    noise: InferredNoise | None = None
     #: ``Posterior.to_dict()``; only with ``?posterior=true``
     posterior: dict[str, Any] | None = None
 

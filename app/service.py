@@ -91,7 +91,7 @@ from app.session_store import (
     write_posterior,
     write_query,
 )
-from app.views import answer_public, query_public, session_public, snapshot_public
+from app.views import answer_public, inferred_noise, query_public, session_public, snapshot_public
 from core.learner import Posterior, Query
 from db import crud
 from db.engine import derived, make_sessionmaker, read_only
@@ -474,7 +474,7 @@ class Service:
             reference_returns=self.reference_returns(row.domain),
             diagnostics=Diagnostics(
                 engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
-                n_answers=snap.n_answers,
+                n_answers=snap.n_answers, noise=inferred_noise(snap),
             ),
         )
 

@@ -8,7 +8,14 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.schemas import AnswerPublic, QueryPublic, SessionPublic, SnapshotPublic, TrajectoryPublic
+from app.schemas import (
+    AnswerPublic,
+    InferredNoise,
+    QueryPublic,
+    SessionPublic,
+    SnapshotPublic,
+    TrajectoryPublic,
+)
 from db import crud
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
@@ -68,6 +75,14 @@ def answer_public(query: QueryRow, response: ResponseRow) -> AnswerPublic:
     )
 
 
+def inferred_noise(row: SnapshotRow) -> InferredNoise | None:
+    """The response noise the snapshot's learner inferred (``core.smc``'s diagnostics), if any."""
+    d = row.posterior.get("diagnostics", {})
+    if "noise_median" not in d:
+        return None
+    return InferredNoise(median=d["noise_median"], q10=d["noise_q10"], q90=d["noise_q90"])
+
+
 def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotPublic:
     return SnapshotPublic(
         n_answers=row.n_answers,
@@ -78,5 +93,6 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
         estimated_return=row.estimated_return,
         return_std=row.return_std,
         created_at=row.created_at,
+        noise=inferred_noise(row),
         posterior=row.posterior if with_posterior else None,
     )

@@ -15,6 +15,10 @@ and a judge that ignores θ*, as a person who prefers what looks better:
   (:func:`core.rollout.trajectory_returns`; B-Pref's oracle), "equal" when both earn the same.
   The learner still models answers as comparisons with a target policy's runs, so this is a
   misspecified expert.
+
+A preset may carry its parameter after a colon (:func:`parse_noise`): ``"probit:3"`` answers with
+σ_r = 3 whatever the learner assumes, ``"mistake:0.2"`` flips 20 % of the answers,
+``"equal:0.5"`` says "equal" below 0.5 σ_r.
 """
 
 from __future__ import annotations
@@ -28,9 +32,41 @@ from core.likelihood import dissimilarity, expected_dissimilarity, response_prob
 from core.model import LearnerConfig, Query
 from core.rollout import rollout, trajectory_returns
 
-__all__ = ["NOISE_PRESETS", "AutomatedExpert"]
+__all__ = ["NOISE_PRESETS", "NOISE_PARAMETERS", "AutomatedExpert", "parse_noise"]
 
 NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip", "reward")
+#: the presets that take a parameter (``"name:value"``): what it sets and its range (low, high]
+#: (the flip rate from 0 inclusive)
+NOISE_PARAMETERS: dict[str, tuple[str, float, float]] = {
+    "probit": ("the expert's response noise σ_r", 0.0, 1e3),
+    "mistake": ("the share of answers flipped", 0.0, 0.5),
+    "equal": ("the margin |f*| / σ_r below which the answer is 'equal'", 0.0, 10.0),
+}
+
+
+def parse_noise(spec: str) -> tuple[str, float | None]:
+    """``"name"`` or ``"name:value"`` -> (a name of :data:`NOISE_PRESETS`, the value or None).
+
+    Raises ``ValueError`` naming the bad part: an unknown name, a parameter on a preset that
+    takes none, a value that is not a number or is outside :data:`NOISE_PARAMETERS`' range."""
+    name, colon, text = str(spec).partition(":")
+    if name not in NOISE_PRESETS:
+        raise ValueError(f"unknown expert noise {spec!r}; known: {', '.join(NOISE_PRESETS)} "
+                         f"(with a parameter: {', '.join(p + ':VALUE' for p in NOISE_PARAMETERS)})")
+    if not colon:
+        return name, None
+    if name not in NOISE_PARAMETERS:
+        raise ValueError(f"expert noise {name!r} takes no parameter, got {spec!r}")
+    what, low, high = NOISE_PARAMETERS[name]
+    try:
+        value = float(text)
+    except ValueError:
+        raise ValueError(f"expert noise {spec!r}: {text!r} is not a number ({what})") from None
+    ok = (low <= value <= high) if name == "mistake" else (low < value <= high)
+    if not (np.isfinite(value) and ok):
+        raise ValueError(f"expert noise {spec!r}: {what} must be in "
+                         f"{'[' if name == 'mistake' else '('}{low:g}, {high:g}], got {value:g}")
+    return name, value
 
 
 @dataclass(frozen=True)
@@ -43,8 +79,21 @@ class AutomatedExpert:
     theta: np.ndarray | None = None  # defaults to the domain's target θ*
 
     def __post_init__(self) -> None:
-        if self.noise not in NOISE_PRESETS:
-            raise ValueError(f"unknown expert noise {self.noise!r}; known: {', '.join(NOISE_PRESETS)}")
+        parse_noise(self.noise)
+
+    @property
+    def kind(self) -> str:
+        """The preset's name, without its parameter."""
+        return parse_noise(self.noise)[0]
+
+    def _parameter(self, name: str, default: float) -> float:
+        kind, value = parse_noise(self.noise)
+        return value if kind == name and value is not None else default
+
+    @property
+    def sigma_r(self) -> float:
+        """The expert's own response noise: ``"probit:σ"``'s, else the config's σ_r."""
+        return self._parameter("probit", self.config.sigma_r)
 
     @property
     def target(self) -> np.ndarray:
@@ -59,19 +108,21 @@ class AutomatedExpert:
 
     def answer(self, query: Query, rng: np.random.Generator) -> str:
         """One of "A", "B", "equal", "skip"."""
-        if self.noise == "reward":
+        kind = self.kind
+        if kind == "reward":
             r_a, r_b = trajectory_returns(self.domain, query.states, query.actions)
             return "A" if r_a > r_b else "B" if r_b > r_a else "equal"
         d_a, d_b = self.distances(query, rng)
         f_star = d_b - d_a
-        if self.noise == "probit":
-            return "A" if rng.random() < response_probability(d_a, d_b, self.config.sigma_r) else "B"
+        if kind == "probit":
+            return "A" if rng.random() < response_probability(d_a, d_b, self.sigma_r) else "B"
         choice = "A" if f_star > 0 else "B"
-        if self.noise == "mistake" and rng.random() < self.mistake_rate:
+        if kind == "mistake" and rng.random() < self._parameter("mistake", self.mistake_rate):
             return "B" if choice == "A" else "A"
-        if self.noise == "equal" and abs(f_star) < self.equal_margin * self.config.sigma_r:
+        margin = self._parameter("equal", self.equal_margin)
+        if kind == "equal" and abs(f_star) < margin * self.config.sigma_r:
             return "equal"
-        if self.noise == "skip" and min(d_a, d_b) > self._self_spread(query, rng):
+        if kind == "skip" and min(d_a, d_b) > self._self_spread(query, rng):
             return "skip"
         return choice
 

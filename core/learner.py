@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from core.domains.base import Domain
-from core.expert import NOISE_PRESETS, AutomatedExpert
+from core.expert import NOISE_PRESETS, AutomatedExpert, parse_noise
 from core.model import LearnerConfig, Posterior, Query
 from core.posterior import (
     answer_log_likelihood,
@@ -23,6 +23,7 @@ from core.vocabulary import CHOICES
 __all__ = [
     "CHOICES",
     "NOISE_PRESETS",
+    "parse_noise",
     "SELECTOR_NAMES",
     "AutomatedExpert",
     "answer_log_likelihood",

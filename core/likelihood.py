@@ -202,7 +202,7 @@ def monte_carlo_log_likelihood(
     queries: Sequence,
     y: np.ndarray,
     n_rollouts: int,
-    sigma_r: float,
+    sigma_r: float | np.ndarray,
     rng: np.random.Generator,
     scale: np.ndarray | None = None,
     lapse: float = 0.0,
@@ -210,12 +210,17 @@ def monte_carlo_log_likelihood(
 ) -> np.ndarray:
     """log P(D|θ) with d from ``n_rollouts`` fresh rollouts of each θ itself (plain Monte Carlo,
     no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``.
-    ``lapse`` as in :func:`probit_log_likelihood`, ``live_only`` as in
-    :func:`core.rollout.rollout`."""
+    ``sigma_r``: one response noise, or each policy's own ``(P,)``. ``lapse`` as in
+    :func:`probit_log_likelihood`, ``live_only`` as in :func:`core.rollout.rollout`."""
     starts, states, actions = _query_arrays(queries)
     d = expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale,
                                live_only)
-    return probit_log_likelihood((d[..., 1] - d[..., 0]) / sigma_r, y, lapse)[0]
+    return probit_log_likelihood((d[..., 1] - d[..., 0]) / _per_policy(sigma_r), y, lapse)[0]
+
+
+def _per_policy(sigma_r: float | np.ndarray) -> float | np.ndarray:
+    """A scalar as it is, each policy's ``(P,)`` as ``(P, 1)`` against ``(P, D)``."""
+    return sigma_r if np.ndim(sigma_r) == 0 else np.asarray(sigma_r)[:, None]
 
 
 def dissimilarity_gradient(

@@ -41,6 +41,10 @@ class LearnerConfig:
     #: the learner takes this share of answers for guesses: P(y) = λ/2 + (1 − λ) Φ(f*/σ)
     #: (paper: 0). It bounds what one answer the model cannot explain costs at log(λ/2)
     lapse: float = 0.0
+    #: above 0 the learner infers its response noise c with θ (SMC only): each particle carries
+    #: its own c, a priori log c ~ N(log(σ_r · noise_scale), ``noise_log_sd``²); 0: c is fixed
+    #: at σ_r · noise_scale (paper)
+    noise_log_sd: float = 0.0
     #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
     prior_sigma2: float = 2.0
     prior_mu: float = 0.0
@@ -106,8 +110,13 @@ class LearnerConfig:
                 continue
             if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump",
                                                                  "smc_moves", "lapse",
-                                                                 "mode_iterations")):
+                                                                 "mode_iterations",
+                                                                 "noise_log_sd")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
+        if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
+            raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
+                             f"be >= 0 and needs the SMC engine (smc=true), got {self.noise_log_sd!r}"
+                             f" with smc={self.smc}")
 
     @classmethod
     def for_domain(cls, domain: Domain, **overrides: Any) -> LearnerConfig:
@@ -208,6 +217,15 @@ class LearnerConfig:
         return self.sigma_r * self.noise_scale
 
     @property
+    def infers_noise(self) -> bool:
+        """Whether every draw carries its own response noise c (``noise_log_sd`` > 0)."""
+        return self.noise_log_sd > 0
+
+    def sample_noise(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` draws of the response noise c from its prior -> ``(n,)``."""
+        return self.learner_sigma_r * np.exp(self.noise_log_sd * rng.standard_normal(n))
+
+    @property
     def n_draws(self) -> int:
         """Draws a posterior holds: SMC's particles, or HMC's chains × kept draws."""
         return self.n_particles if self.smc else self.n_chains * self.n_samples
@@ -246,6 +264,8 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
     "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1)"),
     "lapse": (0.0, 0.5, "share of answers the learner takes for guesses (paper: 0)"),
+    "noise_log_sd": (0.0, 3.0, "the learner infers its response noise c with θ, log c ~ "
+                               "N(log(σ_r·noise_scale), this²) (SMC only; 0: c fixed, the paper)"),
     "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
     "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
     "feature_scaling": (0, 1, "prior on the weights of features divided by their spread over "
@@ -321,6 +341,8 @@ class Posterior:
     - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
     - ``search (E, A, F)`` or ``None``: the elites of the SMC engine's search for the mode
       (:func:`core.smc.search_mode`); their mean is then the reported policy
+    - ``noise (M,)`` or ``None``: each draw's response noise c when the learner infers it
+      (``LearnerConfig.noise_log_sd`` > 0); ``None``: c = ``LearnerConfig.learner_sigma_r``
     """
 
     samples: np.ndarray
@@ -330,6 +352,15 @@ class Posterior:
     inv_mass: np.ndarray
     diagnostics: dict[str, float] = field(default_factory=dict)
     search: np.ndarray | None = None
+    noise: np.ndarray | None = None
+
+    def response_noise(self, config: LearnerConfig) -> np.ndarray | float:
+        """c of every draw ``(M,)`` when inferred, else the config's fixed ``learner_sigma_r``."""
+        return config.learner_sigma_r if self.noise is None else self.noise
+
+    def typical_noise(self, config: LearnerConfig) -> float:
+        """One c for what needs one (QBD's threshold, the mode search): the draws' median."""
+        return config.learner_sigma_r if self.noise is None else float(np.median(self.noise))
 
     @property
     def map_theta(self) -> np.ndarray:
@@ -353,10 +384,12 @@ class Posterior:
             "inv_mass": self.inv_mass.tolist(),
             "diagnostics": dict(self.diagnostics),
             **({} if self.search is None else {"search": self.search.tolist()}),
+            **({} if self.noise is None else {"noise": self.noise.tolist()}),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Posterior:
         return cls(_arr(d["samples"]), _arr(d["log_post"]), _arr(d["chain_positions"]),
                    float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})),
-                   None if d.get("search") is None else _arr(d["search"]))
+                   None if d.get("search") is None else _arr(d["search"]),
+                   None if d.get("noise") is None else _arr(d["noise"]))

@@ -93,6 +93,7 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
     of them for SMC, else ``n_chains × n_samples``)."""
     n = config.n_draws
     samples = config.sample_prior(domain, n, rng)
+    noise = config.sample_noise(n, rng) if config.infers_noise else None
     lp, _ = prior_log_density(domain, config, samples)
     # per feature the prior variance is the same for every action, so the Helmert rotation of
     # the sampler's coordinates leaves the diagonal unchanged
@@ -105,6 +106,7 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
         inv_mass=var,
         diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
                      "seconds": 0.0},
+        noise=noise,
     )
 
 
@@ -228,18 +230,20 @@ def answer_log_likelihood(
     query: Query,
     choice: str,
     rng: np.random.Generator,
+    noise: np.ndarray | float | None = None,
 ) -> np.ndarray:
     """log P(choice | query, θ_i) for every draw ``samples (M, A, F)`` -> ``(M,)``.
 
     d(ξ, θ_i) is plain Monte Carlo over ``config.reweight_rollouts`` rollouts of θ_i from the
-    query's start; "skip" carries no data (zeros).
+    query's start; "skip" carries no data (zeros). ``noise``: each draw's response noise
+    ``(M,)`` (:meth:`Posterior.response_noise`); None: ``config.learner_sigma_r``.
     """
     keep, y = choice_targets([choice])
     if not len(keep):
         return np.zeros(len(samples))
     return monte_carlo_log_likelihood(domain, samples, [query], y, config.reweight_rollouts,
-                                      config.learner_sigma_r, rng, config.scale(domain),
-                                      config.lapse)
+                                      config.learner_sigma_r if noise is None else noise, rng,
+                                      config.scale(domain), config.lapse)
 
 
 def reweight_posterior(
@@ -279,4 +283,5 @@ def reweight_posterior(
             "seconds": 0.0,
         },
         search=base.search,
+        noise=None if base.noise is None else base.noise[idx],
     )

@@ -103,7 +103,7 @@ def provisional_query(
         )
     log_liks = list(known) + [
         answer_log_likelihood(domain, config, base.samples, queries[j], choices[j],
-                              session_rng(seed, m + j, "reweight"))
+                              session_rng(seed, m + j, "reweight"), base.response_noise(config))
         for j in range(len(known), len(choices))
     ]
     rng = session_rng(seed, n, "select")

@@ -41,6 +41,16 @@ def _pool(config: LearnerConfig, posterior: Posterior) -> np.ndarray:
     return posterior.samples
 
 
+def _pool_noise(config: LearnerConfig, posterior: Posterior,
+                pick: np.ndarray) -> np.ndarray | float:
+    """The response noise of the :func:`_pool` draws ``pick``: each draw's own ``(S, 1)`` when
+    the learner infers it (the search's elites, which carry none, take the draws' median),
+    else the fixed one."""
+    if posterior.noise is None or _pool(config, posterior) is not posterior.samples:
+        return posterior.typical_noise(config)
+    return posterior.noise[pick][:, None]
+
+
 def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
                 rng: np.random.Generator, n_rollouts: int, M: int | None = None):
     """M (default ``config.n_candidates``) start states, M pairs of posterior draws, and
@@ -100,7 +110,7 @@ class QBDSelector:
         starts, thetas, states, actions = _candidates(d, c, posterior, rng, c.qbd_rollouts)
         g = dissimilarity(d, states[:, 0], actions[:, 0], states[:, 1], actions[:, 1],
                           c.scale(d)).mean(axis=1)  # (M,)
-        m = qbd_choice(g, qbd_threshold(c.learner_sigma_r))
+        m = qbd_choice(g, qbd_threshold(posterior.typical_noise(c)))
         return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
 
 
@@ -127,7 +137,8 @@ def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterio
     pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
     dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
                                 c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
-    p = response_probability(dd[..., 0], dd[..., 1], c.learner_sigma_r, c.lapse)  # (S, M)
+    p = response_probability(dd[..., 0], dd[..., 1], _pool_noise(c, posterior, pick),
+                             c.lapse)  # (S, M)
     m = int(np.argmax(score(p)))
     return _query(starts[m], states[m], actions[m], thetas[m])
 

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 
@@ -62,17 +63,34 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
 
 class _Whitening:
     """θ ``(n, A, F)`` <-> u ``(n, A·F)`` = (θ − μ) / σ, the coordinates where the prior is
-    N(0, I) and its log density, up to a constant, is −|u|²/2."""
+    N(0, I) and its log density, up to a constant, is −|u|²/2.
+
+    When the learner infers its response noise c, u has one more coordinate,
+    (log c − log c₀) / ``noise_log_sd`` (c₀ = ``learner_sigma_r``), whose prior is N(0, 1) too."""
 
     def __init__(self, domain: Domain, config: LearnerConfig) -> None:
         mean, sd = config.prior_moments(domain)
         self.mean, self.sd, self.shape = mean.reshape(-1), sd.reshape(-1), domain.theta_shape
+        self.n_theta = len(self.mean)
+        self.infers_noise = config.infers_noise
+        self.log_c0, self.log_c_sd = np.log(config.learner_sigma_r), config.noise_log_sd
+        self.fixed_noise = config.learner_sigma_r
 
-    def to_u(self, theta: np.ndarray) -> np.ndarray:
-        return (theta.reshape(len(theta), -1) - self.mean) / self.sd
+    def to_u(self, theta: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """u of ``theta (n, A, F)`` and, when inferred, of each one's ``noise (n,)``."""
+        u = (theta.reshape(len(theta), -1) - self.mean) / self.sd
+        if not self.infers_noise:
+            return u
+        return np.column_stack([u, (np.log(noise) - self.log_c0) / self.log_c_sd])
 
     def to_theta(self, u: np.ndarray) -> np.ndarray:
-        return (u * self.sd + self.mean).reshape(len(u), *self.shape)
+        return (u[:, : self.n_theta] * self.sd + self.mean).reshape(len(u), *self.shape)
+
+    def noise(self, u: np.ndarray) -> np.ndarray | float:
+        """Each particle's response noise ``(n,)``, or the fixed one."""
+        if not self.infers_noise:
+            return self.fixed_noise
+        return np.exp(self.log_c0 + self.log_c_sd * u[:, self.n_theta])
 
     @staticmethod
     def log_prior(u: np.ndarray) -> np.ndarray:
@@ -80,10 +98,13 @@ class _Whitening:
 
 
 def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
-                    queries: Sequence[Query], y: np.ndarray, seed: int) -> np.ndarray:
-    """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``.
+                    queries: Sequence[Query], y: np.ndarray, seed: int,
+                    noise: np.ndarray | float | None = None) -> np.ndarray:
+    """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``,
+    with each policy's response ``noise (P,)`` (default: the config's fixed one).
     The same seed and batch shape give every policy index the same random numbers. The
     queries go in blocks, so memory stays bounded however many answers there are."""
+    noise = config.learner_sigma_r if noise is None else noise
     total = np.zeros(len(thetas))
     per_query = len(thetas) * config.smc_rollouts * (domain.K + 1) * domain.state_dim
     block = max(1, SMC_BLOCK_ITEMS // per_query)
@@ -91,7 +112,7 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
     for lo in range(0, len(queries), block):
         total += monte_carlo_log_likelihood(
             domain, thetas, queries[lo : lo + block], y[lo : lo + block], config.smc_rollouts,
-            config.learner_sigma_r, rng, config.scale(domain), config.lapse, live_only=True)
+            noise, rng, config.scale(domain), config.lapse, live_only=True)
     return total
 
 
@@ -117,34 +138,41 @@ def smc_update(
     :func:`core.posterior.update_posterior`, which checks the arguments.
     """
     t0 = time.perf_counter()
-    N, dim = config.n_particles, int(np.prod(domain.theta_shape))
+    N = config.n_particles
     m = int(previous.diagnostics.get("n_answers", 0))
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]
     new = keep >= m
     white = _Whitening(domain, config)
 
-    theta = previous.samples
+    theta, noise = previous.samples, previous.noise
     if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
-        theta = theta[rng.choice(len(theta), size=N, replace=len(theta) < N)]
+        pick = rng.choice(len(theta), size=N, replace=len(theta) < N)
+        theta, noise = theta[pick], None if noise is None else noise[pick]
+    if config.infers_noise and noise is None:  # a posterior from before c was inferred
+        noise = config.sample_noise(N, rng)
+    noise = noise if config.infers_noise else None
     # 1-2: reweight by the answers the particles have not seen, resample
     logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
-                           int(rng.integers(2**63)))
+                           int(rng.integers(2**63)), noise)
     w = np.exp(logw - logw.max())
     w /= w.sum()
     weight_ess = float(1.0 / np.sum(w * w))
-    theta = theta[systematic_resample(w, rng)]
+    idx = systematic_resample(w, rng)
+    theta, noise = theta[idx], None if noise is None else noise[idx]
 
     # 3: rejuvenate in whitened coordinates
-    u = white.to_u(theta)
-    scale = previous.step_size if m else 2.38 / np.sqrt(dim)
+    u = white.to_u(theta, noise)
+    scale = previous.step_size if m else 2.38 / np.sqrt(u.shape[1])
     u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
-    theta = white.to_theta(u)
+    theta, noise = white.to_theta(u), white.noise(u)
     log_post = white.log_prior(u) + _log_likelihood(domain, config, theta, used, y,
-                                                    int(rng.integers(2**63)))
+                                                    int(rng.integers(2**63)), noise)
+    inferred = config.infers_noise
     search = None
     if config.mode_search:
-        search = search_mode(domain, config, previous.search, theta, log_post, used, y, rng)
+        search = search_mode(domain, config, previous.search, theta, log_post, used, y, rng,
+                             float(np.median(noise)) if inferred else None)
     return Posterior(
         samples=theta,
         log_post=log_post,
@@ -160,9 +188,17 @@ def smc_update(
             "n_answers": len(choices),
             "warm_start": m,
             "seconds": time.perf_counter() - t0,
+            **(_noise_summary(noise) if inferred else {}),
         },
         search=search,
+        noise=noise if inferred else None,
     )
+
+
+def _noise_summary(noise: np.ndarray) -> dict[str, float]:
+    """The inferred response noise's median and 10 % / 90 % quantiles over the particles."""
+    q10, q50, q90 = np.quantile(noise, [0.1, 0.5, 0.9])
+    return {"noise_median": float(q50), "noise_q10": float(q10), "noise_q90": float(q90)}
 
 
 def search_mode(
@@ -174,9 +210,12 @@ def search_mode(
     queries: Sequence[Query],
     y: np.ndarray,
     rng: np.random.Generator,
+    noise: float | None = None,
 ) -> np.ndarray:
     """Continue the cross-entropy search for the mode of π(θ | ``queries``, ``y``) from its
     ``elites (E, A, F)`` (``None``: start from the prior) -> the new elites ``(E, A, F)``.
+    ``noise``: the response noise its likelihood assumes (an inferred c's median; default
+    the config's fixed one): the search is over θ alone.
 
     Each of ``mode_iterations`` iterations draws ``mode_candidates`` candidates from a Gaussian
     fitted to the elites (in whitened coordinates, covariance shrunk towards its diagonal), puts
@@ -189,7 +228,7 @@ def search_mode(
     Why a search at all: in 100 dimensions posterior draws lie in the typical set, about d/2
     log units below the mode, and the best of a few dozen draws is still a typical one.
     """
-    white = _Whitening(domain, config)
+    white = _Whitening(domain, replace(config, noise_log_sd=0.0))  # over θ alone
     dim = len(white.mean)
     E, M = config.mode_elites, config.mode_candidates
     if elites is None:
@@ -208,7 +247,7 @@ def search_mode(
         keep = np.array(old + [centre] + list(seeds))[: M - 1]
         cand[: len(keep)] = keep
         score = white.log_prior(cand) + _log_likelihood(
-            domain, config, white.to_theta(cand), queries, y, int(rng.integers(2**63)))
+            domain, config, white.to_theta(cand), queries, y, int(rng.integers(2**63)), noise)
         el = cand[np.argsort(-score)[:E]]
     if el is None:  # no iterations: the search stands where it stood
         return elites if elites is not None else config.sample_prior(domain, E, rng)
@@ -225,8 +264,8 @@ def rejuvenate(
     n_moves: int,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, float, float]:
-    """``n_moves`` Metropolis–Hastings moves of every particle ``u (N, A·F)`` (prior-whitened)
-    targeting π(θ | ``queries``, ``y``); returns the particles, the adapted random-walk scale
+    """``n_moves`` Metropolis–Hastings moves of every particle ``u (N, A·F [+ 1 for c])``
+    (prior-whitened, :class:`_Whitening`) targeting π(θ | ``queries``, ``y``); returns the particles, the adapted random-walk scale
     and the mean acceptance (NaN without moves)."""
     white = _Whitening(domain, config)
     N = len(u)
@@ -239,8 +278,10 @@ def rejuvenate(
         proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
         seed = int(rng.integers(2**63))
         # the same seed for both: particle i and its proposal share their random numbers
-        ll_now = _log_likelihood(domain, config, white.to_theta(u), queries, y, seed)
-        ll_new = _log_likelihood(domain, config, white.to_theta(proposal), queries, y, seed)
+        ll_now = _log_likelihood(domain, config, white.to_theta(u), queries, y, seed,
+                                 white.noise(u))
+        ll_new = _log_likelihood(domain, config, white.to_theta(proposal), queries, y, seed,
+                                 white.noise(proposal))
         log_alpha = (ll_new + white.log_prior(proposal)) - (ll_now + white.log_prior(u))
         ok = np.log(rng.random(N)) < log_alpha
         u = np.where(ok[:, None], proposal, u)

@@ -271,6 +271,33 @@ def test_policy_reports_the_map_theta_and_its_return(c):
     assert p["reference_returns"]["target"] > -200 and p["reference_returns"]["uniform"] == -500
 
 
+def test_an_inferred_response_noise_is_reported_by_the_policy_and_the_export(c, tmp_path):
+    """``noise_log_sd`` > 0: GET /policy and every snapshot of the export carry the noise the
+    learner infers (median within its 10-90 % band); with it fixed, they carry none. A bad
+    value, or one the HMC engine cannot use, is a 422 that names it and stores nothing."""
+    sid, h, _ = new_session(c, max_queries=2, settings=TINY | {"noise_log_sd": 0.8},
+                            expert="automated", expert_noise="probit:3")
+    finished(c, sid, h)
+    p = c.get(f"{API}/{sid}/policy", headers=h).json()
+    noise = p["diagnostics"]["noise"]
+    assert 0 < noise["q10"] <= noise["median"] <= noise["q90"]
+    e = c.get(f"{API}/{sid}/export?posterior=true", headers=h).json()
+    assert e["snapshots"][-1]["noise"] == noise
+    assert len(e["snapshots"][-1]["posterior"]["noise"]) == TINY["n_particles"]
+    assert e["session"]["expert_noise"] == "probit:3"
+    fixed, h2, _ = new_session(c, max_queries=1)
+    answer(c, fixed, h2, current_query(c, fixed, h2)["id"], "A")
+    finished(c, fixed, h2)
+    assert c.get(f"{API}/{fixed}/policy", headers=h2).json()["diagnostics"]["noise"] is None
+    before = _counts(tmp_path)
+    for body, message in [({"settings": {"noise_log_sd": 5}}, "noise_log_sd"),
+                          ({"settings": {"noise_log_sd": 0.5, "smc": False}}, "needs the SMC engine"),
+                          ({"expert": "automated", "expert_noise": "mistake:2"}, "mistake:2")]:
+        r = c.post(API, json={"domain": "mountain_car"} | body)
+        assert r.status_code == 422 and message in r.text, r.text
+    assert _counts(tmp_path) == before
+
+
 def test_export_holds_queries_answers_and_snapshots(c):
     sid, h, _ = new_session(c, max_queries=2)
     for choice in ("A", "equal"):

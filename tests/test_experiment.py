@@ -114,6 +114,12 @@ def test_folder_from_before_a_spec_field_resumes(tmp_path):
     (["--domain", "mountain_car", "--queries", "0"], "--queries: must be >= 1, got 0"),
     (["--domain", "mountain_car", "--runs", "-2"], "--runs: must be >= 1, got -2"),
     (["--domain", "mountain_car", "--jobs", "x"], "--jobs: must be an integer, got 'x'"),
+    (["--domain", "mountain_car", "--noise", "sloppy"], "unknown expert noise 'sloppy'"),
+    (["--domain", "mountain_car", "--noise", "mistake:0.7"],
+     "the share of answers flipped must be in [0, 0.5], got 0.7"),
+    (["--domain", "mountain_car", "--noise", "probit:x"], "'x' is not a number"),
+    (["--domain", "mountain_car", "--noise", "skip:0.1"], "expert noise 'skip' takes no parameter"),
+    (["--domain", "mountain_car", "--noise", "probit,probit"], "listed twice"),
 ])
 def test_bad_arguments_are_refused_before_work(tmp_path, args, message):
     out = tmp_path / "out"
@@ -130,3 +136,33 @@ def test_unwritable_out_refused(tmp_path, capsys):
         main(["experiment", "--domain", "mountain_car", "--out", str(blocker / "sub")])
     assert exc.value.code == 2
     assert "is not writable" in capsys.readouterr().err
+
+
+def test_a_noise_sweep_is_one_experiment_per_preset_with_every_arm_in_one_table(tmp_path):
+    """``--noise a,b``: each preset is the experiment ``--noise a`` alone would be (the same
+    rows), and the sweep's CSV, summary and per-domain figures hold every arm."""
+    import json
+
+    from app.experiment import noise_dir
+
+    args = ["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "2",
+            "--runs", "2", "--eval-every", "1", "--no-progress", "--set", "n_particles=8"]
+    assert main([*args, "--noise", "probit,mistake:0.5", "--out", str(tmp_path / "sweep")]) == 0
+    assert main([*args, "--noise", "mistake:0.5", "--out", str(tmp_path / "alone")]) == 0
+    sweep = tmp_path / "sweep"
+    alone = (tmp_path / "alone" / "curves.csv").read_text()
+    assert (noise_dir(sweep, "mistake:0.5") / "curves.csv").read_text() == alone
+    rows = list(csv.DictReader((sweep / "curves.csv").read_text().splitlines()))
+    assert tuple(rows[0]) == (*CSV_HEADER, "noise")
+    assert {r["noise"] for r in rows} == {"probit", "mistake:0.5"} and len(rows) == 2 * 2 * 3
+    flipped = [{k: v for k, v in r.items() if k != "noise"} for r in rows
+               if r["noise"] == "mistake:0.5"]
+    assert flipped == list(csv.DictReader(alone.splitlines()))
+    summary = (sweep / "summary.md").read_text()
+    assert "| ebc, probit | 2 |" in summary and "| ebc, mistake:0.5 | 2 |" in summary
+    assert (sweep / "curves-mountain_car.png").stat().st_size > 1000
+    assert json.loads((sweep / "experiment.json").read_text())["noise"] == "probit,mistake:0.5"
+    # the sweep's folder resumes as itself, and refuses another list of presets
+    assert main([*args, "--noise", "probit,mistake:0.5", "--out", str(sweep)]) == 0
+    with pytest.raises(SystemExit):
+        main([*args, "--noise", "probit,mistake:0.4", "--out", str(sweep)])

@@ -194,3 +194,34 @@ def test_the_reward_judge_prefers_the_run_that_earns_more_over_the_query():
 def test_unknown_expert_noise_refused():
     with pytest.raises(ValueError, match="unknown expert noise 'loud'"):
         AutomatedExpert(get_domain("mountain_car"), LearnerConfig(), noise="loud")
+
+
+def test_a_preset_with_its_parameter_answers_as_that_expert():
+    """``probit:σ`` answers with σ whatever σ_r the learner's config holds (the same uniform
+    decides as for an expert configured with σ), and ``mistake:ε`` flips a share ε of the
+    noiseless answers (binomial bounds over 2000 draws)."""
+    from core.expert import parse_noise
+
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(expert_rollouts=64)
+    rng = np.random.default_rng(11)
+    post = prior_posterior(dom, cfg, rng)
+    qs = [select_query(dom, cfg, "random", post, rng) for _ in range(6)]
+    wide = AutomatedExpert(dom, cfg, noise="probit:3")
+    configured = AutomatedExpert(dom, LearnerConfig(expert_rollouts=64, sigma_r=3.0))
+    assert wide.sigma_r == 3.0 and AutomatedExpert(dom, cfg).sigma_r == cfg.sigma_r
+    for i, q in enumerate(qs):
+        assert wide.answer(q, np.random.default_rng(i)) == configured.answer(q, np.random.default_rng(i))
+    q = qs[0]
+    truth = AutomatedExpert(dom, cfg, noise="noiseless").answer(q, np.random.default_rng(0))
+    for rate in (0.0, 0.2):
+        expert = AutomatedExpert(dom, cfg, noise=f"mistake:{rate}")
+        flips = np.mean([expert.answer(q, np.random.default_rng(i)) != truth for i in range(2000)])
+        assert abs(flips - rate) < 4 * np.sqrt(0.2 * 0.8 / 2000)
+    assert parse_noise("equal:0.5") == ("equal", 0.5) and parse_noise("skip") == ("skip", None)
+    for bad, message in [("mistake:0.6", r"must be in \[0, 0.5\], got 0.6"),
+                         ("probit:0", r"must be in \(0, 1000\], got 0"),
+                         ("probit:nan", "must be in"), ("reward:1", "takes no parameter"),
+                         ("equal:wide", "'wide' is not a number")]:
+        with pytest.raises(ValueError, match=message):
+            AutomatedExpert(dom, cfg, noise=bad)

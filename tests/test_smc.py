@@ -9,7 +9,7 @@ from scipy.special import ndtr
 
 from core.domains import get_domain
 from core.expert import AutomatedExpert
-from core.likelihood import probit_log_likelihood, response_probability
+from core.likelihood import dissimilarity, probit_log_likelihood, response_probability
 from core.model import LearnerConfig, Posterior
 from core.posterior import prior_log_density, prior_posterior, update_posterior
 from core.protocol import automated_session
@@ -20,8 +20,8 @@ from tests.tiny_domain import LineWalk
 DOM = LineWalk()
 
 
-def _answers(domain, config, n, seed=0):
-    expert = AutomatedExpert(domain, config)
+def _answers(domain, config, n, seed=0, noise="probit"):
+    expert = AutomatedExpert(domain, config, noise)
     qs, cs = [], []
     for _, _, q, c in automated_session(domain, config, "random", seed, n, expert):
         if q is not None:
@@ -228,3 +228,108 @@ def test_without_feature_scaling_the_prior_is_the_papers_to_the_last_bit():
     again = cfg.prior_mu + np.sqrt(cfg.prior_sigma2) * np.random.default_rng(0).standard_normal(
         (cfg.n_draws, *DOM.theta_shape))
     np.testing.assert_array_equal(post.samples, again)
+
+
+def _exact_log_c_posterior(queries, y, config, log_c):
+    """The exact marginal posterior of log c on the grid ``log_c (G,)`` -> ``(G,)`` weights.
+
+    On the line walk two actions make π depend on θ only through δ = θ_right − θ_left, with
+    prior N(0, 2σ² I); d(ξ, δ) is an exact sum over the 2^K action sequences, so the joint
+    posterior of (δ, log c) is summed on a grid."""
+    g = np.linspace(-5.0, 5.0, 41)
+    delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # (P, 2)
+    z = _exact_f(queries, delta)
+    lp = (-0.25 * (delta**2).sum(1) / config.prior_sigma2)[:, None] \
+        - 0.5 * ((log_c - np.log(config.learner_sigma_r)) / config.noise_log_sd) ** 2
+    ll = np.stack([probit_log_likelihood(z / np.exp(c), y)[0] for c in log_c], axis=1)
+    joint = np.exp(lp + ll - (lp + ll).max())
+    marginal = joint.sum(0)
+    return marginal / marginal.sum()
+
+
+def _exact_f(queries, delta):
+    """f* = d(ξ_B, δ) − d(ξ_A, δ) of every query for every ``delta (P, 2)`` -> ``(P, D)``."""
+    from tests.tiny_domain import enumerate_paths
+
+    z = np.empty((len(delta), len(queries)))
+    for i, q in enumerate(queries):
+        states, seqs, _, _ = enumerate_paths(DOM, np.zeros(DOM.theta_shape), q.start, DOM.K)
+        logit = np.einsum("pf,nkf->pnk", delta, np.stack(
+            [DOM.features(states[:, k]) for k in range(DOM.K)], axis=1))
+        # log P(sequence | δ): log σ(±δ·φ) step by step
+        logp = np.where(seqs[None] == 1, -np.logaddexp(0, -logit), -np.logaddexp(0, logit)).sum(-1)
+        f = [dissimilarity(DOM, states, seqs, q.states[j], q.actions[j]) for j in (0, 1)]
+        w = np.exp(logp)
+        z[:, i] = w @ f[1] - w @ f[0]
+    return z
+
+
+def test_the_inferred_response_noise_follows_the_exact_posterior_of_a_careful_and_a_careless_expert():
+    """``noise_log_sd`` > 0: every particle carries its own c. Against the exact posterior of
+    log c (enumeration on the line walk), the particles' mean log c is close for an expert
+    answering with σ_r = 0.3 and one with σ_r = 3, and the careless one is inferred the noisier.
+    (With few rollouts the Monte-Carlo noise of d adds to c: the particles overstate it.)"""
+    from core.likelihood import choice_targets
+    from tests.tiny_domain import exact_log_likelihood
+
+    cfg = LearnerConfig(smc=True, n_particles=96, smc_moves=4, smc_rollouts=128,
+                        noise_log_sd=1.0)
+    log_c = np.linspace(-4.0, 3.0, 71)
+    means = {}
+    for sigma in (0.3, 3.0):
+        qs, cs = _answers(DOM, LearnerConfig(), 14, seed=0, noise=f"probit:{sigma}")
+        _, y = choice_targets(cs)
+        theta = np.array([[[0.3, -0.2], [1.0, 0.5]]])  # the δ shortcut is the full model's f
+        np.testing.assert_allclose(
+            probit_log_likelihood(_exact_f(qs, theta[:, 1] - theta[:, 0]) / 0.7, y)[0],
+            exact_log_likelihood(DOM, theta, qs, y, sigma_r=0.7))
+        exact = _exact_log_c_posterior(qs, y, cfg, log_c)
+        post = prior_posterior(DOM, cfg, np.random.default_rng(1))
+        assert post.noise.shape == (96,)
+        for n in range(1, len(qs) + 1):
+            post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, np.random.default_rng([2, n]))
+        inferred = np.log(post.noise).mean()
+        means[sigma] = (float(exact @ log_c), inferred)
+        assert abs(inferred - exact @ log_c) < 0.35, means
+        assert post.diagnostics["noise_q10"] <= post.diagnostics["noise_median"] <= post.diagnostics["noise_q90"]
+    assert means[3.0][0] > means[0.3][0] + 0.8 and means[3.0][1] > means[0.3][1] + 0.8, means
+
+
+def test_an_inferred_noise_travels_with_its_draws_through_resume_provisional_queries_and_selectors():
+    """Each draw's c is stored with it (to_dict), resampled with it (a provisional query's
+    reweighting) and read by the selectors; a session with it replays bit for bit. HMC cannot
+    infer it."""
+    import dataclasses
+
+    from core.protocol import provisional_query
+    from core.selectors import SELECTOR_NAMES, make_selector
+
+    cfg = LearnerConfig(smc=True, n_particles=16, smc_moves=2, smc_rollouts=2, noise_log_sd=0.5,
+                        n_candidates=40, bald_candidates=40)
+    qs, cs = _answers(DOM, cfg, 4)
+    assert (qs, cs) != ([], []) and [q.states.tobytes() for q in qs] == \
+        [q.states.tobytes() for q in _answers(DOM, cfg, 4)[0]]
+    post = update_posterior(DOM, cfg, qs[:3], cs[:3],
+                            prior_posterior(DOM, cfg, np.random.default_rng(3)),
+                            np.random.default_rng(4))
+    back = Posterior.from_dict(post.to_dict())
+    np.testing.assert_array_equal(back.noise, post.noise)
+    assert post.typical_noise(cfg) == np.median(post.noise) and post.noise.std() > 0
+    rew, _, _ = provisional_query(DOM, cfg, "ebc", 0, post, qs[3:], cs[3:])
+    pairs = {(t.tobytes(), c) for t, c in zip(post.samples, post.noise, strict=True)}
+    assert all((t.tobytes(), c) in pairs for t, c in zip(rew.samples, rew.noise, strict=True))
+    for name in SELECTOR_NAMES:
+        sel = make_selector(name, DOM, cfg)
+        q1 = sel.select(post, np.random.default_rng(5))
+        np.testing.assert_array_equal(q1.states, sel.select(back, np.random.default_rng(5)).states)
+    # EBC and BALD read each draw's c: with every c tiny the answers are certain, with every c
+    # huge they are coin flips and every candidate scores 0 (the first is taken)
+    for name in ("ebc", "bald"):
+        sel = make_selector(name, DOM, cfg)
+        sure = sel.select(dataclasses.replace(post, noise=post.noise * 1e-3), np.random.default_rng(5))
+        blind = sel.select(dataclasses.replace(post, noise=post.noise * 1e6), np.random.default_rng(5))
+        assert sure.states.tobytes() != blind.states.tobytes()
+    with pytest.raises(ValueError, match="needs the SMC engine"):
+        LearnerConfig(smc=False, noise_log_sd=0.5)
+    fixed = LearnerConfig(smc=True, n_particles=16, smc_moves=2, smc_rollouts=2)
+    assert prior_posterior(DOM, fixed, np.random.default_rng(3)).noise is None

@@ -58,6 +58,25 @@ def non_negative_int(text: str) -> int:
     return _integer(text, 0)
 
 
+def expert_noise(text: str) -> str:
+    """An automated expert's answer noise, ``NAME`` or ``NAME:VALUE`` (:func:`core.expert.parse_noise`)."""
+    from core.expert import parse_noise
+
+    try:
+        parse_noise(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
+def expert_noises(text: str) -> tuple[str, ...]:
+    """A comma-separated list of :func:`expert_noise` presets, each once."""
+    names = tuple(expert_noise(t.strip()) for t in text.split(","))
+    if len(set(names)) < len(names):
+        raise argparse.ArgumentTypeError(f"an expert noise is listed twice in {text!r}")
+    return names
+
+
 def learner_setting(text: str) -> tuple[str, Any]:
     """``NAME=VALUE`` with a JSON number or true/false as VALUE (a ``LearnerConfig`` override;
     the name and the value's type are checked against ``LearnerConfig`` later, per domain)."""

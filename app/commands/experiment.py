@@ -7,6 +7,11 @@
 
 Writes DIR/curves.csv (domain,selector,run,n_queries,map_return,normalized_score) and
 DIR/curves.png; a half-done DIR is resumed; the same seed gives the same CSV.
+
+    tpq experiment --domain mountain_car,cart_pole --selectors ebc --noise probit,mistake:0.1,mistake:0.2 ...
+
+runs one experiment per answer-noise preset (DIR/noise-<preset>/, the same seeds) and writes
+DIR/curves.csv with a ``noise`` column and DIR/curves-<domain>.png, every arm in one figure.
 ``--set NAME=VALUE`` (repeatable) overrides a field of every domain's ``LearnerConfig``, as in
 ``tpq run``; the overrides are recorded in DIR/experiment.json.
 """
@@ -19,12 +24,13 @@ from pathlib import Path
 from app.commands._args import (
     CommandFailed,
     database_errors,
+    expert_noises,
     learner_setting,
     non_negative_int,
     positive_int,
     session_body,
 )
-from app.experiment import ExperimentSpec, SweepFailed, run_experiment
+from app.experiment import ExperimentSpec, SweepFailed, run_experiment, run_noise_sweep
 from core.domains import DOMAIN_NAMES, PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
 from core.selectors import SELECTOR_NAMES
@@ -55,19 +61,27 @@ def run(args: argparse.Namespace) -> int:
     settings = dict(args.settings)
     for domain in args.domain:  # refuse a bad setting before any work, naming it
         session_body(domain=domain, expert="automated", max_queries=queries, settings=settings)
-    spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, args.noise,
+    noises = args.noise
+    spec = ExperimentSpec(args.domain, args.selectors, queries, runs, args.seed, noises[0],
                           min(args.eval_every, queries), settings)
+    out = Path(args.out)
+
+    def experiment(**kwargs) -> Path:
+        if len(noises) > 1:
+            return run_noise_sweep(out, spec, noises, progress=not args.no_progress, **kwargs)
+        return run_experiment(out, spec, progress=not args.no_progress, **kwargs)
+
     if args.db is None:
-        csv_path = run_experiment(Path(args.out), spec, jobs=args.jobs,
-                                  progress=not args.no_progress)
+        csv_path = experiment(jobs=args.jobs)
     else:
         try:
             with database_errors(args.db):
-                csv_path = run_experiment(Path(args.out), spec, progress=not args.no_progress,
-                                          db=args.db)
+                csv_path = experiment(db=args.db)
         except SweepFailed as exc:
             raise CommandFailed(str(exc)) from None
-    print(f"wrote {csv_path} and {csv_path.with_name('curves.png')}")
+    figures = ([csv_path.with_name(f"curves-{d}.png") for d in spec.domains] if len(noises) > 1
+               else [csv_path.with_name("curves.png")])
+    print(f"wrote {csv_path} and {', '.join(map(str, figures))}")
     return 0
 
 
@@ -77,15 +91,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--domain", type=parse_domains, required=True,
                    help="a domain, a comma-separated list, or 'all' (the paper's four)")
     p.add_argument("--selectors", type=parse_selectors, default=SELECTOR_NAMES,
-                   help="comma-separated: random,qbd,ebc (default: all three)")
+                   help=f"comma-separated: {','.join(SELECTOR_NAMES)} (default: all of them)")
     p.add_argument("--queries", type=positive_int, default=50)
     p.add_argument("--runs", type=positive_int, default=20)
     p.add_argument("--seed", type=non_negative_int, default=0, help="run r uses seed + r")
     p.add_argument("--out", required=True, help="output directory (resumed if half done)")
     p.add_argument("--jobs", type=positive_int, default=1, help="parallel processes")
     p.add_argument("--quick", action="store_true", help="3 runs x 20 queries")
-    p.add_argument("--noise", choices=NOISE_PRESETS, default="probit",
-                   help="the automated expert's answer noise")
+    p.add_argument("--noise", type=expert_noises, default=("probit",), metavar="PRESET[,PRESET...]",
+                   help=f"the automated expert's answer noise ({', '.join(NOISE_PRESETS)}, or "
+                        "with its parameter, e.g. mistake:0.2, probit:3); several: one "
+                        "experiment per preset in DIR/noise-<preset>/ and every arm in "
+                        "DIR/curves.csv and one figure per domain")
     p.add_argument("--eval-every", type=positive_int, default=5,
                    help="evaluate the MAP policy every this many queries")
     p.add_argument("--set", dest="settings", action="append", type=learner_setting, default=[],

@@ -17,7 +17,7 @@ import json
 import time
 from typing import Any
 
-from app.commands._args import learner_setting, session_body
+from app.commands._args import expert_noise, learner_setting, session_body
 
 __all__ = ["register", "run"]
 
@@ -38,7 +38,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--queries", type=int, required=True, help="number of queries to answer")
     p.add_argument("--seed", type=int, required=True, help="seed of every random choice")
     p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL (default: as tpq serve)")
-    p.add_argument("--noise", default="probit", choices=NOISE_PRESETS, help="the expert's answer noise")
+    p.add_argument("--noise", default="probit", type=expert_noise, metavar="PRESET",
+                   help=f"the expert's answer noise: {', '.join(NOISE_PRESETS)}, or with its "
+                        "parameter, e.g. mistake:0.2, probit:3")
     p.add_argument("--set", dest="settings", action="append", type=learner_setting, default=[],
                    metavar="NAME=VALUE", help="override a LearnerConfig field")
     p.set_defaults(func=run)

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from app.commands._args import CommandFailed, non_negative_int, positive_int
+from app.commands._args import CommandFailed, expert_noise, non_negative_int, positive_int
 
 __all__ = ["register"]
 
@@ -30,8 +30,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--url", default="http://127.0.0.1:8000", help="the server (tpq serve)")
     s.add_argument("--study", required=True, help="the study's id (POST /api/v1/studies)")
     s.add_argument("--participants", type=positive_int, required=True)
-    s.add_argument("--noise", default="probit", choices=NOISE_PRESETS,
-                   help="the automated participants' answer noise")
+    s.add_argument("--noise", default="probit", type=expert_noise, metavar="PRESET",
+                   help=f"the automated participants' answer noise ({', '.join(NOISE_PRESETS)}; "
+                        "or with its parameter, e.g. mistake:0.2)")
     s.add_argument("--seed", type=non_negative_int, default=0,
                    help="seed of the answers (and of the external ids)")
     s.add_argument("--concurrency", type=positive_int, default=4,
