@@ -272,10 +272,12 @@ async def redo_stalled_jobs(app: procrastinate.App, stalled_after: float) -> Non
             log.exception("requeueing job %s failed", job.id)
 
 
-def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S) -> None:
+def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S,
+               speculate: bool = True) -> None:
     """Run one worker until SIGINT/SIGTERM (which let the running job finish): one job at a
     time, as tpq's jobs are CPU-bound; start one worker per core. ``stalled_after`` > 0 (the
-    command checks it, naming its flag)."""
+    command checks it, naming its flag). ``speculate``: this worker queues the speculations
+    of a person's next answer (``app.learner_jobs``) when it poses a query."""
     prepare_database(db_url)
     app = job_app(db_url)
     engine = make_engine(db_url)
@@ -287,7 +289,8 @@ def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AF
                 await app.run_worker_async(
                     queues=queues, name=_worker_name(), concurrency=1,
                     additional_context={"db_url": db_url, "engine": engine,
-                                        "heartbeat_s": stalled_after / 3},
+                                        "heartbeat_s": stalled_after / 3,
+                                        "speculate": speculate},
                     fetch_job_polling_interval=FETCH_POLL_S,
                     update_heartbeat_interval=stalled_after / 3,
                     stalled_worker_timeout=stalled_after)

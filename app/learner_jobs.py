@@ -18,6 +18,17 @@ on queue :data:`LEARNER_QUEUE`:
   a worker takes it, and a provisional job would only keep a second worker from someone else
   (measured: with it for every answer, 941 of 1485 queries were provisional and a second
   worker added 15 % instead of its share).
+- ``tpq.speculate(session_id, n, choice)``: posterior n+1 and query n+1 as the answer
+  ``choice`` ("A" or "B") to the posed query n would make them, computed before the person
+  answers and stored in ``speculations`` (:func:`app.session_store.write_speculation`). Both
+  branches are deferred once query n and posterior n are written. When the answer comes, the
+  step finds its branch stored and writes it instead of computing it (the same rows: the same
+  pure function of the same stored state), so the next query is there as soon as a worker
+  takes the step. No lock: it writes only its own rows; stale ones (the session has moved on)
+  end at once and are deleted with the step that passes them. Speculation takes idle workers
+  only: it is not queued, and a queued one ends at once, while a step or a provisional query
+  waits (:func:`_real_work_waits`): under load both branches would spend two resamples of
+  the shared workers for the one a person needs. ``tpq worker --no-speculation`` turns it off.
 - ``tpq.evaluate(session_id, n)``: the return of posterior n's MAP policy, for the plots.
 - ``tpq.rederive`` (periodic, every :data:`REDERIVE_EVERY_S` s): defers ``advance`` for every
   active session the learner owes something (``db.crud.learner_due``) that has no learner job
@@ -27,10 +38,10 @@ on queue :data:`LEARNER_QUEUE`:
   query.
 
 Priorities (higher runs first, :data:`PRIORITIES`): what a person waits for (the step after an
-answer, then its provisional query), then automated sessions, then evaluations. There are no
-speculative jobs on this path: with the learner on other machines, a free worker starts the
-resample when the answer arrives, and the provisional job covers a person who answers faster
-than a slow resample.
+answer, then its provisional query), then the speculations of a person's next answer, then
+automated sessions, then evaluations. A speculation never delays a step someone waits for: a
+free worker takes the step first, and a worker busy with a speculation finishes it (one
+resample) before it takes the next job.
 
 Every write is idempotent (:mod:`app.session_store`), so a job redone after its worker was
 SIGKILLed (``app.jobs``' stalled-job recovery) writes nothing twice. After each write the
@@ -56,7 +67,7 @@ from sqlalchemy.orm import Session
 
 from app import compute
 from app.changes import SessionChanges
-from app.decide import ExpertAnswers, Standing, StartStep, next_actions
+from app.decide import ExpertAnswers, Speculate, Standing, StartStep, next_actions
 from app.jobs import job_heartbeat
 from app.session_store import (
     SessionSpec,
@@ -65,11 +76,13 @@ from app.session_store import (
     load_state,
     query_of,
     spec_of,
+    speculated_step,
     unevaluated_posterior,
     write_evaluation,
     write_expert_answer,
     write_posterior,
     write_query,
+    write_speculation,
 )
 from db import crud
 
@@ -79,15 +92,15 @@ __all__ = ["LEARNER_QUEUE", "PRIORITIES", "PROVISIONAL_AFTER_S", "REDERIVE_EVERY
 log = logging.getLogger("tpq.learner_jobs")
 
 LEARNER_QUEUE = "learner"
-ADVANCE_TASK, PROVISIONAL_TASK, EVALUATE_TASK, REDERIVE_TASK = (
-    "tpq.advance", "tpq.provisional", "tpq.evaluate", "tpq.rederive")
+ADVANCE_TASK, PROVISIONAL_TASK, SPECULATE_TASK, EVALUATE_TASK, REDERIVE_TASK = (
+    "tpq.advance", "tpq.provisional", "tpq.speculate", "tpq.evaluate", "tpq.rederive")
 #: procrastinate priorities of the learner's jobs (higher runs first; equal ones in the order
 #: they were queued). Everything a person waits for shares the top class: the step after an
 #: answer is queued at once and the provisional query 0.5 s later, so under load a worker
 #: computes the step first and the provisional job finds its query posed; with the provisional
 #: query above the steps, a busy queue would pose only provisional queries and the posterior
 #: would stop following the answers (measured: 3014 of 3067 queries provisional).
-PRIORITIES = {"waiting": 30, "automated": 10, "evaluate": 0}
+PRIORITIES = {"waiting": 30, "speculate": 20, "automated": 10, "evaluate": 0}
 #: seconds after an answer before a provisional query is computed (if the resample has not
 #: posed the real one by then)
 PROVISIONAL_AFTER_S = 0.5
@@ -177,6 +190,7 @@ def register_tasks(app: procrastinate.App) -> None:
     app.task(name=ADVANCE_TASK, queue=LEARNER_QUEUE, pass_context=True,
              retry=procrastinate.RetryStrategy(max_attempts=MAX_STEP_ATTEMPTS, wait=1))(advance)
     app.task(name=PROVISIONAL_TASK, queue=LEARNER_QUEUE, pass_context=True)(provisional)
+    app.task(name=SPECULATE_TASK, queue=LEARNER_QUEUE, pass_context=True)(speculate)
     app.task(name=EVALUATE_TASK, queue=LEARNER_QUEUE, pass_context=True)(evaluate)
     rederive_task = app.task(name=REDERIVE_TASK, queue=LEARNER_QUEUE, pass_context=True,
                              priority=PRIORITIES["automated"])(rederive)
@@ -222,8 +236,10 @@ def advance(context: procrastinate.JobContext, session_id: str) -> None:
                 _defer_advance(context.app, session_id, PRIORITIES["automated"])
             case StartStep():
                 _step(context, engine, state, spec)
-            # the embedded server's in-memory speculations and provisional queries have their
-            # own jobs here (module doc): nothing else to carry out
+            case Speculate() if state.m == state.n:  # query n and posterior n are written
+                _defer_speculations(context, session_id, state.n)
+            # the embedded server's in-memory provisional queries have their own job here
+            # (module doc): nothing else to carry out
             case _:
                 pass
 
@@ -235,7 +251,7 @@ def _step(context: procrastinate.JobContext, engine: Engine, state: SessionState
     sid, n = state.row.id, state.n
     with _heartbeat_of(context):
         try:
-            posterior, query = compute.step(
+            posterior, query = _speculated(engine, state) or compute.step(
                 spec.domain, spec.config, spec.selector, spec.seed,
                 [query_of(q) for q in state.answered], state.choices, state.posterior(),
                 spec.max_queries)
@@ -255,12 +271,75 @@ def _step(context: procrastinate.JobContext, engine: Engine, state: SessionState
         with _writes(engine, sid) as db:
             write_posterior(db, sid, n, posterior)
             write_query(db, sid, n, query)
+            crud.delete_speculations(db, sid, n)
     except IntegrityError:  # another worker wrote this step a moment ago
         log.info("step %d of session %s was written by another worker", n, sid)
         return
     _defer_evaluation(context.app, sid, n)
     if query is not None and spec.expert_noise is not None:  # the automated expert answers
         _defer_advance(context.app, sid, PRIORITIES["automated"])
+    elif query is not None:  # a person will answer query n: prepare both answers
+        _defer_speculations(context, sid, n)
+
+
+def _speculated(engine: Engine, state: SessionState):
+    """Posterior n and query n as a speculation stored them for the last answer, if it did:
+    one prepared from posterior n − 1, the posterior this step starts from."""
+    n = state.n
+    if n == 0 or state.m != n - 1 or state.choices[-1] not in ("A", "B"):
+        return None
+    with Session(engine) as db:
+        found = speculated_step(db, state.row.id, n, state.choices[-1])
+    if found is not None:
+        log.info("step %d of session %s was prepared ahead of its answer", n, state.row.id)
+    return found
+
+
+def _real_work_waits(app: procrastinate.App) -> bool:
+    """Whether a step or a provisional query waits in the learner's queue."""
+    todo = app.job_manager.list_jobs(queue=LEARNER_QUEUE, status="todo")
+    return any(j.task_name in (ADVANCE_TASK, PROVISIONAL_TASK) for j in todo)
+
+
+def _defer_speculations(context: procrastinate.JobContext, session_id: str, n: int) -> None:
+    """Queue the speculations of both answers to query n (once each), if this worker
+    speculates and the workers are idle."""
+    app = context.app
+    if not context.additional_context.get("speculate", True) or _real_work_waits(app):
+        return
+    for choice in ("A", "B"):
+        try:
+            app.configure_task(SPECULATE_TASK, queueing_lock=f"speculate:{session_id}:{n}:{choice}",
+                               priority=PRIORITIES["speculate"], queue=LEARNER_QUEUE
+                               ).defer(session_id=session_id, n=n, choice=choice)
+        except AlreadyEnqueued:
+            pass
+
+
+def speculate(context: procrastinate.JobContext, session_id: str, n: int, choice: str) -> None:
+    """Posterior n+1 and query n+1 for the answer ``choice`` to query n, stored for the step
+    that answer will start, if query n still waits for it and posterior n is written."""
+    engine = _engine(context)
+    with Session(engine) as db:
+        state = load_state(db, session_id)
+        if state is None or crud.get_speculation(db, session_id, n + 1, choice) is not None:
+            return
+    if state.pending is None or state.pending.index != n or state.m != n:
+        return  # answered meanwhile (the step computes it), or posterior n is not written yet
+    if _real_work_waits(context.app):  # the worker is needed for what someone waits for
+        return
+    spec = spec_of(state.row)
+    with _heartbeat_of(context):
+        posterior, query = compute.step(
+            spec.domain, spec.config, spec.selector, spec.seed,
+            [query_of(q) for q in [*state.answered, state.pending]], [*state.choices, choice],
+            state.posterior(), spec.max_queries)
+    try:
+        with _writes(engine, session_id) as db:
+            if crud.latest_snapshot(db, session_id).n_answers <= n:  # not passed meanwhile
+                write_speculation(db, session_id, n + 1, choice, posterior, query)
+    except IntegrityError:  # a twin wrote it a moment ago
+        pass
 
 
 def _defer_evaluation(app: procrastinate.App, session_id: str, n: int) -> None:

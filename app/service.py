@@ -85,6 +85,7 @@ from app.session_store import (
     load_state,
     query_of,
     spec_of,
+    speculated_step,
     unevaluated_posterior,
     write_evaluation,
     write_expert_answer,
@@ -539,10 +540,20 @@ class Service:
                 return q.index
         return await run_in_threadpool(read)
 
+    @property
+    def learner_here(self) -> bool:
+        """Whether this process runs the learner (else ``tpq worker`` processes do)."""
+        return self._jobs is None
+
     def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
         """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
         has finished (then it is the query that answer stores: bit for bit the same); ``None``
-        before, for the last query, or without a learner in this process."""
+        before, or for the last query. Without a learner here it reads the workers'
+        speculations from the database (call it from a thread, not the event loop)."""
+        if not self.learner_here:
+            with self.reader() as db:
+                found = speculated_step(db, session_id, n + 1, choice)
+            return None if found is None else found[1]
         key = (session_id, n + 1, choice)
         future = self._speculated.get(key)
         if future is None or not future.done() or future.cancelled() or future.exception():

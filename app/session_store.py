@@ -25,7 +25,7 @@ from db.models import QueryRow, SessionRow, SnapshotRow
 
 __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
-           "write_evaluation"]
+           "write_evaluation", "write_speculation", "speculated_step"]
 
 
 @dataclass(frozen=True)
@@ -167,3 +167,24 @@ def write_evaluation(db: Session, session_id: str, n: int, returns: np.ndarray) 
     if snap is not None:
         snap.estimated_return = float(np.mean(returns))
         snap.return_std = float(np.std(returns))
+
+
+def write_speculation(db: Session, session_id: str, n: int, choice: str, posterior: Posterior,
+                      query: Query | None) -> bool:
+    """Posterior n and query n as prepared for the answer ``choice`` to query n − 1, unless
+    they are stored already; returns whether they were written."""
+    if crud.get_speculation(db, session_id, n, choice) is not None:
+        return False
+    crud.add_speculation(db, session_id, n, choice, posterior=posterior.to_dict(),
+                         query=None if query is None else query.to_dict())
+    return True
+
+
+def speculated_step(db: Session, session_id: str, n: int,
+                    choice: str) -> tuple[Posterior, Query | None] | None:
+    """Posterior n and query n prepared for the answer ``choice`` to query n − 1, if stored."""
+    row = crud.get_speculation(db, session_id, n, choice)
+    if row is None:
+        return None
+    return (Posterior.from_dict(row.posterior),
+            None if row.query is None else Query.from_dict(row.query))

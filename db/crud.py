@@ -12,7 +12,7 @@ from typing import Any
 from sqlalchemy import delete, func, or_, select
 from sqlalchemy.orm import Session
 
-from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow, SweepRunRow
+from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow, SpeculationRow, SweepRunRow
 
 __all__ = [
     "get_session",
@@ -35,6 +35,9 @@ __all__ = [
     "add_query",
     "add_response",
     "add_snapshot",
+    "get_speculation",
+    "add_speculation",
+    "delete_speculations",
     "sweep_runs",
     "sweep_run_recorded",
     "add_sweep_run",
@@ -207,6 +210,28 @@ def add_snapshot(db: Session, session_id: str, n_answers: int, **fields: Any) ->
     db.add(row)
     db.flush()
     return row
+
+
+def get_speculation(db: Session, session_id: str, n_answers: int,
+                    choice: str) -> SpeculationRow | None:
+    stmt = select(SpeculationRow).where(
+        SpeculationRow.session_id == session_id, SpeculationRow.n_answers == n_answers,
+        SpeculationRow.choice == choice)
+    return db.scalars(stmt).first()
+
+
+def add_speculation(db: Session, session_id: str, n_answers: int, choice: str,
+                    **fields: Any) -> SpeculationRow:
+    row = SpeculationRow(session_id=session_id, n_answers=n_answers, choice=choice, **fields)
+    db.add(row)
+    db.flush()
+    return row
+
+
+def delete_speculations(db: Session, session_id: str, up_to: int) -> None:
+    """Delete the session's speculations of posteriors ``n_answers`` <= ``up_to``."""
+    db.execute(delete(SpeculationRow).where(SpeculationRow.session_id == session_id,
+                                            SpeculationRow.n_answers <= up_to))
 
 
 def sweep_runs(db: Session, sweep: str) -> dict[tuple[str, str, int], list[Any]]:

@@ -184,6 +184,27 @@ class SnapshotRow(Base):
     session: Mapped[SessionRow] = relationship(back_populates="snapshots")
 
 
+class SpeculationRow(Base):
+    """Posterior ``n_answers`` and its query as a worker prepared them for the answer ``choice``
+    to query ``n_answers`` − 1 before it was given (``tpq.speculate``): when that answer comes,
+    the step writes these instead of computing them again (the same rows, bit for bit).
+
+    ``posterior`` is ``Posterior.to_dict()``; ``query`` a ``Query.to_dict()``, ``None`` where the
+    posterior ends the session. Rows of steps the session has passed are deleted."""
+
+    __tablename__ = "speculations"
+    __table_args__ = (UniqueConstraint("session_id", "n_answers", "choice"),
+                      CheckConstraint("choice IN ('A', 'B')", name="choice"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    n_answers: Mapped[int] = mapped_column(Integer)
+    choice: Mapped[str] = mapped_column(String(8))
+    posterior: Mapped[dict[str, Any]]
+    query: Mapped[dict[str, Any] | None]
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
 class SweepRunRow(Base):
     """One finished task of an experiment sweep fanned out to workers (``tpq experiment --db``):
     one run of one selector on one domain.

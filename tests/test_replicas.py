@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 from app import jobs
 from db import crud
 from db.engine import make_engine
-from db.models import QueryRow, ResponseRow, SnapshotRow
+from db.models import QueryRow, ResponseRow, SnapshotRow, SpeculationRow
 from tests.server_support import Server, start_worker, stop_processes
 from tests.sessions_support import TINY, client, replay_export
 
@@ -133,7 +133,9 @@ def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres,
     slow = TINY | {"smc": False, "n_chains": 16, "n_warmup": 200, "n_warmup_first": 10,
                    "n_samples": 200, "n_leapfrog": 20, "n_references": 16,
                    "n_rollouts_per_reference": 8}
-    workers = [_worker(url, tmp_path / f"w{i}.log") for i in range(2)]
+    # without speculation: with it, the idle workers would have prepared the answers
+    workers = [start_worker(url, tmp_path / f"w{i}.log", 3.0, "--no-speculation")
+               for i in range(2)]
     replica = None
     try:
         replica = _replica(url, tmp_path, "api")
@@ -163,6 +165,60 @@ def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres,
     posteriors = [p["n_answers"] for p in export["snapshots"]]
     assert len(set(posteriors)) == len(posteriors) and posteriors[-1] == 3
     assert _counts(url, sid) == (3, 3, len(posteriors))
+
+
+def _speculated(url: str, sid: str) -> set[tuple[int, str]]:
+    """The (posterior n, choice) speculations stored for the session."""
+    engine = make_engine(url)
+    try:
+        with Session(engine) as db:
+            return {(r.n_answers, r.choice) for r in db.scalars(
+                select(SpeculationRow).where(SpeculationRow.session_id == sid))}
+    finally:
+        engine.dispose()
+
+
+def test_workers_prepare_both_answers_ahead_and_the_step_writes_the_prepared_one(postgres, tmp_path):
+    """Speculation as jobs: once query n is posed, workers store posterior n+1 and query n+1
+    for "A" and for "B"; the replica serves their branches from the database; the answer's
+    step writes the prepared branch instead of computing it; everything replays bit for bit
+    and the passed speculations are deleted."""
+    url = postgres.new_database()
+    jobs.prepare_database(url)
+    workers = [_worker(url, tmp_path / "w0.log")]
+    replica = None
+    try:
+        replica = _replica(url, tmp_path, "api")
+        with httpx.Client(base_url=replica.url, timeout=30) as c:
+            r = c.post("/api/v1/sessions", json=_body(selector="ebc", max_queries=4))
+            sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+            for n, choice in enumerate("ABBA"):
+                q = _current_query(c, sid, headers)
+                assert q["index"] == n
+                deadline = time.monotonic() + DEADLINE
+                while not {(n + 1, "A"), (n + 1, "B")} <= _speculated(url, sid):
+                    assert time.monotonic() < deadline, "the answers were not prepared"
+                    time.sleep(0.1)
+                branches = c.get(f"/api/v1/sessions/{sid}/queries/{q['id']}/branches",
+                                 headers=headers).json()
+                if n < 3:  # the last answer's branch ends the session: no query to show
+                    assert set(branches) >= {"A", "B"}, branches
+                r = c.post(f"/api/v1/sessions/{sid}/queries/{q['id']}/answer", headers=headers,
+                           json={"choice": choice, "response_ms": 700})
+                assert r.status_code == 200, r.text
+                if n < 3:
+                    assert _current_query(c, sid, headers)["digest"] == branches[choice]["digest"]
+            assert _finished(c, sid, headers)["status"] == "finished"
+            export = c.get(f"/api/v1/sessions/{sid}/export", headers=headers,
+                           params={"posterior": "true"}).json()
+    finally:
+        if replica is not None:
+            replica.stop()
+        _stop(workers)
+    replay_export(export)
+    assert _counts(url, sid) == (4, 4, 5)
+    assert _speculated(url, sid) == set()  # each step deleted the speculations it passed
+    assert (tmp_path / "w0.log").read_text().count("was prepared ahead of its answer") == 4
 
 
 def test_an_automated_session_on_workers_gives_the_embedded_servers_rows(postgres, tmp_path):

@@ -33,6 +33,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stalled-after", type=float, default=STALLED_AFTER_S, metavar="S",
                    help="seconds without a heartbeat after which a worker's job is redone "
                         "(default: %(default)s)")
+    p.add_argument("--no-speculation", action="store_true",
+                   default=os.environ.get("TPQ_NO_SPECULATION") == "1",
+                   help="do not prepare both answers to a person's query ahead of the answer "
+                        "(by default idle workers do; also TPQ_NO_SPECULATION=1)")
     p.add_argument("--log-level", default="info", choices=("error", "warning", "info", "debug"))
     p.set_defaults(func=run)
 
@@ -58,5 +62,5 @@ def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     with database_errors(url):
-        run_worker(url, queues, args.stalled_after)
+        run_worker(url, queues, args.stalled_after, speculate=not args.no_speculation)
     return 0

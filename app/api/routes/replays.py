@@ -101,8 +101,9 @@ def branch_replay_url(session: SessionRow, query_id: int, choice: str) -> str:
     return signing.signed_url(session.token_hash, path)
 
 
-#: how often a wait for the branches looks at the learner's speculations (in memory: no I/O)
-_BRANCH_POLL_S = 0.05
+#: how often a wait for the branches looks at the learner's speculations: in memory, or in
+#: the database where workers prepare them
+_BRANCH_POLL_S, _BRANCH_POLL_DB_S = 0.05, 0.25
 
 
 async def wait_branches(service: Service, session: SessionRow, query_id: int, index: int,
@@ -110,12 +111,16 @@ async def wait_branches(service: Service, session: SessionRow, query_id: int, in
     """The next query prepared for "A" and for "B" to query ``query_id`` (number ``index``),
     waiting up to ``wait`` seconds until both are (or the client goes away)."""
     deadline = time.monotonic() + wait
+
+    def look() -> dict[str, Any]:  # choice -> the prepared core Query, or None
+        return {c: service.branch_query(session.id, index, c) for c in ("A", "B")}
+
     while True:
-        found = {c: service.branch_query(session.id, index, c) for c in ("A", "B")}
+        found = look() if service.learner_here else await run_in_threadpool(look)
         if all(q is not None for q in found.values()) or time.monotonic() >= deadline \
                 or await disconnected():
             break
-        await asyncio.sleep(_BRANCH_POLL_S)
+        await asyncio.sleep(_BRANCH_POLL_S if service.learner_here else _BRANCH_POLL_DB_S)
     return BranchesPublic(**{
         c: BranchPublic(replay_url=branch_replay_url(session, query_id, c),
                         digest=pair_digest(q.states))
