@@ -229,7 +229,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
             prepare_database(db_url)
             learners = [start_worker(db_url, tmp / f"worker{i}.log", args.stalled_after,
-                                     "--log-level", "warning")
+                                     "--log-level", "warning",
+                                     *(["--no-speculation"] if args.no_speculation else []))
                         for i in range(args.learner_workers)]
         for srv in servers:
             srv.start()
@@ -317,6 +318,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "duration_s": round(elapsed, 2),
         "server": ({"command": "tpq serve --no-workers", "replicas": args.replicas,
                     "learner_workers": args.learner_workers, "host": "127.0.0.1",
+                    "speculation": not args.no_speculation,
                     "database": "postgresql (tests/postgres_support.py: unix socket, fsync off)"}
                    if args.postgres else
                    {"command": "tpq serve", "compute_workers": args.workers, "host": "127.0.0.1",
@@ -365,6 +367,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--replicas", type=int, default=2, help="with --postgres (default: %(default)s)")
     p.add_argument("--learner-workers", type=int, default=1,
                    help="tpq worker processes, with --postgres (default: %(default)s)")
+    p.add_argument("--no-speculation", action="store_true",
+                   help="with --postgres: tpq worker --no-speculation (no answers prepared ahead)")
     p.add_argument("--stalled-after", type=float, default=5.0,
                    help="tpq worker --stalled-after, with --postgres (default: %(default)s)")
     p.add_argument("--kill-at", type=float, default=0.0,
