@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from core.domains import get_domain
+from app.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
 from core.protocol import automated_session
 from core.selectors import SELECTOR_NAMES

@@ -36,7 +36,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from core.domains import Domain, get_domain
+from app.domains import get_domain
+from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 

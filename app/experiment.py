@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from app.compute import exit_with_parent
-from core.domains import get_domain
+from app.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from core.domains import get_domain
+from app.domains import get_domain
 from core.learner import LearnerConfig, Posterior, Query
 from db import crud
 from db.models import QueryRow, SessionRow, SnapshotRow

@@ -20,7 +20,7 @@ from urllib.parse import quote, unquote, urlsplit
 import httpx
 import numpy as np
 
-from core.domains import get_domain
+from app.domains import get_domain
 from core.expert import AutomatedExpert
 from core.model import LearnerConfig, Query
 

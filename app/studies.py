@@ -32,6 +32,7 @@ from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
+from app.domains import get_domain
 from app.service import Conflict, NotFound, Service, hash_token, token_matches
 from app.study_schemas import (
     ConditionPublic,
@@ -44,7 +45,6 @@ from app.study_schemas import (
 )
 from app.views import pair_digest
 from core.checks import KnownPair, attention_check, check_kind, practice_pair
-from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
 from db import studies as store

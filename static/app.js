@@ -16,6 +16,27 @@ const api = makeApi(() => state.token);
 function showStart() {
   $("start-view").hidden = false;
   $("query-view").hidden = true;
+  listPluginDomains();
+}
+
+// Domains that installed packages add (GET /api/v1/domains, origin other than "built-in"),
+// offered after the built-in ones.
+async function listPluginDomains() {
+  const box = $("plugin-domains");
+  if (box.dataset.listed) return;
+  box.dataset.listed = "1";
+  let listing;
+  try { listing = (await api("GET", "/domains")).data; } catch (_) { return; }
+  for (const d of listing.domains) {
+    if (d.origin === "built-in") continue;
+    const label = document.createElement("label");
+    const input = Object.assign(document.createElement("input"),
+                                { type: "radio", name: "domain", value: d.name });
+    const title = document.createElement("b");
+    title.textContent = d.name;
+    label.append(input, " ", title, `: ${d.description} (from ${d.origin})`);
+    box.append(label);
+  }
 }
 
 function sessionUrl() {

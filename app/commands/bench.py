@@ -30,7 +30,7 @@ import numpy as np
 
 from app.bench_learner import bench_posterior, bench_select
 from app.commands._args import learner_setting, positive_int
-from core.domains import DOMAIN_NAMES, get_domain
+from app.domains import domain_names, get_domain
 from core.rollout import rollout
 
 __all__ = ["BENCHMARKS", "Benchmark", "register", "bench_rollouts", "batch_layout"]
@@ -144,8 +144,8 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--domains",
         nargs="+",
-        choices=DOMAIN_NAMES,
-        default=list(DOMAIN_NAMES),
+        choices=domain_names(),
+        default=list(domain_names()),
         metavar="NAME",
         help="domains to measure (default: all)",
     )
@@ -189,7 +189,7 @@ def _table_rollouts(result: dict[str, Any]) -> str:
 def _configure_learner(parser: argparse.ArgumentParser) -> None:
     from core.domains import PAPER_DOMAINS
 
-    parser.add_argument("--domains", nargs="+", choices=DOMAIN_NAMES, default=list(PAPER_DOMAINS),
+    parser.add_argument("--domains", nargs="+", choices=domain_names(), default=list(PAPER_DOMAINS),
                         metavar="NAME", help="domains to measure (default: the paper's four)")
     parser.add_argument("--answers", type=positive_int, default=50, metavar="D",
                         help="answers in the session when measured (default 50)")

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from app.commands._args import positive_int
-from core.domains import DOMAIN_NAMES, get_domain
+from app.domains import domain_names, get_domain
 from core.protocol import target_and_uniform_returns
 from core.seeding import session_rng
 
@@ -65,7 +65,7 @@ def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or DOMAIN_NAMES]
+    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or domain_names()]
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
     else:
@@ -82,6 +82,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes", type=positive_int, default=100, metavar="N",
                         help="episodes from P0 per policy and domain (default 100)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
-    parser.add_argument("--domain", action="append", choices=DOMAIN_NAMES, metavar="NAME",
+    parser.add_argument("--domain", action="append", choices=domain_names(), metavar="NAME",
                         help="only this domain (repeatable; default: every domain)")
     parser.set_defaults(func=run)

@@ -26,14 +26,14 @@ STEP_TIMEOUT = 3600.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from core.domains import DOMAIN_NAMES
+    from app.domains import domain_names
     from core.learner import NOISE_PRESETS, SELECTOR_NAMES
 
     p = subparsers.add_parser(
         "run", help="drive one automated-expert session end to end", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--domain", required=True, choices=DOMAIN_NAMES)
+    p.add_argument("--domain", required=True, choices=domain_names())
     p.add_argument("--selector", required=True, choices=SELECTOR_NAMES)
     p.add_argument("--queries", type=int, required=True, help="number of queries to answer")
     p.add_argument("--seed", type=int, required=True, help="seed of every random choice")

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from core.domains import Domain
 from core.domains.acrobot import Acrobot
 from core.domains.bicycle import Bicycle
 from core.domains.cart_pole import CartPole
@@ -26,6 +27,7 @@ __all__ = [
     "Drawing",
     "STATE_DIMS",
     "drawing",
+    "state_plane_drawing",
     "mountain_car_height",
     "cart_pole_drawing",
     "acrobot_drawing",
@@ -273,15 +275,42 @@ _BUILDERS: dict[str, Callable[[np.ndarray, RGB], Drawing]] = {
 }
 
 
+def state_plane_drawing(domain: Domain, states: np.ndarray, color: RGB) -> Drawing:
+    """The drawing of a domain that has none of its own (a plugin's, ``docs/domains.md``): a
+    dot at the first two state variables, each divided by ``domain.state_scale`` (the second
+    is 0 for a one-dimensional state), with its trail and the axes named."""
+    s = _check(states, domain.state_dim, domain.name)
+    scale = np.asarray(domain.state_scale, dtype=np.float64)
+    u = s[:, 0] / scale[0]
+    z = s[:, 1] / scale[1] if domain.state_dim > 1 else np.zeros(len(s))
+    pos = np.stack([u, z], axis=1)
+    lo_u, hi_u = min(-1.0, u.min()) - 0.2, max(1.0, u.max()) + 0.2
+    lo_z, hi_z = min(-1.0, z.min()) - 0.2, max(1.0, z.max()) + 0.2
+    names = domain.state_names
+    lines = [(np.array([[lo_u, 0.0], [hi_u, 0.0]]), _GREY, 1.0),
+             (np.array([[0.0, lo_z], [0.0, hi_z]]), _GREY, 1.0)]
+    labels = [(names[0], (hi_u - 0.3, 0.08))]
+    if domain.state_dim > 1:
+        labels.append((names[1], (0.08, hi_z - 0.1)))
+    dot = Part("state", "sphere", (0.08, 0.08), color, pos, np.zeros(len(s)))
+    return Drawing([dot], lines, labels, trail=pos, extent=(lo_u, hi_u, lo_z, hi_z))
+
+
 def drawing(domain: str, states: np.ndarray, color: RGB = (40, 90, 200)) -> Drawing:
-    """The :class:`Drawing` of ``states (K+1, S)`` in ``domain``; ``ValueError`` if unknown."""
-    try:
-        build = _BUILDERS[domain]
-    except KeyError:
-        raise ValueError(
-            f"no replay drawing for domain {domain!r}; known: {', '.join(_BUILDERS)}"
-        ) from None
-    return build(states, color)
+    """The :class:`Drawing` of ``states (K+1, S)`` in ``domain``: a built-in domain's own, a
+    plugin domain's ``replay_drawing(states, color)`` if it has one, else
+    :func:`state_plane_drawing`; ``ValueError`` for an unknown domain."""
+    build = _BUILDERS.get(domain)
+    if build is not None:
+        return build(states, color)
+    from app.domains import domain_names, get_domain
+
+    if domain not in domain_names():
+        raise ValueError(f"no replay drawing for domain {domain!r}; known: "
+                         f"{', '.join(domain_names())}")
+    d = get_domain(domain)
+    own = getattr(d, "replay_drawing", None)
+    return own(states, color) if own is not None else state_plane_drawing(d, states, color)
 
 
 def shift(d: Drawing, du: float) -> Drawing:

@@ -48,11 +48,11 @@ from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
 from app.api.deps import DbDep, QueryId, ServiceDep, open_session
+from app.domains import get_domain
 from app.replay.record import Replays, policy_episode, record_episode, record_pair
 from app.schemas import BranchesPublic, BranchPublic
 from app.service import NotFound, Service
 from app.views import pair_digest
-from core.domains import get_domain
 from core.seeding import session_rng
 from db import crud
 from db.models import SessionRow

@@ -36,6 +36,7 @@ from app.api.routes.replays import (
     wait_branches,
 )
 from app.api.routes.sessions import MAX_WAIT_S
+from app.domains import get_domain
 from app.replay.record import record_pair
 from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
@@ -52,7 +53,6 @@ from app.study_schemas import (
     StudyResults,
     StudyUpdate,
 )
-from core.domains import get_domain
 from db import studies as store
 from db.models import ParticipantRow, SessionRow
 

@@ -1,0 +1,50 @@
+"""``GET /api/v1/domains``: every domain a session can use, built-in or a plugin's
+(``app.domains``), with what a client needs to offer it: its sizes and names, and where it
+comes from. Plugins that cannot be used are listed apart, with what is wrong with each."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+from pydantic import BaseModel
+
+from app.domains import domain_names, domain_source, get_domain, is_plugin, plugin_errors
+
+router = APIRouter(tags=["domains"])
+
+
+class DomainPublic(BaseModel):
+    name: str
+    #: ``built-in``, or the plugin's distribution and version
+    origin: str
+    #: the plugin's entry point (``module:object``); None for a built-in domain
+    entry_point: str | None
+    state_names: list[str]
+    action_names: list[str]
+    n_features: int
+    #: steps of a query's runs and of an evaluation episode
+    K: int
+    T: int
+    #: the domain class's docstring's first line
+    description: str
+
+
+class DomainsPublic(BaseModel):
+    domains: list[DomainPublic]
+    #: plugin name -> why it cannot be used
+    unusable: dict[str, str]
+
+
+def domain_public(name: str) -> DomainPublic:
+    d, src = get_domain(name), domain_source(name)
+    doc = (type(d).__doc__ or "").strip().splitlines()
+    return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
+                        state_names=list(d.state_names), action_names=list(d.action_names),
+                        n_features=d.n_features, K=d.K, T=d.T,
+                        description=doc[0] if doc else "")
+
+
+@router.get("/domains")
+def list_domains() -> DomainsPublic:
+    errors = plugin_errors()
+    usable = [n for n in domain_names() if not (is_plugin(n) and n in errors)]
+    return DomainsPublic(domains=[domain_public(n) for n in usable], unusable=errors)
