@@ -28,7 +28,7 @@ pytestmark = pytest.mark.browser
 
 from playwright.sync_api import Page, Request  # noqa: E402
 
-from tests.browser_support import ARTIFACTS, wait_drawn  # noqa: E402  (skips this module without chromium)
+from tests.browser_support import ARTIFACTS, drawn, wait_drawn  # noqa: E402  (skips this module without chromium)
 from tests.server_support import Server  # noqa: E402
 
 ADMIN = "browser-test-admin-token-0123456789"
@@ -275,3 +275,23 @@ def test_query_view_screenshot(server: dict, page: Page, domain: str) -> None:
     wait_drawn(page)
     page.wait_for_timeout(600)
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / f"query-{domain}.png"))
+
+
+def test_the_page_offers_a_plugin_domain_and_draws_its_replay(server: dict, page: Page) -> None:
+    """The example plugin (examples/tpq-line-world) is offered after the built-in tasks, with
+    its package named; a session on it starts from the page, and both runs are drawn."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.goto(server["base"] + "/")
+    option = page.wait_for_selector("#plugin-domains input[value=line_world]")
+    assert "tpq-line-world 0.1.0" in page.inner_text("#plugin-domains")
+    option.check()
+    page.check("input[name=selector][value=ebc]")
+    page.fill("input[name=max_queries]", "5")
+    page.click("#start-form button[type=submit]")
+    q1 = _wait_new_query(page, None)
+    _, _, png = wait_drawn(page)
+    assert drawn(png)
+    page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-line_world.png"))
+    page.keyboard.press("ArrowLeft")
+    _wait_new_query(page, q1)
+    assert _stored_choice(server["db_url"], q1) == "A"
