@@ -133,7 +133,7 @@ class _Replicas:
 
 
 def _run_expert(e: Expert, urls: list[str], start: threading.Barrier, stop_at: list[float],
-                max_answers: int, poll_s: float, seed: int) -> None:
+                max_answers: int, poll_s: float, seed: int, think_s: float = 0.0) -> None:
     rng = np.random.default_rng([seed, e.index])
     c = _Replicas(urls)
     try:
@@ -159,6 +159,8 @@ def _run_expert(e: Expert, urls: list[str], start: threading.Barrier, stop_at: l
                     e.ready_s.append(now - answered_at)
                 q = r.json()
                 choice = "A" if rng.random() < 0.5 else "B"
+                if think_s:  # a person looks at the replay before answering
+                    time.sleep(think_s)
                 t0 = time.monotonic()
                 r = c.post(f"{API}/{e.session_id}/queries/{q['id']}/answer", headers=e.headers,
                            json={"choice": choice, "response_ms": 0})
@@ -250,7 +252,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         threads = [threading.Thread(target=_run_expert, daemon=True,
                                     args=(e, [x.url for x in servers], start, stop_at,
                                           min(args.max_answers, max_queries),
-                                          args.poll_ms / 1000.0, args.seed))
+                                          args.poll_ms / 1000.0, args.seed, args.think))
                    for e in experts]
         fresh_s: list[float] = []
         fresh_errors: list[str] = []
@@ -330,6 +332,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "session": {"domain": args.domain, "selector": args.selector, "settings": settings},
         "heavy_sessions": {"n": args.heavy, "settings": heavy} if args.heavy else None,
         "poll_ms": args.poll_ms,
+        "think_s": args.think,
         "answers": answers,
         "answers_per_s": round(answers / elapsed, 2),
         "answers_per_expert": {"min": min(per_expert), "max": max(per_expert)},
@@ -376,6 +379,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-queries", type=int, default=0,
                    help="queries per session (0: one more than --max-answers, never finishing)")
     p.add_argument("--poll-ms", type=float, default=5.0, help="GET /query interval while 202")
+    p.add_argument("--think", type=float, default=0.0, metavar="S",
+                   help="seconds each expert looks at a query before answering (default: 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fresh", type=int, default=0,
                    help="fresh sessions whose first query is timed under the load (default: none)")
