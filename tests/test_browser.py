@@ -147,6 +147,8 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
         # two animation frames of the replay now in front: it has painted its scene
         page.evaluate(_TWO_FRAMES)
         tf = time.monotonic()
+        # when its recording arrived (on a busy machine it may still be on its way)
+        page.wait_for_function(f"() => ({_RECORDING_ARRIVED})() !== null", timeout=30000)
         arrived.append(page.evaluate(_RECORDING_ARRIVED))
         # and the pixels show both runs: drawn between asking for that screenshot and getting it
         t_asked, t1, _ = wait_drawn(page)
