@@ -12,7 +12,7 @@ import pytest
 
 from app.cli import main
 from app.commands.bench import BENCHMARKS, batch_layout
-from core.domains import DOMAIN_NAMES, get_domain
+from app.domains import domain_names, get_domain
 
 
 def test_json_covers_every_domain_and_is_written(
@@ -24,7 +24,7 @@ def test_json_covers_every_domain_and_is_written(
     )
     assert code == 0
     printed = json.loads(capsys.readouterr().out)
-    assert list(printed) == list(DOMAIN_NAMES)
+    assert list(printed) == list(domain_names())  # the plugins' too (examples/tpq-line-world)
     for name, row in printed.items():
         assert set(row) == {"state_steps_per_s", "batch", "K"}
         assert isinstance(row["state_steps_per_s"], float) and row["state_steps_per_s"] > 0

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from app.commands import domains as cmd
-from core.domains import DOMAIN_NAMES, get_domain
+from app.domains import domain_names, get_domain
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
@@ -39,14 +39,14 @@ def rows() -> list[dict]:
 
 
 def test_json_lists_every_domain_with_exactly_the_keys(rows: list[dict]) -> None:
-    assert [r["name"] for r in rows] == list(DOMAIN_NAMES)
+    assert [r["name"] for r in rows] == list(domain_names())  # the plugins' too (examples/tpq-line-world)
     for r in rows:
         assert tuple(r) == cmd.KEYS
         d = get_domain(r["name"])
         assert (r["state_dim"], r["n_actions"], r["n_features"], r["K"], r["T"]) == (
             d.state_dim, d.n_actions, d.n_features, d.K, d.T)
         assert np.isfinite(r["target_return"]) and np.isfinite(r["uniform_return"])
-    bike = rows[DOMAIN_NAMES.index("bicycle")]
+    bike = rows[domain_names().index("bicycle")]
     assert (bike["state_dim"], bike["n_actions"], bike["n_features"], bike["K"], bike["T"]) == (
         5, 5, 20, 300, 30000)
     # the balancing target rides on; uniform random falls (−1000) within a few hundred steps
@@ -58,7 +58,7 @@ def test_returns_are_core_rollouts_episode_returns(rows: list[dict]) -> None:
         d = get_domain(name)
         thetas = np.stack([d.target_theta, np.zeros(d.theta_shape)])
         ref = episode_returns(d, thetas, 2, session_rng(3, 0, "evaluate")).mean(axis=1)
-        row = rows[DOMAIN_NAMES.index(name)]
+        row = rows[domain_names().index(name)]
         assert [row["target_return"], row["uniform_return"]] == ref.tolist()
 
 
