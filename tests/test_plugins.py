@@ -93,7 +93,7 @@ def _fake_plugin(root: Path, dist: str, entry_points: dict[str, str], module: st
 
 
 def test_broken_plugins_are_errors_that_name_them_and_leave_the_others_usable(tmp_path,
-                                                                             monkeypatch):
+                                                                             monkeypatch, capsys):
     _fake_plugin(tmp_path, "tpq_bad", {
         "boom": "tpq_bad:Missing",
         "not_a_domain": "tpq_bad:NotADomain",
@@ -119,6 +119,13 @@ def test_broken_plugins_are_errors_that_name_them_and_leave_the_others_usable(tm
     with pytest.raises(ValueError, match="'boom' .*failed to load"):
         domains.get_domain("boom")
     assert domains.get_domain(EXAMPLE).name == EXAMPLE  # the good plugin still works
+    # tpq domains lists the usable ones and says what is wrong with the others
+    from app.cli import main
+
+    assert main(["domains", "--episodes", "1"]) == 0
+    out, err = capsys.readouterr()
+    assert EXAMPLE in out and "boom" not in out and "failed to load" in err
+    assert "a built-in domain has that name" in err
     with client(tmp_path / "srv") as c:
         listing = c.get("/api/v1/domains").json()
         names = {d["name"] for d in listing["domains"]}

@@ -13,12 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 from typing import Any
 
 import numpy as np
 
 from app.commands._args import positive_int
-from app.domains import domain_names, get_domain
+from app.domains import domain_names, get_domain, is_plugin, plugin_errors
 from core.protocol import target_and_uniform_returns
 from core.seeding import session_rng
 
@@ -65,11 +66,15 @@ def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int,
 
 
 def run(args: argparse.Namespace) -> int:
-    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or domain_names()]
+    errors = plugin_errors()
+    usable = [n for n in domain_names() if not (is_plugin(n) and n in errors)]
+    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or usable]
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
     else:
         print(_table(rows, args.episodes, args.seed))
+    for why in errors.values():  # installed plugins that cannot be used, and why
+        print(f"tpq domains: {why}", file=sys.stderr)
     return 0
 
 
