@@ -61,11 +61,10 @@ __all__ = [
     "redo_stalled_jobs",
 ]
 
+from app.queues import EXPERIMENTS_QUEUE, STALLED_AFTER_S  # noqa: E402  (re-exported)
+
 log = logging.getLogger("tpq.jobs")
 
-EXPERIMENTS_QUEUE = "experiments"
-#: a worker silent for this long is taken for dead and its jobs are redone elsewhere
-STALLED_AFTER_S = 30.0
 #: seconds between a worker's looks for jobs besides the wake-up on each defer (NOTIFY): how late
 #: a job deferred to run later (a provisional query) may start
 FETCH_POLL_S = 0.25

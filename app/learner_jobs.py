@@ -89,9 +89,10 @@ from db import crud
 __all__ = ["LEARNER_QUEUE", "PRIORITIES", "PROVISIONAL_AFTER_S", "REDERIVE_EVERY_S",
            "NOTIFY_CHANNEL", "register_tasks", "JobScheduler", "ChangeListener", "session_lock"]
 
+from app.queues import LEARNER_QUEUE  # noqa: E402  (re-exported)
+
 log = logging.getLogger("tpq.learner_jobs")
 
-LEARNER_QUEUE = "learner"
 ADVANCE_TASK, PROVISIONAL_TASK, SPECULATE_TASK, EVALUATE_TASK, REDERIVE_TASK = (
     "tpq.advance", "tpq.provisional", "tpq.speculate", "tpq.evaluate", "tpq.rederive")
 #: procrastinate priorities of the learner's jobs (higher runs first; equal ones in the order

@@ -44,7 +44,7 @@ import time
 import uuid
 from collections.abc import Callable
 from concurrent.futures import CancelledError, Future
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from sqlalchemy import Engine
@@ -67,7 +67,6 @@ from app.decide import (
     WriteStep,
     next_actions,
 )
-from app.learner_jobs import ChangeListener, JobScheduler
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -97,6 +96,9 @@ from core.learner import Posterior, Query
 from db import crud
 from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow
+
+if TYPE_CHECKING:  # without the [postgres] extra the job engine is not installed
+    from app.learner_jobs import JobScheduler
 
 __all__ = [
     "Service",
@@ -221,7 +223,11 @@ class Service:
         self._references_filling: set[str] = set()
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
         self.changes = SessionChanges()
-        self._listener = ChangeListener(listen, self.changes) if listen else None
+        self._listener = None
+        if listen:  # PostgreSQL only: the job engine's modules are imported only here
+            from app.learner_jobs import ChangeListener
+
+            self._listener = ChangeListener(listen, self.changes)
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False

@@ -21,8 +21,7 @@ __all__ = ["register", "run"]
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from app.jobs import EXPERIMENTS_QUEUE, STALLED_AFTER_S
-    from app.learner_jobs import LEARNER_QUEUE
+    from app.queues import EXPERIMENTS_QUEUE, LEARNER_QUEUE, STALLED_AFTER_S
 
     p = subparsers.add_parser("worker", help="run jobs from a PostgreSQL database",
                               description=__doc__.splitlines()[0])
@@ -43,8 +42,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands._args import database_errors
-    from app.jobs import EXPERIMENTS_QUEUE, conninfo, run_worker
-    from app.learner_jobs import LEARNER_QUEUE
+    from app.jobs import conninfo, run_worker
+    from app.queues import EXPERIMENTS_QUEUE, LEARNER_QUEUE
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
     if not url:

@@ -37,6 +37,8 @@ class DomainsPublic(BaseModel):
 def domain_public(name: str) -> DomainPublic:
     d, src = get_domain(name), domain_source(name)
     doc = (type(d).__doc__ or "").strip().splitlines()
+    if doc and doc[0].startswith(type(d).__name__ + "("):  # a dataclass's generated signature
+        doc = []
     return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
                         state_names=list(d.state_names), action_names=list(d.action_names),
                         n_features=d.n_features, K=d.K, T=d.T,
