@@ -40,6 +40,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.queues import EXPERIMENTS_QUEUE, STALLED_AFTER_S
 from db import crud
 from db.engine import make_engine
 from db.migrate import advisory_lock, upgrade
@@ -60,8 +61,6 @@ __all__ = [
     "job_heartbeat",
     "redo_stalled_jobs",
 ]
-
-from app.queues import EXPERIMENTS_QUEUE, STALLED_AFTER_S  # noqa: E402  (re-exported)
 
 log = logging.getLogger("tpq.jobs")
 

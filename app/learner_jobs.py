@@ -69,6 +69,7 @@ from app import compute
 from app.changes import SessionChanges
 from app.decide import ExpertAnswers, Speculate, Standing, StartStep, next_actions
 from app.jobs import job_heartbeat
+from app.queues import LEARNER_QUEUE
 from app.session_store import (
     SessionSpec,
     SessionState,
@@ -88,8 +89,6 @@ from db import crud
 
 __all__ = ["LEARNER_QUEUE", "PRIORITIES", "PROVISIONAL_AFTER_S", "REDERIVE_EVERY_S",
            "NOTIFY_CHANNEL", "register_tasks", "JobScheduler", "ChangeListener", "session_lock"]
-
-from app.queues import LEARNER_QUEUE  # noqa: E402  (re-exported)
 
 log = logging.getLogger("tpq.learner_jobs")
 
