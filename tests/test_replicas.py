@@ -69,6 +69,12 @@ def _finished(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, A
     return s
 
 
+def _export(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
+    """The session's export with every posterior (what ``replay_export`` checks)."""
+    return c.get(f"/api/v1/sessions/{sid}/export", headers=headers,
+                 params={"posterior": "true"}).json()
+
+
 def _counts(url: str, sid: str) -> tuple[int, int, int]:
     """(queries, answers, posteriors) stored for the session, duplicates included."""
     engine = make_engine(url)
@@ -111,8 +117,7 @@ def test_a_person_alternating_between_two_replicas_sees_one_session(postgres, tm
                )["n_answers"] != 5:
             assert time.monotonic() < deadline
             time.sleep(0.1)
-        export = cs[1].get(f"/api/v1/sessions/{sid}/export", headers=headers,
-                           params={"posterior": "true"}).json()
+        export = _export(cs[1], sid, headers)
     finally:
         for server in replicas:
             server.stop()
@@ -150,8 +155,7 @@ def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres,
                            json={"choice": "AB"[n % 2], "response_ms": 500})
                 assert r.status_code == 200, r.text
             assert _finished(c, sid, headers)["status"] == "finished"
-            export = c.get(f"/api/v1/sessions/{sid}/export", headers=headers,
-                           params={"posterior": "true"}).json()
+            export = _export(c, sid, headers)
     finally:
         if replica is not None:
             replica.stop()
@@ -209,8 +213,7 @@ def test_workers_prepare_both_answers_ahead_and_the_step_writes_the_prepared_one
                 if n < 3:
                     assert _current_query(c, sid, headers)["digest"] == branches[choice]["digest"]
             assert _finished(c, sid, headers)["status"] == "finished"
-            export = c.get(f"/api/v1/sessions/{sid}/export", headers=headers,
-                           params={"posterior": "true"}).json()
+            export = _export(c, sid, headers)
     finally:
         if replica is not None:
             replica.stop()
@@ -386,9 +389,7 @@ def test_a_study_runs_through_replicas_and_a_worker(postgres, tmp_path):
             assert (p["stage"], p["answers"], p["checks_answered"]) == ("complete", 3, 1)
             sid = p["session_id"]
             deadline = time.monotonic() + DEADLINE
-            while (export := c0.get(f"/api/v1/sessions/{sid}/export", headers=h,
-                                    params={"posterior": "true"}).json()
-                   )["session"]["status"] == "active" or len(export["snapshots"]) < 4:
+            while (export := _export(c0, sid, h))["session"]["status"] == "active" or len(export["snapshots"]) < 4:
                 assert time.monotonic() < deadline, export["session"]
                 time.sleep(0.2)
     finally:
