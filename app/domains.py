@@ -1,6 +1,12 @@
 """Every domain tpq offers: the built-in ones (:mod:`core.domains`) and those that installed
 packages register under the entry-point group :data:`ENTRY_POINT_GROUP`.
 
+Any Gymnasium environment with a discrete action space and a vector observation is the domain
+``gymnasium:<env id>`` (:mod:`core.domains.gym_adapter`, the extra ``tpq[gymnasium]``); those
+with a target policy (bundled in ``app/gymnasium_targets/`` or in the folder that
+``TPQ_GYMNASIUM_TARGETS`` names, one ``<env id>.json`` each) are listed and offered, and
+``TPQ_GYMNASIUM_ENVS`` (comma-separated ids) offers more.
+
 A package adds a domain with, in its ``pyproject.toml``::
 
     [project.entry-points."tpq.domains"]
@@ -18,16 +24,77 @@ listed by :func:`plugin_errors` (``tpq domains`` prints them) without breaking t
 from __future__ import annotations
 
 import functools
+import json
+import os
 from dataclasses import dataclass
-from importlib.metadata import EntryPoint, entry_points
+from importlib.metadata import EntryPoint, entry_points, version
+from pathlib import Path
+
+import numpy as np
 
 from core import domains as builtin
 from core.domains import Domain
+from core.domains.gym_adapter import GYMNASIUM_PREFIX, GymnasiumDomain
 
 __all__ = ["ENTRY_POINT_GROUP", "DomainSource", "domain_names", "get_domain", "domain_source",
-           "plugin_errors", "is_plugin"]
+           "plugin_errors", "is_plugin", "is_domain", "check_domain", "gymnasium_target",
+           "GYMNASIUM_TARGETS"]
 
 ENTRY_POINT_GROUP = "tpq.domains"
+#: the targets tpq ships for Gymnasium environments, ``<env id>.json``
+GYMNASIUM_TARGETS = Path(__file__).with_name("gymnasium_targets")
+
+
+def gymnasium_target(env_id: str) -> tuple[np.ndarray, Path] | None:
+    """The target weights ``(A, 1 + O)`` on ``[1, obs]`` for ``env_id`` and the file they came
+    from: ``$TPQ_GYMNASIUM_TARGETS/<env id>.json`` first, then tpq's own; ``None`` if neither
+    has one. A file is ``{"weights": [[...], ...]}`` (other keys are notes)."""
+    folders = [Path(p) for p in os.environ.get("TPQ_GYMNASIUM_TARGETS", "").split(os.pathsep) if p]
+    for folder in [*folders, GYMNASIUM_TARGETS]:
+        path = folder / f"{env_id}.json"
+        if path.is_file():
+            try:
+                weights = np.asarray(json.loads(path.read_text())["weights"], dtype=np.float64)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"target file {path} is not {{\"weights\": [[...], ...]}}: "
+                                 f"{exc}") from exc
+            return weights, path
+    return None
+
+
+@functools.cache
+def _gymnasium(name: str) -> GymnasiumDomain:
+    """The domain ``gymnasium:<env id>``, built once per process (it keeps a pool of
+    environments per thread, which a start resets completely)."""
+    env_id = name[len(GYMNASIUM_PREFIX):]
+    # pictures are drawn off-screen: no display, and SDL would complain of a missing one
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    target = gymnasium_target(env_id)
+    try:
+        return GymnasiumDomain(env_id, target_weights=None if target is None else target[0])
+    except ValueError:  # no such environment, or not one tpq can teach: says so itself
+        raise
+    except Exception as exc:  # a missing Box2D, a broken environment
+        raise ValueError(f"domain {name!r} could not be created: {type(exc).__name__}: {exc}"
+                         ) from exc
+
+
+def _offered_gymnasium() -> tuple[str, ...]:
+    """The Gymnasium domains listed: those with a target, and ``TPQ_GYMNASIUM_ENVS``'s, that
+    can be built here (none without the gymnasium package)."""
+    ids = {p.stem for p in GYMNASIUM_TARGETS.glob("*.json")}
+    for folder in os.environ.get("TPQ_GYMNASIUM_TARGETS", "").split(os.pathsep):
+        if folder and Path(folder).is_dir():
+            ids |= {p.stem for p in Path(folder).glob("*.json")}
+    ids |= {i.strip() for i in os.environ.get("TPQ_GYMNASIUM_ENVS", "").split(",") if i.strip()}
+    names = []
+    for env_id in sorted(ids):
+        try:
+            _gymnasium(GYMNASIUM_PREFIX + env_id)
+        except ValueError:
+            continue
+        names.append(GYMNASIUM_PREFIX + env_id)
+    return tuple(names)
 
 
 @dataclass(frozen=True)
@@ -55,8 +122,29 @@ def _package(ep: EntryPoint) -> str:
 
 
 def domain_names() -> tuple[str, ...]:
-    """The built-in domains' names, then the plugins' in name order."""
-    return builtin.DOMAIN_NAMES + tuple(sorted(_plugins()))
+    """The built-in domains' names, the plugins' in name order, then the Gymnasium domains
+    offered (any other ``gymnasium:<env id>`` is usable too: :func:`is_domain`)."""
+    return builtin.DOMAIN_NAMES + tuple(sorted(_plugins())) + _offered_gymnasium()
+
+
+def check_domain(name: str) -> str:
+    """``name`` if it names a usable domain, else ``ValueError`` saying why (the known names,
+    a plugin's defect, or what a Gymnasium id lacks)."""
+    if name.startswith(GYMNASIUM_PREFIX):
+        _gymnasium(name)
+        return name
+    if name not in builtin.DOMAIN_NAMES and name not in _plugins():
+        raise ValueError(f"unknown domain {name!r}; known domains: {', '.join(domain_names())}"
+                         f", or {GYMNASIUM_PREFIX}<env id> for a Gymnasium environment")
+    return name
+
+
+def is_domain(name: str) -> bool:
+    try:
+        check_domain(name)
+    except ValueError:
+        return False
+    return True
 
 
 def is_plugin(name: str) -> bool:
@@ -66,6 +154,9 @@ def is_plugin(name: str) -> bool:
 def domain_source(name: str) -> DomainSource:
     if name in builtin.DOMAIN_NAMES:
         return DomainSource(name, "built-in")
+    if name.startswith(GYMNASIUM_PREFIX):
+        d = _gymnasium(name)
+        return DomainSource(name, f"gymnasium {version('gymnasium')}", str(d.spec.entry_point))
     ep = _plugins().get(name)
     if ep is None:
         raise ValueError(f"unknown domain {name!r}; known domains: {', '.join(domain_names())}")
@@ -84,7 +175,10 @@ def _load(name: str) -> type[Domain] | object:
 
 def get_domain(name: str) -> Domain:
     """A fresh instance of the domain called ``name``, built-in or plugin; ``ValueError``
-    naming the known ones, or the plugin and what is wrong with it."""
+    naming the known ones, or the plugin and what is wrong with it. A Gymnasium domain is the
+    process's one instance."""
+    if name.startswith(GYMNASIUM_PREFIX):
+        return _gymnasium(name)
     if name in builtin.DOMAIN_NAMES or name not in _plugins():
         return builtin.get_domain(name)
     factory = _load(name)

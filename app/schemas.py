@@ -8,7 +8,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from app.domains import domain_names, get_domain
+from app.domains import check_domain, get_domain
 from core.learner import SELECTOR_NAMES, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
 from core.vocabulary import Choice, ExpertKind, SessionStatus
@@ -39,14 +39,12 @@ def _as_utc(value: datetime) -> datetime:
 
 
 def _known_domain(v: str) -> str:
-    if v not in domain_names():
-        raise ValueError(f"unknown domain {v!r}; known domains: {', '.join(domain_names())}")
-    return v
+    return check_domain(v)
 
 
 UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
 FiniteNumber = Annotated[float, Field(allow_inf_nan=False)]
-#: the name of one of ``app.domains.domain_names()`` (built-in or plugin) (a session's, a study's)
+#: a domain's name (built-in, plugin or ``gymnasium:<env id>``: :func:`app.domains.check_domain`) (a session's, a study's)
 DomainName = Annotated[str, AfterValidator(_known_domain)]
 #: the seed of every random choice (a session's, a study's)
 Seed = Annotated[int, Field(ge=0, le=2**63 - 1)]

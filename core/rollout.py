@@ -76,8 +76,10 @@ class _Stepper:
     :mod:`core.policy` on short axes). Buffers are reused from step to step.
     """
 
-    def __init__(self, domain: Domain, thetas: np.ndarray, R: int) -> None:
+    def __init__(self, domain: Domain, thetas: np.ndarray, R: int, starts: np.ndarray) -> None:
         self.domain, self.thetas, self.R = domain, thetas, R
+        #: steps this batch (``domain`` itself unless it keeps its systems in objects)
+        self.sim = domain.simulator(starts)
         self.P = len(thetas)
         self.A, self.F = domain.theta_shape
         self.z = np.empty((self.P, self.A, R))
@@ -117,7 +119,7 @@ class _Stepper:
         return s_next
 
     def step(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        s_next = self.domain.step(s, a, rng)
+        s_next = self.sim.step(s, a, rng)
         return np.ascontiguousarray(s_next, dtype=np.float64)
 
 
@@ -153,8 +155,10 @@ def rollout(
     R = Q * N  # systems per policy
     n = P * R
     A, F = domain.theta_shape
-    run = _Stepper(domain, thetas, R)
     s = np.repeat(starts, N, axis=1).reshape(n, S)
+    run = _Stepper(domain, thetas, R, s)
+    # a batch held in objects steps all its rows together
+    live_only = live_only and run.sim is domain
     states = np.empty((n, K + 1, S))
     actions = np.empty((n, K), dtype=np.int64)
     states_rows = states.view(run.row)[..., 0]  # (n, K+1)
@@ -254,8 +258,8 @@ def episode_returns(
     if thetas.ndim != 3:
         raise ValueError(f"thetas must be (P, A, F) or (A, F), got {thetas.shape}")
     P = len(thetas)
-    run = _Stepper(domain, thetas, n_episodes)
     s = np.ascontiguousarray(domain.sample_start(P * n_episodes, rng), dtype=np.float64)
+    run = _Stepper(domain, thetas, n_episodes, s)
     live = ~domain.terminal(s)
     total = np.zeros(P * n_episodes)
     for _ in range(T):

@@ -31,11 +31,16 @@ LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking
 VIEWPORT = {"width": 1200, "height": 1000}
 
 
+def replay_pixels(png: bytes) -> np.ndarray:
+    """A replay's screenshot as ``(H, W, 3)`` int, above the player's bar."""
+    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+    return img[: int(img.shape[0] * 0.9)]
+
+
 def drawn(png: bytes) -> bool:
     """Run A's blue parts on the left half and run B's orange parts on the right half."""
-    img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
-    h, w, _ = img.shape
-    img = img[: int(h * 0.9)]  # above the player's bar
+    img = replay_pixels(png)
+    w = img.shape[1]
     r, g, b = img[..., 0], img[..., 1], img[..., 2]
     blue = (b > 110) & (b > r + 50) & (b > g + 20)
     orange = (r > 130) & (r > g + 40) & (g > b + 10)

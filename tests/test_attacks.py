@@ -274,6 +274,8 @@ def test_only_the_viser_client_has_its_extra_sources(c):
     viser = _csp(c.get("/viser-client/").headers["content-security-policy"])
     assert "'wasm-unsafe-eval'" in viser["script-src"]
     assert viser["connect-src"] == ["'self'", "data:"]
+    assert viser["img-src"] == ["'self'", "data:", "blob:"]  # an image node's frames
+    assert "blob:" not in page.get("img-src", [])
 
 
 def test_inline_scripts_are_allowed_by_their_hashes(c):

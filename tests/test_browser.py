@@ -28,7 +28,7 @@ pytestmark = pytest.mark.browser
 
 from playwright.sync_api import Page, Request  # noqa: E402
 
-from tests.browser_support import ARTIFACTS, drawn, wait_drawn  # noqa: E402  (skips this module without chromium)
+from tests.browser_support import ARTIFACTS, drawn, replay_pixels, wait_drawn  # noqa: E402  (skips this module without chromium)
 from tests.server_support import Server  # noqa: E402
 
 ADMIN = "browser-test-admin-token-0123456789"
@@ -297,3 +297,41 @@ def test_the_page_offers_a_plugin_domain_and_draws_its_replay(server: dict, page
     page.keyboard.press("ArrowLeft")
     _wait_new_query(page, q1)
     assert _stored_choice(server["db_url"], q1) == "A"
+
+
+def _pole_pixels(png: bytes) -> tuple[int, int]:
+    """Pixels of Gymnasium's CartPole pole colour (202, 152, 101) in the left and right half."""
+    img = replay_pixels(png)
+    tan = (np.abs(img - np.array([202, 152, 101])).max(axis=-1) < 30)
+    w = img.shape[1]
+    return int(tan[:, : w // 2].sum()), int(tan[:, w // 2:].sum())
+
+
+def test_a_gymnasium_session_shows_both_runs_frames_side_by_side(server: dict, page: Page) -> None:
+    """gymnasium:CartPole-v1 is offered with its origin; a session on it shows the
+    environment's own rgb_array pictures of both runs, A framed in blue on the left and B in
+    orange on the right, and they move (the pictures change as the replay plays)."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.goto(server["base"] + "/")
+    option = page.wait_for_selector('#plugin-domains input[value="gymnasium:CartPole-v1"]')
+    assert "from gymnasium" in page.inner_text("#plugin-domains")
+    option.check()
+    page.check("input[name=selector][value=random]")
+    page.fill("input[name=max_queries]", "3")
+    page.click("#start-form button[type=submit]")
+    q1 = _wait_new_query(page, None)
+    _, _, png = wait_drawn(page)
+    deadline = time.monotonic() + 30
+    while min(_pole_pixels(png)) < 200 and time.monotonic() < deadline:
+        page.wait_for_timeout(100)
+        png = page.locator("#replay").screenshot()
+    left, right = _pole_pixels(png)
+    (ARTIFACTS / "replay-gymnasium-cartpole.png").write_bytes(png)
+    assert left >= 200 and right >= 200, (left, right)
+    page.wait_for_timeout(400)
+    later = page.locator("#replay").screenshot()
+    assert later != png  # the pictures play
+    page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-gymnasium-cartpole.png"))
+    page.keyboard.press("ArrowRight")
+    _wait_new_query(page, q1)
+    assert _stored_choice(server["db_url"], q1) == "B"

@@ -119,4 +119,7 @@ def viser_client_sources(index_html: Path) -> dict[str, tuple[str, ...]]:
         "style-src": ("'self'", "'unsafe-inline'"),
         # the environment map (a JPEG) and the sorter's wasm are fetched from data: URLs
         "connect-src": ("'self'", "data:"),
+        # an image node's pictures (a Gymnasium environment's frames) are loaded from blob:
+        # URLs of the recording's own bytes
+        "img-src": ("'self'", "data:", "blob:"),
     }

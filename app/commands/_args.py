@@ -11,8 +11,18 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from app.schemas import SessionCreate
 
-__all__ = ["positive_int", "non_negative_int", "learner_setting", "session_body", "CommandFailed",
+__all__ = ["domain_name", "positive_int", "non_negative_int", "learner_setting", "session_body", "CommandFailed",
            "database_errors"]
+
+
+def domain_name(text: str) -> str:
+    """A domain's name: built-in, plugin or ``gymnasium:<env id>``."""
+    from app.domains import check_domain
+
+    try:
+        return check_domain(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 class CommandFailed(RuntimeError):

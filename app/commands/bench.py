@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from app.bench_learner import bench_posterior, bench_select
-from app.commands._args import learner_setting, positive_int
+from app.commands._args import domain_name, learner_setting, positive_int
 from app.domains import domain_names, get_domain
 from core.rollout import rollout
 
@@ -144,7 +144,7 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--domains",
         nargs="+",
-        choices=domain_names(),
+        type=domain_name,
         default=list(domain_names()),
         metavar="NAME",
         help="domains to measure (default: all)",
@@ -189,7 +189,7 @@ def _table_rollouts(result: dict[str, Any]) -> str:
 def _configure_learner(parser: argparse.ArgumentParser) -> None:
     from core.domains import PAPER_DOMAINS
 
-    parser.add_argument("--domains", nargs="+", choices=domain_names(), default=list(PAPER_DOMAINS),
+    parser.add_argument("--domains", nargs="+", type=domain_name, default=list(PAPER_DOMAINS),
                         metavar="NAME", help="domains to measure (default: the paper's four)")
     parser.add_argument("--answers", type=positive_int, default=50, metavar="D",
                         help="answers in the session when measured (default 50)")

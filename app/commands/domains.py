@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.commands._args import positive_int
+from app.commands._args import domain_name, positive_int
 from app.domains import domain_names, get_domain, is_plugin, plugin_errors
 from core.protocol import target_and_uniform_returns
 from core.seeding import session_rng
@@ -87,6 +87,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--episodes", type=positive_int, default=100, metavar="N",
                         help="episodes from P0 per policy and domain (default 100)")
     parser.add_argument("--seed", type=int, default=0, metavar="S", help="seed (default 0)")
-    parser.add_argument("--domain", action="append", choices=domain_names(), metavar="NAME",
+    parser.add_argument("--domain", action="append", type=domain_name, metavar="NAME",
                         help="only this domain (repeatable; default: every domain)")
     parser.set_defaults(func=run)

@@ -30,7 +30,7 @@ from app.commands._args import (
     positive_int,
     session_body,
 )
-from app.domains import domain_names
+from app.domains import check_domain
 from app.experiment import ExperimentSpec, SweepFailed, run_experiment, run_noise_sweep
 from core.domains import PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
@@ -39,10 +39,11 @@ from core.selectors import SELECTOR_NAMES
 
 def parse_domains(text: str) -> tuple[str, ...]:
     names = PAPER_DOMAINS if text == "all" else tuple(t.strip() for t in text.split(","))
-    bad = [n for n in names if n not in domain_names()]
-    if bad:
-        raise argparse.ArgumentTypeError(
-            f"unknown domain {bad[0]!r}; known: all, {', '.join(domain_names())}")
+    for name in names:
+        try:
+            check_domain(name)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"{exc} (or all)") from None
     return names
 
 

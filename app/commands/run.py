@@ -17,7 +17,7 @@ import json
 import time
 from typing import Any
 
-from app.commands._args import expert_noise, learner_setting, session_body
+from app.commands._args import domain_name, expert_noise, learner_setting, session_body
 
 __all__ = ["register", "run"]
 
@@ -26,14 +26,14 @@ STEP_TIMEOUT = 3600.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from app.domains import domain_names
     from core.learner import NOISE_PRESETS, SELECTOR_NAMES
 
     p = subparsers.add_parser(
         "run", help="drive one automated-expert session end to end", description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--domain", required=True, choices=domain_names())
+    p.add_argument("--domain", required=True, type=domain_name, metavar="NAME",
+                   help="a domain of tpq domains, or gymnasium:<env id>")
     p.add_argument("--selector", required=True, choices=SELECTOR_NAMES)
     p.add_argument("--queries", type=int, required=True, help="number of queries to answer")
     p.add_argument("--seed", type=int, required=True, help="seed of every random choice")

@@ -28,6 +28,8 @@ __all__ = [
     "STATE_DIMS",
     "drawing",
     "state_plane_drawing",
+    "frames_drawing",
+    "FRAME_HEIGHT",
     "mountain_car_height",
     "cart_pole_drawing",
     "acrobot_drawing",
@@ -64,6 +66,8 @@ class Drawing:
     - ``labels``: static texts at a point of the plane
     - ``trail``: ``(K+1, 2)`` path of the part that tells the story (drawn faintly), or ``None``
     - ``extent``: ``(u_min, u_max, z_min, z_max)`` the camera must show
+    - ``images``: ``(K+1, H, W, 3)`` uint8 pictures shown one per frame over the whole extent
+      (an environment's own ``rgb_array`` frames), or ``None``
     """
 
     parts: list[Part]
@@ -71,10 +75,11 @@ class Drawing:
     labels: list[tuple[str, tuple[float, float]]] = field(default_factory=list)
     trail: np.ndarray | None = None
     extent: tuple[float, float, float, float] = (-1.0, 1.0, -1.0, 1.0)
+    images: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:
-        return len(self.parts[0].position)
+        return len(self.images) if self.images is not None else len(self.parts[0].position)
 
 
 #: state width of each drawable domain
@@ -296,21 +301,41 @@ def state_plane_drawing(domain: Domain, states: np.ndarray, color: RGB) -> Drawi
     return Drawing([dot], lines, labels, trail=pos, extent=(lo_u, hi_u, lo_z, hi_z))
 
 
+#: height of a picture in the drawing plane (its width follows its aspect)
+FRAME_HEIGHT = 2.0
+
+
+def frames_drawing(images: np.ndarray, color: RGB) -> Drawing:
+    """A run shown as pictures ``images (K+1, H, W, 3)`` uint8, framed in the run's colour."""
+    images = np.asarray(images)
+    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
+        raise ValueError(f"frames must be (K+1, H, W, 3) uint8, got {images.shape} {images.dtype}")
+    h = FRAME_HEIGHT
+    w = h * images.shape[2] / images.shape[1]
+    m = 0.03 * h
+    border = np.array([[-m, -m], [w + m, -m], [w + m, h + m], [-m, h + m], [-m, -m]])
+    return Drawing([], [(border, color, 4.0)], extent=(-m, w + m, -m, h + m), images=images)
+
+
 def drawing(domain: str, states: np.ndarray, color: RGB = (40, 90, 200)) -> Drawing:
     """The :class:`Drawing` of ``states (K+1, S)`` in ``domain``: a built-in domain's own, a
-    plugin domain's ``replay_drawing(states, color)`` if it has one, else
+    plugin domain's ``replay_drawing(states, color)`` if it has one, the environment's own
+    pictures for a domain with ``render_frames(states)`` (Gymnasium's), else
     :func:`state_plane_drawing`; ``ValueError`` for an unknown domain."""
     build = _BUILDERS.get(domain)
     if build is not None:
         return build(states, color)
-    from app.domains import domain_names, get_domain
+    from app.domains import check_domain, get_domain
 
-    if domain not in domain_names():
-        raise ValueError(f"no replay drawing for domain {domain!r}; known: "
-                         f"{', '.join(domain_names())}")
+    check_domain(domain)
     d = get_domain(domain)
     own = getattr(d, "replay_drawing", None)
-    return own(states, color) if own is not None else state_plane_drawing(d, states, color)
+    if own is not None:
+        return own(states, color)
+    frames = getattr(d, "render_frames", None)
+    if frames is not None:
+        return frames_drawing(frames(_check(states, d.state_dim, d.name)), color)
+    return state_plane_drawing(d, states, color)
 
 
 def shift(d: Drawing, du: float) -> Drawing:
@@ -322,4 +347,5 @@ def shift(d: Drawing, du: float) -> Drawing:
         labels=[(t, (u + du, z)) for t, (u, z) in d.labels],
         trail=None if d.trail is None else d.trail + off,
         extent=(d.extent[0] + du, d.extent[1] + du, d.extent[2], d.extent[3]),
+        images=d.images,
     )

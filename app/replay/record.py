@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from app.replay.poses import RGB, Drawing, drawing, shift
+from app.replay.poses import FRAME_HEIGHT, RGB, Drawing, drawing, shift
 from core.domains import Domain
 from core.rollout import rollout
 
@@ -49,6 +49,9 @@ VIEW_ASPECT = 2.0
 _FOV = np.deg2rad(12.0)  # narrow field of view from far away: looks nearly orthographic
 #: a directional light shines along its local −z: turned to shine along +y, from the camera
 _LIGHT_WXYZ = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])
+#: an image node follows the camera convention (+x right, +y down, seen along +z): a quarter
+#: turn the other way about +x stands it in the u-z plane, upright, seen from the camera at −y
+_IMAGE_WXYZ = np.array([np.cos(np.pi / 4), -np.sin(np.pi / 4), 0.0, 0.0])
 _PANEL_GAP = 0.25  # fraction of a panel's width left between A and B
 
 
@@ -127,10 +130,12 @@ class Recorder:
             n_frames = placed[0][1].n_frames
             for k in range(n_frames):
                 with server.atomic():
-                    for (_, d), hs in zip(placed, handles, strict=True):
+                    for (_, d), (hs, image) in zip(placed, handles, strict=True):
                         for part, h in zip(d.parts, hs, strict=True):
                             h.position = tuple(_xyz(part.position[k]))
                             h.wxyz = tuple(_wxyz(part.angle[k]))
+                        if image is not None and k:
+                            image.image = d.images[k]
                 ser.insert_sleep(dt)
             ser.insert_sleep(hold)
             data = ser.serialize()
@@ -172,8 +177,9 @@ def _set_camera(server: viser.ViserServer, extent: tuple[float, float, float, fl
 
 
 def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],
-                 caption: str) -> list[list]:
-    """Draw the fixed parts and create the moving ones; returns the moving handles per panel."""
+                 caption: str) -> list[tuple[list, viser.ImageHandle | None]]:
+    """Draw the fixed parts and create the moving ones; returns per panel the moving parts'
+    handles and its picture's (``None`` without pictures)."""
     scene = server.scene
     all_handles = []
     for i, (label, d) in enumerate(placed):
@@ -206,7 +212,15 @@ def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],
                                               cast_shadow=False, receive_shadow=False))
             else:
                 raise ValueError(f"unknown part shape {part.shape!r} of {part.name!r}")
-        all_handles.append(hs)
+        image = None
+        if d.images is not None:  # the picture faces the camera
+            (u0, u1, z0, z1), m = d.extent, 0.03 * FRAME_HEIGHT
+            image = scene.add_image(f"{root}/frame", d.images[0], u1 - u0 - 2 * m,
+                                      z1 - z0 - 2 * m, format="jpeg", jpeg_quality=80,
+                                      position=((u0 + u1) / 2, 0.0, (z0 + z1) / 2),
+                                      wxyz=tuple(_IMAGE_WXYZ), cast_shadow=False,
+                                      receive_shadow=False)
+        all_handles.append((hs, image))
     if caption:
         ext = _union_extent([d for _, d in placed])
         scene.add_label("/caption", caption, position=(ext[0], 0.0, ext[3] + 0.15 * (ext[3] - ext[2])),
@@ -261,7 +275,10 @@ def policy_episode(domain: Domain, theta: np.ndarray, rng: np.random.Generator,
     steps = int(min(domain.T, round(max_seconds / domain.dt)))
     start = domain.sample_start(1, rng)
     states = rollout(domain, theta, start, 1, steps, rng).states[0, 0, 0]
-    frames, frame_dt = episode_frames(states, domain.terminal(states), domain.dt, max_seconds)
+    # a stateful domain's replay rebuilds each state from the one before: keep every step
+    min_frame = domain.dt if domain.stateful else 1 / 30
+    frames, frame_dt = episode_frames(states, domain.terminal(states), domain.dt, max_seconds,
+                                      min_frame)
     return frames, frame_dt, frame_dt * (len(frames) - 1)
 
 

@@ -44,6 +44,11 @@ class Domain(ABC):
     #: the learner's defaults then keep HMC, whose likelihood reuses a few reference rollouts,
     #: where the SMC engine rolls out every candidate afresh (``LearnerConfig.for_domain``)
     vectorised: ClassVar[bool] = True
+    #: the systems of a batch live in objects that can only go on from where they are (a
+    #: Gymnasium environment started from a reset seed): :mod:`core.rollout` then steps a batch
+    #: through :meth:`simulator` from its starts, every row every step, and :meth:`step` on an
+    #: arbitrary state may refuse
+    stateful: ClassVar[bool] = False
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -87,6 +92,12 @@ class Domain(ABC):
     @abstractmethod
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One step from live states: ``states (n, S)``, ``actions (n,)`` int -> ``(n, S)``."""
+
+    def simulator(self, starts: np.ndarray) -> Domain:
+        """What steps a batch that begins at ``starts (n, S)``: an object whose ``step(states,
+        actions, rng)`` has :meth:`step`'s contract for exactly those ``n`` systems, in order,
+        step after step. A domain that steps any state returns itself."""
+        return self
 
     @abstractmethod
     def terminal(self, states: np.ndarray) -> np.ndarray:

@@ -47,7 +47,7 @@ import numpy as np
 
 from core.domains.base import Domain
 
-__all__ = ["CartPole"]
+__all__ = ["CartPole", "gymnasium_target_weights"]
 
 #: gains of the target's linear control signal u on (x, ẋ, θ, θ̇)
 TARGET_GAINS = (0.5, 1.0, 10.0, 1.5)
@@ -143,3 +143,13 @@ class CartPole(Domain):
     def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         half = np.array([1.8, 1.5, 0.15, 1.0])
         return rng.uniform(-half, half, (n, 4))
+
+
+def gymnasium_target_weights(domain: CartPole | None = None) -> np.ndarray:
+    """θ* for Gymnasium's ``CartPole-v1`` (actions push left, push right; no "none"), as
+    ``(2, 5)`` softmax weights on ``[1, x, ẋ, θ, θ̇]`` in its own units: the same control signal
+    u = Σ gain_i s_i and logits (−βu, +βu). Gymnasium's observation is tpq's state, in the same
+    order, units and signs."""
+    d = domain or CartPole()
+    w = d.target_gain * np.array(TARGET_GAINS)
+    return np.stack([np.concatenate([[0.0], -w]), np.concatenate([[0.0], w])])

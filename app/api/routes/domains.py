@@ -24,8 +24,14 @@ class DomainPublic(BaseModel):
     #: steps of a query's runs and of an evaluation episode
     K: int
     T: int
-    #: the domain class's docstring's first line
+    #: the domain's ``description`` if it has one, else its class's docstring's first line
     description: str
+    #: how both runs of a query get the same start: ``"state"`` (the environment's own state
+    #: setter) or ``"seed"`` (reset from the same seed) for a Gymnasium domain, else None
+    start_mode: str | None = None
+    #: whether it has a target policy (the automated expert, the normalised score and attention
+    #: checks need one; a person teaching it does not)
+    has_target: bool = True
 
 
 class DomainsPublic(BaseModel):
@@ -42,7 +48,9 @@ def domain_public(name: str) -> DomainPublic:
     return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
                         state_names=list(d.state_names), action_names=list(d.action_names),
                         n_features=d.n_features, K=d.K, T=d.T,
-                        description=doc[0] if doc else "")
+                        description=getattr(d, "description", None) or (doc[0] if doc else ""),
+                        start_mode=getattr(d, "start_mode", None),
+                        has_target=getattr(d, "has_target", True))
 
 
 @router.get("/domains")

@@ -1,0 +1,354 @@
+"""Any Gymnasium environment with a discrete action space and a vector observation, as a domain.
+
+``GymnasiumDomain("CartPole-v1")`` is the domain ``gymnasium:CartPole-v1``. Gymnasium (and, for
+Box2D tasks, ``box2d``) is an optional extra: ``pip install 'tpq[gymnasium]'``.
+
+A tpq state must say everything a replay and the likelihood need, so a row of ``states`` is
+
+=================  ====================================================================
+columns            what
+=================  ====================================================================
+``obs_0..O-1``     the observation the environment returned
+``reward``         the reward of the step that led here (0 at a start)
+``terminated``     1 once the environment said ``terminated`` (absorbing, as in tpq)
+``action``         the action that led here (-1 at a start)
+``state_*``/seed   how to rebuild the environment: its own state vector where it has one
+=================  ====================================================================
+
+Two ways to start both runs of a query from the same state (:attr:`GymnasiumDomain.start_mode`):
+
+- ``"state"``: the environment has a settable ``unwrapped.state`` array (the classic-control
+  tasks). The last columns are that array; a step sets it and steps, so any stored state can be
+  stepped again.
+- ``"seed"``: no state setter (Box2D: LunarLander). The last columns are the ``reset`` seed and
+  a number w of warm-up steps (below); a batch's environments are rebuilt from them and then
+  stepped in order, so they are *stateful within a rollout* (:attr:`Domain.stateful`). A stored
+  state after the start is only a record: a replay rebuilds it from the start and the ``action``
+  column.
+
+Episodes (P0) start at ``reset(seed=…)``. Queries (P̂0) start w ~ U{0..``warmup``} steps later,
+the steps taken by uniformly random actions drawn from ``default_rng(seed)`` (a warm-up that
+ends the episode stops one step before), so that queries also show the middle of an episode
+(LunarLander's descent, not only its first second).
+
+Features are ``[1, obs / obs_scale]`` (``obs_scale``: the observation's spread over 256 query starts)
+or a user function of the observation. Target weights are given on ``[1, obs]`` in the
+environment's own units (``target_weights``) and converted; without them a domain has no target
+(:attr:`has_target` false) and only a person can teach it. The episode horizon T is the
+environment's ``max_episode_steps``; tpq owns it (the environments run unwrapped, without
+Gymnasium's ``TimeLimit``).
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from core.domains.base import Domain
+
+__all__ = ["GymnasiumDomain", "GYMNASIUM_PREFIX", "ACTION_NAMES"]
+
+GYMNASIUM_PREFIX = "gymnasium:"
+
+#: action names of well-known environments (Gymnasium's docs); others are a0, a1, ...
+ACTION_NAMES: dict[str, tuple[str, ...]] = {
+    "CartPole-v1": ("push_left", "push_right"),
+    "Acrobot-v1": ("torque_-1", "torque_0", "torque_+1"),
+    "MountainCar-v0": ("accelerate_left", "none", "accelerate_right"),
+    "LunarLander-v3": ("none", "fire_left", "fire_main", "fire_right"),
+}
+
+_META = ("reward", "terminated", "action")
+
+
+def _gym() -> Any:
+    try:
+        import gymnasium
+    except ModuleNotFoundError as exc:  # the optional extra
+        raise ValueError("Gymnasium domains need the gymnasium package: "
+                         "pip install 'tpq[gymnasium]' (and 'tpq[box2d]' for Box2D tasks)") from exc
+    return gymnasium
+
+
+class GymnasiumDomain(Domain):
+    """A Gymnasium environment ``env_id`` as a tpq domain (see the module's docstring).
+
+    - ``K``: steps per query (default 50); ``warmup``: the most warm-up steps of a query's
+      start (default K).
+    - ``features``: ``obs (n, O) -> (n, F)``; default ``[1, obs / obs_scale]``.
+    - ``target_weights``: ``(A, 1 + O)`` softmax weights on ``[1, obs]`` in the environment's
+      units (with the default features), or ``(A, F)`` on a user's ``features``.
+    - ``name``: the registry name, default ``gymnasium:<env_id>``.
+    """
+
+    def __init__(self, env_id: str, *, K: int = 50, warmup: int | None = None,
+                 features: Callable[[np.ndarray], np.ndarray] | None = None,
+                 target_weights: np.ndarray | None = None, name: str | None = None,
+                 env_kwargs: dict[str, Any] | None = None) -> None:
+        gym = _gym()
+        try:
+            spec = gym.spec(env_id)
+        except Exception as exc:
+            raise ValueError(f"no Gymnasium environment {env_id!r}: {exc}") from exc
+        self.env_id, self.spec = env_id, spec
+        self.env_kwargs = dict(env_kwargs or {})
+        probe = self._make()
+        space, obs_space = probe.action_space, probe.observation_space
+        if not isinstance(space, gym.spaces.Discrete):
+            raise ValueError(f"{env_id} has a {type(space).__name__} action space; tpq's softmax "
+                             "policies need a Discrete one")
+        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
+            raise ValueError(f"{env_id} observes {obs_space}; tpq needs a 1-D Box observation")
+        probe.reset(seed=0)
+        own = getattr(probe, "state", None)
+        self.start_mode = "state" if isinstance(own, np.ndarray) and own.ndim == 1 else "seed"
+        self.n_obs = int(obs_space.shape[0])
+        hidden = ([f"state_{i}" for i in range(len(own))] if self.start_mode == "state"
+                  else ["seed", "warmup"])
+        self.name = name or GYMNASIUM_PREFIX + env_id
+        self.state_names = tuple(f"obs_{i}" for i in range(self.n_obs)) + _META + tuple(hidden)
+        n_act = int(space.n)
+        names = ACTION_NAMES.get(env_id)
+        self.action_names = names if names and len(names) == n_act else tuple(
+            f"a{i}" for i in range(n_act))
+        self.K = int(K)
+        self.warmup = self.K if warmup is None else int(warmup)
+        self.T = int(spec.max_episode_steps or 1000)
+        self.dt = 1.0 / float(probe.metadata.get("render_fps") or 50)
+        # gymnasium's own array implementation (one NumPy op per step for the whole batch)
+        # where there is one and the state can be set; else the live environments one by one
+        self.vectorised = bool(spec.vector_entry_point) and self.start_mode == "state"
+        self.stateful = self.start_mode == "seed"
+        self._user_features = features
+        self._local = threading.local()
+        starts = self.sample_query_start(256, np.random.default_rng(0))
+        sd = starts[:, : self.n_obs].std(axis=0)
+        self.obs_scale = np.where(sd > 1e-12, sd, 1.0)
+        self._target = None
+        if target_weights is not None:
+            w = np.asarray(target_weights, dtype=np.float64)
+            if features is None:
+                if w.shape != (n_act, 1 + self.n_obs):
+                    raise ValueError(f"target weights for {self.name} must be (A, 1 + O) = "
+                                     f"({n_act}, {1 + self.n_obs}) on [1, obs], got {w.shape}")
+                w = w * np.concatenate([[1.0], self.obs_scale])
+            if w.shape != self.theta_shape or not np.all(np.isfinite(w)):
+                raise ValueError(f"target weights for {self.name} must be finite {self.theta_shape}"
+                                 f", got {w.shape}")
+            self._target = w
+
+    # ---- environments --------------------------------------------------------------------
+    def _make(self, render: bool = False) -> Any:
+        kw = dict(self.env_kwargs, render_mode="rgb_array") if render else self.env_kwargs
+        return _gym().make(self.env_id, disable_env_checker=True, **kw).unwrapped
+
+    def _pool(self, n: int) -> list[Any]:
+        """``n`` environments of this thread's pool (reused: a start fully resets one)."""
+        pool = getattr(self._local, "envs", None)
+        if pool is None:
+            pool = self._local.envs = []
+        while len(pool) < n:
+            pool.append(self._make())
+        return pool[:n]
+
+    def _start(self, env: Any, row: np.ndarray) -> None:
+        """Put ``env`` in the start state ``row (S,)``."""
+        h = self.n_obs + 3
+        if self.start_mode == "seed":
+            self._warm_up(env, int(row[h]), int(row[h + 1]))
+        else:
+            env.reset(seed=0)
+            env.state = np.array(row[h:], dtype=np.float64)
+
+    def _warm_up(self, env: Any, seed: int, steps: int) -> tuple[np.ndarray, int]:
+        """Reset ``env`` from ``seed`` and take up to ``steps`` warm-up steps (stopping one
+        before a step that would end the episode); returns the observation and the steps taken."""
+        obs, _ = env.reset(seed=seed)
+        if steps <= 0:
+            return obs, 0
+        actions = np.random.default_rng(seed).integers(0, self.n_actions, steps)
+        for k, a in enumerate(actions):
+            nxt, _, term, _, _ = env.step(int(a))
+            if term:  # replay the k steps before it
+                return self._warm_up(env, seed, k)
+            obs = nxt
+        return obs, steps
+
+    def _rows(self, seeds: np.ndarray, warmups: np.ndarray) -> np.ndarray:
+        rows = np.zeros((len(seeds), self.state_dim))
+        h = self.n_obs + 3
+        for i, env in enumerate(self._pool(len(seeds))):
+            obs, w = self._warm_up(env, int(seeds[i]), int(warmups[i]))
+            rows[i, : self.n_obs] = obs
+            rows[i, h - 1] = -1.0
+            if self.start_mode == "state":
+                rows[i, h:] = env.state
+            else:
+                rows[i, h:] = seeds[i], w
+        return rows
+
+    # ---- the Domain contract -------------------------------------------------------------
+    @property
+    def has_target(self) -> bool:
+        return self._target is not None
+
+    @property
+    def description(self) -> str:
+        how = ("its own state setter" if self.start_mode == "state"
+               else "resetting from the same seed")
+        return f"Gymnasium's {self.env_id}; both runs of a query start by {how}"
+
+    @property
+    def action_values(self) -> np.ndarray:
+        # unordered actions: any two different ones are one apart
+        return np.eye(self.n_actions) / np.sqrt(2.0)
+
+    @property
+    def state_scale(self) -> np.ndarray:
+        # only the observation counts in trajectory distances
+        scale = np.full(self.state_dim, np.inf)
+        scale[: self.n_obs] = self.obs_scale
+        return scale
+
+    @property
+    def target_theta(self) -> np.ndarray:
+        if self._target is None:
+            raise ValueError(f"{self.name} has no target policy: the automated expert, the "
+                             "normalised score and attention checks need target weights "
+                             "(TPQ_GYMNASIUM_TARGETS, docs/domains.md); a person can teach it "
+                             "without one")
+        return self._target
+
+    def observation(self, states: np.ndarray) -> np.ndarray:
+        """``states (n, S)`` -> the observations ``(n, O)``."""
+        return states[:, : self.n_obs]
+
+    def features(self, states: np.ndarray) -> np.ndarray:
+        obs = states[:, : self.n_obs]
+        if self._user_features is not None:
+            return np.asarray(self._user_features(obs), dtype=np.float64)
+        out = np.empty((len(states), 1 + self.n_obs))
+        out[:, 0] = 1.0
+        np.divide(obs, self.obs_scale, out=out[:, 1:])
+        return out
+
+    def terminal(self, states: np.ndarray) -> np.ndarray:
+        return states[:, self.n_obs + 1] > 0.5
+
+    def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
+        return next_states[:, self.n_obs].copy()
+
+    def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        return self._rows(rng.integers(0, 2**31, n), np.zeros(n, dtype=np.int64))
+
+    def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        seeds = rng.integers(0, 2**31, n)
+        return self._rows(seeds, rng.integers(0, self.warmup + 1, n))
+
+    def simulator(self, starts: np.ndarray) -> _Batch:
+        """A batch of environments in the start states ``starts (n, S)``; its ``step`` advances
+        exactly those systems, in order (see :attr:`Domain.stateful`)."""
+        return _Batch(self, starts)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.stateful:
+            raise ValueError(f"{self.name} starts from reset seeds: it steps only within a rollout "
+                             "(core.rollout), from a start state")
+        return _Batch(self, states).step(states, actions, rng)
+
+    # ---- replays -------------------------------------------------------------------------
+    def render_frames(self, states: np.ndarray, stride: int = 2) -> np.ndarray:
+        """The environment's own ``rgb_array`` frames of a stored trajectory ``states (K+1, S)``
+        -> ``(K+1, H / stride, W / stride, 3)`` uint8 (``stride × stride`` pixels averaged); a
+        finished run keeps its last frame.
+
+        ``"state"``: each state is set and drawn; ``"seed"``: the start is reset from its seed
+        and the stored actions are replayed (``ValueError`` if the replay departs from the
+        stored observations: the environment is not deterministic given its seed).
+        """
+        states = np.asarray(states, dtype=np.float64)
+        env = self._make(render=True)
+        try:
+            frames = []
+            self._start(env, states[0])
+            for k, row in enumerate(states):
+                if k and row[self.n_obs + 2] >= 0:
+                    if self.start_mode == "state":
+                        env.state = np.array(row[self.n_obs + 3:])
+                    else:
+                        obs = env.step(int(row[self.n_obs + 2]))[0]
+                        if not np.allclose(obs, row[: self.n_obs], atol=1e-4):
+                            raise ValueError(f"{self.name}: replaying the stored actions from "
+                                             f"seed {int(row[-2])} departs from the stored run "
+                                             f"at step {k}")
+                if k and row[self.n_obs + 2] < 0:
+                    frames.append(frames[-1])
+                    continue
+                frames.append(_shrink(np.asarray(env.render()), stride))
+            return np.stack(frames)
+        finally:
+            env.close()
+
+    def __repr__(self) -> str:
+        return f"GymnasiumDomain({self.env_id!r})"
+
+
+def _shrink(image: np.ndarray, f: int) -> np.ndarray:
+    """``image (H, W, 3)`` uint8 made ``f`` times smaller by averaging ``f × f`` blocks (a
+    one-pixel line, such as CartPole's track, stays visible, fainter)."""
+    h, w = image.shape[0] // f * f, image.shape[1] // f * f
+    blocks = image[:h, :w].reshape(h // f, f, w // f, f, 3)
+    return blocks.mean(axis=(1, 3)).round().astype(np.uint8)
+
+
+class _Batch:
+    """``n`` environments in given start states, stepped together (live ones only)."""
+
+    def __init__(self, domain: GymnasiumDomain, starts: np.ndarray) -> None:
+        self.d = domain
+        n = len(starts)
+        o = domain.n_obs
+        if domain.vectorised:
+            self.vec = _gym().make_vec(domain.env_id, num_envs=n,
+                                       vectorization_mode="vector_entry_point",
+                                       **domain.env_kwargs)
+            self.vec.reset(seed=0)
+            u = self.vec.unwrapped
+            u.state = np.ascontiguousarray(starts[:, o + 3:].T)
+            u.max_episode_steps = np.iinfo(np.int64).max  # tpq owns the horizon
+            u.steps[:] = 0
+            u.prev_done[:] = False
+        else:
+            self.envs = domain._pool(n)
+            for env, row in zip(self.envs, starts, strict=True):
+                if row[o + 1] <= 0.5:
+                    domain._start(env, row)
+
+    def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        d, o = self.d, self.d.n_obs
+        out = states.copy()
+        out[:, o + 2] = actions
+        if d.vectorised:
+            u = self.vec.unwrapped
+            u.state = np.ascontiguousarray(states[:, o + 3:].T)
+            u.prev_done[:] = False
+            obs, r, term, _, _ = self.vec.step(np.asarray(actions))
+            out[:, :o] = obs
+            out[:, o] = r
+            out[:, o + 1] = term
+            out[:, o + 3:] = u.state.T
+            return out
+        for i in np.flatnonzero(states[:, o + 1] <= 0.5):
+            env = self.envs[i]
+            if d.start_mode == "state":
+                env.state = np.array(states[i, o + 3:])
+            obs, r, term, _, _ = env.step(int(actions[i]))
+            out[i, :o] = obs
+            out[i, o] = r
+            out[i, o + 1] = bool(term)
+            if d.start_mode == "state":
+                out[i, o + 3:] = env.state
+        return out
