@@ -90,12 +90,14 @@ ORPHAN_POLL_S = 0.5
 PRIORITIES = {"waiting": 0, "behind": 1, "speculate": 2, "automated": 3, "evaluate": 4}
 
 
-def references(domain: str) -> dict[str, float]:
+def references(domain: str) -> dict[str, float] | None:
     """Mean returns of the domain's target policy and of uniform random (``tpq experiment``'s
-    ``reference.json`` for seed 0): ``{"target", "uniform", "episodes"}``."""
+    ``reference.json`` for seed 0): ``{"target", "uniform", "episodes"}``; ``None`` for a domain
+    without a target."""
+    from app.domains import has_target
     from app.experiment import reference_returns
 
-    return reference_returns(domain, 0)
+    return reference_returns(domain, 0) if has_target(domain) else None
 
 
 def exit_with_parent(poll_s: float = ORPHAN_POLL_S) -> None:

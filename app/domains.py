@@ -38,7 +38,7 @@ from core.domains.gym_adapter import GYMNASIUM_PREFIX, GymnasiumDomain
 
 __all__ = ["ENTRY_POINT_GROUP", "DomainSource", "domain_names", "get_domain", "domain_source",
            "plugin_errors", "is_plugin", "is_domain", "check_domain", "gymnasium_target",
-           "GYMNASIUM_TARGETS"]
+           "GYMNASIUM_TARGETS", "has_target"]
 
 ENTRY_POINT_GROUP = "tpq.domains"
 #: the targets tpq ships for Gymnasium environments, ``<env id>.json``
@@ -137,6 +137,13 @@ def check_domain(name: str) -> str:
         raise ValueError(f"unknown domain {name!r}; known domains: {', '.join(domain_names())}"
                          f", or {GYMNASIUM_PREFIX}<env id> for a Gymnasium environment")
     return name
+
+
+def has_target(name: str) -> bool:
+    """Whether domain ``name`` has a target policy θ* (every built-in domain does; a Gymnasium
+    domain only with target weights). The automated expert, the normalised score and attention
+    checks need one; a person teaching the domain does not."""
+    return bool(getattr(get_domain(name), "has_target", True))
 
 
 def is_domain(name: str) -> bool:

@@ -218,7 +218,7 @@ class Service:
         # the same key -> query n of a finished speculation, kept after its step was written
         self._branches: dict[tuple[str, int, str], Query | None] = {}
         #: domain -> mean returns of its target and of uniform random, filled by the evaluator
-        self._references: dict[str, dict[str, float]] = {}
+        self._references: dict[str, dict[str, float] | None] = {}
         #: domains whose references a thread computes (without a learner here)
         self._references_filling: set[str] = set()
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
@@ -488,8 +488,10 @@ class Service:
     def reference_returns(self, domain: str) -> dict[str, float] | None:
         """The plot's scale for ``domain``; without a learner here it is computed once per
         process in a thread of its own (a cache any replica rebuilds), ``None`` until then."""
-        known = self._references.get(domain)
-        if known is None and self._jobs is not None:
+        if domain in self._references:  # None for a domain without a target
+            return self._references[domain]
+        known = None
+        if self._jobs is not None:
             with self._lock:
                 if domain in self._references_filling:
                     return None

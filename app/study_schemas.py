@@ -11,6 +11,7 @@ from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from app.domains import has_target
 from app.schemas import (
     DomainName,
     FiniteNumber,
@@ -85,6 +86,10 @@ class StudyCreate(BaseModel):
 
     @model_validator(mode="after")
     def _valid_conditions(self) -> StudyCreate:
+        if self.check_rate > 0 and not has_target(self.domain):
+            raise ValueError(f"attention checks show {self.domain}'s target policy against "
+                             "uniform-random actions, and it has none: set check_rate to 0 or "
+                             "give it target weights (docs/domains.md)")
         for i, c in enumerate(self.conditions):
             try:
                 self.session_body(i)

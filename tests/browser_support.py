@@ -22,7 +22,8 @@ if not os.path.exists(CHROMIUM):
 from PIL import Image  # noqa: E402  (after the skip: only needed with a browser)
 from playwright.sync_api import Page  # noqa: E402
 
-__all__ = ["CHROMIUM", "ARTIFACTS", "ROOT", "LAUNCH_ARGS", "VIEWPORT", "drawn", "wait_drawn"]
+__all__ = ["CHROMIUM", "ARTIFACTS", "ROOT", "LAUNCH_ARGS", "VIEWPORT", "drawn", "replay_pixels",
+           "wait_drawn"]
 
 ROOT = Path(__file__).resolve().parents[1]
 ARTIFACTS = ROOT / "test-artifacts"

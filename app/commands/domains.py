@@ -19,8 +19,9 @@ from typing import Any
 import numpy as np
 
 from app.commands._args import domain_name, positive_int
-from app.domains import domain_names, get_domain, is_plugin, plugin_errors
+from app.domains import domain_names, get_domain, has_target, is_plugin, plugin_errors
 from core.protocol import target_and_uniform_returns
+from core.rollout import episode_returns
 from core.seeding import session_rng
 
 __all__ = ["register", "summarise", "run"]
@@ -37,7 +38,12 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
     (``target_se``, ``uniform_se``; 0 for a single episode).
     """
     domain = get_domain(name)
-    returns = target_and_uniform_returns(domain, n_episodes, session_rng(seed, 0, "evaluate"))
+    rng = session_rng(seed, 0, "evaluate")
+    if has_target(name):
+        returns = target_and_uniform_returns(domain, n_episodes, rng)
+    else:  # uniform random only (the same episodes as its row of the pair would be)
+        uniform = episode_returns(domain, np.zeros(domain.theta_shape), n_episodes, rng)[0]
+        returns = np.stack([np.full(n_episodes, np.nan), uniform])
     mean = returns.mean(axis=1)
     se = returns.std(axis=1, ddof=1) / math.sqrt(n_episodes) if n_episodes > 1 else np.zeros(2)
     row = {
@@ -47,19 +53,21 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
         "n_features": domain.n_features,
         "K": domain.K,
         "T": domain.T,
-        "target_return": float(mean[0]),
+        "target_return": None if np.isnan(mean[0]) else float(mean[0]),
         "uniform_return": float(mean[1]),
     }
-    return row, {"target_se": float(se[0]), "uniform_se": float(se[1])}
+    return row, {"target_se": None if np.isnan(se[0]) else float(se[0]),
+                 "uniform_se": float(se[1])}
 
 
 def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int, seed: int) -> str:
-    head = f"{'domain':<18}{'S':>3}{'A':>3}{'F':>4}{'K':>5}{'T':>7}  {'target return':>22}  {'uniform return':>22}"
+    head = f"{'domain':<26}{'S':>3}{'A':>3}{'F':>4}{'K':>5}{'T':>7}  {'target return':>22}  {'uniform return':>22}"
     lines = [head, "-" * len(head)]
     for row, se in rows:
-        target = f"{row['target_return']:.2f} ± {se['target_se']:.2f}"
+        target = ("no target" if row["target_return"] is None
+                  else f"{row['target_return']:.2f} ± {se['target_se']:.2f}")
         uniform = f"{row['uniform_return']:.2f} ± {se['uniform_se']:.2f}"
-        lines.append(f"{row['name']:<18}{row['state_dim']:>3}{row['n_actions']:>3}{row['n_features']:>4}"
+        lines.append(f"{row['name']:<26}{row['state_dim']:>3}{row['n_actions']:>3}{row['n_features']:>4}"
                      f"{row['K']:>5}{row['T']:>7}  {target:>22}  {uniform:>22}")
     lines.append(f"mean ± standard error over {n_episodes} episodes from P0, seed {seed}")
     return "\n".join(lines)

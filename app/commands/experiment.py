@@ -30,7 +30,7 @@ from app.commands._args import (
     positive_int,
     session_body,
 )
-from app.domains import check_domain
+from app.domains import check_domain, has_target
 from app.experiment import ExperimentSpec, SweepFailed, run_experiment, run_noise_sweep
 from core.domains import PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
@@ -44,6 +44,10 @@ def parse_domains(text: str) -> tuple[str, ...]:
             check_domain(name)
         except ValueError as exc:
             raise argparse.ArgumentTypeError(f"{exc} (or all)") from None
+        if not has_target(name):
+            raise argparse.ArgumentTypeError(
+                f"{name} has no target policy, and the automated expert answers by one: give it "
+                "target weights (docs/domains.md, TPQ_GYMNASIUM_TARGETS)")
     return names
 
 
