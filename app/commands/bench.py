@@ -173,11 +173,11 @@ def _measure_rollouts(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _table_rollouts(result: dict[str, Any]) -> str:
-    head = f"{'domain':<18}{'batch':>8}{'K':>6}{'M state-steps/s':>18}"
+    head = f"{'domain':<26}{'batch':>8}{'K':>6}{'M state-steps/s':>18}"
     lines = [head, "-" * len(head)]
     for name, row in result.items():
         lines.append(
-            f"{name:<18}{row['batch']:>8}{row['K']:>6}{row['state_steps_per_s'] / 1e6:>18.2f}"
+            f"{name:<26}{row['batch']:>8}{row['K']:>6}{row['state_steps_per_s'] / 1e6:>18.2f}"
         )
     lines.append("core.rollout.rollout with score; fastest of the timed calls (see --clock)")
     return "\n".join(lines)
@@ -202,10 +202,10 @@ def _configure_learner(parser: argparse.ArgumentParser) -> None:
 
 
 def _table_learner(result: dict[str, Any], keys: tuple[str, ...]) -> str:
-    head = f"{'domain':<18}" + "".join(f"{k:>14}" for k in keys)
+    head = f"{'domain':<26}" + "".join(f"{k:>14}" for k in keys)
     lines = [head, "-" * len(head)]
     for name, row in result.items():
-        lines.append(f"{name:<18}" + "".join(f"{row[k]:>14.3f}" for k in keys))
+        lines.append(f"{name:<26}" + "".join(f"{row[k]:>14.3f}" for k in keys))
     lines.append("median of the timed repeats, wall-clock seconds, one process")
     return "\n".join(lines)
 
