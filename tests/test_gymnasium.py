@@ -109,6 +109,22 @@ def test_lunar_lander_starts_from_its_seed_and_replays_the_stored_runs():
         d.step(run[:1], np.array([0]), np.random.default_rng(0))
 
 
+def test_a_users_feature_function_takes_its_weights_as_they_are():
+    def quadratic(obs: np.ndarray) -> np.ndarray:
+        return np.concatenate([np.ones((len(obs), 1)), obs, obs**2], axis=1)
+
+    w = np.zeros((2, 9))
+    w[:, :5] = gymnasium_target_weights()  # no weight on the squares
+    d = GymnasiumDomain("CartPole-v1", features=quadratic, target_weights=w, name="my_cart_pole")
+    assert d.name == "my_cart_pole" and d.theta_shape == (2, 9)
+    np.testing.assert_array_equal(d.target_theta, w)
+    s = d.sample_query_start(3, np.random.default_rng(0))
+    np.testing.assert_allclose(d.features(s), quadratic(s[:, :4]))
+    assert np.all(d.feature_scale[1:] != 1.0)  # measured on the user's features
+    r = episode_returns(d, d.target_theta, 4, np.random.default_rng(0))
+    np.testing.assert_array_equal(r, 500.0)
+
+
 def test_bad_environments_and_target_files_are_named(fresh_domains):
     with pytest.raises(ValueError, match="Box action space"):
         check_domain("gymnasium:Pendulum-v1")

@@ -123,6 +123,7 @@ class GymnasiumDomain(Domain):
         self.vectorised = bool(spec.vector_entry_point) and self.start_mode == "state"
         self.stateful = self.start_mode == "seed"
         self._user_features = features
+        self._feature_scale: np.ndarray | None = None
         self._local = threading.local()
         starts = self.sample_query_start(256, np.random.default_rng(0))
         sd = starts[:, : self.n_obs].std(axis=0)
@@ -222,9 +223,13 @@ class GymnasiumDomain(Domain):
                              "without one")
         return self._target
 
-    def observation(self, states: np.ndarray) -> np.ndarray:
-        """``states (n, S)`` -> the observations ``(n, O)``."""
-        return states[:, : self.n_obs]
+    @property
+    def feature_scale(self) -> np.ndarray:
+        if self._user_features is None:  # the default features are scaled already
+            return np.ones(self.n_features)
+        if self._feature_scale is None:  # measured once: 4096 starts cost seconds here
+            self._feature_scale = Domain.feature_scale.fget(self)
+        return self._feature_scale
 
     def features(self, states: np.ndarray) -> np.ndarray:
         obs = states[:, : self.n_obs]
