@@ -24,6 +24,7 @@ listed by :func:`plugin_errors` (``tpq domains`` prints them) without breaking t
 from __future__ import annotations
 
 import functools
+import importlib
 import json
 import os
 from dataclasses import dataclass
@@ -75,8 +76,9 @@ def _gymnasium(name: str) -> GymnasiumDomain:
     except ValueError:  # no such environment, or not one tpq can teach: says so itself
         raise
     except Exception as exc:  # a missing Box2D, a broken environment
+        hint = " (for tpq: pip install 'tpq[box2d]')" if "Box2D" in str(exc) else ""
         raise ValueError(f"domain {name!r} could not be created: {type(exc).__name__}: {exc}"
-                         ) from exc
+                         f"{hint}") from exc
 
 
 def _offered_gymnasium() -> tuple[str, ...]:
@@ -87,14 +89,21 @@ def _offered_gymnasium() -> tuple[str, ...]:
         if folder and Path(folder).is_dir():
             ids |= {p.stem for p in Path(folder).glob("*.json")}
     ids |= {i.strip() for i in os.environ.get("TPQ_GYMNASIUM_ENVS", "").split(",") if i.strip()}
-    names = []
-    for env_id in sorted(ids):
-        try:
-            _gymnasium(GYMNASIUM_PREFIX + env_id)
-        except ValueError:
-            continue
-        names.append(GYMNASIUM_PREFIX + env_id)
-    return tuple(names)
+    return tuple(GYMNASIUM_PREFIX + i for i in sorted(ids) if _can_make(i))
+
+
+def _can_make(env_id: str) -> bool:
+    """Whether Gymnasium and the module of ``env_id``'s entry point import here (a cheap test:
+    building the domain measures its features over 256 starts)."""
+    try:
+        import gymnasium
+
+        entry = gymnasium.spec(env_id).entry_point
+        if isinstance(entry, str):
+            importlib.import_module(entry.split(":")[0])
+    except Exception:  # no gymnasium, no such id, a missing Box2D
+        return False
+    return True
 
 
 @dataclass(frozen=True)

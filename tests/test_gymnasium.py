@@ -144,6 +144,11 @@ def test_bad_environments_and_target_files_are_named(fresh_domains):
     app_domains._gymnasium.cache_clear()
     with pytest.raises(ValueError, match="Acrobot-v1.json is not"):
         get_domain("gymnasium:Acrobot-v1")
+    # listed (it has a file), and the listing says what is wrong with it
+    with client(fresh_domains / "app") as c:
+        listing = c.get("/api/v1/domains").json()
+    assert "Acrobot-v1.json is not" in listing["unusable"]["gymnasium:Acrobot-v1"]
+    assert "gymnasium:CartPole-v1" in [d["name"] for d in listing["domains"]]
 
 
 def test_a_users_target_file_comes_first_and_offers_the_environment(fresh_domains):

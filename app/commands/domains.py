@@ -75,8 +75,12 @@ def _table(rows: list[tuple[dict[str, Any], dict[str, float]]], n_episodes: int,
 
 def run(args: argparse.Namespace) -> int:
     errors = plugin_errors()
-    usable = [n for n in domain_names() if not (is_plugin(n) and n in errors)]
-    rows = [summarise(name, args.episodes, args.seed) for name in args.domain or usable]
+    rows = []
+    for name in args.domain or [n for n in domain_names() if not (is_plugin(n) and n in errors)]:
+        try:
+            rows.append(summarise(name, args.episodes, args.seed))
+        except ValueError as exc:  # a Gymnasium domain whose target file is broken
+            errors[name] = str(exc)
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
     else:

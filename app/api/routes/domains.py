@@ -36,7 +36,7 @@ class DomainPublic(BaseModel):
 
 class DomainsPublic(BaseModel):
     domains: list[DomainPublic]
-    #: plugin name -> why it cannot be used
+    #: plugin (or Gymnasium domain) name -> why it cannot be used
     unusable: dict[str, str]
 
 
@@ -56,5 +56,12 @@ def domain_public(name: str) -> DomainPublic:
 @router.get("/domains")
 def list_domains() -> DomainsPublic:
     errors = plugin_errors()
-    usable = [n for n in domain_names() if not (is_plugin(n) and n in errors)]
-    return DomainsPublic(domains=[domain_public(n) for n in usable], unusable=errors)
+    listed = []
+    for n in domain_names():
+        if is_plugin(n) and n in errors:
+            continue
+        try:
+            listed.append(domain_public(n))
+        except ValueError as exc:  # a Gymnasium domain whose target file is broken
+            errors[n] = str(exc)
+    return DomainsPublic(domains=listed, unusable=errors)
