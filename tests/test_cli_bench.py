@@ -70,7 +70,7 @@ def test_batch_layout_reaches_the_requested_batch() -> None:
     [
         (["--batch", "0"], "--batch: must be >= 1, got 0"),
         (["--batch", "many"], "--batch: must be an integer, got 'many'"),
-        (["--domains", "pendulum"], "invalid choice: 'pendulum'"),
+        (["--domains", "pendulum"], "unknown domain 'pendulum'"),
         (["--clock", "sundial"], "invalid choice: 'sundial'"),
         (["--budget", "0"], "budget must be > 0 seconds, got 0.0"),
     ],

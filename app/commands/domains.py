@@ -78,9 +78,11 @@ def run(args: argparse.Namespace) -> int:
     rows = []
     for name in args.domain or [n for n in domain_names() if not (is_plugin(n) and n in errors)]:
         try:
-            rows.append(summarise(name, args.episodes, args.seed))
+            get_domain(name)
         except ValueError as exc:  # a Gymnasium domain whose target file is broken
             errors[name] = str(exc)
+            continue
+        rows.append(summarise(name, args.episodes, args.seed))
     if args.json:
         print(json.dumps([row for row, _ in rows], indent=2))
     else:
