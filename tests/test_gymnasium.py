@@ -101,6 +101,12 @@ def test_lunar_lander_starts_from_its_seed_and_replays_the_stored_runs():
     frames = d.render_frames(run)
     assert frames.shape == (d.K + 1, 200, 300, 3) and frames.dtype == np.uint8
     assert not np.array_equal(frames[0], frames[-1])
+    # a run that ends (uniform random crashes) is drawn to its end, then held
+    crashed = one.states[1].reshape(-1, d.K + 1, d.state_dim)
+    ends = [np.flatnonzero(s[:, 9] > 0.5) for s in crashed]
+    i = next(j for j, e in enumerate(ends) if len(e) and e[0] < d.K)
+    held = d.render_frames(crashed[i])
+    assert all(np.array_equal(held[ends[i][0]], f) for f in held[ends[i][0]:])
     forged = run.copy()
     forged[10, 0] += 0.5
     with pytest.raises(ValueError, match="departs from the stored run at step 10"):

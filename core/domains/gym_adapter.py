@@ -275,23 +275,23 @@ class GymnasiumDomain(Domain):
         stored observations: the environment is not deterministic given its seed).
         """
         states = np.asarray(states, dtype=np.float64)
+        o = self.n_obs
         env = self._make(render=True)
         try:
-            frames = []
+            frames: list[np.ndarray] = []
             self._start(env, states[0])
             for k, row in enumerate(states):
-                if k and row[self.n_obs + 2] >= 0:
-                    if self.start_mode == "state":
-                        env.state = np.array(row[self.n_obs + 3:])
-                    else:
-                        obs = env.step(int(row[self.n_obs + 2]))[0]
-                        if not np.allclose(obs, row[: self.n_obs], atol=1e-4):
-                            raise ValueError(f"{self.name}: replaying the stored actions from "
-                                             f"seed {int(row[-2])} departs from the stored run "
-                                             f"at step {k}")
-                if k and row[self.n_obs + 2] < 0:
+                if k and states[k - 1, o + 1] > 0.5:  # absorbed: frozen where it ended
                     frames.append(frames[-1])
                     continue
+                if k and self.start_mode == "state":
+                    env.state = np.array(row[o + 3:])
+                elif k:
+                    obs = env.step(int(row[o + 2]))[0]
+                    if not np.allclose(obs, row[:o], atol=1e-4):
+                        raise ValueError(f"{self.name}: replaying the stored actions from seed "
+                                         f"{int(row[-2])} departs from the stored run at "
+                                         f"step {k}")
                 frames.append(_shrink(np.asarray(env.render()), stride))
             return np.stack(frames)
         finally:
