@@ -216,10 +216,10 @@ def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],
         if d.images is not None:  # the picture faces the camera
             (u0, u1, z0, z1), m = d.extent, 0.03 * FRAME_HEIGHT
             image = scene.add_image(f"{root}/frame", d.images[0], u1 - u0 - 2 * m,
-                                      z1 - z0 - 2 * m, format="jpeg", jpeg_quality=80,
-                                      position=((u0 + u1) / 2, 0.0, (z0 + z1) / 2),
-                                      wxyz=tuple(_IMAGE_WXYZ), cast_shadow=False,
-                                      receive_shadow=False)
+                                    z1 - z0 - 2 * m, format="jpeg", jpeg_quality=80,
+                                    position=((u0 + u1) / 2, 0.0, (z0 + z1) / 2),
+                                    wxyz=tuple(_IMAGE_WXYZ), cast_shadow=False,
+                                    receive_shadow=False)
         all_handles.append((hs, image))
     if caption:
         ext = _union_extent([d for _, d in placed])
