@@ -149,10 +149,9 @@ def check_domain(name: str) -> str:
 
 
 def has_target(name: str) -> bool:
-    """Whether domain ``name`` has a target policy θ* (every built-in domain does; a Gymnasium
-    domain only with target weights). The automated expert, the normalised score and attention
-    checks need one; a person teaching the domain does not."""
-    return bool(getattr(get_domain(name), "has_target", True))
+    """Whether domain ``name`` has a target policy θ* (:attr:`core.domains.Domain.has_target`:
+    every built-in domain does, a Gymnasium domain only with target weights)."""
+    return get_domain(name).has_target
 
 
 def is_domain(name: str) -> bool:

@@ -99,7 +99,7 @@ class SessionCreate(BaseModel):
     @model_validator(mode="after")
     def _valid_settings(self) -> SessionCreate:
         domain = get_domain(self.domain)
-        if self.expert == "automated" and not getattr(domain, "has_target", True):
+        if self.expert == "automated" and not domain.has_target:
             raise ValueError(f"the automated expert answers by a target policy, and {self.domain} "
                              "has none: give it target weights (docs/domains.md, "
                              "TPQ_GYMNASIUM_TARGETS) or teach it as a person (expert: human)")

@@ -279,18 +279,25 @@ def test_query_view_screenshot(server: dict, page: Page, domain: str) -> None:
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / f"query-{domain}.png"))
 
 
+def _start_offered(page: Page, base: str, domain: str, origin: str, selector: str,
+                   max_queries: int) -> str:
+    """Open the page, check that ``domain`` is offered after the built-in tasks with its
+    ``origin`` named, start a session on it from the form; returns the first query's id."""
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.goto(base + "/")
+    option = page.wait_for_selector(f'#plugin-domains input[value="{domain}"]')
+    assert origin in page.inner_text("#plugin-domains")
+    option.check()
+    page.check(f"input[name=selector][value={selector}]")
+    page.fill("input[name=max_queries]", str(max_queries))
+    page.click("#start-form button[type=submit]")
+    return _wait_new_query(page, None)
+
+
 def test_the_page_offers_a_plugin_domain_and_draws_its_replay(server: dict, page: Page) -> None:
     """The example plugin (examples/tpq-line-world) is offered after the built-in tasks, with
     its package named; a session on it starts from the page, and both runs are drawn."""
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.goto(server["base"] + "/")
-    option = page.wait_for_selector("#plugin-domains input[value=line_world]")
-    assert "tpq-line-world 0.1.0" in page.inner_text("#plugin-domains")
-    option.check()
-    page.check("input[name=selector][value=ebc]")
-    page.fill("input[name=max_queries]", "5")
-    page.click("#start-form button[type=submit]")
-    q1 = _wait_new_query(page, None)
+    q1 = _start_offered(page, server["base"], "line_world", "tpq-line-world 0.1.0", "ebc", 5)
     _, _, png = wait_drawn(page)
     assert drawn(png)
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-line_world.png"))
@@ -311,15 +318,8 @@ def test_a_gymnasium_session_shows_both_runs_frames_side_by_side(server: dict, p
     """gymnasium:CartPole-v1 is offered with its origin; a session on it shows the
     environment's own rgb_array pictures of both runs, A framed in blue on the left and B in
     orange on the right, and they move (the pictures change as the replay plays)."""
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.goto(server["base"] + "/")
-    option = page.wait_for_selector('#plugin-domains input[value="gymnasium:CartPole-v1"]')
-    assert "from gymnasium" in page.inner_text("#plugin-domains")
-    option.check()
-    page.check("input[name=selector][value=random]")
-    page.fill("input[name=max_queries]", "3")
-    page.click("#start-form button[type=submit]")
-    q1 = _wait_new_query(page, None)
+    q1 = _start_offered(page, server["base"], "gymnasium:CartPole-v1", "from gymnasium", "random",
+                        3)
     _, _, png = wait_drawn(page)
     deadline = time.monotonic() + 30
     while min(_pole_pixels(png)) < 200 and time.monotonic() < deadline:

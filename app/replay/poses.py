@@ -30,6 +30,7 @@ __all__ = [
     "state_plane_drawing",
     "frames_drawing",
     "FRAME_HEIGHT",
+    "FRAME_MARGIN",
     "mountain_car_height",
     "cart_pole_drawing",
     "acrobot_drawing",
@@ -301,8 +302,10 @@ def state_plane_drawing(domain: Domain, states: np.ndarray, color: RGB) -> Drawi
     return Drawing([dot], lines, labels, trail=pos, extent=(lo_u, hi_u, lo_z, hi_z))
 
 
-#: height of a picture in the drawing plane (its width follows its aspect)
+#: height of a picture in the drawing plane (its width follows its aspect), and the margin
+#: between it and the coloured border around it
 FRAME_HEIGHT = 2.0
+FRAME_MARGIN = 0.03 * FRAME_HEIGHT
 
 
 def frames_drawing(images: np.ndarray, color: RGB) -> Drawing:
@@ -310,9 +313,8 @@ def frames_drawing(images: np.ndarray, color: RGB) -> Drawing:
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
         raise ValueError(f"frames must be (K+1, H, W, 3) uint8, got {images.shape} {images.dtype}")
-    h = FRAME_HEIGHT
+    h, m = FRAME_HEIGHT, FRAME_MARGIN
     w = h * images.shape[2] / images.shape[1]
-    m = 0.03 * h
     border = np.array([[-m, -m], [w + m, -m], [w + m, h + m], [-m, h + m], [-m, -m]])
     return Drawing([], [(border, color, 4.0)], extent=(-m, w + m, -m, h + m), images=images)
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from app.replay.poses import FRAME_HEIGHT, RGB, Drawing, drawing, shift
+from app.replay.poses import FRAME_MARGIN, RGB, Drawing, drawing, shift
 from core.domains import Domain
 from core.rollout import rollout
 
@@ -214,7 +214,7 @@ def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],
                 raise ValueError(f"unknown part shape {part.shape!r} of {part.name!r}")
         image = None
         if d.images is not None:  # the picture faces the camera
-            (u0, u1, z0, z1), m = d.extent, 0.03 * FRAME_HEIGHT
+            (u0, u1, z0, z1), m = d.extent, FRAME_MARGIN
             image = scene.add_image(f"{root}/frame", d.images[0], u1 - u0 - 2 * m,
                                     z1 - z0 - 2 * m, format="jpeg", jpeg_quality=80,
                                     position=((u0 + u1) / 2, 0.0, (z0 + z1) / 2),

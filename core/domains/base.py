@@ -80,6 +80,12 @@ class Domain(ABC):
         """``(S,)`` float64: per-dimension scale so that position and velocity count alike."""
 
     @property
+    def has_target(self) -> bool:
+        """Whether :attr:`target_theta` exists. The automated expert, the normalised score and
+        attention checks need it; a person teaching the domain does not."""
+        return True
+
+    @property
     @abstractmethod
     def target_theta(self) -> np.ndarray:
         """``(A, F)`` float64: the hand-designed target policy θ* as softmax parameters."""

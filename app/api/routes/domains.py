@@ -50,7 +50,7 @@ def domain_public(name: str) -> DomainPublic:
                         n_features=d.n_features, K=d.K, T=d.T,
                         description=getattr(d, "description", None) or (doc[0] if doc else ""),
                         start_mode=getattr(d, "start_mode", None),
-                        has_target=getattr(d, "has_target", True))
+                        has_target=d.has_target)
 
 
 @router.get("/domains")
