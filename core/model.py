@@ -95,6 +95,12 @@ class LearnerConfig:
     ebc_rollouts: int = 4
     #: candidates BALD scores (with EBC's samples and rollouts for P(y|q,θ))
     bald_candidates: int = 100
+    #: BALD screens this many starts from P̂0 per candidate and keeps those where the draws
+    #: disagree most about the first action (1: no screening, the ninth session's BALD)
+    bald_screen: int = 1
+    #: BALD pairs each candidate's first draw with a second drawn in proportion to how
+    #: differently it acts at the start (False: a uniform pair, as EBC's)
+    bald_split_pairs: bool = False
     #: rollouts per draw and query that weight the draws by answers the sampler has not seen yet
     #: (:func:`core.posterior.reweight_posterior`, the stand-in while a resample runs)
     reweight_rollouts: int = 8
@@ -297,6 +303,10 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "ebc_samples": (1, 1024, "posterior samples for EBC's P(y|q,θ)"),
     "ebc_rollouts": (1, 64, "rollouts per sample for EBC"),
     "bald_candidates": (1, 2000, "candidate queries BALD scores"),
+    "bald_screen": (1, 64, "starts BALD screens per candidate for the draws' disagreement "
+                           "about the first action (1: none)"),
+    "bald_split_pairs": (0, 1, "BALD pairs draws that act differently at the start (false: "
+                               "uniform pairs)"),
     "reweight_rollouts": (1, 256, "rollouts per draw and answer that reweight a provisional query"),
     "expert_rollouts": (1, 4096, "rollouts of the automated expert's target policy per answer"),
     "eval_episodes": (1, 1000, "episodes for the MAP policy's estimated return"),

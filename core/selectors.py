@@ -16,10 +16,11 @@ from scipy.special import ndtri, xlogy
 from core.domains.base import Domain
 from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
 from core.model import LearnerConfig, Posterior, Query
+from core.policy import probs
 from core.rollout import rollout
 
 __all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "BALDSelector",
-           "make_selector", "ebc_scores", "bald_scores", "qbd_choice", "qbd_threshold"]
+           "make_selector", "ebc_scores", "bald_scores", "action_information", "qbd_choice", "qbd_threshold"]
 
 SELECTOR_NAMES = ("random", "qbd", "ebc", "bald")
 
@@ -51,18 +52,68 @@ def _pool_noise(config: LearnerConfig, posterior: Posterior,
     return posterior.noise[pick][:, None]
 
 
+def _uniform_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarray,
+                      rng: np.random.Generator, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """The paper's candidates: M start states from P̂0 and M pairs of uniform draws of ``pool``.
+
+    Returns ``starts (M, S)`` and the pairs' indices into ``pool``, ``(M, 2)``.
+    """
+    starts = domain.sample_query_start(M, rng)
+    return starts, rng.integers(len(pool), size=(M, 2))
+
+
+def action_information(p: np.ndarray) -> np.ndarray:
+    """The mutual information between the action and θ at each state, in nats, from the
+    action probabilities of each draw, ``(P, n, A)`` -> ``(n,)``: H[E_θ π(·|s,θ)] −
+    E_θ H[π(·|s,θ)], large where the draws each act firmly but differently."""
+    def entropy(q: np.ndarray) -> np.ndarray:
+        return -xlogy(q, q).sum(axis=-1)
+    return entropy(p.mean(axis=0)) - entropy(p).mean(axis=0)
+
+
+def _disagreement_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarray,
+                           rng: np.random.Generator, M: int) -> tuple[np.ndarray, np.ndarray]:
+    """BALD's candidates: the M of ``bald_screen`` · M starts from P̂0 where the draws of
+    ``pool`` disagree most about the first action (:func:`action_information`), and pairs
+    whose second policy is drawn in proportion to how differently it acts there from the
+    first (total variation), when ``bald_split_pairs``. Only policy evaluations at the
+    starts: no rollout. Same returns as :func:`_uniform_proposal`.
+    """
+    P = len(pool)
+    if config.bald_screen > 1:
+        screened = domain.sample_query_start(config.bald_screen * M, rng)
+        info = action_information(probs(domain.features(screened), pool))  # (L·M,)
+        starts = screened[np.argsort(-info, kind="stable")[:M]]
+    else:
+        starts = domain.sample_query_start(M, rng)
+    idx = rng.integers(P, size=(M, 2))
+    if not config.bald_split_pairs:
+        return starts, idx
+    first = idx[:, 0]
+    p = probs(domain.features(starts), pool)  # (P, M, A)
+    tv = 0.5 * np.abs(p - p[first, np.arange(M)]).sum(axis=-1).T  # (M, P)
+    cdf = np.cumsum(tv + 1e-12, axis=1)
+    u = rng.random(M) * cdf[:, -1]
+    second = np.minimum((cdf < u[:, None]).sum(axis=1), P - 1)
+    return starts, np.stack([first, second], axis=1)
+
+
+Proposal = Callable[[Domain, LearnerConfig, np.ndarray, np.random.Generator, int],
+                    tuple[np.ndarray, np.ndarray]]
+
+
 def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
-                rng: np.random.Generator, n_rollouts: int, M: int | None = None):
-    """M (default ``config.n_candidates``) start states, M pairs of posterior draws, and
-    ``n_rollouts`` rollouts of each.
+                rng: np.random.Generator, n_rollouts: int, M: int | None = None,
+                propose: Proposal = _uniform_proposal):
+    """M (default ``config.n_candidates``) start states and pairs of posterior draws from
+    ``propose``, and ``n_rollouts`` rollouts of each.
 
     Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, rollout states ``(M, 2, N, K+1, S)``
     and actions ``(M, 2, N, K)``.
     """
     M = config.n_candidates if M is None else M
-    starts = domain.sample_query_start(M, rng)
     pool = _pool(config, posterior)
-    idx = rng.integers(len(pool), size=(M, 2))
+    starts, idx = propose(domain, config, pool, rng, M)
     thetas = pool[idx]  # (M, 2, A, F)
     A, F = domain.theta_shape
     # policy (m, j) rolls out from start m only: P = 2M policies, each with its own start
@@ -126,12 +177,13 @@ def ebc_scores(p_theta: np.ndarray) -> np.ndarray:
 
 def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterior,
                       rng: np.random.Generator, M: int,
-                      score: Callable[[np.ndarray], np.ndarray]) -> Query:
+                      score: Callable[[np.ndarray], np.ndarray],
+                      propose: Proposal = _uniform_proposal) -> Query:
     """Of M candidate queries (one rollout of each policy of a pair of draws), the one of
     highest ``score(p)``, with ``p (S, M)`` = P(y=1|q,θ_s) for ``ebc_samples`` posterior draws
     θ_s from ``ebc_rollouts`` rollouts of each: every draw on every candidate in one batch."""
     d, c = domain, config
-    starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M)
+    starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M, propose)
     states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
     pool = _pool(c, posterior)
     pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
@@ -178,14 +230,17 @@ def bald_scores(p_theta: np.ndarray) -> np.ndarray:
 class BALDSelector:
     """Bayesian active learning by disagreement: of ``bald_candidates`` candidates (start
     states and pairs of draws, one rollout each, all simulated in one batch), the one whose
-    answer carries the most information about θ (:func:`bald_scores`)."""
+    answer carries the most information about θ (:func:`bald_scores`). With ``bald_screen``
+    or ``bald_split_pairs`` the candidates are proposed where the draws disagree
+    (:func:`_disagreement_proposal`)."""
 
     domain: Domain
     config: LearnerConfig
 
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
         return _most_informative(self.domain, self.config, posterior, rng,
-                                 self.config.bald_candidates, bald_scores)
+                                 self.config.bald_candidates, bald_scores,
+                                 _disagreement_proposal)
 
 
 def make_selector(name: str, domain: Domain, config: LearnerConfig):

@@ -7,7 +7,9 @@ from scipy.stats import norm
 from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Query, prior_posterior, select_query
 from core.likelihood import dissimilarity
-from core.selectors import bald_scores, ebc_scores, make_selector, qbd_choice, qbd_threshold
+from core.policy import probs
+from core.selectors import (_disagreement_proposal, _uniform_proposal, action_information,
+                            bald_scores, ebc_scores, make_selector, qbd_choice, qbd_threshold)
 
 
 def _brute_force_ebc(p_theta):
@@ -83,6 +85,61 @@ def test_bald_finds_the_disagreeing_pair_among_its_candidates():
     for seed in range(5):
         q = make_selector("bald", dom, cfg).select(post, np.random.default_rng(seed))
         assert not np.array_equal(q.thetas[0], q.thetas[1])
+
+
+def test_action_information_is_the_mutual_information_by_enumeration():
+    rng = np.random.default_rng(4)
+    p = rng.dirichlet(np.ones(3), size=(5, 7))  # (P draws, n states, A actions)
+    p[:, 0] = [0.2, 0.3, 0.5]  # every draw acts alike: nothing to learn there
+    expected = np.zeros(7)
+    for n in range(7):
+        mean = p[:, n].mean(axis=0)
+        for s in range(5):
+            for a in range(3):
+                expected[n] += p[s, n, a] / 5 * np.log(p[s, n, a] / mean[a])
+    np.testing.assert_allclose(action_information(p), expected, rtol=1e-12, atol=1e-15)
+    assert action_information(p)[0] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_the_default_bald_proposal_is_the_uniform_one():
+    """bald_screen = 1 and no split pairs: the ninth session's BALD, draw for draw."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig()
+    pool = cfg.sample_prior(dom, 9, np.random.default_rng(0))
+    a = _uniform_proposal(dom, cfg, pool, np.random.default_rng(5), 30)
+    b = _disagreement_proposal(dom, cfg, pool, np.random.default_rng(5), 30)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+
+
+def test_bald_screen_keeps_the_starts_where_the_draws_disagree():
+    """A uniform policy and a mild θ*: they disagree most where θ* is surest. Of 8 · 50
+    screened starts the 50 kept lie above the 80 % quantile of the disagreement over P̂0."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(bald_screen=8)
+    pool = np.stack([np.zeros(dom.theta_shape), 0.3 * dom.target_theta])
+    starts, _ = _disagreement_proposal(dom, cfg, pool, np.random.default_rng(6), 50)
+    kept = action_information(probs(dom.features(starts), pool))
+    fresh = dom.sample_query_start(20000, np.random.default_rng(7))
+    over_p0 = action_information(probs(dom.features(fresh), pool))
+    assert kept.min() >= np.quantile(over_p0, 0.8)
+    assert kept.mean() > 2 * over_p0.mean()
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_bald_split_pairs_pair_draws_that_act_differently(split):
+    """Draws of a firm θ* and of its opposite, two of each: split pairs always join the two
+    kinds, uniform pairs about half the time."""
+    dom = get_domain("mountain_car")
+    cfg = LearnerConfig(bald_split_pairs=split)
+    strong = 10.0 * dom.target_theta
+    pool = np.stack([strong, strong, -strong, -strong])
+    _, idx = _disagreement_proposal(dom, cfg, pool, np.random.default_rng(8), 400)
+    mixed = np.mean((idx[:, 0] < 2) != (idx[:, 1] < 2))
+    if split:
+        assert mixed > 0.97
+    else:
+        assert 0.4 < mixed < 0.6
 
 
 def test_qbd_threshold():
