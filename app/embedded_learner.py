@@ -1,0 +1,514 @@
+"""The learner of one process: a learner thread and an evaluator thread over the database.
+
+One learner thread takes tasks from a priority queue and never waits for a resample: each runs
+as a future (in a worker process with ``compute_workers``) whose completion queues the
+session's next ``advance``.
+
+0. ``advance`` a human's session: after an answer, write posterior n and query n once the
+   resample is done, or, if it is not, a provisional query n at once
+   (:func:`core.protocol.provisional_query`: the newest posterior's draws reweighted by the
+   answers since; milliseconds, computed in this thread). Posterior n follows when its resample
+   finishes; a speculation (below) that matches the answer is that resample, started early.
+1. ``speculate``: while query n is shown, prepare both answers "A" and "B": the provisional
+   query n+1 for each, and posterior n+1 with query n+1 in the workers. Every random stream is
+   derived from (seed, step, purpose) by :func:`core.seeding.session_rng`, so a speculation is
+   bit-identical to computing after the answer. "equal" and "skip" are computed after the answer.
+2. ``advance`` an automated session: the automated expert answers, then the next step runs;
+   automated sessions never get provisional queries, so they match ``tpq experiment`` exactly.
+
+The evaluator estimates the MAP policy's return after each step, so that this never stands
+between an answer and the next query. Worker processes run at a lower CPU priority than the
+server process, which serves requests and poses provisional queries.
+
+The database alone defines where a session stands (n answers, the posteriors written so far, the
+queries posed), so :meth:`EmbeddedLearner.start` re-queues every active session and the learner
+recomputes exactly what is missing. No transaction stays open during a computation.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import CancelledError, Future
+from typing import Any
+
+import numpy as np
+from sqlalchemy.exc import OperationalError
+from sqlalchemy.orm import Session, sessionmaker
+
+from app import compute
+from app.changes import SessionChanges
+from app.compute import Compute, FairShare, WorkerLost
+from app.decide import (
+    ExpertAnswers,
+    Prioritise,
+    Speculate,
+    Standing,
+    StartStep,
+    StepFailed,
+    StepState,
+    WriteProvisional,
+    WriteStep,
+    next_actions,
+)
+from app.session_store import (
+    SessionSpec,
+    SessionState,
+    fail_session,
+    load_state,
+    query_of,
+    unevaluated_posterior,
+    write_evaluation,
+    write_expert_answer,
+    write_posterior,
+    write_query,
+)
+from core.learner import Posterior, Query
+from db import crud
+from db.models import QueryRow, SessionRow
+
+__all__ = ["EmbeddedLearner", "MAX_SPECULATED", "MAX_ERRORS", "MAX_WORKER_LOSSES"]
+
+log = logging.getLogger(__name__)
+
+# task priorities (lower runs first)
+P_HUMAN, P_SPECULATE, P_AUTOMATED = 0, 1, 2
+P_EVALUATE = 0  # on the evaluator's own queue
+_STOP = ("stop",)
+#: (priority, the task's start tag in the fair queue, sequence number, task)
+_TaskQueue = queue.PriorityQueue[tuple[int, float, int, tuple[Any, ...]]]
+#: speculative steps kept in memory (2 per session waiting for a person)
+MAX_SPECULATED = 512
+#: a step whose computation raised is computed once more before the session is failed; one whose
+#: worker process died (killed, out of memory) this many times in a row fails the session
+MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
+#: seconds before a task that met a passing fault (database busy, worker lost) is tried again
+RETRY_DELAY_S = 1.0
+#: faults of the machinery, not of a session's computation: never a reason to fail a session
+_PASSING = (WorkerLost, CancelledError, OperationalError)
+
+
+def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
+    """``cache[key] = value``, first dropping the oldest entries beyond ``MAX_SPECULATED`` (those
+    of abandoned sessions: a session in use forgets its own entries as it moves on)."""
+    while len(cache) >= MAX_SPECULATED:
+        del cache[next(iter(cache))]
+    cache[key] = value
+
+
+def _prepared_from(cached: tuple[Posterior, Query] | None, m: int) -> bool:
+    """Whether a prepared provisional step exists and was reweighted from posterior m, the
+    newest one (a step prepared from an older posterior is stale)."""
+    return cached is not None and cached[0].diagnostics["reweighted_from"] == m
+
+
+def _step_error(future: Future[Any]) -> BaseException | None:
+    """What a finished resample raised (a cancelled one: ``CancelledError``), else ``None``."""
+    return CancelledError() if future.cancelled() else future.exception()
+
+
+def _step_state(future: Future[Any]) -> StepState:
+    if not future.done():
+        return "running"
+    return "failed" if _step_error(future) is not None else "done"
+
+
+
+
+class EmbeddedLearner:
+    """The learning worker of a process that runs its own (``tpq serve`` without
+    ``--no-workers``, ``tpq run``): scheduling, speculation, resamples and evaluations."""
+
+    def __init__(
+        self, reader: sessionmaker[Session], writes: sessionmaker[Session], changes: SessionChanges,
+        spec: Callable[[SessionRow], SessionSpec], references: dict[str, dict[str, float] | None],
+        compute_workers: int = 0,
+    ) -> None:
+        """``reader``/``writes``: sessions that only read, and the learner's writes (only what
+        it can compute again from the answers, :mod:`db.engine`); ``changes``: told after
+        every write; ``spec``: a session's specification (cached by the service);
+        ``references``: domain -> mean returns of its target and of uniform random, filled
+        here by the evaluator."""
+        self.reader, self._writes, self.changes = reader, writes, changes
+        self._spec, self._references = spec, references
+        self._compute_workers = compute_workers
+        self._compute: Compute | None = None
+        self._learner_tasks: _TaskQueue = queue.PriorityQueue()
+        self._evaluator_tasks: _TaskQueue = queue.PriorityQueue()
+        self._seq = itertools.count()
+        #: fair queuing of the learner thread's time over sessions: among tasks of one priority,
+        #: the lowest start tag goes first (a fresh session's first query overtakes every busy
+        #: session; app.compute.FairShare)
+        self._shares = {"learner": FairShare(), "evaluator": FairShare()}
+        self._lock = threading.Lock()
+        self._queued: set[tuple[Any, ...]] = set()
+        # (session id, n answers, last choice) -> future (posterior n, query n | None)
+        self._speculated: dict[tuple[str, int, str], Future[tuple[Posterior, Query | None]]] = {}
+        # the same key -> (posterior m reweighted by the answers since, provisional query n)
+        self._provisional: dict[tuple[str, int, str], tuple[Posterior, Query]] = {}
+        # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
+        self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
+        # the same key -> query n of a finished speculation, kept after its step was written
+        self._branches: dict[tuple[str, int, str], Query | None] = {}
+        self._threads: list[threading.Thread] = []
+        #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
+        self._stopping = False
+        #: (session id, n answers, last choice) -> how often that step's computation raised, and
+        #: how often its worker died
+        self._errors: dict[tuple[str, int, str], list[int]] = {}
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def start(self, resume: bool = True) -> None:
+        """Start both threads; with ``resume``, continue every active session where it stood."""
+        if self._threads:
+            return
+        self._stopping = False
+        self._compute = Compute(self._compute_workers)
+        if resume:
+            with self.reader() as db:
+                rows = [(sid, crud.get_session(db, sid)) for sid in crud.unfinished_session_ids(db)]
+            for sid, row in rows:
+                assert row is not None
+                self.schedule_advance(sid, row.expert)
+        self._threads = [
+            threading.Thread(target=self._work, args=(tasks, self._shares[name]), name=f"tpq-{name}",
+                             daemon=True)
+            for name, tasks in (("learner", self._learner_tasks),
+                                ("evaluator", self._evaluator_tasks))
+        ]
+        for thread in self._threads:
+            thread.start()
+
+    def stop(self, timeout: float | None = 60.0) -> None:
+        """Finish the running task, drop the rest (they are recomputed on the next start).
+
+        Nothing that fails from here on marks a session failed: a stop of any kind leaves every
+        session as the database says it stands, to be resumed by the next start.
+        """
+        self._stopping = True
+        for tasks in (self._learner_tasks, self._evaluator_tasks):
+            tasks.put((-1, 0.0, next(self._seq), _STOP))
+        for thread in self._threads:
+            thread.join(timeout)
+        self._threads = []
+        if self._compute is not None:
+            self._compute.shutdown()
+            self._compute = None
+
+    # ---- what the service asks -------------------------------------------------------------
+    def schedule_advance(self, session_id: str, expert: str) -> None:
+        """Queue a move of the session on from where the database says it stands."""
+        self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
+
+    def forget_errors(self, session_id: str) -> None:
+        """Start the session's count of failed computations afresh (a retry)."""
+        for key in [k for k in self._errors if k[0] == session_id]:
+            del self._errors[key]
+
+    def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
+        """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
+        has finished; ``None`` before, or for the last query."""
+        key = (session_id, n + 1, choice)
+        future = self._speculated.get(key)
+        if future is None or not future.done() or future.cancelled() or future.exception():
+            return self._branches.get(key)
+        return future.result()[1]
+
+    def speculated(self, session_id: str) -> set[tuple[int, str]]:
+        """The (n answers, last choice) steps of a session prepared ahead of the answer."""
+        return {
+            (n, c)
+            for (sid, n, c), f in list(self._speculated.items())
+            if sid == session_id and f.done() and f.exception() is None
+        }
+
+    # ---- scheduling ------------------------------------------------------------------------
+    def _put(self, priority: int, task: tuple[Any, ...]) -> None:
+        with self._lock:
+            if task in self._queued:
+                return
+            self._queued.add(task)
+        thread = "evaluator" if task[0] == "evaluate" else "learner"
+        tasks = self._evaluator_tasks if thread == "evaluator" else self._learner_tasks
+        tasks.put((priority, self._shares[thread].start_tag(task[1]), next(self._seq), task))
+
+    # ---- the worker ------------------------------------------------------------------------
+    def _work(self, tasks: _TaskQueue, share: FairShare) -> None:
+        while True:
+            _, tag, _, task = tasks.get()
+            if task == _STOP:
+                return
+            share.serve(tag)
+            t0 = time.monotonic()
+            with self._lock:
+                self._queued.discard(task)
+            kind, session_id, *args = task
+            try:
+                if kind == "advance":
+                    self._advance(session_id)
+                elif kind == "speculate":
+                    self._speculate(session_id, *args)
+                elif kind == "evaluate":
+                    self._evaluate(session_id, *args)
+            except (Exception, CancelledError) as exc:
+                self._task_failed(task, exc)
+            share.charge(session_id, time.monotonic() - t0)
+            self.changes.notify(session_id)
+
+    def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
+        """A task raised. Only a session's own computation failing again fails the session
+        (:meth:`_step_failed` raises then); a stop, a lost worker or a busy database never does:
+        the task is tried again (the database says what is missing), or left to the next start.
+        """
+        kind, session_id, *_ = task
+        if self._stopping:
+            log.info("task %s ended by the stop (%s); resumed at the next start", task, exc)
+        elif isinstance(exc, _PASSING):
+            log.warning("task %s met a passing fault, tried again: %r", task, exc)
+            if kind == "advance":
+                timer = threading.Timer(RETRY_DELAY_S, self._retry_advance, args=(session_id,))
+                timer.daemon = True
+                timer.start()
+        elif kind == "advance":  # the learner failed: record it on the session, go on
+            log.exception("task %s failed", task)
+            self._fail(session_id, f"{type(exc).__name__}: {exc}")
+        else:  # a speculation is redone after the answer; an evaluation is only an estimate
+            log.exception("task %s failed", task)
+
+    def _retry_advance(self, session_id: str) -> None:
+        if self._stopping:
+            return
+        with self.reader() as db:
+            row = crud.get_session(db, session_id)
+            expert = row.expert if row is not None else None
+        if expert is not None:
+            self.schedule_advance(session_id, expert)
+
+    def _fail(self, session_id: str, message: str) -> None:
+        with self._writes.begin() as db:
+            fail_session(db, session_id, message)
+
+    def _load(self, session_id: str) -> SessionState | None:
+        with self.reader() as db:
+            return load_state(db, session_id)
+
+    def _advance(self, session_id: str) -> None:
+        """Move the session one step on from where the database says it stands: what to do is
+        :func:`app.decide.next_actions`'s; this carries it out.
+
+        The learner thread never waits for a resample: each runs as a future whose completion
+        queues another ``advance``. A person who answers before it finishes gets a provisional
+        query at once (:func:`core.protocol.provisional_query`); posterior n, and the queries
+        after it, follow from the sampler as usual.
+        """
+        state = self._load(session_id)
+        if state is None:
+            return
+        row, answered, choices, pending = state.row, state.answered, state.choices, state.pending
+        spec = self._spec(row)
+        sid, n, m = row.id, state.n, state.m
+        futures = {k: f for k in range(m + 1, n + 1)
+                   if (f := self._speculated.get(self._step_key(sid, k, choices))) is not None}
+        standing = Standing(n=n, m=m, pending=pending is not None,
+                            automated=spec.expert_noise is not None,
+                            max_queries=spec.max_queries,
+                            steps={k: _step_state(f) for k, f in futures.items()})
+        base = state.posterior()
+        for action in next_actions(standing):
+            match action:
+                case WriteStep(k):
+                    posterior, query = futures[k].result()
+                    with self._writes.begin() as db:
+                        write_posterior(db, sid, k, posterior)
+                        if k == n:
+                            write_query(db, sid, n, query)
+                    self._forget(sid, k)
+                    self.changes.notify(sid)
+                    self._put(P_EVALUATE, ("evaluate", sid, k))
+                    self.schedule_advance(sid, row.expert)
+                case StepFailed(k):
+                    exc = _step_error(futures[k])
+                    assert exc is not None
+                    self._step_failed(row, self._step_key(sid, k, choices), exc)
+                case Prioritise(ks, priority):
+                    assert self._compute is not None
+                    for k in ks:
+                        self._compute.prioritise(futures[k], priority)
+                case StartStep(priority):
+                    if self._submit_step(row, spec, [query_of(q) for q in answered], choices,
+                                         base, priority).done():
+                        return  # computed in this thread: the next advance writes it
+                case Speculate():
+                    for choice in ("A", "B"):
+                        self._put(P_SPECULATE, ("speculate", sid, n, choice))
+                case ExpertAnswers():
+                    assert pending is not None
+                    self._expert_answers(row, spec, pending)
+                case WriteProvisional():
+                    assert base is not None
+                    self._write_provisional(row, spec, base, answered, choices, m)
+
+    def _write_provisional(
+        self, row: SessionRow, spec: SessionSpec, base: Posterior, answered: list[QueryRow],
+        choices: list[str], m: int,
+    ) -> None:
+        """Pose query n at once from posterior m reweighted by answers m..n-1 (prepared by a
+        speculation if it matched the answer), then advance again."""
+        sid, n = row.id, len(choices)
+        cached = self._provisional.pop(self._step_key(sid, n, choices), None)
+        if not _prepared_from(cached, m):
+            cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
+                                             given=n - m)
+        reweighted, query = cached
+        with self._writes.begin() as db:
+            write_query(db, sid, n, query, provisional={
+                "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
+            })
+        self.changes.notify(sid)
+        self.schedule_advance(sid, row.expert)
+
+    def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:
+        """The resample ``key`` raised ``exc``: compute it again (a lost worker up to
+        ``MAX_WORKER_LOSSES`` times, a raised error once more); raise if that was the last try.
+
+        The computation is pure, so an error that comes back is the session's own, and the
+        session fails with it (its owner may retry it); a lost worker says nothing about the job
+        unless it keeps happening to this one.
+        """
+        del self._speculated[key]
+        counts = self._errors.setdefault(key, [0, 0])
+        lost = isinstance(exc, WorkerLost | CancelledError)
+        counts[lost] += 1
+        if self._stopping:
+            return
+        if lost and counts[1] >= MAX_WORKER_LOSSES:
+            raise RuntimeError(
+                f"the learner process computing the resample after {key[1]} answers died "
+                f"{counts[1]} times in a row (out of memory, or killed): {exc}"
+            ) from exc
+        if not lost and counts[0] >= MAX_ERRORS:
+            raise RuntimeError(
+                f"resampling after {key[1]} answers failed {counts[0]} times: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+        log.warning("the resample after %d answers of session %s raised %r; computing it again",
+                    key[1], key[0], exc)
+        self.schedule_advance(row.id, row.expert)
+
+    @staticmethod
+    def _step_key(session_id: str, n: int, choices: list[str]) -> tuple[str, int, str]:
+        """Key of the resample after n answers whose last one is ``choices[n - 1]``."""
+        return session_id, n, choices[n - 1] if n else ""
+
+    def _submit_step(
+        self, row: SessionRow, spec: SessionSpec, queries: list[Query], choices: list[str],
+        previous: Posterior | None, priority: str,
+    ) -> Future[tuple[Posterior, Query | None]]:
+        """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``.
+
+        ``priority``: the job's class in the fair share of the workers (``compute.PRIORITIES``).
+        A person's first query is computed here in the learner thread: prior draws and one
+        selection, the work of a provisional query (milliseconds), which must not wait for a
+        worker to finish someone else's resample.
+        """
+        key = self._step_key(row.id, len(choices), choices)
+        if key in self._speculated:
+            return self._speculated[key]
+        assert self._compute is not None
+        args = (compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
+                previous, spec.max_queries)
+        future = (self._compute.run_here(*args) if priority == "waiting" else
+                  self._compute.submit(*args, owner=row.id, priority=priority))
+        _bounded_put(self._speculated, key, future)
+        sid, expert = row.id, row.expert
+        future.add_done_callback(lambda _: self.schedule_advance(sid, expert))
+        return future
+
+    def _provisional_query(
+        self, spec: SessionSpec, session_id: str, base: Posterior, queries: list[QueryRow],
+        choices: list[str], given: int,
+    ) -> tuple[Posterior, Query]:
+        """Computed here in the learner thread: milliseconds, and the compute workers are busy.
+
+        The first ``given`` choices are the person's (the rest are speculative); their
+        log-likelihoods under ``base``'s draws are kept, so each answer is weighed once.
+        """
+        key = (session_id, int(base.diagnostics.get("n_answers", 0)))
+        known = self._log_liks.get(key, [])
+        reweighted, query, log_liks = compute.provisional(
+            spec.domain, spec.config, spec.selector, spec.seed, base,
+            [query_of(q) for q in queries], choices, known[:given],
+        )
+        if given > len(known):
+            _bounded_put(self._log_liks, key, log_liks[:given])
+        return reweighted, query
+
+    def _forget(self, session_id: str, n: int) -> None:
+        """Drop what was prepared for steps up to n, and weights of draws older than posterior n.
+
+        The queries of finished speculations stay a while in :attr:`_branches`: a page's hidden
+        client may fetch a branch's recording after the answer (:meth:`branch_query`)."""
+        for key in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
+            future = self._speculated[key]
+            if future.done() and not future.cancelled() and future.exception() is None:
+                _bounded_put(self._branches, key, future.result()[1])
+        for cache in (self._speculated, self._provisional, self._errors):
+            for stale in [k for k in cache if k[0] == session_id and k[1] <= n]:
+                del cache[stale]
+        for stale in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
+            del self._log_liks[stale]
+
+    def _expert_answers(self, row: SessionRow, spec: SessionSpec, pending: QueryRow) -> None:
+        """The automated expert's answer, computed here: a few rollouts, never queued behind a
+        resample in the compute workers."""
+        assert spec.expert_noise is not None
+        t0 = time.perf_counter()
+        choice = compute.answer(
+            spec.domain, spec.config, spec.expert_noise, query_of(pending), spec.seed, pending.index
+        )
+        ms = int(round(1000 * (time.perf_counter() - t0)))
+        with self._writes.begin() as db:
+            if not write_expert_answer(db, row.id, pending.id, choice, ms):
+                return
+        self.schedule_advance(row.id, row.expert)
+
+    def _speculate(self, session_id: str, n: int, choice: str) -> None:
+        """Prepare step n+1 as if query n were answered ``choice``: a provisional query n+1 at
+        once, and (once posterior n exists) posterior n+1 and query n+1 in a compute worker."""
+        state = self._load(session_id)
+        if state is None:
+            return
+        row, pending, base = state.row, state.pending, state.posterior()
+        if pending is None or pending.index != n or base is None:
+            return  # answered meanwhile: the advance computes it
+        spec = self._spec(row)
+        queries, after = [*state.answered, pending], [*state.choices, choice]
+        m = state.m
+        if m == n:
+            self._submit_step(row, spec, [query_of(q) for q in queries], after, base, "speculate")
+        key = self._step_key(session_id, n + 1, after)
+        cached = self._provisional.get(key)
+        if n + 1 < spec.max_queries and not _prepared_from(cached, m):
+            _bounded_put(self._provisional, key, self._provisional_query(
+                spec, session_id, base, queries[m:], after[m:], given=n - m))
+
+    def _evaluate(self, session_id: str, n: int) -> None:
+        with self.reader() as db:
+            due = unevaluated_posterior(db, session_id, n)
+            if due is None:
+                return
+            spec, posterior = self._spec(due[0]), due[1]
+        assert self._compute is not None
+        returns = self._compute.submit(
+            compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,
+            owner=session_id, priority="evaluate",
+        ).result()
+        with self._writes.begin() as db:
+            write_evaluation(db, session_id, n, returns)
+        if spec.domain not in self._references:  # once per domain: the scale of the plot
+            self._references[spec.domain] = self._compute.submit(
+                compute.references, spec.domain, priority="evaluate").result()
