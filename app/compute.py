@@ -32,7 +32,7 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import cache
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
 
@@ -40,6 +40,9 @@ from app.domains import get_domain
 from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
+
+if TYPE_CHECKING:
+    from app.session_store import SessionSpec
 
 __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate",
            "references", "exit_with_parent", "PRIORITIES"]
@@ -59,6 +62,16 @@ def step(
     """:func:`core.protocol.learning_step` for the domain called ``domain``."""
     return learning_step(_domain(domain), config, selector, seed, queries, choices, previous,
                          max_queries)
+
+
+def session_step(
+    spec: SessionSpec, queries: Sequence[Query], choices: Sequence[str],
+    previous: Posterior | None,
+) -> tuple[Posterior, Query | None]:
+    """:func:`step` for the session ``spec`` describes (its domain, learner, selector, seed
+    and length): posterior n and query n after ``len(choices)`` answers."""
+    return step(spec.domain, spec.config, spec.selector, spec.seed, queries, choices, previous,
+                spec.max_queries)
 
 
 def provisional(

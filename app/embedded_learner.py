@@ -419,8 +419,7 @@ class EmbeddedLearner:
         if key in self._speculated:
             return self._speculated[key]
         assert self._compute is not None
-        args = (compute.step, spec.domain, spec.config, spec.selector, spec.seed, queries, choices,
-                previous, spec.max_queries)
+        args = (compute.session_step, spec, queries, choices, previous)
         future = (self._compute.run_here(*args) if priority == "waiting" else
                   self._compute.submit(*args, owner=row.id, priority=priority))
         _bounded_put(self._speculated, key, future)

@@ -251,10 +251,8 @@ def _step(context: procrastinate.JobContext, engine: Engine, state: SessionState
     sid, n = state.row.id, state.n
     with _heartbeat_of(context):
         try:
-            posterior, query = _speculated(engine, state) or compute.step(
-                spec.domain, spec.config, spec.selector, spec.seed,
-                [query_of(q) for q in state.answered], state.choices, state.posterior(),
-                spec.max_queries)
+            posterior, query = _speculated(engine, state) or compute.session_step(
+                spec, [query_of(q) for q in state.answered], state.choices, state.posterior())
         except Exception as exc:
             attempts = int(context.job.attempts or 0) + 1
             if attempts < MAX_STEP_ATTEMPTS:  # the task's retry strategy runs it once more
@@ -330,10 +328,9 @@ def speculate(context: procrastinate.JobContext, session_id: str, n: int, choice
         return
     spec = spec_of(state.row)
     with _heartbeat_of(context):
-        posterior, query = compute.step(
-            spec.domain, spec.config, spec.selector, spec.seed,
-            [query_of(q) for q in [*state.answered, state.pending]], [*state.choices, choice],
-            state.posterior(), spec.max_queries)
+        posterior, query = compute.session_step(
+            spec, [query_of(q) for q in [*state.answered, state.pending]],
+            [*state.choices, choice], state.posterior())
     try:
         with _writes(engine, session_id) as db:
             if crud.latest_snapshot(db, session_id).n_answers <= n:  # not passed meanwhile
