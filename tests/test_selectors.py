@@ -8,8 +8,16 @@ from core.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Query, prior_posterior, select_query
 from core.likelihood import dissimilarity
 from core.policy import probs
-from core.selectors import (_disagreement_proposal, _uniform_proposal, action_information,
-                            bald_scores, ebc_scores, make_selector, qbd_choice, qbd_threshold)
+from core.selectors import (
+    _disagreement_proposal,
+    _uniform_proposal,
+    action_information,
+    bald_scores,
+    ebc_scores,
+    make_selector,
+    qbd_choice,
+    qbd_threshold,
+)
 
 
 def _brute_force_ebc(p_theta):
