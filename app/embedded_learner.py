@@ -117,8 +117,6 @@ def _step_state(future: Future[Any]) -> StepState:
     return "failed" if _step_error(future) is not None else "done"
 
 
-
-
 class EmbeddedLearner:
     """The learning worker of a process that runs its own (``tpq serve`` without
     ``--no-workers``, ``tpq run``): scheduling, speculation, resamples and evaluations."""

@@ -16,7 +16,7 @@ from scipy.special import ndtri, xlogy
 from core.domains.base import Domain
 from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
 from core.model import LearnerConfig, Posterior, Query
-from core.policy import probs
+from core.policy import probs, sample_actions
 from core.rollout import rollout
 
 __all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "BALDSelector",
@@ -62,13 +62,16 @@ def _uniform_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarray,
     return starts, rng.integers(len(pool), size=(M, 2))
 
 
+def _entropy(q: np.ndarray) -> np.ndarray:
+    """H(q) = −Σ_a q_a log q_a in nats along the last axis, ``(..., A)`` -> ``(...)``."""
+    return -xlogy(q, q).sum(axis=-1)
+
+
 def action_information(p: np.ndarray) -> np.ndarray:
     """The mutual information between the action and θ at each state, in nats, from the
     action probabilities of each draw, ``(P, n, A)`` -> ``(n,)``: H[E_θ π(·|s,θ)] −
     E_θ H[π(·|s,θ)], large where the draws each act firmly but differently."""
-    def entropy(q: np.ndarray) -> np.ndarray:
-        return -xlogy(q, q).sum(axis=-1)
-    return entropy(p.mean(axis=0)) - entropy(p).mean(axis=0)
+    return _entropy(p.mean(axis=0)) - _entropy(p).mean(axis=0)
 
 
 def _disagreement_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarray,
@@ -91,10 +94,8 @@ def _disagreement_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarr
         return starts, idx
     first = idx[:, 0]
     p = probs(domain.features(starts), pool)  # (P, M, A)
-    tv = 0.5 * np.abs(p - p[first, np.arange(M)]).sum(axis=-1).T  # (M, P)
-    cdf = np.cumsum(tv + 1e-12, axis=1)
-    u = rng.random(M) * cdf[:, -1]
-    second = np.minimum((cdf < u[:, None]).sum(axis=1), P - 1)
+    weight = 0.5 * np.abs(p - p[first, np.arange(M)]).sum(axis=-1).T + 1e-12  # (M, P)
+    second = sample_actions(weight / weight.sum(axis=1, keepdims=True), rng)  # one per row
     return starts, np.stack([first, second], axis=1)
 
 
