@@ -159,10 +159,12 @@ def rollout(
     run = _Stepper(domain, thetas, R, s)
     # a batch held in objects steps all its rows together
     live_only = live_only and run.sim is domain
-    states = np.empty((n, K + 1, S))
-    actions = np.empty((n, K), dtype=np.int64)
-    states_rows = states.view(run.row)[..., 0]  # (n, K+1)
-    states[:, 0] = s
+    # written time-major, one contiguous (n, S) block per step, and transposed once at the end
+    # (a step's n rows written K + 1 apart cost about as much as all the dynamics)
+    steps_states = np.empty((K + 1, n, S))
+    # −1 until a step is taken: the steps of only the live systems leave the others' as they are
+    actions = np.full((n, K), -1, dtype=np.int64)
+    steps_states[0] = s
     live = ~domain.terminal(s)
     all_live = bool(live.all())
     if with_score:
@@ -175,7 +177,7 @@ def rollout(
     for k in range(K):
         if live_only and not all_live and 4 * np.count_nonzero(live) < 3 * n:
             _step_live(domain, run, thetas, s, live, actions[:, k], rng)
-            states_rows[:, k + 1] = run.rows(s)
+            steps_states[k + 1] = s
             continue
         a, p = run.act(s, rng)
         if with_score:
@@ -200,7 +202,7 @@ def rollout(
             s = run.freeze(dead, s_next, s)
             np.copyto(a, -1, where=dead)  # a is spent: the step has been taken
             actions[:, k] = a
-        states_rows[:, k + 1] = run.rows(s)
+        steps_states[k + 1] = s
         if all_live:
             live = ~domain.terminal(s)
             all_live = bool(live.all())
@@ -214,15 +216,28 @@ def rollout(
         # a strided view, not a copy: a fresh 8·P·R·A·F-byte result costs its page faults on
         # every call (about 15% of a Mountain Car batch of 10⁴ rollouts)
         score = acc.transpose(0, 3, 1, 2).reshape(P, Q, N, A, F)
+    states = _system_major(steps_states, run.row)
     return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
+
+
+def _system_major(steps_states: np.ndarray, row: np.dtype) -> np.ndarray:
+    """``(T, n, S)`` -> a C-contiguous ``(n, T, S)`` copy, moved as whole ``row`` items (one
+    state each) and a block of systems at a time, so that the block's rows of every step stay
+    in cache while they are written out."""
+    T, n, S = steps_states.shape
+    out = np.empty((n, T, S))
+    src, dst = steps_states.view(row)[..., 0], out.view(row)[..., 0]  # (T, n), (n, T)
+    block = 64
+    for lo in range(0, n, block):
+        dst[lo : lo + block] = src[:, lo : lo + block].T
+    return out
 
 
 def _step_live(domain: Domain, run: _Stepper, thetas: np.ndarray, s: np.ndarray,
                live: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> None:
     """One step of the ``live`` systems only, in place: states ``s (n, S)``, ``live (n,)``,
-    and this step's ``actions (n,)`` (``-1`` for the others)."""
+    and this step's ``actions (n,)``, whose other entries are left as they are (``-1``)."""
     idx = np.flatnonzero(live)
-    actions[:] = -1
     if not len(idx):
         return
     s_live = s[idx]

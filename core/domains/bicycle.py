@@ -47,6 +47,7 @@ index  name    bounds                 meaning
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -202,32 +203,53 @@ class Bicycle(Domain):
         out[19] = psi_hat * t
         return out.T
 
+    @cached_property
+    def _step_constants(self) -> tuple[np.ndarray, np.ndarray, float, float, float, float, float, float]:
+        """The action tables ``torque (A,)`` and ``displacement (A,)`` and the products of
+        constants :meth:`step` multiplies by, each grouped as the formulas group them so the
+        arithmetic is the same operation for operation."""
+        v = self.speed
+        return (np.ascontiguousarray(self.action_values[:, 0]),
+                np.ascontiguousarray(self.action_values[:, 1]),
+                self.h * self.mass * self.gravity,  # h M g
+                self.inertia_dc * self.sigma_dot,  # I_dc σ̇
+                v**2,
+                self.mass_tyre * self.tyre_radius,  # M_d R
+                self.mass * self.h,  # M h
+                self.inertia_dv * self.sigma_dot)  # I_dv σ̇
+
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         states = check_states(self, states)
         actions = check_actions(self, actions, len(states))
-        omega, omega_d, theta, theta_d, psi = states.T
-        torque, disp = self.action_values[actions].T
+        # one copy to five contiguous rows: every pass below then runs on contiguous memory
+        omega, omega_d, theta, theta_d, psi = states.T.copy()
+        torques, disps, hmg, idc_sd, v2, md_r, m_h, idv_sd = self._step_constants
+        torque, disp = torques[actions], disps[actions]
         w = rng.uniform(-self.noise, self.noise, len(states))
         r_cm, r_f, r_b = self.radii(theta)
         v = self.speed
         sign = np.sign(theta)
         phi = omega + np.arctan((disp + w) / self.h)
         omega_dd = (
-            self.h * self.mass * self.gravity * np.sin(phi)
-            - np.cos(phi) * (self.inertia_dc * self.sigma_dot * theta_d
-                             + sign * v**2 * (self.mass_tyre * self.tyre_radius * (1.0 / r_f + 1.0 / r_b)
-                                              + self.mass * self.h / r_cm))
+            hmg * np.sin(phi)
+            - np.cos(phi) * (idc_sd * theta_d + sign * v2 * (md_r * (1.0 / r_f + 1.0 / r_b)
+                                                             + m_h / r_cm))
         ) / self.inertia_bike
-        theta_dd = (torque - self.inertia_dv * self.sigma_dot * omega_d) / self.inertia_dl
+        theta_dd = (torque - idv_sd * omega_d) / self.inertia_dl
         # semi-implicit Euler: each position moves with its freshly updated rate
-        omega_d = omega_d + self.dt * omega_dd
-        omega = omega + self.dt * omega_d
-        theta_d = theta_d + self.dt * theta_dd
-        theta = np.clip(theta + self.dt * theta_d, -self.max_handlebar, self.max_handlebar)
-        psi = psi + self.dt * sign * v / r_b
-        psi = (psi + np.pi) % (2.0 * np.pi) - np.pi
         out = np.empty((len(states), 5))
-        out[:, 0], out[:, 1], out[:, 2], out[:, 3], out[:, 4] = omega, omega_d, theta, theta_d, psi
+        omega_d = np.add(omega_d, self.dt * omega_dd, out=out[:, 1])
+        np.add(omega, self.dt * omega_d, out=out[:, 0])
+        theta_d = np.add(theta_d, self.dt * theta_dd, out=out[:, 3])
+        np.clip(theta + self.dt * theta_d, -self.max_handlebar, self.max_handlebar, out=out[:, 2])
+        psi = psi + self.dt * sign * v / r_b
+        # wrap to [-π, π): (ψ + π) mod 2π − π, where fmod returns ψ + π itself whenever it
+        # lies in [0, 2π), as it does but for the few systems that cross ±π this step
+        psi += np.pi
+        outside = (psi < 0.0) | (psi >= 2.0 * np.pi)
+        if outside.any():
+            psi[outside] %= 2.0 * np.pi
+        np.subtract(psi, np.pi, out=out[:, 4])
         return out
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
