@@ -38,7 +38,8 @@ from core.rollout import episode_returns
 from core.seeding import session_rng
 
 __all__ = ["ExperimentSpec", "run_task", "run_experiment", "run_noise_sweep", "noise_dir",
-           "eval_points", "task_path", "task_csv", "CSV_HEADER", "SweepFailed"]
+           "eval_points", "task_path", "task_csv", "task_work", "missing_tasks", "CSV_HEADER",
+           "SweepFailed"]
 
 CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
@@ -98,6 +99,34 @@ def run_task(domain_name: str, selector: str, run: int,
     returns = episode_returns(domain, thetas, config.eval_episodes,
                               session_rng(seed, spec.n_queries, "evaluate"))
     return [(n, float(r)) for (n, _), r in zip(maps, returns.mean(axis=1), strict=True)]
+
+
+#: each selector's part of :meth:`LearnerConfig.step_work` (Random's selection costs nothing)
+_SELECTION_WORK = {"qbd": "QBD's selection", "ebc": "EBC's selection", "bald": "BALD's selection"}
+
+
+def task_work(domain_name: str, selector: str, spec: ExperimentSpec) -> float:
+    """The estimated work of one task in :meth:`LearnerConfig.step_work`'s units: a resample
+    after every answer (its work grows with the answers, so half the last one's on average),
+    the selection and the expert's answer of every query, and the evaluations."""
+    domain = get_domain(domain_name)
+    work = LearnerConfig.for_domain(domain, **spec.settings).step_work(domain, spec.n_queries)
+    per_query = (work["one resample"] / 2 + work["the expert's answer"]
+                 + work.get(_SELECTION_WORK.get(selector, ""), 0))
+    n_evals = len(eval_points(spec.n_queries, spec.eval_every))
+    return spec.n_queries * per_query + n_evals * work["an evaluation"]
+
+
+def missing_tasks(out: Path, spec: ExperimentSpec) -> list[tuple[str, str, int]]:
+    """The tasks of ``spec`` without a result file in ``out``, as (domain, selector, run), the
+    dearest first by :func:`task_work` (the order of the spec among equals). Longest first,
+    the last tasks to start are the cheap ones, so no worker idles while another finishes a
+    Bicycle run: replayed with the task times of the thirteenth session's ``--domain all
+    --runs 20`` on 2 processes, 121.5 min in the spec's order, 120.2 (all work / 2) this way."""
+    work = {(d, s): task_work(d, s, spec) for d in spec.domains for s in spec.selectors}
+    todo = [(d, s, r) for d in spec.domains for r in range(spec.runs) for s in spec.selectors
+            if not task_path(out, d, s, r).exists()]
+    return sorted(todo, key=lambda t: -work[t[0], t[1]])
 
 
 def reference_returns(domain_name: str, seed: int) -> dict[str, float]:
@@ -176,8 +205,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
         if d not in refs:
             refs[d] = reference_returns(d, spec.seed)
             _write_atomic(refs_path, json.dumps(refs, indent=2))
-    todo = [(d, s, r, spec) for d in spec.domains for r in range(spec.runs) for s in spec.selectors
-            if not task_path(out, d, s, r).exists()]
+    todo = [(d, s, r, spec) for d, s, r in missing_tasks(out, spec)]
     from tqdm import tqdm
 
     total = len(spec.domains) * len(spec.selectors) * spec.runs

@@ -6,7 +6,14 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.experiment import CSV_HEADER, ExperimentSpec, run_experiment
+from app.experiment import (
+    CSV_HEADER,
+    ExperimentSpec,
+    missing_tasks,
+    run_experiment,
+    task_path,
+    task_work,
+)
 
 
 def _spec(**kw):
@@ -166,3 +173,26 @@ def test_a_noise_sweep_is_one_experiment_per_preset_with_every_arm_in_one_table(
     assert main([*args, "--noise", "probit,mistake:0.5", "--out", str(sweep)]) == 0
     with pytest.raises(SystemExit):
         main([*args, "--noise", "probit,mistake:0.4", "--out", str(sweep)])
+
+
+def test_the_dearest_tasks_start_first_and_none_is_lost(tmp_path):
+    spec = _spec(domains=("mountain_car", "bicycle"), selectors=("random", "bald"), runs=3,
+                 n_queries=10)
+    todo = missing_tasks(tmp_path, spec)
+    everything = [(d, s, r) for d in spec.domains for r in range(3) for s in spec.selectors]
+    assert sorted(todo) == sorted(everything)
+    # Bicycle's runs (K = 300, SMC over fresh rollouts) before any Mountain Car one, and
+    # BALD's 100 candidates before Random's none; among equals the spec's own order
+    assert todo[:6] == [("bicycle", "bald", r) for r in range(3)] + [
+        ("bicycle", "random", r) for r in range(3)]
+    assert [t[0] for t in todo[6:]] == ["mountain_car"] * 6
+    assert task_work("bicycle", "random", spec) > 10 * task_work("mountain_car", "bald", spec)
+    # the estimate follows the learner settings: twice the particles, more work
+    assert task_work("mountain_car", "ebc", _spec(settings={"n_particles": 96})) > task_work(
+        "mountain_car", "ebc", _spec())
+    # a finished task is not run again
+    path = task_path(tmp_path, "bicycle", "bald", 1)
+    path.parent.mkdir(parents=True)
+    path.write_text("")
+    assert ("bicycle", "bald", 1) not in missing_tasks(tmp_path, spec)
+    assert len(missing_tasks(tmp_path, spec)) == 11
