@@ -159,8 +159,9 @@ def rollout(
     run = _Stepper(domain, thetas, R, s)
     # a batch held in objects steps all its rows together
     live_only = live_only and run.sim is domain
-    # written time-major, one contiguous (n, S) block per step, and transposed once at the end
-    # (a step's n rows written K + 1 apart cost about as much as all the dynamics)
+    # written time-major, one contiguous (n, S) block per step, and transposed once at the end:
+    # a Bicycle likelihood call took 0.49-0.50 s so against 0.53 s writing each step's n rows
+    # K + 1 rows apart
     steps_states = np.empty((K + 1, n, S))
     # −1 until a step is taken: the steps of only the live systems leave the others' as they are
     actions = np.full((n, K), -1, dtype=np.int64)
