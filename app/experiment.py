@@ -117,13 +117,22 @@ def task_work(domain_name: str, selector: str, spec: ExperimentSpec) -> float:
     return spec.n_queries * per_query + n_evals * work["an evaluation"]
 
 
+def _estimated_work(domain_name: str, selector: str, spec: ExperimentSpec) -> float:
+    """:func:`task_work`, or 0 where the settings build no learner: the order is only a
+    schedule, and such a task reports its own error where it runs (a worker's names it)."""
+    try:
+        return task_work(domain_name, selector, spec)
+    except (TypeError, ValueError):
+        return 0.0
+
+
 def missing_tasks(out: Path, spec: ExperimentSpec) -> list[tuple[str, str, int]]:
     """The tasks of ``spec`` without a result file in ``out``, as (domain, selector, run), the
     dearest first by :func:`task_work` (the order of the spec among equals). Longest first,
     the last tasks to start are the cheap ones, so no worker idles while another finishes a
     Bicycle run: replayed with the task times of the thirteenth session's ``--domain all
     --runs 20`` on 2 processes, 121.5 min in the spec's order, 120.2 (all work / 2) this way."""
-    work = {(d, s): task_work(d, s, spec) for d in spec.domains for s in spec.selectors}
+    work = {(d, s): _estimated_work(d, s, spec) for d in spec.domains for s in spec.selectors}
     todo = [(d, s, r) for d in spec.domains for r in range(spec.runs) for s in spec.selectors
             if not task_path(out, d, s, r).exists()]
     return sorted(todo, key=lambda t: -work[t[0], t[1]])

@@ -196,3 +196,7 @@ def test_the_dearest_tasks_start_first_and_none_is_lost(tmp_path):
     path.write_text("")
     assert ("bicycle", "bald", 1) not in missing_tasks(tmp_path, spec)
     assert len(missing_tasks(tmp_path, spec)) == 11
+    # settings that build no learner do not stop the schedule: the task reports them itself
+    bogus = _spec(settings={"bogus": 1})
+    assert missing_tasks(tmp_path / "bogus", bogus) == [
+        (d, s, r) for d in bogus.domains for r in range(bogus.runs) for s in bogus.selectors]
