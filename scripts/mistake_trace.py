@@ -24,16 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.commands._args import run_range  # noqa: E402
 from app.commands.experiment import parse_domains  # noqa: E402
 from core.domains import get_domain  # noqa: E402
 from core.learner import AutomatedExpert, LearnerConfig  # noqa: E402
 from core.protocol import automated_session, expert_choice  # noqa: E402
 from core.seeding import session_rng  # noqa: E402
-
-
-def _runs(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def trace(domain_name: str, selector: str, run: int, queries: int) -> list[tuple[bool, float]]:
@@ -67,7 +63,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--domain", type=parse_domains, required=True)
     p.add_argument("--selectors", default="ebc,bald")
-    p.add_argument("--runs", type=_runs, default=_runs("0-19"), help="e.g. 0-19")
+    p.add_argument("--runs", type=run_range, default=run_range("0-19"), help="e.g. 0-19")
     p.add_argument("--queries", type=int, default=50)
     p.add_argument("--scores", type=Path, action="append", default=[],
                    help="an experiment folder of the same seeds with --noise mistake")

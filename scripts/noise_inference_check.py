@@ -22,16 +22,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.commands._args import expert_noises, learner_setting  # noqa: E402
+from app.commands._args import expert_noises, learner_setting, run_range  # noqa: E402
 from app.commands.experiment import parse_domains  # noqa: E402
 from core.domains import get_domain  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
 from core.protocol import automated_session  # noqa: E402
-
-
-def _runs(text: str) -> list[int]:
-    lo, _, hi = text.partition("-")
-    return list(range(int(lo), int(hi or lo) + 1))
 
 
 def inferred(domain_name: str, noise: str, run: int, queries: int, selector: str,
@@ -52,7 +47,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--domain", type=parse_domains, required=True)
     p.add_argument("--noise", type=expert_noises, required=True)
-    p.add_argument("--runs", type=_runs, default=_runs("0-9"), help="e.g. 0-9")
+    p.add_argument("--runs", type=run_range, default=run_range("0-9"), help="e.g. 0-9")
     p.add_argument("--queries", type=int, default=50)
     p.add_argument("--selector", choices=SELECTOR_NAMES, default="ebc")
     p.add_argument("--set", dest="settings", action="append", type=learner_setting, default=[])

@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from app.schemas import SessionCreate
 
-__all__ = ["domain_name", "positive_int", "non_negative_int", "learner_setting", "session_body", "CommandFailed",
+__all__ = ["domain_name", "positive_int", "non_negative_int", "run_range", "learner_setting", "session_body", "CommandFailed",
            "database_errors"]
 
 
@@ -66,6 +66,17 @@ def positive_int(text: str) -> int:
 def non_negative_int(text: str) -> int:
     """An integer >= 0 (seeds)."""
     return _integer(text, 0)
+
+
+def run_range(text: str) -> list[int]:
+    """Run indices ``R`` or ``LO-HI`` (inclusive, LO <= HI), e.g. ``0-19`` -> [0, …, 19]."""
+    lo, dash, hi = text.partition("-")
+    first, last = _integer(lo, 0), _integer(hi, 0) if dash else None
+    if last is None:
+        return [first]
+    if last < first:
+        raise argparse.ArgumentTypeError(f"run range {text!r} ends before it starts")
+    return list(range(first, last + 1))
 
 
 def expert_noise(text: str) -> str:
