@@ -10,6 +10,15 @@ d(ξ, θ) = E f(ξ, ξ*), ξ* ~ π_θ from ξ's start; f* = d(ξ_B, θ) − d(ξ
 P(y = 1 | q, θ) = Φ(f*/σ_r). An answer "equal" enters as y = ½, i.e. half an observation of
 each preference, so it pulls the posterior towards policies for which the two runs look alike.
 
+A second response model, the **surprise** model (``LearnerConfig.surprise_response``; beyond the
+paper), replaces d by d(ξ, θ) = −Σ_t log π(a_t|s_t, θ), how surprising ξ's own actions are under
+π_θ: P(y = 1) = Φ((L_A − L_B)/c) with L the runs' summed action log-probabilities. It is the
+regret model of human preference (Knox et al. 2022) with the optimal advantage taken as
+α log π*, the maximum-entropy identity on which Contrastive Preference Learning rests (Hejna et
+al. 2024): the person prefers the run whose actions a good policy would rather take, not the one
+that ends up nearer the target's runs. It needs no rollouts and is exact
+(:func:`action_surprise`; :func:`response_dissimilarity` chooses between the two).
+
 Two estimators of d live here:
 
 - :func:`expected_dissimilarity` / :func:`dissimilarity_gradient`: plain Monte Carlo over
@@ -35,7 +44,7 @@ import numpy as np
 from scipy.special import log_ndtr, ndtr
 
 from core.domains.base import Domain
-from core.policy import check_theta
+from core.policy import check_theta, log_probs
 from core.rollout import Rollouts, rollout
 from core.vocabulary import CHOICES
 
@@ -47,6 +56,8 @@ __all__ = [
     "log_prior",
     "probit_log_likelihood",
     "expected_dissimilarity",
+    "action_surprise",
+    "response_dissimilarity",
     "monte_carlo_log_likelihood",
     "dissimilarity_gradient",
     "ISLikelihood",
@@ -196,6 +207,45 @@ def expected_dissimilarity(
     return f.mean(axis=2)
 
 
+def action_surprise(
+    domain: Domain, thetas: np.ndarray, states: np.ndarray, actions: np.ndarray
+) -> np.ndarray:
+    """The surprise model's d(ξ, θ) = −Σ_t log π(a_t|s_t, θ) of every trajectory's own actions
+    under every policy: ``thetas (P, A, F)``, ``states (Q, J, K+1, S)``, ``actions (Q, J, K)``
+    -> ``(P, Q, J)``. Steps after a terminal state (action ``-1``) add nothing."""
+    Q, J, K = actions.shape
+    phi = domain.features(states[..., :K, :].reshape(Q * J * K, -1))  # (n, F)
+    taken = actions.reshape(-1)
+    live = taken >= 0
+    lp = log_probs(phi[live], thetas)  # (P, n_live, A)
+    picked = np.take_along_axis(lp, taken[live][None, :, None], axis=2)[..., 0]
+    out = np.zeros((len(thetas), Q * J * K))
+    out[:, live] = picked
+    return -out.reshape(len(thetas), Q, J, K).sum(axis=-1)
+
+
+def response_dissimilarity(
+    domain: Domain,
+    thetas: np.ndarray,
+    starts: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    n_rollouts: int,
+    rng: np.random.Generator,
+    scale: np.ndarray | None = None,
+    live_only: bool = False,
+    surprise: bool = False,
+) -> np.ndarray:
+    """The learner's d(ξ, θ) of every trajectory of every query under every policy,
+    ``(P, Q, J)`` as :func:`expected_dissimilarity` (the paper's model, Monte Carlo over
+    ``n_rollouts`` rollouts of each θ), or with ``surprise`` :func:`action_surprise` (exact;
+    ``starts``, ``n_rollouts``, ``rng``, ``scale`` and ``live_only`` unused)."""
+    if surprise:
+        return action_surprise(domain, thetas, states, actions)
+    return expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng,
+                                  scale, live_only)
+
+
 def monte_carlo_log_likelihood(
     domain: Domain,
     thetas: np.ndarray,
@@ -207,14 +257,16 @@ def monte_carlo_log_likelihood(
     scale: np.ndarray | None = None,
     lapse: float = 0.0,
     live_only: bool = False,
+    surprise: bool = False,
 ) -> np.ndarray:
     """log P(D|θ) with d from ``n_rollouts`` fresh rollouts of each θ itself (plain Monte Carlo,
     no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``.
     ``sigma_r``: one response noise, or each policy's own ``(P,)``. ``lapse`` as in
-    :func:`probit_log_likelihood`, ``live_only`` as in :func:`core.rollout.rollout`."""
+    :func:`probit_log_likelihood`, ``live_only`` as in :func:`core.rollout.rollout`; with
+    ``surprise`` the surprise model's exact d instead (:func:`response_dissimilarity`)."""
     starts, states, actions = _query_arrays(queries)
-    d = expected_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale,
-                               live_only)
+    d = response_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale,
+                               live_only, surprise)
     return probit_log_likelihood((d[..., 1] - d[..., 0]) / _per_policy(sigma_r), y, lapse)[0]
 
 

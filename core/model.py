@@ -45,6 +45,10 @@ class LearnerConfig:
     #: its own c, a priori log c ~ N(log(σ_r · noise_scale), ``noise_log_sd``²); 0: c is fixed
     #: at σ_r · noise_scale (paper)
     noise_log_sd: float = 0.0
+    #: the learner's d(ξ, θ) is the surprise of ξ's own actions under π_θ, −Σ_t log π(a_t|s_t, θ)
+    #: (the regret model of preference; :func:`core.likelihood.action_surprise`, SMC only),
+    #: instead of ξ's expected distance to θ's runs (paper). c is then in nats
+    surprise_response: bool = False
     #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
     prior_sigma2: float = 2.0
     prior_mu: float = 0.0
@@ -123,6 +127,9 @@ class LearnerConfig:
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
                              f"be >= 0 and needs the SMC engine (smc=true), got {self.noise_log_sd!r}"
                              f" with smc={self.smc}")
+        if self.surprise_response and not self.smc:
+            raise ValueError("LearnerConfig.surprise_response (the surprise response model) needs "
+                             "the SMC engine (smc=true)")
 
     @classmethod
     def for_domain(cls, domain: Domain, **overrides: Any) -> LearnerConfig:
@@ -204,6 +211,8 @@ class LearnerConfig:
             if self.mode_search:
                 evaluations += self.mode_iterations * self.mode_candidates
             resample = evaluations * max_queries * self.smc_rollouts * domain.K * fresh
+            if self.surprise_response:  # the answered runs' own steps, no rollouts
+                resample = evaluations * max_queries * 2 * domain.K * per_step
         return {
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
@@ -272,6 +281,9 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "lapse": (0.0, 0.5, "share of answers the learner takes for guesses (paper: 0)"),
     "noise_log_sd": (0.0, 3.0, "the learner infers its response noise c with θ, log c ~ "
                                "N(log(σ_r·noise_scale), this²) (SMC only; 0: c fixed, the paper)"),
+    "surprise_response": (0, 1, "the learner compares the runs by how surprising their actions "
+                                "are under θ, −Σ log π(a|s) (SMC only; false: their distance to "
+                                "θ's runs, the paper)"),
     "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
     "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
     "feature_scaling": (0, 1, "prior on the weights of features divided by their spread over "

@@ -243,7 +243,8 @@ def answer_log_likelihood(
         return np.zeros(len(samples))
     return monte_carlo_log_likelihood(domain, samples, [query], y, config.reweight_rollouts,
                                       config.learner_sigma_r if noise is None else noise, rng,
-                                      config.scale(domain), config.lapse)
+                                      config.scale(domain), config.lapse,
+                                      surprise=config.surprise_response)
 
 
 def reweight_posterior(

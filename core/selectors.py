@@ -14,7 +14,7 @@ import numpy as np
 from scipy.special import ndtri, xlogy
 
 from core.domains.base import Domain
-from core.likelihood import dissimilarity, expected_dissimilarity, response_probability
+from core.likelihood import dissimilarity, response_dissimilarity, response_probability
 from core.model import LearnerConfig, Posterior, Query
 from core.policy import probs, sample_actions
 from core.rollout import rollout
@@ -188,8 +188,8 @@ def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterio
     states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
     pool = _pool(c, posterior)
     pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
-    dd = expected_dissimilarity(d, pool[pick], starts, states, actions,
-                                c.ebc_rollouts, rng, c.scale(d))  # (S, M, 2)
+    dd = response_dissimilarity(d, pool[pick], starts, states, actions, c.ebc_rollouts, rng,
+                                c.scale(d), surprise=c.surprise_response)  # (S, M, 2)
     p = response_probability(dd[..., 0], dd[..., 1], _pool_noise(c, posterior, pick),
                              c.lapse)  # (S, M)
     m = int(np.argmax(score(p)))

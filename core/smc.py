@@ -101,8 +101,8 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
                     queries: Sequence[Query], y: np.ndarray, seed: int,
                     noise: np.ndarray | float | None = None) -> np.ndarray:
     """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``,
-    with each policy's response ``noise (P,)`` (default: the config's fixed one).
-    The same seed and batch shape give every policy index the same random numbers. The
+    with each policy's response ``noise (P,)`` (default: the config's fixed one); under the
+    surprise response model exact, with no rollouts. The same seed and batch shape give every policy index the same random numbers. The
     queries go in blocks, so memory stays bounded however many answers there are."""
     noise = config.learner_sigma_r if noise is None else noise
     total = np.zeros(len(thetas))
@@ -112,7 +112,8 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
     for lo in range(0, len(queries), block):
         total += monte_carlo_log_likelihood(
             domain, thetas, queries[lo : lo + block], y[lo : lo + block], config.smc_rollouts,
-            noise, rng, config.scale(domain), config.lapse, live_only=True)
+            noise, rng, config.scale(domain), config.lapse, live_only=True,
+            surprise=config.surprise_response)
     return total
 
 

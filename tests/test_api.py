@@ -292,6 +292,8 @@ def test_an_inferred_response_noise_is_reported_by_the_policy_and_the_export(c, 
     before = _counts(tmp_path)
     for body, message in [({"settings": {"noise_log_sd": 5}}, "noise_log_sd"),
                           ({"settings": {"noise_log_sd": 0.5, "smc": False}}, "needs the SMC engine"),
+                          ({"settings": {"surprise_response": True, "smc": False}},
+                           "surprise_response"),
                           ({"expert": "automated", "expert_noise": "mistake:2"}, "mistake:2")]:
         r = c.post(API, json={"domain": "mountain_car"} | body)
         assert r.status_code == 422 and message in r.text, r.text

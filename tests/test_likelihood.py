@@ -204,3 +204,77 @@ def test_learner_config_refuses_bad_values():
         LearnerConfig(n_chains=0)
     with pytest.raises(ValueError, match="unknown learner settings: bogus"):
         LearnerConfig.from_dict({"bogus": 1})
+
+
+def _line_walk_log_prob(theta, states, actions):
+    """Σ_t log π(a_t|s_t) on the line walk in closed form: log σ(±δ·φ(s)), δ = θ_right − θ_left."""
+    delta = theta[1] - theta[0]
+    u = delta[0] + delta[1] * states[:-1, 0]
+    return float(np.where(actions == 1, -np.logaddexp(0, -u), -np.logaddexp(0, u)).sum())
+
+
+def test_action_surprise_is_minus_the_runs_log_probability():
+    """The surprise model's d: −log P(ξ's actions | ξ's states, θ), in closed form on the line
+    walk for every policy and every run of every query."""
+    from core.likelihood import action_surprise
+
+    runs = [_fixed_trajectory(a) for a in ([1, 0, 1], [0, 0, 0], [1, 1, 0])]
+    states = np.stack([s for s, _ in runs]).reshape(3, 1, 4, 1)  # 3 queries of one run each
+    actions = np.stack([a for _, a in runs]).reshape(3, 1, 3)
+    thetas = np.stack([THETA, -2 * THETA, np.zeros((2, 2))])
+    got = action_surprise(DOM, thetas, states, actions)
+    assert got.shape == (3, 3, 1)
+    for p, theta in enumerate(thetas):
+        for q, (s, a) in enumerate(runs):
+            assert got[p, q, 0] == pytest.approx(-_line_walk_log_prob(theta, s, a), rel=1e-12)
+    assert got[2] == pytest.approx(3 * np.log(2))  # θ = 0: three fair coin flips
+
+
+def test_action_surprise_skips_the_steps_after_a_terminal_state():
+    """On Cart-Pole (three actions), runs whose pole falls: only the steps before the fall
+    count, each as log π of the action taken, one state at a time."""
+    from core.likelihood import action_surprise
+
+    dom = get_domain("cart_pole")
+    rng = np.random.default_rng(3)
+    starts = dom.sample_query_start(6, rng)
+    pair = rng.normal(0, 3.0, (2,) + dom.theta_shape)
+    made = rollout(dom, pair, starts, 1, dom.K, rng)
+    states = np.swapaxes(made.states[:, :, 0], 0, 1)  # (Q, 2, K+1, S)
+    actions = np.swapaxes(made.actions[:, :, 0], 0, 1)
+    assert (actions < 0).any(), "no pole fell: the terminal steps go untested"
+    thetas = rng.normal(0, 1.0, (4,) + dom.theta_shape)
+    got = action_surprise(dom, thetas, states, actions)
+    for p in range(4):
+        for q in range(6):
+            for j in range(2):
+                want = 0.0
+                for k in range(dom.K):
+                    a = actions[q, j, k]
+                    if a >= 0:
+                        phi = dom.features(states[q, j, k][None])
+                        want -= log_probs(phi, thetas[p])[0, a]
+                assert got[p, q, j] == pytest.approx(want, rel=1e-10, abs=1e-12)
+
+
+def test_the_surprise_likelihood_is_exact_and_draws_no_random_numbers():
+    """``surprise=True``: log P(D|θ) = Σ log Φ(±(L_A − L_B)/c), the same for any generator and
+    without drawing from it."""
+    from core.likelihood import monte_carlo_log_likelihood
+
+    s_a, a_a = _fixed_trajectory([1, 1, 0])
+    s_b, a_b = _fixed_trajectory([0, 1, 0])
+    q = Query(START, np.stack([s_a, s_b]), np.stack([a_a, a_b]), np.stack([THETA, THETA]))
+    thetas = np.stack([THETA, -THETA])
+    rng = np.random.default_rng(5)
+    before = rng.bit_generator.state
+    for y in (1.0, 0.0, 0.5):
+        got = monte_carlo_log_likelihood(DOM, thetas, [q], np.array([y]), 8, 0.7, rng,
+                                         surprise=True)
+        for p, theta in enumerate(thetas):
+            z = (_line_walk_log_prob(theta, s_a, a_a) - _line_walk_log_prob(theta, s_b, a_b)) / 0.7
+            want = y * norm.logcdf(z) + (1 - y) * norm.logcdf(-z)
+            assert got[p] == pytest.approx(want, rel=1e-12)
+    assert rng.bit_generator.state == before
+    with pytest.raises(ValueError, match="surprise_response.*needs the SMC engine"):
+        LearnerConfig(smc=False, surprise_response=True)

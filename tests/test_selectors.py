@@ -290,3 +290,24 @@ def test_a_preset_with_its_parameter_answers_as_that_expert():
                          ("equal:wide", "'wide' is not a number")]:
         with pytest.raises(ValueError, match=message):
             AutomatedExpert(dom, cfg, noise=bad)
+
+
+@pytest.mark.parametrize("name", ["ebc", "bald"])
+def test_the_surprise_model_scores_the_candidates_by_their_actions_log_probabilities(name):
+    """With ``surprise_response`` EBC and BALD score the same candidates (the same generator)
+    by P(y|q,θ) = Φ((L_A − L_B)/c) instead of the distance model's: valid queries, repeatable,
+    and the distance model does not make their choice on every seed."""
+    dom = get_domain("cart_pole")
+    base = LearnerConfig(smc=True, n_particles=12, n_candidates=10, ebc_samples=8,
+                         bald_candidates=10)
+    surprise = dataclasses.replace(base, surprise_response=True)
+    post = prior_posterior(dom, base, np.random.default_rng(1))
+    differs = 0
+    for seed in range(6):
+        q = select_query(dom, surprise, name, post, np.random.default_rng(seed))
+        assert q.states.shape == (2, dom.K + 1, dom.state_dim)
+        again = select_query(dom, surprise, name, post, np.random.default_rng(seed))
+        np.testing.assert_array_equal(again.actions, q.actions)
+        paper = select_query(dom, base, name, post, np.random.default_rng(seed))
+        differs += not np.array_equal(paper.states, q.states)
+    assert differs > 0

@@ -333,3 +333,43 @@ def test_an_inferred_noise_travels_with_its_draws_through_resume_provisional_que
         LearnerConfig(smc=False, noise_log_sd=0.5)
     fixed = LearnerConfig(smc=True, n_particles=16, smc_moves=2, smc_rollouts=2)
     assert prior_posterior(DOM, fixed, np.random.default_rng(3)).noise is None
+
+
+def test_the_surprise_response_model_samples_its_exact_posterior():
+    """``surprise_response``: the likelihood Φ(±(L_A − L_B)/c) is exact, so the SMC targets the
+    posterior itself. On the line walk it depends on θ only through δ = θ_right − θ_left, whose
+    posterior is summed on a grid with L in closed form (log σ(±δ·φ) step by step); the
+    particles' mean and spread of δ agree with it, and differ from the distance model's."""
+    from core.likelihood import choice_targets
+
+    qs, cs = _answers(DOM, LearnerConfig(), 12, seed=3)
+    _, y = choice_targets(cs)
+    cfg = LearnerConfig(smc=True, n_particles=128, smc_moves=6, surprise_response=True,
+                        noise_scale=0.7)
+    g = np.linspace(-6.0, 6.0, 121)
+    delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # (G, 2)
+    L = np.zeros((len(delta), len(qs), 2))
+    for i, q in enumerate(qs):
+        for j in (0, 1):
+            u = delta[:, :1] + delta[:, 1:] * q.states[j, :-1, 0]  # (G, K)
+            L[:, i, j] = np.where(q.actions[j] == 1, -np.logaddexp(0, -u),
+                                  -np.logaddexp(0, u)).sum(-1)
+    log_w = -0.25 * (delta**2).sum(1) / cfg.prior_sigma2 + probit_log_likelihood(
+        (L[..., 0] - L[..., 1]) / cfg.learner_sigma_r, y)[0]
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    exact_mean = w @ delta
+    exact_sd = np.sqrt(w @ (delta - exact_mean) ** 2)
+    post = prior_posterior(DOM, cfg, np.random.default_rng(1))
+    for n in range(1, len(qs) + 1):
+        post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, np.random.default_rng([2, n]))
+    d = post.samples[:, 1] - post.samples[:, 0]
+    assert np.all(np.abs(d.mean(0) - exact_mean) < 0.3 * exact_sd), (d.mean(0), exact_mean, exact_sd)
+    assert np.all(np.abs(d.std(0) / exact_sd - 1) < 0.35), (d.std(0), exact_sd)
+    paper = prior_posterior(DOM, LearnerConfig(smc=True, n_particles=128, smc_moves=6),
+                            np.random.default_rng(1))
+    for n in range(1, len(qs) + 1):
+        paper = update_posterior(DOM, LearnerConfig(smc=True, n_particles=128, smc_moves=6),
+                                 qs[:n], cs[:n], paper, np.random.default_rng([2, n]))
+    pd = paper.samples[:, 1] - paper.samples[:, 0]
+    assert np.any(np.abs(pd.mean(0) - exact_mean) > 0.5 * exact_sd), (pd.mean(0), exact_mean)
