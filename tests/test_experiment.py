@@ -200,3 +200,31 @@ def test_the_dearest_tasks_start_first_and_none_is_lost(tmp_path):
     bogus = _spec(settings={"bogus": 1})
     assert missing_tasks(tmp_path / "bogus", bogus) == [
         (d, s, r) for d in bogus.domains for r in range(bogus.runs) for s in bogus.selectors]
+
+
+def test_a_folder_restored_from_its_curves_resumes_to_the_rows_of_one_run(tmp_path):
+    """scripts/restore_experiment.py writes a committed curves.csv back as task files: the
+    experiment then runs only the tasks it lacks (here a third run) and ends with the rows a
+    3-run experiment writes from scratch. A clashing task file or a foreign CSV is refused."""
+    script = [sys.executable,
+              str(Path(__file__).resolve().parents[1] / "scripts" / "restore_experiment.py")]
+    two = run_experiment(tmp_path / "two", _spec(selectors=("ebc",)), progress=False)
+    done = subprocess.run([*script, str(two), str(tmp_path / "moved")], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0 and "2 task files written" in done.stdout, done.stderr
+    restored = task_path(tmp_path / "moved", "mountain_car", "ebc", 0)
+    stamp = restored.stat().st_mtime_ns
+    three = _spec(selectors=("ebc",), runs=3)
+    assert len(missing_tasks(tmp_path / "moved", three)) == 1
+    resumed = run_experiment(tmp_path / "moved", three, progress=False).read_text()
+    assert resumed == run_experiment(tmp_path / "fresh", three, progress=False).read_text()
+    assert restored.stat().st_mtime_ns == stamp
+    restored.write_text("mountain_car,ebc,0,0,1,1\n")
+    done = subprocess.run([*script, str(two), str(tmp_path / "moved")], capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2 and "differ" in done.stderr
+    assert restored.read_text() == "mountain_car,ebc,0,0,1,1\n"
+    (tmp_path / "other.csv").write_text("a,b\n1,2\n")
+    done = subprocess.run([*script, str(tmp_path / "other.csv"), str(tmp_path / "x")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "not an experiment's curves.csv" in done.stderr
