@@ -17,7 +17,8 @@ regret model of human preference (Knox et al. 2022) with the optimal advantage t
 α log π*, the maximum-entropy identity on which Contrastive Preference Learning rests (Hejna et
 al. 2024): the person prefers the run whose actions a good policy would rather take, not the one
 that ends up nearer the target's runs. It needs no rollouts and is exact
-(:func:`action_surprise`; :func:`response_dissimilarity` chooses between the two).
+(:func:`action_surprise`; :func:`response_dissimilarity` chooses between the two). c is then in
+nats, not in units of f.
 
 Two estimators of d live here:
 
@@ -212,15 +213,22 @@ def action_surprise(
 ) -> np.ndarray:
     """The surprise model's d(ξ, θ) = −Σ_t log π(a_t|s_t, θ) of every trajectory's own actions
     under every policy: ``thetas (P, A, F)``, ``states (Q, J, K+1, S)``, ``actions (Q, J, K)``
-    -> ``(P, Q, J)``. Steps after a terminal state (action ``-1``) add nothing."""
+    -> ``(P, Q, J)``.
+
+    A step after a terminal state (action ``-1``) adds log A: the run is still K steps long,
+    spent in an absorbing state where no action changes anything, and there a maximum-entropy
+    policy is uniform. (Adding nothing instead would make every run that ends early look
+    likelier, a fall as much as a goal; the learner is not told which an end is.)"""
+    thetas = check_theta(thetas, domain.theta_shape)
+    if thetas.ndim != 3:
+        raise ValueError(f"thetas must be a batch (P, A, F), got shape {thetas.shape}")
     Q, J, K = actions.shape
-    phi = domain.features(states[..., :K, :].reshape(Q * J * K, -1))  # (n, F)
     taken = actions.reshape(-1)
     live = taken >= 0
-    lp = log_probs(phi[live], thetas)  # (P, n_live, A)
-    picked = np.take_along_axis(lp, taken[live][None, :, None], axis=2)[..., 0]
-    out = np.zeros((len(thetas), Q * J * K))
-    out[:, live] = picked
+    phi = domain.features(states[..., :K, :].reshape(Q * J * K, -1)[live])  # (n_live, F)
+    picked = np.take_along_axis(log_probs(phi, thetas), taken[live][None, :, None], axis=2)
+    out = np.full((len(thetas), Q * J * K), -np.log(domain.theta_shape[0]))
+    out[:, live] = picked[..., 0]
     return -out.reshape(len(thetas), Q, J, K).sum(axis=-1)
 
 

@@ -201,6 +201,12 @@ class LearnerConfig:
         if not domain.vectorised:
             fresh *= SEQUENTIAL_STEP_FACTOR
         rollouts = self.n_references * self.n_rollouts_per_reference * domain.K * per_step
+        # the learner's d of one query under one θ: fresh rollouts, or under the surprise model
+        # the two runs' own steps, one policy evaluation each
+        ebc_d = self.ebc_rollouts * domain.K * fresh
+        reweight_d = self.reweight_rollouts * domain.K * fresh
+        if self.surprise_response:
+            ebc_d = reweight_d = 2 * domain.K * per_step
         transitions = max(
             (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
         )  # × answered queries: 1 in the first resample, max_queries in the last
@@ -216,12 +222,9 @@ class LearnerConfig:
         return {
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
-            "EBC's selection": self.n_candidates * self.ebc_samples * self.ebc_rollouts
-            * domain.K * fresh,
-            "BALD's selection": self.bald_candidates * self.ebc_samples * self.ebc_rollouts
-            * domain.K * fresh,
-            "a provisional query's reweighting": draws * self.reweight_rollouts * domain.K
-            * fresh,
+            "EBC's selection": self.n_candidates * self.ebc_samples * ebc_d,
+            "BALD's selection": self.bald_candidates * self.ebc_samples * ebc_d,
+            "a provisional query's reweighting": draws * reweight_d,
             "the expert's answer": 2 * self.expert_rollouts * domain.K * fresh,
             "an evaluation": self.eval_episodes * domain.T * fresh,
         }
@@ -277,7 +280,8 @@ class LearnerConfig:
 #: REST API and the CLI refuse values outside it (``LearnerConfig`` itself takes any valid value)
 SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
-    "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1)"),
+    "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1; "
+                               "in nats with surprise_response)"),
     "lapse": (0.0, 0.5, "share of answers the learner takes for guesses (paper: 0)"),
     "noise_log_sd": (0.0, 3.0, "the learner infers its response noise c with θ, log c ~ "
                                "N(log(σ_r·noise_scale), this²) (SMC only; 0: c fixed, the paper)"),

@@ -235,7 +235,8 @@ def answer_log_likelihood(
     """log P(choice | query, θ_i) for every draw ``samples (M, A, F)`` -> ``(M,)``.
 
     d(ξ, θ_i) is plain Monte Carlo over ``config.reweight_rollouts`` rollouts of θ_i from the
-    query's start; "skip" carries no data (zeros). ``noise``: each draw's response noise
+    query's start (with ``surprise_response``, the runs' exact surprise under θ_i, and ``rng``
+    is not drawn from); "skip" carries no data (zeros). ``noise``: each draw's response noise
     ``(M,)`` (:meth:`Posterior.response_noise`); None: ``config.learner_sigma_r``.
     """
     keep, y = choice_targets([choice])

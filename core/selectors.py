@@ -162,7 +162,10 @@ class QBDSelector:
         starts, thetas, states, actions = _candidates(d, c, posterior, rng, c.qbd_rollouts)
         g = dissimilarity(d, states[:, 0], actions[:, 0], states[:, 1], actions[:, 1],
                           c.scale(d)).mean(axis=1)  # (M,)
-        m = qbd_choice(g, qbd_threshold(posterior.typical_noise(c)))
+        # t is in units of f; under the surprise model the learner's c is in nats, so the
+        # threshold takes the expert's σ_r (QBD's disagreement is a distance either way)
+        noise = c.sigma_r if c.surprise_response else posterior.typical_noise(c)
+        m = qbd_choice(g, qbd_threshold(noise))
         return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
 
 
@@ -182,7 +185,8 @@ def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterio
                       propose: Proposal = _uniform_proposal) -> Query:
     """Of M candidate queries (one rollout of each policy of a pair of draws), the one of
     highest ``score(p)``, with ``p (S, M)`` = P(y=1|q,θ_s) for ``ebc_samples`` posterior draws
-    θ_s from ``ebc_rollouts`` rollouts of each: every draw on every candidate in one batch."""
+    θ_s from ``ebc_rollouts`` rollouts of each (with ``surprise_response``, exact from the
+    candidates' own actions): every draw on every candidate in one batch."""
     d, c = domain, config
     starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M, propose)
     states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)

@@ -102,11 +102,14 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
                     noise: np.ndarray | float | None = None) -> np.ndarray:
     """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``,
     with each policy's response ``noise (P,)`` (default: the config's fixed one); under the
-    surprise response model exact, with no rollouts. The same seed and batch shape give every policy index the same random numbers. The
-    queries go in blocks, so memory stays bounded however many answers there are."""
+    surprise response model exact, with no rollouts. The same seed and batch shape give every
+    policy index the same random numbers. The queries go in blocks, so memory stays bounded
+    however many answers there are."""
     noise = config.learner_sigma_r if noise is None else noise
     total = np.zeros(len(thetas))
     per_query = len(thetas) * config.smc_rollouts * (domain.K + 1) * domain.state_dim
+    if config.surprise_response:  # the log-probabilities of every answered run's steps
+        per_query = len(thetas) * 2 * domain.K * domain.theta_shape[0]
     block = max(1, SMC_BLOCK_ITEMS // per_query)
     rng = np.random.default_rng(seed)
     for lo in range(0, len(queries), block):

@@ -230,9 +230,9 @@ def test_action_surprise_is_minus_the_runs_log_probability():
     assert got[2] == pytest.approx(3 * np.log(2))  # θ = 0: three fair coin flips
 
 
-def test_action_surprise_skips_the_steps_after_a_terminal_state():
-    """On Cart-Pole (three actions), runs whose pole falls: only the steps before the fall
-    count, each as log π of the action taken, one state at a time."""
+def test_action_surprise_counts_the_steps_after_a_terminal_state_as_uniform():
+    """On Cart-Pole (three actions), runs whose pole falls: each step before the fall counts
+    −log π of the action taken, one state at a time, and each step after it log 3."""
     from core.likelihood import action_surprise
 
     dom = get_domain("cart_pole")
@@ -254,6 +254,8 @@ def test_action_surprise_skips_the_steps_after_a_terminal_state():
                     if a >= 0:
                         phi = dom.features(states[q, j, k][None])
                         want -= log_probs(phi, thetas[p])[0, a]
+                    else:
+                        want += np.log(3.0)
                 assert got[p, q, j] == pytest.approx(want, rel=1e-10, abs=1e-12)
 
 
@@ -275,6 +277,15 @@ def test_the_surprise_likelihood_is_exact_and_draws_no_random_numbers():
             z = (_line_walk_log_prob(theta, s_a, a_a) - _line_walk_log_prob(theta, s_b, a_b)) / 0.7
             want = y * norm.logcdf(z) + (1 - y) * norm.logcdf(-z)
             assert got[p] == pytest.approx(want, rel=1e-12)
+    assert rng.bit_generator.state == before
+    # a provisional query's reweighting reads the same model
+    from core.posterior import answer_log_likelihood
+
+    cfg = LearnerConfig(smc=True, surprise_response=True, noise_scale=0.7)
+    got = answer_log_likelihood(DOM, cfg, thetas, q, "B", rng)
+    want = monte_carlo_log_likelihood(DOM, thetas, [q], np.array([0.0]), 8, 0.7, rng,
+                                      surprise=True)
+    np.testing.assert_allclose(got, want, rtol=1e-12)
     assert rng.bit_generator.state == before
     with pytest.raises(ValueError, match="surprise_response.*needs the SMC engine"):
         LearnerConfig(smc=False, surprise_response=True)

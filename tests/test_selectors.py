@@ -311,3 +311,20 @@ def test_the_surprise_model_scores_the_candidates_by_their_actions_log_probabili
         paper = select_query(dom, base, name, post, np.random.default_rng(seed))
         differs += not np.array_equal(paper.states, q.states)
     assert differs > 0
+
+
+def test_qbd_keeps_its_threshold_in_units_of_f_under_the_surprise_model():
+    """Under the surprise model the learner's c is in nats; QBD's disagreement is a distance,
+    so its threshold takes the expert's σ_r: a c a hundred times larger changes nothing there,
+    where under the distance model it raises the bar past every candidate."""
+    dom = get_domain("mountain_car")
+    post = prior_posterior(dom, LearnerConfig(smc=True, n_particles=12),
+                           np.random.default_rng(4))
+
+    def pick(**kw):
+        cfg = LearnerConfig(smc=True, n_particles=12, n_candidates=20, **kw)
+        return make_selector("qbd", dom, cfg).select(post, np.random.default_rng(9)).states
+
+    np.testing.assert_array_equal(pick(surprise_response=True, noise_scale=100.0),
+                                  pick(surprise_response=True))
+    assert not np.array_equal(pick(noise_scale=100.0), pick())
