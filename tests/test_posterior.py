@@ -94,8 +94,13 @@ def test_map_scores_are_an_independent_estimate_of_the_exact_log_posterior():
                             np.random.default_rng(2))
     flat = post.samples.reshape(len(post.samples), -1)
     exact = -0.5 * (flat**2).sum(1) / 2.0 + exact_log_likelihood(DOM, post.samples, qs, y)
-    # compared as probabilities per draw: the log of a small probability magnifies MC error
-    np.testing.assert_allclose(np.exp(post.log_post), np.exp(exact), atol=0.02)
+    # compared as probabilities per draw: the log of a small probability magnifies MC error.
+    # An importance-sampling error is heavy-tailed over draws (one far from the references has
+    # few effective rollouts), so the typical draw is held tight and the worst one looser. The
+    # worst of the 20 was within 0.02 on the machine this test was written on and 0.031 off on
+    # one whose float rounding differs (mean 0.0025 there; 8000 rollouts: 0.007, but 4x the time)
+    err = np.abs(np.exp(post.log_post) - np.exp(exact))
+    assert err.mean() < 0.01 and err.max() < 0.05, err
     sampler = update_posterior(DOM, LearnerConfig(**kw, independent_map=False), qs, cs,
                                prior_posterior(DOM, LearnerConfig(**kw), np.random.default_rng(1)),
                                np.random.default_rng(2))
