@@ -201,12 +201,13 @@ class LearnerConfig:
         if not domain.vectorised:
             fresh *= SEQUENTIAL_STEP_FACTOR
         rollouts = self.n_references * self.n_rollouts_per_reference * domain.K * per_step
-        # the learner's d of one query under one θ: fresh rollouts, or under the surprise model
-        # the two runs' own steps, one policy evaluation each
-        ebc_d = self.ebc_rollouts * domain.K * fresh
-        reweight_d = self.reweight_rollouts * domain.K * fresh
-        if self.surprise_response:
-            ebc_d = reweight_d = 2 * domain.K * per_step
+
+        def d_work(n_rollouts: int) -> int:
+            """The learner's d of one query under one θ: ``n_rollouts`` fresh rollouts, or under
+            the surprise model the two runs' own steps, one policy evaluation each."""
+            return 2 * domain.K * per_step if self.surprise_response else \
+                n_rollouts * domain.K * fresh
+
         transitions = max(
             (self.n_warmup_first + self.n_samples) * 1, (self.n_warmup + self.n_samples) * max_queries
         )  # × answered queries: 1 in the first resample, max_queries in the last
@@ -216,15 +217,14 @@ class LearnerConfig:
             evaluations = (2 * self.smc_moves + 2) * self.n_particles
             if self.mode_search:
                 evaluations += self.mode_iterations * self.mode_candidates
-            resample = evaluations * max_queries * self.smc_rollouts * domain.K * fresh
-            if self.surprise_response:  # the answered runs' own steps, no rollouts
-                resample = evaluations * max_queries * 2 * domain.K * per_step
+            resample = evaluations * max_queries * d_work(self.smc_rollouts)
         return {
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
-            "EBC's selection": self.n_candidates * self.ebc_samples * ebc_d,
-            "BALD's selection": self.bald_candidates * self.ebc_samples * ebc_d,
-            "a provisional query's reweighting": draws * reweight_d,
+            "EBC's selection": self.n_candidates * self.ebc_samples * d_work(self.ebc_rollouts),
+            "BALD's selection": self.bald_candidates * self.ebc_samples
+            * d_work(self.ebc_rollouts),
+            "a provisional query's reweighting": draws * d_work(self.reweight_rollouts),
             "the expert's answer": 2 * self.expert_rollouts * domain.K * fresh,
             "an evaluation": self.eval_episodes * domain.T * fresh,
         }

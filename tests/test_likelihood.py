@@ -15,7 +15,7 @@ from core.likelihood import (
 )
 from core.policy import log_probs
 from core.rollout import rollout
-from tests.tiny_domain import LineWalk, enumerate_paths, exact_d_and_grad
+from tests.tiny_domain import LineWalk, enumerate_paths, exact_d_and_grad, walk_log_prob
 
 DOM = LineWalk()
 THETA = np.array([[0.3, -0.4], [-0.2, 0.6]])
@@ -207,10 +207,8 @@ def test_learner_config_refuses_bad_values():
 
 
 def _line_walk_log_prob(theta, states, actions):
-    """Σ_t log π(a_t|s_t) on the line walk in closed form: log σ(±δ·φ(s)), δ = θ_right − θ_left."""
-    delta = theta[1] - theta[0]
-    u = delta[0] + delta[1] * states[:-1, 0]
-    return float(np.where(actions == 1, -np.logaddexp(0, -u), -np.logaddexp(0, u)).sum())
+    """Σ_t log π(a_t|s_t) of one run on the line walk, in closed form."""
+    return float(walk_log_prob((theta[1] - theta[0])[None], states[:-1, 0], actions)[0])
 
 
 def test_action_surprise_is_minus_the_runs_log_probability():

@@ -15,7 +15,7 @@ from core.posterior import prior_log_density, prior_posterior, update_posterior
 from core.protocol import automated_session
 from core.rollout import rollout
 from core.smc import rejuvenate, systematic_resample
-from tests.tiny_domain import LineWalk
+from tests.tiny_domain import LineWalk, walk_log_prob
 
 DOM = LineWalk()
 
@@ -254,10 +254,7 @@ def _exact_f(queries, delta):
     z = np.empty((len(delta), len(queries)))
     for i, q in enumerate(queries):
         states, seqs, _, _ = enumerate_paths(DOM, np.zeros(DOM.theta_shape), q.start, DOM.K)
-        logit = np.einsum("pf,nkf->pnk", delta, np.stack(
-            [DOM.features(states[:, k]) for k in range(DOM.K)], axis=1))
-        # log P(sequence | δ): log σ(±δ·φ) step by step
-        logp = np.where(seqs[None] == 1, -np.logaddexp(0, -logit), -np.logaddexp(0, logit)).sum(-1)
+        logp = walk_log_prob(delta, states[:, :DOM.K, 0], seqs)  # log P(sequence | δ)
         f = [dissimilarity(DOM, states, seqs, q.states[j], q.actions[j]) for j in (0, 1)]
         w = np.exp(logp)
         z[:, i] = w @ f[1] - w @ f[0]
@@ -348,12 +345,8 @@ def test_the_surprise_response_model_samples_its_exact_posterior():
                         noise_scale=0.7)
     g = np.linspace(-6.0, 6.0, 121)
     delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # (G, 2)
-    L = np.zeros((len(delta), len(qs), 2))
-    for i, q in enumerate(qs):
-        for j in (0, 1):
-            u = delta[:, :1] + delta[:, 1:] * q.states[j, :-1, 0]  # (G, K)
-            L[:, i, j] = np.where(q.actions[j] == 1, -np.logaddexp(0, -u),
-                                  -np.logaddexp(0, u)).sum(-1)
+    L = walk_log_prob(delta, np.stack([q.states[:, :-1, 0] for q in qs]),
+                      np.stack([q.actions for q in qs]))  # (G, D, 2)
     log_w = -0.25 * (delta**2).sum(1) / cfg.prior_sigma2 + probit_log_likelihood(
         (L[..., 0] - L[..., 1]) / cfg.learner_sigma_r, y)[0]
     w = np.exp(log_w - log_w.max())

@@ -71,6 +71,15 @@ def enumerate_paths(domain: LineWalk, theta: np.ndarray, start: np.ndarray, K: i
     return states, seqs, logp, grad
 
 
+def walk_log_prob(delta: np.ndarray, xs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """Σ_k log π(a_k|x_k) in closed form, log σ(±δ·(1, x_k)) with δ = θ_right − θ_left (two
+    actions make π depend on θ only through δ): ``delta (P, 2)``, positions ``xs`` and
+    ``actions`` ``(..., K)`` -> ``(P, ...)``."""
+    d = delta.reshape((len(delta),) + (1,) * xs.ndim + (2,))
+    u = d[..., 0] + d[..., 1] * xs
+    return np.where(actions == 1, -np.logaddexp(0, -u), -np.logaddexp(0, u)).sum(-1)
+
+
 def exact_d_and_grad(domain, theta, start, states, actions):
     """Exact d(ξ, θ) and ∇_θ d by enumeration."""
     K = actions.shape[0]
