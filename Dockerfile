@@ -6,11 +6,14 @@
 # the port to 127.0.0.1 (-p 127.0.0.1:8000:8000) or put it behind a TLS proxy.
 FROM python:3.11-slim
 
+# NUMBA_CACHE_DIR: numba keeps the compiled kernels of core/ where the unprivileged user may write
+# (beside the sources in /app it may not, and then numba refuses to cache)
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    TPQ_DATA_DIR=/data
+    TPQ_DATA_DIR=/data \
+    NUMBA_CACHE_DIR=/tmp/numba-cache
 
 WORKDIR /app
 

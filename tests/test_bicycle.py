@@ -48,6 +48,55 @@ def hand_step(s: tuple[float, ...], torque: float, disp: float, w: float) -> lis
     return [omega, omega_d, theta, theta_d, psi]
 
 
+def numpy_step(bike: Bicycle, s: np.ndarray, a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The step as NumPy array passes, the form every result before the compiled kernel came
+    from (until the sixteenth session): the same operations in the same order."""
+    omega, omega_d, theta, theta_d, psi = s.T
+    torque, disp = bike.action_values[a, 0], bike.action_values[a, 1]
+    l = bike.wheelbase  # noqa: E741
+    straight = theta == 0.0
+    safe = np.where(straight, 1.0, theta)
+    tan = np.tan(safe)
+    r_cm = np.where(straight, BIG, np.sqrt((l - bike.c) ** 2 + l**2 / tan**2))
+    r_f = np.where(straight, BIG, l / np.abs(np.sin(safe)))
+    r_b = np.where(straight, BIG, l / np.abs(tan))
+    v, sign = bike.speed, np.sign(theta)
+    phi = omega + np.arctan((disp + w) / bike.h)
+    omega_dd = (bike.h * bike.mass * bike.gravity * np.sin(phi) - np.cos(phi) * (
+        bike.inertia_dc * bike.sigma_dot * theta_d + sign * v**2 * (
+            bike.mass_tyre * bike.tyre_radius * (1.0 / r_f + 1.0 / r_b)
+            + bike.mass * bike.h / r_cm))) / bike.inertia_bike
+    theta_dd = (torque - bike.inertia_dv * bike.sigma_dot * omega_d) / bike.inertia_dl
+    omega_d = omega_d + bike.dt * omega_dd
+    theta_d = theta_d + bike.dt * theta_dd
+    psi = (psi + bike.dt * sign * v / r_b + np.pi) % (2 * np.pi) - np.pi
+    return np.stack([omega + bike.dt * omega_d, omega_d,
+                     np.clip(theta + bike.dt * theta_d, -bike.max_handlebar, bike.max_handlebar),
+                     theta_d, psi], axis=1)
+
+
+def test_compiled_step_and_features_are_the_numpy_formulation_bit_for_bit(bike: Bicycle) -> None:
+    rng = np.random.default_rng(11)
+    n = 5000
+    s = np.concatenate([rng.uniform(-1, 1, (n, 4)) * [0.3, 3.0, 1.4, 30.0],
+                        rng.uniform(-np.pi, np.pi, (n, 1))], axis=1)
+    s[::5, 2] = 0.0  # straight ahead
+    s[1::7, 4] = np.pi - 1e-4  # about to wrap past +π
+    s[2::7, 4] = -np.pi + 1e-5  # and past −π
+    s[3::9, 2:4] = (1.39, 60.0)  # the handlebar driven into its stop
+    a = rng.integers(0, 5, n)
+    got = bike.step(s, a, np.random.default_rng(12))
+    want = numpy_step(bike, s, a, np.random.default_rng(12).uniform(-0.02, 0.02, n))
+    np.testing.assert_array_equal(got, want)
+    assert np.any(got[:, 2] == 1.3963) and np.any(np.abs(got[:, 4] - s[:, 4]) > 6)  # both seen
+    w, wd, t, td, psi = s.T
+    ph = np.where(psi > 0, -np.pi - psi, np.pi - psi)
+    want_phi = np.stack([np.ones(n), w, wd, w * w, wd * wd, w * wd, t, td, t * t, td * td, t * td,
+                         w * t, w * t * t, w * t * w, psi, psi * psi, psi * t, ph, ph * ph, ph * t],
+                        axis=1)
+    np.testing.assert_array_equal(bike.features(s), want_phi)
+
+
 # ---- equations -------------------------------------------------------------------------------
 def test_derived_constants(bike: Bicycle) -> None:
     # 13/3·15·0.94² + 60·1.24² = 57.434 + 92.256

@@ -49,6 +49,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 
 from core.domains.base import Domain, check_actions, check_states
@@ -162,53 +163,20 @@ class Bicycle(Domain):
         Each ``(n,)``; 9999999 where θ = 0 (the formulas divide by tan θ).
         """
         l = self.wheelbase  # noqa: E741
-        straight = theta == 0.0
-        if not straight.any():  # the usual case: no masking needed
-            tan = np.tan(theta)
-            return (np.sqrt((l - self.c) ** 2 + l**2 / tan**2), l / np.abs(np.sin(theta)),
-                    l / np.abs(tan))
-        safe = np.where(straight, 1.0, theta)
-        tan = np.tan(safe)
-        r_cm = np.sqrt((l - self.c) ** 2 + l**2 / tan**2)
-        r_f = l / np.abs(np.sin(safe))
-        r_b = l / np.abs(tan)
-        big = 9999999.0
-        return (np.where(straight, big, r_cm), np.where(straight, big, r_f),
-                np.where(straight, big, r_b))
+        return _radii_of(np.asarray(theta, dtype=np.float64), l, (l - self.c) ** 2, l**2)
 
     def features(self, states: np.ndarray) -> np.ndarray:
-        states = check_states(self, states)
-        w, wd, t, td, psi = states.T
-        psi_hat = np.where(psi > 0.0, -np.pi - psi, np.pi - psi)
         # built feature-major, (20, n), and returned as its (n, 20) transpose: each feature is
         # one contiguous row, and the rollout reads (P, F, R) without a copy
-        out = np.empty((20, len(states)))
-        out[0] = 1.0
-        out[1], out[2] = w, wd
-        out[3] = w * w
-        out[4] = wd * wd
-        out[5] = w * wd
-        out[6], out[7] = t, td
-        out[8] = t * t
-        out[9] = td * td
-        out[10] = t * td
-        out[11] = w * t
-        out[12] = out[11] * t
-        out[13] = out[11] * w
-        out[14] = psi
-        out[15] = psi * psi
-        out[16] = psi * t
-        out[17] = psi_hat
-        out[18] = psi_hat * psi_hat
-        out[19] = psi_hat * t
-        return out.T
+        return _features(check_states(self, states)).T
 
     @cached_property
-    def _step_constants(self) -> tuple[np.ndarray, np.ndarray, float, float, float, float, float, float]:
-        """The action tables ``torque (A,)`` and ``displacement (A,)`` and the products of
-        constants :meth:`step` multiplies by, each grouped as the formulas group them so the
-        arithmetic is the same operation for operation."""
-        v = self.speed
+    def _step_constants(self) -> tuple:
+        """What :func:`_step` takes after the states, actions and noise: the action tables
+        ``torque (A,)`` and ``displacement (A,)``, then the constants and their products,
+        each grouped as the formulas group them so the arithmetic is the same operation for
+        operation."""
+        v, l = self.speed, self.wheelbase  # noqa: E741
         return (np.ascontiguousarray(self.action_values[:, 0]),
                 np.ascontiguousarray(self.action_values[:, 1]),
                 self.h * self.mass * self.gravity,  # h M g
@@ -216,41 +184,15 @@ class Bicycle(Domain):
                 v**2,
                 self.mass_tyre * self.tyre_radius,  # M_d R
                 self.mass * self.h,  # M h
-                self.inertia_dv * self.sigma_dot)  # I_dv σ̇
+                self.inertia_dv * self.sigma_dot,  # I_dv σ̇
+                v, self.h, self.inertia_bike, self.inertia_dl, self.dt, self.max_handlebar,
+                l, (l - self.c) ** 2, l**2)
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         states = check_states(self, states)
         actions = check_actions(self, actions, len(states))
-        # one copy to five contiguous rows: every pass below then runs on contiguous memory
-        omega, omega_d, theta, theta_d, psi = states.T.copy()
-        torques, disps, hmg, idc_sd, v2, md_r, m_h, idv_sd = self._step_constants
-        torque, disp = torques[actions], disps[actions]
         w = rng.uniform(-self.noise, self.noise, len(states))
-        r_cm, r_f, r_b = self.radii(theta)
-        v = self.speed
-        sign = np.sign(theta)
-        phi = omega + np.arctan((disp + w) / self.h)
-        omega_dd = (
-            hmg * np.sin(phi)
-            - np.cos(phi) * (idc_sd * theta_d + sign * v2 * (md_r * (1.0 / r_f + 1.0 / r_b)
-                                                             + m_h / r_cm))
-        ) / self.inertia_bike
-        theta_dd = (torque - idv_sd * omega_d) / self.inertia_dl
-        # semi-implicit Euler: each position moves with its freshly updated rate
-        out = np.empty((len(states), 5))
-        omega_d = np.add(omega_d, self.dt * omega_dd, out=out[:, 1])
-        np.add(omega, self.dt * omega_d, out=out[:, 0])
-        theta_d = np.add(theta_d, self.dt * theta_dd, out=out[:, 3])
-        np.clip(theta + self.dt * theta_d, -self.max_handlebar, self.max_handlebar, out=out[:, 2])
-        psi = psi + self.dt * sign * v / r_b
-        # wrap to [-π, π): (ψ + π) mod 2π − π, where fmod returns ψ + π itself whenever it
-        # lies in [0, 2π), as it does but for the few systems that cross ±π this step
-        psi += np.pi
-        outside = (psi < 0.0) | (psi >= 2.0 * np.pi)
-        if outside.any():
-            psi[outside] %= 2.0 * np.pi
-        np.subtract(psi, np.pi, out=out[:, 4])
-        return out
+        return _step(states, actions, w, *self._step_constants)
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return np.abs(check_states(self, states)[:, 0]) > self.fall_angle
@@ -271,3 +213,97 @@ class Bicycle(Domain):
         return np.concatenate(
             [rng.uniform(-box, box, (n, 4)), rng.uniform(-np.pi, np.pi, (n, 1))], axis=1
         )
+
+
+# ---- compiled kernels ------------------------------------------------------------------------
+# One pass per system instead of NumPy's ~60 passes over the batch with their temporaries
+# (the Bicycle's rollouts are most of its posterior update's time). Every operation is the one
+# the formulas in the module docstring name, in their order and grouping, and the
+# transcendental functions are the C library's, as NumPy calls them on this CPU:
+# tests/test_bicycle.py checks the results bit for bit against the NumPy formulation.
+
+@numba.njit(cache=True, nogil=True)
+def _features(states: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    """``states (n, 5)`` -> the 20 features feature-major, ``(20, n)``."""
+    n = states.shape[0]
+    out = np.empty((20, n))
+    for i in range(n):
+        w, wd, t, td, psi = states[i, 0], states[i, 1], states[i, 2], states[i, 3], states[i, 4]
+        psi_hat = -np.pi - psi if psi > 0.0 else np.pi - psi
+        wt = w * t
+        out[0, i] = 1.0
+        out[1, i] = w
+        out[2, i] = wd
+        out[3, i] = w * w
+        out[4, i] = wd * wd
+        out[5, i] = w * wd
+        out[6, i] = t
+        out[7, i] = td
+        out[8, i] = t * t
+        out[9, i] = td * td
+        out[10, i] = t * td
+        out[11, i] = wt
+        out[12, i] = wt * t
+        out[13, i] = wt * w
+        out[14, i] = psi
+        out[15, i] = psi * psi
+        out[16, i] = psi * t
+        out[17, i] = psi_hat
+        out[18, i] = psi_hat * psi_hat
+        out[19, i] = psi_hat * t
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _radii(theta: float, wheelbase: float, lc2: float,
+           l2: float) -> tuple[float, float, float]:  # pragma: no cover - compiled
+    """(r_CM, r_f, r_b) of one handlebar angle; ``lc2`` = (l − c)², ``l2`` = l² of the
+    ``wheelbase`` l."""
+    if theta == 0.0:  # straight ahead: the formulas divide by tan θ
+        return 9999999.0, 9999999.0, 9999999.0
+    tan = np.tan(theta)
+    return (np.sqrt(lc2 + l2 / (tan * tan)), wheelbase / abs(np.sin(theta)),
+            wheelbase / abs(tan))
+
+
+@numba.njit(cache=True, nogil=True)
+def _radii_of(theta, wheelbase, lc2, l2):  # pragma: no cover - compiled
+    """:func:`_radii` of every angle of ``theta (n,)`` -> three ``(n,)``."""
+    out = np.empty((3, len(theta)))
+    for i in range(len(theta)):
+        out[0, i], out[1, i], out[2, i] = _radii(theta[i], wheelbase, lc2, l2)
+    return out[0], out[1], out[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _step(states, actions, w, torques, disps, hmg, idc_sd, v2, md_r, m_h, idv_sd, v, h,
+          inertia_bike, inertia_dl, dt, max_handlebar, wheelbase, lc2, l2):  # pragma: no cover
+    """One step of every system: ``states (n, 5)``, ``actions (n,)``, the rider's noise
+    ``w (n,)`` -> ``(n, 5)``; the constants as :attr:`Bicycle._step_constants` lists them."""
+    n = states.shape[0]
+    out = np.empty((n, 5))
+    two_pi = 2.0 * np.pi
+    for i in range(n):
+        omega, omega_d, theta, theta_d, psi = (states[i, 0], states[i, 1], states[i, 2],
+                                               states[i, 3], states[i, 4])
+        a = actions[i]
+        r_cm, r_f, r_b = _radii(theta, wheelbase, lc2, l2)
+        sign = 1.0 if theta > 0.0 else (-1.0 if theta < 0.0 else 0.0)
+        phi = omega + np.arctan((disps[a] + w[i]) / h)
+        omega_dd = (hmg * np.sin(phi) - np.cos(phi) * (
+            idc_sd * theta_d + sign * v2 * (md_r * (1.0 / r_f + 1.0 / r_b) + m_h / r_cm))
+        ) / inertia_bike
+        theta_dd = (torques[a] - idv_sd * omega_d) / inertia_dl
+        # semi-implicit Euler: each position moves with its freshly updated rate
+        omega_d = omega_d + dt * omega_dd
+        theta_d = theta_d + dt * theta_dd
+        out[i, 0] = omega + dt * omega_d
+        out[i, 1] = omega_d
+        out[i, 2] = min(max(theta + dt * theta_d, -max_handlebar), max_handlebar)
+        out[i, 3] = theta_d
+        # wrap to [-π, π) as (ψ + π) mod 2π − π, with Python's (and NumPy's) floored modulo
+        psi = psi + dt * sign * v / r_b + np.pi
+        if psi < 0.0 or psi >= two_pi:
+            psi %= two_pi
+        out[i, 4] = psi - np.pi
+    return out
