@@ -150,18 +150,12 @@ def _dissimilarity_kernel(states_a, actions_a, states_b, actions_b, scale,
     for idx in np.ndindex(out.shape):
         sa, sb = states_a[idx], states_b[idx]
         aa, ab = actions_a[idx], actions_b[idx]
-        for i in range(S):  # state variable by state variable: the steps' loop vectorises
-            c = scale[i]
-            if i == 0:
-                for k in range(K1):
-                    t = (sa[k, 0] - sb[k, 0]) / c
-                    norms[k] = t * t
-            else:
-                for k in range(K1):
-                    t = (sa[k, i] - sb[k, i]) / c
-                    norms[k] += t * t
         for k in range(K1):
-            norms[k] = np.sqrt(norms[k])
+            sq = 0.0
+            for i in range(S):
+                t = (sa[k, i] - sb[k, i]) / scale[i]
+                sq = t * t if i == 0 else sq + t * t
+            norms[k] = np.sqrt(sq)
         for k in range(K):
             gaps[k] = distances[aa[k], ab[k]]
         out[idx] = _pairwise_sum(norms, 0, K1) + _pairwise_sum(gaps, 0, K)
