@@ -41,7 +41,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numba
 import numpy as np
 from scipy.special import log_ndtr, ndtr
 
@@ -115,118 +114,21 @@ def _dissimilarity(states_a: np.ndarray, actions_a: np.ndarray, states_b: np.nda
                    actions_b: np.ndarray, scale: np.ndarray, distances: np.ndarray) -> np.ndarray:
     """:func:`dissimilarity` with the state ``scale (S,)`` and the action-distance table
     ``distances (A+1, A+1)`` given, for callers that evaluate f many times."""
-    states_a = np.asarray(states_a, dtype=np.float64)
-    states_b = np.asarray(states_b, dtype=np.float64)
-    actions_a, actions_b = np.asarray(actions_a), np.asarray(actions_b)
-    batch = np.broadcast_shapes(states_a.shape[:-2], actions_a.shape[:-1], states_b.shape[:-2],
-                                actions_b.shape[:-1])
-    # broadcast views, not copies (a Bicycle query's (P, N, J, K+1, S) would be 126 MB), with
-    # one leading axis so that the kernel never indexes a 0-d batch
-    def view(x: np.ndarray, tail: tuple[int, ...]) -> np.ndarray:
-        return np.broadcast_to(x, batch + tail)[None]
-
-    f = _dissimilarity_kernel(view(states_a, states_a.shape[-2:]),
-                              view(actions_a, actions_a.shape[-1:]),
-                              view(states_b, states_b.shape[-2:]),
-                              view(actions_b, actions_b.shape[-1:]),
-                              np.asarray(scale, dtype=np.float64), distances)
-    return f[0]
-
-
-@numba.njit(cache=True, nogil=True)
-def _dissimilarity_kernel(states_a, actions_a, states_b, actions_b, scale,
-                          distances):  # pragma: no cover - compiled
-    """f of every pair in the batch: ``states_* (*B, K+1, S)``, ``actions_* (*B, K)`` -> ``B``.
-
-    The operations, and NumPy's order of its sums, of the array form this replaced: per step
-    Σ_i ((s_a − s_b)_i / scale_i)² over the state variables in order, its square root, then the
-    steps' sum and the action distances' sum (tests/test_likelihood.py checks it bit for bit).
-    """
-    out = np.empty(states_a.shape[:-2])
-    K1, S = states_a.shape[-2], states_a.shape[-1]
-    K = actions_a.shape[-1]
-    norms = np.empty(K1)
-    gaps = np.empty(K)
-    for idx in np.ndindex(out.shape):
-        sa, sb = states_a[idx], states_b[idx]
-        aa, ab = actions_a[idx], actions_b[idx]
-        for k in range(K1):
-            sq = 0.0
-            for i in range(S):
-                t = (sa[k, i] - sb[k, i]) / scale[i]
-                sq = t * t if i == 0 else sq + t * t
-            norms[k] = np.sqrt(sq)
-        for k in range(K):
-            gaps[k] = distances[aa[k], ab[k]]
-        out[idx] = _pairwise_sum(norms, 0, K1) + _pairwise_sum(gaps, 0, K)
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def _block_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
-    """``np.sum``'s leaf: Σ ``a[lo : lo + n]`` for n ≤ 128, eight running sums."""
-    if n < 8:
-        res = 0.0
-        for i in range(lo, lo + n):
-            res += a[i]
-        return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = 8
-    while i < n - n % 8:
-        j = lo + i
-        r0 += a[j]
-        r1 += a[j + 1]
-        r2 += a[j + 2]
-        r3 += a[j + 3]
-        r4 += a[j + 4]
-        r5 += a[j + 5]
-        r6 += a[j + 6]
-        r7 += a[j + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < n:
-        res += a[lo + i]
-        i += 1
-    return res
-
-
-@numba.njit(cache=True, nogil=True)
-def _pairwise_sum(a: np.ndarray, lo: int, n: int) -> float:  # pragma: no cover - compiled
-    """Σ ``a[lo : lo + n]`` of a 1-d float64 array, in ``np.sum``'s order: NumPy adds over a
-    contiguous axis in blocks of up to 128 numbers, eight running sums each (:func:`_block_sum`).
-
-    Above 128 numbers NumPy halves recursively (the first half a multiple of 8 long); here the
-    recursion is walked with explicit stacks, as numba cannot cache a recursive function.
-    """
-    if n <= 128:
-        return _block_sum(a, lo, n)
-    # pending segments (start, length, 1 once split) and the sums of finished ones
-    seg_lo = np.empty(128, dtype=np.int64)
-    seg_n = np.empty(128, dtype=np.int64)
-    split = np.zeros(128, dtype=np.int64)
-    sums = np.empty(128)
-    top, done = 0, 0
-    seg_lo[0], seg_n[0] = lo, n
-    while top >= 0:
-        s_lo, s_n = seg_lo[top], seg_n[top]
-        if s_n <= 128:
-            sums[done] = _block_sum(a, s_lo, s_n)
-            done += 1
-            top -= 1
-        elif split[top]:  # both halves summed: left + right, as the recursion returns them
-            sums[done - 2] = sums[done - 2] + sums[done - 1]
-            done -= 1
-            split[top] = 0
-            top -= 1
+    # the norm over the short state axis built one state variable at a time: the same
+    # operations in the same order per element as np.linalg.norm's reduction, but the
+    # temporaries are S times smaller (1.5x faster on a Bicycle query's (P, N, J, K+1, S))
+    sq = None
+    for i in range(states_a.shape[-1]):
+        t = np.subtract(states_a[..., i], states_b[..., i], dtype=np.float64)
+        t /= scale[i]
+        t *= t
+        if sq is None:
+            sq = t
         else:
-            half = s_n // 2
-            half -= half % 8
-            split[top] = 1
-            seg_lo[top + 1], seg_n[top + 1], split[top + 1] = s_lo + half, s_n - half, 0
-            seg_lo[top + 2], seg_n[top + 2], split[top + 2] = s_lo, half, 0
-            top += 2
-    return sums[0]
+            sq += t
+    ds = np.sqrt(sq, out=sq).sum(axis=-1)
+    da = distances[actions_a, actions_b].sum(axis=-1)
+    return ds + da
 
 
 def response_probability(

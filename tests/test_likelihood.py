@@ -1,4 +1,3 @@
-import numba
 import numpy as np
 import pytest
 from scipy.stats import norm
@@ -7,8 +6,6 @@ from core.domains import get_domain
 from core.learner import LearnerConfig, Query
 from core.likelihood import (
     ISLikelihood,
-    _action_distances,
-    _pairwise_sum,
     choice_targets,
     dissimilarity,
     dissimilarity_gradient,
@@ -41,52 +38,6 @@ def test_dissimilarity_closed_form():
     assert dissimilarity(DOM, s_a, a_a, s_b, a_b, scale=np.array([2.0])) == pytest.approx(3 + 2)
     # terminal steps (-1) count as the zero action
     assert dissimilarity(DOM, s_a, np.array([1, -1, -1]), s_a, np.array([1, 1, 0])) == pytest.approx(2)
-
-
-def numpy_dissimilarity(domain, states_a, actions_a, states_b, actions_b, scale):
-    """f as NumPy array passes, the form every result before the compiled kernel came from
-    (until the sixteenth session): the same operations in the same order."""
-    sq = None
-    for i in range(states_a.shape[-1]):
-        t = (states_a[..., i] - states_b[..., i]) / scale[i]
-        t = t * t
-        sq = t if sq is None else sq + t
-    return np.sqrt(sq).sum(axis=-1) + _action_distances(domain)[actions_a, actions_b].sum(axis=-1)
-
-
-@pytest.mark.parametrize("name", ["mountain_car", "cart_pole", "acrobot", "bicycle"])
-def test_dissimilarity_is_the_numpy_formulation_bit_for_bit(name):
-    d = get_domain(name)
-    rng = np.random.default_rng(3)
-    K, S, A = d.K, d.state_dim, d.n_actions
-    # rollouts (P, N, 1, K+1, S) against a query's J trajectories (J, K+1, S), as the likelihood
-    # broadcasts them, and absorbed steps (-1) on both sides
-    s_a, a_a = rng.normal(size=(3, 4, 1, K + 1, S)), rng.integers(-1, A, (3, 4, 1, K))
-    s_b, a_b = rng.normal(size=(2, K + 1, S)) * 3, rng.integers(-1, A, (2, K))
-    got = dissimilarity(d, s_a, a_a, s_b, a_b)
-    assert got.shape == (3, 4, 2)
-    np.testing.assert_array_equal(got, numpy_dissimilarity(d, s_a, a_a, s_b, a_b, d.state_scale))
-    one = dissimilarity(d, s_b[0], a_b[0], s_b[1], a_b[1], np.ones(S))  # two single runs: a scalar
-    assert np.ndim(one) == 0
-    assert one == numpy_dissimilarity(d, s_b[0], a_b[0], s_b[1], a_b[1], np.ones(S))
-
-
-@numba.njit
-def _row_sums(x):
-    out = np.empty(x.shape[0])
-    for k in range(x.shape[0]):
-        out[k] = _pairwise_sum(x[k], 0, x.shape[1])
-    return out
-
-
-@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 128, 129, 301, 1000, 100_003])
-def test_pairwise_sum_adds_in_numpys_order(n):
-    rng = np.random.default_rng(n)
-    x = rng.exponential(size=(20, n)) * rng.choice([1e-8, 1.0, 1e8], size=(20, n))
-    np.testing.assert_array_equal(_row_sums(x), x.sum(axis=-1))
-    # a plain left-to-right sum differs in the last bits for most rows once n > 8
-    if n > 128:
-        assert not np.array_equal(np.cumsum(x, axis=1)[:, -1], x.sum(axis=-1))
 
 
 def test_d_and_gradient_match_exact_enumeration():
