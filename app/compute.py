@@ -113,13 +113,16 @@ def references(domain: str) -> dict[str, float] | None:
     return reference_returns(domain, 0) if has_target(domain) else None
 
 
-def exit_with_parent(poll_s: float = ORPHAN_POLL_S) -> None:
-    """In a worker process: a daemon thread that ends the process once its parent is gone.
+def exit_with_parent(parent: int, poll_s: float = ORPHAN_POLL_S) -> None:
+    """In a worker process: a daemon thread that ends the process once its ``parent`` (the pid
+    the parent passed, ``os.getpid()`` there) is gone.
 
     A SIGKILLed parent runs no clean-up, and an idle worker would wait on its task queue for
     ever with PPID 1; polling ``getppid`` is portable and needs no cooperation from the parent.
+    The pid comes from the parent, not from ``getppid`` here: a parent killed while the worker
+    was still starting (a spawned interpreter takes a second to import its modules) had left
+    PPID 1 to be taken for the parent, and the worker running for ever.
     """
-    parent = os.getppid()
 
     def watch() -> None:
         while os.getppid() == parent:
@@ -129,11 +132,11 @@ def exit_with_parent(poll_s: float = ORPHAN_POLL_S) -> None:
     threading.Thread(target=watch, name="tpq-orphan-guard", daemon=True).start()
 
 
-def _init_worker() -> None:
+def _init_worker(parent: int) -> None:
     # the server stops its workers itself, in order, when it is told to stop
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    exit_with_parent()
+    exit_with_parent(parent)
     os.nice(WORKER_NICENESS)
     import core.learner  # noqa: F401  (imports numpy/scipy before the first real task)
 
@@ -230,7 +233,7 @@ class Compute:
         """A pool of ``workers`` processes; with ``wait_ready``, once every one has started."""
         # spawn, not fork: the server process has threads (and maybe held locks) when it starts these
         pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                   initializer=_init_worker)
+                                   initializer=_init_worker, initargs=(os.getpid(),))
         if wait_ready:
             for f in [pool.submit(_ready) for _ in range(self.workers)]:
                 f.result()

@@ -235,7 +235,8 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     else:
         ctx = multiprocessing.get_context("spawn")
         # the task processes end with this one, even when it is SIGKILLed
-        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=exit_with_parent) as pool:
+        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=exit_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
             for fut in as_completed([pool.submit(_task_worker, t) for t in todo]):
                 finish(*fut.result())
     bar.close()

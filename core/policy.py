@@ -11,7 +11,6 @@ calling ``max``/``sum``/``cumsum`` along it.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
 
 __all__ = [
@@ -20,7 +19,6 @@ __all__ = [
     "probs",
     "softmax",
     "sample_actions",
-    "draw_from_logits",
     "score",
     "check_theta",
 ]
@@ -130,49 +128,6 @@ def sample_actions(p: np.ndarray, rng: np.random.Generator, *, axis: int = -1) -
             c += ps[j]
         a += u >= c
     return a
-
-
-def draw_from_logits(z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """:func:`softmax` over axis 1 of the logits ``z (P, A, R)``, in place, then
-    :func:`sample_actions` of one action per ``(P, R)`` from it -> ``(P, R)`` int64.
-
-    The same numbers, bit for bit, and the same draws from ``rng`` as the two calls, in one
-    compiled pass over the systems instead of some 4 A NumPy passes (the rollouts' every step
-    makes this call; tests/test_policy.py checks the equality). Up to 32 actions, as
-    :func:`softmax` and :func:`sample_actions` sum slice by slice only that far.
-    """
-    if z.ndim != 3 or z.dtype != np.float64:
-        raise ValueError(f"z must be (P, A, R) float64 logits, got {z.shape} {z.dtype}")
-    if z.shape[1] > _SLICE_LOOP_MAX_A:
-        return sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
-    return _draw_from_logits(z, rng.random((z.shape[0], z.shape[2])))
-
-
-@numba.njit(cache=True, nogil=True)
-def _draw_from_logits(z, u):  # pragma: no cover - compiled
-    """The loop of :func:`draw_from_logits`, with its uniforms ``u (P, R)``; each operation
-    is the one :func:`softmax` and :func:`sample_actions` make, in their order."""
-    P, A, R = z.shape
-    out = np.zeros((P, R), dtype=np.int64)
-    for i in range(P):
-        for r in range(R):
-            m = z[i, 0, r]
-            for j in range(1, A):
-                m = max(m, z[i, j, r])
-            t = 0.0
-            for j in range(A):
-                e = np.exp(z[i, j, r] - m)
-                z[i, j, r] = e
-                t = e if j == 0 else t + e
-            for j in range(A):
-                z[i, j, r] /= t
-            c = 0.0
-            a = 0
-            for j in range(A - 1):
-                c = z[i, 0, r] if j == 0 else c + z[i, j, r]
-                a += u[i, r] >= c
-            out[i, r] = a
-    return out
 
 
 def score(features: np.ndarray, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain, check_states
-from core.policy import check_theta, draw_from_logits
+from core.policy import check_theta, sample_actions, softmax
 
 __all__ = ["Rollouts", "rollout", "episode_returns", "trajectory_returns"]
 
@@ -103,7 +103,8 @@ class _Stepper:
             self.phi_t = self._phi_t
             np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
         np.matmul(self.thetas, self.phi_t, out=self.z)
-        return draw_from_logits(self.z, rng).reshape(P * R), self.z
+        p = softmax(self.z, axis=1, out=self.z)
+        return sample_actions(p, rng, axis=1).reshape(P * R), p
 
     def rows(self, s: np.ndarray) -> np.ndarray:
         """``(n, S)`` float64 -> ``(n,)`` view of whole rows."""
@@ -242,7 +243,7 @@ def _step_live(domain: Domain, run: _Stepper, thetas: np.ndarray, s: np.ndarray,
         return
     s_live = s[idx]
     z = np.einsum("nf,naf->na", domain.features(s_live), thetas[idx // run.R])
-    a = draw_from_logits(z.T[None], rng)[0]
+    a = sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
     s_next = run.step(s_live, a, rng)
     s[idx] = s_next
     actions[idx] = a

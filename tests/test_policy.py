@@ -9,7 +9,6 @@ from scipy.special import softmax as sp_softmax
 
 from core.policy import (
     check_theta,
-    draw_from_logits,
     log_probs,
     logits,
     probs,
@@ -137,31 +136,6 @@ def test_sampling_along_the_action_axis_and_edge_sizes() -> None:
     picked = big[np.arange(len(big)), drawn]
     expected = (big**2).sum(axis=1)
     assert abs(picked.mean() - expected.mean()) < 5 * picked.std() / np.sqrt(len(big))
-
-
-@pytest.mark.parametrize("A", [1, 2, 3, 5, 40])  # 40: softmax's and sample_actions' path
-def test_draw_from_logits_is_softmax_then_sample_actions_bit_for_bit(A: int) -> None:
-    rng = np.random.default_rng(8)
-    z = rng.normal(size=(3, A, 2000)) * rng.choice([0.1, 3.0, 300.0], size=(3, 1, 1))
-    z[0, :, :5] = 0.0  # ties, and an exactly uniform row
-    want_p = softmax(z, axis=1)
-    want_a = sample_actions(want_p, np.random.default_rng(9), axis=1)
-    gen = np.random.default_rng(9)
-    got_z = z.copy()
-    got_a = draw_from_logits(got_z, gen)
-    assert got_a.dtype == np.int64 and got_a.shape == (3, 2000)
-    np.testing.assert_array_equal(got_a, want_a)
-    np.testing.assert_array_equal(got_z, want_p)  # the probabilities, left in the logits' place
-    # one uniform per row was drawn, no more: the generator goes on where sample_actions' does
-    ref = np.random.default_rng(9)
-    ref.random(3 * 2000)
-    assert gen.random() == ref.random()
-    # a strided view (the action axis last in memory) gives the same draws as its copy
-    zt = np.ascontiguousarray(np.moveaxis(z, 1, 2))  # (3, 2000, A)
-    view = np.moveaxis(zt, 2, 1)
-    np.testing.assert_array_equal(draw_from_logits(view, np.random.default_rng(9)), want_a)
-    with pytest.raises(ValueError, match="P, A, R"):
-        draw_from_logits(z[0], rng)
 
 
 def test_check_theta_refuses_bad_shapes_and_values() -> None:

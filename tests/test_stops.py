@@ -208,3 +208,18 @@ def test_experiment_workers_exit_with_their_parent(tmp_path):
     proc.kill()
     proc.wait()
     assert _wait_gone(children, 5) == [], "orphaned experiment processes"
+
+
+def test_a_worker_whose_parent_died_while_it_started_exits_at_once():
+    """The parent's pid comes from the parent: a worker still importing its modules when the
+    parent was SIGKILLed has PPID 1 by the time its initializer runs, and must not take that
+    for its parent."""
+    code = ("import os, time\n"
+            "from app.compute import exit_with_parent\n"
+            "exit_with_parent(os.getppid() + 10**6, poll_s=0.05)  # a parent that is not there\n"
+            "time.sleep(60)\n")
+    started = time.monotonic()
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+                          timeout=60, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert time.monotonic() - started < 30, "the worker waited for a parent that had gone"
