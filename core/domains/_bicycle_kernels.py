@@ -72,9 +72,10 @@ def radii_of(theta, wheelbase, lc2, l2):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def step(states, actions, w, torques, disps, hmg, idc_sd, v2, md_r, m_h, idv_sd, v, h,
-          inertia_bike, inertia_dl, dt, max_handlebar, wheelbase, lc2, l2):  # pragma: no cover
+         inertia_bike, inertia_dl, dt, max_handlebar, wheelbase, lc2, l2):  # pragma: no cover
     """One step of every system: ``states (n, 5)``, ``actions (n,)``, the rider's noise
-    ``w (n,)`` -> ``(n, 5)``; the constants as :attr:`core.domains.bicycle.Bicycle._step_constants` lists them."""
+    ``w (n,)`` -> ``(n, 5)``; the constants as ``Bicycle._step_constants`` lists them
+    (:mod:`core.domains.bicycle`)."""
     n = states.shape[0]
     out = np.empty((n, 5))
     two_pi = 2.0 * np.pi
