@@ -42,6 +42,9 @@ index  name    bounds                 meaning
   raw units, with ψ̂ = π − ψ, or −π − ψ when ψ > 0 (the angle measured from the other side).
 - Target θ*: steer into the fall, u = 30ω + 5ω̇ − 5θ − 0.5θ̇, as a softmax with logits
   (−βu, +βu, 0, 0, 0), β = 10 (T = +1 is likelier when u > 0).
+
+The step, radii and features run as compiled loops (:mod:`core.domains._bicycle_kernels`),
+bit for bit the NumPy formulation of these equations (tests/test_bicycle.py).
 """
 
 from __future__ import annotations
