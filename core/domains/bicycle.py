@@ -164,10 +164,9 @@ class Bicycle(Domain):
 
         Each ``(n,)``; 9999999 where θ = 0 (the formulas divide by tan θ).
         """
-        l = self.wheelbase  # noqa: E741
         from core.domains._bicycle_kernels import radii_of
 
-        return radii_of(np.asarray(theta, dtype=np.float64), l, (l - self.c) ** 2, l**2)
+        return radii_of(np.asarray(theta, dtype=np.float64), *self._radius_constants)
 
     def features(self, states: np.ndarray) -> np.ndarray:
         # built feature-major, (20, n), and returned as its (n, 20) transpose: each feature is
@@ -177,12 +176,18 @@ class Bicycle(Domain):
         return features(check_states(self, states)).T
 
     @cached_property
+    def _radius_constants(self) -> tuple[float, float, float]:
+        """(l, (l − c)², l²): what the turning radii are computed from."""
+        l = self.wheelbase  # noqa: E741
+        return l, (l - self.c) ** 2, l**2
+
+    @cached_property
     def _step_constants(self) -> tuple:
-        """What :func:`core.domains._bicycle_kernels.step` takes after the states, actions and noise: the action tables
-        ``torque (A,)`` and ``displacement (A,)``, then the constants and their products,
-        each grouped as the formulas group them so the arithmetic is the same operation for
-        operation."""
-        v, l = self.speed, self.wheelbase  # noqa: E741
+        """What :func:`core.domains._bicycle_kernels.step` takes after the states, actions and
+        noise: the action tables ``torque (A,)`` and ``displacement (A,)``, then the constants
+        and their products, each grouped as the formulas group them so the arithmetic is the
+        same operation for operation, and last :attr:`_radius_constants`."""
+        v = self.speed
         return (np.ascontiguousarray(self.action_values[:, 0]),
                 np.ascontiguousarray(self.action_values[:, 1]),
                 self.h * self.mass * self.gravity,  # h M g
@@ -192,7 +197,7 @@ class Bicycle(Domain):
                 self.mass * self.h,  # M h
                 self.inertia_dv * self.sigma_dot,  # I_dv σ̇
                 v, self.h, self.inertia_bike, self.inertia_dl, self.dt, self.max_handlebar,
-                l, (l - self.c) ** 2, l**2)
+                *self._radius_constants)
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         states = check_states(self, states)
