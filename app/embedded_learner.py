@@ -197,6 +197,10 @@ class EmbeddedLearner:
             self._compute.shutdown()
             self._compute = None
 
+    def running(self) -> bool:
+        """Whether the learner thread is alive (started and not stopped or dead)."""
+        return any(t.name == "tpq-learner" and t.is_alive() for t in self._threads)
+
     # ---- what the service asks -------------------------------------------------------------
     def schedule_advance(self, session_id: str, expert: str) -> None:
         """Queue a move of the session on from where the database says it stands."""

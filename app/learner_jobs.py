@@ -88,7 +88,8 @@ from app.session_store import (
 from db import crud
 
 __all__ = ["LEARNER_QUEUE", "PRIORITIES", "PROVISIONAL_AFTER_S", "REDERIVE_EVERY_S",
-           "NOTIFY_CHANNEL", "register_tasks", "JobScheduler", "ChangeListener", "session_lock"]
+           "NOTIFY_CHANNEL", "register_tasks", "JobScheduler", "ChangeListener", "session_lock",
+           "live_workers"]
 
 log = logging.getLogger("tpq.learner_jobs")
 
@@ -413,6 +414,14 @@ def _rederive(context: procrastinate.JobContext) -> None:
         if session_lock(sid) not in served and _defer_advance(context.app, sid,
                                                                _priority(expert)):
             log.info("re-derived a step of session %s from the database", sid)
+
+
+def live_workers(db: Session, within_s: float) -> int:
+    """How many ``tpq worker`` processes sent a heartbeat in the last ``within_s`` seconds
+    (procrastinate's table of workers; a stopped worker removes its row)."""
+    return int(db.scalar(text(
+        "SELECT count(*) FROM procrastinate_workers "
+        "WHERE last_heartbeat > now() - make_interval(secs => :s)"), {"s": within_s}) or 0)
 
 
 # ---- the replicas' wake-ups ----------------------------------------------------------------

@@ -152,6 +152,19 @@ class Service:
             self._listener.stop()
         self._jobs.close()
 
+    def learners_seen(self) -> tuple[str, int]:
+        """Who computes this server's sessions and how many of them are alive: ``("embedded",
+        1 or 0)`` for the learner thread of this process, ``("workers", n)`` for the
+        ``tpq worker`` processes with a heartbeat in the last :data:`app.queues.STALLED_AFTER_S`
+        seconds (read from the database; raises SQLAlchemy's errors when it cannot be read)."""
+        if self._learner is not None:
+            return "embedded", int(self._learner.running())
+        from app.learner_jobs import live_workers
+        from app.queues import STALLED_AFTER_S
+
+        with self.reader() as db:
+            return "workers", live_workers(db, STALLED_AFTER_S)
+
     # ---- requests (each one transaction, committed here) -----------------------------------
     def create_session(
         self, db: Session, body: SessionCreate, link: Callable[[SessionRow], None] | None = None,

@@ -31,8 +31,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         metafunc.parametrize("backend", ["sqlite", "postgresql"], indirect=True)
 
 
-@pytest.fixture(scope="session")
-def postgres() -> Iterator[PostgresServer]:
+def _postgres_server() -> Iterator[PostgresServer]:
     try:
         server = PostgresServer()
     except (FileNotFoundError, OSError) as exc:
@@ -41,6 +40,18 @@ def postgres() -> Iterator[PostgresServer]:
         pytest.skip(f"no PostgreSQL server: {exc}")
     yield server
     server.stop()
+
+
+@pytest.fixture(scope="session")
+def postgres() -> Iterator[PostgresServer]:
+    """One PostgreSQL server for the whole run (each test takes a fresh database of it)."""
+    yield from _postgres_server()
+
+
+@pytest.fixture()
+def own_postgres() -> Iterator[PostgresServer]:
+    """A PostgreSQL server of this test's own, for a test that restarts or stops it."""
+    yield from _postgres_server()
 
 
 @pytest.fixture(autouse=True)

@@ -190,4 +190,15 @@ def test_cors_opens_only_to_configured_origins(tmp_path):
 
 def test_health(c):
     r = c.get("/api/v1/health")
-    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    assert r.status_code == 200
+    assert r.json() == {"status": "ok", "learner": "embedded", "workers": 1, "detail": None}
+    assert c.get("/api/v1/health?strict=true").status_code == 200
+
+
+def test_health_says_when_the_learner_is_not_running(tmp_path):
+    with client(tmp_path, run_worker=False) as c:
+        for strict, code in ((False, 200), (True, 503)):
+            r = c.get(f"/api/v1/health?strict={str(strict).lower()}")
+            assert r.status_code == code
+            assert r.json()["status"] == "degraded" and r.json()["workers"] == 0
+            assert "no session gets its next query" in r.json()["detail"]

@@ -133,7 +133,7 @@ def test_the_connection_survives_every_bad_body(server):
             assert headers.get("connection", "").lower() != "close", name
             conn.request("GET", "/api/v1/health")
             health = conn.getresponse()
-            assert health.status == 200 and json.loads(health.read()) == {"status": "ok"}, name
+            assert health.status == 200 and json.loads(health.read())["status"] == "ok", name
             assert conn.sock is not None and conn.sock.getsockname() == local, name
     finally:
         conn.close()

@@ -42,7 +42,7 @@ def test_the_commands_and_the_embedded_server_work_without_the_postgres_extra(tm
         app = create_app(Settings(data_dir="{tmp_path}",
                                   database_url="sqlite:///{tmp_path}/serve.sqlite3"))
         with TestClient(app) as c:
-            assert c.get("/api/v1/health").json() == {{"status": "ok"}}
+            assert c.get("/api/v1/health").json()["status"] == "ok"
             r = c.post("/api/v1/sessions", json={{"domain": "cart_pole", "max_queries": 1}})
             assert r.status_code == 201, r.text
         import sys

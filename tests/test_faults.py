@@ -13,6 +13,7 @@ import hashlib
 import sqlite3
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +34,8 @@ SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
 CHOICES = ("A", "B", "A", "equal", "B", "skip")
 KILLS = 20
 MAX_QUERIES = 60
-DEADLINE = 120.0
+#: a guard against a hang, not a speed target
+DEADLINE = 900.0
 
 
 def _create(server: Server, **body: Any) -> tuple[str, dict[str, str]]:
@@ -55,20 +57,47 @@ def _rows(url: str, sql: str, **params: Any) -> list[tuple]:
         engine.dispose()
 
 
+@dataclass(frozen=True)
+class _Kill:
+    """Where the next kill lands, by count, not by a timer racing the server: once the client
+    has ``answers`` acknowledged answers since the start, ``delay`` seconds into its request
+    number ``requests`` from then (with ``answers`` 1 and ``requests`` 0: a few ms after the
+    answer, in the resample it started). The client sends nothing more until the kill has
+    landed, so a start sees at most ``answers`` + 1 answers however fast or slow the machine."""
+
+    answers: int
+    requests: int
+    delay: float
+
+
 class _Client:
     """Answers every query of one session as soon as it appears, remembering each 200."""
 
-    def __init__(self, server: Server, sid: str, headers: dict[str, str],
-                 rng: np.random.Generator) -> None:
-        self.server, self.sid, self.headers, self.rng = server, sid, headers, rng
+    def __init__(self, server: Server, sid: str, headers: dict[str, str]) -> None:
+        self.server, self.sid, self.headers = server, sid, headers
         self.acked: dict[int, dict[str, Any]] = {}  # query id -> body of its 200
         #: (query id, choice) sent without a reply yet: sent again after a restart
         self.pending: tuple[int, str] | None = None
+        self._answers = self._requests = 0
+        self._kill: _Kill | None = None
+        self.timer: threading.Timer | None = None
+
+    def _request(self, c: httpx.Client, method: str, path: str, **kw: Any) -> httpx.Response:
+        k = self._kill
+        if k is not None and self.timer is None and self._answers >= k.answers:
+            if self._requests >= k.requests:  # the kill lands during this request or after it
+                self.timer = threading.Timer(k.delay, self.server.kill)
+                self.timer.start()
+            self._requests += 1
+        r = c.request(method, path, headers=self.headers, **kw)
+        if self.timer is not None:
+            self.timer.join()  # nothing more until the kill has landed
+        return r
 
     def _send(self, c: httpx.Client, query_id: int, choice: str) -> None:
         self.pending = (query_id, choice)
-        r = c.post(f"{API}/{self.sid}/queries/{query_id}/answer", headers=self.headers,
-                   json={"choice": choice, "response_ms": 5})
+        r = self._request(c, "POST", f"{API}/{self.sid}/queries/{query_id}/answer",
+                          json={"choice": choice, "response_ms": 5})
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["choice"] == choice and body["query_id"] == query_id
@@ -76,16 +105,18 @@ class _Client:
             assert body == self.acked[query_id]
         self.acked[query_id] = body
         self.pending = None
+        self._answers += 1
 
-    def drive(self, kill_after_answer: bool, deadline: float) -> str:
-        """Answer until the session ends ("finished") or, with ``kill_after_answer``, kill the
-        server a few ms after the next 200 ("killed"); a dead server raises TransportError."""
+    def drive(self, kill: _Kill | None, deadline: float) -> str:
+        """Answer until the session ends ("finished") or the server is killed as ``kill``
+        says ("killed"; a request to the dead server raises TransportError)."""
+        self._kill, self._answers, self._requests, self.timer = kill, 0, 0, None
         with httpx.Client(base_url=self.server.url, timeout=30) as c:
             while time.monotonic() < deadline:
                 if self.pending is not None:
                     self._send(c, *self.pending)
                     continue
-                r = c.get(f"{API}/{self.sid}/query", headers=self.headers)
+                r = self._request(c, "GET", f"{API}/{self.sid}/query")
                 if r.status_code == 202:
                     time.sleep(0.005)
                     continue
@@ -95,10 +126,6 @@ class _Client:
                 assert r.status_code == 200, r.text
                 q = r.json()
                 self._send(c, q["id"], CHOICES[q["index"] % len(CHOICES)])
-                if kill_after_answer:  # lands in the resample that the answer started
-                    time.sleep(float(self.rng.uniform(0.0, 0.01)))
-                    self.server.kill()
-                    return "killed"
         raise AssertionError("the session did not finish in time")
 
 
@@ -114,7 +141,9 @@ def _state(url: str, sid: str) -> tuple[int, int]:
 @pytest.mark.parametrize("workers", [0, 2], ids=["in-thread", "processes"])
 def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, workers):
     """In a thread every resample finishes before the next query; with worker processes the
-    instant answers get provisional queries, and kills land between them and their resamples."""
+    instant answers get provisional queries, and kills land between them and their resamples.
+    Every other kill lands a few ms after an answer (in its resample), the others at a random
+    request of the client's loop (:class:`_Kill`)."""
     rng = np.random.default_rng(20261214)
     url = db_url(tmp_path)
     server = Server(tmp_path / "tpq.sqlite3", tmp_path / "serve.log", workers=workers, database=url)
@@ -123,33 +152,26 @@ def test_sigkill_at_random_moments_loses_no_acknowledged_answer(tmp_path, worker
     try:
         server.start()
         sid, headers = _create(server)
-        client = _Client(server, sid, headers, rng)
+        client = _Client(server, sid, headers)
         outcome = ""
         while outcome != "finished":
             if not server.running():
                 server.start()
-            timer, fired = None, threading.Event()
-            after_answer = kills < KILLS and kills % 2 == 1
-            if kills < KILLS and not after_answer:  # at any moment of the client's loop
-
-                def _kill(fired: threading.Event) -> None:
-                    fired.set()
-                    server.kill()
-
-                timer = threading.Timer(float(rng.uniform(0.0, 0.5)), _kill, args=(fired,))
-                timer.start()
+            kill = None
+            if kills < KILLS:
+                after_answer = kills % 2 == 1
+                kill = _Kill(answers=1 if after_answer else int(rng.integers(0, 2)),
+                             requests=0 if after_answer else int(rng.integers(1, 3)),
+                             delay=float(rng.uniform(0.0, 0.01)))
             try:
-                outcome = client.drive(after_answer, deadline)
+                outcome = client.drive(kill, deadline)
             except httpx.TransportError:
-                assert fired.is_set() or not server.running(), "a request failed with no kill"
+                assert client.timer is not None or not server.running(), \
+                    "a request failed with no kill"
                 outcome = "killed"
-            if timer is not None:
-                timer.cancel()
-                timer.join()
-                fired_now = fired.is_set()
-            else:
-                fired_now = False
-            if outcome == "killed" or fired_now:
+            if client.timer is not None:
+                client.timer.join()  # the kill has happened
+            if outcome == "killed" or client.timer is not None:
                 server.kill()
                 kills += 1
                 answers, posterior_n = _state(url, sid)

@@ -8,6 +8,9 @@ started with ``tpq serve --no-workers`` (queue ``learner``), and the runs of
 ``tpq experiment --db URL`` (queue ``experiments``). A stop
 (SIGINT, SIGTERM) lets the running job finish; a worker that dies (SIGKILL, a lost machine) is
 noticed ``--stalled-after`` seconds after its last heartbeat, and another worker redoes its job.
+A database that restarts or drops the connection does not end a worker: it reconnects, backing
+off up to 30 s between tries, for as long as it takes (or ``--give-up-after`` seconds), and
+exits with status 1 only when it cannot go on (a wrong database, role or password).
 The URL may also come from ``TPQ_DATABASE_URL``. See docs/deploy.md.
 """
 
@@ -32,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--stalled-after", type=float, default=STALLED_AFTER_S, metavar="S",
                    help="seconds without a heartbeat after which a worker's job is redone "
                         "(default: %(default)s)")
+    p.add_argument("--give-up-after", type=float, default=None, metavar="S",
+                   help="exit with status 1 after S seconds without the database (default: "
+                        "keep trying; a wrong database, role or password exits at once)")
     p.add_argument("--no-speculation", action="store_true",
                    default=os.environ.get("TPQ_NO_SPECULATION") == "1",
                    help="do not prepare both answers to a person's query ahead of the answer "
@@ -41,8 +47,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.commands._args import database_errors
-    from app.jobs import conninfo, run_worker
+    from app.commands._args import CommandFailed, database_errors
+    from app.jobs import WorkerCannotGoOn, conninfo, run_worker
     from app.queues import EXPERIMENTS_QUEUE, LEARNER_QUEUE
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
@@ -58,8 +64,14 @@ def run(args: argparse.Namespace) -> int:
                          f"{', '.join(known)}")
     if not args.stalled_after > 0:
         raise ValueError(f"--stalled-after must be > 0 seconds, got {args.stalled_after}")
+    if args.give_up_after is not None and not args.give_up_after > 0:
+        raise ValueError(f"--give-up-after must be > 0 seconds, got {args.give_up_after}")
     logging.basicConfig(level=args.log_level.upper(),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     with database_errors(url):
-        run_worker(url, queues, args.stalled_after, speculate=not args.no_speculation)
+        try:
+            run_worker(url, queues, args.stalled_after, speculate=not args.no_speculation,
+                       give_up_after=args.give_up_after)
+        except WorkerCannotGoOn as exc:
+            raise CommandFailed(str(exc)) from None
     return 0
