@@ -261,6 +261,21 @@ class InferredNoise(BaseModel):
     q90: float
 
 
+class JudgePublic(BaseModel):
+    """Which kind of person the answers point to, where the learner keeps both models of a
+    person (``outcome_prior`` > 0, ``docs/learner.md``): one who compares each run with what a
+    target policy would do (the paper's model), or one who prefers the run that does better by
+    a hidden reward of what they see (the outcome model)."""
+
+    #: the posterior probability that this person judges by outcomes
+    outcome_probability: float
+    #: the model the reported policy comes from: ``target`` or ``outcome`` (the more probable)
+    reported: Literal["target", "outcome"]
+    #: the outcome model's reward: the posterior mean weight of each term of the domain's
+    #: reward basis (what one sees, per step; ``absorbed``: a step spent in a terminal state)
+    reward: dict[str, float]
+
+
 class Diagnostics(BaseModel):
     """How the posterior of ``n_answers`` answers was computed."""
 
@@ -303,6 +318,9 @@ class PolicyPublic(BaseModel):
     diagnostics: Diagnostics
     #: a signed link (minutes long) to an episode of this policy (``…/policy/replay.viser``)
     replay_url: str | None = None
+    #: which kind of person the answers point to; ``null`` where the learner keeps only the
+    #: paper's model (``outcome_prior`` 0, the default)
+    judge: JudgePublic | None = None
 
 
 class SnapshotPublic(BaseModel):
@@ -316,6 +334,8 @@ class SnapshotPublic(BaseModel):
     created_at: UtcDatetime
     #: the inferred response noise; None where the learner's c is fixed (the default)
     noise: InferredNoise | None = None
+    #: the posterior probability that the person judges by outcomes; None without that model
+    outcome_probability: float | None = None
     #: ``Posterior.to_dict()``; only with ``?posterior=true``
     posterior: dict[str, Any] | None = None
 

@@ -44,7 +44,14 @@ from app.schemas import (
     SessionPublic,
 )
 from app.session_store import SessionSpec, spec_of, speculated_step
-from app.views import answer_public, inferred_noise, query_public, session_public, snapshot_public
+from app.views import (
+    answer_public,
+    inferred_noise,
+    judge_public,
+    query_public,
+    session_public,
+    snapshot_public,
+)
 from core.learner import Query
 from db import crud
 from db.engine import derived, make_sessionmaker, read_only
@@ -365,6 +372,8 @@ class Service:
                 engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
                 n_answers=snap.n_answers, noise=inferred_noise(snap),
             ),
+            judge=judge_public(snap, spec.reward_names) if spec.config.outcome_prior > 0
+            else None,
         )
 
     def reference_returns(self, domain: str) -> dict[str, float] | None:

@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.domains import get_domain
 from core.learner import LearnerConfig, Posterior, Query
+from core.outcome import basis_names
 from db import crud
 from db.models import QueryRow, SessionRow, SnapshotRow
 
@@ -40,12 +41,17 @@ class SessionSpec:
     #: the automated expert's answer noise; ``None`` for a human
     expert_noise: str | None
     action_names: tuple[str, ...]
+    #: the outcome model's reward terms (``core.outcome.basis_names``); ``()`` if the domain
+    #: declares no reward basis
+    reward_names: tuple[str, ...] = ()
 
 
 def spec_of(row: SessionRow) -> SessionSpec:
     noise = row.settings["expert_noise"] if row.expert == "automated" else None
+    domain = get_domain(row.domain)
     return SessionSpec(row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
-                       row.seed, row.max_queries, noise, get_domain(row.domain).action_names)
+                       row.seed, row.max_queries, noise, domain.action_names,
+                       basis_names(domain) if domain.reward_basis_names else ())
 
 
 def query_of(row: QueryRow) -> Query:

@@ -11,15 +11,18 @@ from sqlalchemy.orm import Session
 from app.schemas import (
     AnswerPublic,
     InferredNoise,
+    JudgePublic,
     QueryPublic,
     SessionPublic,
     SnapshotPublic,
     TrajectoryPublic,
 )
+from core.model import Posterior
 from db import crud
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
-__all__ = ["session_public", "query_public", "answer_public", "snapshot_public", "pair_digest"]
+__all__ = ["session_public", "query_public", "answer_public", "snapshot_public", "pair_digest",
+           "judge_public"]
 
 
 def pair_digest(states: Any) -> str:
@@ -83,6 +86,24 @@ def inferred_noise(row: SnapshotRow) -> InferredNoise | None:
     return InferredNoise(median=d["noise_median"], q10=d["noise_q10"], q90=d["noise_q90"])
 
 
+def judge_public(row: SnapshotRow, reward_names: tuple[str, ...]) -> JudgePublic | None:
+    """Which kind of person the snapshot's answers point to (``core.mixture``), if its learner
+    keeps the outcome model; ``reward_names``: the domain's reward basis and ``absorbed``."""
+    posterior = Posterior.from_dict(row.posterior)
+    if posterior.outcome is None:
+        return None
+    w = posterior.outcome.mean_weights
+    return JudgePublic(
+        outcome_probability=posterior.outcome_probability,
+        reported="outcome" if posterior.judges_by_outcomes else "target",
+        reward={name: float(v) for name, v in zip(reward_names, w, strict=True)})
+
+
+def _outcome_probability(row: SnapshotRow) -> float | None:
+    odds = row.posterior.get("outcome_log_odds")
+    return None if odds is None else float(1.0 / (1.0 + np.exp(-float(odds))))
+
+
 def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotPublic:
     return SnapshotPublic(
         n_answers=row.n_answers,
@@ -94,5 +115,6 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
         return_std=row.return_std,
         created_at=row.created_at,
         noise=inferred_noise(row),
+        outcome_probability=_outcome_probability(row),
         posterior=row.posterior if with_posterior else None,
     )

@@ -13,8 +13,16 @@ and a judge that ignores θ*, as a person who prefers what looks better:
 
 - ``"reward"``: the run with the higher task reward over the query's K steps
   (:func:`core.rollout.trajectory_returns`; B-Pref's oracle), "equal" when both earn the same.
-  The learner still models answers as comparisons with a target policy's runs, so this is a
-  misspecified expert.
+  The paper's learner still models answers as comparisons with a target policy's runs, so this
+  is a misspecified expert for it.
+- ``"progress"``: the run that does better over the K steps shown by what a person watching
+  sees as progress (``Domain.progress``: the swing's energy, how upright, the foot's height),
+  its mean over the shown states s_1..s_K; "equal" on a tie.
+- ``"reward_ahead"``, ``"progress_ahead"``: the same judges looking past the K steps shown to
+  where each run is heading: each run's own policy (the query's θ_A, θ_B) is continued from its
+  last state to the episode's end (T steps in all, :data:`AHEAD_ROLLOUTS` continuations each),
+  and the judge compares the whole episode's reward or mean progress. ``reward`` and
+  ``progress`` are their myopic forms.
 
 A preset may carry its parameter after a colon (:func:`parse_noise`): ``"probit:3"`` answers with
 σ_r = 3 whatever the learner assumes, ``"mistake:0.2"`` flips 20 % of the answers,
@@ -32,9 +40,15 @@ from core.likelihood import dissimilarity, expected_dissimilarity, response_prob
 from core.model import LearnerConfig, Query
 from core.rollout import rollout, trajectory_returns
 
-__all__ = ["NOISE_PRESETS", "NOISE_PARAMETERS", "AutomatedExpert", "parse_noise"]
+__all__ = ["NOISE_PRESETS", "NOISE_PARAMETERS", "JUDGES", "AHEAD_ROLLOUTS", "AutomatedExpert",
+           "parse_noise", "judged_values"]
 
-NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip", "reward")
+NOISE_PRESETS = ("probit", "noiseless", "mistake", "equal", "skip", "reward", "progress",
+                 "reward_ahead", "progress_ahead")
+#: the judges that ignore θ* and prefer the run that does better by what they see
+JUDGES = ("reward", "progress", "reward_ahead", "progress_ahead")
+#: continuations of each run's policy an ``_ahead`` judge averages over
+AHEAD_ROLLOUTS = 8
 #: the presets that take a parameter (``"name:value"``): what it sets and its range (low, high]
 #: (the flip rate from 0 inclusive)
 NOISE_PARAMETERS: dict[str, tuple[str, float, float]] = {
@@ -109,9 +123,9 @@ class AutomatedExpert:
     def answer(self, query: Query, rng: np.random.Generator) -> str:
         """One of "A", "B", "equal", "skip"."""
         kind = self.kind
-        if kind == "reward":
-            r_a, r_b = trajectory_returns(self.domain, query.states, query.actions)
-            return "A" if r_a > r_b else "B" if r_b > r_a else "equal"
+        if kind in JUDGES:
+            v_a, v_b = judged_values(self.domain, kind, query, rng)
+            return "A" if v_a > v_b else "B" if v_b > v_a else "equal"
         d_a, d_b = self.distances(query, rng)
         f_star = d_b - d_a
         if kind == "probit":
@@ -133,3 +147,34 @@ class AutomatedExpert:
         s, a = r.states[0, 0], r.actions[0, 0]
         f = dissimilarity(d, s[:16], a[:16], s[16:], a[16:], self.config.scale(d))
         return float(np.quantile(f, 0.9))
+
+
+def judged_values(domain: Domain, judge: str, query: Query,
+                  rng: np.random.Generator) -> np.ndarray:
+    """What the judge ``judge`` (one of :data:`JUDGES`) sees in runs A and B of ``query`` ->
+    ``(2,)``, higher better (module doc)."""
+    K = query.actions.shape[-1]
+    if judge == "reward":
+        return trajectory_returns(domain, query.states, query.actions)
+    if judge == "progress":
+        return _mean_progress(domain, query.states[:, 1:])
+    if judge not in ("reward_ahead", "progress_ahead"):
+        raise ValueError(f"unknown judge {judge!r}; known: {', '.join(JUDGES)}")
+    if domain.stateful:
+        raise ValueError(f"the judge {judge!r} continues runs from their last state, which "
+                         f"{domain.name} cannot be started from")
+    rest = max(domain.T - K, 0)
+    r = rollout(domain, query.thetas, query.states[:, -1][:, None], AHEAD_ROLLOUTS, rest, rng)
+    states, actions = r.states[:, 0], r.actions[:, 0]  # (2, N, rest + 1, S), (2, N, rest)
+    if judge == "reward_ahead":
+        shown = trajectory_returns(domain, query.states, query.actions)
+        return shown + trajectory_returns(domain, states, actions).mean(axis=1)
+    shown = _mean_progress(domain, query.states[:, 1:]) * K
+    later = _mean_progress(domain, states[:, :, 1:].reshape(2, -1, states.shape[-1])) * rest
+    return (shown + later) / (K + rest)
+
+
+def _mean_progress(domain: Domain, states: np.ndarray) -> np.ndarray:
+    """``Domain.progress`` averaged over ``states (2, n, S)`` per run -> ``(2,)``."""
+    S = states.shape[-1]
+    return domain.progress(states.reshape(-1, S)).reshape(len(states), -1).mean(axis=1)

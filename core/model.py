@@ -7,14 +7,14 @@ JSON-able Python values, so the service can store them and restore a sampler exa
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
 from core.domains.base import Domain
 
-__all__ = ["LearnerConfig", "Query", "Posterior", "SETTING_RANGES", "SMC_BLOCK_ITEMS",
-           "FRESH_ROLLOUT_STEP_WORK"]
+__all__ = ["LearnerConfig", "Query", "Posterior", "RewardPosterior", "SETTING_RANGES",
+           "SMC_BLOCK_ITEMS", "FRESH_ROLLOUT_STEP_WORK"]
 
 #: stored rollout numbers per block of answered queries the SMC engine evaluates at once
 #: (the states of one block: 64 MB), so its memory does not grow with the answers
@@ -49,6 +49,25 @@ class LearnerConfig:
     #: (the regret model of preference; :func:`core.likelihood.action_surprise`, SMC only),
     #: instead of ξ's expected distance to θ's runs (paper). c is then in nats
     surprise_response: bool = False
+    # ---- the outcome response model (core.outcome, core.planning, core.mixture)
+    #: the prior probability that the person judges by outcomes (a hidden reward r_w = w·ψ of
+    #: what they see) rather than by a target policy (the paper's model): 0 learns only the
+    #: paper's model (paper), 1 only the outcome model, in between both, the model chosen per
+    #: person by its evidence (SMC only)
+    outcome_prior: float = 0.0
+    #: particles of the posterior over w, Metropolis moves per answer, prior sd σ_w of w
+    outcome_particles: int = 512
+    outcome_moves: int = 8
+    outcome_prior_sd: float = 3.0
+    #: the planner (core.planning): draws of w planned for, candidates per draw and elites
+    #: per draw of an iteration, iterations per answer, episodes per candidate, and the
+    #: episodes' length (0: the domain's horizon T)
+    plan_draws: int = 4
+    plan_candidates: int = 16
+    plan_elites: int = 8
+    plan_iterations: int = 2
+    plan_episodes: int = 4
+    plan_horizon: int = 0
     #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
     prior_sigma2: float = 2.0
     prior_mu: float = 0.0
@@ -121,12 +140,21 @@ class LearnerConfig:
             if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump",
                                                                  "smc_moves", "lapse",
                                                                  "mode_iterations",
-                                                                 "noise_log_sd")):
+                                                                 "noise_log_sd", "outcome_prior",
+                                                                 "outcome_moves",
+                                                                 "plan_iterations",
+                                                                 "plan_horizon")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
                              f"be >= 0 and needs the SMC engine (smc=true), got {self.noise_log_sd!r}"
                              f" with smc={self.smc}")
+        if not 0.0 <= self.outcome_prior <= 1.0:
+            raise ValueError(f"LearnerConfig.outcome_prior is a probability, got "
+                             f"{self.outcome_prior!r}")
+        if self.outcome_prior > 0 and not self.smc:
+            raise ValueError("LearnerConfig.outcome_prior > 0 (the outcome response model) needs "
+                             "the SMC engine (smc=true), whose evidence it is compared with")
         if self.surprise_response and not self.smc:
             raise ValueError("LearnerConfig.surprise_response (the surprise response model) needs "
                              "the SMC engine (smc=true)")
@@ -153,7 +181,12 @@ class LearnerConfig:
                          noise_scale=5.0, lapse=0.05, n_particles=32, smc_rollouts=4,
                          smc_moves=3)
         base.update(overrides)
-        return cls(**base)
+        config = cls(**base)
+        if config.outcome_prior > 0 and not domain.reward_basis_names:
+            raise ValueError(f"outcome_prior > 0 (the outcome response model) needs a reward basis"
+                             f", which the domain {domain.name!r} does not declare "
+                             "(Domain.reward_basis_names)")
+        return config
 
     def array_sizes(self, domain: Domain, max_queries: int) -> dict[str, int]:
         """Elements of the largest array each part of the learner builds for a session of
@@ -288,6 +321,18 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "surprise_response": (0, 1, "the learner compares the runs by how surprising their actions "
                                 "are under θ, −Σ log π(a|s) (SMC only; false: their distance to "
                                 "θ's runs, the paper)"),
+    "outcome_prior": (0.0, 1.0, "prior probability that the person judges by outcomes, a hidden "
+                                "reward of what they see (0: only the paper's target-policy "
+                                "model; 1: only the outcome model)"),
+    "outcome_particles": (16, 8192, "particles of the posterior over the reward weights w"),
+    "outcome_moves": (0, 200, "Metropolis moves of the reward particles per answer"),
+    "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),
+    "plan_draws": (1, 64, "draws of the reward a policy is planned for"),
+    "plan_candidates": (2, 1024, "candidate policies per draw and planning iteration"),
+    "plan_elites": (1, 256, "elites per draw the planner keeps"),
+    "plan_iterations": (0, 100, "planning iterations per answer"),
+    "plan_episodes": (1, 256, "episodes per candidate policy when planning"),
+    "plan_horizon": (0, 100_000, "steps of the planner's episodes (0: the domain's T)"),
     "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
     "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
     "feature_scaling": (0, 1, "prior on the weights of features divided by their spread over "
@@ -358,6 +403,79 @@ class Query:
 
 
 @dataclass(frozen=True)
+class RewardPosterior:
+    """Particles of the outcome model's posterior over w, and the policies planned for it.
+
+    - ``weights (M, G)``: equal-weight draws of w after ``n_answers`` answers
+    - ``log_evidence``: log P(the ``n_answers`` answers | outcome model), estimated by the SMC
+      pass that placed the particles (0 before any answer)
+    - ``step_size``: the random walk's scale, carried to the next update; ``acceptance``,
+      ``weight_ess`` (the smallest effective sample size of a reweighting in the last update)
+    - ``plans (J, A, F)``: softmax policies planned for J draws of w, ``plan_weights (J, G)``
+      those draws, ``plan_values (J,)`` each plan's estimated mean reward per step under its
+      own draw; ``policy (A, F)`` the policy planned for the posterior mean of w (the reported
+      one); ``population (E, A, F)`` the planner's elites, its warm start after the next answer
+      (:mod:`core.planning`), with ``population_basis (E, G)`` their measured mean ψ per step
+      and ``population_counts (E,)`` the episodes that measured it. All ``None`` before the
+      first plan.
+    """
+
+    weights: np.ndarray
+    log_evidence: float
+    n_answers: int
+    step_size: float
+    acceptance: float = float("nan")
+    weight_ess: float = float("nan")
+    plans: np.ndarray | None = None
+    plan_weights: np.ndarray | None = None
+    plan_values: np.ndarray | None = None
+    policy: np.ndarray | None = None
+    population: np.ndarray | None = None
+    population_basis: np.ndarray | None = None
+    population_counts: np.ndarray | None = None
+
+    #: the fields the planner writes (:mod:`core.planning`), carried unchanged by an update of w
+    PLAN_FIELDS: ClassVar[tuple[str, ...]] = (
+        "plans", "plan_weights", "plan_values", "policy", "population", "population_basis",
+        "population_counts")
+
+    @property
+    def mean_weights(self) -> np.ndarray:
+        """The posterior mean of w, ``(G,)``."""
+        return self.weights.mean(axis=0)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {
+            "weights": self.weights.tolist(), "log_evidence": float(self.log_evidence),
+            "n_answers": int(self.n_answers), "step_size": float(self.step_size),
+            "acceptance": _finite_or_none(self.acceptance),
+            "weight_ess": _finite_or_none(self.weight_ess)}
+        for name in self.PLAN_FIELDS:
+            value = getattr(self, name)
+            if value is not None:
+                out[name] = value.tolist()
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> RewardPosterior:
+        optional = {name: None if d.get(name) is None else _arr(d[name])
+                    for name in cls.PLAN_FIELDS}
+        return cls(weights=_arr(d["weights"]), log_evidence=float(d["log_evidence"]),
+                   n_answers=int(d["n_answers"]), step_size=float(d["step_size"]),
+                   acceptance=_float_or_nan(d.get("acceptance")),
+                   weight_ess=_float_or_nan(d.get("weight_ess")), **optional)
+
+
+def _finite_or_none(x: float) -> float | None:
+    """A number for JSON: NaN (not measured) as ``None`` (PostgreSQL's JSON has no NaN)."""
+    return float(x) if np.isfinite(x) else None
+
+
+def _float_or_nan(x: float | None) -> float:
+    return float("nan") if x is None else float(x)
+
+
+@dataclass(frozen=True)
 class Posterior:
     """A set of posterior draws and what the sampler needs to continue from them.
 
@@ -369,6 +487,12 @@ class Posterior:
       (:func:`core.smc.search_mode`); their mean is then the reported policy
     - ``noise (M,)`` or ``None``: each draw's response noise c when the learner infers it
       (``LearnerConfig.noise_log_sd`` > 0); ``None``: c = ``LearnerConfig.learner_sigma_r``
+    - ``log_evidence``: the SMC engine's estimate of log P(answers | the paper's model), the sum
+      over its updates of the log mean reweighting weight (``None`` from HMC)
+    - ``outcome``: the outcome response model's posterior and plans
+      (:class:`core.outcome.RewardPosterior`) when the learner keeps it
+      (``LearnerConfig.outcome_prior`` > 0), and ``outcome_log_odds`` the posterior log odds
+      that the person judges by outcomes rather than by a target policy (:mod:`core.mixture`)
     """
 
     samples: np.ndarray
@@ -379,6 +503,23 @@ class Posterior:
     diagnostics: dict[str, float] = field(default_factory=dict)
     search: np.ndarray | None = None
     noise: np.ndarray | None = None
+    log_evidence: float | None = None
+    outcome: RewardPosterior | None = None
+    outcome_log_odds: float | None = None
+
+    @property
+    def outcome_probability(self) -> float:
+        """The posterior probability that the person judges by outcomes (0 without the
+        outcome model)."""
+        if self.outcome is None or self.outcome_log_odds is None:
+            return 0.0
+        return float(1.0 / (1.0 + np.exp(-self.outcome_log_odds)))
+
+    @property
+    def judges_by_outcomes(self) -> bool:
+        """Whether the outcome model is the more probable one (its policy is then reported)."""
+        return self.outcome is not None and self.outcome.policy is not None and \
+            (self.outcome_log_odds or 0.0) > 0.0
 
     def response_noise(self, config: LearnerConfig) -> np.ndarray | float:
         """c of every draw ``(M,)`` when inferred, else the config's fixed ``learner_sigma_r``."""
@@ -390,8 +531,13 @@ class Posterior:
 
     @property
     def map_theta(self) -> np.ndarray:
-        """The reported policy ``(A, F)``: the mean of the mode search's elites when there is
-        a search, else the draw with the highest log posterior (the paper's policy choice)."""
+        """The reported policy ``(A, F)``: the policy planned for the outcome model's reward
+        when that model is the more probable one (:attr:`judges_by_outcomes`); else the mean of
+        the mode search's elites when there is a search, else the draw with the highest log
+        posterior (the paper's policy choice)."""
+        if self.judges_by_outcomes:
+            assert self.outcome is not None and self.outcome.policy is not None
+            return self.outcome.policy
         if self.search is not None:
             return self.search.mean(axis=0)
         return self.samples[int(np.argmax(self.log_post))]
@@ -411,6 +557,10 @@ class Posterior:
             "diagnostics": dict(self.diagnostics),
             **({} if self.search is None else {"search": self.search.tolist()}),
             **({} if self.noise is None else {"noise": self.noise.tolist()}),
+            **({} if self.log_evidence is None else {"log_evidence": self.log_evidence}),
+            **({} if self.outcome is None else {"outcome": self.outcome.to_dict()}),
+            **({} if self.outcome_log_odds is None else
+               {"outcome_log_odds": self.outcome_log_odds}),
         }
 
     @classmethod
@@ -418,4 +568,7 @@ class Posterior:
         return cls(_arr(d["samples"]), _arr(d["log_post"]), _arr(d["chain_positions"]),
                    float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})),
                    None if d.get("search") is None else _arr(d["search"]),
-                   None if d.get("noise") is None else _arr(d["noise"]))
+                   None if d.get("noise") is None else _arr(d["noise"]),
+                   None if d.get("log_evidence") is None else float(d["log_evidence"]),
+                   None if d.get("outcome") is None else RewardPosterior.from_dict(d["outcome"]),
+                   None if d.get("outcome_log_odds") is None else float(d["outcome_log_odds"]))

@@ -28,6 +28,7 @@ from core.likelihood import (
     log_prior,
     monte_carlo_log_likelihood,
 )
+from core.mixture import mixture_update, with_outcome_prior
 from core.model import LearnerConfig, Posterior, Query
 from core.smc import smc_update, systematic_resample
 
@@ -98,7 +99,7 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
     # per feature the prior variance is the same for every action, so the Helmert rotation of
     # the sampler's coordinates leaves the diagonal unchanged
     var = flat_prior(domain, config)[1]
-    return Posterior(
+    prior = Posterior(
         samples=samples,
         log_post=lp,
         chain_positions=_to_sampler(samples[-config.n_chains :]),
@@ -107,7 +108,11 @@ def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Genera
         diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
                      "seconds": 0.0},
         noise=noise,
+        log_evidence=0.0 if config.smc else None,
     )
+    if config.outcome_prior > 0:  # the outcome model's prior and first plans (core.mixture)
+        return with_outcome_prior(domain, config, prior, rng)
+    return prior
 
 
 def log_posterior_fn(
@@ -182,6 +187,8 @@ def update_posterior(
     """
     if len(queries) != len(choices):
         raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
+    if config.outcome_prior > 0:
+        return mixture_update(domain, config, queries, choices, previous, rng)
     if config.smc:
         return smc_update(domain, config, queries, choices, previous, rng)
     t0 = time.perf_counter()

@@ -35,6 +35,7 @@ from core.learner import (
     select_query,
     update_posterior,
 )
+from core.mixture import reweight_mixture
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
@@ -101,13 +102,19 @@ def provisional_query(
             f"a provisional query needs answers after its base posterior: {len(queries)} queries, "
             f"{len(choices)} choices, {len(known)} known likelihoods"
         )
+    paper = config.outcome_prior < 1.0  # only the outcome model learns: no rollouts for θ
     log_liks = list(known) + [
         answer_log_likelihood(domain, config, base.samples, queries[j], choices[j],
                               session_rng(seed, m + j, "reweight"), base.response_noise(config))
+        if paper else np.zeros(len(base.samples))
         for j in range(len(known), len(choices))
     ]
     rng = session_rng(seed, n, "select")
-    reweighted = reweight_posterior(base, np.sum(log_liks, axis=0), len(choices), rng)
+    total = np.sum(log_liks, axis=0)
+    reweighted = reweight_posterior(base, total, len(choices), rng)
+    if base.outcome is not None:
+        reweighted = reweight_mixture(domain, config, base, reweighted, total, queries, choices,
+                                      rng)
     return reweighted, select_query(domain, config, selector, reweighted, rng), log_liks
 
 

@@ -11,6 +11,7 @@ score.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -18,7 +19,7 @@ import numpy as np
 from core.domains.base import Domain, check_states
 from core.policy import check_theta, sample_actions, softmax
 
-__all__ = ["Rollouts", "rollout", "episode_returns", "trajectory_returns"]
+__all__ = ["Rollouts", "rollout", "episode_returns", "episode_totals", "trajectory_returns"]
 
 #: float64 items (256 KiB) per block of the score's product buffer: fits in L2
 _CHUNK_ITEMS = 32768
@@ -266,6 +267,36 @@ def episode_returns(
     stored, so long horizons cost no memory. Random numbers are drawn as in :func:`rollout`
     (after the ``P · n_episodes`` start states), so both replay the same episodes for a seed.
     """
+
+    def reward(s: np.ndarray, a: np.ndarray, s_next: np.ndarray, live: np.ndarray | None
+               ) -> np.ndarray:
+        if live is None:
+            return domain.reward(s, s_next)
+        return np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
+
+    return episode_totals(domain, thetas, n_episodes, rng, reward, horizon=horizon)
+
+
+#: what :func:`episode_totals` adds up: ``(s (n, S), a (n,), s_next (n, S), live (n,) bool or
+#: None when every system is live) -> (n,)`` or ``(n, G)``
+PerStep = Callable[[np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"], np.ndarray]
+
+
+def episode_totals(
+    domain: Domain,
+    thetas: np.ndarray,
+    n_episodes: int,
+    rng: np.random.Generator,
+    per_step: PerStep,
+    *,
+    horizon: int | None = None,
+) -> np.ndarray:
+    """The sum over ``horizon`` (default ``domain.T``) steps of ``per_step(s, a, s', live)``
+    along ``n_episodes`` episodes from P0 per policy ``thetas (P, A, F)`` (or ``(A, F)``) ->
+    ``(P, n_episodes, ...)``, with ``per_step``'s trailing shape. A step spent absorbed is
+    passed with ``live`` False, its action ``-1`` and ``s'`` meaningless (only ``s``, its frozen
+    state, may be read). The episodes, their random numbers and their order are
+    :func:`episode_returns`'."""
     n_episodes = _check_count(n_episodes, "n_episodes", 1)
     T = _check_count(domain.T if horizon is None else horizon, "horizon", 1)
     thetas = check_theta(thetas, domain.theta_shape, "thetas")
@@ -277,18 +308,19 @@ def episode_returns(
     s = np.ascontiguousarray(domain.sample_start(P * n_episodes, rng), dtype=np.float64)
     run = _Stepper(domain, thetas, n_episodes, s)
     live = ~domain.terminal(s)
-    total = np.zeros(P * n_episodes)
+    total = None
     for _ in range(T):
         a, _ = run.act(s, rng)
         s_next = run.step(s, a, rng)
         if live.all():
-            total += domain.reward(s, s_next)
+            step = per_step(s, a, s_next, None)
             s = s_next
         else:
-            total += np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
+            step = per_step(s, np.where(live, a, -1), s_next, live)
             s = run.freeze(~live, s_next, s)
+        total = step if total is None else total + step
         live &= ~domain.terminal(s)
-    return total.reshape(P, n_episodes)
+    return total.reshape(P, n_episodes, *total.shape[1:])
 
 
 def trajectory_returns(domain: Domain, states: np.ndarray, actions: np.ndarray) -> np.ndarray:

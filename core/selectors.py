@@ -16,6 +16,7 @@ from scipy.special import ndtri, xlogy
 from core.domains.base import Domain
 from core.likelihood import dissimilarity, response_dissimilarity, response_probability
 from core.model import LearnerConfig, Posterior, Query
+from core.outcome import outcome_probability, run_basis
 from core.policy import probs, sample_actions
 from core.rollout import rollout
 
@@ -35,11 +36,38 @@ def _query(start: np.ndarray, states: np.ndarray, actions: np.ndarray, thetas: n
 
 
 def _pool(config: LearnerConfig, posterior: Posterior) -> np.ndarray:
-    """The policies queries are built from, ``(M, A, F)``: the posterior draws, or the mode
-    search's elites with ``select_from_search``."""
+    """The paper model's policies queries are built from, ``(M, A, F)``: the posterior draws,
+    or the mode search's elites with ``select_from_search``."""
     if config.select_from_search and posterior.search is not None:
         return posterior.search
     return posterior.samples
+
+
+#: with both models of the person (:mod:`core.mixture`), each one's policies make at least this
+#: share of the candidates' runs, however sure the learner is: a pair that only one model's
+#: policies make cannot tell the models apart
+MODEL_FLOOR = 0.2
+#: below this probability a model's draws are left out of P(y | q, D) (their rollouts cost time
+#: and move the score by less than the floor's share)
+NEGLIGIBLE = 1e-4
+
+
+def _mixture_pool(config: LearnerConfig, posterior: Posterior) -> tuple[np.ndarray, np.ndarray]:
+    """The policies of both models, ``(M, A, F)``, and the probability ``(M,)`` with which a
+    candidate's run is made by each: the paper model's draws share 1 − p, the outcome model's
+    plans and planner elites share p (p its probability, each share at least
+    :data:`MODEL_FLOOR` while both models have prior mass)."""
+    outcome = posterior.outcome
+    assert outcome is not None and outcome.plans is not None
+    plans = outcome.plans if outcome.population is None else \
+        np.concatenate([outcome.plans, outcome.population])
+    if config.outcome_prior >= 1.0:
+        return plans, np.full(len(plans), 1.0 / len(plans))
+    paper = _pool(config, posterior)
+    p = float(np.clip(posterior.outcome_probability, MODEL_FLOOR, 1.0 - MODEL_FLOOR))
+    share = np.concatenate([np.full(len(paper), (1.0 - p) / len(paper)),
+                            np.full(len(plans), p / len(plans))])
+    return np.concatenate([paper, plans]), share
 
 
 def _pool_noise(config: LearnerConfig, posterior: Posterior,
@@ -113,8 +141,13 @@ def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
     and actions ``(M, 2, N, K)``.
     """
     M = config.n_candidates if M is None else M
-    pool = _pool(config, posterior)
-    starts, idx = propose(domain, config, pool, rng, M)
+    if posterior.outcome is not None and posterior.outcome.plans is not None:
+        pool, share = _mixture_pool(config, posterior)
+        starts = domain.sample_query_start(M, rng)
+        idx = rng.choice(len(pool), size=(M, 2), p=share)
+    else:
+        pool = _pool(config, posterior)
+        starts, idx = propose(domain, config, pool, rng, M)
     thetas = pool[idx]  # (M, 2, A, F)
     A, F = domain.theta_shape
     # policy (m, j) rolls out from start m only: P = 2M policies, each with its own start
@@ -169,34 +202,56 @@ class QBDSelector:
         return _query(starts[m], states[m, :, 0], actions[m, :, 0], thetas[m])
 
 
-def ebc_scores(p_theta: np.ndarray) -> np.ndarray:
+def ebc_scores(p_theta: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Expected belief change H(q) from P(y=1|q,θ_s) of each posterior draw, ``(S, M)`` -> ``(M,)``.
 
     H(q) = Σ_y P(y|q,D) E_θ|1 − P(y|q,θ)/P(y|q,D)| with P(y|q,D) = E_θ P(y|q,θ) (MODEL.md slip 2),
-    which for a binary answer equals 2 E_θ |P(y=1|q,θ) − P(y=1|q,D)|.
+    which for a binary answer equals 2 E_θ |P(y=1|q,θ) − P(y=1|q,D)|. ``weights (S,)``: each
+    draw's posterior mass (summing to 1; default equal), for draws of two models.
     """
-    p_bar = p_theta.mean(axis=0)
-    return 2.0 * np.abs(p_theta - p_bar).mean(axis=0)
+    if weights is None:
+        p_bar = p_theta.mean(axis=0)
+        return 2.0 * np.abs(p_theta - p_bar).mean(axis=0)
+    p_bar = weights @ p_theta
+    return 2.0 * (weights @ np.abs(p_theta - p_bar))
 
 
 def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterior,
                       rng: np.random.Generator, M: int,
-                      score: Callable[[np.ndarray], np.ndarray],
+                      score: Callable[..., np.ndarray],
                       propose: Proposal = _uniform_proposal) -> Query:
     """Of M candidate queries (one rollout of each policy of a pair of draws), the one of
     highest ``score(p)``, with ``p (S, M)`` = P(y=1|q,θ_s) for ``ebc_samples`` posterior draws
     θ_s from ``ebc_rollouts`` rollouts of each (with ``surprise_response``, exact from the
-    candidates' own actions): every draw on every candidate in one batch."""
+    candidates' own actions): every draw on every candidate in one batch. With the outcome
+    model (:mod:`core.mixture`) ``p`` also holds ``ebc_samples`` draws of w (exact, from the
+    candidates' partial returns), and ``score(p, weights)`` weighs each model's draws by its
+    probability."""
     d, c = domain, config
     starts, thetas, states, actions = _candidates(d, c, posterior, rng, 1, M, propose)
     states, actions = states[:, :, 0], actions[:, :, 0]  # (M, 2, K+1, S), (M, 2, K)
-    pool = _pool(c, posterior)
-    pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
-    dd = response_dissimilarity(d, pool[pick], starts, states, actions, c.ebc_rollouts, rng,
-                                c.scale(d), surprise=c.surprise_response)  # (S, M, 2)
-    p = response_probability(dd[..., 0], dd[..., 1], _pool_noise(c, posterior, pick),
-                             c.lapse)  # (S, M)
-    m = int(np.argmax(score(p)))
+    p_outcome = 0.0 if posterior.outcome is None else posterior.outcome_probability
+    if c.outcome_prior >= 1.0:
+        p_outcome = 1.0
+    rows, masses = [], []
+    if p_outcome < 1.0 - NEGLIGIBLE:
+        pool = _pool(c, posterior)
+        pick = rng.choice(len(pool), size=c.ebc_samples, replace=len(pool) < c.ebc_samples)
+        dd = response_dissimilarity(d, pool[pick], starts, states, actions, c.ebc_rollouts, rng,
+                                    c.scale(d), surprise=c.surprise_response)  # (S, M, 2)
+        rows.append(response_probability(dd[..., 0], dd[..., 1],
+                                         _pool_noise(c, posterior, pick), c.lapse))  # (S, M)
+        masses.append(np.full(c.ebc_samples, (1.0 - p_outcome) / c.ebc_samples))
+    if posterior.outcome is not None and p_outcome > NEGLIGIBLE:
+        w = posterior.outcome.weights
+        w = w[rng.choice(len(w), size=c.ebc_samples, replace=len(w) < c.ebc_samples)]
+        psi = run_basis(d, states, actions)  # (M, 2, G)
+        rows.append(outcome_probability(w, psi[:, 0] - psi[:, 1], c.lapse))
+        masses.append(np.full(c.ebc_samples, p_outcome / c.ebc_samples))
+    if len(rows) == 1 and posterior.outcome is None:
+        m = int(np.argmax(score(rows[0])))  # the paper's arithmetic, for its results
+    else:
+        m = int(np.argmax(score(np.vstack(rows), np.concatenate(masses))))
     return _query(starts[m], states[m], actions[m], thetas[m])
 
 
@@ -219,16 +274,20 @@ def _binary_entropy(p: np.ndarray) -> np.ndarray:
     return -(xlogy(p, p) + xlogy(1.0 - p, 1.0 - p))
 
 
-def bald_scores(p_theta: np.ndarray) -> np.ndarray:
+def bald_scores(p_theta: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """The mutual information between the answer y and θ for each candidate, in nats, from
     P(y=1|q,θ_s) of each posterior draw, ``(S, M)`` -> ``(M,)``:
 
         I(y; θ | q, D) = H[E_θ P(y|q,θ)] − E_θ H[P(y|q,θ)]
 
     (Houlsby et al. 2011, "BALD"): large where the draws are each confident but disagree, so
-    the answer is informative about θ rather than about the expert's noise.
+    the answer is informative about θ rather than about the expert's noise. ``weights (S,)``
+    as in :func:`ebc_scores`; with draws of two models it is the information about the model
+    and its parameters together.
     """
-    return _binary_entropy(p_theta.mean(axis=0)) - _binary_entropy(p_theta).mean(axis=0)
+    if weights is None:
+        return _binary_entropy(p_theta.mean(axis=0)) - _binary_entropy(p_theta).mean(axis=0)
+    return _binary_entropy(weights @ p_theta) - weights @ _binary_entropy(p_theta)
 
 
 @dataclass(frozen=True)

@@ -136,6 +136,8 @@ def smc_update(
     ``log_post (N,)`` estimated on independent rollouts, ``step_size`` the random walk's scale,
     ``inv_mass`` the particles' variances in whitened coordinates ``(A·F,)`` (for reports: the
     moves take the covariance from the particles themselves), and
+    ``log_evidence`` the estimate of log P(answers | model) (``previous``'s plus the log mean
+    weight of the new answers), and
     ``diagnostics``: ``weight_ess`` (of the reweighting, 1 … N), ``acceptance`` (of the moves),
     ``unique`` (distinct particles after them), ``ess`` (= weight_ess, for the engines' common
     reports), ``n_answers``, ``warm_start``, ``seconds``. Called by
@@ -159,6 +161,10 @@ def smc_update(
     # 1-2: reweight by the answers the particles have not seen, resample
     logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
                            int(rng.integers(2**63)), noise)
+    # the model's evidence: the log mean weight of the new answers under the equal-weight
+    # particles of the old ones, added up over the updates
+    log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
+        np.mean(np.exp(logw - logw.max()))))
     w = np.exp(logw - logw.max())
     w /= w.sum()
     weight_ess = float(1.0 / np.sum(w * w))
@@ -196,6 +202,7 @@ def smc_update(
         },
         search=search,
         noise=noise if inferred else None,
+        log_evidence=log_evidence,
     )
 
 

@@ -1,7 +1,7 @@
 """A tiny deterministic domain whose K-step action sequences can all be enumerated.
 
 A walker on a line: state (x,), actions -1 / +1 move it by that much; features (1, x); nothing
-is terminal. With A = 2 and K = 3 there are 8 action sequences, so d(ξ, θ) and ∇d are exact sums.
+is terminal; the reward basis of the outcome model is (x, x²/4) of the position reached. With A = 2 and K = 3 there are 8 action sequences, so d(ξ, θ) and ∇d are exact sums.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ class LineWalk(Domain):
     name = "line_walk"
     state_names = ("x",)
     action_names = ("left", "right")
+    reward_basis_names = ("position", "position_sq")
     K = 3
     T = 10
     dt = 0.1
@@ -46,6 +47,13 @@ class LineWalk(Domain):
 
     def reward(self, states, next_states):
         return -np.abs(next_states[:, 0])
+
+    def reward_basis(self, states, actions, next_states):
+        x = next_states[:, 0]
+        return np.stack([x, x * x / 4.0], axis=1)
+
+    def progress(self, states):
+        return -np.abs(states[:, 0])
 
     def sample_start(self, n, rng):
         return rng.uniform(-1, 1, (n, 1))

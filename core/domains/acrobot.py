@@ -32,6 +32,12 @@ index  name        bounds           unit
   stored below as :data:`TARGET_THETA`. It pumps energy and swings the links round through the
   upright rather than holding a handstand (no linear policy on these features was found that
   holds one), reaching a mean foot distance of 2.36 m against 3.73 m for uniform random.
+- Reward basis ψ (what a person watching sees; the outcome model's, ``core.outcome``): of the
+  state reached, the foot's height and sideways position (halved, in [−1, 1]), the cosines of
+  both links' angles to the vertical, both angular speeds scaled by the P̂0 half-widths, and
+  their squares. The true reward −‖foot − (0, 2)‖ is not linear in ψ; the foot's height stands
+  for it.
+- Visible progress (the ``progress`` judges): the foot's height, in [−2, 2] m.
 """
 
 from __future__ import annotations
@@ -89,6 +95,8 @@ class Acrobot(Domain):
     name = "acrobot"
     state_names = ("theta1", "theta2", "theta1_dot", "theta2_dot")
     action_names = ("torque_neg", "none", "torque_pos")
+    reward_basis_names = ("foot_height", "foot_side", "link1_cos", "link2_cos",
+                          "speed1", "speed2", "speed1_sq", "speed2_sq")
     K = 10
     T = 500
     dt = 0.2
@@ -172,6 +180,24 @@ class Acrobot(Domain):
     def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         f = self.foot(next_states)
         return -np.hypot(f[:, 0], f[:, 1] - 2.0)
+
+    def progress(self, states: np.ndarray) -> np.ndarray:
+        return self.foot(states)[:, 1]
+
+    @property
+    def reward_basis_scale(self) -> np.ndarray:
+        # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
+        # tests/test_outcome.py measures again (never absorbed: 1)
+        return np.array([0.072, 0.067, 0.079, 0.091, 0.045, 0.073, 0.042, 0.053, 1.0])
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        f = 0.5 * self.foot(next_states)
+        w1 = next_states[:, 2] / _QUERY_HALF_WIDTHS[2]
+        w2 = next_states[:, 3] / _QUERY_HALF_WIDTHS[3]
+        return np.stack([f[:, 1], f[:, 0], -np.cos(next_states[:, 0]),
+                         -np.cos(next_states[:, 0] + next_states[:, 1]), w1, w2, w1 * w1,
+                         w2 * w2], axis=1)
 
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-0.1, 0.1, (n, 4))

@@ -13,6 +13,7 @@ dynamics implementation per domain.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from functools import cached_property
 from typing import ClassVar
 
 import numpy as np
@@ -49,6 +50,11 @@ class Domain(ABC):
     #: through :meth:`simulator` from its starts, every row every step, and :meth:`step` on an
     #: arbitrary state may refuse
     stateful: ClassVar[bool] = False
+    #: names of the terms of the reward basis ψ(s, a, s') (:meth:`reward_basis`): what a person
+    #: watching a run can see, on which the outcome response model (:mod:`core.outcome`) learns
+    #: a reward r_w = w·ψ. ``()``: the domain declares none, and the outcome model refuses it.
+    #: :mod:`core.outcome` adds one term, ``absorbed``, 1 for a step spent in a terminal state
+    reward_basis_names: ClassVar[tuple[str, ...]] = ()
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -116,6 +122,32 @@ class Domain(ABC):
         Used for evaluation and by the automated expert's ``reward`` judge; never shown to
         the learner.
         """
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        """ψ of steps from live ``states (n, S)`` by ``actions (n,)`` to ``next_states (n, S)``
+        -> ``(n, G)``, G = ``len(reward_basis_names)``: each term of about unit size over the
+        states a run visits, so that a weight of 1 counts alike for every term."""
+        raise NotImplementedError(f"the domain {self.name!r} declares no reward basis")
+
+    def progress(self, states: np.ndarray) -> np.ndarray:
+        """How well a run is doing at ``states (n, S)`` as a person watching would see it ->
+        ``(n,)``, higher better, a terminal state its own value (a goal the best, a fall the
+        worst): the automated judges ``progress`` and ``progress_ahead``
+        (:class:`core.expert.AutomatedExpert`) prefer the run that does better by it."""
+        raise NotImplementedError(f"the domain {self.name!r} declares no visible progress")
+
+    @cached_property
+    def reward_basis_scale(self) -> np.ndarray:
+        """``(G + 1,)``: the spread of each term of the run's partial return Ψ (the reward
+        basis, then ``absorbed``) between the two runs of a query, what
+        :mod:`core.outcome` divides Ψ by so that a reward weight of 1 moves a typical answer
+        by one probit unit whatever the term's units. By default measured once on 256 queries
+        of prior policies from P̂0 (:func:`core.outcome.measure_contrast_scale`, which rolls
+        out); the built-in domains declare the rounded measurements (tests measure again)."""
+        from core.outcome import measure_contrast_scale
+
+        return measure_contrast_scale(self)
 
     def terminal_reward(self, states: np.ndarray) -> np.ndarray:
         """Reward of each step spent in an absorbing state, ``(n, S)`` -> ``(n,)``."""

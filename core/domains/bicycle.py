@@ -85,6 +85,10 @@ class Bicycle(Domain):
 
     name = "bicycle"
     state_names = ("omega", "omega_dot", "theta", "theta_dot", "psi")
+    #: the tilt, its rate and the handlebar angle scaled by ``state_scale``, and their squares;
+    #: with the ``absorbed`` term (fallen) that :mod:`core.outcome` adds
+    reward_basis_names = ("tilt", "tilt_rate", "handlebar", "tilt_sq", "tilt_rate_sq",
+                          "handlebar_sq")
     action_names = ("torque_left", "torque_right", "lean_left", "lean_right", "none")
     K = 300
     T = 30000
@@ -217,6 +221,22 @@ class Bicycle(Domain):
 
     def terminal_reward(self, states: np.ndarray) -> np.ndarray:
         return np.full(len(check_states(self, states)), -1.0)
+
+    def progress(self, states: np.ndarray) -> np.ndarray:
+        """How upright: −|ω|/(π/15) in [−1, 0], −2 once fallen (the ``progress`` judges)."""
+        tilt = np.abs(check_states(self, states)[:, 0]) / self.fall_angle
+        return np.where(tilt > 1.0, -2.0, -tilt)
+
+    @property
+    def reward_basis_scale(self) -> np.ndarray:
+        # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
+        # tests/test_outcome.py measures again
+        return np.array([0.092, 0.12, 0.16, 0.015, 0.024, 0.062, 0.12])
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        z = np.clip(next_states[:, :3] / self.state_scale[:3], -1.5, 1.5)
+        return np.concatenate([z, z * z], axis=1)
 
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return np.zeros((n, 5))

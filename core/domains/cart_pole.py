@@ -36,6 +36,12 @@ index  name     bounds (failure)            unit
   positions and the P̂0 half-widths for velocities.
 - Target θ*: u = 0.5 x + 1.0 ẋ + 10 θ + 1.5 θ̇ and logits (-βu, 0, +βu), β = 3: a smoothed
   bang-bang controller (push towards the side the pole falls to).
+- Reward basis ψ (what a person watching sees; the outcome model's, ``core.outcome``): of the
+  state reached, the scaled state s/scale and its squares, with the ``absorbed`` term core adds
+  (here: fallen). The true reward is −(θ/θ_max)² − (x/x_max)² alive and −2 fallen: in the span,
+  but for the cap at 1 on the failing step.
+- Visible progress (the ``progress`` judges): how upright and how central the pole stands,
+  −(|θ|/θ_max + |x|/x_max)/2 in [−1, 0], and −2 once it has fallen.
 """
 
 from __future__ import annotations
@@ -69,6 +75,8 @@ class CartPole(Domain):
     name = "cart_pole"
     state_names = ("x", "x_dot", "theta", "theta_dot")
     action_names = ("push_left", "none", "push_right")
+    reward_basis_names = ("position", "speed", "angle", "angular_speed", "position_sq",
+                          "speed_sq", "angle_sq", "angular_speed_sq")
     K = 20
     T = 500
     dt = 0.02
@@ -136,6 +144,22 @@ class CartPole(Domain):
 
     def terminal_reward(self, states: np.ndarray) -> np.ndarray:
         return np.full(len(states), -2.0)
+
+    def progress(self, states: np.ndarray) -> np.ndarray:
+        upright = np.abs(states[:, 2]) / self.theta_threshold
+        central = np.abs(states[:, 0]) / self.x_threshold
+        return np.where(self.terminal(states), -2.0, -0.5 * (upright + central))
+
+    @property
+    def reward_basis_scale(self) -> np.ndarray:
+        # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
+        # tests/test_outcome.py measures again
+        return np.array([0.13, 0.39, 0.32, 0.70, 0.060, 0.34, 0.12, 0.40, 0.39])
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        z = np.minimum(np.abs(next_states / self.state_scale), 1.5) * np.sign(next_states)
+        return np.concatenate([z, z * z], axis=1)
 
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-0.05, 0.05, (n, 4))

@@ -114,6 +114,10 @@ class GymnasiumDomain(Domain):
         names = ACTION_NAMES.get(env_id)
         self.action_names = names if names and len(names) == n_act else tuple(
             f"a{i}" for i in range(n_act))
+        # the outcome model's reward basis (core.outcome): the scaled observation reached, a
+        # bias and the action taken (one-hot)
+        self.reward_basis_names = (tuple(f"obs_{i}" for i in range(self.n_obs)) + ("bias",)
+                                   + tuple(f"action_{a}" for a in self.action_names))
         self.K = int(K)
         self.warmup = self.K if warmup is None else int(warmup)
         self.T = int(spec.max_episode_steps or 1000)
@@ -242,6 +246,14 @@ class GymnasiumDomain(Domain):
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return states[:, self.n_obs + 1] > 0.5
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        out = np.zeros((len(states), self.n_obs + 1 + self.n_actions))
+        np.divide(next_states[:, : self.n_obs], self.obs_scale, out=out[:, : self.n_obs])
+        out[:, self.n_obs] = 1.0
+        out[np.arange(len(states)), self.n_obs + 1 + np.asarray(actions)] = 1.0
+        return out
 
     def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         return next_states[:, self.n_obs].copy()

@@ -19,6 +19,13 @@ index  name      bounds           unit
 - Features (8, ours): (x, v, x², x³, xv, x²v, x³v, v²) on normalised x̃ = (x + 0.3)/0.9 and
   ṽ = v/0.07, both in [-1, 1].
 - Target θ*: push in the direction of v, a softmax with weight difference 10 on ṽ.
+- Reward basis ψ (what a person watching sees; the outcome model's, ``core.outcome``): the car's
+  position x̃ and height h̃ = (sin 3x + 1)/2 after the step, its speed ṽ, and their squares x̃²,
+  ṽ², with the ``absorbed`` term core adds (here: the goal reached). The true reward (−1 per
+  step until the goal) is −1 + the absorbed term, inside the span.
+- Visible progress (the ``progress`` judges): the swing's energy, height plus kinetic energy,
+  E = g/3 sin 3x + v²/2 (the valley's own conserved quantity), as a share of its value at the
+  flag at rest; 1 once the goal is reached. A person watching sees the car swing higher.
 """
 
 from __future__ import annotations
@@ -45,6 +52,7 @@ class MountainCar(Domain):
 
     name = "mountain_car"
     state_names = ("x", "v")
+    reward_basis_names = ("position", "height", "speed", "position_sq", "speed_sq")
     action_names = ("push_left", "push_right")
     K = 10
     T = 500
@@ -87,6 +95,26 @@ class MountainCar(Domain):
 
     def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:
         return np.full(len(states), -1.0)
+
+    @property
+    def reward_basis_scale(self) -> np.ndarray:
+        # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
+        # tests/test_outcome.py measures again
+        return np.array([0.023, 0.021, 0.063, 0.018, 0.054, 0.027])
+
+    def reward_basis(self, states: np.ndarray, actions: np.ndarray,
+                     next_states: np.ndarray) -> np.ndarray:
+        x = (next_states[:, 0] + 0.3) / 0.9
+        h = 0.5 * (np.sin(3.0 * next_states[:, 0]) + 1.0)
+        v = next_states[:, 1] / self.max_speed
+        return np.stack([x, h, v, x * x, v * v], axis=1)
+
+    def progress(self, states: np.ndarray) -> np.ndarray:
+        def energy(x: np.ndarray, v: np.ndarray) -> np.ndarray:
+            return self.gravity / 3.0 * (np.sin(3.0 * x) + 1.0) + 0.5 * v * v
+
+        e = energy(states[:, 0], states[:, 1]) / energy(np.array(self.goal_position), 0.0)
+        return np.where(self.terminal(states), 1.0, e)
 
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return np.stack([rng.uniform(-0.6, -0.4, n), np.zeros(n)], axis=1)

@@ -1,0 +1,221 @@
+"""The outcome response model: a person who prefers the run that does better by what they see.
+
+The paper's model (:mod:`core.likelihood`) assumes a person who compares each run with what
+their own target policy would do from the same start. A person at the page may instead prefer
+the run that visibly does better over the steps shown (Christiano et al. 2017; Knox et al. 2022
+call this the partial-return model). Here that person has a hidden reward, linear in a basis of
+what one can see,
+
+    r_w(s, a, s') = w · ψ(s, a, s'),   ψ = (the domain's ``reward_basis``, absorbed),
+
+where ``absorbed`` is 1 for a step spent in a terminal state (a goal reached, a fall), so the
+model learns how much the person values an end. A run's partial return per step is
+Ψ(ξ) = (1/K) Σ_{t<K} ψ(s_t, a_t, s_{t+1}), and
+
+    P(y = A | q, w) = λ/2 + (1 − λ) Φ(w · (Ψ(ξ_A) − Ψ(ξ_B))),
+
+the probit link and lapse λ of the paper's robust likelihood. The response noise is 1: only
+w/c enters the likelihood, so the prior's scale of w, w ~ N(0, σ_w² I), is the noise scale.
+"equal" is y = ½ and "skip" carries no data, as in the paper's model.
+
+The posterior over w is sampled by sequential Monte Carlo over the answers, one answer at a
+time, with the exact likelihood (no rollouts: Ψ of a stored run is a sum): reweight by the new
+answer, resample, and rejuvenate with random-walk Metropolis moves scaled by the particles'
+covariance. The same pass estimates the model's evidence, log P(answers | outcome model) =
+Σ_j log mean_i P(y_j | q_j, w_i) over the particles before answer j, which
+:mod:`core.mixture` compares with the paper model's.
+
+What the person wants is then the softmax policy that maximises the expected return of r_w over
+whole episodes (:mod:`core.planning`); this module holds the reward side.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import replace
+
+import numpy as np
+from scipy.special import logsumexp, ndtr
+
+from core.domains.base import Domain
+from core.hmc import regularised_covariance
+from core.likelihood import choice_targets, probit_log_likelihood
+from core.model import LearnerConfig, Query, RewardPosterior
+
+__all__ = ["ABSORBED", "basis_names", "step_basis", "run_basis", "query_contrasts",
+           "outcome_probability", "outcome_log_likelihood", "RewardPosterior", "reward_prior",
+           "update_rewards", "reweight_rewards", "sequential_update", "measure_contrast_scale",
+           "TARGET_ACCEPTANCE"]
+
+#: the name of the basis term every domain gets: 1 for a step spent absorbed
+ABSORBED = "absorbed"
+#: the random walk's scale is adapted towards this acceptance
+TARGET_ACCEPTANCE = 0.3
+
+
+def basis_names(domain: Domain) -> tuple[str, ...]:
+    """The names of ψ's terms, G of them: the domain's reward basis and :data:`ABSORBED`.
+    Raises ``ValueError`` for a domain that declares no reward basis."""
+    if not domain.reward_basis_names:
+        raise ValueError(f"the domain {domain.name!r} declares no reward basis "
+                         "(Domain.reward_basis_names), which the outcome response model needs")
+    return (*domain.reward_basis_names, ABSORBED)
+
+
+def step_basis(domain: Domain, states: np.ndarray, actions: np.ndarray,
+               next_states: np.ndarray, *, scaled: bool = True) -> np.ndarray:
+    """ψ of steps ``states (n, S)``, ``actions (n,)`` (``-1`` for a step spent absorbed),
+    ``next_states (n, S)`` -> ``(n, G)``: the domain's basis for live steps, the unit
+    :data:`ABSORBED` term for absorbed ones, each divided by ``domain.reward_basis_scale``
+    (with ``scaled``; the model's units: every w, prior and plan is in them)."""
+    G = len(basis_names(domain))
+    out = np.zeros((len(states), G))
+    live = np.asarray(actions) >= 0
+    if live.any():
+        out[live, : G - 1] = domain.reward_basis(states[live], actions[live], next_states[live])
+    out[~live, G - 1] = 1.0
+    if scaled:
+        out /= domain.reward_basis_scale
+    return out
+
+
+def run_basis(domain: Domain, states: np.ndarray, actions: np.ndarray, *,
+              scaled: bool = True) -> np.ndarray:
+    """Ψ(ξ) = (1/K) Σ_t ψ(s_t, a_t, s_{t+1}) of stored runs: ``states (..., K+1, S)``,
+    ``actions (..., K)`` -> ``(..., G)``."""
+    states = np.asarray(states, dtype=np.float64)
+    actions = np.asarray(actions)
+    K, S = actions.shape[-1], states.shape[-1]
+    psi = step_basis(domain, states[..., :-1, :].reshape(-1, S), actions.reshape(-1),
+                     states[..., 1:, :].reshape(-1, S), scaled=scaled)
+    return psi.reshape(*actions.shape, -1).mean(axis=-2) if K else \
+        np.zeros((*actions.shape[:-1], psi.shape[-1]))
+
+
+def measure_contrast_scale(domain: Domain, n_queries: int = 256, seed: int = 0) -> np.ndarray:
+    """The typical size of each term of Ψ(ξ_A) − Ψ(ξ_B) in unscaled units over ``n_queries``
+    queries like the Random selector's (a start from P̂0, two policies from the paper's
+    prior, one run each; a fixed seed) -> ``(G,)``: a robust standard deviation, the 75th
+    percentile of |Ψ(ξ_A) − Ψ(ξ_B)| / 1.15 (a normal's; the plain one is ruled by the few
+    queries where one run ends), the plain one for a term that is mostly 0 (an end seldom
+    reached in K steps), 1 for a term that never varies (an end a domain does not have)."""
+    from core.rollout import rollout
+
+    rng = np.random.default_rng(seed)
+    starts = domain.sample_query_start(n_queries, rng)
+    thetas = LearnerConfig().sample_prior(domain, 2 * n_queries, rng)
+    r = rollout(domain, thetas, np.repeat(starts, 2, axis=0)[:, None], 1, domain.K, rng)
+    psi = run_basis(domain, r.states[:, 0, 0], r.actions[:, 0, 0], scaled=False)
+    delta = psi[0::2] - psi[1::2]
+    robust = np.quantile(np.abs(delta), 0.75, axis=0) / 1.1503
+    sd = delta.std(axis=0)
+    return np.where(robust > 1e-9, robust, np.where(sd > 1e-9, sd, 1.0))
+
+
+def query_contrasts(domain: Domain, queries: Sequence[Query]) -> np.ndarray:
+    """Ψ(ξ_A) − Ψ(ξ_B) of every query -> ``(D, G)``."""
+    if not len(queries):
+        return np.zeros((0, len(basis_names(domain))))
+    psi = run_basis(domain, np.stack([q.states for q in queries]),
+                    np.stack([q.actions for q in queries]))  # (D, 2, G)
+    return psi[:, 0] - psi[:, 1]
+
+
+def outcome_probability(weights: np.ndarray, contrasts: np.ndarray,
+                        lapse: float = 0.0) -> np.ndarray:
+    """P(y = A | q, w) = λ/2 + (1 − λ) Φ(w · ΔΨ) of every draw ``weights (P, G)`` for every
+    query's ``contrasts (M, G)`` -> ``(P, M)``."""
+    return 0.5 * lapse + (1.0 - lapse) * ndtr(weights @ contrasts.T)
+
+
+def outcome_log_likelihood(weights: np.ndarray, contrasts: np.ndarray, y: np.ndarray,
+                           lapse: float = 0.0) -> np.ndarray:
+    """log P(answers | w) of every draw ``weights (P, G)`` for answers with ``contrasts
+    (D, G)`` and targets ``y (D,)`` (1 for A, 0 for B, ½ for equal) -> ``(P,)``."""
+    if not len(y):
+        return np.zeros(len(weights))
+    return probit_log_likelihood(weights @ contrasts.T, y, lapse)[0]
+
+
+def reward_prior(domain: Domain, config: LearnerConfig,
+                 rng: np.random.Generator) -> RewardPosterior:
+    """``config.outcome_particles`` draws of w from its prior N(0, σ_w² I), before any answer."""
+    G = len(basis_names(domain))
+    w = config.outcome_prior_sd * rng.standard_normal((config.outcome_particles, G))
+    return RewardPosterior(weights=w, log_evidence=0.0, n_answers=0,
+                           step_size=2.38 / np.sqrt(G))
+
+
+def update_rewards(domain: Domain, config: LearnerConfig, queries: Sequence[Query],
+                   choices: Sequence[str], previous: RewardPosterior,
+                   rng: np.random.Generator) -> RewardPosterior:
+    """The posterior over w after every answer in ``choices`` (aligned with ``queries``),
+    continued from ``previous`` (the particles after its ``n_answers`` first answers); its plans
+    are carried over unchanged (:func:`core.planning.plan` replans)."""
+    keep, y = choice_targets(choices)
+    contrasts = query_contrasts(domain, [queries[i] for i in keep])
+    n_old = int(np.searchsorted(keep, previous.n_answers))  # answers that carry data, seen
+    return sequential_update(contrasts, y, n_old, previous, config, rng, len(choices))
+
+
+def reweight_rewards(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,
+                     queries: Sequence[Query], choices: Sequence[str],
+                     rng: np.random.Generator) -> tuple[RewardPosterior, float]:
+    """``rewards``' particles weighted by the likelihood of answers they have not seen
+    (``queries``/``choices``, the answers after ``rewards.n_answers``) and resampled, with no
+    moves: the stand-in while a resample runs (as :func:`core.posterior.reweight_posterior` is
+    for the paper's model). Returns it and the log evidence of those answers."""
+    from core.smc import systematic_resample
+
+    keep, y = choice_targets(choices)
+    logw = outcome_log_likelihood(rewards.weights, query_contrasts(
+        domain, [queries[i] for i in keep]), y, config.lapse)
+    log_z = float(logsumexp(logw) - np.log(len(logw)))
+    p = np.exp(logw - logw.max())
+    p /= p.sum()
+    idx = systematic_resample(p, rng)
+    return replace(rewards, weights=rewards.weights[idx], n_answers=rewards.n_answers
+                   + len(choices), log_evidence=rewards.log_evidence + log_z,
+                   weight_ess=float(1.0 / np.sum(p * p))), log_z
+
+
+def sequential_update(contrasts: np.ndarray, y: np.ndarray, n_old: int,
+                      previous: RewardPosterior, config: LearnerConfig,
+                      rng: np.random.Generator, n_answers: int | None = None) -> RewardPosterior:
+    """SMC over answers ``n_old..D−1`` of ``contrasts (D, G)`` / ``y (D,)`` from ``previous``'s
+    particles (the posterior given the first ``n_old``), one answer at a time: reweight by its
+    likelihood (adding log mean weight to the evidence), resample systematically, then
+    ``config.outcome_moves`` random-walk Metropolis moves on the posterior given answers
+    0..j. ``n_answers``: the count the result records (skips included); default D."""
+    from core.smc import systematic_resample  # the one resampler
+
+    w = previous.weights
+    M, G = w.shape
+    sd = config.outcome_prior_sd
+    log_z, scale = previous.log_evidence, previous.step_size
+    accepted: list[float] = []
+    worst_ess = float(M)
+    for j in range(n_old, len(y)):
+        logw = outcome_log_likelihood(w, contrasts[j : j + 1], y[j : j + 1], config.lapse)
+        log_z += float(logsumexp(logw) - np.log(M))
+        p = np.exp(logw - logw.max())
+        p /= p.sum()
+        worst_ess = min(worst_ess, float(1.0 / np.sum(p * p)))
+        w = w[systematic_resample(p, rng)]
+        seen_c, seen_y = contrasts[: j + 1], y[: j + 1]
+        ll = outcome_log_likelihood(w, seen_c, seen_y, config.lapse)
+        for _ in range(config.outcome_moves):
+            chol = np.linalg.cholesky(regularised_covariance(w))
+            proposal = w + scale * rng.standard_normal((M, G)) @ chol.T
+            ll_new = outcome_log_likelihood(proposal, seen_c, seen_y, config.lapse)
+            log_alpha = ll_new - ll - 0.5 * ((proposal**2).sum(1) - (w**2).sum(1)) / sd**2
+            ok = np.log(rng.random(M)) < log_alpha
+            w = np.where(ok[:, None], proposal, w)
+            ll = np.where(ok, ll_new, ll)
+            rate = float(ok.mean())
+            accepted.append(rate)
+            scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
+    return RewardPosterior(
+        weights=w, log_evidence=log_z, n_answers=len(y) if n_answers is None else n_answers,
+        step_size=scale, acceptance=float(np.mean(accepted)) if accepted else float("nan"),
+        weight_ess=worst_ess, **{name: getattr(previous, name) for name in RewardPosterior.PLAN_FIELDS})
