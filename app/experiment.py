@@ -27,6 +27,7 @@ from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -41,7 +42,14 @@ __all__ = ["ExperimentSpec", "run_task", "run_experiment", "run_noise_sweep", "n
            "eval_points", "task_path", "task_csv", "task_work", "missing_tasks", "CSV_HEADER",
            "SweepFailed"]
 
-CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score")
+CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score",
+              "outcome_probability")
+#: the columns of a task file written before the outcome model (its probability then empty)
+_OLD_COLUMNS = len(CSV_HEADER) - 1
+#: one evaluation point of a run: (answers, mean return of the MAP policy, the posterior
+#: probability that the person judges by outcomes, or None where the learner keeps only the
+#: paper's model)
+Point = tuple[int, float, float | None]
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
 REFERENCE_EPISODES = {"bicycle": 20}
 DEFAULT_REFERENCE_EPISODES = 200
@@ -77,9 +85,9 @@ def eval_points(n_queries: int, every: int) -> list[int]:
     return pts if pts[-1] == n_queries else pts + [n_queries]
 
 
-def run_task(domain_name: str, selector: str, run: int,
-             spec: ExperimentSpec) -> list[tuple[int, float]]:
-    """One learning run; returns ``(n_queries, mean MAP return)`` at every evaluation point.
+def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec) -> list[Point]:
+    """One learning run; returns ``(n_queries, mean MAP return, outcome probability)`` at every
+    evaluation point (:data:`Point`).
 
     The MAP policies of all evaluation points are evaluated together in one batch of
     episodes (``session_rng(seed, n_queries, "evaluate")``): Bicycle's 30,000-step episodes
@@ -94,11 +102,12 @@ def run_task(domain_name: str, selector: str, run: int,
     for n, posterior, _, _ in automated_session(domain, config, selector, seed,
                                                  spec.n_queries, expert):
         if n in points:
-            maps.append((n, posterior.map_theta))
-    thetas = np.stack([t for _, t in maps])
+            judge = posterior.outcome_probability if posterior.outcome is not None else None
+            maps.append((n, posterior.map_theta, judge))
+    thetas = np.stack([t for _, t, _ in maps])
     returns = episode_returns(domain, thetas, config.eval_episodes,
                               session_rng(seed, spec.n_queries, "evaluate"))
-    return [(n, float(r)) for (n, _), r in zip(maps, returns.mean(axis=1), strict=True)]
+    return [(n, float(r), p) for (n, _, p), r in zip(maps, returns.mean(axis=1), strict=True)]
 
 
 #: each selector's part of :meth:`LearnerConfig.step_work` (Random's selection costs nothing)
@@ -156,18 +165,22 @@ def task_path(out: Path, domain: str, selector: str, run: int) -> Path:
     return out / "runs" / domain / f"{selector}-{run}.csv"
 
 
-def task_csv(domain: str, selector: str, run: int, curve: Sequence[tuple[int, float]],
+def task_csv(domain: str, selector: str, run: int, curve: Sequence[Sequence[Any]],
              ref: dict[str, float]) -> str:
-    """The rows of one task's file ``DIR/runs/<domain>/<selector>-<run>.csv`` (no header)."""
+    """The rows of one task's file ``DIR/runs/<domain>/<selector>-<run>.csv`` (no header), from
+    its :data:`Point` s (or ``(n, return)`` pairs of a run from before the outcome model)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     span = ref["target"] - ref["uniform"]
-    for n, r in curve:
-        w.writerow([domain, selector, run, n, f"{r:.6g}", f"{(r - ref['uniform']) / span:.6g}"])
+    for point in curve:
+        n, r = point[0], point[1]
+        p = point[2] if len(point) > 2 else None
+        w.writerow([domain, selector, run, n, f"{r:.6g}", f"{(r - ref['uniform']) / span:.6g}",
+                    "" if p is None else f"{p:.6g}"])
     return buf.getvalue()
 
 
-def _task_worker(args: tuple) -> tuple[str, str, int, list[tuple[int, float]]]:
+def _task_worker(args: tuple) -> tuple[str, str, int, list[Point]]:
     domain, selector, run, spec = args
     return domain, selector, run, run_task(domain, selector, run, spec)
 
@@ -221,7 +234,7 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
     bar = tqdm(total=total, initial=total - len(todo), unit="run", disable=not progress,
                desc="tpq experiment")
 
-    def finish(domain: str, selector: str, run: int, curve: list[tuple[int, float]]) -> None:
+    def finish(domain: str, selector: str, run: int, curve: Sequence[Sequence[Any]]) -> None:
         path = task_path(out, domain, selector, run)
         path.parent.mkdir(parents=True, exist_ok=True)
         _write_atomic(path, task_csv(domain, selector, run, curve, refs[domain]))
@@ -338,8 +351,9 @@ def combine(out: Path, spec: ExperimentSpec) -> list[dict]:
         for s in spec.selectors:
             for r in range(spec.runs):
                 path = task_path(out, d, s, r)
-                if path.exists():
-                    rows.extend(dict(zip(CSV_HEADER, line, strict=True))
+                if path.exists():  # a file from before the outcome model has no probability
+                    rows.extend(dict(zip(CSV_HEADER, line + [""] * (len(line) == _OLD_COLUMNS),
+                                         strict=True))
                                 for line in csv.reader(path.read_text().splitlines()))
     buf = io.StringIO()
     w = csv.DictWriter(buf, CSV_HEADER, lineterminator="\n")
@@ -391,7 +405,31 @@ def summary_markdown(rows: Sequence[dict], refs: dict) -> str:
             cells = [f"{m:.2f} ± {e:.2f}" for m, e in zip(mean, se, strict=True)]
             lines.append(f"| {s} | {runs} | " + " | ".join(cells) + f" | {area_under_curve(nq, mean):.3f} |")
         lines.append("")
+        judged = [r for r in rows if r["domain"] == d and r.get("outcome_probability")]
+        if judged:
+            lines += judge_markdown(judged)
     return "\n".join(lines)
+
+
+def judge_markdown(rows: Sequence[dict]) -> list[str]:
+    """A table of the posterior probability that the person judges by outcomes: its mean over
+    the runs and the share of runs above 0.9 and below 0.1, per selector and query count."""
+    groups: dict[str, dict[int, list[float]]] = {}
+    for row in rows:
+        groups.setdefault(row["selector"], {}).setdefault(int(row["n_queries"]), []).append(
+            float(row["outcome_probability"]))
+    ns = sorted({n for g in groups.values() for n in g})
+    lines = ["P(judges by outcomes): mean (runs ≥ 0.9 / runs ≤ 0.1)", "",
+             "| selector | " + " | ".join(f"{n} q" for n in ns) + " |",
+             "|---|" + "---|" * len(ns)]
+    for sel, g in sorted(groups.items()):
+        cells = []
+        for n in ns:
+            v = np.array(g.get(n, []))
+            cells.append(f"{v.mean():.2f} ({int((v >= 0.9).sum())}/{int((v <= 0.1).sum())})"
+                         if len(v) else "")
+        lines.append(f"| {sel} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def plot_curves(rows: Sequence[dict], path: Path, refs: dict) -> None:

@@ -150,7 +150,7 @@ def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, do
             try:
                 with Session(engine) as db, db.begin():
                     added = crud.add_sweep_run(db, sweep, domain, selector, run,
-                                               [[n, r] for n, r in curve], _worker_name(),
+                                               [list(point) for point in curve], _worker_name(),
                                                time.perf_counter() - t0)
             except IntegrityError:  # another worker recorded the same run a moment ago
                 added = False

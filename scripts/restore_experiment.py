@@ -30,13 +30,16 @@ def task_files(curves: Path) -> dict[tuple[str, str, int], str]:
     """The text of every task file whose rows ``curves`` holds, keyed by (domain, selector, run)."""
     with open(curves, newline="") as f:
         lines = list(csv.reader(f))
-    if not lines or tuple(lines[0]) != CSV_HEADER:
+    # a curves.csv from before the outcome model lacks the last column
+    headers = (CSV_HEADER, CSV_HEADER[:-1])
+    if not lines or tuple(lines[0]) not in headers:
         raise ValueError(f"{curves} is not an experiment's curves.csv: its header is not "
                          f"{','.join(CSV_HEADER)}")
+    width = len(lines[0])
     files: dict[tuple[str, str, int], str] = {}
     for number, row in enumerate(lines[1:], start=2):
-        if len(row) != len(CSV_HEADER) or not row[2].isdigit():
-            raise ValueError(f"{curves}, line {number}: not a row of {len(CSV_HEADER)} fields "
+        if len(row) != width or not row[2].isdigit():
+            raise ValueError(f"{curves}, line {number}: not a row of {width} fields "
                              f"with a run number: {row}")
         key = (row[0], row[1], int(row[2]))
         files[key] = files.get(key, "") + ",".join(row) + "\n"

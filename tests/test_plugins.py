@@ -48,7 +48,7 @@ def test_the_automated_expert_teaches_the_example_plugin():
     ref = reference_returns(EXAMPLE, 0)
     assert ref["target"] > ref["uniform"] + 100
     for run in range(2):
-        curve = dict(run_task(EXAMPLE, "ebc", run, spec))
+        curve = {n: r for n, r, _ in run_task(EXAMPLE, "ebc", run, spec)}
         score = {n: (r - ref["uniform"]) / (ref["target"] - ref["uniform"]) for n, r in curve.items()}
         assert score[15] > 0.8 and score[15] > score[0] + 0.3, score
 
