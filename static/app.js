@@ -208,6 +208,7 @@ async function refreshLearned() {
       frame.src = replaySrc(pol.data.replay_url);
       frame.dataset.shown = shown;
     }
+    showJudge(pol.data.judge);
     const exp = await api("GET", `/sessions/${state.id}/export`);
     const points = exp.data.snapshots
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
@@ -217,6 +218,23 @@ async function refreshLearned() {
   } catch (err) {
     showError(err.message);
   }
+}
+
+// Which kind of person the answers point to, where the learner keeps both models of a person:
+// one who compares each run with what a target policy would do, or one who prefers the run
+// that does better by a hidden reward of what they see (its three heaviest terms shown).
+function showJudge(judge) {
+  const box = $("judge");
+  box.hidden = !judge;
+  if (!judge) return;
+  const p = judge.outcome_probability;
+  const terms = Object.entries(judge.reward)
+    .sort((a, b) => Math.abs(b[1]) - Math.abs(a[1])).slice(0, 3)
+    .map(([name, w]) => `${name.replaceAll("_", " ")} ${w >= 0 ? "+" : "−"}${Math.abs(w).toFixed(1)}`);
+  const shown = judge.reported === "outcome" ? "the policy planned for that reward" : "the policy closest to what you showed you want";
+  box.textContent = `How you judge, from your answers: by outcomes ${p.toFixed(2)}, ` +
+    `by a target behaviour ${(1 - p).toFixed(2)}. The reward you seem to want weighs ` +
+    `${terms.join(", ")}. Shown above: ${shown}.`;
 }
 
 function drawPlot(points, policy) {
