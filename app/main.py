@@ -7,7 +7,9 @@ Around every request: every response gets the security headers and its Content-S
 (:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,
 :mod:`app.api.docs`); bodies above ``settings.max_body_bytes`` get 413
 (:class:`app.api.limits.BodySizeLimit`); creating sessions is limited per client address and in
-total (429, :mod:`app.api.ratelimit`); CORS is closed (no CORS headers at all) unless
+total (429, :mod:`app.api.ratelimit`); a path, query string or header that holds a NUL, or that is
+not UTF-8 once percent-decoded, gets 422 before any route runs (:mod:`app.api.edge`; request
+bodies: :class:`app.schemas.RequestBody`); CORS is closed (no CORS headers at all) unless
 ``settings.cors_origins`` names origins. Every error is a JSON ``{"detail": ...}`` that encodes
 whatever the request held, with long echoed values cut (:mod:`app.api.errors`).
 """
@@ -22,6 +24,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.staticfiles import StaticFiles
 
 from app.api.docs import DOCS_URL, docs_router
+from app.api.edge import StorableRequests
 from app.api.errors import install_error_handlers
 from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
@@ -102,6 +105,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # a catch-all mount goes last, after every route
     if STATIC_DIR.is_dir():
         app.mount("/", StaticFiles(directory=STATIC_DIR, html=True), name="static")
+    # innermost of the middlewares: its 422 gets the CORS and security headers, and the body
+    # (bounded by BodySizeLimit) is read before it answers; it names a path's parameters by
+    # the API's paths and the pages' (included without a prefix, outside the schema)
+    pages_paths = [r.path for r in (*studies.pages_router.routes, *pages.router.routes)]
+    app.add_middleware(StorableRequests,
+                       paths=lambda: [*app.openapi()["paths"], *pages_paths])
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware,

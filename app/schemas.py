@@ -7,13 +7,16 @@ from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
+from app.storable import value_problem
 from core.learner import SELECTOR_NAMES, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
 from core.vocabulary import Choice, ExpertKind, SessionStatus
 
 __all__ = [
+    "RequestBody",
     "SessionCreate",
     "SessionPublic",
     "SessionCreated",
@@ -61,7 +64,24 @@ MAX_STEP_WORK = 50_000_000_000
 MAX_ARRAY_ELEMENTS = 100_000_000
 
 
-class SessionCreate(BaseModel):
+class RequestBody(BaseModel):
+    """The base of every request body: no unknown fields, no type coercion, and no value that
+    either database cannot store (:mod:`app.storable`: NUL, lone surrogates, integers beyond
+    64 bits, in any field at any depth), refused with a 422 that names the field."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    @field_validator("*", mode="after")
+    @classmethod
+    def _storable(cls, value: Any) -> Any:
+        # after each field's own validation, so that its own messages come first; a nested
+        # body (a model, which value_problem passes over) has checked its own fields
+        if (problem := value_problem(value)) is not None:
+            raise PydanticCustomError("unstorable", "{problem}", {"problem": problem})
+        return value
+
+
+class SessionCreate(RequestBody):
     """A new session. ``settings`` override fields of the domain's ``LearnerConfig``."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -236,7 +256,7 @@ class BranchesPublic(BaseModel):
     B: BranchPublic | None = None
 
 
-class AnswerCreate(BaseModel):
+class AnswerCreate(RequestBody):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     choice: Choice

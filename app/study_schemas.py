@@ -15,6 +15,7 @@ from app.domains import has_target
 from app.schemas import (
     DomainName,
     FiniteNumber,
+    RequestBody,
     ResponseMs,
     Seed,
     SessionCreate,
@@ -47,7 +48,7 @@ MAX_CONDITIONS = 12
 MAX_TEXT = 20_000
 
 
-class ConditionCreate(BaseModel):
+class ConditionCreate(RequestBody):
     """One condition: a selector and, optionally, overrides of the learner's settings."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -56,7 +57,7 @@ class ConditionCreate(BaseModel):
     settings: dict[str, bool | int | FiniteNumber] | None = None
 
 
-class StudyCreate(BaseModel):
+class StudyCreate(RequestBody):
     """A new study (``POST /api/v1/studies``, admin token)."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -112,7 +113,7 @@ def session_body(domain: str, selector: str, settings: dict[str, Any] | None, ma
                          max_queries=max_queries, settings=dict(settings or {}))
 
 
-class StudyUpdate(BaseModel):
+class StudyUpdate(RequestBody):
     """``PATCH /api/v1/studies/{id}``: pause, resume or close; change the exclusion threshold."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -216,7 +217,7 @@ class ParticipantPublic(BaseModel):
     completion_url: str | None
 
 
-class ConsentCreate(BaseModel):
+class ConsentCreate(RequestBody):
     model_config = ConfigDict(extra="forbid", strict=True)
     agree: bool
 
@@ -240,7 +241,7 @@ class StepPublic(BaseModel):
     digest: str
 
 
-class StepAnswer(BaseModel):
+class StepAnswer(RequestBody):
     model_config = ConfigDict(extra="forbid", strict=True)
 
     step: Annotated[int, Field(ge=0, le=100_000)]

@@ -7,6 +7,10 @@ sends, and what the app promises in return (``docs/security.md``).
   load nothing from another host; in a real browser, no page breaks the policy.
 - limits: creating sessions beyond a client's rate or the cap of active sessions gets 429 with
   ``Retry-After``, writes nothing, and is accepted again once the limit allows it.
+- what the databases cannot hold (issue 32, "Trust, third round"): a NUL or bytes that are not
+  UTF-8 in a path, a query parameter (a pid, a panel's parameter) or a header, and a NUL in a
+  body's text, get the same 422 naming the parameter on SQLite and on PostgreSQL, store
+  nothing, and leave the keep-alive connection open.
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from app.settings import (
     DEFAULT_SESSION_RATE,
     Settings,
 )
+from app.storable import value_problem
 from tests.server_support import Server
 from tests.sessions_support import (
     TINY,
@@ -518,3 +523,179 @@ def test_token_buckets():
     assert [b.take("a"), b.take("a"), b.take("a") > 0] == [0.0, 0.0, True]  # refilled to 2 only
     b.take("c")  # a third key: the least recently used ("b") is forgotten
     assert set(b._buckets) == {"a", "c"}
+
+
+# ---- what the databases cannot hold: the same 422 on SQLite and PostgreSQL ------------------
+
+ADMIN = "attacks-admin-token-0123456789abcdef"
+ADMIN_H = {"Authorization": f"Bearer {ADMIN}"}
+both_backends = pytest.mark.parametrize("backend", ["sqlite", "postgresql"], indirect=True)
+_STUDY = {"name": "edge", "domain": "mountain_car", "conditions": [{"selector": "random"}],
+          "participants_per_condition": 50, "max_queries": 2}
+_NUL = "contains a NUL character"
+_NOT_UTF8 = "is not UTF-8 text"
+
+#: (method, URL with {study} for a real study's id, the 422's loc, words of its message); none
+#: is authenticated, as an outsider sends them (the replays' are signed links)
+_BAD_URLS = [
+    ("GET", "/api/v1/sessions/a%00b", ["path", "session_id"], _NUL),
+    ("GET", "/api/v1/sessions/a%00b/query", ["path", "session_id"], _NUL),
+    ("POST", "/api/v1/sessions/a%00b/queries/1/answer", ["path", "session_id"], _NUL),
+    ("GET", "/api/v1/sessions/a%00b/queries/1/replay.viser?exp=1&sig=x",
+     ["path", "session_id"], _NUL),
+    ("GET", "/api/v1/sessions/a%00b/policy/replay.viser?exp=1&sig=x", ["path", "session_id"], _NUL),
+    ("GET", "/api/v1/sessions/%ED%A0%80", ["path", "session_id"], _NOT_UTF8),  # a surrogate
+    ("GET", "/api/v1/participants/a%00b", ["path", "participant_id"], _NUL),
+    ("GET", "/api/v1/participants/a%00b/trials/0/replay.viser?exp=1&sig=x",
+     ["path", "participant_id"], _NUL),
+    ("GET", "/api/v1/participants/%FF/step", ["path", "participant_id"], _NOT_UTF8),
+    ("GET", "/api/v1/studies/a%00b", ["path", "study_id"], _NUL),
+    ("GET", "/studies/a%00b/join", ["path", "study_id"], _NUL),
+    ("GET", "/studies/a%FFb/join", ["path", "study_id"], _NOT_UTF8),
+    ("GET", "/participate/a%00b", ["path", "participant_id"], _NUL),
+    ("GET", "/studies/{study}/join?pid=a%00b", ["query", "pid"], _NUL),
+    ("GET", "/studies/{study}/join?PROLIFIC_PID=%00", ["query", "PROLIFIC_PID"], _NUL),
+    ("GET", "/studies/{study}/join?pid=%FF%FE", ["query", "pid"], _NOT_UTF8),
+    ("GET", "/studies/{study}/join?pid=%FE%FF", ["query", "pid"], _NOT_UTF8),
+    ("GET", "/studies/{study}/join?pid=%C0%80", ["query", "pid"], _NOT_UTF8),  # an overlong NUL
+    ("GET", "/studies/{study}/join?pid=%ED%A0%80", ["query", "pid"], _NOT_UTF8),
+    ("GET", "/studies/{study}/join?pid=p1&SESSION_ID=s%00", ["query", "SESSION_ID"], _NUL),
+    ("GET", "/studies/{study}/join?pid=p1&SESSION%00=1", ["query", "SESSION\x00"], _NUL),
+    ("GET", "/studies/{study}/join?pid=p1&x=%FF", ["query", "x"], _NOT_UTF8),
+    ("GET", "/api/v1/participants/x/step?wait=%00", ["query", "wait"], _NUL),
+]
+
+#: study fields that are text, each with a NUL
+_BAD_STUDY_TEXTS = {"name": "a\x00b", "consent": "I agree\x00", "instructions": "\x00",
+                    "completion_url": "https://example.org/done?cc=\x00{code}"}
+
+
+def _counts(tmp_path) -> dict[str, int]:
+    e = create_engine(db_url(tmp_path))
+    try:
+        with e.connect() as conn:
+            return {t: int(conn.execute(text(f"SELECT COUNT(*) FROM {t}")).scalar())
+                    for t in ("studies", "participants", "sessions", "trials", "responses")}
+    finally:
+        e.dispose()
+
+
+def _check_422(status: int, body: bytes, loc: list[str], words: str, what: str) -> None:
+    assert status == 422, (what, status, body[:300])
+    (error,) = json.loads(body)["detail"]
+    assert error["loc"] == loc and words in error["msg"], (what, error)
+    assert error["type"] == ("unstorable" if words == _NUL else "string_unicode"), (what, error)
+
+
+@both_backends
+def test_bad_urls_get_the_same_422_naming_the_parameter_and_store_nothing(tmp_path, backend):
+    with client(tmp_path, run_worker=False, admin_token=ADMIN) as c:
+        study = c.post("/api/v1/studies", headers=ADMIN_H, json=_STUDY).json()["id"]
+        before = _counts(tmp_path)
+        for method, url, loc, words in _BAD_URLS:
+            url = url.format(study=study)
+            r = c.request(method, url, json={"choice": "A", "response_ms": 1}
+                          if method == "POST" else None)
+            _check_422(r.status_code, r.content, loc, words, url)
+        assert _counts(tmp_path) == before  # no participant, no session, nothing
+        # the same ids, readable, are answered as ever
+        assert c.get(f"/studies/{study}/join", params={"pid": "p1", "SESSION_ID": "s"},
+                     follow_redirects=False).status_code == 303
+        assert c.get("/api/v1/sessions/ab").status_code == 401
+
+
+@both_backends
+def test_a_nul_in_a_study_text_is_a_422_naming_the_field(tmp_path, backend):
+    with client(tmp_path, run_worker=False, admin_token=ADMIN) as c:
+        for field, value in _BAD_STUDY_TEXTS.items():
+            r = c.post("/api/v1/studies", headers=ADMIN_H, json=_STUDY | {field: value})
+            _check_422(r.status_code, r.content, ["body", field], _NUL, field)
+        r = c.post("/api/v1/studies", headers=ADMIN_H, json=_STUDY | {"seed": 2**64})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "seed"]
+        assert _counts(tmp_path)["studies"] == 0
+        # text that is all right otherwise, stored as given on either database
+        fine = "Ünïcödé ✓ \U0001f600 tab\tnew\nline"
+        r = c.post("/api/v1/studies", headers=ADMIN_H, json=_STUDY | {"name": fine[:200]})
+        assert r.status_code == 201 and r.json()["name"] == fine
+
+
+def test_a_bad_join_link_in_a_browser_is_a_page_saying_so(c):
+    r = c.get("/studies/x/join?pid=%FF%FE", headers={"accept": "text/html,*/*;q=0.8"})
+    assert r.status_code == 422 and r.headers["content-type"].startswith("text/html")
+    assert "This link is not valid" in r.text and "pid" in r.text and "UTF-8" in r.text
+    assert r.headers["content-security-policy"]  # the page gets the security headers too
+    api = c.get("/api/v1/sessions/a%00b", headers={"accept": "text/html"})
+    assert api.status_code == 422 and api.json()["detail"][0]["loc"] == ["path", "session_id"]
+
+
+def test_a_nul_cr_or_lf_in_a_header_is_a_422_naming_it(c):
+    for value in ("Bearer a\x00b", "Bearer a\rb", "Bearer a\nb"):
+        r = c.get("/api/v1/sessions/x", headers={"Authorization": value})
+        assert r.status_code == 422, (value, r.text)
+        assert r.json()["detail"][0]["loc"] == ["header", "authorization"]
+
+
+def test_every_request_body_refuses_what_the_databases_cannot_hold(c):
+    """Every body of the API is an :class:`app.schemas.RequestBody` (which refuses NUL, lone
+    surrogates and integers beyond 64 bits in any field), so no new one can forget."""
+    from app.schemas import RequestBody
+
+    def subclasses(cls: type) -> set[str]:
+        return {cls.__name__}.union(*(subclasses(k) for k in cls.__subclasses__()))
+
+    bodies = set()
+    for path, ops in c.get("/openapi.json").json()["paths"].items():
+        for method, op in ops.items():
+            for media in op.get("requestBody", {}).get("content", {}).values():
+                bodies.add((f"{method.upper()} {path}", media["schema"]["$ref"].rsplit("/", 1)[-1]))
+    assert len(bodies) >= 6, bodies
+    assert {name for _, name in bodies} <= subclasses(RequestBody), bodies
+
+
+def test_value_problem():
+    assert value_problem({"a": ["ok", 1, 2.5, True, None, {"b": -(2**63)}]}) is None
+    assert "NUL" in value_problem("a\x00")
+    assert value_problem({"k": [0, "\ud800"]}).startswith("'k'[1] contains a lone surrogate")
+    assert value_problem({"k": {"a\x00": 1}}).startswith("'k' has a key ('a\\x00') that")
+    assert value_problem([2**63]).startswith("[0] is beyond 64 bits")
+
+
+@both_backends
+def test_the_connection_survives_every_bad_url_and_text(tmp_path, backend):
+    """Over one keep-alive connection to ``tpq serve`` (uvicorn) on either database: each bad
+    URL, header or study text gets its 422 and the next request goes over the same socket."""
+    srv = Server(tmp_path / "tpq.sqlite3", tmp_path / "server.log", workers=0,
+                 database=db_url(tmp_path),
+                 env={"TPQ_DATA_DIR": str(tmp_path), "TPQ_ADMIN_TOKEN": ADMIN})
+    srv.start()
+    conn = http.client.HTTPConnection("127.0.0.1", srv.port, timeout=30)
+    try:
+        conn.connect()
+        local = conn.sock.getsockname()
+        status, body, _ = _post_raw(conn, "/api/v1/studies", json.dumps(_STUDY).encode(),
+                                    JSON | ADMIN_H)
+        assert status == 201, body
+        study = json.loads(body)["id"]
+        before = _counts(tmp_path)
+        requests: list[tuple[str, str, bytes | None, list[str], str]] = [
+            (m, url.format(study=study), b'{"choice": "A", "response_ms": 1}' if m == "POST"
+             else None, loc, words) for m, url, loc, words in _BAD_URLS]
+        requests += [("POST", "/api/v1/studies", json.dumps(_STUDY | {f: v}).encode(),
+                      ["body", f], _NUL) for f, v in _BAD_STUDY_TEXTS.items()]
+        for method, url, payload, loc, words in requests:
+            conn.request(method, url, body=payload, headers=JSON | ADMIN_H)
+            r = conn.getresponse()
+            got, headers = r.read(), {k.lower(): v for k, v in r.getheaders()}
+            _check_422(r.status, got, loc, words, url)
+            assert headers.get("connection", "").lower() != "close", url
+            conn.request("GET", "/api/v1/health")
+            health = conn.getresponse()
+            health.read()
+            assert health.status == 200, url
+            assert conn.sock is not None and conn.sock.getsockname() == local, url
+        assert _counts(tmp_path) == before
+    finally:
+        conn.close()
+        srv.stop()
+    assert "Traceback" not in srv.log(), srv.log()[-3000:]
+

@@ -14,18 +14,18 @@ its ``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
 
 from __future__ import annotations
 
-import html
 from typing import Annotated
 from urllib.parse import quote
 
 import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
-from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
 from app.api.deps import Admin, DbDep, ServiceDep
+from app.api.edge import notice_page as _notice
 from app.api.ratelimit import active_counter
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import (
@@ -237,13 +237,6 @@ def trial_replay(
 
 # ---- pages ---------------------------------------------------------------------------------
 pages_router = APIRouter(include_in_schema=False)
-
-
-def _notice(title: str, text: str, code: int) -> HTMLResponse:
-    body = (f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}'
-            '</title><link rel="stylesheet" href="/style.css"></head><body><main class="notice">'
-            f"<h1>{html.escape(title)}</h1><p>{html.escape(text)}</p></main></body></html>")
-    return HTMLResponse(body, status_code=code)
 
 
 @pages_router.get("/studies/{study_id}/join")
