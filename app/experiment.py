@@ -32,6 +32,7 @@ import numpy as np
 
 from app.compute import exit_with_parent
 from app.domains import get_domain
+from app.spreadsheet import csv_dict_writer, csv_writer
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
@@ -160,7 +161,7 @@ def task_csv(domain: str, selector: str, run: int, curve: Sequence[tuple[int, fl
              ref: dict[str, float]) -> str:
     """The rows of one task's file ``DIR/runs/<domain>/<selector>-<run>.csv`` (no header)."""
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv_writer(buf, lineterminator="\n")
     span = ref["target"] - ref["uniform"]
     for n, r in curve:
         w.writerow([domain, selector, run, n, f"{r:.6g}", f"{(r - ref['uniform']) / span:.6g}"])
@@ -274,7 +275,7 @@ def run_noise_sweep(out: Path, spec: ExperimentSpec, noises: Sequence[str], **kw
         with open(sub / "curves.csv", newline="") as f:
             rows += [{**row, "noise": noise} for row in csv.DictReader(f)]
     buf = io.StringIO()
-    w = csv.DictWriter(buf, (*CSV_HEADER, "noise"), lineterminator="\n")
+    w = csv_dict_writer(buf, (*CSV_HEADER, "noise"), lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     _write_atomic(out / "curves.csv", buf.getvalue())
@@ -342,7 +343,7 @@ def combine(out: Path, spec: ExperimentSpec) -> list[dict]:
                     rows.extend(dict(zip(CSV_HEADER, line, strict=True))
                                 for line in csv.reader(path.read_text().splitlines()))
     buf = io.StringIO()
-    w = csv.DictWriter(buf, CSV_HEADER, lineterminator="\n")
+    w = csv_dict_writer(buf, CSV_HEADER, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     _write_atomic(out / "curves.csv", buf.getvalue())

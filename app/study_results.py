@@ -4,7 +4,6 @@ as CSV and the whole study as JSON (``GET /api/v1/studies/{id}/results``, ``/ans
 
 from __future__ import annotations
 
-import csv
 import io
 import statistics
 from dataclasses import dataclass
@@ -14,6 +13,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from app.spreadsheet import csv_writer
 from app.studies import Studies, step_order
 from app.study_schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from db import studies as store
@@ -104,11 +104,13 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
 
 def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     """One row per answer of every participant, in enrolment and step order (see
-    :data:`CSV_COLUMNS`); times in UTC (ISO 8601)."""
+    :data:`CSV_COLUMNS`); times in UTC (ISO 8601); a text cell that a spreadsheet would read as
+    a formula (an external id or a study name such as ``=HYPERLINK(…)``) begins with ``'``
+    (:mod:`app.spreadsheet`)."""
     given = _given(studies, db, study_id)
     study = given.study
     out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
+    writer = csv_writer(out, lineterminator="\n")  # no cell a spreadsheet runs
     writer.writerow(CSV_COLUMNS)
     for p in given.participants:
         mine = {t[1]: t for t in given.trials.get(p.id, [])}

@@ -11,10 +11,13 @@ sends, and what the app promises in return (``docs/security.md``).
   UTF-8 in a path, a query parameter (a pid, a panel's parameter) or a header, and a NUL in a
   body's text, get the same 422 naming the parameter on SQLite and on PostgreSQL, store
   nothing, and leave the keep-alive connection open.
+- spreadsheets: no cell of a CSV that tpq writes is read as a formula (an external id or a
+  study name of ``=HYPERLINK(…)``), and numbers stay numbers.
 """
 
 from __future__ import annotations
 
+import csv
 import http.client
 import io
 import json
@@ -22,6 +25,7 @@ import os
 import re
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -32,12 +36,15 @@ from sqlalchemy import create_engine, text
 
 from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, safe_text
 from app.api.ratelimit import TokenBuckets
+from app.experiment import CSV_HEADER, ExperimentSpec, combine, task_csv, task_path
 from app.settings import (
     DEFAULT_MAX_ACTIVE_SESSIONS,
     DEFAULT_SESSION_BURST,
     DEFAULT_SESSION_RATE,
     Settings,
 )
+from app.simulate import simulate_participant
+from app.spreadsheet import csv_dict_writer, safe_cell
 from app.storable import value_problem
 from tests.server_support import Server
 from tests.sessions_support import (
@@ -699,3 +706,70 @@ def test_the_connection_survives_every_bad_url_and_text(tmp_path, backend):
         srv.stop()
     assert "Traceback" not in srv.log(), srv.log()[-3000:]
 
+
+# ---- spreadsheets: no CSV cell is read as a formula -------------------------------------------
+
+#: external ids a spreadsheet would run as formulas (the join link strips surrounding space)
+_FORMULA_PIDS = ['=HYPERLINK("https://example.org/?leak="&A1,"click")', "+1+cmd|' /C calc'!A0",
+                 "-2+3", "@SUM(1+1)", " =1+1", "=1\t+1"]
+_FORMULA_NAME = ' \t=HYPERLINK("https://example.org","results")'
+
+
+def test_answers_csv_has_no_formula_and_keeps_its_numbers(tmp_path):
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = c.post("/api/v1/studies", headers=ADMIN_H, json=_STUDY | {
+            "name": _FORMULA_NAME, "max_queries": 1, "practice_queries": 1,
+            "conditions": [{"selector": "random", "settings": TINY}]}).json()["id"]
+        for i, pid in enumerate([*_FORMULA_PIDS, "-1.5", "plain"]):
+            simulate_participant(c, study, pid, "noiseless", np.random.default_rng(i))
+        r = c.get(f"/api/v1/studies/{study}/answers.csv", headers=ADMIN_H)
+    assert r.status_code == 200
+    header, *rows = list(csv.reader(io.StringIO(r.text)))
+    col = {name: header.index(name) for name in header}
+    assert len(rows) == 2 * (len(_FORMULA_PIDS) + 2)  # a practice pair and a question each
+    for row in rows:
+        assert row[col["study_name"]] == "'" + _FORMULA_NAME
+        for cell in row:  # nothing a spreadsheet reads as a formula
+            assert not cell.lstrip().startswith(("=", "+", "@")) or cell.startswith("'"), row
+        assert int(row[col["step"]]) >= 0 and int(row[col["response_ms"]]) > 0
+    ids = {row[col["external_id"]] for row in rows}
+    assert ids == {"'" + pid.strip() for pid in _FORMULA_PIDS} | {"-1.5", "plain"}
+    returns = [row[col["estimated_return_after"]] for row in rows]
+    assert all(float(v) == float(v) for v in returns if v)  # numbers, negative ones too
+
+
+@pytest.mark.parametrize(("cell", "written"), [
+    ("=1+1", "'=1+1"), ("+1", "+1"), ("+A1", "'+A1"), ("-1.5", "-1.5"), ("-2e-05", "-2e-05"),
+    ("-1-1", "'-1-1"), ("@x", "'@x"), ("\t=1", "'\t=1"), ("\r=1", "'\r=1"), ("\tx", "'\tx"),
+    ("  =1", "'  =1"), ("\n-x", "'\n-x"), ("a=1", "a=1"), ("", ""), ("'=1", "'=1"),
+    (-1.5, -1.5), (-3, -3), (None, None),
+])
+def test_safe_cell(cell, written):
+    assert safe_cell(cell) == written
+
+
+def test_every_csv_tpq_writes_goes_through_the_safe_writers(tmp_path):
+    """The experiment's files too: a text cell that would be a formula is quoted, the numbers
+    (``f"{r:.6g}"``, negative ones included) are written as they were; and no module of the
+    app writes CSV any other way."""
+    rows = list(csv.reader(io.StringIO(task_csv("=cmd|x", "@sel", 0, [(0, -12.5), (1, 3e-7)],
+                                                {"target": 1.0, "uniform": -1.0}))))
+    assert rows == [["'=cmd|x", "'@sel", "0", "0", "-12.5", "-5.75"],
+                    ["'=cmd|x", "'@sel", "0", "1", "3e-07", "0.5"]]
+    buf = io.StringIO()
+    w = csv_dict_writer(buf, CSV_HEADER, lineterminator="\n")
+    w.writeheader()
+    w.writerows([dict(zip(CSV_HEADER, ["d", "-x", "1", "2", "-0.5", "+1"], strict=True))])
+    assert buf.getvalue() == ",".join(CSV_HEADER) + "\nd,'-x,1,2,-0.5,+1\n"
+    spec = ExperimentSpec(domains=("mountain_car",), selectors=("random",), n_queries=1,
+                          runs=1, seed=0)
+    path = task_path(tmp_path, "mountain_car", "random", 0)
+    path.parent.mkdir(parents=True)
+    path.write_text("mountain_car,random,0,0,-1.25,0.5\n")
+    assert combine(tmp_path, spec)[0]["map_return"] == "-1.25"
+    assert (tmp_path / "curves.csv").read_text().endswith("mountain_car,random,0,0,-1.25,0.5\n")
+    root = Path(__file__).resolve().parents[1]
+    raw = [str(p.relative_to(root)) for p in (root / "app").rglob("*.py")
+           if p.name != "spreadsheet.py"
+           and re.search(r"csv\.(writer|DictWriter)\(", p.read_text())]
+    assert raw == [], raw
