@@ -33,6 +33,7 @@ import numpy as np
 
 from app.compute import exit_with_parent
 from app.domains import get_domain
+from app.spreadsheet import csv_dict_writer, csv_writer
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
@@ -170,7 +171,7 @@ def task_csv(domain: str, selector: str, run: int, curve: Sequence[Sequence[Any]
     """The rows of one task's file ``DIR/runs/<domain>/<selector>-<run>.csv`` (no header), from
     its :data:`Point` s (or ``(n, return)`` pairs of a run from before the outcome model)."""
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv_writer(buf, lineterminator="\n")
     span = ref["target"] - ref["uniform"]
     for point in curve:
         n, r = point[0], point[1]
@@ -287,7 +288,7 @@ def run_noise_sweep(out: Path, spec: ExperimentSpec, noises: Sequence[str], **kw
         with open(sub / "curves.csv", newline="") as f:
             rows += [{**row, "noise": noise} for row in csv.DictReader(f)]
     buf = io.StringIO()
-    w = csv.DictWriter(buf, (*CSV_HEADER, "noise"), lineterminator="\n")
+    w = csv_dict_writer(buf, (*CSV_HEADER, "noise"), lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     _write_atomic(out / "curves.csv", buf.getvalue())
@@ -356,7 +357,7 @@ def combine(out: Path, spec: ExperimentSpec) -> list[dict]:
                                          strict=True))
                                 for line in csv.reader(path.read_text().splitlines()))
     buf = io.StringIO()
-    w = csv.DictWriter(buf, CSV_HEADER, lineterminator="\n")
+    w = csv_dict_writer(buf, CSV_HEADER, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
     _write_atomic(out / "curves.csv", buf.getvalue())
