@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "app.commands.domains",
     "app.commands.experiment",
     "app.commands.run",
+    "app.commands.secrets",
     "app.commands.serve",
     "app.commands.study",
     "app.commands.worker",

@@ -1,7 +1,8 @@
 """The web app: ``create_app(settings)`` builds the FastAPI application.
 
-At start-up the database is migrated to the newest revision and the learning worker resumes
-every unfinished session; at shutdown the worker finishes its current task and stops.
+At start-up the database is migrated to the newest revision, the keys of the replays' signed
+links are read (the first one made if there is none; :mod:`app.api.signing`) and the learning
+worker resumes every unfinished session; at shutdown the worker finishes its current task and stops.
 
 Around every request: every response gets the security headers and its Content-Security-Policy
 (:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,
@@ -30,6 +31,7 @@ from app.api.ratelimit import CreationLimits
 from app.api.routes import domains, health, pages, replays, sessions, studies
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
+from app.api.signing import LinkKeys
 from app.replay.record import Replays
 from app.service import Service
 from app.settings import Settings
@@ -57,9 +59,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
             prepare_database(settings.database_url)
             jobs = JobScheduler(job_app(settings.database_url))
+        links = (LinkKeys.fixed(settings.link_secrets) if settings.link_secrets
+                 else LinkKeys.from_database(engine))
+        links.start()  # re-read now and then: another process may rotate them
         service = Service(
             engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token,
             jobs=jobs, listen=conninfo(settings.database_url) if jobs is not None else None,
+            links=links,
         )
         app.state.settings, app.state.service = settings, service
         app.state.studies = Studies(service)
@@ -70,6 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             service.stop()
+            links.stop()
             app.state.replays.close()
             engine.dispose()
 

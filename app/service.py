@@ -50,7 +50,8 @@ from db import crud
 from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow
 
-if TYPE_CHECKING:  # without the [postgres] extra the job engine is not installed
+if TYPE_CHECKING:  # hints only: without the [postgres] extra the job engine is not installed
+    from app.api.signing import LinkKeys
     from app.learner_jobs import JobScheduler
 
 __all__ = [
@@ -96,11 +97,14 @@ class Service:
     def __init__(
         self, engine: Engine, compute_workers: int = 0, admin_token: str | None = None,
         jobs: JobScheduler | None = None, listen: str | None = None,
+        links: LinkKeys | None = None,
     ) -> None:
         """``jobs``: run no learner here; defer its work to ``tpq worker`` processes instead
         (:mod:`app.learner_jobs`), whose writes are heard on the PostgreSQL connection
-        ``listen`` (a libpq conninfo) and reported to :attr:`changes`."""
+        ``listen`` (a libpq conninfo) and reported to :attr:`changes`. ``links``: the keys of
+        the replays' signed links (``None``: this service hands out no links, as in ``tpq run``)."""
         self.engine = engine
+        self.links = links
         self._jobs = jobs
         #: sha256 of the admin token (``None``: no admin); compared like session tokens
         self._admin_hash = hash_token(admin_token) if admin_token else None

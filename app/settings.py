@@ -14,10 +14,14 @@
 - ``TPQ_SESSION_RATE``, ``TPQ_SESSION_BURST``: new sessions one client address may create, per
   minute on average and at once (a token bucket; defaults 30 and 30; a rate of ``0``: no limit);
   beyond them 429 with ``Retry-After`` (:mod:`app.api.ratelimit`)
+- ``TPQ_LINK_SECRET``: the secrets that sign replay links, comma-separated hex of at least 32
+  bytes each, the first signing (unset: the keys in the database, made at the first start and
+  rotated with ``tpq secrets rotate``; :mod:`app.api.signing`)
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,6 +69,8 @@ class Settings:
     #: new sessions per client address and minute (0: no limit), and how many at once
     session_rate: float = DEFAULT_SESSION_RATE
     session_burst: int = DEFAULT_SESSION_BURST
+    #: the secrets that sign replay links, the first signing (empty: the database's keys)
+    link_secrets: tuple[bytes, ...] = dataclasses.field(default=(), repr=False)
 
     def __post_init__(self) -> None:
         if not self.database_url:
@@ -85,6 +91,8 @@ class Settings:
             raise ValueError("an API process without a learner (--no-workers) needs the "
                              "PostgreSQL database its workers read, got "
                              f"{self.database_url.split('://')[0]}://...")
+        if any(len(s) < 32 for s in self.link_secrets):
+            raise ValueError("every link secret (TPQ_LINK_SECRET) must have at least 32 bytes")
         if self.session_burst < 1:
             raise ValueError(f"session_burst must be >= 1, got {self.session_burst}")
 
@@ -104,6 +112,10 @@ class Settings:
             flags["cors_origins"] = tuple(
                 o.strip() for o in env["TPQ_CORS_ORIGINS"].split(",") if o.strip()
             )
+        if "link_secrets" not in flags and env.get("TPQ_LINK_SECRET", "").strip():
+            from app.api.signing import parse_secrets
+
+            flags["link_secrets"] = parse_secrets(env["TPQ_LINK_SECRET"])
         for field, var, kind in (("max_body_bytes", "TPQ_MAX_BODY_BYTES", int),
                                  ("max_active_sessions", "TPQ_MAX_ACTIVE_SESSIONS", int),
                                  ("session_rate", "TPQ_SESSION_RATE", float),

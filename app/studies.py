@@ -31,7 +31,6 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api import signing
 from app.domains import get_domain
 from app.service import Conflict, NotFound, Service, hash_token, token_matches
 from app.study_schemas import (
@@ -57,7 +56,7 @@ __all__ = ["Studies", "Step", "step_order", "assign_condition", "check_positions
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings
 PANEL_ID_PARAMS = ("pid", "PROLIFIC_PID", "workerId", "participantId", "participant_id",
                    "subject_id")
-#: a trial's replay (signed with the participant's token hash, :mod:`app.api.signing`)
+#: a trial's replay (a signed link bound to the participant's token hash, :mod:`app.api.signing`)
 TRIAL_REPLAY = "/api/v1/participants/{participant_id}/trials/{number}/replay.viser"
 
 _markdown = MarkdownIt("commonmark", {"html": False})
@@ -377,10 +376,12 @@ class Studies:
         return self.participant(db, p)
 
     def current_step(self, db: Session, p: ParticipantRow,
-                     replay_url: Callable[[SessionRow, int], str],
-                     next_replay_url: Callable[[SessionRow, int], str]) -> dict[str, Any] | None:
+                     replay_url: Callable[[SessionRow, int, str], str],
+                     next_replay_url: Callable[[SessionRow, int, str], str],
+                     ) -> dict[str, Any] | None:
         """The step to answer now as :class:`~app.study_schemas.StepPublic`'s fields, ``None``
-        while its query is being prepared; :class:`Conflict` outside the tasks."""
+        while its query is being prepared; :class:`Conflict` outside the tasks. The replay
+        links (``replay_url(session, query id, holder)``) are for the participant's token."""
         if p.stage != "tasks":
             raise Conflict(f"participant {p.id!r} has no pair to answer now ({p.stage})")
         study, session, steps, done = self._standing(db, p)
@@ -399,7 +400,7 @@ class Studies:
                 db.commit()
                 return None
             start, states, actions = q.start_state, q.states, q.actions
-            url = replay_url(session, q.id)
+            url = replay_url(session, q.id, p.token_hash)
         nxt, known = None, False
         if done + 1 < len(steps):
             following = steps[done + 1]
@@ -411,8 +412,9 @@ class Studies:
                 before = crud.query_at(db, session.id, following.query_index - 1) \
                     if following.query_index > 0 else None
                 known = posed is not None and step.query_index is None
-                nxt = (replay_url(session, posed.id) if posed is not None
-                       else next_replay_url(session, before.id) if before is not None else None)
+                nxt = (replay_url(session, posed.id, p.token_hash) if posed is not None
+                       else next_replay_url(session, before.id, p.token_hash)
+                       if before is not None else None)
         db.commit()
         return {"step": step.number, "total_steps": len(steps),
                 "practice": step.number < study.practice_queries, "start_state": start,
@@ -435,8 +437,9 @@ class Studies:
         return (session, q.id, here) if q is not None else None
 
     async def wait_step(self, p: ParticipantRow, wait: float, disconnected: Callable[[], Any],
-                        replay_url: Callable[[SessionRow, int], str],
-                        next_replay_url: Callable[[SessionRow, int], str]) -> dict[str, Any] | None:
+                        replay_url: Callable[[SessionRow, int, str], str],
+                        next_replay_url: Callable[[SessionRow, int, str], str],
+                        ) -> dict[str, Any] | None:
         """:meth:`current_step`, waiting up to ``wait`` seconds for its query (a long poll, as
         :meth:`app.service.Service.wait_for_query`)."""
         deadline = time.monotonic() + wait
@@ -501,5 +504,6 @@ class Studies:
                             stage=stage)
 
     def trial_replay_url(self, p: ParticipantRow, number: int) -> str:
+        """A signed link to trial ``number``'s replay for the participant's current token."""
         path = TRIAL_REPLAY.format(participant_id=p.id, number=number)
-        return signing.signed_url(p.token_hash, path)
+        return self.service.links.signed_url(path, p.token_hash)

@@ -17,6 +17,7 @@ from sqlalchemy import (
     Float,
     ForeignKey,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Text,
@@ -43,6 +44,7 @@ __all__ = [
     "StudyRow",
     "ParticipantRow",
     "TrialRow",
+    "LinkKeyRow",
     "EXPERT_KINDS",
     "SESSION_STATUSES",
     "CHOICE_NAMES",
@@ -336,3 +338,15 @@ class TrialRow(Base):
     response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+
+class LinkKeyRow(Base):
+    """A secret that signs replay links (:mod:`app.api.signing`): the newest signs, and each
+    older one still verifies for a while after the next was made. Read by the API processes
+    only; never exported, never logged."""
+
+    __tablename__ = "link_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    secret: Mapped[bytes] = mapped_column(LargeBinary(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

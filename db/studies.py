@@ -31,6 +31,7 @@ __all__ = [
     "count_participants",
     "get_participant",
     "participant_by_external_id",
+    "participant_token_hash",
     "list_participants",
     "list_trials",
     "study_trials",
@@ -88,6 +89,12 @@ def participant_by_external_id(db: Session, study_id: str, external_id: str) -> 
     stmt = select(ParticipantRow).where(ParticipantRow.study_id == study_id,
                                         ParticipantRow.external_id == external_id)
     return db.scalars(stmt).first()
+
+
+def participant_token_hash(db: Session, session_id: str) -> str | None:
+    """The token hash of the participant whose session ``session_id`` is (``None``: nobody's)."""
+    stmt = select(ParticipantRow.token_hash).where(ParticipantRow.session_id == session_id)
+    return db.scalar(stmt)
 
 
 def list_participants(db: Session, study_id: str) -> Sequence[ParticipantRow]:

@@ -107,6 +107,7 @@ def test_a_signed_link_opens_its_own_replay_only(client: TestClient) -> None:
     assert client.get(link).status_code == 200
     sig = parse_qs(urlsplit(link).query)["sig"][0]
     exp = int(parse_qs(urlsplit(link).query)["exp"][0])
+    kid = parse_qs(urlsplit(link).query)["kid"][0]
     assert 0 < exp - time.time() <= signing.LINK_SECONDS
     bad = "0" * len(sig) if sig[0] != "0" else "1" * len(sig)
     # tampered signature, or expiry pushed later with the old signature: 403
@@ -120,22 +121,25 @@ def test_a_signed_link_opens_its_own_replay_only(client: TestClient) -> None:
               f"/api/v1/sessions/{sid}/policy/replay.viser",
               f"/api/v1/sessions/{sid2}/queries/{q2['id']}/replay.viser"]
     for other in others:
-        r = client.get(f"{other}?exp={exp}&sig={sig}&max_wait=0")
+        r = client.get(f"{other}?exp={exp}&kid={kid}&sig={sig}&max_wait=0")
         assert r.status_code == 403 and "signature is not valid" in r.json()["detail"], other
     # the JSON routes take no link at all
-    assert client.get(f"/api/v1/sessions/{sid}/query?exp={exp}&sig={sig}").status_code == 401
+    assert client.get(f"/api/v1/sessions/{sid}/query?exp={exp}&kid={kid}&sig={sig}"
+                      ).status_code == 401
     # half a link
     for half in (f"?exp={exp}", f"?sig={sig}"):
         r = client.get(urlsplit(link).path + half)
         assert r.status_code == 401 and "replay_url" in r.json()["detail"]
     # a genuine link past its expiry: 403, saying it expired and what to do
     path = urlsplit(link).path
-    old = signing.signed_url(hash_token(token), path, now=time.time() - signing.LINK_SECONDS - 1)
+    links = client.app.state.service.links  # type: ignore[attr-defined]
+    old = links.signed_url(path, hash_token(token), now=time.time() - signing.LINK_SECONDS - 1)
     r = client.get(old)
     assert r.status_code == 403
     assert "expired" in r.json()["detail"] and "fetch a new one" in r.json()["detail"]
     # an unknown session: 404, as with a header
-    r = client.get(f"/api/v1/sessions/nosuch/queries/{q['id']}/replay.viser?exp={exp}&sig={sig}")
+    r = client.get(f"/api/v1/sessions/nosuch/queries/{q['id']}/replay.viser"
+                   f"?exp={exp}&kid={kid}&sig={sig}")
     assert r.status_code == 404
 
 

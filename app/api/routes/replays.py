@@ -22,12 +22,13 @@ lifespan and injected (:data:`ReplaysDep`), the reads are :mod:`db.crud`'s, the 
 :mod:`app.replay.record`'s. The page itself is :mod:`app.api.routes.pages`'.
 
 Authentication: either the session routes' ``Authorization: Bearer <token>`` (API clients), or
-a signed link ``?exp=<unix s>&sig=<hex>`` (:mod:`app.api.signing`), because the viser client
-fetches ``playbackPath`` itself and cannot send headers. A link opens exactly one of these
+a signed link ``?exp=<unix s>&kid=<key id>&sig=<hex>`` (:mod:`app.api.signing`), because the
+viser client fetches ``playbackPath`` itself and cannot send headers. A link opens exactly one of these
 paths for :data:`~app.api.signing.LINK_SECONDS`; the JSON the page already reads with its
 header hands them out (``replay_url`` and ``next_replay_url`` of ``GET .../query``,
-``replay_url`` of ``GET .../policy``: :func:`query_replay_url` and friends). No token is ever
-accepted in a URL (``?token=`` was: it reached the access log).
+``replay_url`` of ``GET .../policy``: :func:`query_replay_url` and friends). A link is bound
+to its holder's credential (:func:`link_holder`). No token is ever accepted in a URL
+(``?token=`` was: it reached the access log).
 """
 
 from __future__ import annotations
@@ -44,10 +45,11 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.staticfiles import StaticFiles
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.api import signing
 from app.api.deps import DbDep, QueryId, ServiceDep, open_session
+from app.api.signing import LinkKeys
 from app.domains import get_domain
 from app.replay.record import Replays, policy_episode, record_episode, record_pair
 from app.schemas import BranchesPublic, BranchPublic
@@ -55,10 +57,12 @@ from app.service import NotFound, Service
 from app.views import pair_digest
 from core.seeding import session_rng
 from db import crud
+from db import studies as store
 from db.models import SessionRow
 
-__all__ = ["router", "VISER_CLIENT_DIR", "ReplaysDep", "query_replay_url", "next_replay_url",
-           "policy_replay_url", "branch_replay_url", "wait_branches", "viser_response"]
+__all__ = ["router", "VISER_CLIENT_DIR", "ReplaysDep", "link_holder", "query_replay_url",
+           "next_replay_url", "policy_replay_url", "branch_replay_url", "wait_branches",
+           "viser_response"]
 
 API = "/api/v1/sessions"
 QUERY_REPLAY = API + "/{session_id}/queries/{query_id}/replay.viser"
@@ -83,22 +87,29 @@ def get_replays(request: Request) -> Replays:
 ReplaysDep = Annotated[Replays, Depends(get_replays)]
 
 
-def query_replay_url(session: SessionRow, query_id: int) -> str:
-    """A signed link to the replay of query ``query_id`` (see :mod:`app.api.signing`)."""
+def link_holder(db: Session, session: SessionRow) -> str:
+    """The credential hash a link to ``session``'s replays is bound to: a study participant's
+    (who opens it; nobody holds such a session's own token), else the session's."""
+    return store.participant_token_hash(db, session.id) or session.token_hash
+
+
+def query_replay_url(links: LinkKeys, session: SessionRow, query_id: int, holder: str) -> str:
+    """A signed link for ``holder`` to the replay of query ``query_id`` (:mod:`app.api.signing`)."""
     path = QUERY_REPLAY.format(session_id=session.id, query_id=query_id)
-    return signing.signed_url(session.token_hash, path)
+    return links.signed_url(path, holder)
 
 
-def next_replay_url(session: SessionRow, query_id: int) -> str:
+def next_replay_url(links: LinkKeys, session: SessionRow, query_id: int, holder: str) -> str:
     """A signed link to the replay of the query that follows ``query_id``."""
     path = NEXT_REPLAY.format(session_id=session.id, query_id=query_id)
-    return signing.signed_url(session.token_hash, path)
+    return links.signed_url(path, holder)
 
 
-def branch_replay_url(session: SessionRow, query_id: int, choice: str) -> str:
+def branch_replay_url(links: LinkKeys, session: SessionRow, query_id: int, choice: str,
+                      holder: str) -> str:
     """A signed link to the replay of the query that answering ``choice`` to ``query_id`` gives."""
     path = BRANCH_REPLAY.format(session_id=session.id, query_id=query_id, choice=choice)
-    return signing.signed_url(session.token_hash, path)
+    return links.signed_url(path, holder)
 
 
 #: how often a wait for the branches looks at the learner's speculations: in memory, or in
@@ -107,9 +118,11 @@ _BRANCH_POLL_S, _BRANCH_POLL_DB_S = 0.05, 0.25
 
 
 async def wait_branches(service: Service, session: SessionRow, query_id: int, index: int,
-                        wait: float, disconnected: Callable[[], Any]) -> BranchesPublic:
+                        wait: float, disconnected: Callable[[], Any],
+                        holder: str) -> BranchesPublic:
     """The next query prepared for "A" and for "B" to query ``query_id`` (number ``index``),
-    waiting up to ``wait`` seconds until both are (or the client goes away)."""
+    waiting up to ``wait`` seconds until both are (or the client goes away); their links are
+    for ``holder`` (:func:`link_holder`)."""
     deadline = time.monotonic() + wait
 
     def look() -> dict[str, Any]:  # choice -> the prepared core Query, or None
@@ -122,16 +135,16 @@ async def wait_branches(service: Service, session: SessionRow, query_id: int, in
             break
         await asyncio.sleep(_BRANCH_POLL_S if service.learner_here else _BRANCH_POLL_DB_S)
     return BranchesPublic(**{
-        c: BranchPublic(replay_url=branch_replay_url(session, query_id, c),
+        c: BranchPublic(replay_url=branch_replay_url(service.links, session, query_id, c, holder),
                         digest=pair_digest(q.states))
         for c, q in found.items() if q is not None})
 
 
-def policy_replay_url(session: SessionRow, n_answers: int) -> str:
+def policy_replay_url(links: LinkKeys, session: SessionRow, n_answers: int, holder: str) -> str:
     """A signed link to the MAP policy's replay; ``n`` (unsigned) names the posterior, so the
     browser never serves an older policy's recording from its cache."""
     path = POLICY_REPLAY.format(session_id=session.id)
-    return signing.signed_url(session.token_hash, path, extra={"n": str(n_answers)})
+    return links.signed_url(path, holder, extra={"n": str(n_answers)})
 
 
 def replay_session(
@@ -144,11 +157,14 @@ def replay_session(
                                      "seconds), from replay_url")] = None,
     sig: Annotated[str | None, Query(max_length=128, description="a signed link's HMAC "
                                      "(hex), from replay_url")] = None,
+    kid: Annotated[str | None, Query(max_length=64, description="the id of the key that "
+                                     "signed the link, from replay_url")] = None,
 ) -> SessionRow:
     """The session ``session_id``, opened by a bearer header or a signed link to this very path.
 
     401 without either, 404 for an unknown session, 403 for a wrong token, a signature made
-    for another path or session, or an expired link.
+    for another path, session or holder, by a key the server does not accept, or a link that
+    expired or claims to last longer than links do.
     """
     if credentials is not None:
         return open_session(service, db, session_id, credentials.credentials)
@@ -167,7 +183,7 @@ def replay_session(
     except NotFound as exc:
         raise HTTPException(status.HTTP_404_NOT_FOUND, str(exc)) from None
     try:
-        signing.verify(row.token_hash, request.url.path, exp, sig)
+        service.links.verify(request.url.path, link_holder(db, row), exp, kid, sig)
     except PermissionError as exc:
         raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
     return row

@@ -91,8 +91,12 @@ async def read_current_query(
     query = await service.wait_for_query(session, wait, request.is_disconnected)
     if query is None:
         return _preparing("the next query is being prepared")
-    return query.model_copy(update={"replay_url": query_replay_url(session, query.id),
-                                    "next_replay_url": next_replay_url(session, query.id)})
+    # links for the session's own token (a study participant's session opens with the
+    # participant's token instead, and gets its links from the participant routes)
+    links, holder = service.links, session.token_hash
+    return query.model_copy(update={
+        "replay_url": query_replay_url(links, session, query.id, holder),
+        "next_replay_url": next_replay_url(links, session, query.id, holder)})
 
 
 @router.get("/{session_id}/queries/{query_id}/branches")
@@ -109,7 +113,8 @@ async def read_branches(
     until prepared; always ``null`` on an API replica without a learner). A page plays the
     answer's branch at once and checks it by ``digest`` against the query then stored."""
     index = await service.query_index(session, query_id)
-    return await wait_branches(service, session, query_id, index, wait, request.is_disconnected)
+    return await wait_branches(service, session, query_id, index, wait, request.is_disconnected,
+                               session.token_hash)
 
 
 @router.post("/{session_id}/queries/{query_id}/answer")
@@ -136,7 +141,8 @@ def read_policy(
     policy = service.policy(db, session)
     if policy is None:
         return _preparing("the first posterior is being sampled")
-    return policy.model_copy(update={"replay_url": policy_replay_url(session, policy.n_answers)})
+    return policy.model_copy(update={"replay_url": policy_replay_url(
+        service.links, session, policy.n_answers, session.token_hash)})
 
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)

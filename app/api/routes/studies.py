@@ -15,6 +15,7 @@ its ``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
 from __future__ import annotations
 
 import html
+from functools import partial
 from typing import Annotated
 from urllib.parse import quote
 
@@ -24,7 +25,6 @@ from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Redirect
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.concurrency import run_in_threadpool
 
-from app.api import signing
 from app.api.deps import Admin, DbDep, ServiceDep
 from app.api.ratelimit import active_counter
 from app.api.routes.pages import STATIC_DIR
@@ -170,8 +170,10 @@ async def read_step(
                                  "step's pair if it is still being prepared")] = 0,
 ) -> StepPublic | JSONResponse:
     """The pair to answer now; 202 while it is prepared; 409 outside the tasks."""
-    view = await studies.wait_step(p, wait, request.is_disconnected, query_replay_url,
-                                   next_replay_url)
+    links = studies.service.links
+    view = await studies.wait_step(p, wait, request.is_disconnected,
+                                   partial(query_replay_url, links),
+                                   partial(next_replay_url, links))
     if view is None:
         return JSONResponse(Preparing(detail="the next pair is being prepared").model_dump(),
                             status_code=status.HTTP_202_ACCEPTED)
@@ -196,7 +198,7 @@ async def read_branches(
         return BranchesPublic()
     session, query_id, index = found
     return await wait_branches(studies.service, session, query_id, index, wait,
-                               request.is_disconnected)
+                               request.is_disconnected, p.token_hash)
 
 
 @participant_router.post("/{participant_id}/answer")
@@ -212,13 +214,14 @@ def trial_replay(
     participant_id: ParticipantId, number: Annotated[int, Path(ge=0, le=10_000)],
     request: Request, db: DbDep, replays: ReplaysDep, service: ServiceDep,
     exp: Annotated[int, Query(ge=0, le=2**62)], sig: Annotated[str, Query(max_length=128)],
+    kid: Annotated[str | None, Query(max_length=64)] = None,
 ) -> Response:
     """Both runs of the participant's trial ``number``, opened by its signed link only."""
     p = store.get_participant(db, participant_id)
     if p is None:
         raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {participant_id!r}")
     try:
-        signing.verify(p.token_hash, request.url.path, exp, sig)
+        service.links.verify(request.url.path, p.token_hash, exp, kid, sig)
     except PermissionError as exc:
         raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
     trial = next((t for t in store.list_trials(db, p.id) if t.number == number), None)
