@@ -55,6 +55,9 @@ class LearnerConfig:
     #: paper's model (paper), 1 only the outcome model, in between both, the model chosen per
     #: person by its evidence (SMC only)
     outcome_prior: float = 0.0
+    #: the outcome model's lapse: the share of answers it takes for guesses (a person's reward
+    #: is only near the span of the basis, so some answers no w explains)
+    outcome_lapse: float = 0.02
     #: particles of the posterior over w, Metropolis moves per answer, prior sd σ_w of w
     outcome_particles: int = 512
     outcome_moves: int = 8
@@ -141,6 +144,7 @@ class LearnerConfig:
                                                                  "smc_moves", "lapse",
                                                                  "mode_iterations",
                                                                  "noise_log_sd", "outcome_prior",
+                                                                 "outcome_lapse",
                                                                  "outcome_moves",
                                                                  "plan_iterations",
                                                                  "plan_horizon")):
@@ -324,6 +328,7 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "outcome_prior": (0.0, 1.0, "prior probability that the person judges by outcomes, a hidden "
                                 "reward of what they see (0: only the paper's target-policy "
                                 "model; 1: only the outcome model)"),
+    "outcome_lapse": (0.0, 0.5, "share of answers the outcome model takes for guesses"),
     "outcome_particles": (16, 8192, "particles of the posterior over the reward weights w"),
     "outcome_moves": (0, 200, "Metropolis moves of the reward particles per answer"),
     "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),

@@ -169,7 +169,7 @@ def reweight_rewards(domain: Domain, config: LearnerConfig, rewards: RewardPoste
 
     keep, y = choice_targets(choices)
     logw = outcome_log_likelihood(rewards.weights, query_contrasts(
-        domain, [queries[i] for i in keep]), y, config.lapse)
+        domain, [queries[i] for i in keep]), y, config.outcome_lapse)
     log_z = float(logsumexp(logw) - np.log(len(logw)))
     p = np.exp(logw - logw.max())
     p /= p.sum()
@@ -196,18 +196,19 @@ def sequential_update(contrasts: np.ndarray, y: np.ndarray, n_old: int,
     accepted: list[float] = []
     worst_ess = float(M)
     for j in range(n_old, len(y)):
-        logw = outcome_log_likelihood(w, contrasts[j : j + 1], y[j : j + 1], config.lapse)
+        logw = outcome_log_likelihood(w, contrasts[j : j + 1], y[j : j + 1],
+                                      config.outcome_lapse)
         log_z += float(logsumexp(logw) - np.log(M))
         p = np.exp(logw - logw.max())
         p /= p.sum()
         worst_ess = min(worst_ess, float(1.0 / np.sum(p * p)))
         w = w[systematic_resample(p, rng)]
         seen_c, seen_y = contrasts[: j + 1], y[: j + 1]
-        ll = outcome_log_likelihood(w, seen_c, seen_y, config.lapse)
+        ll = outcome_log_likelihood(w, seen_c, seen_y, config.outcome_lapse)
         for _ in range(config.outcome_moves):
             chol = np.linalg.cholesky(regularised_covariance(w))
             proposal = w + scale * rng.standard_normal((M, G)) @ chol.T
-            ll_new = outcome_log_likelihood(proposal, seen_c, seen_y, config.lapse)
+            ll_new = outcome_log_likelihood(proposal, seen_c, seen_y, config.outcome_lapse)
             log_alpha = ll_new - ll - 0.5 * ((proposal**2).sum(1) - (w**2).sum(1)) / sd**2
             ok = np.log(rng.random(M)) < log_alpha
             w = np.where(ok[:, None], proposal, w)
