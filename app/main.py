@@ -26,7 +26,7 @@ from app.api.errors import install_error_handlers
 from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
-from app.api.ratelimit import CreationLimits
+from app.api.ratelimit import CreationLimits, JoinLimits
 from app.api.routes import domains, health, pages, replays, sessions, studies
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
@@ -62,7 +62,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             jobs=jobs, listen=conninfo(settings.database_url) if jobs is not None else None,
         )
         app.state.settings, app.state.service = settings, service
-        app.state.studies = Studies(service)
+        app.state.studies = Studies(service, join_expire_s=settings.join_expire_s)
         app.state.replays = Replays(settings.data_dir)
         if settings.run_worker:
             service.start(resume=settings.resume)
@@ -87,6 +87,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         session_rate=settings.session_rate,
         session_burst=settings.session_burst,
         max_active_sessions=settings.max_active_sessions,
+    )
+    app.state.join_limits = JoinLimits(  # GET /studies/{id}/join: a 429 page beyond these
+        address_rate=settings.join_rate, address_burst=settings.join_burst,
+        study_rate=settings.study_join_rate, study_burst=settings.study_join_burst,
     )
 
     docs, docs_sources = docs_router(app.title, app.openapi_url or "/openapi.json")

@@ -14,6 +14,13 @@
 - ``TPQ_SESSION_RATE``, ``TPQ_SESSION_BURST``: new sessions one client address may create, per
   minute on average and at once (a token bucket; defaults 30 and 30; a rate of ``0``: no limit);
   beyond them 429 with ``Retry-After`` (:mod:`app.api.ratelimit`)
+- ``TPQ_JOIN_RATE``, ``TPQ_JOIN_BURST``: requests of studies' join links one client address may
+  make, per minute on average and at once (defaults 20 and 40: a lab's participants share an
+  address; a rate of ``0``: no limit); beyond them the join page is a 429 with ``Retry-After``
+- ``TPQ_STUDY_JOIN_RATE``, ``TPQ_STUDY_JOIN_BURST``: new participants one study takes from all
+  addresses together, per minute on average and at once (defaults 120 and 120; ``0``: no limit)
+- ``TPQ_JOIN_EXPIRE_S``: a participant who has not begun the tasks this many seconds after
+  joining is ``expired`` and their place in the condition freed (default 7200; ``0``: never)
 """
 
 from __future__ import annotations
@@ -26,7 +33,9 @@ from typing import Any
 from db.engine import default_url
 
 __all__ = ["Settings", "DEFAULT_HOST", "DEFAULT_PORT", "DEFAULT_MAX_BODY_BYTES",
-           "DEFAULT_MAX_ACTIVE_SESSIONS", "DEFAULT_SESSION_RATE", "DEFAULT_SESSION_BURST"]
+           "DEFAULT_MAX_ACTIVE_SESSIONS", "DEFAULT_SESSION_RATE", "DEFAULT_SESSION_BURST",
+           "DEFAULT_JOIN_RATE", "DEFAULT_JOIN_BURST", "DEFAULT_STUDY_JOIN_RATE",
+           "DEFAULT_STUDY_JOIN_BURST", "DEFAULT_JOIN_EXPIRE_S"]
 
 #: ``tpq serve`` listens on the loopback interface only unless told otherwise
 DEFAULT_HOST = "127.0.0.1"
@@ -38,6 +47,14 @@ DEFAULT_MAX_ACTIVE_SESSIONS = 1000
 #: new sessions per client address: a person starts a few; the load test starts 20 at once
 DEFAULT_SESSION_RATE = 30.0  # a minute, on average
 DEFAULT_SESSION_BURST = 30  # at once
+#: join-link requests per client address: a lab's participants may share one address
+DEFAULT_JOIN_RATE = 20.0  # a minute, on average
+DEFAULT_JOIN_BURST = 40  # at once
+#: new participants per study, from every address: a panel's launch brings many at once
+DEFAULT_STUDY_JOIN_RATE = 120.0  # a minute, on average
+DEFAULT_STUDY_JOIN_BURST = 120  # at once
+#: a participant who joined and has not begun the tasks after this long gives up their place
+DEFAULT_JOIN_EXPIRE_S = 7200
 
 
 @dataclass(frozen=True)
@@ -65,6 +82,14 @@ class Settings:
     #: new sessions per client address and minute (0: no limit), and how many at once
     session_rate: float = DEFAULT_SESSION_RATE
     session_burst: int = DEFAULT_SESSION_BURST
+    #: join-link requests per client address and minute (0: no limit), and how many at once
+    join_rate: float = DEFAULT_JOIN_RATE
+    join_burst: int = DEFAULT_JOIN_BURST
+    #: new participants per study and minute (0: no limit), and how many at once
+    study_join_rate: float = DEFAULT_STUDY_JOIN_RATE
+    study_join_burst: int = DEFAULT_STUDY_JOIN_BURST
+    #: seconds after joining within which a participant must begin the tasks (0: no limit)
+    join_expire_s: int = DEFAULT_JOIN_EXPIRE_S
 
     def __post_init__(self) -> None:
         if not self.database_url:
@@ -87,6 +112,15 @@ class Settings:
                              f"{self.database_url.split('://')[0]}://...")
         if self.session_burst < 1:
             raise ValueError(f"session_burst must be >= 1, got {self.session_burst}")
+        for name in ("join_rate", "study_join_rate"):
+            rate = getattr(self, name)
+            if not rate >= 0 or rate == float("inf"):
+                raise ValueError(f"{name} must be a finite number >= 0, got {rate}")
+        for name in ("join_burst", "study_join_burst"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.join_expire_s < 0:
+            raise ValueError(f"join_expire_s must be >= 0, got {self.join_expire_s}")
 
     @classmethod
     def from_env(
@@ -107,7 +141,12 @@ class Settings:
         for field, var, kind in (("max_body_bytes", "TPQ_MAX_BODY_BYTES", int),
                                  ("max_active_sessions", "TPQ_MAX_ACTIVE_SESSIONS", int),
                                  ("session_rate", "TPQ_SESSION_RATE", float),
-                                 ("session_burst", "TPQ_SESSION_BURST", int)):
+                                 ("session_burst", "TPQ_SESSION_BURST", int),
+                                 ("join_rate", "TPQ_JOIN_RATE", float),
+                                 ("join_burst", "TPQ_JOIN_BURST", int),
+                                 ("study_join_rate", "TPQ_STUDY_JOIN_RATE", float),
+                                 ("study_join_burst", "TPQ_STUDY_JOIN_BURST", int),
+                                 ("join_expire_s", "TPQ_JOIN_EXPIRE_S", int)):
             if field not in flags and env.get(var):
                 try:
                     flags[field] = kind(env[var])

@@ -1,8 +1,9 @@
 """Automated participants for a study's rehearsal (``tpq study simulate``).
 
 Each one goes through exactly what a person's browser does, over HTTP: the join link (with an
-external id, as a panel would append), consent, instructions, then every step's pair until the
-completion code. Answers come from :class:`core.expert.AutomatedExpert` with the chosen noise
+external id and a session id of the sitting, as a panel appends them: the same command again
+resumes its participants), consent, instructions, then every step's pair until the completion
+code. Answers come from :class:`core.expert.AutomatedExpert` with the chosen noise
 preset, judging the pair's runs as they are shown (it is never told the condition or which
 pairs are checks). Where both runs are the same run (an ``identical`` check), it answers
 "can't tell", as anybody who looks would; the response model itself has no such answer.
@@ -54,8 +55,15 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
     base URL (any ``httpx.Client``, FastAPI's ``TestClient`` too). ``think_s``: before each
     answer it waits a time drawn uniformly from this range, as a person watching the runs."""
     t0 = time.monotonic()
-    r = client.get(f"/studies/{quote(study_id)}/join", params={"pid": external_id},
-                   follow_redirects=False)
+    deadline = t0 + STEP_TIMEOUT_S
+    while True:
+        r = client.get(f"/studies/{quote(study_id)}/join",
+                       params={"pid": external_id, "SESSION_ID": f"{external_id}-session"},
+                       follow_redirects=False)
+        if r.status_code != 429 or time.monotonic() > deadline:
+            break
+        # the join limits (all simulated participants come from one address): as asked
+        time.sleep(float(r.headers.get("retry-after", "1")))
     if r.status_code != 303:
         raise RuntimeError(f"joining study {study_id!r}: HTTP {r.status_code} {r.text[:300]}")
     location = urlsplit(r.headers["location"])

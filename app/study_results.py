@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.studies import Studies, step_order
+from app.studies import Studies, planned_trials, step_order
 from app.study_schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from db import studies as store
 from db.models import ParticipantRow, StudyRow
@@ -61,6 +61,7 @@ def _given(studies: Studies, db: Session, study_id: str) -> _Given:
 def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
     """Every participant's summary and curve, and each condition's mean ± s.e. curve over the
     participants not excluded by their check pass rate."""
+    studies.expire(study_id)
     given = _given(studies, db, study_id)
     study = given.study
     statuses = store.session_statuses(db, study_id)
@@ -75,7 +76,8 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
         summaries.append(ParticipantSummary(
             id=p.id, number=p.number, external_id=p.external_id, condition=p.condition,
             selector=study.conditions[p.condition]["selector"], session_id=p.session_id,
-            stage=p.stage, session_status=statuses.get(p.session_id, "active"),
+            stage=p.stage,
+            session_status=statuses.get(p.session_id, "active") if p.session_id else None,
             answers=len(answers),
             practice_answered=sum(1 for t in mine if t[2] == "practice" and t[5] is not None),
             checks_answered=len(checks), checks_passed=passed, check_pass_rate=rate,
@@ -116,11 +118,12 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
         returns = dict(given.returns.get(p.session_id, []))
         base = [study.id, study.name, p.condition, study.conditions[p.condition]["selector"],
                 p.id, p.external_id or "", p.session_id]
-        order = step_order([(number, t[3]) for number, t in mine.items()], study.max_queries)
+        order = step_order(planned_trials(study.practice_queries, p.check_after),
+                           study.max_queries)
         for step, (number, q) in enumerate(order):
             if number is not None:
-                t = mine[number]
-                if t[5] is None:
+                t = mine.get(number)  # made when reached
+                if t is None or t[5] is None:
                     continue
                 is_check = t[2] != "practice"
                 writer.writerow(base + [
@@ -142,7 +145,7 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     study = studies.view(db, studies.get(db, study_id))
     people = []
     for p in store.list_participants(db, study_id):
-        session = service.get_session(db, p.session_id)
+        session = service.get_session(db, p.session_id) if p.session_id is not None else None
         people.append({
             "id": p.id, "number": p.number, "external_id": p.external_id, "panel": p.panel,
             "condition": p.condition, "stage": p.stage, "check_after": p.check_after,
@@ -154,7 +157,8 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                 "start_state": t.start_state, "states": t.states, "actions": t.actions,
                 "thetas": t.thetas, "created_at": _iso(t.created_at),
                 "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
-            "session": service.export(db, session).model_dump(mode="json"),
+            "session": (service.export(db, session).model_dump(mode="json")
+                        if session is not None else None),
         })
     db.commit()
     return {"study": study.model_dump(mode="json"), "participants": people}

@@ -39,12 +39,18 @@ __all__ = [
     "StepAnswer",
     "StepAnswered",
     "MAX_CONDITIONS",
+    "DEFAULT_MAX_ACTIVE_PARTICIPANTS",
 ]
 
 #: conditions of one study (Random vs QBD vs EBC vs BALD, or a few settings of one)
 MAX_CONDITIONS = 12
 #: markdown texts (instructions, consent) up to this many characters
 MAX_TEXT = 20_000
+
+
+#: a study's cap of participants active at once unless it names one
+DEFAULT_MAX_ACTIVE_PARTICIPANTS = 200
+MaxActiveParticipants = Annotated[int, Field(ge=1, le=100_000)]
 
 
 class ConditionCreate(BaseModel):
@@ -76,6 +82,9 @@ class StudyCreate(BaseModel):
     #: (e.g. a panel's ``https://app.prolific.com/submissions/complete?cc={code}``)
     completion_url: Annotated[str, Field(max_length=2000)] | None = None
     min_check_pass: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] = 0.0
+    #: participants who have begun and not finished, at most: beyond it the join link asks
+    #: newcomers to come back later (429), so that one study cannot take every active session
+    max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
 
     @field_validator("completion_url")
     @classmethod
@@ -113,12 +122,14 @@ def session_body(domain: str, selector: str, settings: dict[str, Any] | None, ma
 
 
 class StudyUpdate(BaseModel):
-    """``PATCH /api/v1/studies/{id}``: pause, resume or close; change the exclusion threshold."""
+    """``PATCH /api/v1/studies/{id}``: pause, resume or close; change the exclusion threshold
+    or the cap of participants active at once."""
 
     model_config = ConfigDict(extra="forbid", strict=True)
 
     status: StudyStatus | None = None
     min_check_pass: Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)] | None = None
+    max_active_participants: MaxActiveParticipants | None = None
 
 
 class ConditionPublic(BaseModel):
@@ -145,8 +156,11 @@ class StudyPublic(BaseModel):
     instructions: str
     consent: str
     completion_url: str | None
+    max_active_participants: int
     enrolled: int
     completed: int
+    #: participants who have begun the tasks and not finished them
+    active: int
     join_url: str
     created_at: UtcDatetime
     closed_at: UtcDatetime | None
@@ -160,9 +174,10 @@ class ParticipantSummary(BaseModel):
     external_id: str | None
     condition: int
     selector: str
-    session_id: str
+    #: ``None`` until the participant begins the tasks
+    session_id: str | None
     stage: str
-    session_status: str
+    session_status: str | None
     answers: int
     practice_answered: int
     checks_answered: int

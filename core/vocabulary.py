@@ -25,8 +25,9 @@ EXPERT_KINDS: tuple[str, ...] = get_args(ExpertKind)
 StudyStatus = Literal["open", "paused", "closed"]
 STUDY_STATUSES: tuple[str, ...] = get_args(StudyStatus)
 #: where a study's participant stands: consent, instructions, then the tasks (practice pairs,
-#: then the questions), then complete; declined: said no to the consent
-ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined"]
+#: then the questions), then complete; declined: said no to the consent; expired: did not begin
+#: the tasks in time (``TPQ_JOIN_EXPIRE_S``), their place given to someone else
+ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined", "expired"]
 PARTICIPANT_STAGES: tuple[str, ...] = get_args(ParticipantStage)
 #: the pairs a participant answers outside the learning (``core.checks``)
 TrialKind = Literal["practice", "target_vs_uniform", "identical"]

@@ -246,6 +246,7 @@ class StudyRow(Base):
         CheckConstraint("practice_queries >= 0", name="practice_queries"),
         CheckConstraint("check_rate >= 0 AND check_rate <= 1", name="check_rate"),
         CheckConstraint("seed >= 0", name="seed"),
+        CheckConstraint("max_active_participants >= 1", name="max_active_participants"),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
@@ -263,6 +264,10 @@ class StudyRow(Base):
     min_check_pass: Mapped[float] = mapped_column(Float, default=0.0)
     #: where a participant goes after the completion page (``{code}``: the completion code)
     completion_url: Mapped[str | None] = mapped_column(Text, default=None)
+    #: participants who have begun the tasks and not finished them, at most (a new join beyond
+    #: it is refused for now): the study's share of the server's active sessions (studies
+    #: older than the column got 200)
+    max_active_participants: Mapped[int] = mapped_column(Integer, server_default="200")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
@@ -271,9 +276,12 @@ class ParticipantRow(Base):
     """One participant of a study: enrolment number, condition and their own learning session.
 
     ``external_id``: the recruitment panel's id of the person (``?pid=``, ``PROLIFIC_PID``...),
-    unique within the study, so that the same person coming back resumes; ``panel``: the other
-    parameters the panel appended to the link. ``check_after``: before which learning query
-    (by the number of learning answers given) each attention check is shown.
+    unique within the study; ``panel``: the other parameters the panel appended to the link.
+    The same external id coming back resumes only from the browser that joined (``resume_hash``,
+    the sha256 of the secret in its cookie) or with the panel's session id of the first join.
+    ``check_after``: before which learning query (by the number of learning answers given)
+    each attention check is shown. ``session_id`` is ``None`` until the participant begins the
+    tasks; their trials are stored as they reach them (:class:`TrialRow`).
     """
 
     __tablename__ = "participants"
@@ -290,14 +298,15 @@ class ParticipantRow(Base):
     external_id: Mapped[str | None] = mapped_column(String(128), default=None)
     panel: Mapped[dict[str, Any]] = mapped_column(default=dict)
     condition: Mapped[int] = mapped_column(Integer)
-    session_id: Mapped[str] = mapped_column(
-        ForeignKey("sessions.id", ondelete="CASCADE"), unique=True)
+    session_id: Mapped[str | None] = mapped_column(
+        ForeignKey("sessions.id", ondelete="CASCADE"), unique=True, default=None)
     #: sha256 of the participant's bearer token (a new one on every return through the link)
     token_hash: Mapped[str] = mapped_column(String(64))
+    #: sha256 of the resume secret kept in the joining browser's cookie (``None``: no external
+    #: id, or enrolled before there were such cookies)
+    resume_hash: Mapped[str | None] = mapped_column(String(64), default=None)
     stage: Mapped[str] = mapped_column(String(16), default="consent")
     check_after: Mapped[list[Any]] = mapped_column(default=list)
-    #: the practice pairs and checks are stored (they are made after the enrolment commits)
-    trials_ready: Mapped[bool] = mapped_column(default=False)
     completion_code: Mapped[str] = mapped_column(String(32))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
@@ -309,7 +318,8 @@ class ParticipantRow(Base):
 
 class TrialRow(Base):
     """A pair a participant answers that never reaches the learner: a practice pair, or an
-    attention check with its ``expected`` answer. Arrays as in :class:`QueryRow`;
+    attention check with its ``expected`` answer, stored when the participant reaches the step
+    before it. Arrays as in :class:`QueryRow`;
     ``after_answers``: shown once the learning session has this many answers (``None``: a
     practice pair, shown before the first question)."""
 

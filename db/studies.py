@@ -10,7 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from datetime import datetime
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
 from db.models import (
@@ -29,6 +29,9 @@ __all__ = [
     "list_studies",
     "condition_counts",
     "count_participants",
+    "count_begun",
+    "expire_unbegun",
+    "UNBEGUN",
     "get_participant",
     "participant_by_external_id",
     "list_participants",
@@ -38,6 +41,12 @@ __all__ = [
     "estimated_returns",
     "session_statuses",
 ]
+
+
+#: the stages of a participant who has not begun the tasks (no session, no trials yet)
+UNBEGUN = ("consent", "instructions")
+#: the stages that hold no place in a condition
+_PLACELESS = ("declined", "expired")
 
 
 def get_study(db: Session, study_id: str) -> StudyRow | None:
@@ -56,7 +65,8 @@ def list_studies(db: Session) -> Sequence[StudyRow]:
 
 
 def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
-    """``{condition: (enrolled, completed)}``; a declined participant counts as neither."""
+    """``{condition: (enrolled, completed)}``; a declined or expired participant counts as
+    neither."""
     stmt = (
         select(ParticipantRow.condition, ParticipantRow.stage, func.count())
         .where(ParticipantRow.study_id == study_id)
@@ -64,7 +74,7 @@ def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
     )
     counts: dict[int, list[int]] = {}
     for condition, stage, n in db.execute(stmt):
-        if stage == "declined":
+        if stage in _PLACELESS:
             continue
         c = counts.setdefault(int(condition), [0, 0])
         c[0] += int(n)
@@ -78,6 +88,23 @@ def count_participants(db: Session, study_id: str) -> int:
     stmt = select(func.count()).select_from(ParticipantRow).where(
         ParticipantRow.study_id == study_id)
     return int(db.scalar(stmt) or 0)
+
+
+def count_begun(db: Session, study_id: str) -> int:
+    """The study's participants who have begun the tasks and not finished them."""
+    stmt = select(func.count()).select_from(ParticipantRow).where(
+        ParticipantRow.study_id == study_id, ParticipantRow.stage == "tasks")
+    return int(db.scalar(stmt) or 0)
+
+
+def expire_unbegun(db: Session, study_id: str, joined_before: datetime) -> int:
+    """Mark ``expired`` the study's participants who joined before ``joined_before`` and have
+    not begun the tasks; returns how many."""
+    stmt = (update(ParticipantRow)
+            .where(ParticipantRow.study_id == study_id, ParticipantRow.stage.in_(UNBEGUN),
+                   ParticipantRow.created_at < joined_before)
+            .values(stage="expired"))
+    return int(db.execute(stmt).rowcount or 0)
 
 
 def get_participant(db: Session, participant_id: str) -> ParticipantRow | None:

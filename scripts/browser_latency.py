@@ -77,7 +77,8 @@ def run(args: argparse.Namespace) -> dict:
 
     data = Path(tempfile.mkdtemp(prefix="tpq-browser-latency-"))
     srv = Server(data / "tpq.sqlite3", data / "server.log", workers=2,
-                 env={"TPQ_DATA_DIR": str(data), "TPQ_ADMIN_TOKEN": ADMIN})
+                 env={"TPQ_DATA_DIR": str(data), "TPQ_ADMIN_TOKEN": ADMIN,
+                      "TPQ_JOIN_RATE": "0"})  # every participant joins from this machine
     srv.start()
     headers = {"Authorization": f"Bearer {ADMIN}"}
     try:

@@ -30,7 +30,8 @@ function notePaint(t0, early) {
   };
   poll();
 }
-const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view"];
+const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view",
+               "expired-view"];
 
 function show(view) {
   for (const v of VIEWS) $(v).hidden = v !== view;
@@ -74,6 +75,9 @@ async function load() {
         $("completion-link").hidden = false;
       }
       show("done-view");
+      break;
+    case "expired":
+      show("expired-view");
       break;
     default:
       show("declined-view");
@@ -190,7 +194,8 @@ async function act(method, path, body) {
     await api(method, `/participants/${state.id}/${path}`, body);
     await load();
   } catch (err) {
-    showError(err.message);
+    showError(err.message);  // a 429 (the study is busy) says when to try again
+    if (err.status === 409) await load();  // e.g. the place expired meanwhile
   }
 }
 

@@ -29,9 +29,14 @@ from sqlalchemy import create_engine, text
 from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, safe_text
 from app.api.ratelimit import TokenBuckets
 from app.settings import (
+    DEFAULT_JOIN_BURST,
+    DEFAULT_JOIN_EXPIRE_S,
+    DEFAULT_JOIN_RATE,
     DEFAULT_MAX_ACTIVE_SESSIONS,
     DEFAULT_SESSION_BURST,
     DEFAULT_SESSION_RATE,
+    DEFAULT_STUDY_JOIN_BURST,
+    DEFAULT_STUDY_JOIN_RATE,
     Settings,
 )
 from tests.server_support import Server
@@ -518,3 +523,25 @@ def test_token_buckets():
     assert [b.take("a"), b.take("a"), b.take("a") > 0] == [0.0, 0.0, True]  # refilled to 2 only
     b.take("c")  # a third key: the least recently used ("b") is forgotten
     assert set(b._buckets) == {"a", "c"}
+
+
+def test_join_limits_from_the_environment(monkeypatch, tmp_path):
+    env = {"TPQ_JOIN_RATE": "3.5", "TPQ_JOIN_BURST": "7", "TPQ_STUDY_JOIN_RATE": "0",
+           "TPQ_STUDY_JOIN_BURST": "9", "TPQ_JOIN_EXPIRE_S": "600"}
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    s = Settings.from_env(data_dir=tmp_path)
+    assert (s.join_rate, s.join_burst, s.study_join_rate, s.study_join_burst,
+            s.join_expire_s) == (3.5, 7, 0.0, 9, 600)
+    defaults = Settings(data_dir=tmp_path)
+    assert (defaults.join_rate, defaults.join_burst, defaults.study_join_rate,
+            defaults.study_join_burst, defaults.join_expire_s) == (
+        DEFAULT_JOIN_RATE, DEFAULT_JOIN_BURST, DEFAULT_STUDY_JOIN_RATE,
+        DEFAULT_STUDY_JOIN_BURST, DEFAULT_JOIN_EXPIRE_S)
+    monkeypatch.setenv("TPQ_JOIN_EXPIRE_S", "soon")
+    with pytest.raises(ValueError, match="TPQ_JOIN_EXPIRE_S must be an integer"):
+        Settings.from_env(data_dir=tmp_path)
+    for bad in ({"join_burst": 0}, {"study_join_burst": 0}, {"join_rate": -1.0},
+                {"study_join_rate": float("inf")}, {"join_expire_s": -1}):
+        with pytest.raises(ValueError):
+            Settings(data_dir=tmp_path, **bad)

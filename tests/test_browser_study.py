@@ -105,16 +105,17 @@ def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
     page.wait_for_selector("#instructions-view:not([hidden])")
     assert "upright" in page.inner_text("#instructions-text")
     page.click("#begin")
+    page.wait_for_selector("#task-view:not([hidden])")  # begun: the session is made
 
-    me = next(p for p in _export(server, study)["participants"] if p["external_id"] == "browser-1")
-    trials = {t["number"]: t for t in me["trials"]}
-    practice = [t for t in trials.values() if t["kind"] == "practice"]
-    checks = sorted((t["after_answers"], t["number"]) for t in trials.values()
-                    if t["kind"] != "practice")
-    assert len(practice) == 1 and len(checks) == 1
+    def mine() -> dict:
+        return next(p for p in _export(server, study)["participants"]
+                    if p["external_id"] == "browser-1")
+
+    me = mine()
+    assert len(me["check_after"]) == 1
     order: list[str] = ["practice"]
     for n in range(3):
-        order += [trials[k]["expected"] for after, k in checks if after == n]
+        order += ["check"] * me["check_after"].count(n)
         order.append("query")
     assert len(order) == 5 and order.count("query") == 3
     for k, what in enumerate(order):
@@ -130,7 +131,10 @@ def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
             assert progress == f"Question {k} of 4" and not page.is_visible("#practice-note")
         if k == 1:
             page.screenshot(path=str(SHOTS / "study-question.png"))
-        choice = {"practice": "A", "query": "B"}.get(what, what)  # a check: its known answer
+        if what == "check":  # made when reached: its known answer
+            (check,) = [t for t in mine()["trials"] if t["kind"] != "practice"]
+            what = check["expected"]
+        choice = {"practice": "A", "query": "B"}.get(what, what)
         page.keyboard.press(KEYS[choice])
     page.wait_for_selector("#done-view:not([hidden])", timeout=60000)
     code = page.inner_text("#completion-code")
@@ -163,3 +167,26 @@ def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
     assert [r["passed"] for r in mine if r["check"] == "1"] == ["1"]
     assert {r["condition"] for r in mine} == {str(me["condition"])}
     assert len({r["participant"] for r in rows}) == 4  # and the three simulated ones
+
+
+def test_the_same_browser_resumes_and_another_is_refused(
+        server: Server, study: dict, page: Page, browser) -> None:
+    """The resume cookie in a real browser: reloading the join link comes back to the same
+    participant; the same panel id from another browser gets the refusal page."""
+    link = f"{server.url}{study['join_url']}?PROLIFIC_PID=browser-2"
+    page.goto(link)
+    page.wait_for_selector("#consent-view:not([hidden])")
+    first = page.url
+    page.click("#agree")
+    page.wait_for_selector("#instructions-view:not([hidden])")
+    page.goto(link)
+    page.wait_for_selector("#instructions-view:not([hidden])")
+    assert page.url.split("#")[0] == first.split("#")[0] and page.url != first  # a new key
+    other = browser.new_context()
+    try:
+        stranger = other.new_page()
+        r = stranger.goto(link)
+        assert r is not None and r.status == 409
+        assert "another browser" in stranger.inner_text("main")
+    finally:
+        other.close()

@@ -12,6 +12,12 @@ naming the limit; a refused request writes nothing.
   by at most the number of concurrent requests.
 
 ``0`` turns either limit off (see :mod:`app.settings`).
+
+A study's join link (``GET /studies/{id}/join``) has limits of its own (:class:`JoinLimits`),
+answered as a 429 page with ``Retry-After``: a bucket per client address that every request of
+a join link takes from, and a bucket per study that every new participant takes from (from all
+addresses together). A join that would enrol someone also meets the server's cap of active
+sessions (:meth:`CreationLimits.check_active`), though it makes no session itself.
 """
 
 from __future__ import annotations
@@ -28,8 +34,8 @@ from app.api.deps import ServiceDep
 from app.service import Service
 from db import crud
 
-__all__ = ["TokenBuckets", "CreationLimits", "limit_creation", "LimitCreation", "active_counter",
-           "ACTIVE_RETRY_S", "TOO_MANY"]
+__all__ = ["TokenBuckets", "CreationLimits", "JoinLimits", "limit_creation", "LimitCreation",
+           "active_counter", "ACTIVE_RETRY_S", "TOO_MANY"]
 
 #: Retry-After of a creation refused by the active-sessions cap (when a session will finish is
 #: not known: it is as long as its expert takes)
@@ -105,6 +111,38 @@ class CreationLimits:
                     f"this server has {active} active sessions, its limit "
                     f"(TPQ_MAX_ACTIVE_SESSIONS) is {self.max_active}: try again when a "
                     f"session has finished or been deleted", ACTIVE_RETRY_S)
+
+
+class JoinLimits:
+    """The join link's two token buckets, as configured (a rate of ``0``: that one is off)."""
+
+    def __init__(self, *, address_rate: float, address_burst: int, study_rate: float,
+                 study_burst: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.address = (address_rate, address_burst,
+                        TokenBuckets(address_rate, address_burst, clock=clock)
+                        if address_rate > 0 else None)
+        self.study = (study_rate, study_burst,
+                      TokenBuckets(study_rate, study_burst, clock=clock)
+                      if study_rate > 0 else None)
+
+    def check_address(self, client: str) -> None:
+        """Raise 429 if ``client`` has opened join links too often."""
+        rate, burst, buckets = self.address
+        if buckets is not None and (wait := buckets.take(client)) > 0:
+            retry = max(1, math.ceil(wait))
+            raise _too_many(
+                f"too many joins from this address: at most {burst} at once and {rate:g} a "
+                f"minute (TPQ_JOIN_BURST, TPQ_JOIN_RATE); try again in {retry} s", retry)
+
+    def check_study(self, study_id: str) -> None:
+        """Raise 429 if the study has taken its share of new participants for now."""
+        rate, burst, buckets = self.study
+        if buckets is not None and (wait := buckets.take(study_id)) > 0:
+            retry = max(1, math.ceil(wait))
+            raise _too_many(
+                f"this study takes at most {burst} new participants at once and {rate:g} a "
+                f"minute (TPQ_STUDY_JOIN_BURST, TPQ_STUDY_JOIN_RATE); try again in {retry} s",
+                retry)
 
 
 def _too_many(detail: str, retry_after_s: int) -> HTTPException:

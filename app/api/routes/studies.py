@@ -3,8 +3,12 @@
 - ``/api/v1/studies`` (admin token): create, list, read, pause/resume/close (``PATCH``), the
   dashboard's results, ``answers.csv`` and the full JSON export.
 - ``GET /studies/{id}/join[?pid=…]``: enrols a new participant (or resumes the one with that
-  external id) and redirects (303) to their page, ``/participate/{participant id}#token=…``; a
-  study that takes nobody new answers a short HTML page saying why (409), an unknown one 404.
+  external id, from the browser that joined with it: its cookie, or the panel's session id) and
+  redirects (303) to their page, ``/participate/{participant id}#token=…``. Otherwise a short
+  HTML page saying why: 409 for a study that takes nobody new or an external id that started
+  in another browser, 429 (``Retry-After``) beyond the join limits or the study's cap of active
+  participants, 503 (``Retry-After``) when the enrolment could not be stored (nothing was), 404
+  for an unknown study.
 - ``/api/v1/participants/{id}`` (the participant's token, from the fragment): their stage, the
   consent and instructions, the current step and its answer, the replays of their trials.
 
@@ -15,6 +19,7 @@ its ``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
 from __future__ import annotations
 
 import html
+import logging
 from typing import Annotated
 from urllib.parse import quote
 
@@ -22,11 +27,12 @@ import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.concurrency import run_in_threadpool
 
 from app.api import signing
 from app.api.deps import Admin, DbDep, ServiceDep
-from app.api.ratelimit import active_counter
+from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import (
     ReplaysDep,
@@ -40,7 +46,7 @@ from app.domains import get_domain
 from app.replay.record import record_pair
 from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
-from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Studies
+from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Busy, NotRecognised, Studies
 from app.study_results import answers_csv, export, results
 from app.study_schemas import (
     ConsentCreate,
@@ -56,7 +62,16 @@ from app.study_schemas import (
 from db import studies as store
 from db.models import ParticipantRow, SessionRow
 
-__all__ = ["api_router", "participant_router", "pages_router"]
+__all__ = ["api_router", "participant_router", "pages_router", "RESUME_COOKIE"]
+
+log = logging.getLogger(__name__)
+
+#: the cookie of the browser that joined a study with an external id: a random resume secret
+#: (its sha256 is stored with the participant), sent back to that study's join link only
+RESUME_COOKIE = "tpq_resume"
+RESUME_COOKIE_MAX_AGE_S = 90 * 24 * 3600
+#: Retry-After of a join that could not be stored (a full disk, a database restart)
+STORAGE_RETRY_S = 30
 
 
 def get_studies(request: Request) -> Studies:
@@ -157,10 +172,18 @@ def give_consent(p: Participant, body: ConsentCreate, db: DbDep,
     return studies.consent(db, p, body.agree)
 
 
-@participant_router.post("/{participant_id}/begin")
-def begin_tasks(p: Participant, db: DbDep, studies: StudiesDep) -> ParticipantPublic:
-    """The instructions were read: the tasks begin."""
-    return studies.begin(db, p)
+@participant_router.post("/{participant_id}/begin", responses=TOO_MANY)
+def begin_tasks(p: Participant, db: DbDep, studies: StudiesDep,
+                request: Request) -> ParticipantPublic:
+    """The instructions were read: the tasks begin (their learning session is made now);
+    429 with ``Retry-After`` while the study or the server has its cap of active ones."""
+    limits = request.app.state.creation_limits
+    try:
+        return studies.begin(db, p, admit=lambda: limits.check_active(
+            active_counter(studies.service)))
+    except Busy as exc:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc),
+                            headers={"Retry-After": str(exc.retry_after_s)}) from None
 
 
 @participant_router.get("/{participant_id}/step", response_model=StepPublic, responses=_PREPARING)
@@ -246,10 +269,23 @@ def _notice(title: str, text: str, code: int) -> HTMLResponse:
     return HTMLResponse(body, status_code=code)
 
 
+def _busy(title: str, text: str, retry_after_s: int | str, code: int = 429) -> HTMLResponse:
+    page = _notice(title, text, code)
+    page.headers["Retry-After"] = str(retry_after_s)
+    return page
+
+
 @pages_router.get("/studies/{study_id}/join")
 def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Response:
     """Enrol (or resume) and go to the participant's page; the panel's other parameters are
-    stored with the participant."""
+    stored with the participant. A new participant with an external id gets the resume
+    cookie (HttpOnly, SameSite=Lax, this join link's path only)."""
+    join_limits: JoinLimits = request.app.state.join_limits
+    try:
+        join_limits.check_address(request.client.host if request.client is not None
+                                  else "unknown")
+    except HTTPException as exc:
+        return _busy("Too many visits", f"{exc.detail}.", (exc.headers or {})["Retry-After"])
     params = dict(request.query_params)
     external = next((params[k].strip() for k in PANEL_ID_PARAMS if params.get(k, "").strip()),
                     None)
@@ -257,22 +293,40 @@ def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Resp
         return _notice("This link is not valid", "The participant id in it is too long.", 422)
     panel = {k: v[:256] for k, v in list(params.items())[:20] if k not in PANEL_ID_PARAMS}
     limits = request.app.state.creation_limits
+
+    def admit() -> None:
+        join_limits.check_study(study_id)
+        limits.check_active(active_counter(studies.service))
+
     try:
-        pid, token, _ = studies.join(
-            study_id, external, panel,
-            admit=lambda: limits.check_active(active_counter(studies.service)))
-    except HTTPException as exc:  # the server's cap of active sessions
-        page = _notice("The study is busy", f"{exc.detail}. Please try again in a minute.",
-                       exc.status_code)
-        page.headers.update(exc.headers or {})
-        return page
+        joined = studies.join(study_id, external, panel, request.cookies.get(RESUME_COOKIE),
+                              admit=admit)
+    except HTTPException as exc:  # the join limits, the server's cap of active sessions
+        return _busy("The study is busy", f"{exc.detail}. Please try again in a minute.",
+                     (exc.headers or {}).get("Retry-After", "60"), exc.status_code)
+    except Busy as exc:
+        return _busy("The study is busy", str(exc), exc.retry_after_s)
     except NotFound:
         return _notice("No such study", "This link does not lead to a study on this server.", 404)
+    except NotRecognised:
+        return _notice("This id has already started the study",
+                       "This participant id has already started the study in another browser. "
+                       "Return to the browser you started in, or contact the researcher.", 409)
     except Conflict as exc:
         return _notice("This study takes no new participants", str(exc), 409)
-    return RedirectResponse(f"/participate/{pid}#token={quote(token)}",
-                            status_code=status.HTTP_303_SEE_OTHER,
-                            headers={"Cache-Control": "no-store"})
+    except SQLAlchemyError:
+        log.exception("a join of study %r could not be stored", study_id)
+        return _busy("The study cannot take you just now",
+                     "Your visit could not be stored (nothing was). Please try again in a "
+                     "minute.", STORAGE_RETRY_S, status.HTTP_503_SERVICE_UNAVAILABLE)
+    response = RedirectResponse(f"/participate/{joined.participant_id}#token={quote(joined.token)}",
+                                status_code=status.HTTP_303_SEE_OTHER,
+                                headers={"Cache-Control": "no-store"})
+    if joined.resume_secret is not None:
+        response.set_cookie(RESUME_COOKIE, joined.resume_secret, max_age=RESUME_COOKIE_MAX_AGE_S,
+                            path=f"/studies/{study_id}/join", httponly=True, samesite="lax",
+                            secure=request.url.scheme == "https")
+    return response
 
 
 @pages_router.get("/participate/{participant_id}")
