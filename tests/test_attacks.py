@@ -38,9 +38,14 @@ from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, s
 from app.api.ratelimit import TokenBuckets
 from app.experiment import CSV_HEADER, ExperimentSpec, combine, task_csv, task_path
 from app.settings import (
+    DEFAULT_JOIN_BURST,
+    DEFAULT_JOIN_EXPIRE_S,
+    DEFAULT_JOIN_RATE,
     DEFAULT_MAX_ACTIVE_SESSIONS,
     DEFAULT_SESSION_BURST,
     DEFAULT_SESSION_RATE,
+    DEFAULT_STUDY_JOIN_BURST,
+    DEFAULT_STUDY_JOIN_RATE,
     Settings,
 )
 from app.simulate import simulate_participant
@@ -773,3 +778,23 @@ def test_every_csv_tpq_writes_goes_through_the_safe_writers(tmp_path):
            if p.name != "spreadsheet.py"
            and re.search(r"csv\.(writer|DictWriter)\(", p.read_text())]
     assert raw == [], raw
+def test_join_limits_from_the_environment(monkeypatch, tmp_path):
+    env = {"TPQ_JOIN_RATE": "3.5", "TPQ_JOIN_BURST": "7", "TPQ_STUDY_JOIN_RATE": "0",
+           "TPQ_STUDY_JOIN_BURST": "9", "TPQ_JOIN_EXPIRE_S": "600"}
+    for var, value in env.items():
+        monkeypatch.setenv(var, value)
+    s = Settings.from_env(data_dir=tmp_path)
+    assert (s.join_rate, s.join_burst, s.study_join_rate, s.study_join_burst,
+            s.join_expire_s) == (3.5, 7, 0.0, 9, 600)
+    defaults = Settings(data_dir=tmp_path)
+    assert (defaults.join_rate, defaults.join_burst, defaults.study_join_rate,
+            defaults.study_join_burst, defaults.join_expire_s) == (
+        DEFAULT_JOIN_RATE, DEFAULT_JOIN_BURST, DEFAULT_STUDY_JOIN_RATE,
+        DEFAULT_STUDY_JOIN_BURST, DEFAULT_JOIN_EXPIRE_S)
+    monkeypatch.setenv("TPQ_JOIN_EXPIRE_S", "soon")
+    with pytest.raises(ValueError, match="TPQ_JOIN_EXPIRE_S must be an integer"):
+        Settings.from_env(data_dir=tmp_path)
+    for bad in ({"join_burst": 0}, {"study_join_burst": 0}, {"join_rate": -1.0},
+                {"study_join_rate": float("inf")}, {"join_expire_s": -1}):
+        with pytest.raises(ValueError):
+            Settings(data_dir=tmp_path, **bad)
