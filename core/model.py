@@ -71,6 +71,9 @@ class LearnerConfig:
     plan_iterations: int = 2
     plan_episodes: int = 4
     plan_horizon: int = 0
+    #: the reported policy maximises the posterior mean return of r_w less this many posterior
+    #: standard deviations of it (0: the mean, a risk-neutral person's choice)
+    plan_caution: float = 1.0
     #: prior N(μ, σ² I) on θ (paper: σ² = 2, μ = 0)
     prior_sigma2: float = 2.0
     prior_mu: float = 0.0
@@ -147,7 +150,8 @@ class LearnerConfig:
                                                                  "outcome_lapse",
                                                                  "outcome_moves",
                                                                  "plan_iterations",
-                                                                 "plan_horizon")):
+                                                                 "plan_horizon",
+                                                                 "plan_caution")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
@@ -338,6 +342,8 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "plan_iterations": (0, 100, "planning iterations per answer"),
     "plan_episodes": (1, 256, "episodes per candidate policy when planning"),
     "plan_horizon": (0, 100_000, "steps of the planner's episodes (0: the domain's T)"),
+    "plan_caution": (0.0, 10.0, "posterior standard deviations of the return the reported "
+                                "policy's plan subtracts from its mean (0: the mean alone)"),
     "prior_sigma2": (1e-3, 1e3, "prior variance σ² of every weight (paper: 2)"),
     "prior_mu": (-100.0, 100.0, "prior mean μ of every weight (paper: 0)"),
     "feature_scaling": (0, 1, "prior on the weights of features divided by their spread over "

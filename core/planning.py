@@ -69,6 +69,10 @@ def plan(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,
     J = config.plan_draws
     pick = rng.choice(len(rewards.weights), size=J, replace=len(rewards.weights) < J)
     targets = np.vstack([rewards.weights[pick], rewards.mean_weights[None]])  # (J + 1, G)
+    # the reported policy's objective is cautious: the posterior mean return less
+    # plan_caution posterior standard deviations of it (w·Ψ is linear: Var = Ψᵀ Σ_w Ψ)
+    caution = config.plan_caution * np.linalg.cholesky(
+        np.cov(rewards.weights, rowvar=False) + 1e-12 * np.eye(targets.shape[1]))
     # the pool: policies (u, whitened), their summed per-step basis means and evaluation counts
     if rewards.population is not None and rewards.population_basis is not None:
         pool_u = (rewards.population.reshape(len(rewards.population), -1) - mean) / sd
@@ -79,7 +83,7 @@ def plan(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,
         pool_sum = np.zeros((0, targets.shape[1]))
         pool_n = np.zeros(0)
     E, C = config.plan_elites, config.plan_candidates
-    elites = _elites(pool_sum, pool_n, targets, E)
+    elites = _elites(pool_sum, pool_n, targets, caution, E)
     for _ in range(config.plan_iterations):
         cand = []
         for j in range(len(targets)):
@@ -99,7 +103,7 @@ def plan(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,
         measured = basis_totals(domain, config, thetas, config.plan_episodes, rng)
         pool_sum += measured * config.plan_episodes
         pool_n += config.plan_episodes
-        elites = _elites(pool_sum, pool_n, targets, E)
+        elites = _elites(pool_sum, pool_n, targets, caution, E)
     if not len(pool_n):  # no iterations and nothing carried: plan from the prior's mean
         return rewards
     basis = pool_sum / pool_n[:, None]
@@ -119,13 +123,16 @@ def plan(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,
 
 
 def _elites(pool_sum: np.ndarray, pool_n: np.ndarray, targets: np.ndarray,
-            E: int) -> list[np.ndarray]:
+            caution: np.ndarray, E: int) -> list[np.ndarray]:
     """For every target w ``(J + 1, G)``, the indices of the ``E`` measured pool members of
-    highest mean return under it, best first (empty while nothing is measured)."""
+    highest mean return under it, best first (empty while nothing is measured); the last
+    target, the posterior mean, less ‖Ψ caution‖ (``caution (G, G)``: a Cholesky factor of
+    the posterior covariance of w times ``plan_caution``)."""
     measured = np.flatnonzero(pool_n > 0)
     if not len(measured):
         return [np.zeros(0, dtype=np.int64) for _ in targets]
     basis = pool_sum[measured] / pool_n[measured, None]
     value = basis @ targets.T  # (n, J + 1)
+    value[:, -1] -= np.linalg.norm(basis @ caution, axis=1)
     order = np.argsort(-value, axis=0, kind="stable")[:E]
     return [measured[order[:, j]] for j in range(len(targets))]

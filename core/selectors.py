@@ -47,27 +47,35 @@ def _pool(config: LearnerConfig, posterior: Posterior) -> np.ndarray:
 #: share of the candidates' runs, however sure the learner is: a pair that only one model's
 #: policies make cannot tell the models apart
 MODEL_FLOOR = 0.2
+#: the share of the outcome model's candidate runs made by prior draws rather than its plans
+EXPLORE = 0.25
 #: below this probability a model's draws are left out of P(y | q, D) (their rollouts cost time
 #: and move the score by less than the floor's share)
 NEGLIGIBLE = 1e-4
 
 
-def _mixture_pool(config: LearnerConfig, posterior: Posterior) -> tuple[np.ndarray, np.ndarray]:
+def _mixture_pool(domain: Domain, config: LearnerConfig, posterior: Posterior,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """The policies of both models, ``(M, A, F)``, and the probability ``(M,)`` with which a
     candidate's run is made by each: the paper model's draws share 1 − p, the outcome model's
-    plans and planner elites share p (p its probability, each share at least
-    :data:`MODEL_FLOOR` while both models have prior mass)."""
+    share p (p its probability, each share at least :data:`MODEL_FLOOR` while both models have
+    prior mass). The outcome model's are its plans and planner elites, and for
+    :data:`EXPLORE` of its share prior draws: the plans seldom do what the person dislikes (a
+    fall), and a reward learned only from good runs does not know what ends them."""
     outcome = posterior.outcome
     assert outcome is not None and outcome.plans is not None
     plans = outcome.plans if outcome.population is None else \
         np.concatenate([outcome.plans, outcome.population])
+    fresh = config.sample_prior(domain, len(plans), rng)
+    mine = np.concatenate([plans, fresh])
+    mine_share = np.concatenate([np.full(len(plans), (1.0 - EXPLORE) / len(plans)),
+                                 np.full(len(fresh), EXPLORE / len(fresh))])
     if config.outcome_prior >= 1.0:
-        return plans, np.full(len(plans), 1.0 / len(plans))
+        return mine, mine_share
     paper = _pool(config, posterior)
     p = float(np.clip(posterior.outcome_probability, MODEL_FLOOR, 1.0 - MODEL_FLOOR))
-    share = np.concatenate([np.full(len(paper), (1.0 - p) / len(paper)),
-                            np.full(len(plans), p / len(plans))])
-    return np.concatenate([paper, plans]), share
+    share = np.concatenate([np.full(len(paper), (1.0 - p) / len(paper)), p * mine_share])
+    return np.concatenate([paper, mine]), share
 
 
 def _pool_noise(config: LearnerConfig, posterior: Posterior,
@@ -142,7 +150,7 @@ def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
     """
     M = config.n_candidates if M is None else M
     if posterior.outcome is not None and posterior.outcome.plans is not None:
-        pool, share = _mixture_pool(config, posterior)
+        pool, share = _mixture_pool(domain, config, posterior, rng)
         starts = domain.sample_query_start(M, rng)
         idx = rng.choice(len(pool), size=(M, 2), p=share)
     else:

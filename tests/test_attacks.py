@@ -759,25 +759,28 @@ def test_every_csv_tpq_writes_goes_through_the_safe_writers(tmp_path):
     app writes CSV any other way."""
     rows = list(csv.reader(io.StringIO(task_csv("=cmd|x", "@sel", 0, [(0, -12.5), (1, 3e-7)],
                                                 {"target": 1.0, "uniform": -1.0}))))
-    assert rows == [["'=cmd|x", "'@sel", "0", "0", "-12.5", "-5.75"],
-                    ["'=cmd|x", "'@sel", "0", "1", "3e-07", "0.5"]]
+    assert rows == [["'=cmd|x", "'@sel", "0", "0", "-12.5", "-5.75", ""],
+                    ["'=cmd|x", "'@sel", "0", "1", "3e-07", "0.5", ""]]
     buf = io.StringIO()
     w = csv_dict_writer(buf, CSV_HEADER, lineterminator="\n")
     w.writeheader()
-    w.writerows([dict(zip(CSV_HEADER, ["d", "-x", "1", "2", "-0.5", "+1"], strict=True))])
-    assert buf.getvalue() == ",".join(CSV_HEADER) + "\nd,'-x,1,2,-0.5,+1\n"
+    w.writerows([dict(zip(CSV_HEADER, ["d", "-x", "1", "2", "-0.5", "+1", "0.25"], strict=True))])
+    assert buf.getvalue() == ",".join(CSV_HEADER) + "\nd,'-x,1,2,-0.5,+1,0.25\n"
     spec = ExperimentSpec(domains=("mountain_car",), selectors=("random",), n_queries=1,
                           runs=1, seed=0)
     path = task_path(tmp_path, "mountain_car", "random", 0)
     path.parent.mkdir(parents=True)
     path.write_text("mountain_car,random,0,0,-1.25,0.5\n")
     assert combine(tmp_path, spec)[0]["map_return"] == "-1.25"
-    assert (tmp_path / "curves.csv").read_text().endswith("mountain_car,random,0,0,-1.25,0.5\n")
+    # a task file from before the outcome model: its probability column comes out empty
+    assert (tmp_path / "curves.csv").read_text().endswith("mountain_car,random,0,0,-1.25,0.5,\n")
     root = Path(__file__).resolve().parents[1]
     raw = [str(p.relative_to(root)) for p in (root / "app").rglob("*.py")
            if p.name != "spreadsheet.py"
            and re.search(r"csv\.(writer|DictWriter)\(", p.read_text())]
     assert raw == [], raw
+
+
 def test_join_limits_from_the_environment(monkeypatch, tmp_path):
     env = {"TPQ_JOIN_RATE": "3.5", "TPQ_JOIN_BURST": "7", "TPQ_STUDY_JOIN_RATE": "0",
            "TPQ_STUDY_JOIN_BURST": "9", "TPQ_JOIN_EXPIRE_S": "600"}
