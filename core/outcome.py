@@ -65,15 +65,21 @@ def basis_names(domain: Domain) -> tuple[str, ...]:
 def step_basis(domain: Domain, states: np.ndarray, actions: np.ndarray,
                next_states: np.ndarray, *, scaled: bool = True) -> np.ndarray:
     """ψ of steps ``states (n, S)``, ``actions (n,)`` (``-1`` for a step spent absorbed),
-    ``next_states (n, S)`` -> ``(n, G)``: the domain's basis for live steps, the unit
-    :data:`ABSORBED` term for absorbed ones, each divided by ``domain.reward_basis_scale``
-    (with ``scaled``; the model's units: every w, prior and plan is in them)."""
+    ``next_states (n, S)`` -> ``(n, G)``, each term divided by ``domain.reward_basis_scale``
+    (with ``scaled``; the model's units: every w, prior and plan is in them).
+
+    A live step is the domain's basis of the state reached, 0 on :data:`ABSORBED`. A step spent
+    absorbed is the basis of the frozen state it is spent in (its ``next_states`` row is not
+    read) and 1 on :data:`ABSORBED`: a fall counts as a step at the fall's angle and then some,
+    a goal as a step at the goal and then some. (With zeros there instead, every term that is
+    positive while a run lives would stand in for "did not end", and a learner told that the
+    person dislikes falls would learn that they like the cart far out, the pole leaning.)"""
     G = len(basis_names(domain))
-    out = np.zeros((len(states), G))
+    out = np.empty((len(states), G))
     live = np.asarray(actions) >= 0
-    if live.any():
-        out[live, : G - 1] = domain.reward_basis(states[live], actions[live], next_states[live])
-    out[~live, G - 1] = 1.0
+    reached = np.where(live[:, None], next_states, states)
+    out[:, : G - 1] = domain.reward_basis(states, actions, reached)
+    out[:, G - 1] = ~live
     if scaled:
         out /= domain.reward_basis_scale
     return out

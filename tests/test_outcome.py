@@ -97,7 +97,8 @@ def _line_query(d: LineWalk, a: list[int], b: list[int], x0: float = 0.0) -> Que
 
 def test_a_runs_partial_return_counts_each_shown_step_and_its_end():
     """Ψ is the mean over the K steps of ψ of the state reached, and a step spent absorbed
-    counts as the unit ``absorbed`` term only (Cart-Pole: a pole that falls at step 2)."""
+    counts as ψ of the state it is frozen in plus the unit ``absorbed`` term (Cart-Pole: a
+    pole that falls at step 2)."""
     d = LineWalk()
     q = _line_query(d, [1, 1, 0], [0, 0, 0])
     psi = run_basis(d, q.states, q.actions, scaled=False)
@@ -109,12 +110,13 @@ def test_a_runs_partial_return_counts_each_shown_step_and_its_end():
     s = np.array([[0.0, 0.0, 0.18, 1.0], [0.0, 0.0, 0.2, 1.0], [0.0, 0.0, 0.22, 1.0],
                   [0.0, 0.0, 0.22, 1.0]])
     psi = run_basis(cp, s, np.array([1, 1, -1]), scaled=False)
-    expected = (step_basis(cp, s[:1], np.array([1]), s[1:2], scaled=False)[0]
-                + step_basis(cp, s[1:2], np.array([1]), s[2:3], scaled=False)[0]) / 3
-    expected[-1] = 1 / 3
-    assert np.allclose(psi, expected)
-    assert step_basis(cp, s[:1], np.array([-1]), s[:1], scaled=False)[0].tolist() == \
-        [0.0] * 8 + [1.0]
+    live = [cp.reward_basis(s[t : t + 1], np.array([1]), s[t + 1 : t + 2])[0] for t in (0, 1)]
+    frozen = cp.reward_basis(s[2:3], np.array([-1]), s[2:3])[0]
+    assert np.allclose(psi[:-1], (live[0] + live[1] + frozen) / 3)
+    assert psi[-1] == pytest.approx(1 / 3)
+    garbage = np.full((1, 4), 99.0)  # a dead system's "next state" is never read
+    assert np.allclose(step_basis(cp, s[2:3], np.array([-1]), garbage, scaled=False)[0],
+                       [*frozen, 1.0])
     with pytest.raises(ValueError, match="does not declare"):
         LearnerConfig.for_domain(_NoBasis(), outcome_prior=0.5)
 

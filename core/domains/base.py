@@ -125,9 +125,10 @@ class Domain(ABC):
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,
                      next_states: np.ndarray) -> np.ndarray:
-        """ψ of steps from live ``states (n, S)`` by ``actions (n,)`` to ``next_states (n, S)``
-        -> ``(n, G)``, G = ``len(reward_basis_names)``: each term of about unit size over the
-        states a run visits, so that a weight of 1 counts alike for every term."""
+        """ψ of steps from ``states (n, S)`` by ``actions (n,)`` to ``next_states (n, S)`` ->
+        ``(n, G)``, G = ``len(reward_basis_names)``, what one sees of each step. An action of
+        ``-1`` is a step spent absorbed, whose ``next_states`` row is its frozen state
+        (:func:`core.outcome.step_basis`)."""
         raise NotImplementedError(f"the domain {self.name!r} declares no reward basis")
 
     def progress(self, states: np.ndarray) -> np.ndarray:

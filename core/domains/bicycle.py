@@ -231,7 +231,7 @@ class Bicycle(Domain):
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/test_outcome.py measures again
-        return np.array([0.092, 0.12, 0.16, 0.015, 0.024, 0.062, 0.12])
+        return np.array([1.4, 1.7, 1.7, 0.15, 0.98, 0.79, 0.12])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,
                      next_states: np.ndarray) -> np.ndarray:

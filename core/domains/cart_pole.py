@@ -154,7 +154,7 @@ class CartPole(Domain):
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/test_outcome.py measures again
-        return np.array([0.13, 0.39, 0.32, 0.70, 0.060, 0.34, 0.12, 0.40, 0.39])
+        return np.array([0.043, 0.67, 0.65, 1.2, 0.032, 0.75, 0.45, 1.1, 0.39])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,
                      next_states: np.ndarray) -> np.ndarray:

@@ -252,7 +252,8 @@ class GymnasiumDomain(Domain):
         out = np.zeros((len(states), self.n_obs + 1 + self.n_actions))
         np.divide(next_states[:, : self.n_obs], self.obs_scale, out=out[:, : self.n_obs])
         out[:, self.n_obs] = 1.0
-        out[np.arange(len(states)), self.n_obs + 1 + np.asarray(actions)] = 1.0
+        acted = np.flatnonzero(np.asarray(actions) >= 0)  # -1: a step spent absorbed
+        out[acted, self.n_obs + 1 + np.asarray(actions)[acted]] = 1.0
         return out
 
     def reward(self, states: np.ndarray, next_states: np.ndarray) -> np.ndarray:

@@ -100,7 +100,7 @@ class MountainCar(Domain):
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/test_outcome.py measures again
-        return np.array([0.023, 0.021, 0.063, 0.018, 0.054, 0.027])
+        return np.array([0.021, 0.019, 0.067, 0.017, 0.059, 0.027])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,
                      next_states: np.ndarray) -> np.ndarray:
