@@ -65,6 +65,7 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
     given = _given(studies, db, study_id)
     study = given.study
     statuses = store.session_statuses(db, study_id)
+    judges = store.judges(db, study_id)
     summaries = []
     for p in given.participants:
         answers = given.answers.get(p.session_id, [])
@@ -85,6 +86,7 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
             excluded=rate is not None and rate < study.min_check_pass,
             curve=given.returns.get(p.session_id, []), created_at=p.created_at,
             completed_at=p.completed_at,
+            outcome_probability=_probability(judges.get(p.session_id or "")),
         ))
     conditions = []
     for i, c in enumerate(study.conditions):
@@ -102,6 +104,10 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
     db.commit()
     return StudyResults(study=view, participants=summaries, conditions=conditions,
                         reference_returns=studies.service.reference_returns(study.domain))
+
+
+def _probability(log_odds: float | None) -> float | None:
+    return None if log_odds is None else float(1.0 / (1.0 + np.exp(-log_odds)))
 
 
 def answers_csv(studies: Studies, db: Session, study_id: str) -> str:

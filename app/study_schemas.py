@@ -188,6 +188,10 @@ class ParticipantSummary(BaseModel):
     excluded: bool
     #: ``[[n answers, estimated return of the MAP policy], ...]``
     curve: list[tuple[int, float]]
+    #: the posterior probability that this participant judges by outcomes (a hidden reward of
+    #: what they see) rather than by a target policy; ``None`` where the condition's learner
+    #: keeps only the paper's model (``outcome_prior`` 0) or before the first answer
+    outcome_probability: float | None = None
     created_at: UtcDatetime
     completed_at: UtcDatetime | None
 

@@ -187,7 +187,10 @@ class LearnerConfig:
             # the small domains: AUC 0.78/0.73/0.86 with it, 0.81/0.75/0.88 without.)
             base |= dict(mode_search=True, select_from_search=True, feature_scaling=True,
                          noise_scale=5.0, lapse=0.05, n_particles=32, smc_rollouts=4,
-                         smc_moves=3)
+                         smc_moves=3,
+                         # the planner's episodes: 1000 of the 30000 steps (a bicycle that
+                         # stays up 1000 steps stays up), two per candidate
+                         plan_horizon=1000, plan_episodes=2)
         base.update(overrides)
         config = cls(**base)
         if config.outcome_prior > 0 and not domain.reward_basis_names:

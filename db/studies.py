@@ -40,6 +40,7 @@ __all__ = [
     "study_trials",
     "learning_answers",
     "estimated_returns",
+    "judges",
     "session_statuses",
 ]
 
@@ -165,6 +166,20 @@ def learning_answers(db: Session, study_id: str) -> list[tuple[str, int, str, in
         .order_by(QueryRow.session_id, QueryRow.index)
     )
     return [tuple(r) for r in db.execute(stmt)]  # type: ignore[misc]
+
+
+def judges(db: Session, study_id: str) -> dict[str, float]:
+    """Session id -> the ``outcome_log_odds`` its newest posterior stores (the learner's log odds
+    that the participant judges by outcomes), for the study's participants whose learner keeps
+    both models of a person (read from the stored posterior without loading it)."""
+    odds = SnapshotRow.posterior["outcome_log_odds"].as_float()
+    stmt = (
+        select(SnapshotRow.session_id, odds)
+        .join(ParticipantRow, ParticipantRow.session_id == SnapshotRow.session_id)
+        .where(ParticipantRow.study_id == study_id, odds.is_not(None))
+        .order_by(SnapshotRow.session_id, SnapshotRow.n_answers)
+    )
+    return {str(sid): float(v) for sid, v in db.execute(stmt)}  # the newest last, kept
 
 
 def estimated_returns(db: Session, study_id: str) -> list[tuple[str, int, float]]:

@@ -19,7 +19,7 @@ from tests.sessions_support import BACKEND_URLS
 
 #: modules whose tests run on SQLite and on PostgreSQL
 BOTH_BACKENDS = {"test_api", "test_service", "test_access", "test_stops", "test_faults",
-                 "test_db", "test_studies", "test_link_keys"}
+                 "test_db", "test_studies", "test_link_keys", "test_outcome_api"}
 
 
 def pytest_configure(config: pytest.Config) -> None:

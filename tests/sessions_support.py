@@ -108,6 +108,10 @@ def replay_export(e: dict[str, Any]) -> int:
         previous = posteriors[post.diagnostics["warm_start"]] if k else None
         ref, ref_query = learning_step(*args, queries[:k], choices[:k], previous, s["max_queries"])
         assert np.array_equal(post.samples, ref.samples)
+        if ref.outcome is not None:  # both models of a person (core.mixture): the reward's too
+            assert np.array_equal(post.outcome.weights, ref.outcome.weights)
+            assert np.array_equal(post.outcome.policy, ref.outcome.policy)
+            assert post.outcome_log_odds == ref.outcome_log_odds
         if k < len(queries) and e["queries"][k]["provisional"] is None:
             assert np.array_equal(queries[k].states, ref_query.states)
     for n, q in enumerate(e["queries"]):
