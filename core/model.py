@@ -55,6 +55,11 @@ class LearnerConfig:
     #: paper's model (paper), 1 only the outcome model, in between both, the model chosen per
     #: person by its evidence (SMC only)
     outcome_prior: float = 0.0
+    #: rollouts per particle and new answer of the paper model's SMC reweighting, whose log mean
+    #: weight is its evidence (0: ``smc_rollouts``, the paper model alone). More where the
+    #: evidence is compared with the outcome model's: Φ of a noisier estimate of d is flatter
+    #: on average, and would understate how well a careful person's answers fit
+    evidence_rollouts: int = 0
     #: the outcome model's lapse: the share of answers it takes for guesses (a person's reward
     #: is only near the span of the basis, so some answers no w explains)
     outcome_lapse: float = 0.02
@@ -148,6 +153,7 @@ class LearnerConfig:
                                                                  "mode_iterations",
                                                                  "noise_log_sd", "outcome_prior",
                                                                  "outcome_lapse",
+                                                                 "evidence_rollouts",
                                                                  "outcome_moves",
                                                                  "plan_iterations",
                                                                  "plan_horizon",
@@ -335,6 +341,8 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "outcome_prior": (0.0, 1.0, "prior probability that the person judges by outcomes, a hidden "
                                 "reward of what they see (0: only the paper's target-policy "
                                 "model; 1: only the outcome model)"),
+    "evidence_rollouts": (0, 256, "rollouts per particle of the paper model's reweighting by a "
+                                  "new answer, its evidence (0: smc_rollouts)"),
     "outcome_lapse": (0.0, 0.5, "share of answers the outcome model takes for guesses"),
     "outcome_particles": (16, 8192, "particles of the posterior over the reward weights w"),
     "outcome_moves": (0, 200, "Metropolis moves of the reward particles per answer"),

@@ -32,7 +32,7 @@ whole episodes (:mod:`core.planning`); this module holds the reward side.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.special import logsumexp, ndtr
@@ -45,6 +45,7 @@ from core.model import LearnerConfig, Query, RewardPosterior
 __all__ = ["ABSORBED", "basis_names", "step_basis", "run_basis", "query_contrasts",
            "outcome_probability", "outcome_log_likelihood", "RewardPosterior", "reward_prior",
            "update_rewards", "reweight_rewards", "sequential_update", "measure_contrast_scale",
+           "OutcomePerson",
            "TARGET_ACCEPTANCE"]
 
 #: the name of the basis term every domain gets: 1 for a step spent absorbed
@@ -141,6 +142,23 @@ def outcome_log_likelihood(weights: np.ndarray, contrasts: np.ndarray, y: np.nda
     if not len(y):
         return np.zeros(len(weights))
     return probit_log_likelihood(weights @ contrasts.T, y, lapse)[0]
+
+
+@dataclass(frozen=True)
+class OutcomePerson:
+    """An automated person of the outcome model itself: with reward weights ``weights (G,)`` (in
+    the model's scaled units) they answer y ~ P(y | q, w) with the learner's ``outcome_lapse``
+    (what simulation-based calibration draws the answers from); ``answer`` as
+    :meth:`core.expert.AutomatedExpert.answer`."""
+
+    domain: Domain
+    config: LearnerConfig
+    weights: np.ndarray
+
+    def answer(self, query: Query, rng: np.random.Generator) -> str:
+        p = outcome_probability(np.asarray(self.weights)[None], query_contrasts(
+            self.domain, [query]), self.config.outcome_lapse)[0, 0]
+        return "A" if rng.random() < p else "B"
 
 
 def reward_prior(domain: Domain, config: LearnerConfig,

@@ -99,22 +99,25 @@ class _Whitening:
 
 def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
                     queries: Sequence[Query], y: np.ndarray, seed: int,
-                    noise: np.ndarray | float | None = None) -> np.ndarray:
+                    noise: np.ndarray | float | None = None,
+                    rollouts: int | None = None) -> np.ndarray:
     """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``,
     with each policy's response ``noise (P,)`` (default: the config's fixed one); under the
     surprise response model exact, with no rollouts. The same seed and batch shape give every
     policy index the same random numbers. The queries go in blocks, so memory stays bounded
-    however many answers there are."""
+    however many answers there are. ``rollouts``: per policy and query (default
+    ``smc_rollouts``)."""
     noise = config.learner_sigma_r if noise is None else noise
+    rollouts = config.smc_rollouts if rollouts is None else rollouts
     total = np.zeros(len(thetas))
-    per_query = len(thetas) * config.smc_rollouts * (domain.K + 1) * domain.state_dim
+    per_query = len(thetas) * rollouts * (domain.K + 1) * domain.state_dim
     if config.surprise_response:  # the log-probabilities of every answered run's steps
         per_query = len(thetas) * 2 * domain.K * domain.theta_shape[0]
     block = max(1, SMC_BLOCK_ITEMS // per_query)
     rng = np.random.default_rng(seed)
     for lo in range(0, len(queries), block):
         total += monte_carlo_log_likelihood(
-            domain, thetas, queries[lo : lo + block], y[lo : lo + block], config.smc_rollouts,
+            domain, thetas, queries[lo : lo + block], y[lo : lo + block], rollouts,
             noise, rng, config.scale(domain), config.lapse, live_only=True,
             surprise=config.surprise_response)
     return total
@@ -160,7 +163,8 @@ def smc_update(
     noise = noise if config.infers_noise else None
     # 1-2: reweight by the answers the particles have not seen, resample
     logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
-                           int(rng.integers(2**63)), noise)
+                           int(rng.integers(2**63)), noise,
+                           config.evidence_rollouts or config.smc_rollouts)
     # the model's evidence: the log mean weight of the new answers under the equal-weight
     # particles of the old ones, added up over the updates
     log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
