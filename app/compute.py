@@ -326,12 +326,26 @@ class Compute:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = self._new_pool(wait_ready=False)
 
-    def shutdown(self) -> None:
-        """Refuse new jobs, cancel the waiting ones, wait for the running ones to end."""
+    def close(self) -> None:
+        """Refuse new jobs and cancel the waiting ones (their futures raise ``CancelledError``
+        at once); the running ones go on."""
         with self._lock:
             self._closed = True
             waiting, self._waiting = self._waiting, []
         for job in waiting:
             job.future.cancel()
+
+    def shutdown(self, finish: bool = True) -> None:
+        """:meth:`close`, then wait for the running jobs to end; with ``finish`` false, end
+        them instead: their worker processes are killed (a job is pure, so one that a stop
+        ends is only computed again; a resample may take many seconds)."""
+        self.close()
         if self._pool is not None:
+            if not finish:
+                kill = getattr(self._pool, "kill_workers", None)  # Python 3.14
+                if kill is not None:
+                    kill()
+                else:
+                    for process in list(getattr(self._pool, "_processes", {}).values()):
+                        process.kill()
             self._pool.shutdown(wait=True, cancel_futures=True)

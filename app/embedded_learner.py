@@ -23,6 +23,10 @@ server process, which serves requests and poses provisional queries.
 The database alone defines where a session stands (n answers, the posteriors written so far, the
 queries posed), so :meth:`EmbeddedLearner.start` re-queues every active session and the learner
 recomputes exactly what is missing. No transaction stays open during a computation.
+
+A stop ends a wait for the workers at once: what waits for them is cancelled before the threads
+are joined, and what runs in them is ended, so a stop takes one task of the learner thread
+however many sessions are active.
 """
 
 from __future__ import annotations
@@ -185,16 +189,22 @@ class EmbeddedLearner:
         """Finish the running task, drop the rest (they are recomputed on the next start).
 
         Nothing that fails from here on marks a session failed: a stop of any kind leaves every
-        session as the database says it stands, to be resumed by the next start.
+        session as the database says it stands, to be resumed by the next start. The jobs that
+        wait for a worker are cancelled first: a thread waiting for one of them (the evaluator
+        behind every active session's speculations) ends at once instead of after all of them.
+        The jobs running in worker processes are ended with them: nobody would write their
+        results, so a stop takes one task of the learner thread, not one resample per worker.
         """
         self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, 0.0, next(self._seq), _STOP))
+        if self._compute is not None:
+            self._compute.close()
         for thread in self._threads:
             thread.join(timeout)
         self._threads = []
-        if self._compute is not None:
-            self._compute.shutdown()
+        if self._compute is not None:  # what the workers compute now only a start would use
+            self._compute.shutdown(finish=False)
             self._compute = None
 
     # ---- what the service asks -------------------------------------------------------------

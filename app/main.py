@@ -1,7 +1,8 @@
 """The web app: ``create_app(settings)`` builds the FastAPI application.
 
 At start-up the database is migrated to the newest revision and the learning worker resumes
-every unfinished session; at shutdown the worker finishes its current task and stops.
+every unfinished session; at shutdown the learner thread finishes its current task and the
+computations still queued or running are dropped (the next start computes them again).
 
 Around every request: every response gets the security headers and its Content-Security-Policy
 (:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,

@@ -19,9 +19,14 @@ from pathlib import Path
 
 import httpx
 import pytest
+from sqlalchemy import text
 
 import app.compute
 from app.compute import WorkerLost
+from app.schemas import SessionCreate
+from app.service import Service
+from db.engine import make_engine
+from db.migrate import upgrade
 from tests.server_support import Server
 from tests.sessions_support import DEADLINE, TINY, client, current_query, db_url, new_session, poll
 
@@ -223,3 +228,77 @@ def test_a_worker_whose_parent_died_while_it_started_exits_at_once():
                           timeout=60, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert time.monotonic() - started < 30, "the worker waited for a parent that had gone"
+
+
+#: an automated session whose resamples take about a quarter of a second (SMC, 64 particles):
+#: a few dozen of them keep both workers busy and a resample of each one waiting
+BUSY = TINY | {"n_particles": 64, "smc_moves": 4}
+
+
+def _automated_sessions(url: str, n: int) -> None:
+    """``n`` active automated sessions, created straight in the database (no server runs)."""
+    engine = make_engine(url)
+    upgrade(engine)
+    service = Service(engine)
+    with service.sessionmaker() as db:
+        for seed in range(n):
+            service.create_session(db, SessionCreate(
+                domain="cart_pole", selector="qbd", expert="automated", seed=seed,
+                max_queries=50, settings=BUSY))
+    engine.dispose()
+
+
+def _stop_seconds(tmp_path: Path, url: str, n: int) -> float:
+    """Serve ``n`` busy automated sessions with 2 workers until three steps are written (so the
+    evaluator waits for the workers, behind every session's next resample), then SIGTERM:
+    the seconds until the process has exited, after checking that it exited cleanly."""
+    _automated_sessions(url, n)
+    server = Server(tmp_path / "unused.sqlite3", tmp_path / f"serve-{n}.log", workers=2,
+                    database=url)
+    server.start()
+    engine = make_engine(url)
+    try:
+        deadline = time.monotonic() + DEADLINE
+        while True:
+            with engine.connect() as conn:
+                steps = conn.execute(text(
+                    "SELECT count(*) FROM posterior_snapshots WHERE n_answers >= 1")).scalar()
+            if steps >= 3:
+                break
+            assert time.monotonic() < deadline, "the learner wrote no steps"
+            time.sleep(0.05)
+        workers = _children(server.proc.pid)
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        code = server.proc.wait(120)
+        seconds = time.monotonic() - started
+        assert code in (0, -signal.SIGTERM), server.log()[-3000:]
+        assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+        with engine.connect() as conn:
+            states = dict(conn.execute(text(
+                "SELECT status, count(*) FROM sessions GROUP BY status")).all())
+        assert states == {"active": n}, states  # a stop fails no session
+    finally:
+        if server.running():
+            server.kill()
+        engine.dispose()
+    assert "Traceback" not in server.log(), server.log()[-3000:]
+    return seconds
+
+
+@pytest.mark.slow
+def test_a_stop_does_not_wait_for_the_work_queued_for_every_active_session(
+        tmp_path, request, backend):
+    """SIGTERM with 100 busy sessions takes no longer than with one: the stop finishes the
+    running resamples, not the ones queued for each session (before: the evaluator's job
+    waited behind all of them, and the stop with it, up to a minute; 50 s with 1,006
+    sessions)."""
+    if backend == "postgresql":
+        one, many = (request.getfixturevalue("postgres").new_database() for _ in range(2))
+    else:
+        one, many = (f"sqlite:///{tmp_path / name}.sqlite3" for name in ("one", "many"))
+    alone = _stop_seconds(tmp_path, one, 1)
+    crowded = _stop_seconds(tmp_path, many, 100)
+    # both stops wait for at most one running resample per worker; without the fix the crowded
+    # one waited for 100 queued resamples (about 100 x 0.25 s / 2 workers)
+    assert crowded <= 2 * alone + 1.0, (alone, crowded)
