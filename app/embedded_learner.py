@@ -24,20 +24,25 @@ The database alone defines where a session stands (n answers, the posteriors wri
 queries posed), so :meth:`EmbeddedLearner.start` re-queues every active session and the learner
 recomputes exactly what is missing. No transaction stays open during a computation.
 
-A stop ends a wait for the workers at once: what waits for them is cancelled before the threads
-are joined, and what runs in them is ended, so a stop takes one task of the learner thread
-however many sessions are active.
+A session's step that meets a passing fault (the storage refused a write, the database went away,
+a worker was lost) is tried again after :func:`app.storage.retry_delay`: 0.5 s, doubling per
+failure up to 30 s, with jitter; the storage's refusals are kept in :class:`StorageHealth` for the
+long polls. A stop ends a wait for the workers at once: what waits for them is cancelled before
+the threads are joined, and what runs in them is ended, so a stop takes one task of the learner
+thread however many sessions are active.
 """
 
 from __future__ import annotations
 
+import heapq
 import itertools
 import logging
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import CancelledError, Future
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -71,6 +76,7 @@ from app.session_store import (
     write_posterior,
     write_query,
 )
+from app.storage import StorageHealth, is_storage_error, retry_delay
 from core.learner import Posterior, Query
 from db import crud
 from db.models import QueryRow, SessionRow
@@ -90,8 +96,6 @@ MAX_SPECULATED = 512
 #: a step whose computation raised is computed once more before the session is failed; one whose
 #: worker process died (killed, out of memory) this many times in a row fails the session
 MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
-#: seconds before a task that met a passing fault (database busy, worker lost) is tried again
-RETRY_DELAY_S = 1.0
 #: faults of the machinery, not of a session's computation: never a reason to fail a session
 _PASSING = (WorkerLost, CancelledError, OperationalError)
 
@@ -128,14 +132,16 @@ class EmbeddedLearner:
     def __init__(
         self, reader: sessionmaker[Session], writes: sessionmaker[Session], changes: SessionChanges,
         spec: Callable[[SessionRow], SessionSpec], references: dict[str, dict[str, float] | None],
-        compute_workers: int = 0,
+        compute_workers: int = 0, storage: StorageHealth | None = None,
     ) -> None:
         """``reader``/``writes``: sessions that only read, and the learner's writes (only what
         it can compute again from the answers, :mod:`db.engine`); ``changes``: told after
         every write; ``spec``: a session's specification (cached by the service);
         ``references``: domain -> mean returns of its target and of uniform random, filled
-        here by the evaluator."""
+        here by the evaluator; ``storage``: told when the storage refuses or takes a session's
+        writes."""
         self.reader, self._writes, self.changes = reader, writes, changes
+        self.storage = storage if storage is not None else StorageHealth()
         self._spec, self._references = spec, references
         self._compute_workers = compute_workers
         self._compute: Compute | None = None
@@ -162,6 +168,13 @@ class EmbeddedLearner:
         #: (session id, n answers, last choice) -> how often that step's computation raised, and
         #: how often its worker died
         self._errors: dict[tuple[str, int, str], list[int]] = {}
+        #: session id -> passing faults its advance met in a row (the backoff's attempt)
+        self._retries: dict[str, int] = {}
+        #: (when, session id) of the advances to try again (one per session at most), for
+        #: the retry thread
+        self._retry_heap: list[tuple[float, str]] = []
+        self._retry_at: dict[str, float] = {}
+        self._retry_wake = threading.Condition()
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
@@ -182,6 +195,8 @@ class EmbeddedLearner:
             for name, tasks in (("learner", self._learner_tasks),
                                 ("evaluator", self._evaluator_tasks))
         ]
+        self._threads.append(threading.Thread(target=self._retry_due, name="tpq-retry",
+                                              daemon=True))
         for thread in self._threads:
             thread.start()
 
@@ -198,6 +213,8 @@ class EmbeddedLearner:
         self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, 0.0, next(self._seq), _STOP))
+        with self._retry_wake:
+            self._retry_wake.notify_all()
         if self._compute is not None:
             self._compute.close()
         for thread in self._threads:
@@ -258,6 +275,7 @@ class EmbeddedLearner:
             try:
                 if kind == "advance":
                     self._advance(session_id)
+                    self._retries.pop(session_id, None)
                 elif kind == "speculate":
                     self._speculate(session_id, *args)
                 elif kind == "evaluate":
@@ -273,31 +291,79 @@ class EmbeddedLearner:
         the task is tried again (the database says what is missing), or left to the next start.
         """
         kind, session_id, *_ = task
+        if kind == "advance" and is_storage_error(exc):
+            self.storage.failed(session_id, exc)
         if self._stopping:
             log.info("task %s ended by the stop (%s); resumed at the next start", task, exc)
         elif isinstance(exc, _PASSING):
-            log.warning("task %s met a passing fault, tried again: %r", task, exc)
             if kind == "advance":
-                timer = threading.Timer(RETRY_DELAY_S, self._retry_advance, args=(session_id,))
-                timer.daemon = True
-                timer.start()
+                delay = self._retry_later(session_id)
+                log.warning("task %s met a passing fault, tried again in %.1f s: %r",
+                            task, delay, exc)
+            else:
+                log.warning("task %s met a passing fault: %r", task, exc)
         elif kind == "advance":  # the learner failed: record it on the session, go on
             log.exception("task %s failed", task)
-            self._fail(session_id, f"{type(exc).__name__}: {exc}")
+            try:
+                self._fail(session_id, f"{type(exc).__name__}: {exc}")
+            except OperationalError as fault:  # not stored: the step is tried again later
+                delay = self._retry_later(session_id)
+                log.warning("the failure of session %s could not be stored, tried again in "
+                            "%.1f s: %r", session_id, delay, fault)
         else:  # a speculation is redone after the answer; an evaluation is only an estimate
             log.exception("task %s failed", task)
 
-    def _retry_advance(self, session_id: str) -> None:
-        if self._stopping:
-            return
-        with self.reader() as db:
-            row = crud.get_session(db, session_id)
-            expert = row.expert if row is not None else None
-        if expert is not None:
-            self.schedule_advance(session_id, expert)
+    def _retry_later(self, session_id: str) -> float:
+        """Queue the session's advance again after its backoff (:func:`retry_delay` of the
+        passing faults it met in a row); returns the delay."""
+        with self._retry_wake:
+            if session_id in self._retry_at:  # one retry per session at a time
+                return max(0.0, self._retry_at[session_id] - time.monotonic())
+            attempt = self._retries.get(session_id, 0)
+            self._retries[session_id] = attempt + 1
+            delay = retry_delay(attempt, session_id)
+            self._retry_at[session_id] = due = time.monotonic() + delay
+            heapq.heappush(self._retry_heap, (due, session_id))
+            self._retry_wake.notify()
+        return delay
+
+    def _retry_due(self) -> None:
+        """The retry thread: queue each session's advance once its backoff has passed."""
+        while True:
+            with self._retry_wake:
+                while not self._stopping and (
+                        not self._retry_heap or self._retry_heap[0][0] > time.monotonic()):
+                    self._retry_wake.wait(self._retry_heap[0][0] - time.monotonic()
+                                          if self._retry_heap else None)
+                if self._stopping:
+                    return
+                _, session_id = heapq.heappop(self._retry_heap)
+                del self._retry_at[session_id]
+            try:
+                with self.reader() as db:
+                    row = crud.get_session(db, session_id)
+                    expert = row.expert if row is not None else None
+            except OperationalError as exc:  # the database is away: try again later
+                self._task_failed(("advance", session_id), exc)
+                continue
+            if expert is not None:
+                self.schedule_advance(session_id, expert)
+
+    @contextmanager
+    def _store(self, session_id: str) -> Iterator[Session]:
+        """A transaction of the learner's writes for ``session_id``, committed at the end;
+        :attr:`storage` hears whether the storage took it."""
+        try:
+            with self._writes.begin() as db:
+                yield db
+        except Exception as exc:
+            if is_storage_error(exc):
+                self.storage.failed(session_id, exc)
+            raise
+        self.storage.stored(session_id)
 
     def _fail(self, session_id: str, message: str) -> None:
-        with self._writes.begin() as db:
+        with self._store(session_id) as db:
             fail_session(db, session_id, message)
 
     def _load(self, session_id: str) -> SessionState | None:
@@ -330,7 +396,7 @@ class EmbeddedLearner:
             match action:
                 case WriteStep(k):
                     posterior, query = futures[k].result()
-                    with self._writes.begin() as db:
+                    with self._store(sid) as db:
                         write_posterior(db, sid, k, posterior)
                         if k == n:
                             write_query(db, sid, n, query)
@@ -372,7 +438,7 @@ class EmbeddedLearner:
             cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
                                              given=n - m)
         reweighted, query = cached
-        with self._writes.begin() as db:
+        with self._store(sid) as db:
             write_query(db, sid, n, query, provisional={
                 "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
             })
@@ -478,7 +544,7 @@ class EmbeddedLearner:
             spec.domain, spec.config, spec.expert_noise, query_of(pending), spec.seed, pending.index
         )
         ms = int(round(1000 * (time.perf_counter() - t0)))
-        with self._writes.begin() as db:
+        with self._store(row.id) as db:
             if not write_expert_answer(db, row.id, pending.id, choice, ms):
                 return
         self.schedule_advance(row.id, row.expert)
@@ -514,7 +580,7 @@ class EmbeddedLearner:
             compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,
             owner=session_id, priority="evaluate",
         ).result()
-        with self._writes.begin() as db:
+        with self._store(session_id) as db:
             write_evaluation(db, session_id, n, returns)
         if spec.domain not in self._references:  # once per domain: the scale of the plot
             self._references[spec.domain] = self._compute.submit(

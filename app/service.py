@@ -11,6 +11,10 @@ The database alone defines where a session stands (n answers, the posteriors wri
 queries posed), so at start-up :meth:`Service.start` has every active session resumed and the
 learner recomputes exactly what is missing. Transactions are owned here and in the learner: the
 :mod:`db.crud` helpers never commit, and no transaction stays open during a computation.
+
+While the storage refuses the learner's writes for a session (a full disk, a lost database), a
+long poll for its next query ends with :class:`CannotStore` (503 with ``Retry-After``) instead of
+"being prepared" (:mod:`app.storage`).
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from app.schemas import (
     SessionPublic,
 )
 from app.session_store import SessionSpec, spec_of, speculated_step
+from app.storage import CANNOT_STORE, StorageHealth
 from app.views import answer_public, inferred_noise, query_public, session_public, snapshot_public
 from core.learner import Query
 from db import crud
@@ -58,6 +63,7 @@ __all__ = [
     "ServiceError",
     "NotFound",
     "Conflict",
+    "CannotStore",
     "hash_token",
     "token_matches",
 ]
@@ -75,6 +81,11 @@ class NotFound(ServiceError):
 
 class Conflict(ServiceError):
     pass
+
+
+class CannotStore(ServiceError):
+    """The storage refuses the learner's writes for the session, so what the request waits for
+    cannot come yet (503 with ``Retry-After``, :mod:`app.api.errors`)."""
 
 
 def hash_token(token: str) -> str:
@@ -116,6 +127,8 @@ class Service:
         self._references_filling: set[str] = set()
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
         self.changes = SessionChanges()
+        #: sessions whose learner writes the storage refused (the long polls read it)
+        self.storage = StorageHealth()
         self._listener = None
         if listen:  # PostgreSQL only: the job engine's modules are imported only here
             from app.learner_jobs import ChangeListener
@@ -124,7 +137,7 @@ class Service:
         #: the learner in this process, unless ``jobs`` defers its work to ``tpq worker``s
         self._learner = None if jobs is not None else EmbeddedLearner(
             self.reader, make_sessionmaker(derived(engine)), self.changes, self._spec,
-            self._references, compute_workers)
+            self._references, compute_workers, self.storage)
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
@@ -225,6 +238,7 @@ class Service:
         db.commit()
         self._specs.pop(row.id, None)
         self.changes.forget(row.id)
+        self.storage.stored(row.id)
 
     def retry(self, db: Session, row: SessionRow) -> SessionPublic:
         """Make a failed session active again and let the learner take it up where it stood;
@@ -273,7 +287,8 @@ class Service:
         Holds no thread and no transaction while it waits: the database is read again in a
         worker thread only after the learner wrote something (or once a second, should another
         process write to the same database). ``disconnected``: an awaitable check that the
-        client went away (the wait then ends).
+        client went away (the wait then ends). :class:`CannotStore` while the storage refuses
+        the learner's writes for the session (:meth:`check_storage`).
         """
         deadline = time.monotonic() + wait
 
@@ -285,9 +300,18 @@ class Service:
             seen = self.changes.generation(row.id)  # before the read: no write is missed
             view = await run_in_threadpool(read)
             left = deadline - time.monotonic()
+            if view is None:
+                self.check_storage(row.id)
             if view is not None or left <= 0 or await disconnected():
                 return view
             await self.changes.wait(row.id, seen, min(1.0, left))
+
+    def check_storage(self, session_id: str) -> None:
+        """:class:`CannotStore` while the storage refuses the learner's writes for the session
+        (what a long poll for its next query says instead of "being prepared")."""
+        if self.storage.failure(session_id) is not None:
+            raise CannotStore(f"{CANNOT_STORE}; the next query comes as soon as it can be "
+                              "stored: ask again in a few seconds")
 
     def answer(
         self, db: Session, row: SessionRow, query_id: int, choice: str, response_ms: int

@@ -438,7 +438,9 @@ class Studies:
                         replay_url: Callable[[SessionRow, int], str],
                         next_replay_url: Callable[[SessionRow, int], str]) -> dict[str, Any] | None:
         """:meth:`current_step`, waiting up to ``wait`` seconds for its query (a long poll, as
-        :meth:`app.service.Service.wait_for_query`)."""
+        :meth:`app.service.Service.wait_for_query`, and like it
+        :class:`~app.service.CannotStore` while the storage refuses the learner's writes for
+        the participant's session)."""
         deadline = time.monotonic() + wait
 
         def read() -> dict[str, Any] | None:
@@ -450,6 +452,8 @@ class Studies:
             seen = self.service.changes.generation(p.session_id)
             view = await run_in_threadpool(read)
             left = deadline - time.monotonic()
+            if view is None:
+                self.service.check_storage(p.session_id)
             if view is not None or left <= 0 or await disconnected():
                 return view
             await self.service.changes.wait(p.session_id, seen, min(1.0, left))

@@ -23,7 +23,18 @@ function describe(detail) {
 }
 
 class ApiError extends Error {
-  constructor(status, message) { super(message); this.status = status; }
+  // retryAfter: the seconds a 503 asks to wait (its Retry-After header), else 0
+  constructor(status, message, retryAfter = 0) {
+    super(message); this.status = status; this.retryAfter = retryAfter;
+  }
+}
+
+// A 503 says the server cannot store right now (a full disk, a lost database) and goes on by
+// itself once it can: say so, and wait as long as it asks before the caller asks again.
+async function waitForStorage(err) {
+  showError(err.message);
+  const seconds = Math.min(60, Math.max(1, err.retryAfter || 5));
+  await new Promise((resolve) => setTimeout(resolve, 1000 * seconds));
 }
 
 const WHAT = {
@@ -32,6 +43,7 @@ const WHAT = {
   404: "There is no such session, study or participant (or query) on this server.",
   409: "The server refused this:",
   422: "The server could not accept the request:",
+  503: "Please wait:",
 };
 
 // `api(method, path, body)`: the JSON of a call, or an ApiError whose message says in words
@@ -57,7 +69,8 @@ function makeApi(getToken) {
     if (!resp.ok) {
       const detail = data && data.detail !== undefined ? describe(data.detail) : resp.statusText;
       const lead = WHAT[resp.status] || `The server answered with an error (HTTP ${resp.status}):`;
-      throw new ApiError(resp.status, `${lead} ${detail}`);
+      throw new ApiError(resp.status, `${lead} ${detail}`,
+                         Number(resp.headers.get("Retry-After")) || 0);
     }
     return { status: resp.status, data };
   };

@@ -73,21 +73,26 @@ async function openSession(id, token) {
 }
 
 // Ask for the next query until it is ready: the server holds each request open until the query
-// is stored (a long poll, ?wait=), and answers 202 if it is still being prepared after that.
+// is stored (a long poll, ?wait=), and answers 202 if it is still being prepared after that, or
+// 503 while it cannot store it (then the page says so and asks again after Retry-After).
 async function nextQuery() {
   clearTimeout(state.pollTimer);
   setButtons(false);
   // the first ask answers at once, so the "preparing" note shows without delay (unless the
   // answer's branch is shown already: then wait for the stored query)
-  let wait = state.early ? 20 : 0;
+  let wait = state.early ? 20 : 0, stalled = false;
   for (;;) {
     let res;
     try {
       res = await api("GET", `/sessions/${state.id}/query?wait=${wait}`);
     } catch (err) {
       if (err.status === 409) { await finished(); return; }
-      throw err;
+      if (err.status !== 503) throw err;
+      stalled = true;
+      await waitForStorage(err);
+      continue;
     }
+    if (stalled) clearError();
     if (res.status === 200) { showQuery(res.data); return; }
     if (state.answered) state.answered.polls += 1;
     if (!state.early) $("replay-wait").hidden = false;

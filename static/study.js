@@ -91,18 +91,22 @@ function renderProgress() {
 }
 
 // Ask for the step's pair until it is ready (a long poll: the server answers the moment the
-// learner has stored it).
+// learner has stored it; a 503 while it cannot store it: say so, ask again after Retry-After).
 async function nextStep() {
   setButtons(false);
-  let wait = state.early ? 20 : 0;
+  let wait = state.early ? 20 : 0, stalled = false;
   for (;;) {
     let res;
     try {
       res = await api("GET", `/participants/${state.id}/step?wait=${wait}`);
     } catch (err) {
       if (err.status === 409) { await load(); return; }
-      throw err;
+      if (err.status !== 503) throw err;
+      stalled = true;
+      await waitForStorage(err);
+      continue;
     }
+    if (stalled) clearError();
     if (res.status === 200) { showStep(res.data); return; }
     if (!state.early) $("replay-wait").hidden = false;
     wait = 20;

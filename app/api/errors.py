@@ -11,10 +11,17 @@ same to a message that embeds such values.
 :func:`install_error_handlers` puts this in front of every error the app answers: 422
 (validation), the service's :class:`~app.service.NotFound` (404) and
 :class:`~app.service.Conflict` (409), and every ``HTTPException``.
+
+When the storage cannot take or give data (a full disk, an I/O error, a lost database
+connection: :func:`app.storage.is_storage_error`), or a long poll waits for a write the storage
+refuses (:class:`~app.service.CannotStore`), the answer is 503 with ``Retry-After`` and
+:data:`app.storage.CANNOT_STORE`. Any other exception is a JSON 500 that names nothing of it;
+Starlette's ``ServerErrorMiddleware`` still raises it on, so the server logs its traceback.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable, Iterator, Mapping
 from enum import Enum
@@ -23,12 +30,17 @@ from typing import Any
 from fastapi import FastAPI, Request, status
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
+from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from app.service import Conflict, NotFound
+from app.api.headers import STATIC_HEADERS, policy
+from app.service import CannotStore, Conflict, NotFound
+from app.storage import CANNOT_STORE, RETRY_AFTER_S, is_storage_error
 
 __all__ = ["ECHO_CHARS", "MESSAGE_CHARS", "ECHO_ITEMS", "ECHO_DEPTH", "safe_echo", "safe_text",
-           "safe_message", "install_error_handlers"]
+           "safe_message", "install_error_handlers", "INTERNAL_ERROR"]
+
+log = logging.getLogger(__name__)
 
 #: the longest string (value, key, id) echoed whole
 ECHO_CHARS = 200
@@ -38,6 +50,8 @@ MESSAGE_CHARS = 2000
 ECHO_ITEMS = 20
 #: levels of nesting echoed; deeper ones are replaced by a marker
 ECHO_DEPTH = 6
+#: the message of a 500: what went wrong is in the server's log, not in the answer
+INTERNAL_ERROR = "internal server error: the server's log says what went wrong"
 
 
 def safe_text(text: str, limit: int = ECHO_CHARS, length: int | None = None) -> str:
@@ -131,8 +145,47 @@ def _validation_error(error: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _cannot_store(detail: str) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status.HTTP_503_SERVICE_UNAVAILABLE,
+                        headers={"Retry-After": str(RETRY_AFTER_S)})
+
+
+def _storage_refused(request: Request, exc: BaseException) -> JSONResponse:
+    """The 503 of a request the storage refused, logged in one line."""
+    said = str(getattr(exc, "orig", None) or exc).strip()
+    said = said.splitlines()[0] if said else repr(exc)
+    log.warning("%s %s: the storage refused it (%s: %s)", request.method, request.url.path,
+                type(exc).__name__, said)
+    return _cannot_store(f"{CANNOT_STORE}; try again in a few seconds (answering a query again "
+                         "is safe: an answer is stored once)")
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """JSON error bodies ``{"detail": ...}`` that always encode, for every error of ``app``."""
+
+    @app.exception_handler(CannotStore)
+    async def _waits_for_storage(request: Request, exc: CannotStore) -> JSONResponse:
+        return _cannot_store(str(exc))
+
+    @app.exception_handler(DBAPIError)
+    @app.exception_handler(OSError)
+    async def _storage(request: Request, exc: Exception) -> JSONResponse:
+        if not is_storage_error(exc):
+            raise exc  # a bug: the 500 below, with its traceback in the log
+        return _storage_refused(request, exc)
+
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        # outside every middleware (ServerErrorMiddleware): the security headers are added here
+        if is_storage_error(exc):
+            response = _storage_refused(request, exc)
+        else:
+            response = JSONResponse({"detail": INTERNAL_ERROR},
+                                    status_code=status.HTTP_500_INTERNAL_SERVER_ERROR)
+        for name, value in STATIC_HEADERS:
+            response.headers.setdefault(name, value)
+        response.headers.setdefault("content-security-policy", policy())
+        return response
 
     @app.exception_handler(NotFound)
     async def _not_found(request: Request, exc: NotFound) -> JSONResponse:

@@ -12,6 +12,7 @@ never visited by a browser) is used behind a lock and its scene is reset before 
 
 from __future__ import annotations
 
+import logging
 import os
 import shutil
 import tempfile
@@ -25,6 +26,8 @@ import viser
 from app.replay.poses import FRAME_MARGIN, RGB, Drawing, drawing, shift
 from core.domains import Domain
 from core.rollout import rollout
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "Recorder",
@@ -335,7 +338,8 @@ class ReplayCache:
         """The cached bytes at ``path``, or ``build()`` them once (concurrent callers wait).
 
         A build whose folder was :meth:`remove`-d while it ran returns its bytes unstored, so a
-        deleted session's folder is not re-created by a replay that was being recorded.
+        deleted session's folder is not re-created by a replay that was being recorded. So does
+        one that the disk cannot take (full, failing): a cache is not worth an error.
         """
         if path.exists():
             return path.read_bytes()
@@ -348,11 +352,22 @@ class ReplayCache:
             data = build()
             with self._lock:
                 if self._removal_counts(path) == removals:
-                    path.parent.mkdir(parents=True, exist_ok=True)
-                    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-                    with os.fdopen(fd, "wb") as f:
-                        f.write(data)
-                    os.replace(tmp, path)
+                    self._store(path, data)
         with self._lock:
             self._building.pop(path, None)
         return data
+
+    @staticmethod
+    def _store(path: Path, data: bytes) -> None:
+        """Write ``data`` to ``path`` whole (a temporary file renamed), or not at all."""
+        tmp = None
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+            with os.fdopen(fd, "wb") as f:
+                f.write(data)
+            os.replace(tmp, path)
+        except OSError as exc:
+            log.warning("the replay %s is served without being cached: %s", path.name, exc)
+            if tmp is not None:
+                Path(tmp).unlink(missing_ok=True)

@@ -109,7 +109,9 @@ _BRANCH_POLL_S, _BRANCH_POLL_DB_S = 0.05, 0.25
 async def wait_branches(service: Service, session: SessionRow, query_id: int, index: int,
                         wait: float, disconnected: Callable[[], Any]) -> BranchesPublic:
     """The next query prepared for "A" and for "B" to query ``query_id`` (number ``index``),
-    waiting up to ``wait`` seconds until both are (or the client goes away)."""
+    waiting up to ``wait`` seconds until both are (or the client goes away); one still missing
+    then while the storage refuses the session's learner writes is
+    :class:`~app.service.CannotStore` (503)."""
     deadline = time.monotonic() + wait
 
     def look() -> dict[str, Any]:  # choice -> the prepared core Query, or None
@@ -121,6 +123,8 @@ async def wait_branches(service: Service, session: SessionRow, query_id: int, in
                 or await disconnected():
             break
         await asyncio.sleep(_BRANCH_POLL_S if service.learner_here else _BRANCH_POLL_DB_S)
+    if any(q is None for q in found.values()):
+        service.check_storage(session.id)
     return BranchesPublic(**{
         c: BranchPublic(replay_url=branch_replay_url(session, query_id, c),
                         digest=pair_digest(q.states))
