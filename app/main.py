@@ -2,7 +2,9 @@
 
 At start-up the database is migrated to the newest revision, the keys of the replays' signed
 links are read (the first one made if there is none; :mod:`app.api.signing`) and the learning
-worker resumes every unfinished session; at shutdown the worker finishes its current task and stops.
+worker resumes every unfinished session; at shutdown the learner thread finishes its current
+task and the computations still queued or running are dropped (the next start computes them
+again).
 
 Around every request: every response gets the security headers and its Content-Security-Policy
 (:class:`app.api.headers.SecurityHeaders`; the API docs at ``/docs`` load nothing from outside,
