@@ -181,6 +181,12 @@ def task_csv(domain: str, selector: str, run: int, curve: Sequence[Sequence[Any]
     return buf.getvalue()
 
 
+def _point(stored: Sequence[Any]) -> Point:
+    """A :data:`Point` from a sweep's stored ``[n, return]`` or ``[n, return, probability]``."""
+    p = stored[2] if len(stored) > 2 else None
+    return int(stored[0]), float(stored[1]), None if p is None else float(p)
+
+
 def _task_worker(args: tuple) -> tuple[str, str, int, list[Point]]:
     domain, selector, run, spec = args
     return domain, selector, run, run_task(domain, selector, run, spec)
@@ -328,7 +334,7 @@ def _gather_from_workers(db_url: str, spec: ExperimentSpec, todo: list[tuple[str
             job_queue.defer_runs(app, sweep, spec.to_dict(), sorted(waiting), done)
             while True:
                 for key in sorted(waiting & set(done)):
-                    finish(*key, [(int(n), float(r)) for n, r in done[key]])
+                    finish(*key, [_point(p) for p in done[key]])
                     waiting.discard(key)
                 if not waiting:
                     break

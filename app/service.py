@@ -367,6 +367,9 @@ class Service:
             if query.response is None:
                 raise
             return self._repeat(query, query.response, choice)
+        # the storage took this session's answer: an earlier refusal of its learner work no
+        # longer holds (its long poll waits for the query again instead of answering 503)
+        self.storage.stored(row.id)
         self._schedule_advance(row.id, row.expert, query.index + 1)
         return answer_public(query, response)
 

@@ -123,10 +123,10 @@ def test_healthcheck_asks_the_health_route_on_the_default_port(tmp_path):
     url = urlsplit(re.search(r"https?://[^'\"]+", " ".join(cmd))[0])
     assert url.port == DEFAULT_PORT and url.hostname in ("127.0.0.1", "localhost")
     assert url.path == f"{API_PREFIX}/health"
-    app = create_app(Settings(data_dir=tmp_path, run_worker=False))
+    app = create_app(Settings(data_dir=tmp_path))
     with TestClient(app) as c:
         r = c.get(url.path)
-    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    assert r.status_code == 200 and r.json()["status"] == "ok"
 
 
 def test_copied_paths_exist_are_in_the_build_context_and_cover_the_package():

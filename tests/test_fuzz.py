@@ -143,6 +143,10 @@ def _check(case: Any, real: dict[str, Any], **call: Any) -> None:
     # replays are binary .viser recordings: decode what is shown leniently
     shown = response.content[:500].decode("utf-8", "replace")
     where = f"{case.method} {case.formatted_path} -> {response.status_code}: {shown}"
+    if case.path == "/api/v1/health" and response.status_code == 503:
+        # the fuzzed app runs no learner: degraded, which ?strict=true answers with 503
+        assert response.json()["status"] == "degraded", where
+        return
     assert response.status_code < 500, where
     if 400 <= response.status_code < 500:
         body = response.json()

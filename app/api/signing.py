@@ -51,8 +51,10 @@ from datetime import UTC, datetime
 from urllib.parse import urlencode
 
 from sqlalchemy import Engine
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.storage import is_storage_error
 from db import link_keys as store
 from db.engine import make_sessionmaker, read_only
 
@@ -210,15 +212,31 @@ class LinkKeys:
 
     @classmethod
     def from_database(cls, engine: Engine) -> LinkKeys:
-        """The keys in ``engine``'s database (the first one made if there is none yet)."""
-        ensure_key(make_sessionmaker(engine))
+        """The keys in ``engine``'s database (the first one made if there is none yet).
+
+        A database that cannot store the first key (a full disk) does not stop the start: the
+        process signs with a key of its own, which only it verifies, and stores one at the next
+        re-read that can (logged either way)."""
+        writer = make_sessionmaker(engine)
         reader = make_sessionmaker(read_only(engine))  # never waits for a writer
+        own = LinkKey("t" + secrets.token_hex(6), new_secret())
 
         def load() -> list[LinkKey]:
             with reader() as db:
                 keys = database_keys(db)
                 db.commit()
-            return keys
+            if keys:
+                return keys
+            try:
+                ensure_key(writer)
+            except SQLAlchemyError as exc:
+                if not is_storage_error(exc):
+                    raise
+                log.warning("the first key of the replay links cannot be stored (%s); this "
+                            "process signs with a key of its own until it can",
+                            type(exc).__name__)
+                return [own]
+            return load()
 
         return cls(load)
 

@@ -46,7 +46,6 @@ from app.domains import get_domain
 from app.replay.record import record_pair
 from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
-from app.storage import is_storage_error
 from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Busy, NotRecognised, Studies
 from app.study_results import answers_csv, export, results
 from app.study_schemas import (
@@ -311,9 +310,7 @@ def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Resp
                        "Return to the browser you started in, or contact the researcher.", 409)
     except Conflict as exc:
         return _notice("This study takes no new participants", str(exc), 409)
-    except SQLAlchemyError as exc:
-        if not is_storage_error(exc):  # a fault of ours, not of the storage: a 500, logged
-            raise
+    except SQLAlchemyError:  # nothing was stored (one transaction); the log has the cause
         log.exception("a join of study %r could not be stored", study_id)
         return _busy("The study cannot take you just now",
                      "Your visit could not be stored (nothing was). Please try again in a "
