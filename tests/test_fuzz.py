@@ -203,8 +203,10 @@ def on_both(postgres: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator
             if name == "postgresql":
                 BACKEND_URLS[data] = postgres.new_database()
                 stack.callback(BACKEND_URLS.pop, data, None)
+            # no join limits: both apps must see every request (the two buckets would empty
+            # at different requests, where one app's join made a participant and the other's not)
             c = stack.enter_context(client(data, admin_token=ADMIN, run_worker=False,
-                                           session_rate=0))
+                                           session_rate=0, join_rate=0, study_join_rate=0))
             r = c.post("/api/v1/studies", headers={"Authorization": f"Bearer {ADMIN}"},
                        json=_STUDY)
             assert r.status_code == 201, r.text
