@@ -24,6 +24,10 @@ SMC_BLOCK_ITEMS = 8_000_000
 #: Bicycle's SMC resample at 50 answers runs 2.4e9 rollout steps x A·F in 5.5 s where HMC's
 #: 1.1e10 policy evaluations take 3.3 s, a ratio of 5.7 (``tpq bench posterior``, 2026-12-16)
 FRESH_ROLLOUT_STEP_WORK = 6
+#: the defaults of a learner that keeps both models of a person (``outcome_prior`` > 0): its
+#: lapse (at least) and the paper model's rollouts per particle for its evidence
+MIXTURE_LAPSE = 0.02
+MIXTURE_EVIDENCE_ROLLOUTS = 16
 #: how much dearer a state-step is where the domain steps its systems one by one
 #: (``Domain.vectorised`` false, the pymunk domains): 65-70x (``bench/results/rollouts.json``)
 SEQUENTIAL_STEP_FACTOR = 70
@@ -60,9 +64,6 @@ class LearnerConfig:
     #: evidence is compared with the outcome model's: Φ of a noisier estimate of d is flatter
     #: on average, and would understate how well a careful person's answers fit
     evidence_rollouts: int = 0
-    #: the outcome model's lapse: the share of answers it takes for guesses (a person's reward
-    #: is only near the span of the basis, so some answers no w explains)
-    outcome_lapse: float = 0.02
     #: particles of the posterior over w, Metropolis moves per answer, prior sd σ_w of w
     outcome_particles: int = 512
     outcome_moves: int = 8
@@ -152,7 +153,6 @@ class LearnerConfig:
                                                                  "smc_moves", "lapse",
                                                                  "mode_iterations",
                                                                  "noise_log_sd", "outcome_prior",
-                                                                 "outcome_lapse",
                                                                  "evidence_rollouts",
                                                                  "outcome_moves",
                                                                  "plan_iterations",
@@ -197,6 +197,14 @@ class LearnerConfig:
                          # the planner's episodes: 1000 of the 30000 steps (a bicycle that
                          # stays up 1000 steps stays up), two per candidate
                          plan_horizon=1000, plan_episodes=2)
+        if overrides.get("outcome_prior", 0) > 0:
+            # both models of a person (core.mixture): one lapse for the one person, whom
+            # neither model fits exactly, so that one answer a model cannot explain costs it
+            # log(λ/2), not hundreds of nats of evidence (a Cart-Pole run lost 286 nats to one
+            # answer its particles' 2-rollout estimates all got wrong); and the paper model's
+            # evidence from 16 rollouts per particle and new answer
+            base["lapse"] = max(base.get("lapse", 0.0), MIXTURE_LAPSE)
+            base["evidence_rollouts"] = MIXTURE_EVIDENCE_ROLLOUTS
         base.update(overrides)
         config = cls(**base)
         if config.outcome_prior > 0 and not domain.reward_basis_names:
@@ -343,7 +351,6 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
                                 "model; 1: only the outcome model)"),
     "evidence_rollouts": (0, 256, "rollouts per particle of the paper model's reweighting by a "
                                   "new answer, its evidence (0: smc_rollouts)"),
-    "outcome_lapse": (0.0, 0.5, "share of answers the outcome model takes for guesses"),
     "outcome_particles": (16, 8192, "particles of the posterior over the reward weights w"),
     "outcome_moves": (0, 200, "Metropolis moves of the reward particles per answer"),
     "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),

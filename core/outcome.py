@@ -147,7 +147,7 @@ def outcome_log_likelihood(weights: np.ndarray, contrasts: np.ndarray, y: np.nda
 @dataclass(frozen=True)
 class OutcomePerson:
     """An automated person of the outcome model itself: with reward weights ``weights (G,)`` (in
-    the model's scaled units) they answer y ~ P(y | q, w) with the learner's ``outcome_lapse``
+    the model's scaled units) they answer y ~ P(y | q, w) with the learner's ``lapse``
     (what simulation-based calibration draws the answers from); ``answer`` as
     :meth:`core.expert.AutomatedExpert.answer`."""
 
@@ -157,7 +157,7 @@ class OutcomePerson:
 
     def answer(self, query: Query, rng: np.random.Generator) -> str:
         p = outcome_probability(np.asarray(self.weights)[None], query_contrasts(
-            self.domain, [query]), self.config.outcome_lapse)[0, 0]
+            self.domain, [query]), self.config.lapse)[0, 0]
         return "A" if rng.random() < p else "B"
 
 
@@ -193,7 +193,7 @@ def reweight_rewards(domain: Domain, config: LearnerConfig, rewards: RewardPoste
 
     keep, y = choice_targets(choices)
     logw = outcome_log_likelihood(rewards.weights, query_contrasts(
-        domain, [queries[i] for i in keep]), y, config.outcome_lapse)
+        domain, [queries[i] for i in keep]), y, config.lapse)
     log_z = float(logsumexp(logw) - np.log(len(logw)))
     p = np.exp(logw - logw.max())
     p /= p.sum()
@@ -221,18 +221,18 @@ def sequential_update(contrasts: np.ndarray, y: np.ndarray, n_old: int,
     worst_ess = float(M)
     for j in range(n_old, len(y)):
         logw = outcome_log_likelihood(w, contrasts[j : j + 1], y[j : j + 1],
-                                      config.outcome_lapse)
+                                      config.lapse)
         log_z += float(logsumexp(logw) - np.log(M))
         p = np.exp(logw - logw.max())
         p /= p.sum()
         worst_ess = min(worst_ess, float(1.0 / np.sum(p * p)))
         w = w[systematic_resample(p, rng)]
         seen_c, seen_y = contrasts[: j + 1], y[: j + 1]
-        ll = outcome_log_likelihood(w, seen_c, seen_y, config.outcome_lapse)
+        ll = outcome_log_likelihood(w, seen_c, seen_y, config.lapse)
         for _ in range(config.outcome_moves):
             chol = np.linalg.cholesky(regularised_covariance(w))
             proposal = w + scale * rng.standard_normal((M, G)) @ chol.T
-            ll_new = outcome_log_likelihood(proposal, seen_c, seen_y, config.outcome_lapse)
+            ll_new = outcome_log_likelihood(proposal, seen_c, seen_y, config.lapse)
             log_alpha = ll_new - ll - 0.5 * ((proposal**2).sum(1) - (w**2).sum(1)) / sd**2
             ok = np.log(rng.random(M)) < log_alpha
             w = np.where(ok[:, None], proposal, w)

@@ -254,7 +254,7 @@ def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterio
         w = posterior.outcome.weights
         w = w[rng.choice(len(w), size=c.ebc_samples, replace=len(w) < c.ebc_samples)]
         psi = run_basis(d, states, actions)  # (M, 2, G)
-        rows.append(outcome_probability(w, psi[:, 0] - psi[:, 1], c.outcome_lapse))
+        rows.append(outcome_probability(w, psi[:, 0] - psi[:, 1], c.lapse))
         masses.append(np.full(c.ebc_samples, p_outcome / c.ebc_samples))
     if len(rows) == 1 and posterior.outcome is None:
         m = int(np.argmax(score(rows[0])))  # the paper's arithmetic, for its results

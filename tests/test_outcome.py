@@ -53,11 +53,11 @@ def test_the_reward_posterior_and_its_evidence_are_the_exact_ones():
     p = 0.025 + 0.95 * ndtr(contrasts @ np.array([2.0, -1.0]))
     y = (rng.random(10) < p).astype(float)
     y[3] = 0.5
-    config = LearnerConfig(smc=True, outcome_prior=1.0, outcome_particles=4000, outcome_lapse=0.05)
+    config = LearnerConfig(smc=True, outcome_prior=1.0, outcome_particles=4000, lapse=0.05)
     start = RewardPosterior(weights=3.0 * rng.standard_normal((4000, 2)), log_evidence=0.0,
                             n_answers=0, step_size=1.0)
     post = sequential_update(contrasts, y, 0, start, config, rng)
-    mean, sd, log_z = _grid_posterior(contrasts, y, config.outcome_prior_sd, config.outcome_lapse)
+    mean, sd, log_z = _grid_posterior(contrasts, y, config.outcome_prior_sd, config.lapse)
     assert np.allclose(post.weights.mean(0), mean, atol=0.15)
     assert np.allclose(post.weights.std(0), sd, rtol=0.08)
     assert post.log_evidence == pytest.approx(log_z, abs=0.08)
