@@ -11,7 +11,7 @@ from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
 from app.storable import value_problem
-from core.learner import SELECTOR_NAMES, LearnerConfig, parse_noise
+from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
 from core.vocabulary import Choice, ExpertKind, SessionStatus
 
@@ -124,6 +124,8 @@ class SessionCreate(RequestBody):
                              "has none: give it target weights (docs/domains.md, "
                              "TPQ_GYMNASIUM_TARGETS) or teach it as a person (expert: human)")
         config = self.learner_config()
+        if self.expert == "automated":  # a judge the domain cannot serve, named now
+            AutomatedExpert(domain, config, self.expert_noise)
         sizes = config.array_sizes(domain, self.max_queries)
         for part, size in sizes.items():
             if size > MAX_ARRAY_ELEMENTS:

@@ -93,7 +93,17 @@ class AutomatedExpert:
     theta: np.ndarray | None = None  # defaults to the domain's target θ*
 
     def __post_init__(self) -> None:
-        parse_noise(self.noise)
+        kind, _ = parse_noise(self.noise)
+        if kind in ("progress", "progress_ahead"):
+            try:
+                self.domain.progress(self.domain.sample_start(1, np.random.default_rng(0)))
+            except NotImplementedError:
+                raise ValueError(f"the judge {kind!r} needs the visible progress of "
+                                 f"{self.domain.name}, which declares none "
+                                 "(Domain.progress)") from None
+        if kind.endswith("_ahead") and self.domain.stateful:
+            raise ValueError(f"the judge {kind!r} continues runs from their last state, which "
+                             f"{self.domain.name} cannot be started from")
 
     @property
     def kind(self) -> str:

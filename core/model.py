@@ -276,6 +276,12 @@ class LearnerConfig:
             if self.mode_search:
                 evaluations += self.mode_iterations * self.mode_candidates
             resample = evaluations * max_queries * d_work(self.smc_rollouts)
+            if self.outcome_prior > 0:  # the paper model's evidence, and the planner's episodes
+                resample += self.n_particles * d_work(self.evidence_rollouts)
+                targets = self.plan_draws + 1
+                pool = targets * (self.plan_candidates + self.plan_elites)
+                resample += (self.plan_iterations * pool * self.plan_episodes
+                             * (self.plan_horizon or domain.T) * fresh)
         return {
             "one resample": resample,
             "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
