@@ -22,6 +22,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 # each module defines register(subparsers); keep this list sorted
 _COMMAND_MODULES = (
     "app.commands.bench",
+    "app.commands.calibrate",
     "app.commands.domains",
     "app.commands.experiment",
     "app.commands.run",

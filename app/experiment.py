@@ -23,11 +23,11 @@ import io
 import json
 import multiprocessing
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -41,7 +41,7 @@ from core.seeding import session_rng
 
 __all__ = ["ExperimentSpec", "run_task", "run_experiment", "run_noise_sweep", "noise_dir",
            "eval_points", "task_path", "task_csv", "task_work", "missing_tasks", "CSV_HEADER",
-           "SweepFailed"]
+           "SweepFailed", "in_processes"]
 
 CSV_HEADER = ("domain", "selector", "run", "n_queries", "map_return", "normalized_score",
               "outcome_probability")
@@ -54,6 +54,9 @@ Point = tuple[int, float, float | None]
 #: episodes for the target / uniform-random reference returns (Bicycle's are 30,000 steps)
 REFERENCE_EPISODES = {"bicycle": 20}
 DEFAULT_REFERENCE_EPISODES = 200
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 
 @dataclass(frozen=True)
@@ -192,8 +195,25 @@ def _task_worker(args: tuple) -> tuple[str, str, int, list[Point]]:
     return domain, selector, run, run_task(domain, selector, run, spec)
 
 
-def check_output_dir(out: Path, spec: ExperimentSpec) -> None:
-    """Refuse an unwritable DIR, or one holding a different experiment, before any work."""
+def in_processes(worker: Callable[[T], R], tasks: Sequence[T], jobs: int) -> Iterator[R]:
+    """``worker(task)`` of every task, here (``jobs`` <= 1, in order) or in ``jobs`` spawned
+    processes (as they finish) that end with this one, even when it is SIGKILLed. ``worker``
+    must be a module-level function (it is pickled by name)."""
+    if jobs <= 1:
+        for task in tasks:
+            yield worker(task)
+        return
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=exit_with_parent,
+                             initargs=(os.getpid(),)) as pool:
+        for fut in as_completed([pool.submit(worker, t) for t in tasks]):
+            yield fut.result()
+
+
+def check_output_dir(out: Path, spec: ExperimentSpec, meta_name: str = "experiment.json") -> None:
+    """Refuse an unwritable DIR, or one holding a different experiment, before any work.
+    ``spec``: any dataclass with ``to_dict`` / ``from_dict`` (a calibration's too), recorded
+    in ``DIR/meta_name``."""
     try:
         out.mkdir(parents=True, exist_ok=True)
         probe = out / ".tpq-write-test"
@@ -201,11 +221,11 @@ def check_output_dir(out: Path, spec: ExperimentSpec) -> None:
         probe.unlink()
     except OSError as exc:
         raise ValueError(f"output directory {str(out)!r} is not writable: {exc.strerror}") from None
-    meta = out / "experiment.json"
+    meta = out / meta_name
     if meta.exists():
         old = json.loads(meta.read_text())
         try:  # through the spec, so that a folder from before a field existed has its default
-            same = ExperimentSpec.from_dict(old) == spec
+            same = type(spec).from_dict(old) == spec
         except TypeError:
             same = False
         if not same:
@@ -249,16 +269,9 @@ def run_experiment(out: Path, spec: ExperimentSpec, jobs: int = 1, progress: boo
 
     if db is not None:
         _gather_from_workers(db, spec, [(d, s, r) for d, s, r, _ in todo], finish, poll_s)
-    elif jobs <= 1:
-        for task in todo:
-            finish(*_task_worker(task))
     else:
-        ctx = multiprocessing.get_context("spawn")
-        # the task processes end with this one, even when it is SIGKILLed
-        with ProcessPoolExecutor(jobs, mp_context=ctx, initializer=exit_with_parent,
-                                 initargs=(os.getpid(),)) as pool:
-            for fut in as_completed([pool.submit(_task_worker, t) for t in todo]):
-                finish(*fut.result())
+        for result in in_processes(_task_worker, todo, jobs):
+            finish(*result)
     bar.close()
     curves = combine(out, spec)
     plot_curves(curves, out / "curves.png", refs)

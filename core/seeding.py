@@ -15,10 +15,12 @@ import numpy as np
 
 __all__ = ["PURPOSES", "session_rng"]
 
-#: the last four serve studies, with a participant's enrolment number as the step: the condition's
-#: tie-break, the participant's session seed and check positions, practice pairs, check pairs
+#: "assign" … "checks" serve studies, with a participant's enrolment number as the step: the
+#: condition's tie-break, the participant's session seed and check positions, practice pairs,
+#: check pairs; "calibrate" draws a calibration replicate's true parameters (step 0) and breaks
+#: its rank ties (step n, the answers) (:mod:`app.calibration`)
 PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay",
-            "assign", "participant", "practice", "checks")
+            "assign", "participant", "practice", "checks", "calibrate")
 
 
 def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:
