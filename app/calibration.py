@@ -45,6 +45,7 @@ from core.calibration import (
 )
 from core.domains.base import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
+from core.outcome import OutcomePerson, basis_names
 from core.protocol import automated_session
 from core.seeding import session_rng
 
@@ -77,6 +78,8 @@ class CalibrationModel:
     identified: Callable[[np.ndarray], np.ndarray]
     #: a name for each of the C coordinates
     coordinate_names: Callable[[Domain], list[str]]
+    #: ``LearnerConfig`` settings the model needs (``--set`` may not undo them)
+    settings: dict[str, bool | int | float] = field(default_factory=dict)
 
 
 def _target_coordinates(domain: Domain) -> list[str]:
@@ -93,8 +96,30 @@ CALIBRATION_MODELS: dict[str, CalibrationModel] = {
         draws=lambda domain, config, posterior: posterior.samples,
         identified=identified_differences,
         coordinate_names=_target_coordinates,
+        settings={"outcome_prior": 0.0},
+    ),
+    "outcome": CalibrationModel(
+        description="the outcome model's: the person prefers the run with the larger shown "
+                    "return of a hidden reward w",
+        sample_truth=lambda domain, config, rng: (
+            config.outcome_prior_sd * rng.standard_normal(len(basis_names(domain)))),
+        person=lambda domain, config, truth: OutcomePerson(domain, config, truth),
+        draws=lambda domain, config, posterior: posterior.outcome.weights,
+        identified=lambda w: np.asarray(w, dtype=np.float64),
+        coordinate_names=lambda domain: list(basis_names(domain)),
+        # the learner then keeps the outcome model alone, as the person is of that model
+        settings={"outcome_prior": 1.0},
     ),
 }
+
+
+def _config(spec: CalibrationSpec) -> LearnerConfig:
+    """The learner's (and the automated person's) configuration for ``spec``."""
+    model = CALIBRATION_MODELS[spec.model]
+    clash = {k for k, v in spec.settings.items() if k in model.settings and model.settings[k] != v}
+    if clash:
+        raise ValueError(f"model {spec.model!r} needs {', '.join(f'{k}={model.settings[k]}' for k in sorted(clash))}")
+    return LearnerConfig.for_domain(get_domain(spec.domain), **{**model.settings, **spec.settings})
 
 
 @dataclass(frozen=True)
@@ -119,7 +144,7 @@ class CalibrationSpec:
 def run_replicate(spec: CalibrationSpec, replicate: int) -> dict[str, Any]:
     """One replicate: the truth, the session, the ranks -> a JSON-able record."""
     domain = get_domain(spec.domain)
-    config = LearnerConfig.for_domain(domain, **spec.settings)
+    config = _config(spec)
     model = CALIBRATION_MODELS[spec.model]
     seed = spec.seed + replicate
     truth = model.sample_truth(domain, config, session_rng(seed, 0, "calibrate"))
@@ -147,7 +172,7 @@ def prior_variance(spec: CalibrationSpec, n: int = 4096) -> np.ndarray:
     """The prior variance of every identified coordinate ``(C,)``, from ``n`` draws of the
     model's truth sampler (a fixed seed: the same figure for every run)."""
     domain = get_domain(spec.domain)
-    config = LearnerConfig.for_domain(domain, **spec.settings)
+    config = _config(spec)
     model = CALIBRATION_MODELS[spec.model]
     rng = np.random.default_rng(0)
     truths = np.stack([model.sample_truth(domain, config, rng) for _ in range(n)])
@@ -198,6 +223,7 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     summary.json and ranks.png; returns the summary."""
     if spec.model not in CALIBRATION_MODELS:
         raise ValueError(f"unknown model {spec.model!r}; known: {', '.join(CALIBRATION_MODELS)}")
+    _config(spec)  # refuse a setting the model cannot have before any work
     check_output_dir(out, spec, meta_name="calibration.json")
     todo = [(spec, r) for r in range(spec.replicates) if not replicate_path(out, r).exists()]
     from tqdm import tqdm

@@ -76,3 +76,40 @@ def test_calibrate_refuses_bad_values_before_any_work(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:  # a folder holding another calibration
         main(["calibrate", *TINY, "--out", str(tmp_path / "z"), "--answers", "3"])
     assert exc.value.code == 2 and "different experiment" in capsys.readouterr().err
+
+
+#: the outcome model's learner, small: 32 particles, one short plan per answer
+TINY_OUTCOME = ["--model", "outcome", "--set", "outcome_particles=32", "--set", "plan_draws=1",
+                "--set", "plan_candidates=4", "--set", "plan_elites=2", "--set",
+                "plan_iterations=1", "--set", "plan_episodes=1"]
+
+
+def test_calibrate_the_outcome_model_ranks_the_true_reward_weights(tmp_path, capsys):
+    from core.outcome import OutcomePerson, basis_names
+
+    printed = _calibrate(tmp_path / "o", capsys, *TINY_OUTCOME)
+    domain = get_domain("mountain_car")
+    G = len(basis_names(domain))
+    assert f"2 replicates x {G} coordinates, 32 draws" in printed
+    rows = list(csv.DictReader((tmp_path / "o" / "ranks.csv").read_text().splitlines()))
+    assert [r["coordinate"] for r in rows[:G]] == list(basis_names(domain))
+
+    # replicate 1 by hand: w from N(0, σ_w² I), the outcome model's own person, the learner
+    # keeping the outcome model alone
+    config = LearnerConfig.for_domain(
+        domain, outcome_prior=1.0, outcome_particles=32, plan_draws=1, plan_candidates=4,
+        plan_elites=2, plan_iterations=1, plan_episodes=1, n_particles=8, expert_rollouts=4)
+    seed = 3 + 1
+    truth = config.outcome_prior_sd * session_rng(seed, 0, "calibrate").standard_normal(G)
+    *_, (_, posterior, _, _) = automated_session(
+        domain, config, "random", seed, 2, OutcomePerson(domain, config, truth))
+    want = ranks(posterior.outcome.weights, truth, session_rng(seed, 2, "calibrate"))
+    assert [int(r["rank"]) for r in rows if r["replicate"] == "1"] == want.tolist()
+
+
+def test_calibrate_refuses_a_setting_its_model_cannot_have(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", *TINY, "--out", str(tmp_path / "x"), *TINY_OUTCOME,
+              "--set", "outcome_prior=0.5"])
+    assert exc.value.code == 2 and "outcome_prior=1.0" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
