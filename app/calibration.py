@@ -14,7 +14,8 @@ posterior holds and which coordinates of them the answers identify.
 
 Layout of the output folder::
 
-    DIR/calibration.json            what was asked (a resumed run must ask the same)
+    DIR/calibration.json            what was asked (a resumed run must ask the same, but may
+                                    ask for more replicates)
     DIR/replicates/<r>.json         one finished replicate each (written atomically)
     DIR/ranks.csv                   replicate, seed, coordinate, truth, rank, n_draws
     DIR/summary.json                coverage of the central 50 % / 90 % intervals, histogram
@@ -224,6 +225,11 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     if spec.model not in CALIBRATION_MODELS:
         raise ValueError(f"unknown model {spec.model!r}; known: {', '.join(CALIBRATION_MODELS)}")
     _config(spec)  # refuse a setting the model cannot have before any work
+    meta = out / "calibration.json"
+    if meta.exists():  # more replicates of the same calibration extend it
+        old = json.loads(meta.read_text())
+        if isinstance(old, dict) and {**old, "replicates": spec.replicates} == spec.to_dict():
+            _write_atomic(meta, json.dumps(spec.to_dict(), indent=2))
     check_output_dir(out, spec, meta_name="calibration.json")
     todo = [(spec, r) for r in range(spec.replicates) if not replicate_path(out, r).exists()]
     from tqdm import tqdm

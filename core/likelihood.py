@@ -57,6 +57,8 @@ __all__ = [
     "log_prior",
     "probit_log_likelihood",
     "expected_dissimilarity",
+    "rollout_dissimilarities",
+    "difference_estimates",
     "action_surprise",
     "response_dissimilarity",
     "monte_carlo_log_likelihood",
@@ -194,6 +196,24 @@ def expected_dissimilarity(
     ``n_rollouts`` rollouts per policy and query serves all J trajectories. ``live_only`` as
     in :func:`core.rollout.rollout`.
     """
+    return rollout_dissimilarities(domain, thetas, starts, states, actions, n_rollouts, rng,
+                                   scale, live_only).mean(axis=2)
+
+
+def rollout_dissimilarities(
+    domain: Domain,
+    thetas: np.ndarray,
+    starts: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    n_rollouts: int,
+    rng: np.random.Generator,
+    scale: np.ndarray | None = None,
+    live_only: bool = False,
+) -> np.ndarray:
+    """f(ξ, ξ*_n) of every trajectory ξ of every query to each of ``n_rollouts`` fresh rollouts
+    ξ*_n of every policy, the terms whose mean over n is :func:`expected_dissimilarity`:
+    ``(P, Q, N, J)``, arguments as there."""
     K = states.shape[-2] - 1
     r = rollout(domain, thetas, starts, n_rollouts, K, rng, live_only=live_only)
     P, Q, N, J = len(r.states), len(starts), n_rollouts, states.shape[1]
@@ -205,7 +225,7 @@ def expected_dissimilarity(
     for q in range(Q):
         f[:, q] = _dissimilarity(r.states[:, q, :, None], r.actions[:, q, :, None], states[q],
                                  actions[q], scale, distances)
-    return f.mean(axis=2)
+    return f
 
 
 def action_surprise(
@@ -266,16 +286,55 @@ def monte_carlo_log_likelihood(
     lapse: float = 0.0,
     live_only: bool = False,
     surprise: bool = False,
+    noise_aware: bool = False,
 ) -> np.ndarray:
     """log P(D|θ) with d from ``n_rollouts`` fresh rollouts of each θ itself (plain Monte Carlo,
     no importance weights): ``thetas (P, A, F)``, D ``queries`` with ``y (D,)`` -> ``(P,)``.
     ``sigma_r``: one response noise, or each policy's own ``(P,)``. ``lapse`` as in
     :func:`probit_log_likelihood`, ``live_only`` as in :func:`core.rollout.rollout`; with
-    ``surprise`` the surprise model's exact d instead (:func:`response_dissimilarity`)."""
+    ``surprise`` the surprise model's exact d instead (:func:`response_dissimilarity`).
+
+    ``noise_aware`` (the paper's model only, ``n_rollouts`` >= 2): each answer's probability
+    is Φ(f̂*/sqrt(c² + v̂)) instead of the plug-in Φ(f̂*/c), with v̂ the variance of the
+    Monte-Carlo f̂* estimated from the same rollouts (:func:`difference_estimates`): the
+    probability of the answer averaged over what the exact f* may be given the rollouts
+    (f* ~ N(f̂*, v̂)), so a policy is not judged on a noisy f̂* as if it were exact
+    (docs/learner.md, "Monte-Carlo noise in the likelihood")."""
     starts, states, actions = _query_arrays(queries)
+    if noise_aware and not surprise:
+        f_hat, v_hat = difference_estimates(domain, thetas, starts, states, actions, n_rollouts,
+                                            rng, scale, live_only)
+        c = _per_policy(sigma_r)
+        return probit_log_likelihood(f_hat / np.sqrt(c * c + v_hat), y, lapse)[0]
     d = response_dissimilarity(domain, thetas, starts, states, actions, n_rollouts, rng, scale,
                                live_only, surprise)
     return probit_log_likelihood((d[..., 1] - d[..., 0]) / _per_policy(sigma_r), y, lapse)[0]
+
+
+def difference_estimates(
+    domain: Domain,
+    thetas: np.ndarray,
+    starts: np.ndarray,
+    states: np.ndarray,
+    actions: np.ndarray,
+    n_rollouts: int,
+    rng: np.random.Generator,
+    scale: np.ndarray | None = None,
+    live_only: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The Monte-Carlo f̂* = d̂(ξ_B, θ) − d̂(ξ_A, θ) of every query under every policy and the
+    variance of that estimate, ``(P, Q)`` each, for ``states (Q, 2, K+1, S)`` (the other
+    arguments as in :func:`expected_dissimilarity`; ``n_rollouts`` >= 2).
+
+    f̂* is exactly the plug-in's (the same rollouts serve both runs of a query); its variance
+    is the sample variance over the rollouts n of f(ξ_B, ξ*_n) − f(ξ_A, ξ*_n), divided by
+    their number."""
+    if n_rollouts < 2:
+        raise ValueError("the variance of a Monte-Carlo f* needs n_rollouts >= 2")
+    f = rollout_dissimilarities(domain, thetas, starts, states, actions, n_rollouts, rng,
+                                scale, live_only)
+    d = f.mean(axis=2)
+    return d[..., 1] - d[..., 0], (f[..., 1] - f[..., 0]).var(axis=2, ddof=1) / n_rollouts
 
 
 def _per_policy(sigma_r: float | np.ndarray) -> float | np.ndarray:

@@ -96,6 +96,12 @@ class LearnerConfig:
     n_particles: int = 48
     smc_moves: int = 3
     smc_rollouts: int = 2
+    #: SMC: the particles are weighted and moved by the noise-aware likelihood
+    #: Φ(f̂*/sqrt(c² + v̂)), v̂ the variance of the Monte-Carlo f̂* from its own rollouts
+    #: (:func:`core.likelihood.monte_carlo_log_likelihood`); the MAP particle and the mode
+    #: search still score with the plug-in Φ(f̂*/c). False: the plug-in everywhere (the
+    #: sessions before the calibration check; docs/results.md, "Is the posterior calibrated?")
+    smc_noise_aware: bool = False
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -169,6 +175,9 @@ class LearnerConfig:
         if self.outcome_prior > 0 and not self.smc:
             raise ValueError("LearnerConfig.outcome_prior > 0 (the outcome response model) needs "
                              "the SMC engine (smc=true), whose evidence it is compared with")
+        if self.smc_noise_aware and self.smc_rollouts < 2:
+            raise ValueError("LearnerConfig.smc_noise_aware estimates the variance of f* from "
+                             f"the rollouts and needs smc_rollouts >= 2, got {self.smc_rollouts}")
         if self.surprise_response and not self.smc:
             raise ValueError("LearnerConfig.surprise_response (the surprise response model) needs "
                              "the SMC engine (smc=true)")
@@ -377,6 +386,8 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "n_particles": (3, 1024, "SMC particles (a differential-evolution move needs two others)"),
     "smc_moves": (0, 100, "SMC rejuvenating moves per answer"),
     "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
+    "smc_noise_aware": (0, 1, "SMC: weigh and move the particles by Φ(f̂*/sqrt(c² + v̂)), v̂ the "
+                              "Monte-Carlo variance of f̂* (false: the plug-in Φ(f̂*/c))"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),

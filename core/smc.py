@@ -100,13 +100,14 @@ class _Whitening:
 def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
                     queries: Sequence[Query], y: np.ndarray, seed: int,
                     noise: np.ndarray | float | None = None,
-                    rollouts: int | None = None) -> np.ndarray:
+                    rollouts: int | None = None, plug_in: bool = False) -> np.ndarray:
     """log P(D | θ) of ``thetas (P, A, F)`` on fresh rollouts drawn from ``seed`` -> ``(P,)``,
     with each policy's response ``noise (P,)`` (default: the config's fixed one); under the
     surprise response model exact, with no rollouts. The same seed and batch shape give every
     policy index the same random numbers. The queries go in blocks, so memory stays bounded
     however many answers there are. ``rollouts``: per policy and query (default
-    ``smc_rollouts``)."""
+    ``smc_rollouts``). Noise-aware when ``config.smc_noise_aware`` unless
+    ``plug_in`` (the scores that rank candidates: the MAP particle, the mode search)."""
     noise = config.learner_sigma_r if noise is None else noise
     rollouts = config.smc_rollouts if rollouts is None else rollouts
     total = np.zeros(len(thetas))
@@ -119,7 +120,8 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
         total += monte_carlo_log_likelihood(
             domain, thetas, queries[lo : lo + block], y[lo : lo + block], rollouts,
             noise, rng, config.scale(domain), config.lapse, live_only=True,
-            surprise=config.surprise_response)
+            surprise=config.surprise_response,
+            noise_aware=config.smc_noise_aware and not plug_in)
     return total
 
 
@@ -181,7 +183,8 @@ def smc_update(
     u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
     theta, noise = white.to_theta(u), white.noise(u)
     log_post = white.log_prior(u) + _log_likelihood(domain, config, theta, used, y,
-                                                    int(rng.integers(2**63)), noise)
+                                                    int(rng.integers(2**63)), noise,
+                                                    plug_in=True)
     inferred = config.infers_noise
     search = None
     if config.mode_search:
@@ -262,7 +265,8 @@ def search_mode(
         keep = np.array(old + [centre] + list(seeds))[: M - 1]
         cand[: len(keep)] = keep
         score = white.log_prior(cand) + _log_likelihood(
-            domain, config, white.to_theta(cand), queries, y, int(rng.integers(2**63)), noise)
+            domain, config, white.to_theta(cand), queries, y, int(rng.integers(2**63)), noise,
+            plug_in=True)
         el = cand[np.argsort(-score)[:E]]
     if el is None:  # no iterations: the search stands where it stood
         return elites if elites is not None else config.sample_prior(domain, E, rng)

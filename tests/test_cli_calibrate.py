@@ -61,6 +61,11 @@ def test_calibrate_writes_ranks_summary_and_plot_and_repeats_itself(tmp_path, ca
     (tmp_path / "a" / "replicates" / "0.json").unlink()
     _calibrate(tmp_path / "a", capsys)
     assert (tmp_path / "b" / "ranks.csv").read_text() == (tmp_path / "a" / "ranks.csv").read_text()
+    # more replicates extend a finished folder: its first rows stay as they were
+    _calibrate(tmp_path / "a", capsys, "--replicates", "3")
+    extended = (tmp_path / "a" / "ranks.csv").read_text()
+    assert extended.startswith((tmp_path / "b" / "ranks.csv").read_text())
+    assert len(extended.splitlines()) == 1 + 3 * 8
 
 
 def test_calibrate_refuses_bad_values_before_any_work(tmp_path, capsys):

@@ -9,7 +9,8 @@ identified coordinate (θ_a − θ_0) of the truth among the final posterior's d
 DIR/ranks.csv, DIR/summary.json and DIR/ranks.png (the pooled rank histogram) and prints the
 coverage of the draws' central 50 % and 90 % intervals in one line; a calibrated posterior
 covers 0.50 and 0.90 and has uniform ranks (docs/results.md, "Is the posterior calibrated?").
-A half-done DIR is resumed; the same seed gives the same files. ``--set NAME=VALUE`` overrides
+A half-done DIR is resumed, and more ``--replicates`` extend a finished one; the same seed
+gives the same files. ``--set NAME=VALUE`` overrides
 a ``LearnerConfig`` field for the learner and the expert, as in ``tpq experiment``.
 """
 
