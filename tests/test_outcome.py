@@ -208,3 +208,23 @@ def test_the_judges_who_see_prefer_the_run_that_does_better(judge):
     assert values[0] > values[1]
     expert = AutomatedExpert(d, LearnerConfig(), judge)
     assert expert.answer(q, np.random.default_rng(0)) == "A"
+
+
+@pytest.mark.parametrize("selector", ["random", "qbd", "ebc", "bald"])
+def test_every_selector_lets_a_person_of_the_outcome_model_move_the_choice(selector):
+    """A session of the mixture answered by a person of the outcome model, with each selector:
+    after 12 answers the outcome model is the more probable, by the evidence the learner
+    estimated itself, and it reports the outcome model's planned policy."""
+    from core.outcome import OutcomePerson
+    from core.protocol import automated_session
+
+    d = get_domain("cart_pole")
+    config = LearnerConfig.for_domain(d, outcome_prior=0.5, plan_iterations=1, plan_draws=2,
+                                      plan_candidates=8, plan_elites=4, plan_episodes=1)
+    w = np.zeros(len(basis_names(d)))
+    w[basis_names(d).index("absorbed")] = -6.0  # a person who minds a fall, and nothing else
+    *_, (_, final, _, _) = automated_session(d, config, selector, 5, 12,
+                                             OutcomePerson(d, config, w))
+    assert final.outcome.n_answers == 12
+    assert final.outcome_probability > 0.5, final.outcome_probability
+    assert final.judges_by_outcomes and np.array_equal(final.map_theta, final.outcome.policy)
