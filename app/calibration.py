@@ -24,7 +24,6 @@ Layout of the output folder::
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 from collections.abc import Callable
@@ -36,6 +35,7 @@ import numpy as np
 
 from app.domains import get_domain
 from app.experiment import _write_atomic, check_output_dir, in_processes
+from app.spreadsheet import csv_writer
 from core.calibration import (
     default_bins,
     identified_differences,
@@ -245,7 +245,7 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     summary = {**spec.to_dict(), **summarise_ranks(records, bins, prior_variance(spec))}
     names = CALIBRATION_MODELS[spec.model].coordinate_names(get_domain(spec.domain))
     buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
+    w = csv_writer(buf, lineterminator="\n")
     w.writerow(["replicate", "seed", "coordinate", "truth", "rank", "n_draws"])
     for rec in records:
         for name, t, r in zip(names, rec["truth"], rec["ranks"], strict=True):
