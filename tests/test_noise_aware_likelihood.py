@@ -19,8 +19,12 @@ from core.likelihood import (
 )
 from core.model import LearnerConfig
 from core.posterior import prior_posterior, update_posterior
-from core.protocol import automated_session
-from tests.tiny_domain import LineWalk, enumerate_paths, exact_log_likelihood
+from tests.tiny_domain import (
+    LineWalk,
+    automated_answers,
+    enumerate_paths,
+    exact_log_likelihood,
+)
 
 DOM = LineWalk()
 #: a policy that is far from deterministic: its runs from a start differ, so f* is noisy
@@ -29,13 +33,7 @@ STOCHASTIC = np.array([[0.0, 0.0], [0.3, -0.4]])
 
 def _session(n: int, theta: np.ndarray = STOCHASTIC, seed: int = 0):
     cfg = LearnerConfig()
-    expert = AutomatedExpert(DOM, cfg, theta=theta)
-    qs, cs = [], []
-    for _, _, q, c in automated_session(DOM, cfg, "random", seed, n, expert):
-        if q is not None:
-            qs.append(q)
-            cs.append(c)
-    return qs, cs
+    return automated_answers(DOM, cfg, AutomatedExpert(DOM, cfg, theta=theta), n, seed)
 
 
 def test_difference_estimates_are_the_plug_in_mean_and_the_rollouts_own_variance():

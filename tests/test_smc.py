@@ -12,22 +12,15 @@ from core.expert import AutomatedExpert
 from core.likelihood import dissimilarity, probit_log_likelihood, response_probability
 from core.model import LearnerConfig, Posterior
 from core.posterior import prior_log_density, prior_posterior, update_posterior
-from core.protocol import automated_session
 from core.rollout import rollout
 from core.smc import rejuvenate, systematic_resample
-from tests.tiny_domain import LineWalk, walk_log_prob
+from tests.tiny_domain import LineWalk, automated_answers, walk_log_prob
 
 DOM = LineWalk()
 
 
 def _answers(domain, config, n, seed=0, noise="probit"):
-    expert = AutomatedExpert(domain, config, noise)
-    qs, cs = [], []
-    for _, _, q, c in automated_session(domain, config, "random", seed, n, expert):
-        if q is not None:
-            qs.append(q)
-            cs.append(c)
-    return qs, cs
+    return automated_answers(domain, config, AutomatedExpert(domain, config, noise), n, seed)
 
 
 def test_systematic_resample_keeps_each_index_floor_or_ceil_of_its_share():

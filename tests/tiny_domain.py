@@ -13,6 +13,7 @@ import numpy as np
 from core.domains.base import Domain
 from core.likelihood import dissimilarity
 from core.policy import log_probs
+from core.protocol import automated_session
 
 
 class LineWalk(Domain):
@@ -108,3 +109,14 @@ def exact_log_likelihood(domain, thetas, queries, y, sigma_r=1.0):
             d_b, _ = exact_d_and_grad(domain, theta, q.start, q.states[1], q.actions[1])
             z[p, i] = (d_b - d_a) / sigma_r
     return probit_log_likelihood(z, np.asarray(y))[0]
+
+
+def automated_answers(domain, config, expert, n: int, seed: int = 0):
+    """The n queries of a Random session answered by ``expert`` (:mod:`core.protocol`'s
+    session, as ``tpq run``) and their answers: ``(queries, choices)``."""
+    qs, cs = [], []
+    for _, _, q, c in automated_session(domain, config, "random", seed, n, expert):
+        if q is not None:
+            qs.append(q)
+            cs.append(c)
+    return qs, cs
