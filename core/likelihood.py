@@ -299,7 +299,7 @@ def monte_carlo_log_likelihood(
     Monte-Carlo f̂* estimated from the same rollouts (:func:`difference_estimates`): the
     probability of the answer averaged over what the exact f* may be given the rollouts
     (f* ~ N(f̂*, v̂)), so a policy is not judged on a noisy f̂* as if it were exact
-    (docs/learner.md, "Monte-Carlo noise in the likelihood")."""
+    (docs/learner.md, "Is the posterior calibrated?")."""
     starts, states, actions = _query_arrays(queries)
     if noise_aware and not surprise:
         f_hat, v_hat = difference_estimates(domain, thetas, starts, states, actions, n_rollouts,

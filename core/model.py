@@ -99,8 +99,8 @@ class LearnerConfig:
     #: SMC: the particles are weighted and moved by the noise-aware likelihood
     #: Φ(f̂*/sqrt(c² + v̂)), v̂ the variance of the Monte-Carlo f̂* from its own rollouts
     #: (:func:`core.likelihood.monte_carlo_log_likelihood`); the MAP particle and the mode
-    #: search still score with the plug-in Φ(f̂*/c). False: the plug-in everywhere (the
-    #: sessions before the calibration check; docs/results.md, "Is the posterior calibrated?")
+    #: search still score with the plug-in Φ(f̂*/c). False: the plug-in everywhere (what
+    #: each measures: docs/results.md, "Is the posterior calibrated?")
     smc_noise_aware: bool = False
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
