@@ -72,10 +72,14 @@ def _wrap(x: np.ndarray, low: float, high: float) -> np.ndarray:
     """Wrap ``x`` into [low, high] by whole turns, exactly as Gymnasium's ``wrap`` (repeated
     subtraction, not a modulo, so that the reference test matches to the last bit)."""
     diff = high - low
-    while np.any(x > high):
-        x = np.where(x > high, x - diff, x)
-    while np.any(x < low):
-        x = np.where(x < low, x + diff, x)
+    above = x > high
+    while above.any():
+        x = np.where(above, x - diff, x)
+        above = x > high
+    below = x < low
+    while below.any():
+        x = np.where(below, x + diff, x)
+        below = x < low
     return x
 
 
@@ -123,48 +127,48 @@ class Acrobot(Domain):
         return np.array(states, dtype=np.float64, copy=True)
 
     def _dsdt(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
-        """Book equations: ``s (n, 4)``, torque ``a (n,)`` -> ds/dt ``(n, 4)``.
+        """Book equations: the state by rows ``s (4, n)``, torque ``a (n,)`` -> ds/dt ``(4, n)``.
 
-        Written in Gymnasium's operation order, so that results agree to the last bits.
+        Written in Gymnasium's operation order, so that results agree to the last bits (each
+        cosine and sine of θ2 is computed once: the same numbers).
         """
         m1, m2 = self.link_mass_1, self.link_mass_2
         l1, lc1, lc2 = self.link_length_1, self.link_com_pos_1, self.link_com_pos_2
         I1 = I2 = self.link_moi
         g = self.gravity
-        theta1, theta2, dtheta1, dtheta2 = s.T
-        d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * np.cos(theta2)) + I1 + I2
-        d2 = m2 * (lc2**2 + l1 * lc2 * np.cos(theta2)) + I2
+        theta1, theta2, dtheta1, dtheta2 = s
+        cos2, sin2 = np.cos(theta2), np.sin(theta2)
+        d1 = m1 * lc1**2 + m2 * (l1**2 + lc2**2 + 2 * l1 * lc2 * cos2) + I1 + I2
+        d2 = m2 * (lc2**2 + l1 * lc2 * cos2) + I2
         phi2 = m2 * lc2 * g * np.cos(theta1 + theta2 - np.pi / 2.0)
         phi1 = (
-            -m2 * l1 * lc2 * dtheta2**2 * np.sin(theta2)
-            - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * np.sin(theta2)
+            -m2 * l1 * lc2 * dtheta2**2 * sin2
+            - 2 * m2 * l1 * lc2 * dtheta2 * dtheta1 * sin2
             + (m1 * lc1 + m2 * l1) * g * np.cos(theta1 - np.pi / 2)
             + phi2
         )
         ddtheta2 = (
-            a + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * np.sin(theta2) - phi2
+            a + d2 / d1 * phi1 - m2 * l1 * lc2 * dtheta1**2 * sin2 - phi2
         ) / (m2 * lc2**2 + I2 - d2**2 / d1)
         ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
-        return np.stack([dtheta1, dtheta2, ddtheta1, ddtheta2], axis=1)
+        return np.array([dtheta1, dtheta2, ddtheta1, ddtheta2])
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         a = self.torques[actions]
         h = self.step_time
         h2 = h / 2.0
-        k1 = self._dsdt(states, a)
-        k2 = self._dsdt(states + h2 * k1, a)
-        k3 = self._dsdt(states + h2 * k2, a)
-        k4 = self._dsdt(states + h * k3, a)
-        ns = states + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return np.stack(
-            [
-                _wrap(ns[:, 0], -np.pi, np.pi),
-                _wrap(ns[:, 1], -np.pi, np.pi),
-                np.clip(ns[:, 2], -self.max_vel_1, self.max_vel_1),
-                np.clip(ns[:, 3], -self.max_vel_2, self.max_vel_2),
-            ],
-            axis=1,
-        )
+        s = states.T  # by rows: each equation reads whole rows (a quarter fewer array calls)
+        k1 = self._dsdt(s, a)
+        k2 = self._dsdt(s + h2 * k1, a)
+        k3 = self._dsdt(s + h2 * k2, a)
+        k4 = self._dsdt(s + h * k3, a)
+        ns = s + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        out = np.empty_like(states, dtype=np.float64)
+        out[:, 0] = _wrap(ns[0], -np.pi, np.pi)
+        out[:, 1] = _wrap(ns[1], -np.pi, np.pi)
+        out[:, 2] = np.clip(ns[2], -self.max_vel_1, self.max_vel_1)
+        out[:, 3] = np.clip(ns[3], -self.max_vel_2, self.max_vel_2)
+        return out
 
     def foot(self, states: np.ndarray) -> np.ndarray:
         """Position of the tip of link 2 in m, ``(n, S)`` -> ``(n, 2)``, y up, hip at 0."""
