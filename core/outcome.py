@@ -162,28 +162,32 @@ def ahead_basis(domain: Domain, thetas: np.ndarray, states: np.ndarray, actions:
 
 
 def ahead_query_contrasts(domain: Domain, queries: Sequence[Query], n_rollouts: int,
-                          rng: np.random.Generator, horizon: int = 0) -> np.ndarray:
-    """Ψ_ahead(ξ_A) − Ψ_ahead(ξ_B) of every query, in the shown form's units, all
-    continuations in one batch -> ``(D, G)``."""
+                          rng: np.random.Generator, horizon: int = 0,
+                          units: np.ndarray | None = None) -> np.ndarray:
+    """Ψ_ahead(ξ_A) − Ψ_ahead(ξ_B) of every query, all continuations in one batch -> ``(D,
+    G)``; ``units`` as :func:`ahead_pair_contrasts`."""
     if not len(queries):
         return np.zeros((0, len(basis_names(domain))))
     return ahead_pair_contrasts(domain, np.stack([q.thetas for q in queries]),
-                               np.stack([q.states for q in queries]),
-                               np.stack([q.actions for q in queries]), n_rollouts, rng,
-                               horizon)
+                                np.stack([q.states for q in queries]),
+                                np.stack([q.actions for q in queries]), n_rollouts, rng,
+                                horizon, units)
 
 
 def ahead_pair_contrasts(domain: Domain, thetas: np.ndarray, states: np.ndarray,
                          actions: np.ndarray, n_rollouts: int,
-                         rng: np.random.Generator, horizon: int = 0) -> np.ndarray:
+                         rng: np.random.Generator, horizon: int = 0,
+                         units: np.ndarray | None = None) -> np.ndarray:
     """Looking-ahead contrasts of pairs ``thetas (D, 2, A, F)``, ``states (D, 2, K+1, S)``,
-    ``actions (D, 2, K)`` -> ``(D, G)``."""
+    ``actions (D, 2, K)`` -> ``(D, G)``: in the shown form's units, or divided by ``units
+    (G,)`` (a posterior's ``ahead_units``, the form's own)."""
     D = len(thetas)
     psi = ahead_basis(domain, thetas.reshape(2 * D, *thetas.shape[2:]),
                       states.reshape(2 * D, *states.shape[2:]),
                       actions.reshape(2 * D, *actions.shape[2:]), n_rollouts, rng, horizon)
     psi = psi.reshape(D, 2, -1)
-    return psi[:, 0] - psi[:, 1]
+    delta = psi[:, 0] - psi[:, 1]
+    return delta if units is None else delta / units
 
 
 def _robust_scale(delta: np.ndarray) -> np.ndarray:
@@ -275,8 +279,8 @@ def _ahead_contrasts(domain: Domain, config: LearnerConfig, queries: Sequence[Qu
     known = previous.ahead_contrasts
     known = np.zeros((0, len(previous.ahead_units))) if known is None else known[: len(queries)]
     fresh = ahead_query_contrasts(domain, queries[len(known):], config.ahead_rollouts, rng,
-                                  config.plan_horizon)
-    return np.vstack([known, fresh / previous.ahead_units])
+                                  config.plan_horizon, previous.ahead_units)
+    return np.vstack([known, fresh])
 
 
 def update_rewards(domain: Domain, config: LearnerConfig, queries: Sequence[Query],
@@ -319,7 +323,7 @@ def reweight_rewards(domain: Domain, config: LearnerConfig, rewards: RewardPoste
     shown = [queries[i] for i in keep]
     ahead = None if rewards.ahead is None or rewards.ahead_units is None else \
         ahead_query_contrasts(domain, shown, config.ahead_rollouts, rng,
-                              config.plan_horizon) / rewards.ahead_units
+                              config.plan_horizon, rewards.ahead_units)
     logw, _ = _log_likelihoods(rewards.weights, rewards.ahead, query_contrasts(domain, shown),
                                ahead, y, config.lapse)
     log_z = float(logsumexp(logw) - np.log(len(logw)))

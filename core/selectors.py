@@ -276,8 +276,8 @@ def _outcome_rows(domain: Domain, config: LearnerConfig, rewards: RewardPosterio
     p = outcome_probability(w, psi[:, 0] - psi[:, 1], config.lapse)
     if rewards.ahead is not None and rewards.ahead_units is not None and rewards.ahead[pick].any():
         ahead = ahead_pair_contrasts(domain, thetas, states, actions, config.ahead_rollouts,
-                                     rng, config.plan_horizon)  # (M, G)
-        looking = outcome_probability(w, ahead / rewards.ahead_units, config.lapse)
+                                     rng, config.plan_horizon, rewards.ahead_units)  # (M, G)
+        looking = outcome_probability(w, ahead, config.lapse)
         p = np.where(rewards.ahead[pick][:, None], looking, p)
     return p
 
