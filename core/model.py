@@ -74,6 +74,9 @@ class LearnerConfig:
     #: steps, 1 only whole episodes, in between the form is inferred per person. Rollouts that
     #: continue each run of an answered query or a candidate, for its looking-ahead contrast
     outcome_ahead_prior: float = 0.0
+    #: EBC and BALD add this many times the information an answer carries about which model
+    #: the person follows, I(y; model | q), to a candidate's score (0: the joint score alone)
+    select_model_weight: float = 0.0
     ahead_rollouts: int = 4
     #: the planner (core.planning): draws of w planned for, candidates per draw and elites
     #: per draw of an iteration, iterations per answer, episodes per candidate, and the
@@ -391,6 +394,8 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),
     "outcome_ahead_prior": (0.0, 1.0, "prior probability that a person who judges by outcomes "
                             "looks past the shown steps to each run's whole episode"),
+    "select_model_weight": (0.0, 100.0, "EBC and BALD: weight of the information an answer "
+                            "carries about which model the person follows (0: none)"),
     "ahead_rollouts": (1, 256, "continuations of each run for its looking-ahead contrast"),
     "plan_draws": (1, 64, "draws of the reward a policy is planned for"),
     "plan_candidates": (2, 1024, "candidate policies per draw and planning iteration"),

@@ -21,7 +21,8 @@ from core.policy import probs, sample_actions
 from core.rollout import rollout
 
 __all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "BALDSelector",
-           "make_selector", "ebc_scores", "bald_scores", "action_information", "qbd_choice", "qbd_threshold"]
+           "make_selector", "ebc_scores", "bald_scores", "model_information",
+           "action_information", "qbd_choice", "qbd_threshold"]
 
 SELECTOR_NAMES = ("random", "qbd", "ebc", "bald")
 
@@ -260,8 +261,24 @@ def _most_informative(domain: Domain, config: LearnerConfig, posterior: Posterio
     if len(rows) == 1 and posterior.outcome is None:
         m = int(np.argmax(score(rows[0])))  # the paper's arithmetic, for its results
     else:
-        m = int(np.argmax(score(np.vstack(rows), np.concatenate(masses))))
+        value = score(np.vstack(rows), np.concatenate(masses))
+        if c.select_model_weight > 0 and len(rows) == 2:
+            value = value + c.select_model_weight * model_information(rows[0], rows[1],
+                                                                      p_outcome)
+        m = int(np.argmax(value))
     return _query(starts[m], states[m], actions[m], thetas[m])
+
+
+def model_information(p_target: np.ndarray, p_outcome: np.ndarray,
+                      outcome_probability: float) -> np.ndarray:
+    """I(y; model | q) in nats: what an answer to each candidate tells about which model the
+    person follows, from P(y=1|q, ·) of each model's draws, ``p_target (S, M)`` and
+    ``p_outcome (S', M)``, and the outcome model's probability -> ``(M,)``; large where the
+    two models predict different answers."""
+    q = outcome_probability
+    a, b = p_target.mean(axis=0), p_outcome.mean(axis=0)
+    return _binary_entropy((1 - q) * a + q * b) - (1 - q) * _binary_entropy(a) \
+        - q * _binary_entropy(b)
 
 
 def _outcome_rows(domain: Domain, config: LearnerConfig, rewards: RewardPosterior,

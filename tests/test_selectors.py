@@ -15,6 +15,7 @@ from core.selectors import (
     bald_scores,
     ebc_scores,
     make_selector,
+    model_information,
     qbd_choice,
     qbd_threshold,
 )
@@ -73,6 +74,27 @@ def test_bald_score_is_the_mutual_information_by_enumeration():
     unsure, sure = np.array([[0.3], [0.7]]), np.array([[0.0], [0.4]])
     assert ebc_scores(unsure)[0] == pytest.approx(ebc_scores(sure)[0])
     assert bald_scores(sure)[0] > bald_scores(unsure)[0]
+
+
+def test_model_information_is_the_mutual_information_of_answer_and_model_by_enumeration():
+    rng = np.random.default_rng(1)
+    p_target, p_outcome = rng.uniform(0, 1, (5, 4)), rng.uniform(0, 1, (7, 4))
+    q = 0.3
+    brute = np.zeros(4)
+    for m in range(4):
+        joint = {(k, y): pk * (a if y else 1 - a) for k, pk, a in
+                 ((0, 1 - q, p_target[:, m].mean()), (1, q, p_outcome[:, m].mean()))
+                 for y in (0, 1)}
+        py = {y: joint[0, y] + joint[1, y] for y in (0, 1)}
+        brute[m] = sum(v * np.log(v / ((1 - q if k == 0 else q) * py[y]))
+                       for (k, y), v in joint.items())
+    np.testing.assert_allclose(model_information(p_target, p_outcome, q), brute, rtol=1e-12)
+    # the models predict the same answer: it says nothing about the person's model
+    same = np.full((3, 2), 0.8)
+    assert model_information(same, same, 0.5) == pytest.approx([0.0, 0.0], abs=1e-15)
+    # each model sure of its own answer: the answer tells the model, H(0.3) nats
+    h = -(0.3 * np.log(0.3) + 0.7 * np.log(0.7))
+    assert model_information(np.ones((2, 1)), np.zeros((2, 1)), 0.3)[0] == pytest.approx(h)
 
 
 def _opposed_posterior(dom, cfg):
