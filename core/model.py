@@ -170,6 +170,7 @@ class LearnerConfig:
                                                                  "mode_iterations",
                                                                  "noise_log_sd", "outcome_prior",
                                                                  "outcome_ahead_prior",
+                                                                 "select_model_weight",
                                                                  "evidence_rollouts",
                                                                  "outcome_moves",
                                                                  "plan_iterations",
