@@ -1,5 +1,7 @@
-"""Every domain tpq offers: the built-in ones (:mod:`core.domains`) and those that installed
-packages register under the entry-point group :data:`ENTRY_POINT_GROUP`.
+"""Every domain tpq offers: the built-in ones (the registry :data:`core.domains.BUILTIN_DOMAINS`)
+and those that installed packages register under the entry-point group
+:data:`ENTRY_POINT_GROUP`. :func:`get_domain` is the one way to a domain by its name, for the
+commands, the scripts, the REST API and the replays alike.
 
 Any Gymnasium environment with a discrete action space and a vector observation is the domain
 ``gymnasium:<env id>`` (:mod:`core.domains.gym_adapter`, the extra ``tpq[gymnasium]``); those
@@ -121,7 +123,7 @@ def _plugins() -> dict[str, EntryPoint]:
     """The group's entry points by name, built-in names left out (read once per process)."""
     found: dict[str, EntryPoint] = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name not in builtin.DOMAIN_NAMES and ep.name not in found:
+        if ep.name not in builtin.BUILTIN_DOMAINS and ep.name not in found:
             found[ep.name] = ep
     return found
 
@@ -134,7 +136,7 @@ def _package(ep: EntryPoint) -> str:
 def domain_names() -> tuple[str, ...]:
     """The built-in domains' names, the plugins' in name order, then the Gymnasium domains
     offered (any other ``gymnasium:<env id>`` is usable too: :func:`is_domain`)."""
-    return builtin.DOMAIN_NAMES + tuple(sorted(_plugins())) + _offered_gymnasium()
+    return tuple(builtin.BUILTIN_DOMAINS) + tuple(sorted(_plugins())) + _offered_gymnasium()
 
 
 def check_domain(name: str) -> str:
@@ -143,7 +145,7 @@ def check_domain(name: str) -> str:
     if name.startswith(GYMNASIUM_PREFIX):
         _gymnasium(name)
         return name
-    if name not in builtin.DOMAIN_NAMES and name not in _plugins():
+    if name not in builtin.BUILTIN_DOMAINS and name not in _plugins():
         raise ValueError(f"unknown domain {name!r}; known domains: {', '.join(domain_names())}"
                          f", or {GYMNASIUM_PREFIX}<env id> for a Gymnasium environment")
     return name
@@ -168,7 +170,7 @@ def is_plugin(name: str) -> bool:
 
 
 def domain_source(name: str) -> DomainSource:
-    if name in builtin.DOMAIN_NAMES:
+    if name in builtin.BUILTIN_DOMAINS:
         return DomainSource(name, "built-in")
     if name.startswith(GYMNASIUM_PREFIX):
         d = _gymnasium(name)
@@ -195,10 +197,11 @@ def get_domain(name: str) -> Domain:
     """A fresh instance of the domain called ``name``, built-in or plugin; ``ValueError``
     naming the known ones, or the plugin and what is wrong with it. A Gymnasium domain is the
     process's one instance."""
-    if name.startswith(GYMNASIUM_PREFIX):
+    if name in builtin.BUILTIN_DOMAINS:
+        return builtin.builtin_domain(name)
+    if name not in _plugins():
+        check_domain(name)  # a Gymnasium domain, or a ValueError naming the known ones
         return _gymnasium(name)
-    if name in builtin.DOMAIN_NAMES or name not in _plugins():
-        return builtin.get_domain(name)
     factory = _load(name)
     ep = _plugins()[name]
     try:
@@ -220,7 +223,7 @@ def plugin_errors() -> dict[str, str]:
     by a plugin included: the built-in domain is kept)."""
     errors = {}
     for ep in entry_points(group=ENTRY_POINT_GROUP):
-        if ep.name in builtin.DOMAIN_NAMES:
+        if ep.name in builtin.BUILTIN_DOMAINS:
             errors[ep.name] = (f"domain {ep.name!r} ({ep.value}, from {_package(ep)}) is "
                                "ignored: a built-in domain has that name")
     for name in _plugins():

@@ -2,8 +2,9 @@
 
 Usage: python scripts/bench_pymunk_domains.py [--n 10000] [--reps 3]
 
-For each domain: the first call at batch size n (which builds the pymunk Space) and the mean
-of ``reps`` later calls (which reuse it), from P0 states with random actions.
+For each built-in domain simulated another way (``Domain.variant_of``: the pymunk ones), and the
+domain it is a variant of: the first call at batch size n (which builds the pymunk Space) and
+the mean of ``reps`` later calls (which reuse it), from P0 states with random actions.
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ import time
 
 import numpy as np
 
-from core.domains import get_domain
+from app.domains import get_domain
+from core.domains import BUILTIN_DOMAINS
 
 
 def main() -> None:
@@ -22,7 +24,8 @@ def main() -> None:
     parser.add_argument("--reps", type=int, default=3, help="timed calls after the first")
     args = parser.parse_args()
     rng = np.random.default_rng(0)
-    for name in ("cart_pole", "cart_pole_pymunk", "acrobot", "acrobot_pymunk"):
+    variants = [(get_domain(n).variant_of, n) for n in BUILTIN_DOMAINS]
+    for name in [n for base, variant in variants if base for n in (base, variant)]:
         d = get_domain(name)
         s = d.sample_start(args.n, rng)
         a = rng.integers(0, d.n_actions, args.n)

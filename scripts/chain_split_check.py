@@ -18,12 +18,12 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.bench_learner import time_resample  # noqa: E402
-from core.domains import DOMAIN_NAMES  # noqa: E402
+from app.commands._args import domain_name  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--domain", choices=DOMAIN_NAMES, default="cart_pole")
+    p.add_argument("--domain", type=domain_name, default="cart_pole")
     p.add_argument("--answers", type=int, default=50)
     p.add_argument("splits", nargs="+", help="C,W,S: chains, warm-up and kept transitions")
     args = p.parse_args(argv)

@@ -17,7 +17,9 @@ import time
 
 import numpy as np
 
-from core.domains import DOMAIN_NAMES, get_domain
+from app.commands._args import domain_name
+from app.domains import get_domain
+from core.domains import BUILTIN_DOMAINS
 from core.rollout import rollout
 from core.seeding import session_rng
 
@@ -46,12 +48,13 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=1000)
-    parser.add_argument("--domain", action="append", choices=DOMAIN_NAMES)
+    parser.add_argument("--domain", action="append", type=domain_name, metavar="NAME",
+                        help="a domain (repeatable; default: every built-in one)")
     args = parser.parse_args()
     n = args.episodes
     print(f"{n} episodes from P0, seed {args.seed}; steps lived (mean ± s.e., min, max) "
           "and fraction of episodes that end (goal or failure) within T")
-    for name in args.domain or DOMAIN_NAMES:
+    for name in args.domain or BUILTIN_DOMAINS:
         t0 = time.perf_counter()
         alive, ended = lengths(name, n, args.seed, args.chunk)
         for label, steps, end in zip(("target", "uniform"), alive, ended, strict=True):

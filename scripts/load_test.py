@@ -54,7 +54,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from core.domains import DOMAIN_NAMES  # noqa: E402
+from app.commands._args import domain_name  # noqa: E402
 from core.selectors import SELECTOR_NAMES  # noqa: E402
 from tests.postgres_support import PostgresServer  # noqa: E402
 from tests.server_support import (  # noqa: E402  (the same harness as the fault tests)
@@ -358,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=60.0, help="seconds (default: %(default)s)")
     p.add_argument("--max-answers", type=int, default=5000, help="per expert (default: %(default)s)")
     p.add_argument("--workers", type=int, default=2, help="tpq serve --workers (default: %(default)s)")
-    p.add_argument("--domain", default="mountain_car", choices=DOMAIN_NAMES)
+    p.add_argument("--domain", default="mountain_car", type=domain_name)
     p.add_argument("--selector", default="qbd", choices=SELECTOR_NAMES)
     p.add_argument("--settings", default=json.dumps(SETTINGS), help="learner settings, JSON")
     p.add_argument("--heavy", type=int, default=0, help="experts whose sessions ask for heavy work")

@@ -33,8 +33,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from app.commands._args import domain_name  # noqa: E402
+from app.domains import get_domain  # noqa: E402
 from app.experiment import reference_returns  # noqa: E402
-from core.domains import DOMAIN_NAMES, get_domain  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
 from core.likelihood import choice_targets  # noqa: E402
 from core.posterior import held_out_log_posterior  # noqa: E402
@@ -73,7 +74,7 @@ def check(domain_name: str, selector: str, run: int, n_queries: int,
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--domain", choices=DOMAIN_NAMES, default="acrobot")
+    p.add_argument("--domain", type=domain_name, default="acrobot")
     p.add_argument("--selector", choices=SELECTOR_NAMES, default="random")
     p.add_argument("--runs", default="0,1,2", help="comma-separated run numbers (seeds)")
     p.add_argument("--queries", type=int, default=20)

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.commands._args import run_range  # noqa: E402
 from app.commands.experiment import parse_domains  # noqa: E402
-from core.domains import get_domain  # noqa: E402
+from app.domains import get_domain  # noqa: E402
 from core.learner import AutomatedExpert, LearnerConfig  # noqa: E402
 from core.protocol import automated_session, expert_choice  # noqa: E402
 from core.seeding import session_rng  # noqa: E402

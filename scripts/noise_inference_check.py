@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.commands._args import expert_noises, learner_setting, run_range  # noqa: E402
 from app.commands.experiment import parse_domains  # noqa: E402
-from core.domains import get_domain  # noqa: E402
+from app.domains import get_domain  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
 from core.protocol import automated_session  # noqa: E402
 

@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 from fastapi.testclient import TestClient
 
+from app.domains import get_domain
 from app.main import create_app
 from app.settings import Settings
-from core.domains import get_domain
 from core.learner import LearnerConfig, Posterior, Query
 from core.protocol import learning_step, provisional_query
 

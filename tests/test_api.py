@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from sqlalchemy import create_engine, text
 
+from app.domains import get_domain
 from app.experiment import reference_returns
-from core.domains import get_domain
 from tests.sessions_support import (
     TINY,
     answer,

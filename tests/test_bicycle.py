@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.domains.bicycle import Bicycle
 from core.policy import logits
 from core.rollout import episode_returns, rollout
@@ -302,7 +302,7 @@ def test_bad_input_is_refused(bike: Bicycle) -> None:
 
 
 def test_registry() -> None:
-    bike = get_domain("bicycle")
+    bike = builtin_domain("bicycle")
     assert isinstance(bike, Bicycle) and bike.name == "bicycle"
     assert (bike.K, bike.T, bike.dt) == (300, 30000, 0.01)
 

@@ -10,14 +10,14 @@ import pytest
 
 from app.studies import assign_condition, check_positions
 from core.checks import CHECK_KINDS, attention_check, check_kind, practice_pair
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.model import LearnerConfig
 from core.rollout import trajectory_returns
 
 
 @pytest.mark.parametrize("name", ["mountain_car", "cart_pole", "acrobot"])
 def test_target_against_uniform_puts_the_target_on_the_expected_side(name: str) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     config = LearnerConfig.for_domain(d)
     sides = Counter()
     for seed in range(12):
@@ -35,7 +35,7 @@ def test_target_against_uniform_puts_the_target_on_the_expected_side(name: str) 
 
 
 def test_cart_pole_checks_show_the_pole_kept_up_against_one_that_falls() -> None:
-    d = get_domain("cart_pole")
+    d = builtin_domain("cart_pole")
     pair = attention_check(d, LearnerConfig.for_domain(d), "target_vs_uniform",
                            np.random.default_rng(0))
     r = trajectory_returns(d, pair.query.states, pair.query.actions)
@@ -44,7 +44,7 @@ def test_cart_pole_checks_show_the_pole_kept_up_against_one_that_falls() -> None
 
 
 def test_identical_checks_and_practice_pairs() -> None:
-    d = get_domain("acrobot")
+    d = builtin_domain("acrobot")
     config = LearnerConfig.for_domain(d)
     same = attention_check(d, config, "identical", np.random.default_rng(1))
     assert same.expected == "equal" and same.kind == "identical"

@@ -17,7 +17,7 @@ from gymnasium.envs.classic_control.acrobot import AcrobotEnv
 from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 
-from core.domains import Domain, get_domain
+from core.domains import Domain, builtin_domain
 from core.domains.acrobot import Acrobot
 from core.domains.cart_pole import CartPole
 from core.domains.mountain_car import MountainCar
@@ -181,7 +181,7 @@ def test_cart_pole_target_balances() -> None:
 @pytest.mark.parametrize("name", CLOSED_FORM)
 @pytest.mark.parametrize("n", [1, 7])
 def test_shapes_and_dtypes(name: str, n: int) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     rng = np.random.default_rng(6)
     S, A, F = d.state_dim, d.n_actions, d.n_features
     assert d.action_values.shape[0] == A and d.action_values.ndim == 2
@@ -203,14 +203,14 @@ def test_shapes_and_dtypes(name: str, n: int) -> None:
 
 @pytest.mark.parametrize("name", CLOSED_FORM)
 def test_query_starts_are_live(name: str) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     assert not d.terminal(d.sample_query_start(2000, np.random.default_rng(7))).any()
 
 
 @pytest.mark.parametrize("name", ["cart_pole", "acrobot"])
 def test_query_starts_lie_within_the_state_scale(name: str) -> None:
     """For these two the scale is the half-width of P̂0's box (or the failure bound)."""
-    d = get_domain(name)
+    d = builtin_domain(name)
     s = d.sample_query_start(2000, np.random.default_rng(7))
     assert (np.abs(s) <= d.state_scale).all()
     assert (np.abs(s).max(axis=0) > 0.5 * d.state_scale).all()
@@ -218,7 +218,7 @@ def test_query_starts_lie_within_the_state_scale(name: str) -> None:
 
 @pytest.mark.parametrize("name", CLOSED_FORM)
 def test_deterministic_for_a_fixed_seed(name: str) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     thetas = np.stack([d.target_theta, np.zeros(d.theta_shape)])
 
     def run(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -240,7 +240,7 @@ MARGINS = [("mountain_car", 20, 250.0), ("cart_pole", 20, 500.0), ("acrobot", 20
 
 @pytest.mark.parametrize(("name", "episodes", "gap"), MARGINS)
 def test_target_beats_uniform_random(name: str, episodes: int, gap: float) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     thetas = np.stack([d.target_theta, np.zeros(d.theta_shape)])
     r = episode_returns(d, thetas, episodes, np.random.default_rng(10)).mean(axis=1)
     assert r[0] - r[1] > gap, f"{name}: target {r[0]:.1f}, uniform {r[1]:.1f}"

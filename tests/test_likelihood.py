@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.learner import LearnerConfig, Query
 from core.likelihood import (
     ISLikelihood,
@@ -148,7 +148,7 @@ def test_is_surrogate_matches_direct_weights_with_terminal_states(gain):
     """On Cart-Pole (three actions, poles that fall within a query, so padded steps), the
     surrogate's d equals self-normalised importance sampling computed step by step from the
     same rollouts with core.policy.log_probs, and its gradient matches finite differences."""
-    dom = get_domain("cart_pole")
+    dom = builtin_domain("cart_pole")
     rng = np.random.default_rng(7)
     starts = dom.sample_query_start(5, rng)
     pair = rng.normal(0, 1.5, (2,) + dom.theta_shape)
@@ -233,7 +233,7 @@ def test_action_surprise_counts_the_steps_after_a_terminal_state_as_uniform():
     −log π of the action taken, one state at a time, and each step after it log 3."""
     from core.likelihood import action_surprise
 
-    dom = get_domain("cart_pole")
+    dom = builtin_domain("cart_pole")
     rng = np.random.default_rng(3)
     starts = dom.sample_query_start(6, rng)
     pair = rng.normal(0, 3.0, (2,) + dom.theta_shape)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp, ndtr
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.expert import AutomatedExpert, judged_values
 from core.learner import LearnerConfig, Query, prior_posterior, select_query, update_posterior
 from core.mixture import MAX_LOG_ODDS, prior_log_odds
@@ -123,7 +123,7 @@ def test_the_answers_tell_a_person_who_looks_ahead_from_one_who_does_not(judge, 
     alike, over the episode they do not)."""
     from core.selectors import RandomSelector
 
-    d = get_domain("mountain_car")
+    d = builtin_domain("mountain_car")
     config = LearnerConfig.for_domain(d, outcome_prior=1.0, outcome_ahead_prior=0.5,
                                       outcome_particles=256)
     rng = np.random.default_rng(0)
@@ -177,7 +177,7 @@ def test_a_runs_partial_return_counts_each_shown_step_and_its_end():
     assert np.allclose(psi[0], [(1 + 2 + 1) / 3, (1 + 4 + 1) / 12, 0.0])
     assert np.allclose(run_basis(d, q.states, q.actions), psi / d.reward_basis_scale)
     assert np.allclose(query_contrasts(d, [q])[0], (psi[0] - psi[1]) / d.reward_basis_scale)
-    cp = get_domain("cart_pole")
+    cp = builtin_domain("cart_pole")
     s = np.array([[0.0, 0.0, 0.18, 1.0], [0.0, 0.0, 0.2, 1.0], [0.0, 0.0, 0.22, 1.0],
                   [0.0, 0.0, 0.22, 1.0]])
     psi = run_basis(cp, s, np.array([1, 1, -1]), scaled=False)
@@ -194,7 +194,7 @@ def test_a_runs_partial_return_counts_each_shown_step_and_its_end():
 
 @pytest.mark.parametrize("name", ["mountain_car", "cart_pole", "acrobot", "bicycle"])
 def test_the_declared_contrast_scales_are_what_they_measure(name):
-    d = get_domain(name)
+    d = builtin_domain(name)
     measured = measure_contrast_scale(d, n_queries=256 if name == "bicycle" else 4096, seed=1)
     assert np.allclose(d.reward_basis_scale, measured, rtol=0.25)
 
@@ -207,7 +207,7 @@ class _NoBasis(LineWalk):
 def test_the_planner_finds_a_policy_as_good_as_the_target_on_the_true_reward():
     """Mountain Car's reward, −1 per step until the goal, is 1 on the absorbed term up to a
     constant: the policy the planner finds for it reaches the target's return."""
-    d = get_domain("mountain_car")
+    d = builtin_domain("mountain_car")
     config = LearnerConfig.for_domain(d, outcome_prior=1.0)
     w = np.zeros(len(basis_names(d)))
     w[-1] = 1.0
@@ -224,7 +224,7 @@ def test_the_planner_finds_a_policy_as_good_as_the_target_on_the_true_reward():
 
 
 def test_a_mixture_posterior_round_trips_through_json_and_reports_the_likelier_model():
-    d = get_domain("mountain_car")
+    d = builtin_domain("mountain_car")
     config = LearnerConfig.for_domain(d, outcome_prior=0.5, plan_iterations=1)
     rng = np.random.default_rng(0)
     post = prior_posterior(d, config, rng)
@@ -241,7 +241,7 @@ def test_a_mixture_posterior_round_trips_through_json_and_reports_the_likelier_m
 
 
 def test_a_provisional_query_reweights_both_models():
-    d = get_domain("mountain_car")
+    d = builtin_domain("mountain_car")
     config = LearnerConfig.for_domain(d, outcome_prior=0.5, plan_iterations=1)
     base = prior_posterior(d, config, np.random.default_rng(0))
     q = select_query(d, config, "ebc", base, np.random.default_rng(1))
@@ -289,7 +289,7 @@ def test_every_selector_lets_a_person_of_the_outcome_model_move_the_choice(selec
     from core.outcome import OutcomePerson
     from core.protocol import automated_session
 
-    d = get_domain("cart_pole")
+    d = builtin_domain("cart_pole")
     config = LearnerConfig.for_domain(d, outcome_prior=0.5, plan_iterations=1, plan_draws=2,
                                       plan_candidates=8, plan_elites=4, plan_episodes=1)
     w = np.zeros(len(basis_names(d)))

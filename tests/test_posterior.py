@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.learner import (
     AutomatedExpert,
     LearnerConfig,
@@ -121,7 +121,7 @@ def test_skips_carry_no_data():
 
 def test_mountain_car_learns_towards_the_target():
     """A short EBC run on Mountain Car: the MAP policy pushes with the velocity, as θ* does."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig.for_domain(dom)
     post = prior_posterior(dom, cfg, session_rng(0, 0, "posterior"))
     expert = AutomatedExpert(dom, cfg)
@@ -195,7 +195,7 @@ def test_provisional_query_reuses_known_likelihoods_exactly():
 
 def test_array_sizes_follow_the_shapes_the_learner_builds():
     """The sizes the API bounds are those of the arrays really built (Mountain Car, 3 answers)."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(n_chains=3, n_samples=4, n_references=2, n_rollouts_per_reference=5)
     sizes = cfg.array_sizes(dom, 3)
     post = prior_posterior(dom, cfg, np.random.default_rng(0))

@@ -20,7 +20,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.domains.acrobot import Acrobot
 from core.domains.acrobot_pymunk import PymunkAcrobot
 from core.domains.cart_pole import CartPole
@@ -61,7 +61,7 @@ def case(domain, starts: str, seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
     [("cart_pole_pymunk", PymunkCartPole, CartPole), ("acrobot_pymunk", PymunkAcrobot, Acrobot)],
 )
 def test_same_domain_as_closed_form_but_step(name, cls, base) -> None:
-    pm, cf = get_domain(name), base()
+    pm, cf = builtin_domain(name), base()
     assert type(pm) is cls and isinstance(pm, base) and pm.name == name
     assert (pm.K, pm.T, pm.dt, pm.state_names, pm.action_names) == (
         cf.K, cf.T, cf.dt, cf.state_names, cf.action_names

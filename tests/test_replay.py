@@ -9,6 +9,7 @@ import pytest
 import zstandard
 from msgspec import msgpack
 
+from app.domains import get_domain
 from app.replay import poses
 from app.replay.record import (
     COLOR_A,
@@ -19,7 +20,7 @@ from app.replay.record import (
     policy_episode,
     record_pair,
 )
-from core.domains import get_domain
+from core.domains import BUILTIN_DOMAINS
 from core.seeding import session_rng
 
 RNG = np.random.default_rng(12345)
@@ -53,9 +54,10 @@ def test_acrobot_foot_and_links_follow_the_closed_form(name: str) -> None:
 def test_acrobot_handstand_touches_the_target_line_and_hanging_is_straight_down() -> None:
     d = poses.drawing("acrobot", np.array([[np.pi, 0.0, 0, 0], [0.0, 0.0, 0, 0]]))
     foot = _parts(d)["foot"].position
-    np.testing.assert_allclose(foot, [[0.0, poses.ACROBOT_TARGET_HEIGHT], [0.0, -2.0]], atol=1e-12)
+    height = get_domain("acrobot").target_height
+    np.testing.assert_allclose(foot, [[0.0, height], [0.0, -2.0]], atol=1e-12)
     target_z = {float(z) for pts, _, _ in d.lines for z in pts[:, 1]}
-    assert target_z == {poses.ACROBOT_TARGET_HEIGHT}
+    assert target_z == {height} == {2.0}
 
 
 @pytest.mark.parametrize("name", ["cart_pole", "cart_pole_pymunk"])
@@ -127,7 +129,8 @@ def test_bad_states_and_domains_are_named() -> None:
         poses.drawing("cart_pole", np.full((2, 4), np.nan))
     with pytest.raises(ValueError, match="'pong'"):
         poses.drawing("pong", np.zeros((2, 2)))
-    assert set(poses.STATE_DIMS) == set(poses._BUILDERS)
+    # every built-in domain draws itself (no state-plane dot for them)
+    assert all(callable(getattr(get_domain(n), "replay_drawing", None)) for n in BUILTIN_DOMAINS)
 
 
 def test_shift_moves_everything_but_the_angles() -> None:

@@ -9,14 +9,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from core.domains import PAPER_DOMAINS, get_domain
+from core.domains import PAPER_DOMAINS, builtin_domain
 from core.policy import probs, score
 from core.rollout import Rollouts, episode_returns, rollout, trajectory_returns
 
 
 @pytest.fixture(scope="module")
 def mc():
-    return get_domain("mountain_car")
+    return builtin_domain("mountain_car")
 
 
 def _thetas(domain, P: int, seed: int = 0, scale: float = 1.5) -> np.ndarray:
@@ -29,7 +29,7 @@ def _thetas(domain, P: int, seed: int = 0, scale: float = 1.5) -> np.ndarray:
 @pytest.mark.parametrize("name", PAPER_DOMAINS)
 @pytest.mark.parametrize("P,Q,N", [(1, 1, 1), (3, 4, 5)])
 def test_shape_contract(name: str, P: int, Q: int, N: int) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     rng = np.random.default_rng(1)
     K = 7
     A, F = d.theta_shape
@@ -72,7 +72,7 @@ def test_zero_steps(mc) -> None:
 
 @pytest.mark.parametrize("name", PAPER_DOMAINS)
 def test_fixed_seed_gives_identical_rollouts(name: str) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     starts = d.sample_query_start(5, np.random.default_rng(0))
     thetas = _thetas(d, 3)
     a = rollout(d, thetas, starts, 4, 6, np.random.default_rng(42), with_score=True)
@@ -122,7 +122,7 @@ def test_terminal_states_are_absorbing(mc) -> None:
 
 @pytest.mark.parametrize("name", PAPER_DOMAINS)
 def test_score_is_the_sum_of_policy_scores_over_live_steps(name: str) -> None:
-    d = get_domain(name)
+    d = builtin_domain(name)
     P, Q, N, K = 2, 3, 4, 8
     rng = np.random.default_rng(6)
     thetas = _thetas(d, P, scale=3.0)
@@ -242,7 +242,7 @@ def test_episode_returns_bad_input(mc) -> None:
 def test_trajectory_returns_of_stored_rollouts_are_their_episode_returns(name: str) -> None:
     # the same episodes replayed by rollout (see the test above) and scored afterwards: the
     # accounting of falls (a penalty, then terminal_reward per absorbed step) must agree
-    dom = get_domain(name)
+    dom = builtin_domain(name)
     thetas = np.stack([dom.target_theta, np.zeros(dom.theta_shape)])
     H, n = min(dom.K, 200), 16
     ret = episode_returns(dom, thetas, n, np.random.default_rng(12), horizon=H)

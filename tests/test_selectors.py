@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.learner import AutomatedExpert, LearnerConfig, Query, prior_posterior, select_query
 from core.likelihood import dissimilarity
 from core.policy import probs
@@ -86,7 +86,7 @@ def _opposed_posterior(dom, cfg):
 def test_bald_finds_the_disagreeing_pair_among_its_candidates():
     """As QBD below: draws of θ* and of its opposite; the answer is informative only about a
     pair of opposite policies, and BALD scores its bald_candidates in one batch."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(n_chains=2, n_samples=3, bald_candidates=12, ebc_samples=6,
                         ebc_rollouts=2)
     post = _opposed_posterior(dom, cfg)
@@ -111,7 +111,7 @@ def test_action_information_is_the_mutual_information_by_enumeration():
 
 def test_the_default_bald_proposal_is_the_uniform_one():
     """bald_screen = 1 and no split pairs: BALD's candidates are the uniform ones, draw for draw."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig()
     pool = cfg.sample_prior(dom, 9, np.random.default_rng(0))
     a = _uniform_proposal(dom, cfg, pool, np.random.default_rng(5), 30)
@@ -123,7 +123,7 @@ def test_the_default_bald_proposal_is_the_uniform_one():
 def test_bald_screen_keeps_the_starts_where_the_draws_disagree():
     """A uniform policy and a mild θ*: they disagree most where θ* is surest. Of 8 · 50
     screened starts the 50 kept lie above the 80 % quantile of the disagreement over P̂0."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(bald_screen=8)
     pool = np.stack([np.zeros(dom.theta_shape), 0.3 * dom.target_theta])
     starts, _ = _disagreement_proposal(dom, cfg, pool, np.random.default_rng(6), 50)
@@ -138,7 +138,7 @@ def test_bald_screen_keeps_the_starts_where_the_draws_disagree():
 def test_bald_split_pairs_pair_draws_that_act_differently(split):
     """Draws of a firm θ* and of its opposite, two of each: split pairs always join the two
     kinds, uniform pairs about half the time."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(bald_split_pairs=split)
     strong = 10.0 * dom.target_theta
     pool = np.stack([strong, strong, -strong, -strong])
@@ -157,7 +157,7 @@ def test_qbd_threshold():
 
 @pytest.mark.parametrize("name", ["random", "qbd", "ebc", "bald"])
 def test_selectors_pose_valid_queries(name):
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=6, ebc_samples=8,
                         bald_candidates=10)
     post = prior_posterior(dom, cfg, np.random.default_rng(1))
@@ -182,7 +182,7 @@ def test_qbd_choice_takes_first_passing_else_largest():
 def test_qbd_finds_the_disagreeing_pair():
     """Posterior draws: near-deterministic θ* and its opposite. Pairs of the same policy barely
     differ from the same start; QBD must pose a pair of opposite policies."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(n_chains=2, n_samples=3, n_candidates=20)
     post = _opposed_posterior(dom, cfg)
     for seed in range(5):
@@ -193,13 +193,13 @@ def test_qbd_finds_the_disagreeing_pair():
 
 
 def test_unknown_selector_refused():
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     with pytest.raises(ValueError, match="unknown selector 'best'"):
         make_selector("best", dom, LearnerConfig())
 
 
 def test_expert_answers_follow_the_response_model():
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(expert_rollouts=200)
     rng = np.random.default_rng(5)
     post = prior_posterior(dom, cfg, rng)
@@ -216,7 +216,7 @@ def test_expert_answers_follow_the_response_model():
 
 def test_expert_prefers_the_target_run():
     """A run of θ* itself against a run of the opposite policy: the noiseless expert picks θ*."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig()
     from core.rollout import rollout
 
@@ -236,7 +236,7 @@ def test_the_reward_judge_prefers_the_run_that_earns_more_over_the_query():
     the most), whichever policy drove it."""
     from core.rollout import rollout, trajectory_returns
 
-    dom = get_domain("cart_pole")
+    dom = builtin_domain("cart_pole")
     judge = AutomatedExpert(dom, LearnerConfig(), noise="reward")
     rng = np.random.default_rng(9)
     starts = dom.sample_query_start(20, rng)
@@ -258,7 +258,7 @@ def test_the_reward_judge_prefers_the_run_that_earns_more_over_the_query():
 
 def test_unknown_expert_noise_refused():
     with pytest.raises(ValueError, match="unknown expert noise 'loud'"):
-        AutomatedExpert(get_domain("mountain_car"), LearnerConfig(), noise="loud")
+        AutomatedExpert(builtin_domain("mountain_car"), LearnerConfig(), noise="loud")
 
 
 def test_a_preset_with_its_parameter_answers_as_that_expert():
@@ -267,7 +267,7 @@ def test_a_preset_with_its_parameter_answers_as_that_expert():
     noiseless answers (binomial bounds over 2000 draws)."""
     from core.expert import parse_noise
 
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     cfg = LearnerConfig(expert_rollouts=64)
     rng = np.random.default_rng(11)
     post = prior_posterior(dom, cfg, rng)
@@ -297,7 +297,7 @@ def test_the_surprise_model_scores_the_candidates_by_their_actions_log_probabili
     """With ``surprise_response`` EBC and BALD score the same candidates (the same generator)
     by P(y|q,θ) = Φ((L_A − L_B)/c) instead of the distance model's: valid queries, repeatable,
     and the distance model does not make their choice on every seed."""
-    dom = get_domain("cart_pole")
+    dom = builtin_domain("cart_pole")
     base = LearnerConfig(smc=True, n_particles=12, n_candidates=10, ebc_samples=8,
                          bald_candidates=10)
     surprise = dataclasses.replace(base, surprise_response=True)
@@ -317,7 +317,7 @@ def test_qbd_keeps_its_threshold_in_units_of_f_under_the_surprise_model():
     """Under the surprise model the learner's c is in nats; QBD's disagreement is a distance,
     so its threshold takes the expert's σ_r: a c a hundred times larger changes nothing there,
     where under the distance model it raises the bar past every candidate."""
-    dom = get_domain("mountain_car")
+    dom = builtin_domain("mountain_car")
     post = prior_posterior(dom, LearnerConfig(smc=True, n_particles=12),
                            np.random.default_rng(4))
 

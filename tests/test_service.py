@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from app.cli import main as tpq
-from core.domains import get_domain
+from app.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior
 from core.protocol import expert_choice, learning_step
 from tests.sessions_support import (

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from core.domains import get_domain
+from core.domains import builtin_domain
 from core.expert import AutomatedExpert
 from core.likelihood import dissimilarity, probit_log_likelihood, response_probability
 from core.model import LearnerConfig, Posterior
@@ -50,7 +50,7 @@ def test_lapse_bounds_what_an_answer_costs_and_matches_the_closed_form():
 
 
 def test_scaled_prior_puts_the_bicycle_target_within_a_few_standard_deviations():
-    bike = get_domain("bicycle")
+    bike = builtin_domain("bicycle")
     scaled = LearnerConfig(feature_scaling=True)
     raw = LearnerConfig(feature_scaling=False)
     s = bike.feature_scale
@@ -123,7 +123,7 @@ def test_smc_is_reproducible_resumes_exactly_and_warm_starts_from_an_older_poste
 
 
 def test_live_only_rollouts_step_only_live_systems_with_the_same_distribution():
-    bike = get_domain("bicycle")
+    bike = builtin_domain("bicycle")
     cfg = LearnerConfig(feature_scaling=True)
     thetas = cfg.sample_prior(bike, 8, np.random.default_rng(9))  # they fall within ~100 steps
     starts = bike.sample_query_start(4, np.random.default_rng(10))
@@ -164,18 +164,18 @@ def test_the_learner_noise_scale_tempers_the_learner_but_not_the_automated_exper
 
 
 def test_defaults_one_engine_where_rollouts_are_cheap_and_the_long_horizon_model_on_bicycle():
-    bike = LearnerConfig.for_domain(get_domain("bicycle"))
+    bike = LearnerConfig.for_domain(builtin_domain("bicycle"))
     assert bike.smc and bike.mode_search and bike.select_from_search
     assert bike.feature_scaling and bike.noise_scale > 1 and bike.lapse > 0
     for name in ("mountain_car", "cart_pole", "acrobot"):
-        c = LearnerConfig.for_domain(get_domain(name))
+        c = LearnerConfig.for_domain(builtin_domain(name))
         assert c.smc and not c.mode_search  # the engine measured better; the search did not help
         assert not c.feature_scaling and c.noise_scale == 1 and c.lapse == 0  # the paper's model
-        assert not LearnerConfig.for_domain(get_domain(name), smc=False).smc
+        assert not LearnerConfig.for_domain(builtin_domain(name), smc=False).smc
     for name in ("cart_pole_pymunk", "acrobot_pymunk"):  # rollouts ~70x dearer: HMC
-        assert not LearnerConfig.for_domain(get_domain(name)).smc
+        assert not LearnerConfig.for_domain(builtin_domain(name)).smc
     # the paper's configuration is one set of overrides away
-    paper = LearnerConfig.for_domain(get_domain("bicycle"), smc=False, feature_scaling=False,
+    paper = LearnerConfig.for_domain(builtin_domain("bicycle"), smc=False, feature_scaling=False,
                                      noise_scale=1.0, lapse=0.0)
     assert not paper.smc and paper.learner_sigma_r == 1.0
 

@@ -39,6 +39,8 @@ index  name        bounds           unit
   their squares. The true reward −‖foot − (0, 2)‖ is not linear in ψ; the foot's height stands
   for it.
 - Visible progress (the ``progress`` judges): the foot's height, in [−2, 2] m.
+- Replay: both links hanging from the pivot, the foot red, a dashed green line at the
+  handstand's height l1 + l2 above the pivot.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain
+from core.drawing import DARK, GREEN, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["Acrobot", "TARGET_THETA"]
 
@@ -101,6 +104,13 @@ class Acrobot(Domain):
     K = 10
     T = 500
     dt = 0.2
+    title = "Acrobot"
+    description = ("A two-link pendulum with a motor only at the elbow; swing the foot up to the "
+                   "target line.")
+    replay_note = ("A two-link pendulum hangs from the dark pivot; only the elbow has a motor. "
+                   "The red foot should swing up to the green target line. The faint line is "
+                   "the foot's path.")
+    return_note = "minus the foot's distance from the target point above the pivot, every step"
 
     @property
     def torques(self) -> np.ndarray:
@@ -175,6 +185,11 @@ class Acrobot(Domain):
             axis=1,
         )
 
+    @property
+    def target_height(self) -> float:
+        """Height of the handstand's foot above the pivot, m: l1 + l2."""
+        return self.link_length_1 + self.link_length_2
+
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return np.zeros(len(states), dtype=bool)
 
@@ -205,3 +220,29 @@ class Acrobot(Domain):
 
     def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return rng.uniform(-_QUERY_HALF_WIDTHS, _QUERY_HALF_WIDTHS, (n, 4))
+
+    def replay_drawing(self, states: np.ndarray, color: RGB) -> Drawing:
+        """The replay of ``(K+1, 4)`` states (θ1, θ2, θ̇1, θ̇2), θ1 = 0 hanging down, θ2 relative.
+
+        Pivot at the origin; elbow = l1 (sin θ1, −cos θ1); foot = :meth:`foot`. The dashed
+        target line is at z = :attr:`target_height`, the foot's goal.
+        """
+        s = check_frames(states, self.state_dim, self.name)
+        t1 = s[:, 0]
+        pivot = np.zeros((len(s), 2))
+        elbow = self.link_length_1 * np.stack([np.sin(t1), -np.cos(t1)], axis=1)
+        foot = self.foot(s)
+        c1, a1 = segment(pivot, elbow)
+        c2, a2 = segment(elbow, foot)
+        h = self.target_height
+        dashes = [np.array([[u, h], [u + 0.15, h]]) for u in np.arange(-2.2, 2.2, 0.3)]
+        lines = [(d, GREEN, 3.0) for d in dashes]
+        parts = [
+            Part("link1", "box", (self.link_length_1, 0.08), color, c1, a1),
+            Part("link2", "box", (self.link_length_2, 0.08), (200, 140, 60), c2, a2),
+            Part("elbow", "sphere", (0.07, 0.07), DARK, elbow, np.zeros(len(s))),
+            Part("pivot", "sphere", (0.09, 0.09), DARK, pivot, np.zeros(len(s))),
+            Part("foot", "sphere", (0.07, 0.07), RED, foot, np.zeros(len(s))),
+        ]
+        return Drawing(parts, lines, [("target", (1.85, h + 0.15))], trail=foot,
+                       extent=(-2.2, 2.2, -2.2, 2.3))

@@ -59,6 +59,10 @@ class PymunkAcrobot(PooledSpaces, Acrobot):
     iterations: int = 2
 
     name = "acrobot_pymunk"
+    title = "Acrobot (pymunk)"
+    description = ("The Acrobot task, simulated as rigid bodies and joints with the pymunk "
+                   "physics engine.")
+    variant_of = "acrobot"
 
     def build_space(self, n: int) -> BatchSpace:
         """A fresh Space with ``n`` acrobots (roles 0 = link 1, 1 = link 2), not yet placed.

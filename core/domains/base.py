@@ -66,6 +66,21 @@ class Domain(ABC):
     #: :mod:`core.outcome` adds one term, ``absorbed``, 1 for a step spent in a terminal state
     reward_basis_names: tuple[str, ...] = ()
 
+    # ---- what a person is told of it: the REST API (``GET /api/v1/domains``) and the page ------
+    #: what the page calls it, e.g. ``"Mountain Car"`` (empty: its :attr:`name`)
+    title: str = ""
+    #: what the task is, one sentence (empty: the first line of the class's docstring)
+    description: str = ""
+    #: what to look for in a replay of its runs, shown beside each query
+    replay_note: str = ""
+    #: what the return of :meth:`reward` adds up, in words (shown with the learned policy's one)
+    return_note: str = ""
+    #: the name of the domain whose task this one simulates another way (the pymunk variants):
+    #: the page offers it among that one's variants
+    variant_of: str | None = None
+    # a domain that draws its own replays also has ``replay_drawing(states (K+1, S), color) ->
+    # core.drawing.Drawing`` (every built-in domain does; app.replay.poses.drawing has the rest)
+
     # ---- sizes -------------------------------------------------------------------------------
     @property
     def state_dim(self) -> int:

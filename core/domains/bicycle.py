@@ -43,6 +43,9 @@ index  name    bounds                 meaning
 - Target θ*: steer into the fall, u = 30ω + 5ω̇ − 5θ − 0.5θ̇, as a softmax with logits
   (−βu, +βu, 0, 0, 0), β = 10 (T = +1 is likelier when u > 0).
 
+Replay: two views side by side, the lean from behind and the handlebar from above
+(:meth:`Bicycle.replay_drawing`).
+
 The step, radii and features run as compiled loops (:mod:`core.domains._bicycle_kernels`),
 bit for bit the NumPy formulation of these equations (tests/test_bicycle.py).
 """
@@ -55,8 +58,15 @@ from functools import cached_property
 import numpy as np
 
 from core.domains.base import Domain, check_actions, check_states
+from core.drawing import DARK, GREY, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["Bicycle"]
+
+#: how a fallen bicycle is drawn: lying almost flat (the stored lean stops at the fall angle,
+#: a mere 12°, since a fall ends the run)
+FALLEN_LEAN = np.deg2rad(80.0)
+_TOP_VIEW_U = 1.6  # m, where the replay's top view sits to the right of the rear view
+_FALL_LINE = 1.05  # m, length of the replay's fall-angle marks
 
 #: feature index of ω, ω̇, θ, θ̇ in :meth:`Bicycle.features`
 _LINEAR = (1, 2, 6, 7)
@@ -93,6 +103,13 @@ class Bicycle(Domain):
     K = 300
     T = 30000
     dt = 0.01
+    title = "Bicycle"
+    description = ("Keep a bicycle riding at constant speed from falling over, by steering and "
+                   "shifting the rider's weight.")
+    replay_note = ("Each run shows the bicycle from behind (the lean; past a red line it falls, "
+                   "and is then drawn lying on the ground) and from above (the front wheel and "
+                   "handlebar turning). The bicycle should not fall.")
+    return_note = "a penalty every step for the lean, and a large one for falling over"
 
     # ---- derived constants -------------------------------------------------------------------
     @property
@@ -246,3 +263,48 @@ class Bicycle(Domain):
         return np.concatenate(
             [rng.uniform(-box, box, (n, 4)), rng.uniform(-np.pi, np.pi, (n, 1))], axis=1
         )
+
+    def replay_drawing(self, states: np.ndarray, color: RGB) -> Drawing:
+        """The replay of ``(K+1, 5)`` states (ω, ω̇, θ, θ̇, ψ): two views side by side.
+
+        - Rear view (left, at u = 0): the bike is a bar from the ground contact (0, 0) to the
+          centre of mass at height h = 0.94 m, leaning by ω: top at (h sin ω, h cos ω). Red
+          lines mark the fall angle ±π/15. Once |ω| passes it the run has ended in a fall, and
+          the bike is drawn lying on its side (lean ±80°), so that a fall cannot be missed.
+        - Top view (right, at u = 1.6, forward = up): the frame is fixed, the front wheel is
+          turned by the handlebar angle θ (θ > 0 turns left, counter-clockwise) about the head
+          at the frame's front end. The heading ψ is not drawn (it changes little in a query).
+        """
+        s = check_frames(states, self.state_dim, self.name)
+        omega, theta = s[:, 0], s[:, 2]
+        fall = self.fall_angle
+        omega = np.where(np.abs(omega) > fall, np.sign(omega) * FALLEN_LEAN, omega)
+        n = len(s)
+        base = np.zeros((n, 2))
+        top = self.h * np.stack([np.sin(omega), np.cos(omega)], axis=1)
+        bar_c, bar_a = segment(base, top)
+        u0 = _TOP_VIEW_U
+        rear_hub = np.tile([u0, 0.0], (n, 1))
+        head = np.tile([u0, self.wheelbase], (n, 1))
+        wheel_r = self.tyre_radius  # wheels drawn as boxes of length 2R
+        # the front wheel points forward (+z, angle π/2) turned by θ
+        front_a = np.pi / 2 + theta
+        f = _FALL_LINE
+        lines = [
+            (np.array([[-0.9, 0.0], [0.9, 0.0]]), DARK, 3.0),
+            (np.array([[0.0, 0.0], [f * np.sin(fall), f * np.cos(fall)]]), RED, 2.0),
+            (np.array([[0.0, 0.0], [-f * np.sin(fall), f * np.cos(fall)]]), RED, 2.0),
+            (np.array([[0.0, 0.0], [0.0, f]]), GREY, 1.0),
+        ]
+        parts = [
+            Part("lean", "box", (self.h, 0.07), color, bar_c, bar_a),
+            Part("rider", "sphere", (0.1, 0.1), color, top, np.zeros(n)),
+            Part("frame", "box", (self.wheelbase, 0.05), DARK, (rear_hub + head) / 2,
+                 np.full(n, np.pi / 2)),
+            Part("rear_wheel", "box", (2 * wheel_r, 0.12), GREY, rear_hub, np.full(n, np.pi / 2)),
+            Part("front_wheel", "box", (2 * wheel_r, 0.12), GREY, head, front_a),
+            Part("handlebar", "box", (0.7, 0.05), color, head, front_a + np.pi / 2),
+        ]
+        labels = [("rear view: lean ω", (-0.45, -0.12)),
+                  ("top view: handlebar θ", (u0 - 0.5, -0.42))]
+        return Drawing(parts, lines, labels, trail=top, extent=(-0.95, u0 + 0.7, -0.6, 1.6))

@@ -42,6 +42,8 @@ index  name     bounds (failure)            unit
   but for the cap at 1 on the failing step.
 - Visible progress (the ``progress`` judges): how upright and how central the pole stands,
   −(|θ|/θ_max + |x|/x_max)/2 in [−1, 0], and −2 once it has fallen.
+- Replay: the cart on its track between red marks at ±x_max, the pole of length 2l standing on
+  the cart's centre.
 """
 
 from __future__ import annotations
@@ -52,8 +54,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain
+from core.drawing import DARK, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["CartPole", "gymnasium_target_weights"]
+
+#: the cart's width and height in the replay, m
+_CART_W, _CART_H = 0.5, 0.3
 
 #: gains of the target's linear control signal u on (x, ẋ, θ, θ̇)
 TARGET_GAINS = (0.5, 1.0, 10.0, 1.5)
@@ -80,6 +86,13 @@ class CartPole(Domain):
     K = 20
     T = 500
     dt = 0.02
+    title = "Cart-Pole"
+    description = ("Push a cart left or right to keep the pole on it upright, without leaving "
+                   "the track.")
+    replay_note = ("The pole should stay upright on the cart, and the cart between the red "
+                   "limits. The faint line is the path of the pole's tip.")
+    return_note = ("a penalty every step for the pole's tilt and the cart's distance from the "
+                   "centre, the largest once the pole has fallen")
 
     @property
     def total_mass(self) -> float:
@@ -167,6 +180,32 @@ class CartPole(Domain):
     def sample_query_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         half = np.array([1.8, 1.5, 0.15, 1.0])
         return rng.uniform(-half, half, (n, 4))
+
+    def replay_drawing(self, states: np.ndarray, color: RGB) -> Drawing:
+        """The replay of ``(K+1, 4)`` states (x, ẋ, θ, θ̇), θ = 0 upright, θ > 0 leaning to +x.
+
+        The cart's centre sits at (x, 0); the pole's pivot is the cart's centre and its tip is
+        at (x + L sinθ, L cosθ), L = 2l = 1 m (Gymnasium's ``length`` is half the pole's).
+        """
+        s = check_frames(states, self.state_dim, self.name)
+        x, theta = s[:, 0], s[:, 2]
+        pole = 2 * self.length
+        pivot = np.stack([x, np.zeros_like(x)], axis=1)
+        tip = pivot + pole * np.stack([np.sin(theta), np.cos(theta)], axis=1)
+        pole_c, pole_a = segment(pivot, tip)
+        track_z = -_CART_H / 2 - 0.03
+        lim = self.x_threshold
+        lines = [
+            (np.array([[-lim - 0.3, track_z], [lim + 0.3, track_z]]), DARK, 3.0),
+            (np.array([[-lim, track_z - 0.1], [-lim, track_z + 0.5]]), RED, 3.0),
+            (np.array([[lim, track_z - 0.1], [lim, track_z + 0.5]]), RED, 3.0),
+        ]
+        parts = [
+            Part("cart", "box", (_CART_W, _CART_H), color, pivot, np.zeros_like(x)),
+            Part("pole", "box", (pole, 0.06), (200, 140, 60), pole_c, pole_a),
+        ]
+        return Drawing(parts, lines, trail=tip,
+                       extent=(-lim - 0.3, lim + 0.3, track_z - 0.2, 1.2))
 
 
 def gymnasium_target_weights(domain: CartPole | None = None) -> np.ndarray:

@@ -52,6 +52,10 @@ class PymunkCartPole(PooledSpaces, CartPole):
     iterations: int = 2
 
     name = "cart_pole_pymunk"
+    title = "Cart-Pole (pymunk)"
+    description = ("The Cart-Pole task, simulated as rigid bodies and joints with the pymunk "
+                   "physics engine.")
+    variant_of = "cart_pole"
 
     @property
     def pole_moment(self) -> float:

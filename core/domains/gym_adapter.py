@@ -105,6 +105,9 @@ class GymnasiumDomain(Domain):
         probe.reset(seed=0)
         own: Any = getattr(probe, "state", None)  # an environment's own attribute, if any
         self.start_mode = "state" if isinstance(own, np.ndarray) and own.ndim == 1 else "seed"
+        how = ("its own state setter" if self.start_mode == "state"
+               else "resetting from the same seed")
+        self.description = f"Gymnasium's {env_id}; both runs of a query start by {how}"
         self.n_obs = int(obs_space.shape[0])
         hidden = ([f"state_{i}" for i in range(len(own))] if self.start_mode == "state"
                   else ["seed", "warmup"])
@@ -199,12 +202,6 @@ class GymnasiumDomain(Domain):
     @property
     def has_target(self) -> bool:
         return self._target is not None
-
-    @property
-    def description(self) -> str:
-        how = ("its own state setter" if self.start_mode == "state"
-               else "resetting from the same seed")
-        return f"Gymnasium's {self.env_id}; both runs of a query start by {how}"
 
     @property
     def action_values(self) -> np.ndarray:

@@ -26,6 +26,8 @@ index  name      bounds           unit
 - Visible progress (the ``progress`` judges): the swing's energy, height plus kinetic energy,
   E = g/3 sin 3x + v²/2 (the valley's own conserved quantity), as a share of its value at the
   flag at rest; 1 once the goal is reached. A person watching sees the car swing higher.
+- Replay: the car, a box tilted with the slope, on the hill y = sin 3x (whose slope the
+  gravity term −0.0025 cos 3x follows), the flag at the goal.
 """
 
 from __future__ import annotations
@@ -35,8 +37,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain
+from core.drawing import DARK, GREEN, RGB, Drawing, Part, check_frames
 
 __all__ = ["MountainCar"]
+
+#: the car's length and height in the replay, in the units of x
+_CAR_L, _CAR_H = 0.26, 0.12
 
 
 @dataclass(frozen=True)
@@ -57,6 +63,14 @@ class MountainCar(Domain):
     K = 10
     T = 500
     dt = 0.02  # Gymnasium renders at 30 fps; 0.02 s/step plays a 500-step episode in 10 s
+    title = "Mountain Car"
+    description = ("A car in a valley has to reach the flag on the right hill; its engine is "
+                   "too weak to drive straight up.")
+    replay_note = ("The car (box) should reach the green flag on the right hill. Its engine is "
+                   "too weak to drive straight up: it has to rock back and forth. The faint line "
+                   "is the path of the whole run.")
+    return_note = ("−1 for every step before the car reaches the flag, so −500 means it never "
+                   "got there within 500 steps")
 
     @property
     def action_values(self) -> np.ndarray:
@@ -123,3 +137,34 @@ class MountainCar(Domain):
         x = rng.uniform(self.min_position, self.goal_position, n)
         v = rng.uniform(-self.max_speed, self.max_speed, n)
         return np.stack([x, v], axis=1)
+
+    @staticmethod
+    def height(x: np.ndarray) -> np.ndarray:
+        """The hill y = sin(3x), ``(n,)`` -> ``(n,)``: the replay's ground."""
+        return np.sin(3.0 * x)
+
+    def replay_drawing(self, states: np.ndarray, color: RGB) -> Drawing:
+        """The replay of ``(K+1, 2)`` states (x, v) on the hill y = sin(3x), x ∈ [−1.2, 0.6].
+
+        The car's bottom touches the hill at (x, sin 3x); it is tilted with the slope, angle
+        atan(3 cos 3x), so its centre is that point plus half its height along the normal.
+        """
+        s = check_frames(states, self.state_dim, self.name)
+        x = s[:, 0]
+        tilt = np.arctan(3.0 * np.cos(3.0 * x))
+        ground = np.stack([x, self.height(x)], axis=1)
+        normal = np.stack([-np.sin(tilt), np.cos(tilt)], axis=1)
+        centre = ground + (_CAR_H / 2) * normal
+        lo, hi = self.min_position, self.max_position
+        xs = np.linspace(lo, hi, 120)
+        hill = np.stack([xs, self.height(xs)], axis=1)
+        g = self.goal_position
+        gz = float(self.height(np.array(g)))
+        lines = [
+            (hill, DARK, 3.0),
+            (np.array([[g, gz], [g, gz + 0.35]]), DARK, 2.0),
+            (np.array([[g, gz + 0.35], [g + 0.12, gz + 0.30], [g, gz + 0.25]]), GREEN, 4.0),
+        ]
+        parts = [Part("car", "box", (_CAR_L, _CAR_H), color, centre, tilt)]
+        return Drawing(parts, lines, [("goal", (g - 0.05, gz + 0.5))], trail=centre,
+                       extent=(lo - 0.05, hi + 0.05, -1.1, 1.45))

@@ -2,7 +2,8 @@
 
 Everything tpq needs of a domain is the :class:`core.domains.Domain` interface, vectorised over
 a batch of states (``docs/domains.md``, "Adding your own task"); ``replay_drawing`` is the
-optional drawing of the browser's replays.
+optional drawing of the browser's replays (``core/drawing.py``) and ``replay_note`` and
+``return_note`` what the page says of it.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import numpy as np
 
 from core.domains import Domain
 from core.domains.base import check_actions, check_states
+from core.drawing import Drawing, Part
 
 __all__ = ["LineWorld"]
 
@@ -29,6 +31,9 @@ class LineWorld(Domain):
     push_noise = 0.1
     #: |x| beyond this (m) is off the track: the run ends there
     track = 3.0
+    #: what the page says beside each query and with the learned policy's return
+    replay_note = "The sled should come to rest on the green mark."
+    return_note = "minus the sled's distance from the mark and half its speed, every step"
 
     @property
     def action_values(self) -> np.ndarray:
@@ -69,10 +74,8 @@ class LineWorld(Domain):
     def sample_start(self, n: int, rng: np.random.Generator) -> np.ndarray:
         return np.column_stack([rng.uniform(-2.0, 2.0, n), rng.uniform(-0.5, 0.5, n)])
 
-    def replay_drawing(self, states: np.ndarray, color: tuple[int, int, int]):
-        """The replay: the sled on its track, the mark at 0 (``app.replay.poses.Drawing``)."""
-        from app.replay.poses import Drawing, Part
-
+    def replay_drawing(self, states: np.ndarray, color: tuple[int, int, int]) -> Drawing:
+        """The replay: the sled on its track, the mark at 0."""
         s = np.asarray(states, dtype=np.float64)
         pos = np.column_stack([s[:, 0], np.full(len(s), 0.15)])
         track = np.array([[-self.track, 0.0], [self.track, 0.0]])
