@@ -20,7 +20,7 @@ import numpy as np
 from app.domains import get_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
 from core.protocol import automated_session
-from core.selectors import SELECTOR_NAMES
+from core.selector_registry import SELECTORS
 
 __all__ = ["learned_state", "time_resample", "bench_posterior", "bench_select"]
 
@@ -78,7 +78,7 @@ def bench_select(names: tuple[str, ...], n_answers: int, repeats: int, seed: int
                                                                **overrides)
         row: dict[str, Any] = {"candidates": config.n_candidates,
                                "bald_candidates": config.bald_candidates}
-        for sel in SELECTOR_NAMES:
+        for sel in SELECTORS:
             times = []
             for r in range(repeats):
                 t0 = time.perf_counter()

@@ -38,6 +38,7 @@ from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns
 from core.rollout import episode_returns
 from core.seeding import session_rng
+from core.selector_registry import selector_entry
 
 __all__ = ["ExperimentSpec", "run_task", "run_experiment", "run_noise_sweep", "noise_dir",
            "eval_points", "task_path", "task_csv", "task_work", "missing_tasks", "CSV_HEADER",
@@ -114,18 +115,15 @@ def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec) ->
     return [(n, float(r), p) for (n, _, p), r in zip(maps, returns.mean(axis=1), strict=True)]
 
 
-#: each selector's part of :meth:`LearnerConfig.step_work` (Random's selection costs nothing)
-_SELECTION_WORK = {"qbd": "QBD's selection", "ebc": "EBC's selection", "bald": "BALD's selection"}
-
-
 def task_work(domain_name: str, selector: str, spec: ExperimentSpec) -> float:
     """The estimated work of one task in :meth:`LearnerConfig.step_work`'s units: a resample
     after every answer (its work grows with the answers, so half the last one's on average),
-    the selection and the expert's answer of every query, and the evaluations."""
+    the selection (the selector's part, its registry entry's ``work_part``) and the expert's
+    answer of every query, and the evaluations."""
     domain = get_domain(domain_name)
     work = LearnerConfig.for_domain(domain, **spec.settings).step_work(domain, spec.n_queries)
     per_query = (work["one resample"] / 2 + work["the expert's answer"]
-                 + work.get(_SELECTION_WORK.get(selector, ""), 0))
+                 + work[selector_entry(selector).work_part])
     n_evals = len(eval_points(spec.n_queries, spec.eval_every))
     return spec.n_queries * per_query + n_evals * work["an evaluation"]
 

@@ -34,7 +34,7 @@ from app.api.headers import SecurityHeaders, policy
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.ratelimit import CreationLimits, JoinLimits
-from app.api.routes import domains, health, pages, replays, sessions, studies
+from app.api.routes import domains, health, pages, replays, selectors, sessions, studies
 from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
 from app.api.signing import LinkKeys
@@ -110,6 +110,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(docs)
     app.include_router(health.router, prefix=API_PREFIX)
     app.include_router(domains.router, prefix=API_PREFIX)
+    app.include_router(selectors.router, prefix=API_PREFIX)
     app.include_router(sessions.router, prefix=API_PREFIX)
     app.include_router(studies.api_router, prefix=API_PREFIX)
     app.include_router(studies.participant_router, prefix=API_PREFIX)

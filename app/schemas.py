@@ -11,8 +11,9 @@ from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
 from app.storable import value_problem
-from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig, parse_noise
+from core.learner import AutomatedExpert, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
+from core.selector_registry import selector_entry
 from core.vocabulary import Choice, ExpertKind, SessionStatus
 
 __all__ = [
@@ -106,9 +107,7 @@ class SessionCreate(RequestBody):
     @field_validator("selector")
     @classmethod
     def _known_selector(cls, v: str) -> str:
-        if v not in SELECTOR_NAMES:
-            raise ValueError(f"unknown selector {v!r}; known selectors: {', '.join(SELECTOR_NAMES)}")
-        return v
+        return selector_entry(v).name
 
     @field_validator("expert_noise")
     @classmethod

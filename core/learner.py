@@ -42,5 +42,5 @@ def select_query(
     domain: Domain, config: LearnerConfig, selector: str, posterior: Posterior,
     rng: np.random.Generator,
 ) -> Query:
-    """The next query by the selector called ``selector`` (one of ``core.selectors.SELECTOR_NAMES``)."""
+    """The next query by the selector called ``selector`` (a name of ``core.selector_registry.SELECTORS``)."""
     return make_selector(selector, domain, config).select(posterior, rng)

@@ -12,6 +12,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from core.domains.base import Domain
+from core.selector_registry import SELECTOR_SETTING_RANGES, SELECTORS, SettingRange, StepUnits
 
 __all__ = ["LearnerConfig", "Query", "Posterior", "RewardPosterior", "SETTING_RANGES",
            "SMC_BLOCK_ITEMS", "FRESH_ROLLOUT_STEP_WORK"]
@@ -133,7 +134,8 @@ class LearnerConfig:
     #: score the draws for the MAP choice on a second, independent likelihood surrogate (False:
     #: the sampler's own energies, as in the paper)
     independent_map: bool = True
-    # ---- selectors
+    # ---- selectors: their defaults (their ranges, meanings and costs: their entries in
+    # core.selector_registry, which names the fields each one reads)
     #: candidate start states M of QBD and EBC
     n_candidates: int = 20
     #: rollout pairs per candidate for QBD's disagreement
@@ -256,10 +258,7 @@ class LearnerConfig:
         return {
             **engine,
             "the posterior draws": draws * A * F,
-            "QBD's candidate rollouts": self.n_candidates * 2 * self.qbd_rollouts * steps,
-            "EBC's rollouts": self.n_candidates * self.ebc_samples * self.ebc_rollouts * steps,
-            "BALD's rollouts": self.bald_candidates * self.ebc_samples * self.ebc_rollouts
-            * steps,
+            **{e.memory_part: e.memory(self, steps) for e in SELECTORS.values()},
             "the expert's rollouts": self.expert_rollouts * steps,
             "a provisional query's rollouts": draws * self.reweight_rollouts * steps,
             "an evaluation's episodes": self.eval_episodes * A * F,
@@ -310,13 +309,10 @@ class LearnerConfig:
         ahead = 2 * self.ahead_rollouts * max(ahead_steps, 0) * fresh \
             if self.outcome_prior > 0 and self.outcome_ahead_prior > 0 else 0
         resample += ahead
+        units = StepUnits(fresh=fresh, ahead=ahead, d_work=d_work)
         return {
             "one resample": resample,
-            "QBD's selection": self.n_candidates * 2 * self.qbd_rollouts * domain.K * fresh,
-            "EBC's selection": self.n_candidates * (self.ebc_samples * d_work(self.ebc_rollouts)
-                                                    + ahead),
-            "BALD's selection": self.bald_candidates * (self.ebc_samples
-                                                        * d_work(self.ebc_rollouts) + ahead),
+            **{e.work_part: e.work(self, domain, units) for e in SELECTORS.values()},
             "a provisional query's reweighting": draws * d_work(self.reweight_rollouts),
             "the expert's answer": 2 * self.expert_rollouts * domain.K * fresh,
             "an evaluation": self.eval_episodes * domain.T * fresh,
@@ -371,7 +367,7 @@ class LearnerConfig:
 
 #: the range of every setting that a person would ever need, ``(low, high, what it is)``: the
 #: REST API and the CLI refuse values outside it (``LearnerConfig`` itself takes any valid value)
-SETTING_RANGES: dict[str, tuple[float, float, str]] = {
+SETTING_RANGES: dict[str, SettingRange] = {
     "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
     "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1; "
                                "in nats with surprise_response)"),
@@ -428,18 +424,11 @@ SETTING_RANGES: dict[str, tuple[float, float, str]] = {
     "n_references": (1, 64, "reference policies proposing the likelihood's rollouts"),
     "n_rollouts_per_reference": (1, 64, "rollouts of each reference policy per query"),
     "independent_map": (0, 1, "choose the MAP draw on an independent likelihood surrogate"),
-    "n_candidates": (1, 2000, "candidate start states of QBD and EBC"),
-    "qbd_rollouts": (1, 256, "rollout pairs per candidate for QBD's disagreement"),
-    "ebc_samples": (1, 1024, "posterior samples for EBC's P(y|q,θ)"),
-    "ebc_rollouts": (1, 64, "rollouts per sample for EBC"),
-    "bald_candidates": (1, 2000, "candidate queries BALD scores"),
-    "bald_screen": (1, 64, "starts BALD screens per candidate for the draws' disagreement "
-                           "about the first action (1: none)"),
-    "bald_split_pairs": (0, 1, "BALD pairs draws that act differently at the start (false: "
-                               "uniform pairs)"),
     "reweight_rollouts": (1, 256, "rollouts per draw and answer that reweight a provisional query"),
     "expert_rollouts": (1, 4096, "rollouts of the automated expert's target policy per answer"),
     "eval_episodes": (1, 1000, "episodes for the MAP policy's estimated return"),
+    # the selectors' own settings: their entries in core.selector_registry
+    **SELECTOR_SETTING_RANGES,
 }
 
 

@@ -3,12 +3,15 @@ Bayesian Active Learning by Disagreement (BALD, the mutual information; beyond t
 
 Each selector is a small frozen object with one method ``select(posterior, rng) -> Query``.
 Candidates are built for all start states at once (one batched rollout), never one by one.
+Each one's entry in :mod:`core.selector_registry` names its class and holds its words, its
+settings and its cost; :func:`make_selector` makes a selector from it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from importlib import import_module
 
 import numpy as np
 from scipy.special import ndtri, xlogy
@@ -19,12 +22,10 @@ from core.model import LearnerConfig, Posterior, Query, RewardPosterior
 from core.outcome import ahead_pair_contrasts, outcome_probability, run_basis
 from core.policy import probs, sample_actions
 from core.rollout import rollout
+from core.selector_registry import SELECTOR_NAMES, selector_entry
 
 __all__ = ["SELECTOR_NAMES", "RandomSelector", "QBDSelector", "EBCSelector", "BALDSelector",
            "make_selector", "ebc_scores", "bald_scores", "action_information", "qbd_choice", "qbd_threshold"]
-
-SELECTOR_NAMES = ("random", "qbd", "ebc", "bald")
-
 
 def qbd_threshold(sigma_r: float, confidence: float = 0.95) -> float:
     """t with Φ(t/σ_r) = ``confidence``: a disagreement the expert would resolve that surely."""
@@ -335,9 +336,7 @@ class BALDSelector:
 
 
 def make_selector(name: str, domain: Domain, config: LearnerConfig):
-    """The selector called ``name`` (one of :data:`SELECTOR_NAMES`)."""
-    classes = {"random": RandomSelector, "qbd": QBDSelector, "ebc": EBCSelector,
-               "bald": BALDSelector}
-    if name not in classes:
-        raise ValueError(f"unknown selector {name!r}; known selectors: {', '.join(SELECTOR_NAMES)}")
-    return classes[name](domain, config)
+    """The selector called ``name``, made from its class in its registry entry
+    (:data:`core.selector_registry.SELECTORS`); ``ValueError`` naming the known ones."""
+    module, cls = selector_entry(name).cls.split(":")
+    return getattr(import_module(module), cls)(domain, config)

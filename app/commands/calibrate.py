@@ -48,14 +48,14 @@ def run(args: argparse.Namespace) -> int:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from app.calibration import CALIBRATION_MODELS
-    from core.selectors import SELECTOR_NAMES
+    from core.selector_registry import SELECTORS
 
     p = subparsers.add_parser("calibrate", help="simulation-based calibration of the posterior",
                               description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--domain", required=True, type=domain_name, metavar="NAME",
                    help="a domain of tpq domains, or gymnasium:<env id>")
-    p.add_argument("--selector", required=True, choices=SELECTOR_NAMES)
+    p.add_argument("--selector", required=True, choices=tuple(SELECTORS))
     p.add_argument("--answers", type=positive_int, default=30, help="answers per replicate")
     p.add_argument("--replicates", type=positive_int, default=40)
     p.add_argument("--seed", type=non_negative_int, default=0, help="replicate r uses seed + r")

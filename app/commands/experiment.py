@@ -34,7 +34,7 @@ from app.domains import check_domain, has_target
 from app.experiment import ExperimentSpec, SweepFailed, run_experiment, run_noise_sweep
 from core.domains import PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
-from core.selectors import SELECTOR_NAMES
+from core.selector_registry import SELECTORS
 
 
 def parse_domains(text: str) -> tuple[str, ...]:
@@ -53,10 +53,10 @@ def parse_domains(text: str) -> tuple[str, ...]:
 
 def parse_selectors(text: str) -> tuple[str, ...]:
     names = tuple(t.strip() for t in text.split(","))
-    bad = [n for n in names if n not in SELECTOR_NAMES]
+    bad = [n for n in names if n not in SELECTORS]
     if bad or not names:
         raise argparse.ArgumentTypeError(
-            f"unknown selector {bad[0] if bad else text!r}; known: {', '.join(SELECTOR_NAMES)}")
+            f"unknown selector {bad[0] if bad else text!r}; known: {', '.join(SELECTORS)}")
     return names
 
 
@@ -96,8 +96,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--domain", type=parse_domains, required=True,
                    help="a domain, a comma-separated list, or 'all' (the paper's four)")
-    p.add_argument("--selectors", type=parse_selectors, default=SELECTOR_NAMES,
-                   help=f"comma-separated: {','.join(SELECTOR_NAMES)} (default: all of them)")
+    p.add_argument("--selectors", type=parse_selectors, default=tuple(SELECTORS),
+                   help=f"comma-separated: {','.join(SELECTORS)} (default: all of them)")
     p.add_argument("--queries", type=positive_int, default=50)
     p.add_argument("--runs", type=positive_int, default=20)
     p.add_argument("--seed", type=non_negative_int, default=0, help="run r uses seed + r")

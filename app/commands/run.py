@@ -26,7 +26,8 @@ STEP_TIMEOUT = 3600.0
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from core.learner import NOISE_PRESETS, SELECTOR_NAMES
+    from core.learner import NOISE_PRESETS
+    from core.selector_registry import SELECTORS
 
     p = subparsers.add_parser(
         "run", help="drive one automated-expert session end to end", description=__doc__,
@@ -34,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--domain", required=True, type=domain_name, metavar="NAME",
                    help="a domain of tpq domains, or gymnasium:<env id>")
-    p.add_argument("--selector", required=True, choices=SELECTOR_NAMES)
+    p.add_argument("--selector", required=True, choices=tuple(SELECTORS))
     p.add_argument("--queries", type=int, required=True, help="number of queries to answer")
     p.add_argument("--seed", type=int, required=True, help="seed of every random choice")
     p.add_argument("--db", metavar="URL", help="SQLAlchemy database URL (default: as tpq serve)")
