@@ -17,11 +17,36 @@ const esc = (v) => String(v ?? "").replace(/[&<>"']/g, (c) => (
 const fmt = (v) => v === null || v === undefined ? "–" : Math.abs(v) >= 100 ? v.toFixed(0) : v.toFixed(2);
 const utc = (iso) => iso ? iso.replace("T", " ").slice(0, 19) : "";
 
+// The new-study form's tasks and selectors, as the server lists them (GET /api/v1/domains,
+// /selectors): every usable task (the first selected), a condition per selector (those the
+// server suggests checked).
+async function fillStudyForm() {
+  const form = $("study-form");
+  if (form.dataset.filled) return;
+  const [domains, selectors] = await Promise.all([listDomains(api), listSelectors(api)]);
+  form.dataset.filled = "1";
+  for (const d of domains.domains) {
+    const origin = d.origin === "built-in" ? "" : ` (from ${d.origin})`;
+    $("study-domain").append(new Option(`${d.title}${origin}`, d.name));
+  }
+  for (const sel of selectors.selectors) {
+    const label = document.createElement("label");
+    label.className = "inline";
+    const input = Object.assign(document.createElement("input"), {
+      type: "checkbox", name: "selector", value: sel.name,
+      checked: selectors.study_default.includes(sel.name) });
+    label.title = `${sel.title}: ${sel.description}`;
+    label.append(input, ` ${sel.name}`);
+    $("study-selectors").append(label);
+  }
+}
+
 async function openDashboard() {
   $("login-form").hidden = !!state.token;
   $("studies-view").hidden = !state.token;
   if (!state.token) return;
   try {
+    await fillStudyForm();
     await listStudies();
     const m = /(?:^#|&)study=([0-9a-f]+)/.exec(location.hash);
     if (m) await openStudy(m[1]);

@@ -76,32 +76,33 @@ function makeApi(getToken) {
   };
 }
 
-// What each task is about and what its return adds up, in words.
-const TASKS = {
-  mountain_car: ["Mountain Car", "The car (box) should reach the green flag on the right hill. " +
-    "Its engine is too weak to drive straight up: it has to rock back and forth. " +
-    "The faint line is the path of the whole run."],
-  cart_pole: ["Cart-Pole", "The pole should stay upright on the cart, and the cart between " +
-    "the red limits. The faint line is the path of the pole's tip."],
-  cart_pole_pymunk: ["Cart-Pole (pymunk)", "The pole should stay upright on the cart, and the " +
-    "cart between the red limits. The faint line is the path of the pole's tip."],
-  acrobot: ["Acrobot", "A two-link pendulum hangs from the dark pivot; only the elbow has a " +
-    "motor. The red foot should swing up to the green target line. The faint line is the " +
-    "foot's path."],
-  acrobot_pymunk: ["Acrobot (pymunk)", "A two-link pendulum hangs from the dark pivot; only the " +
-    "elbow has a motor. The red foot should swing up to the green target line."],
-  bicycle: ["Bicycle", "Each run shows the bicycle from behind (the lean; past a red line it " +
-    "falls, and is then drawn lying on the ground) and from above (the front wheel and handlebar " +
-    "turning). The bicycle should not fall."],
-};
+// What the server says of its domains and selectors (GET /api/v1/domains, /domains/{name} and
+// /selectors): the one source of every list, name, note and return text these pages show.
+async function listDomains(api) { return (await api("GET", "/domains")).data; }
+async function listSelectors(api) { return (await api("GET", "/selectors")).data; }
 
-// what the return on the "What it has learned" plot adds up
-const RETURNS = {
-  mountain_car: "−1 for every step before the car reaches the flag, so −500 means it never got there within 500 steps",
-  cart_pole: "a penalty every step for the pole's tilt and the cart's distance from the centre, the largest once the pole has fallen",
-  acrobot: "minus the foot's distance from the target point above the pivot, every step",
-  bicycle: "a penalty every step for the lean, and a large one for falling over",
-};
-RETURNS.cart_pole_pymunk = RETURNS.cart_pole;
-RETURNS.acrobot_pymunk = RETURNS.acrobot;
+// One domain's title, replay note and return text (a Gymnasium environment not listed
+// included); its name alone if the server cannot say.
+const domainInfos = new Map();
+async function domainInfo(api, name) {
+  if (!domainInfos.has(name)) {
+    let info = { name, title: name, description: "", replay_note: "", return_note: "" };
+    try { info = (await api("GET", `/domains/${encodeURIComponent(name)}`)).data; } catch (_) {
+      return info;  // asked again next time
+    }
+    domainInfos.set(name, info);
+  }
+  return domainInfos.get(name);
+}
 
+// <label><input type=… name=… value=…> <b>title</b> (name): text</label>, the (name) left out
+// where it is the title in other words
+function choiceLabel(type, field, value, title, text) {
+  const label = document.createElement("label");
+  const input = Object.assign(document.createElement("input"), { type, name: field, value });
+  const b = document.createElement("b");
+  b.textContent = title;
+  const named = title.toLowerCase().replace(/[^a-z0-9]/g, "") !== value.toLowerCase().replace(/[^a-z0-9]/g, "");
+  label.append(input, " ", b, named ? ` (${value})` : "", text ? `: ${text}` : "");
+  return label;
+}

@@ -3,7 +3,7 @@
 "use strict";
 
 const state = {
-  id: null, token: null, session: null, query: null, shownAt: 0, early: null,
+  id: null, token: null, session: null, domain: null, query: null, shownAt: 0, early: null,
   busy: false, pollTimer: null, learnedTimer: null,
 };
 const player = new ReplayPlayer(document.getElementById("replay"), (choice) => answer(choice));
@@ -16,26 +16,41 @@ const api = makeApi(() => state.token);
 function showStart() {
   $("start-view").hidden = false;
   $("query-view").hidden = true;
-  listPluginDomains();
+  fillStartForm();
 }
 
-// Domains that installed packages add (GET /api/v1/domains, origin other than "built-in"),
-// offered after the built-in ones.
-async function listPluginDomains() {
-  const box = $("plugin-domains");
-  if (box.dataset.listed) return;
-  box.dataset.listed = "1";
-  let listing;
-  try { listing = (await api("GET", "/domains")).data; } catch (_) { return; }
-  for (const d of listing.domains) {
-    if (d.origin === "built-in") continue;
-    const label = document.createElement("label");
-    const input = Object.assign(document.createElement("input"),
-                                { type: "radio", name: "domain", value: d.name });
-    const title = document.createElement("b");
-    title.textContent = d.name;
-    label.append(input, " ", title, `: ${d.description} (from ${d.origin})`);
-    box.append(label);
+// The tasks and the selectors the server offers (GET /api/v1/domains, /selectors): the built-in
+// tasks first (the first one checked), the variants of a task (another simulator of it) under
+// "Same tasks", then those that installed packages add, each with where it comes from.
+async function fillStartForm() {
+  const form = $("start-form");
+  if (form.dataset.filled) return;
+  form.dataset.filled = "1";
+  let domains, selectors;
+  try {
+    [domains, selectors] = await Promise.all([listDomains(api), listSelectors(api)]);
+  } catch (err) {
+    delete form.dataset.filled;
+    showError(err.message);
+    return;
+  }
+  for (const d of domains.domains) {
+    const builtIn = d.origin === "built-in";
+    const text = builtIn ? d.description : `${d.description} (from ${d.origin})`;
+    const label = choiceLabel("radio", "domain", d.name, d.title, text);
+    if (d.variant_of) {
+      $("variant-domains").append(label);
+      $("variant-domains").hidden = false;
+    } else {
+      $(builtIn ? "builtin-domains" : "plugin-domains").append(label);
+    }
+  }
+  const first = form.querySelector("input[name=domain]");
+  if (first) first.checked = true;
+  for (const sel of selectors.selectors) {
+    const label = choiceLabel("radio", "selector", sel.name, sel.title, sel.description);
+    label.querySelector("input").checked = sel.name === selectors.default;
+    $("selector-choices").append(label);
   }
 }
 
@@ -65,9 +80,9 @@ async function openSession(id, token) {
   $("session-link").textContent = link;
   const { data } = await api("GET", `/sessions/${id}`);
   state.session = data;
-  const [name, note] = TASKS[data.domain] || [data.domain, ""];
-  $("task-name").textContent = `${name} · ${data.selector}`;
-  $("task-note").textContent = note;
+  state.domain = await domainInfo(api, data.domain);
+  $("task-name").textContent = `${state.domain.title} · ${data.selector}`;
+  $("task-note").textContent = state.domain.replay_note;
   renderProgress();
   await nextQuery();
 }
@@ -266,7 +281,8 @@ function drawPlot(points, policy) {
   const ticks = [y0, (y0 + y1) / 2, y1].map((v) => `<text x="${L - 6}" y="${sy(v) + 4}" text-anchor="end">${fmt(v)}</text>`).join("");
   const refLines = lines.map(([v, label]) => `<line class="ref" x1="${L}" y1="${sy(v).toFixed(1)}" x2="${W - R}" y2="${sy(v).toFixed(1)}"/>
     <text class="ref-label" x="${W - R + 6}" y="${sy(v) + 4}">${label} (${fmt(v)})</text>`).join("");
-  const meaning = RETURNS[policy.domain] ? ` The return is ${RETURNS[policy.domain]}.` : "";
+  const returns = state.domain && state.domain.return_note;
+  const meaning = returns ? ` The return is ${returns}.` : "";
   box.innerHTML = `<svg viewBox="0 0 ${W} ${H}" role="img" aria-label="Estimated return of the learned policy against the number of answers">
     <line class="axis" x1="${L}" y1="${H - B}" x2="${W - R}" y2="${H - B}"/>
     <line class="axis" x1="${L}" y1="${T}" x2="${L}" y2="${H - B}"/>

@@ -44,11 +44,11 @@ function setButtons(enabled) {
 async function load() {
   const { data } = await api("GET", `/participants/${state.id}`);
   state.info = data;
-  const [name, note] = TASKS[data.domain] || [data.domain, ""];
+  const task = await domainInfo(api, data.domain);
   $("study-name").textContent = data.study_name;
-  $("task-name").textContent = name;
-  $("task-note").textContent = note;
-  $("task-about").textContent = note;
+  $("task-name").textContent = task.title;
+  $("task-note").textContent = task.replay_note;
+  $("task-about").textContent = task.replay_note;
   switch (data.stage) {
     case "consent":
       $("consent-text").innerHTML = data.consent_html;  // safe HTML, rendered by the server

@@ -1,13 +1,23 @@
 """``GET /api/v1/domains``: every domain a session can use, built-in or a plugin's
-(``app.domains``), with what a client needs to offer it: its sizes and names, and where it
-comes from. Plugins that cannot be used are listed apart, with what is wrong with each."""
+(``app.domains``), with what a client needs to offer it: its sizes and names, where it comes
+from, and what the page says of it (its title, description, replay note and what its return
+adds up), all read from the domain itself. Plugins that cannot be used are listed apart, with
+what is wrong with each. ``GET /api/v1/domains/{name}``: one domain (any usable name, a
+Gymnasium environment's that is not listed included)."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter
+from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel
 
-from app.domains import domain_names, domain_source, get_domain, is_plugin, plugin_errors
+from app.domains import (
+    check_domain,
+    domain_names,
+    domain_source,
+    get_domain,
+    is_plugin,
+    plugin_errors,
+)
 
 router = APIRouter(tags=["domains"])
 
@@ -24,8 +34,16 @@ class DomainPublic(BaseModel):
     #: steps of a query's runs and of an evaluation episode
     K: int
     T: int
+    #: what the page calls it: the domain's ``title``, else its name
+    title: str
     #: the domain's ``description`` if it has one, else its class's docstring's first line
     description: str
+    #: what to look for in a replay of its runs (the domain's ``replay_note``; may be empty)
+    replay_note: str = ""
+    #: what the return of its reward adds up, in words (``return_note``; may be empty)
+    return_note: str = ""
+    #: the domain whose task this one simulates another way (``variant_of``), else None
+    variant_of: str | None = None
     #: how both runs of a query get the same start: ``"state"`` (the environment's own state
     #: setter) or ``"seed"`` (reset from the same seed) for a Gymnasium domain, else None
     start_mode: str | None = None
@@ -48,7 +66,11 @@ def domain_public(name: str) -> DomainPublic:
     return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
                         state_names=list(d.state_names), action_names=list(d.action_names),
                         n_features=d.n_features, K=d.K, T=d.T,
-                        description=getattr(d, "description", None) or (doc[0] if doc else ""),
+                        title=getattr(d, "title", "") or name,
+                        description=getattr(d, "description", "") or (doc[0] if doc else ""),
+                        replay_note=getattr(d, "replay_note", ""),
+                        return_note=getattr(d, "return_note", ""),
+                        variant_of=getattr(d, "variant_of", None),
                         start_mode=getattr(d, "start_mode", None),
                         has_target=d.has_target)
 
@@ -65,3 +87,13 @@ def list_domains() -> DomainsPublic:
         except ValueError as exc:  # a Gymnasium domain whose target file is broken
             errors[n] = str(exc)
     return DomainsPublic(domains=listed, unusable=errors)
+
+
+@router.get("/domains/{name:path}", responses={404: {"description": "no usable domain of "
+                                                             "that name, and why"}})
+def get_one_domain(name: str) -> DomainPublic:
+    try:
+        check_domain(name)
+        return domain_public(name)
+    except ValueError as exc:
+        raise HTTPException(404, str(exc)) from None
