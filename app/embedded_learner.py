@@ -112,7 +112,8 @@ def _prepared_from(cached: tuple[Posterior, Query] | None,
                    m: int) -> TypeGuard[tuple[Posterior, Query]]:
     """Whether a prepared provisional step exists and was reweighted from posterior m, the
     newest one (a step prepared from an older posterior is stale)."""
-    return cached is not None and cached[0].diagnostics["reweighted_from"] == m
+    return cached is not None and cached[0].provenance == "reweighted" and \
+        cached[0].based_on == m
 
 
 def _step_error(future: Future[Any]) -> BaseException | None:
@@ -515,7 +516,7 @@ class EmbeddedLearner:
         The first ``given`` choices are the person's (the rest are speculative); their
         log-likelihoods under ``base``'s draws are kept, so each answer is weighed once.
         """
-        key = (session_id, int(base.diagnostics.get("n_answers", 0)))
+        key = (session_id, base.n_answers)
         known = self._log_liks.get(key, [])
         reweighted, query, log_liks = compute.provisional(
             spec.domain, spec.config, spec.selector, spec.seed, base,

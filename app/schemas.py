@@ -362,7 +362,9 @@ class SnapshotPublic(BaseModel):
     noise: InferredNoise | None = None
     #: the posterior probability that the person judges by outcomes; None without that model
     outcome_probability: float | None = None
-    #: ``Posterior.to_dict()``; only with ``?posterior=true``
+    #: ``Posterior.to_dict()`` as stored (``"format": 2``; a snapshot stored before that
+    #: format has no ``"format"`` key: ``core.model.Posterior.from_dict`` reads both); only with
+    #: ``?posterior=true``
     posterior: dict[str, Any] | None = None
 
 

@@ -28,12 +28,14 @@ from dataclasses import replace
 import numpy as np
 
 from core.domains.base import Domain
+from core.engine import Engine
 from core.model import LearnerConfig, Posterior, Query
 from core.outcome import reward_prior, reweight_rewards, update_rewards
 from core.planning import plan
+from core.smc import smc_init, smc_update
 
-__all__ = ["MAX_LOG_ODDS", "prior_log_odds", "with_outcome_prior", "mixture_update",
-           "reweight_mixture"]
+__all__ = ["MAX_LOG_ODDS", "prior_log_odds", "with_outcome_prior", "mixture_init",
+           "mixture_update", "MIXTURE", "reweight_mixture"]
 
 #: the log odds stored when one model has all the prior mass (finite, for JSON)
 MAX_LOG_ODDS = 700.0
@@ -66,19 +68,25 @@ def with_outcome_prior(domain: Domain, config: LearnerConfig, paper: Posterior,
                    outcome_log_odds=prior_log_odds(config))
 
 
+def mixture_init(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
+    """Both models before any answer: the SMC engine's prior draws of θ
+    (:func:`core.smc.smc_init`), then the outcome model's of w and their first plans."""
+    return with_outcome_prior(domain, config, smc_init(domain, config, rng), rng)
+
+
 def mixture_update(domain: Domain, config: LearnerConfig, queries: Sequence[Query],
                    choices: Sequence[str], previous: Posterior,
                    rng: np.random.Generator) -> Posterior:
     """Both models after every answer in ``choices``, warm-started from ``previous``: the
-    paper's SMC update (skipped when ``outcome_prior`` is 1), the outcome model's update of w
-    and a new plan, and the posterior log odds between them."""
-    from core.smc import smc_update  # the paper model's engine
-
+    paper's SMC update (skipped when ``outcome_prior`` is 1: θ's draws and state stay
+    ``previous``'s), the outcome model's update of w and a new plan, and the posterior log odds
+    between them."""
     t0 = time.perf_counter()
     if config.outcome_prior < 1.0:
         paper = smc_update(domain, config, queries, choices, previous, rng)
     else:
-        paper = previous
+        paper = replace(previous, n_answers=len(choices), provenance="sampled",
+                        based_on=previous.n_answers)
     r_draw, r_plan = rng.spawn(2)
     base = previous.outcome if previous.outcome is not None else \
         reward_prior(domain, config, r_draw)
@@ -87,12 +95,15 @@ def mixture_update(domain: Domain, config: LearnerConfig, queries: Sequence[Quer
     diagnostics = dict(paper.diagnostics)
     if config.outcome_prior >= 1.0:  # only the outcome model learns: its engine's figures
         diagnostics |= {"acceptance": rewards.acceptance, "ess": rewards.weight_ess,
-                        "weight_ess": rewards.weight_ess, "n_answers": len(choices),
-                        "warm_start": previous.diagnostics.get("n_answers", 0)}
+                        "weight_ess": rewards.weight_ess}
     diagnostics["seconds"] = time.perf_counter() - t0
     return replace(paper, diagnostics=diagnostics, outcome=rewards,
                    outcome_log_odds=_log_odds(config, rewards.log_evidence,
                                               paper.log_evidence or 0.0))
+
+
+#: both models of a person: the SMC engine for θ beside the outcome model's for w
+MIXTURE = Engine("mixture", mixture_init, mixture_update)
 
 
 def reweight_mixture(domain: Domain, config: LearnerConfig, base: Posterior,

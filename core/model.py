@@ -7,14 +7,15 @@ JSON-able Python values, so the service can store them and restore a sampler exa
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, fields
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
 from core.domains.base import Domain
 
 __all__ = ["LearnerConfig", "Query", "Posterior", "RewardPosterior", "SETTING_RANGES",
-           "SMC_BLOCK_ITEMS", "FRESH_ROLLOUT_STEP_WORK"]
+           "SMC_BLOCK_ITEMS", "FRESH_ROLLOUT_STEP_WORK", "HMCEngineState", "SMCEngineState",
+           "EngineState", "Provenance", "POSTERIOR_FORMAT"]
 
 #: stored rollout numbers per block of answered queries the SMC engine evaluates at once
 #: (the states of one block: 64 MB), so its memory does not grow with the answers
@@ -571,14 +572,85 @@ def _float_or_nan(x: float | None) -> float:
     return float("nan") if x is None else float(x)
 
 
+#: the provenance of a posterior's draws (:attr:`Posterior.provenance`)
+Provenance = Literal["prior", "sampled", "reweighted"]
+PROVENANCES: tuple[Provenance, ...] = ("prior", "sampled", "reweighted")
+#: the shape :meth:`Posterior.to_dict` writes; :meth:`Posterior.from_dict` also reads the flat
+#: shape written before it (format 1: no ``"format"`` key, the engine's state in top-level keys)
+POSTERIOR_FORMAT = 2
+
+
+@dataclass(frozen=True)
+class HMCEngineState:
+    """What the HMC engine (:mod:`core.posterior`) continues from.
+
+    - ``chain_positions (C, A·F)``: where each of the C chains stands, in the sampler's rotated
+      coordinates η = H θ (H the Helmert basis over actions, flattened)
+    - ``step_size``: the leapfrog step size adapted by the last run
+    - ``inv_mass``: its inverse mass matrix, diagonal ``(A·F,)`` or dense ``(A·F, A·F)``
+    """
+
+    chain_positions: np.ndarray
+    step_size: float
+    inv_mass: np.ndarray
+
+    ENGINE: ClassVar[str] = "hmc"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"engine": self.ENGINE, "chain_positions": self.chain_positions.tolist(),
+                "step_size": float(self.step_size), "inv_mass": self.inv_mass.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> HMCEngineState:
+        return cls(_arr(d["chain_positions"]), float(d["step_size"]), _arr(d["inv_mass"]))
+
+
+@dataclass(frozen=True)
+class SMCEngineState:
+    """What the SMC engine (:mod:`core.smc`) continues from besides the particles, which are
+    the draws themselves (``Posterior.samples`` and ``Posterior.noise``, equal-weight).
+
+    - ``step_size``: the scale of the random-walk moves in prior-whitened coordinates, adapted
+      by the last update and carried to the next
+    """
+
+    step_size: float
+
+    ENGINE: ClassVar[str] = "smc"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"engine": self.ENGINE, "step_size": float(self.step_size)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> SMCEngineState:
+        return cls(float(d["step_size"]))
+
+
+#: the state of one of the posterior engines (:mod:`core.engine`)
+EngineState = HMCEngineState | SMCEngineState
+_ENGINE_STATES: dict[str, type[HMCEngineState] | type[SMCEngineState]] = {
+    HMCEngineState.ENGINE: HMCEngineState, SMCEngineState.ENGINE: SMCEngineState}
+
+#: keys of format 1 that were control data in ``diagnostics``, now fields of :class:`Posterior`
+_LEGACY_CONTROL_KEYS = ("n_answers", "warm_start", "reweighted_from")
+
+
 @dataclass(frozen=True)
 class Posterior:
-    """A set of posterior draws and what the sampler needs to continue from them.
+    """A set of posterior draws, where they come from, and what the engine needs to continue.
 
-    - ``samples (M, A, F)``: all kept draws (chains × draws per chain), ``log_post (M,)`` their
-      estimated log posterior (up to a constant; see :func:`core.posterior.update_posterior`)
-    - ``chain_positions (C, A·F)``: where every chain stands, ``step_size``, ``inv_mass`` (``(A·F,)`` or ``(A·F, A·F)``)
-    - ``diagnostics``: acceptance, ess, divergences, n_answers, seconds
+    - ``samples (M, A, F)``: all kept draws (HMC: chains × draws per chain; SMC: its
+      particles), ``log_post (M,)`` their estimated log posterior (up to a constant; see
+      :func:`core.posterior.update_posterior`)
+    - ``state``: the engine's own state (:class:`HMCEngineState` or :class:`SMCEngineState`)
+    - ``n_answers``: the answers (skips included) the draws are conditioned on
+    - ``provenance``: ``"prior"`` (draws from the prior, ``n_answers`` 0), ``"sampled"`` (an
+      engine's update) or ``"reweighted"`` (:func:`core.posterior.reweight_posterior`, the
+      provisional stand-in; its ``state`` is its base's, never continued from); ``based_on``
+      the ``n_answers`` of the posterior it was warm-started or reweighted from (0 for the prior)
+    - ``diagnostics``: what a report shows, never read by the learner: acceptance, ess,
+      seconds and each engine's own (HMC: divergences; SMC: weight_ess, unique, the inferred
+      noise's quantiles; reweighted: weight_ess)
     - ``search (E, A, F)`` or ``None``: the elites of the SMC engine's search for the mode
       (:func:`core.smc.search_mode`); their mean is then the reported policy
     - ``noise (M,)`` or ``None``: each draw's response noise c when the learner infers it
@@ -593,15 +665,27 @@ class Posterior:
 
     samples: np.ndarray
     log_post: np.ndarray
-    chain_positions: np.ndarray
-    step_size: float
-    inv_mass: np.ndarray
+    state: EngineState
+    n_answers: int
+    provenance: Provenance
+    based_on: int
     diagnostics: dict[str, float] = field(default_factory=dict)
     search: np.ndarray | None = None
     noise: np.ndarray | None = None
     log_evidence: float | None = None
     outcome: RewardPosterior | None = None
     outcome_log_odds: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.provenance not in PROVENANCES:
+            raise ValueError(f"Posterior.provenance must be one of {PROVENANCES}, got "
+                             f"{self.provenance!r}")
+        if not 0 <= self.based_on <= self.n_answers or \
+                (self.provenance == "prior" and self.n_answers != 0):
+            raise ValueError(f"inconsistent provenance: {self.provenance} after "
+                             f"{self.n_answers} answers based on {self.based_on}")
+        if not isinstance(self.state, HMCEngineState | SMCEngineState):
+            raise TypeError(f"Posterior.state must be an engine state, got {type(self.state)}")
 
     @property
     def outcome_probability(self) -> float:
@@ -644,12 +728,16 @@ class Posterior:
         return self.samples.mean(axis=0)
 
     def to_dict(self) -> dict[str, Any]:
+        """JSON-able values in format :data:`POSTERIOR_FORMAT`; :meth:`from_dict` restores the
+        posterior exactly."""
         return {
+            "format": POSTERIOR_FORMAT,
             "samples": self.samples.tolist(),
             "log_post": self.log_post.tolist(),
-            "chain_positions": self.chain_positions.tolist(),
-            "step_size": float(self.step_size),
-            "inv_mass": self.inv_mass.tolist(),
+            "n_answers": int(self.n_answers),
+            "provenance": self.provenance,
+            "based_on": int(self.based_on),
+            "state": self.state.to_dict(),
             "diagnostics": dict(self.diagnostics),
             **({} if self.search is None else {"search": self.search.tolist()}),
             **({} if self.noise is None else {"noise": self.noise.tolist()}),
@@ -661,10 +749,55 @@ class Posterior:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Posterior:
-        return cls(_arr(d["samples"]), _arr(d["log_post"]), _arr(d["chain_positions"]),
-                   float(d["step_size"]), _arr(d["inv_mass"]), dict(d.get("diagnostics", {})),
-                   None if d.get("search") is None else _arr(d["search"]),
-                   None if d.get("noise") is None else _arr(d["noise"]),
-                   None if d.get("log_evidence") is None else float(d["log_evidence"]),
-                   None if d.get("outcome") is None else RewardPosterior.from_dict(d["outcome"]),
-                   None if d.get("outcome_log_odds") is None else float(d["outcome_log_odds"]))
+        """The posterior of :meth:`to_dict`'s values, in this format or in format 1 (what the
+        database stores from before it: see :func:`_format_1_fields`)."""
+        if "state" in d:
+            state_dict = d["state"]
+            state: EngineState = _ENGINE_STATES[state_dict["engine"]].from_dict(state_dict)
+            fields_ = dict(n_answers=int(d["n_answers"]), provenance=d["provenance"],
+                           based_on=int(d["based_on"]), diagnostics=dict(d["diagnostics"]))
+        else:
+            state, fields_ = _format_1_fields(d)
+        return cls(
+            samples=_arr(d["samples"]), log_post=_arr(d["log_post"]), state=state, **fields_,
+            search=None if d.get("search") is None else _arr(d["search"]),
+            noise=None if d.get("noise") is None else _arr(d["noise"]),
+            log_evidence=None if d.get("log_evidence") is None else float(d["log_evidence"]),
+            outcome=None if d.get("outcome") is None else RewardPosterior.from_dict(d["outcome"]),
+            outcome_log_odds=None if d.get("outcome_log_odds") is None
+            else float(d["outcome_log_odds"]))
+
+
+def _format_1_fields(d: dict[str, Any]) -> tuple[EngineState, dict[str, Any]]:
+    """The engine state and the control fields of a posterior stored in format 1: flat keys
+    ``chain_positions``, ``step_size``, ``inv_mass``, and ``n_answers``, ``warm_start``,
+    ``reweighted_from`` inside ``diagnostics``.
+
+    Which engine wrote it: the SMC engine's prior and updates carry ``log_evidence`` (HMC's
+    never do), and every SMC posterior but the prior stored as ``inv_mass`` exactly the
+    variances of its ``chain_positions`` (its whitened particles; HMC's is the prior's variance
+    or a dense matrix). Those two arrays of the SMC engine were never read back: dropped, with
+    its ``divergences`` (always 0).
+    """
+    diagnostics = dict(d.get("diagnostics", {}))
+    control = {k: diagnostics.pop(k) for k in _LEGACY_CONTROL_KEYS if k in diagnostics}
+    n_answers = int(control.get("n_answers", 0))
+    positions, inv_mass = _arr(d["chain_positions"]), _arr(d["inv_mass"])
+    smc = d.get("log_evidence") is not None or "unique" in diagnostics or (
+        inv_mass.ndim == 1 and positions.ndim == 2 and inv_mass.shape == positions.shape[1:]
+        and np.array_equal(inv_mass, positions.var(axis=0)))
+    state: EngineState
+    if smc:
+        state = SMCEngineState(float(d["step_size"]))
+        diagnostics.pop("divergences", None)
+    else:
+        state = HMCEngineState(positions, float(d["step_size"]), inv_mass)
+    provenance: Provenance
+    if "reweighted_from" in control:
+        provenance, based_on = "reweighted", int(control["reweighted_from"])
+    elif n_answers == 0:
+        provenance, based_on = "prior", 0
+    else:  # every update wrote its warm start (else the usual one, the answer before)
+        provenance, based_on = "sampled", int(control.get("warm_start", n_answers - 1))
+    return state, dict(n_answers=n_answers, provenance=provenance, based_on=based_on,
+                       diagnostics=diagnostics)

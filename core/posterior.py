@@ -10,30 +10,38 @@ every θ_a, so the likelihood is flat along that mean and only the prior bounds 
 is long in that direction and narrow across it. After the rotation that direction is one axis
 per feature; the isotropic prior stays isotropic. From the second resample on, the inverse mass
 matrix is the previous posterior's (shrunk) covariance, which undoes the remaining correlations.
-``Posterior.chain_positions`` and ``inv_mass`` are in these coordinates.
+``HMCEngineState.chain_positions`` and ``inv_mass`` are in these coordinates.
+
+This module is the HMC engine (:data:`HMC`, ``init`` / ``update`` as :mod:`core.engine`
+describes) and the learner's entry points to every engine: :func:`prior_posterior` and
+:func:`update_posterior` call the engine :func:`engine_for` picks, and
+:func:`reweight_posterior` is the provisional stand-in common to all.
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
 from core.domains.base import Domain
-from core.hmc import regularised_covariance, sample
-from core.likelihood import (
-    ISLikelihood,
-    choice_targets,
-    log_prior,
-    monte_carlo_log_likelihood,
+from core.engine import (
+    Engine,
+    flat_prior,
+    prior_density_fn,
+    prior_draws,
+    prior_log_density,
 )
-from core.mixture import mixture_update, with_outcome_prior
-from core.model import LearnerConfig, Posterior, Query
-from core.smc import smc_update, systematic_resample
+from core.hmc import regularised_covariance, sample
+from core.likelihood import ISLikelihood, choice_targets, monte_carlo_log_likelihood
+from core.mixture import MIXTURE
+from core.model import HMCEngineState, LearnerConfig, Posterior, Query
+from core.smc import SMC, systematic_resample
 
 __all__ = ["prior_posterior", "update_posterior", "held_out_log_posterior", "answer_log_likelihood",
-           "reweight_posterior", "log_posterior_fn", "helmert_basis"]
+           "reweight_posterior", "log_posterior_fn", "helmert_basis", "engine_for", "HMC",
+           "hmc_init", "hmc_update", "flat_prior", "prior_density_fn", "prior_log_density"]
 
 
 def helmert_basis(n: int) -> np.ndarray:
@@ -59,64 +67,28 @@ def _from_sampler(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     return h.T @ x.reshape(len(x), *shape)
 
 
-def flat_prior(domain: Domain, config: LearnerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The prior's mean and variance of every weight, flattened ``(A·F,)`` each."""
-    mean, sd = config.prior_moments(domain)
-    # unscaled, exactly σ²: √2² is not 2 in floating point, and HMC's first mass matrix must
-    # stay the prior variance the paper-configuration results were computed with
-    var = sd * sd if config.feature_scaling else np.full(sd.shape, config.prior_sigma2)
-    return mean.reshape(-1), var.reshape(-1)
-
-
-def prior_density_fn(
-    domain: Domain, config: LearnerConfig
-) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
-    """``thetas (C, A, F)`` -> (log prior up to a constant ``(C,)``, its gradient ``(C, A·F)``),
-    with the prior's moments computed once (the sampler calls it at every leapfrog step)."""
-    mean: np.ndarray | float
-    var: np.ndarray | float
-    if config.feature_scaling:
-        mean, var = flat_prior(domain, config)
-    else:  # scalars: the arithmetic of the paper-configuration results
-        mean, var = config.prior_mu, config.prior_sigma2
-
-    def fn(thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return log_prior(thetas.reshape(len(thetas), -1), mean, var)
-
-    return fn
-
-
-def prior_log_density(domain: Domain, config: LearnerConfig,
-                      thetas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """log prior (up to a constant) of ``thetas (C, A, F)`` -> ``(C,)``, and its gradient
-    ``(C, A·F)``."""
-    return prior_density_fn(domain, config)(thetas)
-
-
-def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
-    """Draws from the prior, standing in for the posterior before any answer (``n_particles``
-    of them for SMC, else ``n_chains × n_samples``)."""
-    n = config.n_draws
-    samples = config.sample_prior(domain, n, rng)
-    noise = config.sample_noise(n, rng) if config.infers_noise else None
-    lp, _ = prior_log_density(domain, config, samples)
+def _hmc_prior_state(domain: Domain, config: LearnerConfig,
+                     samples: np.ndarray) -> HMCEngineState:
+    """Where the chains of the first resample start: at the last ``n_chains`` of the prior draws
+    ``samples (M, A, F)``, with the step size 0.3 σ and the prior variances as inverse mass."""
     # per feature the prior variance is the same for every action, so the Helmert rotation of
     # the sampler's coordinates leaves the diagonal unchanged
-    var = flat_prior(domain, config)[1]
-    prior = Posterior(
-        samples=samples,
-        log_post=lp,
-        chain_positions=_to_sampler(samples[-config.n_chains :]),
-        step_size=0.3 * float(np.sqrt(config.prior_sigma2)),
-        inv_mass=var,
-        diagnostics={"acceptance": 1.0, "ess": float(n), "divergences": 0, "n_answers": 0,
+    return HMCEngineState(chain_positions=_to_sampler(samples[-config.n_chains :]),
+                          step_size=0.3 * float(np.sqrt(config.prior_sigma2)),
+                          inv_mass=flat_prior(domain, config)[1])
+
+
+def hmc_init(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
+    """The HMC engine's start: ``n_chains × n_samples`` draws from the prior, and chains
+    standing at the last ``n_chains`` of them (:func:`core.engine.prior_draws`)."""
+    samples, noise, lp = prior_draws(domain, config, rng)
+    return Posterior(
+        samples=samples, log_post=lp, state=_hmc_prior_state(domain, config, samples),
+        n_answers=0, provenance="prior", based_on=0,
+        diagnostics={"acceptance": 1.0, "ess": float(len(samples)), "divergences": 0,
                      "seconds": 0.0},
         noise=noise,
-        log_evidence=0.0 if config.smc else None,
     )
-    if config.outcome_prior > 0:  # the outcome model's prior and first plans (core.mixture)
-        return with_outcome_prior(domain, config, prior, rng)
-    return prior
 
 
 def log_posterior_fn(
@@ -175,7 +147,7 @@ def held_out_log_posterior(
     return lp + held_out.log_likelihood(samples)
 
 
-def update_posterior(
+def hmc_update(
     domain: Domain,
     config: LearnerConfig,
     queries: Sequence[Query],
@@ -183,33 +155,37 @@ def update_posterior(
     previous: Posterior,
     rng: np.random.Generator,
 ) -> Posterior:
-    """Resample the posterior given all answers so far, warm-started from ``previous``.
+    """The HMC engine's resample given all answers so far, warm-started from ``previous``:
+    its chains continue where ``previous.state`` left them, with its step size and mass matrix
+    (from the prior's: ``n_warmup_first`` warm-up transitions, else ``n_warmup``).
 
     ``queries`` and ``choices`` are aligned; "skip" answers carry no data, "equal" is y = ½.
     The returned ``log_post`` (which picks the MAP draw) is estimated on rollouts independent of
     the sampler's when ``config.independent_map`` (see :func:`held_out_log_posterior`).
+    Returns ``n_chains × n_samples`` draws, their :class:`core.model.HMCEngineState` (the
+    chains' last positions, the adapted step size, the draws' regularised covariance as the
+    next inverse mass) and ``diagnostics`` acceptance, ess, divergences, seconds.
+    A ``previous`` of another engine (no chains) is started from as from the prior, its
+    chains at the last ``n_chains`` of its draws.
     """
-    if len(queries) != len(choices):
-        raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
-    if config.outcome_prior > 0:
-        return mixture_update(domain, config, queries, choices, previous, rng)
-    if config.smc:
-        return smc_update(domain, config, queries, choices, previous, rng)
     t0 = time.perf_counter()
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]
     likelihood = _surrogate(domain, config, used, y, previous.samples, rng)
     fn = log_posterior_fn(domain, config, likelihood)
-    first = previous.diagnostics.get("n_answers", 0) == 0
+    state = previous.state
+    first = previous.n_answers == 0 or not isinstance(state, HMCEngineState)
+    if not isinstance(state, HMCEngineState):
+        state = _hmc_prior_state(domain, config, previous.samples)
     result = sample(
         rng,
-        previous.chain_positions,
+        state.chain_positions,
         fn,
         n_warmup=config.n_warmup_first if first else config.n_warmup,
         n_samples=config.n_samples,
         n_steps=config.n_leapfrog,
-        step_size=previous.step_size,
-        inv_mass=previous.inv_mass,
+        step_size=state.step_size,
+        inv_mass=state.inv_mass,
         de_jump=config.de_jump,
     )
     A, F = domain.theta_shape
@@ -220,18 +196,59 @@ def update_posterior(
     return Posterior(
         samples=samples,
         log_post=log_post,
-        chain_positions=result.state.position.copy(),
-        step_size=result.step_size,
-        inv_mass=regularised_covariance(result.samples.reshape(-1, A * F)),
+        state=HMCEngineState(
+            chain_positions=result.state.position.copy(),
+            step_size=result.step_size,
+            inv_mass=regularised_covariance(result.samples.reshape(-1, A * F)),
+        ),
+        n_answers=len(choices),
+        provenance="sampled",
+        based_on=previous.n_answers,
         diagnostics={
             "acceptance": result.acceptance,
             "ess": result.ess,
             "divergences": result.divergences,
-            "n_answers": len(choices),
-            "warm_start": previous.diagnostics.get("n_answers", 0),
             "seconds": time.perf_counter() - t0,
         },
     )
+
+
+#: the paper's sampler: HMC on the importance-sampling surrogate
+HMC = Engine("hmc", hmc_init, hmc_update)
+
+
+def engine_for(config: LearnerConfig) -> Engine:
+    """The engine ``config`` asks for: the mixture of both models of a person where the outcome
+    model is kept (``outcome_prior`` > 0), else SMC (``smc``), else HMC."""
+    if config.outcome_prior > 0:
+        return MIXTURE
+    return SMC if config.smc else HMC
+
+
+def prior_posterior(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
+    """Draws from the prior, standing in for the posterior before any answer (``n_particles``
+    of them for SMC, else ``n_chains × n_samples``), with the state of ``config``'s engine."""
+    return engine_for(config).init(domain, config, rng)
+
+
+def update_posterior(
+    domain: Domain,
+    config: LearnerConfig,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    previous: Posterior,
+    rng: np.random.Generator,
+) -> Posterior:
+    """The posterior given all answers so far, warm-started from ``previous``, by ``config``'s
+    engine (:func:`engine_for`; :func:`hmc_update`, :func:`core.smc.smc_update`,
+    :func:`core.mixture.mixture_update`).
+
+    ``queries`` and ``choices`` are aligned and hold every answer so far; "skip" answers carry
+    no data, "equal" is y = ½.
+    """
+    if len(queries) != len(choices):
+        raise ValueError(f"{len(queries)} queries but {len(choices)} choices")
+    return engine_for(config).update(domain, config, queries, choices, previous, rng)
 
 
 def answer_log_likelihood(
@@ -271,8 +288,9 @@ def reweight_posterior(
     person answers while :func:`update_posterior` (which it does not replace) still runs.
 
     ``diagnostics["weight_ess"]`` is 1/Σw_i² (1 … M): the fewer distinct draws survive, the
-    further the answers moved the posterior from ``base``. ``chain_positions``, ``step_size``
-    and ``inv_mass`` stay ``base``'s (a sampler continues from ``base``, never from these).
+    further the answers moved the posterior from ``base``. The result's ``provenance`` is
+    ``"reweighted"``, ``based_on`` ``base.n_answers``; its ``state`` stays ``base``'s (an engine
+    continues from ``base``, never from these).
     """
     M = len(base.samples)
     if np.shape(log_lik) != (M,):
@@ -280,19 +298,17 @@ def reweight_posterior(
     w = np.exp(log_lik - log_lik.max())
     w /= w.sum()
     idx = systematic_resample(w, rng)
-    n_base = int(base.diagnostics.get("n_answers", 0))
     return Posterior(
         samples=base.samples[idx],
         log_post=(base.log_post + log_lik)[idx],
-        chain_positions=base.chain_positions,
-        step_size=base.step_size,
-        inv_mass=base.inv_mass,
+        state=base.state,
+        n_answers=base.n_answers + n_new,
+        provenance="reweighted",
+        based_on=base.n_answers,
         diagnostics={
             "acceptance": float("nan"),
             "ess": float("nan"),
             "weight_ess": float(1.0 / np.sum(w * w)),
-            "n_answers": n_base + n_new,
-            "reweighted_from": n_base,
             "seconds": 0.0,
         },
         search=base.search,

@@ -102,7 +102,7 @@ def provisional_query(
     draws, the query ``selector`` picks from them (``session_rng(seed, n, "select")``), and the
     n − m log-likelihoods. Milliseconds where :func:`learning_step` takes a sampler run.
     """
-    m = int(base.diagnostics.get("n_answers", 0))
+    m = base.n_answers
     n = m + len(choices)
     if not choices or len(queries) != len(choices) or len(known) > len(choices):
         raise ValueError(

@@ -33,6 +33,10 @@ choice read. ``log_post`` is estimated once more on rollouts independent of the 
 MAP particle is not chosen by the noise that accepted it.
 
 Everything runs in prior-whitened coordinates u = (θ − μ) / σ, where the prior is N(0, I).
+
+The engine (:data:`SMC`, ``init`` / ``update`` as :mod:`core.engine` describes): the particles
+are the draws themselves (``Posterior.samples``, ``Posterior.noise``), and its state
+(:class:`core.model.SMCEngineState`) the random walk's scale.
 """
 
 from __future__ import annotations
@@ -44,11 +48,12 @@ from dataclasses import replace
 import numpy as np
 
 from core.domains.base import Domain
+from core.engine import Engine, prior_draws
 from core.hmc import regularised_covariance
 from core.likelihood import choice_targets, monte_carlo_log_likelihood
-from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query
+from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query, SMCEngineState
 
-__all__ = ["systematic_resample", "smc_update", "TARGET_ACCEPTANCE"]
+__all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEPTANCE"]
 
 #: the random walk's step scale is adapted towards this acceptance
 TARGET_ACCEPTANCE = 0.25
@@ -131,6 +136,24 @@ def _log_likelihood(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
     return total
 
 
+def _first_scale(dim: int) -> float:
+    """The random walk's scale for the first moves in ``dim`` whitened coordinates."""
+    return 2.38 / np.sqrt(dim)
+
+
+def smc_init(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> Posterior:
+    """The SMC engine's start: ``n_particles`` draws from the prior (with their response noise
+    when inferred; :func:`core.engine.prior_draws`), and the first moves' scale, 2.38/√dim."""
+    samples, noise, lp = prior_draws(domain, config, rng)
+    dim = samples[0].size + (1 if config.infers_noise else 0)
+    return Posterior(
+        samples=samples, log_post=lp, state=SMCEngineState(step_size=_first_scale(dim)),
+        n_answers=0, provenance="prior", based_on=0,
+        diagnostics={"acceptance": 1.0, "ess": float(len(samples)), "seconds": 0.0},
+        noise=noise, log_evidence=0.0,
+    )
+
+
 def smc_update(
     domain: Domain,
     config: LearnerConfig,
@@ -140,23 +163,22 @@ def smc_update(
     rng: np.random.Generator,
 ) -> Posterior:
     """Posterior after all ``choices`` from ``previous`` (equal-weight particles after its
-    ``diagnostics["n_answers"]`` first answers): reweight, resample, rejuvenate.
+    ``n_answers`` first answers): reweight, resample, rejuvenate.
 
     ``queries``/``choices`` are aligned and hold every answer so far ("skip" carries no data,
     "equal" is y = ½). Returns ``samples (N, A, F)``, N = ``config.n_particles``, with
-    ``log_post (N,)`` estimated on independent rollouts, ``step_size`` the random walk's scale,
-    ``inv_mass`` the particles' variances in whitened coordinates ``(A·F,)`` (for reports: the
-    moves take the covariance from the particles themselves), and
-    ``log_evidence`` the estimate of log P(answers | model) (``previous``'s plus the log mean
-    weight of the new answers), and
+    ``log_post (N,)`` estimated on independent rollouts, the state's ``step_size`` the random
+    walk's adapted scale (``previous.state``'s is continued after the first answer, whichever
+    engine's it is), ``log_evidence`` the estimate of log P(answers | model) (``previous``'s
+    plus the log mean weight of the new answers), and
     ``diagnostics``: ``weight_ess`` (of the reweighting, 1 … N), ``acceptance`` (of the moves),
     ``unique`` (distinct particles after them), ``ess`` (= weight_ess, for the engines' common
-    reports), ``n_answers``, ``warm_start``, ``seconds``. Called by
+    reports), ``seconds``, and the inferred noise's quantiles. Called by
     :func:`core.posterior.update_posterior`, which checks the arguments.
     """
     t0 = time.perf_counter()
     N = config.n_particles
-    m = int(previous.diagnostics.get("n_answers", 0))
+    m = previous.n_answers
     keep, y = choice_targets(choices)
     used = [queries[i] for i in keep]
     new = keep >= m
@@ -185,7 +207,7 @@ def smc_update(
 
     # 3: rejuvenate in whitened coordinates
     u = white.to_u(theta, noise)
-    scale = previous.step_size if m else 2.38 / np.sqrt(u.shape[1])
+    scale = previous.state.step_size if m else _first_scale(u.shape[1])
     u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
     # noise None: the config's fixed one (= white.noise(u) when c is not inferred)
     theta = white.to_theta(u)
@@ -200,17 +222,15 @@ def smc_update(
     return Posterior(
         samples=theta,
         log_post=log_post,
-        chain_positions=u.copy(),
-        step_size=float(scale),
-        inv_mass=u.var(axis=0),
+        state=SMCEngineState(step_size=float(scale)),
+        n_answers=len(choices),
+        provenance="sampled",
+        based_on=m,
         diagnostics={
             "acceptance": acceptance,
             "ess": weight_ess,
             "weight_ess": weight_ess,
             "unique": float(len(np.unique(u, axis=0))),
-            "divergences": 0,
-            "n_answers": len(choices),
-            "warm_start": m,
             "seconds": time.perf_counter() - t0,
             **(_noise_summary(noise) if noise is not None else {}),
         },
@@ -218,6 +238,10 @@ def smc_update(
         noise=noise,
         log_evidence=log_evidence,
     )
+
+
+#: sequential Monte Carlo over the answers with fresh rollouts
+SMC = Engine("smc", smc_init, smc_update)
 
 
 def _noise_summary(noise: np.ndarray) -> dict[str, float]:

@@ -170,8 +170,11 @@ class SnapshotRow(Base):
     """The posterior after ``n_answers`` answers (0 = the prior).
 
     ``map_theta``: ``(A, F)``; ``posterior``: ``Posterior.to_dict()``, which restores the sampler
-    exactly (the warm start of the next resample). ``estimated_return`` is filled in later by a
-    low-priority evaluation (``None`` until then, or where the domain has no reward).
+    exactly (the warm start of the next resample); rows written before format 2 hold format 1,
+    which ``Posterior.from_dict`` reads too. ``posterior["diagnostics"]`` and
+    ``posterior["outcome_log_odds"]`` are at the same place in both (read without loading it).
+    ``estimated_return`` is filled in later by a low-priority evaluation (``None`` until then,
+    or where the domain has no reward).
     """
 
     __tablename__ = "posterior_snapshots"

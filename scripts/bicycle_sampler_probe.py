@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> int:
         draws = np.concatenate(draws)
         lp = log_prior(draws.reshape(len(draws), -1), cfg.prior_mu, cfg.prior_sigma2)[0]
         lp = lp + log_lik(draws, int(rng.integers(2**63)))
-        post = Posterior(draws, lp, post.chain_positions, post.step_size, post.inv_mass,
-                         {"n_answers": i})
+        post = Posterior(draws, lp, post.state, n_answers=i, provenance="sampled",
+                         based_on=post.n_answers)
         seconds = time.perf_counter() - t0
         if i % args.every == 0 or i == 1:
             r = rollout(dom, post.map_theta, np.zeros((1, 5)), 16, 3000, np.random.default_rng(1))

@@ -105,7 +105,7 @@ def replay_export(e: dict[str, Any]) -> int:
     assert set(posteriors) >= {0, len(choices)}  # the prior and the posterior after every answer
     args = (domain, config, s["selector"], s["seed"])
     for k, post in posteriors.items():
-        previous = posteriors[post.diagnostics["warm_start"]] if k else None
+        previous = posteriors[post.based_on] if k else None
         ref, ref_query = learning_step(*args, queries[:k], choices[:k], previous, s["max_queries"])
         assert np.array_equal(post.samples, ref.samples)
         if ref.outcome is not None:  # both models of a person (core.mixture): the reward's too

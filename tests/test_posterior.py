@@ -56,7 +56,7 @@ def test_probit_posterior_matches_exact_reference():
     assert np.all(np.abs(draws.mean(0) - ref_mean) < 0.3 * ref_sd + 0.05)
     np.testing.assert_allclose(draws.std(0), ref_sd, rtol=0.3)
     assert post.diagnostics["acceptance"] > 0.5
-    assert post.diagnostics["n_answers"] == 6
+    assert post.n_answers == 6
 
 
 def test_posterior_round_trips_through_dict():
@@ -67,7 +67,7 @@ def test_posterior_round_trips_through_dict():
     back = Posterior.from_dict(post.to_dict())
     np.testing.assert_array_equal(back.samples, post.samples)
     np.testing.assert_array_equal(back.map_theta, post.map_theta)
-    assert back.step_size == post.step_size and back.diagnostics == post.diagnostics
+    assert back.state.step_size == post.state.step_size and back.diagnostics == post.diagnostics
     # the restored sampler continues exactly as the original
     a = update_posterior(DOM, cfg, qs, cs, post, np.random.default_rng(9))
     b = update_posterior(DOM, cfg, qs, cs, back, np.random.default_rng(9))
@@ -173,7 +173,7 @@ def test_reweighting_resamples_each_draw_in_proportion_to_its_weight():
     assert counts.sum() == M
     assert np.all((counts == np.floor(M * w)) | (counts == np.ceil(M * w)))
     assert out.diagnostics["weight_ess"] == pytest.approx(1.0 / np.sum(w * w))
-    assert out.diagnostics["n_answers"] == 2 and out.diagnostics["reweighted_from"] == 0
+    assert out.n_answers == 2 and out.provenance == "reweighted" and out.based_on == 0
     same = reweight_posterior(base, np.zeros(M), 1, np.random.default_rng(4))
     np.testing.assert_array_equal(same.samples, base.samples)
     assert same.diagnostics["weight_ess"] == pytest.approx(M)
@@ -184,7 +184,7 @@ def test_provisional_query_reuses_known_likelihoods_exactly():
     cfg = LearnerConfig(n_chains=4, n_samples=5, n_candidates=4)
     base = prior_posterior(DOM, cfg, np.random.default_rng(5))
     post, query, log_liks = provisional_query(DOM, cfg, "qbd", 3, base, qs, cs)
-    assert len(log_liks) == 4 and post.diagnostics["n_answers"] == 4
+    assert len(log_liks) == 4 and post.n_answers == 4
     again, query2, log_liks2 = provisional_query(DOM, cfg, "qbd", 3, base, qs, cs, log_liks[:3])
     np.testing.assert_array_equal(again.samples, post.samples)
     np.testing.assert_array_equal(query2.states, query.states)

@@ -98,7 +98,7 @@ def test_smc_concentrates_on_policies_that_explain_the_answers():
     for n in range(1, 13):  # one answer at a time, as a session runs
         post = update_posterior(DOM, cfg, qs[:n], cs[:n], post, np.random.default_rng([4, n]))
     assert post.samples.shape == (64, *DOM.theta_shape)
-    assert post.diagnostics["n_answers"] == 12 and 1 <= post.diagnostics["ess"] <= 64
+    assert post.n_answers == 12 and 1 <= post.diagnostics["ess"] <= 64
     ll_post = exact_log_likelihood(DOM, post.samples, qs, y)
     ll_prior = exact_log_likelihood(DOM, prior.samples, qs, y)
     assert np.median(ll_post) > np.median(ll_prior) + 2.0
@@ -116,7 +116,7 @@ def test_smc_is_reproducible_resumes_exactly_and_warm_starts_from_an_older_poste
     c2 = update_posterior(DOM, cfg, qs, cs, back, np.random.default_rng(7))
     np.testing.assert_array_equal(c1.samples, c2.samples)
     np.testing.assert_array_equal(c1.log_post, c2.log_post)
-    assert c1.diagnostics["warm_start"] == 2 and c1.diagnostics["n_answers"] == 4
+    assert c1.based_on == 2 and c1.n_answers == 4 and c1.provenance == "sampled"
     # skips carry no data: the target stays the prior, and log_post is the log prior
     skipped = update_posterior(DOM, cfg, qs, ["skip"] * 4, prior, np.random.default_rng(8))
     np.testing.assert_allclose(skipped.log_post, prior_log_density(DOM, cfg, skipped.samples)[0])
@@ -217,7 +217,7 @@ def test_without_feature_scaling_the_prior_is_the_papers_to_the_last_bit():
     one ulp there changes every later chain and the documented results)."""
     cfg = LearnerConfig()
     post = prior_posterior(DOM, cfg, np.random.default_rng(0))
-    assert np.all(post.inv_mass == cfg.prior_sigma2)
+    assert np.all(post.state.inv_mass == cfg.prior_sigma2)
     again = cfg.prior_mu + np.sqrt(cfg.prior_sigma2) * np.random.default_rng(0).standard_normal(
         (cfg.n_draws, *DOM.theta_shape))
     np.testing.assert_array_equal(post.samples, again)
