@@ -18,6 +18,6 @@ if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
     echo "scripts/test.sh: PostgreSQL is missing; install Debian's postgresql package" >&2
   fi
 fi
-# the worked example of a domain plugin (docs/domains.md), which tests/test_plugins.py uses
+# the worked example of a domain plugin (docs/domains.md), which tests/system/test_plugins.py uses
 python -m pip install -q -e '.[test]' -e examples/tpq-line-world
 exec python -m pytest "$@"

@@ -1,6 +1,6 @@
 """What the browser tests share: Debian's chromium (driven by Playwright through the ``browser``
-and ``page`` fixtures of ``tests/conftest.py``) and the check that a replay has drawn both runs
-(pixels, not the DOM).
+and ``page`` fixtures of ``tests/system/conftest.py``) and the check that a replay has drawn
+both runs (pixels, not the DOM).
 
 Importing this module skips the importing test module where chromium is missing."""
 

@@ -29,7 +29,7 @@ TINY: dict[str, Any] = dict(
 DEADLINE = 60.0
 
 
-#: tmp_path -> the database URL of a test that runs on PostgreSQL (``tests/conftest.py``)
+#: tmp_path -> the database URL of a test that runs on PostgreSQL (``tests/backends.py``)
 BACKEND_URLS: dict[Path, str] = {}
 
 

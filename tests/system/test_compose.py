@@ -15,7 +15,7 @@ from app.api.routes.sessions import MAX_WAIT_S
 from app.cli import build_parser
 from app.settings import DEFAULT_PORT
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMPOSE = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
 SERVICES = COMPOSE["services"]
 #: every TPQ_ variable the code reads

@@ -97,7 +97,7 @@ class GroupServer(Server):
     def spawn(self) -> subprocess.Popen[bytes]:
         log = self.log_path.open("ab")
         env = os.environ | {"PYTHONUNBUFFERED": "1"} | self.env
-        root = Path(__file__).resolve().parents[1]
+        root = Path(__file__).resolve().parents[2]
         self.proc = subprocess.Popen(self.command(), stdout=log, stderr=subprocess.STDOUT,
                                      stdin=subprocess.DEVNULL, env=env, cwd=root,
                                      start_new_session=True)
@@ -204,7 +204,7 @@ def test_experiment_workers_exit_with_their_parent(tmp_path):
         [sys.executable, "-m", "app.cli", "experiment", "--domain", "cart_pole", "--selectors",
          "qbd", "--queries", "50", "--runs", "2", "--jobs", "2", "--no-progress",
          "--out", str(tmp_path / "out")],
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[1])
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=Path(__file__).resolve().parents[2])
     deadline = time.monotonic() + 60
     while len(children := _children(proc.pid)) < 3 and time.monotonic() < deadline:
         time.sleep(0.1)
@@ -224,7 +224,7 @@ def test_a_worker_whose_parent_died_while_it_started_exits_at_once():
             "exit_with_parent(os.getppid() + 10**6, poll_s=0.05)  # a parent that is not there\n"
             "time.sleep(60)\n")
     started = time.monotonic()
-    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+    done = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2],
                           timeout=60, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert time.monotonic() - started < 30, "the worker waited for a parent that had gone"

@@ -101,5 +101,5 @@ def test_the_cli_limits_blas_threads_unless_told_otherwise(given, expected) -> N
         env["OPENBLAS_NUM_THREADS"] = given
     code = "import app.cli, os; import numpy; print(os.environ['OPENBLAS_NUM_THREADS'])"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, cwd=Path(__file__).resolve().parents[1])
+                         check=True, cwd=Path(__file__).resolve().parents[2])
     assert out.stdout.strip() == expected

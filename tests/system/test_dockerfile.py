@@ -21,7 +21,7 @@ from app.cli import build_parser
 from app.main import API_PREFIX, create_app
 from app.settings import DEFAULT_PORT, Settings
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 DOCKERFILE = ROOT / "Dockerfile"
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 
@@ -143,7 +143,7 @@ def test_copied_paths_exist_are_in_the_build_context_and_cover_the_package():
 
 
 def test_dockerignore_keeps_data_history_and_tests_out():
-    for path in (".git/HEAD", "data/tpq.sqlite3", "tests/test_api.py", "test-artifacts/x.png",
+    for path in (".git/HEAD", "data/tpq.sqlite3", "tests/app/test_api.py", "test-artifacts/x.png",
                  "app/__pycache__/main.cpython-311.pyc", "bench/results/load.json"):
         assert dockerignored(path), path
     for path in ("app/main.py", "db/migrations/versions/0001_initial.py", "static/index.html"):

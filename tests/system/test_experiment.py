@@ -48,7 +48,7 @@ def test_same_seed_same_csv_and_resume(tmp_path):
     assert run_experiment(tmp_path / "a", spec, progress=False).read_text() == a
     # and scripts/reproduce_task.py recomputes one task of the folder to the same rows
     assert ExperimentSpec.from_dict(json.loads((tmp_path / "a" / "experiment.json").read_text())) == spec
-    script = [sys.executable, str(Path(__file__).resolve().parents[1] / "scripts" / "reproduce_task.py"),
+    script = [sys.executable, str(Path(__file__).resolve().parents[2] / "scripts" / "reproduce_task.py"),
               str(tmp_path / "a"), "mountain_car"]
     done = subprocess.run([*script, "ebc", "1"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0 and done.stdout.strip() == "identical", done.stdout + done.stderr
@@ -207,7 +207,7 @@ def test_a_folder_restored_from_its_curves_resumes_to_the_rows_of_one_run(tmp_pa
     experiment then runs only the tasks it lacks (here a third run) and ends with the rows a
     3-run experiment writes from scratch. A clashing task file or a foreign CSV is refused."""
     script = [sys.executable,
-              str(Path(__file__).resolve().parents[1] / "scripts" / "restore_experiment.py")]
+              str(Path(__file__).resolve().parents[2] / "scripts" / "restore_experiment.py")]
     two = run_experiment(tmp_path / "two", _spec(selectors=("ebc",)), progress=False)
     done = subprocess.run([*script, str(two), str(tmp_path / "moved")], capture_output=True,
                           text=True, timeout=120)

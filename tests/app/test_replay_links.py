@@ -1,7 +1,7 @@
 """Signed replay links (:mod:`app.api.signing`) without a server: what a signature covers, when
 it expires, how far ahead it may claim to last, and which keys verify after a rotation. Their
 use by the replay routes, over one database and several app instances:
-``tests/test_replay_api.py`` and ``tests/test_link_keys.py``."""
+``tests/app/test_replay_api.py`` and ``tests/app/test_link_keys.py``."""
 
 from __future__ import annotations
 

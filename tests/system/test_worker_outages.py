@@ -17,7 +17,7 @@ import httpx
 from app import jobs
 from tests.server_support import Server, start_worker, stop_processes
 from tests.sessions_support import TINY, replay_export
-from tests.test_replicas import _body, _counts, _current_query, _export, _finished
+from tests.system.test_replicas import _body, _counts, _current_query, _export, _finished
 
 DEADLINE = 120.0
 
@@ -85,7 +85,7 @@ def test_workers_ride_out_database_restarts_in_the_middle_of_answering(own_postg
 def _worker_exit(url: str, *args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "app.cli", "worker", "--db", url, *args],
                           capture_output=True, text=True, timeout=DEADLINE,
-                          cwd=Path(__file__).resolve().parents[1])
+                          cwd=Path(__file__).resolve().parents[2])
 
 
 def test_a_worker_that_cannot_go_on_exits_non_zero_naming_why(own_postgres):

@@ -775,7 +775,7 @@ def test_every_csv_tpq_writes_goes_through_the_safe_writers(tmp_path):
     assert combine(tmp_path, spec)[0]["map_return"] == "-1.25"
     # a task file without the probability column: it comes out empty
     assert (tmp_path / "curves.csv").read_text().endswith("mountain_car,random,0,0,-1.25,0.5,\n")
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     raw = [str(p.relative_to(root)) for p in (root / "app").rglob("*.py")
            if p.name != "spreadsheet.py"
            and re.search(r"csv\.(writer|DictWriter)\(", p.read_text())]
