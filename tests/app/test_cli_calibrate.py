@@ -25,6 +25,7 @@ def _calibrate(out, capsys, *extra: str) -> str:
     return capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_calibrate_writes_ranks_summary_and_plot_and_repeats_itself(tmp_path, capsys):
     printed = _calibrate(tmp_path / "a", capsys)
     assert "mountain_car random, 2 answers, 2 replicates x 8 coordinates, 8 draws" in printed

@@ -38,6 +38,7 @@ def rows() -> list[dict]:
     return json.loads(buf.getvalue())
 
 
+@pytest.mark.slow
 def test_json_lists_every_domain_with_exactly_the_keys(rows: list[dict]) -> None:
     assert [r["name"] for r in rows] == list(domain_names())  # the plugins' too (examples/tpq-line-world)
     for r in rows:
@@ -53,6 +54,7 @@ def test_json_lists_every_domain_with_exactly_the_keys(rows: list[dict]) -> None
     assert bike["uniform_return"] < -1000 < bike["target_return"]
 
 
+@pytest.mark.slow
 def test_returns_are_core_rollouts_episode_returns(rows: list[dict]) -> None:
     for name in ("mountain_car", "cart_pole"):  # cheap ones: the wiring is the same for all
         d = get_domain(name)

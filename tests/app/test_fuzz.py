@@ -102,12 +102,14 @@ _FUZZ_SETTINGS = dict(deadline=None, suppress_health_check=[
 PG_EXAMPLES = 10
 
 
+@pytest.mark.slow
 @schema.parametrize()
 @settings(max_examples=25, **_FUZZ_SETTINGS)
 def test_no_server_errors_and_every_4xx_says_why(case, real):
     _check(case, real)
 
 
+@pytest.mark.slow
 @schema.parametrize()
 @settings(max_examples=PG_EXAMPLES, **_FUZZ_SETTINGS)
 def test_no_server_errors_and_every_4xx_says_why_on_postgresql(case, on_postgresql):
@@ -236,6 +238,7 @@ def _text_requests(c: Any, study: str, text: str, raw: bytes) -> list[Any]:
     ]
 
 
+@pytest.mark.slow
 @given(text=st.text(max_size=8), raw=st.binary(max_size=6))
 @settings(max_examples=30, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])

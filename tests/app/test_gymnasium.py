@@ -201,6 +201,7 @@ def _normalised_map_returns(name: str, selector: str, queries: int, seed: int,
     return out
 
 
+@pytest.mark.slow
 def test_ebc_teaches_gymnasium_cart_pole_in_30_queries():
     """The automated expert with tpq's own Cart-Pole target (mapped) teaches CartPole-v1:
     the MAP's return goes from about uniform's to the target's 500 (4 seeds measured: 1.0)."""

@@ -62,6 +62,7 @@ def assert_matches_reference(e: dict, ref: tuple) -> None:
         assert np.array_equal(s["posterior"]["samples"], rp.samples)
 
 
+@pytest.mark.slow
 def test_instant_answers_get_provisional_queries_that_replay_exactly(tmp_path):
     """A person faster than the sampler: each answer comes the moment its query appears, so the
     next query is provisional (chosen from reweighted draws) while the resample runs."""
@@ -81,6 +82,7 @@ def test_instant_answers_get_provisional_queries_that_replay_exactly(tmp_path):
     assert replay_export(e) >= 2
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [0, 2], ids=["in-thread", "processes"])
 def test_speculated_answers_give_exactly_the_computed_next_query(tmp_path, workers):
     choices = ["A", "B", "A"]

@@ -51,6 +51,7 @@ def test_difference_estimates_are_the_plug_in_mean_and_the_rollouts_own_variance
         difference_estimates(DOM, thetas, starts, states, actions, 1, np.random.default_rng(2))
 
 
+@pytest.mark.slow
 def test_the_variance_estimate_is_unbiased_for_the_exact_variance_of_f_star():
     """By enumeration of the 8 runs of θ from the query's start: Var f̂* = Var g / N, with
     g = f(ξ_B, ξ*) − f(ξ_A, ξ*) over the runs ξ* of θ."""

@@ -28,6 +28,7 @@ def _data(n, seed=0):
     return qs, [expert.answer(q, rng) for q in qs]
 
 
+@pytest.mark.slow
 def test_probit_posterior_matches_exact_reference():
     """Posterior draws after 6 answers against importance sampling of the prior with the exact
     (enumerated) likelihood: 4000 prior draws, self-normalised."""
@@ -83,6 +84,7 @@ def test_map_is_highest_log_posterior_draw():
     np.testing.assert_array_equal(post.map_theta, post.samples[np.argmax(post.log_post)])
 
 
+@pytest.mark.slow
 def test_map_scores_are_an_independent_estimate_of_the_exact_log_posterior():
     """With ``independent_map`` the draws are scored on fresh rollouts: against the enumerated
     likelihood they agree within Monte-Carlo error, and they are not the sampler's energies."""

@@ -261,6 +261,7 @@ def test_unknown_expert_noise_refused():
         AutomatedExpert(get_domain("mountain_car"), LearnerConfig(), noise="loud")
 
 
+@pytest.mark.slow
 def test_a_preset_with_its_parameter_answers_as_that_expert():
     """``probit:σ`` answers with σ whatever σ_r the learner's config holds (the same uniform
     decides as for an expert configured with σ), and ``mistake:ε`` flips a share ε of the

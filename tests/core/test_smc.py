@@ -254,6 +254,7 @@ def _exact_f(queries, delta):
     return z
 
 
+@pytest.mark.slow
 def test_the_inferred_response_noise_follows_the_exact_posterior_of_a_careful_and_a_careless_expert():
     """``noise_log_sd`` > 0: every particle carries its own c. Against the exact posterior of
     log c (enumeration on the line walk), the particles' mean log c is close for an expert
