@@ -1,16 +1,27 @@
 #!/usr/bin/env bash
 # Installs everything the test suite needs (Python packages, Debian's chromium for the browser
-# tests, Debian's postgresql for the tests on PostgreSQL) and runs the whole suite. Extra arguments go to pytest.
+# tests, Debian's postgresql for the tests on PostgreSQL) and runs the whole suite, on two
+# pytest-xdist worker processes. Extra arguments go to pytest (a later -n wins: -n 0 runs the
+# tests in this process).
+#
+# --quick: the quick tier instead, tests/core and tests/app less the tests marked slow or
+# browser (README, "Tests"); chromium is not installed for it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! command -v chromium >/dev/null 2>&1; then
+quick=0
+args=()
+for arg in "$@"; do
+  if [ "$arg" = --quick ]; then quick=1; else args+=("$arg"); fi
+done
+if [ "$quick" = 0 ] && ! command -v chromium >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null
   else
     echo "scripts/test.sh: chromium is missing; install Debian's chromium package" >&2
   fi
 fi
-# the tests start a throwaway PostgreSQL server of their own (tests/postgres_support.py)
+# the tests start a throwaway PostgreSQL server of their own (tests/postgres_support.py); the
+# quick tier runs the tests of tests/app on it too
 if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
@@ -20,4 +31,7 @@ if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
 fi
 # the worked example of a domain plugin (docs/domains.md), which tests/system/test_plugins.py uses
 python -m pip install -q -e '.[test]' -e examples/tpq-line-world
-exec python -m pytest "$@"
+if [ "$quick" = 1 ]; then
+  exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests/core tests/app -m "not slow and not browser" ${args[@]+"${args[@]}"}
+fi
+exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder ${args[@]+"${args[@]}"}
