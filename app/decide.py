@@ -2,7 +2,7 @@
 
 :func:`next_actions` maps a :class:`Standing` (read from the database, plus which resamples are
 running or done in memory) to the actions that move the session on; :class:`app.service.Service`
-only carries them out. No I/O, no clock, no randomness: the table in ``tests/test_decide.py``
+only carries them out. No I/O, no clock, no randomness: the table in ``tests/app/test_decide.py``
 is the whole behaviour.
 
 Conventions (as in :mod:`core.protocol`): n answers have been given; posterior m is the newest

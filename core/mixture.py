@@ -16,7 +16,7 @@ softmax policies would be a policy neither model recommends.
 Where it approximates: the paper model's likelihood is Φ of a Monte-Carlo estimate of d, so its
 evidence is that of the smoothed likelihood its engine samples, not of the exact one (the same
 approximation its posterior makes); the outcome model's is exact up to SMC's own error (checked
-against enumeration in ``tests/test_outcome.py``).
+against enumeration in ``tests/core/test_outcome.py``).
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """A small domain written as a built-in one is: everything tpq uses or shows of it in its one
-module (``tests/test_new_builtin_domain.py`` registers it as ``core/domains/`` files are).
+module (``tests/app/test_new_builtin_domain.py`` registers it as ``core/domains/`` files are).
 
 A mass on a spring, pushed left, not at all or right, to be brought to rest at x = 0:
 state (x, v), x'' = −k x + push, explicit Euler; nothing is terminal.

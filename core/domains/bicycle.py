@@ -47,7 +47,7 @@ Replay: two views side by side, the lean from behind and the handlebar from abov
 (:meth:`Bicycle.replay_drawing`).
 
 The step, radii and features run as compiled loops (:mod:`core.domains._bicycle_kernels`),
-bit for bit the NumPy formulation of these equations (tests/test_bicycle.py).
+bit for bit the NumPy formulation of these equations (tests/core/test_bicycle.py).
 """
 
 from __future__ import annotations
@@ -153,7 +153,7 @@ class Bicycle(Domain):
         # target and the uniform-random policy: (0.22, 1.1, 1.2, 5.5, 0.8) measured, and ω's is
         # the fall angle π/15 ≈ 0.21. The target alone moves each dimension about a tenth of
         # this, in the same proportions, so the weighting holds for good and bad policies alike
-        # (tests/test_bicycle.py measures it again).
+        # (tests/core/test_bicycle.py measures it again).
         return np.array([0.2, 1.0, 1.0, 5.0, 1.0])
 
     @property
@@ -166,7 +166,7 @@ class Bicycle(Domain):
         # by them, and the learner must learn ten weights to within 1e-4 of zero before any
         # answer speaks of balancing (measured in docs/learner.md). θ* uses only the linear
         # features, so its prior log density is the same −8.8 either way.
-        # tests/test_bicycle.py measures every value again (rounded to two digits here).
+        # tests/core/test_bicycle.py measures every value again (rounded to two digits here).
         return np.array([1.0, 0.012, 0.029, 0.010, 0.25, 0.048, 0.029, 0.058, 0.30, 6.2,
                          1.4, 0.052, 0.059, 0.010, 1.8, 3.0, 0.71, 4.8, 8.7, 1.9])
 
@@ -247,7 +247,7 @@ class Bicycle(Domain):
     @property
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
-        # tests/test_outcome.py measures again
+        # tests/core/test_outcome.py measures again
         return np.array([1.4, 1.7, 1.7, 0.15, 0.98, 0.79, 0.12])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,

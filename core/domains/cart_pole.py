@@ -166,7 +166,7 @@ class CartPole(Domain):
     @property
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
-        # tests/test_outcome.py measures again
+        # tests/core/test_outcome.py measures again
         return np.array([0.043, 0.67, 0.65, 1.2, 0.032, 0.75, 0.45, 1.1, 0.39])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,

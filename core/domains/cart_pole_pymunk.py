@@ -20,7 +20,7 @@ pole's body angle is -θ; the pole's centre is at (x + l sinθ, l cosθ).
 
 Integration: pymunk's semi-implicit Euler with iterative joint impulses, ``substeps`` sub-steps
 of τ/substeps per step. The closed-form CartPole takes one explicit-Euler step of τ = 0.02 s, a
-first-order method: the two differ by that method's error (see tests/test_pymunk_domains.py),
+first-order method: the two differ by that method's error (see tests/core/test_pymunk_domains.py),
 while pymunk with 20 sub-steps follows the exact ODE much more closely.
 """
 

@@ -113,7 +113,7 @@ class MountainCar(Domain):
     @property
     def reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
-        # tests/test_outcome.py measures again
+        # tests/core/test_outcome.py measures again
         return np.array([0.021, 0.019, 0.067, 0.017, 0.059, 0.027])
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,

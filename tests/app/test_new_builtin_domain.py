@@ -24,7 +24,7 @@ from core.selector_registry import SELECTORS
 from tests.sessions_support import client
 from tests.spring_domain import Spring
 
-STATIC = Path(__file__).resolve().parents[1] / "static"
+STATIC = Path(__file__).resolve().parents[2] / "static"
 
 
 @pytest.fixture()
@@ -82,7 +82,7 @@ def test_its_replay_is_its_own_drawing(spring: str) -> None:
         recording = record_pair(recorder, spring, Spring.dt, states, states[::-1])
     finally:
         recorder.close()
-    inner = zstandard.ZstdDecompressor().decompress(  # a .viser file (tests/test_replay.py)
+    inner = zstandard.ZstdDecompressor().decompress(  # a .viser file (tests/app/test_replay.py)
         recording[8:], max_output_size=int.from_bytes(recording[:8], "little"))
     messages = msgpack.decode(inner[8:8 + int.from_bytes(inner[:8], "little")])["messages"]
     moved = {m["name"] for _, m in messages if m["type"] == "SetPositionMessage"}
