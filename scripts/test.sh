@@ -4,8 +4,8 @@
 # pytest-xdist worker processes. Extra arguments go to pytest (a later -n wins: -n 0 runs the
 # tests in this process).
 #
-# --quick: the quick tier instead, tests/core and tests/app less the tests marked slow or
-# browser (README, "Tests"); chromium is not installed for it.
+# --quick: the quick tier instead: tests/core and tests/app on SQLite, less the tests marked
+# slow or browser (README, "Layout"); neither chromium nor PostgreSQL is installed for it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 quick=0
@@ -20,9 +20,8 @@ if [ "$quick" = 0 ] && ! command -v chromium >/dev/null 2>&1; then
     echo "scripts/test.sh: chromium is missing; install Debian's chromium package" >&2
   fi
 fi
-# the tests start a throwaway PostgreSQL server of their own (tests/postgres_support.py); the
-# quick tier runs the tests of tests/app on it too
-if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
+# the tests start a throwaway PostgreSQL server of their own (tests/postgres_support.py)
+if [ "$quick" = 0 ] && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null
   else
@@ -32,6 +31,7 @@ fi
 # the worked example of a domain plugin (docs/domains.md), which tests/system/test_plugins.py uses
 python -m pip install -q -e '.[test]' -e examples/tpq-line-world
 if [ "$quick" = 1 ]; then
-  exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests/core tests/app -m "not slow and not browser" ${args[@]+"${args[@]}"}
+  exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests/core tests/app \
+    -m "not slow and not browser" -k "not postgresql" ${args[@]+"${args[@]}"}
 fi
 exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder ${args[@]+"${args[@]}"}
