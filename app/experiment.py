@@ -31,8 +31,8 @@ from typing import Any, Protocol, Self, TypeVar
 
 import numpy as np
 
-from app.compute import exit_with_parent
 from app.domains import get_domain
+from app.learner.compute import exit_with_parent
 from app.spreadsheet import csv_dict_writer, csv_writer
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session, target_and_uniform_returns

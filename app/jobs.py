@@ -92,13 +92,16 @@ def conninfo(db_url: str) -> str:
     return url.set(drivername="postgresql").render_as_string(hide_password=False)
 
 
-def job_app(db_url: str) -> procrastinate.App:
-    """A procrastinate app on the database at ``db_url`` with tpq's tasks (not yet opened)."""
+def job_app(db_url: str, register: Iterable[Callable[[procrastinate.App], None]] = ()
+            ) -> procrastinate.App:
+    """A procrastinate app on the database at ``db_url`` (not yet opened) with the experiment
+    sweeps' task and whatever ``register`` adds (a worker of the learner's queue:
+    :func:`app.learner.job_tasks.register_tasks`). Deferring needs no task registered: a job
+    is deferred by its task's name."""
     app = procrastinate.App(connector=procrastinate.PsycopgConnector(conninfo=conninfo(db_url)))
     app.task(name=EXPERIMENT_RUN_TASK, queue=EXPERIMENTS_QUEUE, pass_context=True)(experiment_run)
-    from app.learner_jobs import register_tasks  # it builds on this module
-
-    register_tasks(app)
+    for add in register:
+        add(app)
     return app
 
 
@@ -332,11 +335,13 @@ class _Worker(procrastinate.worker.Worker):
 
 
 def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AFTER_S,
-               speculate: bool = True, give_up_after: float | None = None) -> None:
+               speculate: bool = True, give_up_after: float | None = None,
+               register: Iterable[Callable[[procrastinate.App], None]] = ()) -> None:
     """Run one worker until SIGINT/SIGTERM (which let the running job finish): one job at a
     time, as tpq's jobs are CPU-bound; start one worker per core. ``stalled_after`` > 0 (the
     command checks it, naming its flag). ``speculate``: this worker queues the speculations
-    of a person's next answer (``app.learner_jobs``) when it poses a query.
+    of a person's next answer (``app.learner.jobs``) when it poses a query. ``register``: adds
+    tasks besides the experiment sweeps' (:func:`job_app`).
 
     A lost database (a restart, a dropped connection) does not end it: procrastinate's worker
     stops when its connection fails, and this starts a new one once the database answers
@@ -351,7 +356,7 @@ def run_worker(db_url: str, queues: list[str], stalled_after: float = STALLED_AF
         _reach_database(lambda: prepare_database(db_url), stop, give_up_after)
         if not stop.is_set():
             asyncio.run(_supervise(db_url, engine, queues, stalled_after, speculate, stop,
-                                   give_up_after))
+                                   give_up_after, tuple(register)))
     finally:
         for sig, handler in before.items():
             signal.signal(sig, handler)
@@ -389,7 +394,8 @@ def _first_line(exc: BaseException) -> str:
 
 
 async def _supervise(db_url: str, engine: Engine, queues: list[str], stalled_after: float,
-                     speculate: bool, stop: threading.Event, give_up_after: float | None) -> None:
+                     speculate: bool, stop: threading.Event, give_up_after: float | None,
+                     register: tuple[Callable[[procrastinate.App], None], ...]) -> None:
     """Run procrastinate workers one after the other until a signal asks to stop."""
     loop = asyncio.get_running_loop()
     stopping = asyncio.Event()
@@ -409,7 +415,8 @@ async def _supervise(db_url: str, engine: Engine, queues: list[str], stalled_aft
     while not stopping.is_set():
         started = time.monotonic()
         try:
-            await _one_worker(db_url, engine, queues, stalled_after, speculate, stopping)
+            await _one_worker(db_url, engine, queues, stalled_after, speculate, stopping,
+                              register)
             if stopping.is_set():
                 return
             raise ConnectionError("the worker stopped by itself (its database connection was "
@@ -429,10 +436,11 @@ async def _supervise(db_url: str, engine: Engine, queues: list[str], stalled_aft
 
 
 async def _one_worker(db_url: str, engine: Engine, queues: list[str], stalled_after: float,
-                      speculate: bool, stopping: asyncio.Event) -> None:
+                      speculate: bool, stopping: asyncio.Event,
+                      register: tuple[Callable[[procrastinate.App], None], ...]) -> None:
     """One procrastinate worker on a new connection pool, until it stops by itself (a lost
     connection) or ``stopping`` is set (it then lets its running job finish)."""
-    app = job_app(db_url)  # a new app each time: a pool that failed to open is not reused
+    app = job_app(db_url, register)  # a new app each time: a pool that failed to open is not reused
     try:
         await app.open_async()
         worker = _Worker(

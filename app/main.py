@@ -58,20 +58,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         engine = make_engine(settings.database_url)
         upgrade(engine)
-        jobs = None
+        learner = None
         if settings.learner_jobs:
+            # imported here: the job engine is the [postgres] extra, absent from a base install
             from app.jobs import conninfo, job_app, prepare_database
-            from app.learner_jobs import JobScheduler
+            from app.learner.jobs import JobLearner
 
             prepare_database(settings.database_url)
-            jobs = JobScheduler(job_app(settings.database_url))
+            queue, listen = job_app(settings.database_url), conninfo(settings.database_url)
+
+            def learner(service: Service) -> JobLearner:
+                return JobLearner(queue, service.reader, service.sessionmaker, service.changes,
+                                  listen)
         links = (LinkKeys.fixed(settings.link_secrets) if settings.link_secrets
                  else LinkKeys.from_database(engine))
         links.start()  # re-read now and then: another process may rotate them
         service = Service(
             engine, compute_workers=settings.compute_workers, admin_token=settings.admin_token,
-            jobs=jobs, listen=conninfo(settings.database_url) if jobs is not None else None,
-            links=links,
+            learner=learner, links=links,
         )
         app.state.settings, app.state.service = settings, service
         app.state.studies = Studies(service, join_expire_s=settings.join_expire_s)

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 __all__ = ["LEARNER_QUEUE", "EXPERIMENTS_QUEUE", "STALLED_AFTER_S"]
 
-#: the queue of the sessions' learner jobs (``app.learner_jobs``)
+#: the queue of the sessions' learner jobs (``app.learner.jobs``)
 LEARNER_QUEUE = "learner"
 #: the queue of experiment sweeps' runs (``app.jobs``)
 EXPERIMENTS_QUEUE = "experiments"

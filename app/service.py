@@ -1,11 +1,11 @@
 """The service behind the REST API and ``tpq run``: sessions, answers, views.
 
 Requests only read and write rows; every posterior resample and query selection runs in the
-background, never inside a request: in this process's :class:`app.embedded_learner.EmbeddedLearner`
-(a learner thread and an evaluator), or, with ``jobs`` (``tpq serve --no-workers``), in
-``tpq worker`` processes (:mod:`app.learner_jobs`): an answer is committed and its work deferred
-to them, and their writes come back through the database, so any number of such processes serve
-the same sessions.
+background, never inside a request, in the service's :class:`app.learner.base.Learner`: this
+process's :class:`app.learner.embedded.EmbeddedLearner` (a learner thread and an evaluator), or
+(``tpq serve --no-workers``) a :class:`app.learner.jobs.JobLearner`, whose ``tpq worker``
+processes take the work and write back through the database, so any number of such processes
+serve the same sessions.
 
 The database alone defines where a session stands (n answers, the posteriors written so far, the
 queries posed), so at start-up :meth:`Service.start` has every active session resumed and the
@@ -23,7 +23,6 @@ import hashlib
 import hmac
 import logging
 import secrets
-import threading
 import time
 import uuid
 from collections.abc import Callable
@@ -34,9 +33,10 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app import compute
 from app.changes import SessionChanges
-from app.embedded_learner import EmbeddedLearner
+from app.learner.base import Learner
+from app.learner.embedded import EmbeddedLearner
+from app.learner.store import SessionSpec, spec_of
 from app.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -49,7 +49,6 @@ from app.schemas import (
     SessionCreate,
     SessionPublic,
 )
-from app.session_store import SessionSpec, spec_of, speculated_step
 from app.storage import CANNOT_STORE, StorageHealth
 from app.views import (
     answer_public,
@@ -64,9 +63,8 @@ from db import crud
 from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow
 
-if TYPE_CHECKING:  # hints only: without the [postgres] extra the job engine is not installed
+if TYPE_CHECKING:
     from app.api.signing import LinkKeys
-    from app.learner_jobs import JobScheduler
 
 __all__ = [
     "Service",
@@ -116,53 +114,33 @@ class Service:
 
     def __init__(
         self, engine: Engine, compute_workers: int = 0, admin_token: str | None = None,
-        jobs: JobScheduler | None = None, listen: str | None = None,
-        links: LinkKeys | None = None,
+        learner: Callable[[Service], Learner] | None = None, links: LinkKeys | None = None,
     ) -> None:
-        """``jobs``: run no learner here; defer its work to ``tpq worker`` processes instead
-        (:mod:`app.learner_jobs`), whose writes are heard on the PostgreSQL connection
-        ``listen`` (a libpq conninfo) and reported to :attr:`changes`. ``links``: the keys of
-        the replays' signed links (``None``: this service hands out no links, as in ``tpq run``)."""
+        """``learner``: makes the service's learner from the service (its ``reader``,
+        ``sessionmaker`` and ``changes``); by default an :class:`EmbeddedLearner` with
+        ``compute_workers`` worker processes (``tpq serve --no-workers`` passes a
+        :class:`app.learner.jobs.JobLearner`). ``links``: the keys of the replays' signed links
+        (``None``: this service hands out no links, as in ``tpq run``)."""
         self.engine = engine
         self.links = links
-        self._jobs = jobs
         #: sha256 of the admin token (``None``: no admin); compared like session tokens
         self._admin_hash = hash_token(admin_token) if admin_token else None
         self.sessionmaker = make_sessionmaker(engine)
         #: sessions for transactions that only read: they never block the worker's writes
         self.reader = make_sessionmaker(read_only(engine))
-        self._lock = threading.Lock()
         self._specs: dict[str, SessionSpec] = {}
-        #: domain -> mean returns of its target and of uniform random (the evaluator's, or
-        #: computed in a thread without a learner here)
-        self._references: dict[str, dict[str, float] | None] = {}
-        #: domains whose references a thread computes (without a learner here)
-        self._references_filling: set[str] = set()
         #: told after every write of the learner, per session (long polls, :meth:`wait`)
         self.changes = SessionChanges()
         #: sessions whose learner writes the storage refused (the long polls read it)
         self.storage = StorageHealth()
-        self._listener = None
-        if listen:  # PostgreSQL only: the job engine's modules are imported only here
-            from app.learner_jobs import ChangeListener
-
-            self._listener = ChangeListener(listen, self.changes)
-        #: the learner in this process, unless ``jobs`` defers its work to ``tpq worker``s
-        self._learner = None if jobs is not None else EmbeddedLearner(
+        self.learner: Learner = learner(self) if learner is not None else EmbeddedLearner(
             self.reader, make_sessionmaker(derived(engine)), self.changes, self._spec,
-            self._references, compute_workers, self.storage)
+            compute_workers, self.storage)
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
-        """Start the learner; with ``resume``, continue every active session where it stood
-        (with ``jobs`` the workers resume them: their re-derivation)."""
-        if self._learner is not None:
-            self._learner.start(resume)
-            return
-        assert self._jobs is not None
-        self._jobs.open()
-        if self._listener is not None:
-            self._listener.start()
+        """Start the learner; with ``resume``, continue every active session where it stood."""
+        self.learner.start(resume)
 
     def stop(self, timeout: float | None = 60.0) -> None:
         """Finish the running task, drop the rest (they are recomputed on the next start).
@@ -170,26 +148,14 @@ class Service:
         Nothing that fails from here on marks a session failed: a stop of any kind leaves every
         session as the database says it stands, to be resumed by the next start.
         """
-        if self._learner is not None:
-            self._learner.stop(timeout)
-            return
-        assert self._jobs is not None
-        if self._listener is not None:
-            self._listener.stop()
-        self._jobs.close()
+        self.learner.stop(timeout)
 
     def learners_seen(self) -> tuple[Literal["embedded", "workers"], int]:
         """Who computes this server's sessions and how many of them are alive: ``("embedded",
         1 or 0)`` for the learner thread of this process, ``("workers", n)`` for the
-        ``tpq worker`` processes with a heartbeat in the last :data:`app.queues.STALLED_AFTER_S`
-        seconds (read from the database; raises SQLAlchemy's errors when it cannot be read)."""
-        if self._learner is not None:
-            return "embedded", int(self._learner.running())
-        from app.learner_jobs import live_workers
-        from app.queues import STALLED_AFTER_S
-
-        with self.reader() as db:
-            return "workers", live_workers(db, STALLED_AFTER_S)
+        ``tpq worker`` processes with a recent heartbeat (raises SQLAlchemy's errors when the
+        database cannot be read)."""
+        return self.learner.where, self.learner.alive()
 
     # ---- requests (each one transaction, committed here) -----------------------------------
     def create_session(
@@ -220,7 +186,7 @@ class Service:
             db.flush()
         view = session_public(db, row)
         db.commit()
-        self._schedule_advance(row.id, row.expert, 0)
+        self.learner.schedule_advance(row.id, row.expert)
         return view, token
 
     def authenticate(self, db: Session, session_id: str, token: str) -> SessionRow:
@@ -265,7 +231,7 @@ class Service:
 
         A learner task still running for it finds no session to write to and does nothing;
         its speculations are left to the learner thread, which alone iterates over them (they
-        are never used again and age out at ``app.embedded_learner.MAX_SPECULATED``).
+        are never used again and age out at ``app.learner.embedded.MAX_SPECULATED``).
         """
         crud.delete_session(db, row.id)
         db.commit()
@@ -283,9 +249,8 @@ class Service:
         db.flush()
         view = session_public(db, row)
         db.commit()
-        if self._learner is not None:
-            self._learner.forget_errors(row.id)
-        self._schedule_advance(row.id, row.expert)
+        self.learner.forget_errors(row.id)
+        self.learner.schedule_advance(row.id, row.expert)
         return view
 
     # Read-only requests end their transaction as soon as the view is built, so that the
@@ -379,7 +344,7 @@ class Service:
         # the storage took this session's answer: an earlier refusal of its learner work no
         # longer holds (its long poll waits for the query again instead of answering 503)
         self.storage.stored(row.id)
-        self._schedule_advance(row.id, row.expert, query.index + 1)
+        self.learner.schedule_advance(row.id, row.expert)
         return answer_public(query, response)
 
     @staticmethod
@@ -418,22 +383,8 @@ class Service:
         )
 
     def reference_returns(self, domain: str) -> dict[str, float] | None:
-        """The plot's scale for ``domain``; without a learner here it is computed once per
-        process in a thread of its own (a cache any replica rebuilds), ``None`` until then."""
-        if domain in self._references:  # None for a domain without a target
-            return self._references[domain]
-        known = None
-        if self._jobs is not None:
-            with self._lock:
-                if domain in self._references_filling:
-                    return None
-                self._references_filling.add(domain)
-
-            def fill() -> None:
-                self._references[domain] = compute.references(domain)
-
-            threading.Thread(target=fill, name=f"tpq-references-{domain}", daemon=True).start()
-        return known
+        """The plot's scale for ``domain`` (:meth:`app.learner.base.Learner.reference_returns`)."""
+        return self.learner.reference_returns(domain)
 
     def export(self, db: Session, row: SessionRow, with_posterior: bool = False) -> ExportPublic:
         """The whole session: queries with their answers, and every posterior snapshot."""
@@ -484,36 +435,17 @@ class Service:
     @property
     def learner_here(self) -> bool:
         """Whether this process runs the learner (else ``tpq worker`` processes do)."""
-        return self._learner is not None
+        return self.learner.where == "embedded"
 
     def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
         """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
         has finished (then it is the query that answer stores: bit for bit the same); ``None``
-        before, or for the last query. Without a learner here it reads the workers'
-        speculations from the database (call it from a thread, not the event loop)."""
-        if self._learner is None:
-            with self.reader() as db:
-                found = speculated_step(db, session_id, n + 1, choice)
-            return None if found is None else found[1]
-        return self._learner.branch_query(session_id, n, choice)
+        before, or for the last query (call it from a thread, not the event loop)."""
+        return self.learner.branch_query(session_id, n, choice)
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
-        """The (n answers, last choice) steps of a session prepared ahead of the answer (in
-        this process: none without a learner here)."""
-        return set() if self._learner is None else self._learner.speculated(session_id)
-
-    # ---- scheduling ------------------------------------------------------------------------
-    def _schedule_advance(self, session_id: str, expert: str, n: int | None = None) -> None:
-        """Move the session on: here, or in a worker (``n``: the answers given, when known)."""
-        if self._jobs is not None:
-            with self.reader() as db:
-                if n is None:
-                    n = crud.count_answers(db, session_id)
-                resample_s = crud.latest_resample_seconds(db, session_id)
-            self._jobs.advance(session_id, expert, n, resample_s)
-            return
-        assert self._learner is not None
-        self._learner.schedule_advance(session_id, expert)
+        """The (n answers, last choice) steps of a session prepared ahead of the answer."""
+        return self.learner.speculated(session_id)
 
     def _spec(self, row: SessionRow) -> SessionSpec:
         spec = self._specs.get(row.id)

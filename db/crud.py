@@ -38,6 +38,8 @@ __all__ = [
     "get_speculation",
     "add_speculation",
     "delete_speculations",
+    "speculations_after",
+    "delete_failed_speculations",
     "sweep_runs",
     "sweep_run_recorded",
     "add_sweep_run",
@@ -226,6 +228,17 @@ def add_speculation(db: Session, session_id: str, n_answers: int, choice: str,
     db.add(row)
     db.flush()
     return row
+
+
+def speculations_after(db: Session, session_id: str, after: int) -> Sequence[SpeculationRow]:
+    """The session's speculations of posteriors ``n_answers`` > ``after``."""
+    return db.scalars(select(SpeculationRow).where(
+        SpeculationRow.session_id == session_id, SpeculationRow.n_answers > after)).all()
+
+
+def delete_failed_speculations(db: Session, session_id: str) -> None:
+    db.execute(delete(SpeculationRow).where(SpeculationRow.session_id == session_id,
+                                            SpeculationRow.error.is_not(None)))
 
 
 def delete_speculations(db: Session, session_id: str, up_to: int) -> None:

@@ -196,23 +196,31 @@ class SnapshotRow(Base):
 
 
 class SpeculationRow(Base):
-    """Posterior ``n_answers`` and its query as a worker prepared them for the answer ``choice``
-    to query ``n_answers`` − 1 before it was given (``tpq.speculate``): when that answer comes,
-    the step writes these instead of computing them again (the same rows, bit for bit).
+    """A resample of the job backend computed outside the step that writes it (``tpq.resample``):
+    posterior ``n_answers`` and query ``n_answers`` for the answers given, whose last one is
+    ``choice`` (``""`` for posterior 0). A speculation prepares "A" and "B" before the answer
+    to query ``n_answers`` − 1 is given; a slow resample after an answer runs the same way while
+    its provisional query is shown. When the step reaches it, it writes these instead of
+    computing them again (the same rows, bit for bit).
 
-    ``posterior`` is ``Posterior.to_dict()``; ``query`` a ``Query.to_dict()``, ``None`` where the
-    posterior ends the session. Rows of steps the session has passed are deleted."""
+    One row per resample and state: ``posterior`` ``None`` and ``error`` ``None`` while it runs;
+    ``posterior`` (``Posterior.to_dict()``) and ``query`` (a ``Query.to_dict()``, ``None``
+    where the posterior ends the session) once done; ``error`` once it raised, with
+    ``failures`` the times it raised (:func:`app.learner.decide.after_failure` decides from
+    it). Rows of steps the session has passed are deleted."""
 
     __tablename__ = "speculations"
     __table_args__ = (UniqueConstraint("session_id", "n_answers", "choice"),
-                      CheckConstraint("choice IN ('A', 'B')", name="choice"))
+                      CheckConstraint("choice IN ('', 'A', 'B', 'equal', 'skip')", name="choice"))
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
     n_answers: Mapped[int] = mapped_column(Integer)
     choice: Mapped[str] = mapped_column(String(8))
-    posterior: Mapped[dict[str, Any]]
+    posterior: Mapped[dict[str, Any] | None]
     query: Mapped[dict[str, Any] | None]
+    error: Mapped[str | None] = mapped_column(Text, default=None)
+    failures: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 

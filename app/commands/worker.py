@@ -49,6 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from app.commands._args import CommandFailed, database_errors
     from app.jobs import WorkerCannotGoOn, conninfo, run_worker
+    from app.learner.job_tasks import register_tasks
     from app.queues import EXPERIMENTS_QUEUE, LEARNER_QUEUE
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
@@ -71,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     with database_errors(url):
         try:
             run_worker(url, queues, args.stalled_after, speculate=not args.no_speculation,
-                       give_up_after=args.give_up_after)
+                       give_up_after=args.give_up_after, register=[register_tasks])
         except WorkerCannotGoOn as exc:
             raise CommandFailed(str(exc)) from None
     return 0

@@ -334,10 +334,10 @@ def test_openapi_docs_are_served(c):
 def test_query_long_poll_answers_when_the_query_is_stored(tmp_path, monkeypatch):
     import time
 
-    import app.compute
+    import app.learner.compute
 
-    real = app.compute.step
-    monkeypatch.setattr(app.compute, "step", lambda *a: (time.sleep(1.0), real(*a))[1])
+    real = app.learner.compute.step
+    monkeypatch.setattr(app.learner.compute, "step", lambda *a: (time.sleep(1.0), real(*a))[1])
     with client(tmp_path) as c:
         sid, h, _ = new_session(c)
         t0 = time.monotonic()

@@ -1,4 +1,4 @@
-"""The fair share of the learner's worker processes (:class:`app.compute.Compute`), with a real
+"""The fair share of the learner's worker processes (:class:`app.learner.compute.Compute`), with a real
 process pool: which job a freed worker takes, and what a lost worker does to the jobs."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from app.compute import Compute, WorkerLost
+from app.learner.compute import Compute, WorkerLost
 
 
 def _in_order(compute: Compute, jobs: list[tuple[str, str, float]]) -> list[str]:
@@ -98,7 +98,7 @@ def test_inline_without_workers_and_closed_after_shutdown():
 def test_fair_share_serves_time_in_equal_parts_and_a_newcomer_next():
     """One server, always-backlogged owners: a heavy one (1 s tasks) and a light one (0.1 s):
     each gets about half the server's time, and an owner arriving late is served next."""
-    from app.compute import FairShare
+    from app.learner.compute import FairShare
 
     share, queue, served, t = FairShare(), [], {"heavy": 0.0, "light": 0.0, "late": 0.0}, 0.0
     cost = {"heavy": 1.0, "light": 0.1, "late": 0.1}

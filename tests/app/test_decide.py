@@ -1,11 +1,11 @@
-"""The learner's decision of what to do next for a session (:func:`app.decide.next_actions`),
+"""The learner's decision of what to do next for a session (:func:`app.learner.decide.next_actions`),
 as a table: where the session stands -> the actions, in order."""
 
 from __future__ import annotations
 
 import pytest
 
-from app.decide import (
+from app.learner.decide import (
     ExpertAnswers,
     Prioritise,
     Speculate,

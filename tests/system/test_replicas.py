@@ -328,7 +328,7 @@ def test_a_stalled_step_whose_twin_waits_is_ended_so_the_twin_runs(postgres):
 
     import psycopg
 
-    from app.learner_jobs import LEARNER_QUEUE, _defer_advance
+    from app.learner.jobs import LEARNER_QUEUE, defer_advance
 
     url = postgres.new_database()
     jobs.prepare_database(url)
@@ -336,7 +336,7 @@ def test_a_stalled_step_whose_twin_waits_is_ended_so_the_twin_runs(postgres):
 
     async def scenario() -> dict[int, str]:
         async with app.open_async():
-            await asyncio.to_thread(_defer_advance, app, "s1", 30)
+            await asyncio.to_thread(defer_advance, app, "s1", 30)
             with psycopg.connect(jobs.conninfo(url), autocommit=True) as conn:
                 worker = conn.execute("SELECT procrastinate_register_worker_v1()").fetchone()[0]
             held = await app.job_manager.fetch_job([LEARNER_QUEUE], worker)
@@ -344,7 +344,7 @@ def test_a_stalled_step_whose_twin_waits_is_ended_so_the_twin_runs(postgres):
             with psycopg.connect(jobs.conninfo(url), autocommit=True) as conn:  # it falls silent
                 conn.execute("UPDATE procrastinate_workers SET last_heartbeat = now() - "
                              "interval '1 hour' WHERE id = %s", (worker,))
-            assert await asyncio.to_thread(_defer_advance, app, "s1", 30)  # the twin
+            assert await asyncio.to_thread(defer_advance, app, "s1", 30)  # the twin
             await jobs.redo_stalled_jobs(app, stalled_after=30)
             return {j.id: j.status for j in await app.job_manager.list_jobs_async()}
 

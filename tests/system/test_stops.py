@@ -21,8 +21,8 @@ import httpx
 import pytest
 from sqlalchemy import text
 
-import app.compute
-from app.compute import WorkerLost
+import app.learner.compute
+from app.learner.compute import WorkerLost
 from app.schemas import SessionCreate
 from app.service import Service
 from db.engine import make_engine
@@ -36,7 +36,7 @@ API = "/api/v1/sessions"
 def _failing_step(monkeypatch, exc: Exception, times: int) -> list[int]:
     """``compute.step`` raises ``exc`` on its first ``times`` calls; returns the number of
     answers of every call, in order."""
-    real, calls = app.compute.step, []
+    real, calls = app.learner.compute.step, []
 
     def step(*args, **kwargs):
         calls.append(len(args[5]))  # the choices
@@ -44,7 +44,7 @@ def _failing_step(monkeypatch, exc: Exception, times: int) -> list[int]:
             raise exc
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(app.compute, "step", step)
+    monkeypatch.setattr(app.learner.compute, "step", step)
     return calls
 
 
@@ -67,7 +67,7 @@ def test_an_error_that_comes_back_fails_the_session_and_its_owner_retries(tmp_pa
         sid, h, _ = new_session(c)
         s = _status(c, sid, h, lambda s: s["status"] != "active")
         assert s["status"] == "failed" and calls == [0, 0]  # computed twice before failing
-        assert s["error"] == ("RuntimeError: resampling after 0 answers failed 2 times: "
+        assert s["error"] == ("resampling after 0 answers failed 2 times: "
                               "ValueError: the likelihood is NaN")
         assert c.get(f"{API}/{sid}/query", headers=h).status_code == 409
         other = new_session(c)[1]
@@ -220,7 +220,7 @@ def test_a_worker_whose_parent_died_while_it_started_exits_at_once():
     parent was SIGKILLed has PPID 1 by the time its initializer runs, and must not take that
     for its parent."""
     code = ("import os, time\n"
-            "from app.compute import exit_with_parent\n"
+            "from app.learner.compute import exit_with_parent\n"
             "exit_with_parent(os.getppid() + 10**6, poll_s=0.05)  # a parent that is not there\n"
             "time.sleep(60)\n")
     started = time.monotonic()

@@ -37,12 +37,13 @@ from typing import TYPE_CHECKING, Any, TypeVar
 import numpy as np
 
 from app.domains import get_domain
+from app.learner.decide import PRIORITY_ORDER, Priority
 from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
 if TYPE_CHECKING:
-    from app.session_store import SessionSpec
+    from app.learner.store import SessionSpec
 
 __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate",
            "references", "exit_with_parent", "PRIORITIES"]
@@ -98,9 +99,8 @@ def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int
 WORKER_NICENESS = 10
 #: seconds between a worker's checks that its parent still lives
 ORPHAN_POLL_S = 0.5
-#: job classes, most urgent first: a person (or a fresh session) waits for this result; the
-#: posterior behind a provisional query; a speculation; an automated session; an evaluation
-PRIORITIES = {"waiting": 0, "behind": 1, "speculate": 2, "automated": 3, "evaluate": 4}
+#: rank of each job class (:data:`app.learner.decide.PRIORITY_ORDER`; lower runs first)
+PRIORITIES = {name: rank for rank, name in enumerate(PRIORITY_ORDER)}
 
 
 def references(domain: str) -> dict[str, float] | None:
@@ -240,7 +240,7 @@ class Compute:
         return pool
 
     def submit(self, fn: Callable[..., T], *args: Any, owner: str = "",
-               priority: str = "waiting") -> Future[T]:
+               priority: Priority = "waiting") -> Future[T]:
         """Run ``fn(*args)``: at once in this thread without workers, else when a worker is
         free and no more urgent or fairer job waits. A lost worker sets :class:`WorkerLost`."""
         if self._pool is None:
@@ -266,7 +266,7 @@ class Compute:
             future.set_exception(exc)
         return future
 
-    def prioritise(self, future: Future[Any], priority: str) -> None:
+    def prioritise(self, future: Future[Any], priority: Priority) -> None:
         """Move a waiting job up to ``priority`` (a speculation that the answer made needed)."""
         with self._lock:
             for job in self._waiting:

@@ -42,29 +42,19 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import CancelledError, Future
-from contextlib import contextmanager
-from typing import Any, TypeGuard
+from contextlib import AbstractContextManager, contextmanager
+from typing import Any, Literal, TypeGuard
 
 import numpy as np
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app import compute
 from app.changes import SessionChanges
-from app.compute import Compute, FairShare, WorkerLost
-from app.decide import (
-    ExpertAnswers,
-    Prioritise,
-    Speculate,
-    Standing,
-    StartStep,
-    StepFailed,
-    StepState,
-    WriteProvisional,
-    WriteStep,
-    next_actions,
-)
-from app.session_store import (
+from app.learner import compute
+from app.learner.advance import Failure, advance
+from app.learner.compute import PRIORITIES, Compute, FairShare, WorkerLost
+from app.learner.decide import Priority, StepPriority, StepState
+from app.learner.store import (
     SessionSpec,
     SessionState,
     fail_session,
@@ -72,30 +62,21 @@ from app.session_store import (
     query_of,
     unevaluated_posterior,
     write_evaluation,
-    write_expert_answer,
-    write_posterior,
-    write_query,
 )
 from app.storage import StorageHealth, is_storage_error, retry_delay
 from core.learner import Posterior, Query
 from db import crud
 from db.models import QueryRow, SessionRow
 
-__all__ = ["EmbeddedLearner", "MAX_SPECULATED", "MAX_ERRORS", "MAX_WORKER_LOSSES"]
+__all__ = ["EmbeddedLearner", "MAX_SPECULATED"]
 
 log = logging.getLogger(__name__)
 
-# task priorities (lower runs first)
-P_HUMAN, P_SPECULATE, P_AUTOMATED = 0, 1, 2
-P_EVALUATE = 0  # on the evaluator's own queue
 _STOP = ("stop",)
 #: (priority, the task's start tag in the fair queue, sequence number, task)
 _TaskQueue = queue.PriorityQueue[tuple[int, float, int, tuple[Any, ...]]]
 #: speculative steps kept in memory (2 per session waiting for a person)
 MAX_SPECULATED = 512
-#: a step whose computation raised is computed once more before the session is failed; one whose
-#: worker process died (killed, out of memory) this many times in a row fails the session
-MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
 #: faults of the machinery, not of a session's computation: never a reason to fail a session
 _PASSING = (WorkerLost, CancelledError, OperationalError)
 
@@ -128,23 +109,25 @@ def _step_state(future: Future[Any]) -> StepState:
 
 
 class EmbeddedLearner:
-    """The learning worker of a process that runs its own (``tpq serve`` without
-    ``--no-workers``, ``tpq run``): scheduling, speculation, resamples and evaluations."""
+    """The :class:`app.learner.base.Learner` of a process that runs its own (``tpq serve``
+    without ``--no-workers``, ``tpq run``): scheduling, speculation, resamples and evaluations;
+    also the :class:`app.learner.advance.Runner` of its advances."""
+
+    where: Literal["embedded"] = "embedded"
 
     def __init__(
         self, reader: sessionmaker[Session], writes: sessionmaker[Session], changes: SessionChanges,
-        spec: Callable[[SessionRow], SessionSpec], references: dict[str, dict[str, float] | None],
-        compute_workers: int = 0, storage: StorageHealth | None = None,
+        spec: Callable[[SessionRow], SessionSpec], compute_workers: int = 0, storage: StorageHealth | None = None,
     ) -> None:
         """``reader``/``writes``: sessions that only read, and the learner's writes (only what
         it can compute again from the answers, :mod:`db.engine`); ``changes``: told after
-        every write; ``spec``: a session's specification (cached by the service);
-        ``references``: domain -> mean returns of its target and of uniform random, filled
-        here by the evaluator; ``storage``: told when the storage refuses or takes a session's
+        every write; ``spec``: a session's specification (cached by the service); ``storage``: told when the storage refuses or takes a session's
         writes."""
         self.reader, self._writes, self.changes = reader, writes, changes
         self.storage = storage if storage is not None else StorageHealth()
-        self._spec, self._references = spec, references
+        self._spec = spec
+        #: domain -> mean returns of its target and of uniform random, filled by the evaluator
+        self._references: dict[str, dict[str, float] | None] = {}
         self._compute_workers = compute_workers
         self._compute: Compute | None = None
         self._learner_tasks: _TaskQueue = queue.PriorityQueue()
@@ -152,7 +135,7 @@ class EmbeddedLearner:
         self._seq = itertools.count()
         #: fair queuing of the learner thread's time over sessions: among tasks of one priority,
         #: the lowest start tag goes first (a fresh session's first query overtakes every busy
-        #: session; app.compute.FairShare)
+        #: session; app.learner.compute.FairShare)
         self._shares = {"learner": FairShare(), "evaluator": FairShare()}
         self._lock = threading.Lock()
         self._queued: set[tuple[Any, ...]] = set()
@@ -230,10 +213,17 @@ class EmbeddedLearner:
         """Whether the learner thread is alive (started and not stopped or dead)."""
         return any(t.name == "tpq-learner" and t.is_alive() for t in self._threads)
 
+    def alive(self) -> int:
+        return int(self.running())
+
+    def reference_returns(self, domain: str) -> dict[str, float] | None:
+        """The plot's scale, once the evaluator has computed it for the domain."""
+        return self._references.get(domain)
+
     # ---- what the service asks -------------------------------------------------------------
     def schedule_advance(self, session_id: str, expert: str) -> None:
         """Queue a move of the session on from where the database says it stands."""
-        self._put(P_HUMAN if expert == "human" else P_AUTOMATED, ("advance", session_id))
+        self._put(PRIORITIES["waiting" if expert == "human" else "automated"], ("advance", session_id))
 
     def forget_errors(self, session_id: str) -> None:
         """Start the session's count of failed computations afresh (a retry)."""
@@ -293,7 +283,7 @@ class EmbeddedLearner:
 
     def _task_failed(self, task: tuple[Any, ...], exc: BaseException) -> None:
         """A task raised. Only a session's own computation failing again fails the session
-        (:meth:`_step_failed` raises then); a stop, a lost worker or a busy database never does:
+        (:func:`app.learner.advance.advance` fails it then); a stop, a lost worker or a busy database never does:
         the task is tried again (the database says what is missing), or left to the next start.
         """
         kind, session_id, *_ = task
@@ -358,7 +348,7 @@ class EmbeddedLearner:
     @contextmanager
     def _store(self, session_id: str) -> Iterator[Session]:
         """A transaction of the learner's writes for ``session_id``, committed at the end;
-        :attr:`storage` hears whether the storage took it."""
+        :attr:`storage` hears whether the storage took it, :attr:`changes` that it did."""
         try:
             with self._writes.begin() as db:
                 yield db
@@ -367,6 +357,7 @@ class EmbeddedLearner:
                 self.storage.failed(session_id, exc)
             raise
         self.storage.stored(session_id)
+        self.changes.notify(session_id)
 
     def _fail(self, session_id: str, message: str) -> None:
         with self._store(session_id) as db:
@@ -377,8 +368,8 @@ class EmbeddedLearner:
             return load_state(db, session_id)
 
     def _advance(self, session_id: str) -> None:
-        """Move the session one step on from where the database says it stands: what to do is
-        :func:`app.decide.next_actions`'s; this carries it out.
+        """Move the session one step on from where the database says it stands
+        (:func:`app.learner.advance.advance`, with this learner as its runner).
 
         The learner thread never waits for a resample: each runs as a future whose completion
         queues another ``advance``. A person who answers before it finishes gets a provisional
@@ -386,98 +377,69 @@ class EmbeddedLearner:
         after it, follow from the sampler as usual.
         """
         state = self._load(session_id)
-        if state is None:
-            return
-        row, answered, choices, pending = state.row, state.answered, state.choices, state.pending
-        spec = self._spec(row)
-        sid, n, m = row.id, state.n, state.m
-        futures = {k: f for k in range(m + 1, n + 1)
-                   if (f := self._speculated.get(self._step_key(sid, k, choices))) is not None}
-        standing = Standing(n=n, m=m, pending=pending is not None,
-                            automated=spec.expert_noise is not None,
-                            max_queries=spec.max_queries,
-                            steps={k: _step_state(f) for k, f in futures.items()})
-        base = state.posterior()
-        for action in next_actions(standing):
-            match action:
-                case WriteStep(k):
-                    posterior, query = futures[k].result()
-                    with self._store(sid) as db:
-                        write_posterior(db, sid, k, posterior)
-                        if k == n:
-                            write_query(db, sid, n, query)
-                    self._forget(sid, k)
-                    self.changes.notify(sid)
-                    self._put(P_EVALUATE, ("evaluate", sid, k))
-                    self.schedule_advance(sid, row.expert)
-                case StepFailed(k):
-                    exc = _step_error(futures[k])
-                    assert exc is not None
-                    self._step_failed(row, self._step_key(sid, k, choices), exc)
-                case Prioritise(ks, priority):
-                    assert self._compute is not None
-                    for k in ks:
-                        self._compute.prioritise(futures[k], priority)
-                case StartStep(priority):
-                    if self._submit_step(row, spec, [query_of(q) for q in answered], choices,
-                                         base, priority).done():
-                        return  # computed in this thread: the next advance writes it
-                case Speculate():
-                    for choice in ("A", "B"):
-                        self._put(P_SPECULATE, ("speculate", sid, n, choice))
-                case ExpertAnswers():
-                    assert pending is not None
-                    self._expert_answers(row, spec, pending)
-                case WriteProvisional():
-                    assert base is not None
-                    self._write_provisional(row, spec, base, answered, choices, m)
+        if state is not None:
+            advance(self, state, self._spec(state.row))
 
-    def _write_provisional(
-        self, row: SessionRow, spec: SessionSpec, base: Posterior, answered: list[QueryRow],
-        choices: list[str], m: int,
-    ) -> None:
-        """Pose query n at once from posterior m reweighted by answers m..n-1 (prepared by a
-        speculation if it matched the answer), then advance again."""
-        sid, n = row.id, len(choices)
-        cached = self._provisional.pop(self._step_key(sid, n, choices), None)
-        if not _prepared_from(cached, m):
-            cached = self._provisional_query(spec, sid, base, answered[m:], choices[m:],
-                                             given=n - m)
-        reweighted, query = cached
-        with self._store(sid) as db:
-            write_query(db, sid, n, query, provisional={
-                "base_answers": m, "weight_ess": reweighted.diagnostics["weight_ess"],
-            })
-        self.changes.notify(sid)
-        self.schedule_advance(sid, row.expert)
+    # ---- the runner of app.learner.advance ---------------------------------------------------
+    def store(self, session_id: str) -> AbstractContextManager[Session]:
+        return self._store(session_id)
 
-    def _step_failed(self, row: SessionRow, key: tuple[str, int, str], exc: BaseException) -> None:
-        """The resample ``key`` raised ``exc``: compute it again (a lost worker up to
-        ``MAX_WORKER_LOSSES`` times, a raised error once more); raise if that was the last try.
+    def steps(self, state: SessionState) -> dict[int, StepState]:
+        return {k: _step_state(f) for k in range(state.m + 1, state.n + 1)
+                if (f := self._speculated.get(self._step_key(state.row.id, k, state.choices)))
+                is not None}
 
-        The computation is pure, so an error that comes back is the session's own, and the
-        session fails with it (its owner may retry it); a lost worker says nothing about the job
-        unless it keeps happening to this one.
-        """
-        del self._speculated[key]
-        counts = self._errors.setdefault(key, [0, 0])
-        lost = isinstance(exc, WorkerLost | CancelledError)
-        counts[lost] += 1
+    def result(self, state: SessionState, k: int) -> tuple[Posterior, Query | None]:
+        return self._speculated[self._step_key(state.row.id, k, state.choices)].result()
+
+    def failure(self, state: SessionState, k: int) -> Failure:
+        """Counts the failure of resample k: a lost worker (up to ``MAX_WORKER_LOSSES`` in a
+        row) or a raised error. During a stop nothing is counted: the stop ends the task."""
+        key = self._step_key(state.row.id, k, state.choices)
+        exc = _step_error(self._speculated.pop(key))
+        assert exc is not None
         if self._stopping:
-            return
-        if lost and counts[1] >= MAX_WORKER_LOSSES:
-            raise RuntimeError(
-                f"the learner process computing the resample after {key[1]} answers died "
-                f"{counts[1]} times in a row (out of memory, or killed): {exc}"
-            ) from exc
-        if not lost and counts[0] >= MAX_ERRORS:
-            raise RuntimeError(
-                f"resampling after {key[1]} answers failed {counts[0]} times: "
-                f"{type(exc).__name__}: {exc}"
-            ) from exc
-        log.warning("the resample after %d answers of session %s raised %r; computing it again",
-                    key[1], key[0], exc)
-        self.schedule_advance(row.id, row.expert)
+            raise CancelledError()
+        counts = self._errors.setdefault(key, [0, 0])
+        counts[isinstance(exc, WorkerLost | CancelledError)] += 1
+        return Failure(f"{type(exc).__name__}: {exc}", counts[0], counts[1])
+
+    def retry(self, state: SessionState, k: int, priority: StepPriority) -> None:
+        log.warning("the resample after %d answers of session %s failed; computing it again",
+                    k, state.row.id)
+        self.schedule_advance(state.row.id, state.row.expert)
+
+    def start_step(self, state: SessionState, spec: SessionSpec, priority: StepPriority) -> bool:
+        return self._submit_step(state.row, spec, [query_of(q) for q in state.answered],
+                                 state.choices, state.posterior(), priority).done()
+
+    def prioritise(self, state: SessionState, ks: tuple[int, ...],
+                   priority: StepPriority) -> None:
+        assert self._compute is not None
+        for k in ks:
+            self._compute.prioritise(
+                self._speculated[self._step_key(state.row.id, k, state.choices)], priority)
+
+    def speculate(self, state: SessionState, spec: SessionSpec) -> None:
+        for choice in ("A", "B"):
+            self._put(PRIORITIES["speculate"], ("speculate", state.row.id, state.n, choice))
+
+    def provisional(self, state: SessionState, spec: SessionSpec,
+                    base: Posterior) -> tuple[Posterior, Query]:
+        """As a speculation prepared it, if it matched the answer; else computed here."""
+        sid, n, m, choices = state.row.id, state.n, state.m, state.choices
+        cached = self._provisional.pop(self._step_key(sid, n, choices), None)
+        if _prepared_from(cached, m):
+            return cached
+        return self._provisional_query(spec, sid, base, state.answered[m:], choices[m:],
+                                       given=n - m)
+
+    def written(self, state: SessionState, k: int) -> None:
+        self._forget(state.row.id, k)
+        self._put(PRIORITIES["evaluate"], ("evaluate", state.row.id, k))
+
+    def again(self, state: SessionState, soon: bool) -> None:
+        self.schedule_advance(state.row.id, state.row.expert)
 
     @staticmethod
     def _step_key(session_id: str, n: int, choices: list[str]) -> tuple[str, int, str]:
@@ -486,7 +448,7 @@ class EmbeddedLearner:
 
     def _submit_step(
         self, row: SessionRow, spec: SessionSpec, queries: list[Query], choices: list[str],
-        previous: Posterior | None, priority: str,
+        previous: Posterior | None, priority: Priority,
     ) -> Future[tuple[Posterior, Query | None]]:
         """Start posterior n (n = ``len(choices)``) and query n; when it is done, ``advance``.
 
@@ -540,20 +502,6 @@ class EmbeddedLearner:
                 del cache[stale]
         for old in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
             del self._log_liks[old]
-
-    def _expert_answers(self, row: SessionRow, spec: SessionSpec, pending: QueryRow) -> None:
-        """The automated expert's answer, computed here: a few rollouts, never queued behind a
-        resample in the compute workers."""
-        assert spec.expert_noise is not None
-        t0 = time.perf_counter()
-        choice = compute.answer(
-            spec.domain, spec.config, spec.expert_noise, query_of(pending), spec.seed, pending.index
-        )
-        ms = int(round(1000 * (time.perf_counter() - t0)))
-        with self._store(row.id) as db:
-            if not write_expert_answer(db, row.id, pending.id, choice, ms):
-                return
-        self.schedule_advance(row.id, row.expert)
 
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
         """Prepare step n+1 as if query n were answered ``choice``: a provisional query n+1 at

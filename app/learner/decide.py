@@ -2,8 +2,10 @@
 
 :func:`next_actions` maps a :class:`Standing` (read from the database, plus which resamples are
 running or done in memory) to the actions that move the session on; :class:`app.service.Service`
-only carries them out. No I/O, no clock, no randomness: the table in ``tests/app/test_decide.py``
-is the whole behaviour.
+and the backends only carry them out (one interpreter, :func:`app.learner.advance.advance`).
+No I/O, no clock, no randomness: the table in ``tests/app/test_decide.py`` is the whole
+behaviour of both backends. Here too: the one vocabulary of priorities, and the one policy for
+a resample that raises.
 
 Conventions (as in :mod:`core.protocol`): n answers have been given; posterior m is the newest
 one written (m = -1 before the first); query n is *pending* while it waits for its answer.
@@ -27,11 +29,28 @@ __all__ = [
     "ExpertAnswers",
     "WriteProvisional",
     "next_actions",
+    "step_priority",
+    "Priority",
+    "PRIORITY_ORDER",
+    "MAX_ERRORS",
+    "MAX_WORKER_LOSSES",
+    "after_failure",
+    "failure_message",
 ]
 
 StepState = Literal["running", "done", "failed"]
-#: the class of a resample in the fair share of the workers (``app.compute.PRIORITIES``)
+#: what the learner's work is for, which is also how urgent it is: a person (or a fresh session)
+#: waits for it; the posterior behind a provisional query shown; a speculation of a person's
+#: next answer; an automated session; an evaluation of a MAP policy for the plots
+Priority = Literal["waiting", "behind", "speculate", "automated", "evaluate"]
+#: most urgent first; each backend ranks its queue by this order (``app.learner.compute``'s
+#: fair share of the worker processes, procrastinate's priorities of ``app.learner.jobs``)
+PRIORITY_ORDER: tuple[Priority, ...] = ("waiting", "behind", "speculate", "automated", "evaluate")
+#: the classes of a resample the table starts or prioritises
 StepPriority = Literal["waiting", "behind", "automated"]
+#: a resample that raised is computed once more before its session fails; one whose worker
+#: died (killed, out of memory) fails the session only if this happens this many times in a row
+MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
 
 
 @dataclass(frozen=True)
@@ -100,6 +119,12 @@ class WriteProvisional:
 Action = WriteStep | StepFailed | Prioritise | StartStep | Speculate | ExpertAnswers | WriteProvisional
 
 
+def step_priority(s: Standing) -> StepPriority:
+    """Who waits for posterior n: the automated expert; the person, for the first query; or
+    nobody yet, once a provisional query n is shown."""
+    return "automated" if s.automated else "waiting" if s.n == 0 else "behind"
+
+
 def next_actions(s: Standing) -> list[Action]:
     """The actions that move the session on, in the order to carry them out."""
     if s.m >= s.n:  # posterior n is written
@@ -110,9 +135,7 @@ def next_actions(s: Standing) -> list[Action]:
     if finished:  # the newest finished resample first: it makes the older ones moot
         k = finished[0]
         return [StepFailed(k) if s.steps[k] == "failed" else WriteStep(k)]
-    # who waits for posterior n: the automated expert; the person, for the first query; or
-    # nobody yet, once a provisional query n is shown
-    priority: StepPriority = "automated" if s.automated else "waiting" if s.n == 0 else "behind"
+    priority = step_priority(s)
     running = tuple(sorted(s.steps))
     actions: list[Action] = [Prioritise(running, priority) if running else StartStep(priority)]
     if s.automated:
@@ -122,3 +145,19 @@ def next_actions(s: Standing) -> list[Action]:
     elif 0 < s.n < s.max_queries:  # the person answered before the resample: pose query n now
         actions.append(WriteProvisional())
     return actions
+
+
+def after_failure(raised: int, lost: int) -> Literal["again", "fail"]:
+    """What follows a resample that failed, given how often it raised and how often its worker
+    died so far (this failure included). The computation is pure, so an error that comes back
+    is the session's own; a lost worker says nothing about the job unless it keeps happening."""
+    return "fail" if raised >= MAX_ERRORS or lost >= MAX_WORKER_LOSSES else "again"
+
+
+def failure_message(k: int, raised: int, lost: int, error: str) -> str:
+    """The failed session's error once :func:`after_failure` says "fail" (``error``: what the
+    last attempt raised, as ``"Type: message"``)."""
+    if lost >= MAX_WORKER_LOSSES:
+        return (f"the learner process computing the resample after {k} answers died {lost} "
+                f"times in a row (out of memory, or killed): {error}")
+    return f"resampling after {k} answers failed {raised} times: {error}"

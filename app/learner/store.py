@@ -1,6 +1,6 @@
 """What the learner reads and writes of one session, for whoever carries its work out: the
-embedded service's learner thread (:mod:`app.service`) and the jobs of ``tpq worker``
-processes (:mod:`app.learner_jobs`).
+embedded learner (:mod:`app.learner.embedded`) and the jobs of ``tpq worker`` processes
+(:mod:`app.learner.job_tasks`).
 
 Every write here is something the learner can compute again from the answers, and each one
 is idempotent: a posterior or a query that exists already (written by another worker, or
@@ -11,6 +11,7 @@ callers own the transactions.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -19,14 +20,17 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.domains import get_domain
+from app.learner.decide import StepState
 from core.learner import LearnerConfig, Posterior, Query
 from core.outcome import basis_names
 from db import crud
-from db.models import QueryRow, SessionRow, SnapshotRow
+from db.models import QueryRow, SessionRow, SnapshotRow, SpeculationRow
 
 __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
-           "write_evaluation", "write_speculation", "speculated_step"]
+           "write_evaluation", "last_choice", "resample_states", "start_resample",
+           "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
+           "prepared_step"]
 
 
 @dataclass(frozen=True)
@@ -175,22 +179,80 @@ def write_evaluation(db: Session, session_id: str, n: int, returns: np.ndarray) 
         snap.return_std = float(np.std(returns))
 
 
-def write_speculation(db: Session, session_id: str, n: int, choice: str, posterior: Posterior,
-                      query: Query | None) -> bool:
-    """Posterior n and query n as prepared for the answer ``choice`` to query n − 1, unless
-    they are stored already; returns whether they were written."""
-    if crud.get_speculation(db, session_id, n, choice) is not None:
+def last_choice(choices: Sequence[str], k: int) -> str:
+    """The last answer on the path to posterior k (``""`` for posterior 0): with the answers
+    before it, which are fixed once given, it names the resample."""
+    return choices[k - 1] if k else ""
+
+
+def resample_states(db: Session, session_id: str, m: int,
+                    choices: Sequence[str]) -> dict[int, StepState]:
+    """The stored resamples k in (m, n] on the path of the given ``choices`` (n of them):
+    running, done or failed (:class:`db.models.SpeculationRow`)."""
+    rows = crud.speculations_after(db, session_id, m)
+    return {r.n_answers: _resample_state(r) for r in rows
+            if r.n_answers <= len(choices) and r.choice == last_choice(choices, r.n_answers)}
+
+
+def _resample_state(row: SpeculationRow) -> StepState:
+    if row.error is not None:
+        return "failed"
+    return "running" if row.posterior is None else "done"
+
+
+def start_resample(db: Session, session_id: str, k: int, choice: str) -> bool:
+    """Record resample (k, ``choice``) as running: a new row, or a failed one tried again (its
+    count of failures kept); returns whether it was recorded (not running or done already)."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    if row is None:
+        crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
+        return True
+    if row.error is None:
         return False
-    crud.add_speculation(db, session_id, n, choice, posterior=posterior.to_dict(),
-                         query=None if query is None else query.to_dict())
+    row.error = None
     return True
 
 
-def speculated_step(db: Session, session_id: str, n: int,
-                    choice: str) -> tuple[Posterior, Query | None] | None:
-    """Posterior n and query n prepared for the answer ``choice`` to query n − 1, if stored."""
-    row = crud.get_speculation(db, session_id, n, choice)
+def write_resample(db: Session, session_id: str, k: int, choice: str, posterior: Posterior,
+                   query: Query | None) -> bool:
+    """Posterior k and query k of resample (k, ``choice``), unless stored already; returns
+    whether they were written."""
+    row = crud.get_speculation(db, session_id, k, choice)
     if row is None:
+        row = crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
+    elif row.posterior is not None:
+        return False
+    row.posterior, row.error = posterior.to_dict(), None
+    row.query = None if query is None else query.to_dict()
+    return True
+
+
+def write_resample_failure(db: Session, session_id: str, k: int, choice: str,
+                           error: str) -> None:
+    """Resample (k, ``choice``) raised ``error`` once more."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    if row is None:
+        row = crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
+    row.error, row.failures = error[:2000], (row.failures or 0) + 1
+
+
+def resample_failure(db: Session, session_id: str, k: int, choice: str) -> tuple[str, int]:
+    """What resample (k, ``choice``) raised last and how many times it raised."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    assert row is not None and row.error is not None
+    return row.error, row.failures
+
+
+def forget_failures(db: Session, session_id: str) -> None:
+    """Delete the session's failed resamples (a retry counts its failures afresh)."""
+    crud.delete_failed_speculations(db, session_id)
+
+
+def prepared_step(db: Session, session_id: str, k: int,
+                  choice: str) -> tuple[Posterior, Query | None] | None:
+    """Posterior k and query k of resample (k, ``choice``), if it is done."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    if row is None or row.posterior is None:
         return None
     return (Posterior.from_dict(row.posterior),
             None if row.query is None else Query.from_dict(row.query))
