@@ -5,7 +5,8 @@ The learner calls :meth:`SessionChanges.notify` after each write; a waiter reads
 :meth:`~SessionChanges.generation` *before* it reads the database, then waits for the counter to
 move on from it, so no write between the read and the wait is missed. A long poll waits on the
 event loop (woken with ``call_soon_threadsafe``), holding no thread; ``tpq run`` and the tests
-wait in a thread (:meth:`~SessionChanges.block`).
+wait in a thread (:meth:`~SessionChanges.block`). :meth:`~SessionChanges.poll` is the one long
+poll of the web app: read, and while the result is not ready, wait for the next write.
 """
 
 from __future__ import annotations
@@ -13,8 +14,15 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 __all__ = ["SessionChanges"]
+
+T = TypeVar("T")
+#: seconds between two reads of a long poll that hears of no write (another process may write
+#: to the same database without telling this one)
+POLL_EVERY_S = 1.0
 
 _Waiter = tuple[asyncio.AbstractEventLoop, "asyncio.Future[None]"]
 
@@ -85,3 +93,18 @@ class SessionChanges:
                     waiting.discard(entry)
                     if not waiting:
                         del self._waiters[session_id]
+
+    async def poll(self, session_id: str, read: Callable[[], Awaitable[T]], ready: Callable[[T], bool],
+                   wait: float, disconnected: Callable[[], Awaitable[bool]] | None = None,
+                   every: float = POLL_EVERY_S) -> T:
+        """A long poll: ``await read()`` until ``ready`` of what it read, ``wait`` seconds
+        passed or the client is ``disconnected``; returns the last read. Reads again after each
+        write for the session, or every ``every`` seconds (``read`` raising ends it too)."""
+        deadline = time.monotonic() + wait
+        while True:
+            seen = self.generation(session_id)  # before the read: no write is missed
+            value = await read()
+            left = deadline - time.monotonic()
+            if ready(value) or left <= 0 or (disconnected is not None and await disconnected()):
+                return value
+            await self.wait(session_id, seen, min(every, left))

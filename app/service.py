@@ -231,7 +231,7 @@ class Service:
 
         A learner task still running for it finds no session to write to and does nothing;
         its speculations are left to the learner thread, which alone iterates over them (they
-        are never used again and age out at ``app.learner.embedded.MAX_SPECULATED``).
+        are never used again and age out at ``app.learner.prepared.MAX_SPECULATED``).
         """
         crud.delete_session(db, row.id)
         db.commit()
@@ -288,21 +288,15 @@ class Service:
         client went away (the wait then ends). :class:`CannotStore` while the storage refuses
         the learner's writes for the session (:meth:`check_storage`).
         """
-        deadline = time.monotonic() + wait
-
         def read() -> QueryPublic | None:
             with self.reader() as db:
-                return self.current_query(db, self.get_session(db, row.id))
-
-        while True:
-            seen = self.changes.generation(row.id)  # before the read: no write is missed
-            view = await run_in_threadpool(read)
-            left = deadline - time.monotonic()
+                view = self.current_query(db, self.get_session(db, row.id))
             if view is None:
                 self.check_storage(row.id)
-            if view is not None or left <= 0 or await disconnected():
-                return view
-            await self.changes.wait(row.id, seen, min(1.0, left))
+            return view
+
+        return await self.changes.poll(row.id, lambda: run_in_threadpool(read),
+                                       lambda view: view is not None, wait, disconnected)
 
     def check_storage(self, session_id: str) -> None:
         """:class:`CannotStore` while the storage refuses the learner's writes for the session

@@ -104,14 +104,16 @@ class Server:
         return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
 
 
-def start_worker(url: str, log_path: Path, stalled_after: float,
-                 *args: str) -> subprocess.Popen[bytes]:
-    """``tpq worker --db url --stalled-after S [args]`` writing to ``log_path``."""
+def start_worker(url: str, log_path: Path, stalled_after: float, *args: str,
+                 env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
+    """``tpq worker --db url --stalled-after S [args]`` writing to ``log_path``, with ``env``
+    added to the environment."""
     root = Path(__file__).resolve().parents[1]
     with Path(log_path).open("wb") as log:
         return subprocess.Popen(
             [sys.executable, "-m", "app.cli", "worker", "--db", url, "--stalled-after",
-             str(stalled_after), *args], stdout=log, stderr=subprocess.STDOUT, cwd=root)
+             str(stalled_after), *args], stdout=log, stderr=subprocess.STDOUT, cwd=root,
+            env=os.environ | (env or {}))
 
 
 def stop_processes(procs: list[subprocess.Popen[bytes]], timeout: float = 30.0) -> None:

@@ -34,7 +34,6 @@ thread however many sessions are active.
 
 from __future__ import annotations
 
-import heapq
 import itertools
 import logging
 import queue
@@ -43,17 +42,18 @@ import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import CancelledError, Future
 from contextlib import AbstractContextManager, contextmanager
-from typing import Any, Literal, TypeGuard
+from typing import Any, Literal
 
-import numpy as np
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.changes import SessionChanges
 from app.learner import compute
 from app.learner.advance import Failure, advance
+from app.learner.backoff import Backoff
 from app.learner.compute import PRIORITIES, Compute, FairShare, WorkerLost
 from app.learner.decide import Priority, StepPriority, StepState
+from app.learner.prepared import PreparedSteps, step_key
 from app.learner.store import (
     SessionSpec,
     SessionState,
@@ -63,49 +63,20 @@ from app.learner.store import (
     unevaluated_posterior,
     write_evaluation,
 )
-from app.storage import StorageHealth, is_storage_error, retry_delay
+from app.storage import StorageHealth, is_storage_error
 from core.learner import Posterior, Query
 from db import crud
 from db.models import QueryRow, SessionRow
 
-__all__ = ["EmbeddedLearner", "MAX_SPECULATED"]
+__all__ = ["EmbeddedLearner"]
 
 log = logging.getLogger(__name__)
 
 _STOP = ("stop",)
 #: (priority, the task's start tag in the fair queue, sequence number, task)
 _TaskQueue = queue.PriorityQueue[tuple[int, float, int, tuple[Any, ...]]]
-#: speculative steps kept in memory (2 per session waiting for a person)
-MAX_SPECULATED = 512
 #: faults of the machinery, not of a session's computation: never a reason to fail a session
 _PASSING = (WorkerLost, CancelledError, OperationalError)
-
-
-def _bounded_put(cache: dict[Any, Any], key: Any, value: Any) -> None:
-    """``cache[key] = value``, first dropping the oldest entries beyond ``MAX_SPECULATED`` (those
-    of abandoned sessions: a session in use forgets its own entries as it moves on)."""
-    while len(cache) >= MAX_SPECULATED:
-        del cache[next(iter(cache))]
-    cache[key] = value
-
-
-def _prepared_from(cached: tuple[Posterior, Query] | None,
-                   m: int) -> TypeGuard[tuple[Posterior, Query]]:
-    """Whether a prepared provisional step exists and was reweighted from posterior m, the
-    newest one (a step prepared from an older posterior is stale)."""
-    return cached is not None and cached[0].provenance == "reweighted" and \
-        cached[0].based_on == m
-
-
-def _step_error(future: Future[Any]) -> BaseException | None:
-    """What a finished resample raised (a cancelled one: ``CancelledError``), else ``None``."""
-    return CancelledError() if future.cancelled() else future.exception()
-
-
-def _step_state(future: Future[Any]) -> StepState:
-    if not future.done():
-        return "running"
-    return "failed" if _step_error(future) is not None else "done"
 
 
 class EmbeddedLearner:
@@ -139,27 +110,12 @@ class EmbeddedLearner:
         self._shares = {"learner": FairShare(), "evaluator": FairShare()}
         self._lock = threading.Lock()
         self._queued: set[tuple[Any, ...]] = set()
-        # (session id, n answers, last choice) -> future (posterior n, query n | None)
-        self._speculated: dict[tuple[str, int, str], Future[tuple[Posterior, Query | None]]] = {}
-        # the same key -> (posterior m reweighted by the answers since, provisional query n)
-        self._provisional: dict[tuple[str, int, str], tuple[Posterior, Query]] = {}
-        # (session id, m) -> log-likelihood (M,) of answers m, m+1, ... under posterior m's draws
-        self._log_liks: dict[tuple[str, int], list[np.ndarray]] = {}
-        # the same key -> query n of a finished speculation, kept after its step was written
-        self._branches: dict[tuple[str, int, str], Query | None] = {}
+        self._prepared = PreparedSteps()
         self._threads: list[threading.Thread] = []
         #: set first thing in :meth:`stop`: a task that dies from then on is not a failure
         self._stopping = False
-        #: (session id, n answers, last choice) -> how often that step's computation raised, and
-        #: how often its worker died
-        self._errors: dict[tuple[str, int, str], list[int]] = {}
-        #: session id -> passing faults its advance met in a row (the backoff's attempt)
-        self._retries: dict[str, int] = {}
-        #: (when, session id) of the advances to try again (one per session at most), for
-        #: the retry thread
-        self._retry_heap: list[tuple[float, str]] = []
-        self._retry_at: dict[str, float] = {}
-        self._retry_wake = threading.Condition()
+        #: advances tried again after a passing fault
+        self._backoff = Backoff(self._retry_now)
 
     # ---- lifecycle -------------------------------------------------------------------------
     def start(self, resume: bool = True) -> None:
@@ -180,10 +136,9 @@ class EmbeddedLearner:
             for name, tasks in (("learner", self._learner_tasks),
                                 ("evaluator", self._evaluator_tasks))
         ]
-        self._threads.append(threading.Thread(target=self._retry_due, name="tpq-retry",
-                                              daemon=True))
         for thread in self._threads:
             thread.start()
+        self._backoff.start()
 
     def stop(self, timeout: float | None = 60.0) -> None:
         """Finish the running task, drop the rest (they are recomputed on the next start).
@@ -198,8 +153,7 @@ class EmbeddedLearner:
         self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, 0.0, next(self._seq), _STOP))
-        with self._retry_wake:
-            self._retry_wake.notify_all()
+        self._backoff.stop(timeout)
         if self._compute is not None:
             self._compute.close()
         for thread in self._threads:
@@ -227,25 +181,13 @@ class EmbeddedLearner:
 
     def forget_errors(self, session_id: str) -> None:
         """Start the session's count of failed computations afresh (a retry)."""
-        for key in [k for k in self._errors if k[0] == session_id]:
-            del self._errors[key]
+        self._prepared.forget_errors(session_id)
 
     def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
-        """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation
-        has finished; ``None`` before, or for the last query."""
-        key = (session_id, n + 1, choice)
-        future = self._speculated.get(key)
-        if future is None or not future.done() or future.cancelled() or future.exception():
-            return self._branches.get(key)
-        return future.result()[1]
+        return self._prepared.branch_query(session_id, n, choice)
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
-        """The (n answers, last choice) steps of a session prepared ahead of the answer."""
-        return {
-            (n, c)
-            for (sid, n, c), f in list(self._speculated.items())
-            if sid == session_id and f.done() and f.exception() is None
-        }
+        return self._prepared.speculated(session_id)
 
     # ---- scheduling ------------------------------------------------------------------------
     def _put(self, priority: int, task: tuple[Any, ...]) -> None:
@@ -271,7 +213,7 @@ class EmbeddedLearner:
             try:
                 if kind == "advance":
                     self._advance(session_id)
-                    self._retries.pop(session_id, None)
+                    self._backoff.succeeded(session_id)
                 elif kind == "speculate":
                     self._speculate(session_id, *args)
                 elif kind == "evaluate":
@@ -310,40 +252,19 @@ class EmbeddedLearner:
             log.exception("task %s failed", task)
 
     def _retry_later(self, session_id: str) -> float:
-        """Queue the session's advance again after its backoff (:func:`retry_delay` of the
-        passing faults it met in a row); returns the delay."""
-        with self._retry_wake:
-            if session_id in self._retry_at:  # one retry per session at a time
-                return max(0.0, self._retry_at[session_id] - time.monotonic())
-            attempt = self._retries.get(session_id, 0)
-            self._retries[session_id] = attempt + 1
-            delay = retry_delay(attempt, session_id)
-            self._retry_at[session_id] = due = time.monotonic() + delay
-            heapq.heappush(self._retry_heap, (due, session_id))
-            self._retry_wake.notify()
-        return delay
+        return self._backoff.later(session_id)
 
-    def _retry_due(self) -> None:
-        """The retry thread: queue each session's advance once its backoff has passed."""
-        while True:
-            with self._retry_wake:
-                while not self._stopping and (
-                        not self._retry_heap or self._retry_heap[0][0] > time.monotonic()):
-                    self._retry_wake.wait(self._retry_heap[0][0] - time.monotonic()
-                                          if self._retry_heap else None)
-                if self._stopping:
-                    return
-                _, session_id = heapq.heappop(self._retry_heap)
-                del self._retry_at[session_id]
-            try:
-                with self.reader() as db:
-                    row = crud.get_session(db, session_id)
-                    expert = row.expert if row is not None else None
-            except OperationalError as exc:  # the database is away: try again later
-                self._task_failed(("advance", session_id), exc)
-                continue
-            if expert is not None:
-                self.schedule_advance(session_id, expert)
+    def _retry_now(self, session_id: str) -> None:
+        """The backoff of the session's advance has passed: queue it."""
+        try:
+            with self.reader() as db:
+                row = crud.get_session(db, session_id)
+                expert = row.expert if row is not None else None
+        except OperationalError as exc:  # the database is away: try again later
+            self._task_failed(("advance", session_id), exc)
+            return
+        if expert is not None:
+            self.schedule_advance(session_id, expert)
 
     @contextmanager
     def _store(self, session_id: str) -> Iterator[Session]:
@@ -385,24 +306,17 @@ class EmbeddedLearner:
         return self._store(session_id)
 
     def steps(self, state: SessionState) -> dict[int, StepState]:
-        return {k: _step_state(f) for k in range(state.m + 1, state.n + 1)
-                if (f := self._speculated.get(self._step_key(state.row.id, k, state.choices)))
-                is not None}
+        return self._prepared.states(state)
 
     def result(self, state: SessionState, k: int) -> tuple[Posterior, Query | None]:
-        return self._speculated[self._step_key(state.row.id, k, state.choices)].result()
+        return self._prepared.futures[step_key(state.row.id, k, state.choices)].result()
 
     def failure(self, state: SessionState, k: int) -> Failure:
-        """Counts the failure of resample k: a lost worker (up to ``MAX_WORKER_LOSSES`` in a
-        row) or a raised error. During a stop nothing is counted: the stop ends the task."""
-        key = self._step_key(state.row.id, k, state.choices)
-        exc = _step_error(self._speculated.pop(key))
-        assert exc is not None
+        """Counts the failure of resample k: a lost worker or a raised error. During a stop
+        nothing is counted: the stop ends the task."""
         if self._stopping:
             raise CancelledError()
-        counts = self._errors.setdefault(key, [0, 0])
-        counts[isinstance(exc, WorkerLost | CancelledError)] += 1
-        return Failure(f"{type(exc).__name__}: {exc}", counts[0], counts[1])
+        return self._prepared.count_failure(step_key(state.row.id, k, state.choices))
 
     def retry(self, state: SessionState, k: int, priority: StepPriority) -> None:
         log.warning("the resample after %d answers of session %s failed; computing it again",
@@ -418,7 +332,7 @@ class EmbeddedLearner:
         assert self._compute is not None
         for k in ks:
             self._compute.prioritise(
-                self._speculated[self._step_key(state.row.id, k, state.choices)], priority)
+                self._prepared.futures[step_key(state.row.id, k, state.choices)], priority)
 
     def speculate(self, state: SessionState, spec: SessionSpec) -> None:
         for choice in ("A", "B"):
@@ -428,23 +342,18 @@ class EmbeddedLearner:
                     base: Posterior) -> tuple[Posterior, Query]:
         """As a speculation prepared it, if it matched the answer; else computed here."""
         sid, n, m, choices = state.row.id, state.n, state.m, state.choices
-        cached = self._provisional.pop(self._step_key(sid, n, choices), None)
-        if _prepared_from(cached, m):
+        cached = self._prepared.provisional(step_key(sid, n, choices), m, pop=True)
+        if cached is not None:
             return cached
         return self._provisional_query(spec, sid, base, state.answered[m:], choices[m:],
                                        given=n - m)
 
     def written(self, state: SessionState, k: int) -> None:
-        self._forget(state.row.id, k)
+        self._prepared.forget(state.row.id, k)
         self._put(PRIORITIES["evaluate"], ("evaluate", state.row.id, k))
 
     def again(self, state: SessionState, soon: bool) -> None:
         self.schedule_advance(state.row.id, state.row.expert)
-
-    @staticmethod
-    def _step_key(session_id: str, n: int, choices: list[str]) -> tuple[str, int, str]:
-        """Key of the resample after n answers whose last one is ``choices[n - 1]``."""
-        return session_id, n, choices[n - 1] if n else ""
 
     def _submit_step(
         self, row: SessionRow, spec: SessionSpec, queries: list[Query], choices: list[str],
@@ -457,14 +366,14 @@ class EmbeddedLearner:
         selection, the work of a provisional query (milliseconds), which must not wait for a
         worker to finish someone else's resample.
         """
-        key = self._step_key(row.id, len(choices), choices)
-        if key in self._speculated:
-            return self._speculated[key]
+        key = step_key(row.id, len(choices), choices)
+        if key in self._prepared.futures:
+            return self._prepared.futures[key]
         assert self._compute is not None
         args = (compute.session_step, spec, queries, choices, previous)
         future = (self._compute.run_here(*args) if priority == "waiting" else
                   self._compute.submit(*args, owner=row.id, priority=priority))
-        _bounded_put(self._speculated, key, future)
+        self._prepared.put(key, future)
         sid, expert = row.id, row.expert
         future.add_done_callback(lambda _: self.schedule_advance(sid, expert))
         return future
@@ -478,30 +387,14 @@ class EmbeddedLearner:
         The first ``given`` choices are the person's (the rest are speculative); their
         log-likelihoods under ``base``'s draws are kept, so each answer is weighed once.
         """
-        key = (session_id, base.n_answers)
-        known = self._log_liks.get(key, [])
+        known = self._prepared.log_liks(session_id, base.n_answers)
         reweighted, query, log_liks = compute.provisional(
             spec.domain, spec.config, spec.selector, spec.seed, base,
             [query_of(q) for q in queries], choices, known[:given],
         )
         if given > len(known):
-            _bounded_put(self._log_liks, key, log_liks[:given])
+            self._prepared.put_log_liks(session_id, base.n_answers, log_liks[:given])
         return reweighted, query
-
-    def _forget(self, session_id: str, n: int) -> None:
-        """Drop what was prepared for steps up to n, and weights of draws older than posterior n.
-
-        The queries of finished speculations stay a while in :attr:`_branches`: a page's hidden
-        client may fetch a branch's recording after the answer (:meth:`branch_query`)."""
-        for key in [k for k in self._speculated if k[0] == session_id and k[1] <= n]:
-            future = self._speculated[key]
-            if future.done() and not future.cancelled() and future.exception() is None:
-                _bounded_put(self._branches, key, future.result()[1])
-        for cache in (self._speculated, self._provisional, self._errors):
-            for stale in [k for k in cache if k[0] == session_id and k[1] <= n]:
-                del cache[stale]
-        for old in [k for k in self._log_liks if k[0] == session_id and k[1] < n]:
-            del self._log_liks[old]
 
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
         """Prepare step n+1 as if query n were answered ``choice``: a provisional query n+1 at
@@ -517,10 +410,9 @@ class EmbeddedLearner:
         m = state.m
         if m == n:
             self._submit_step(row, spec, [query_of(q) for q in queries], after, base, "speculate")
-        key = self._step_key(session_id, n + 1, after)
-        cached = self._provisional.get(key)
-        if n + 1 < spec.max_queries and not _prepared_from(cached, m):
-            _bounded_put(self._provisional, key, self._provisional_query(
+        key = step_key(session_id, n + 1, after)
+        if n + 1 < spec.max_queries and self._prepared.provisional(key, m, pop=False) is None:
+            self._prepared.put_provisional(key, self._provisional_query(
                 spec, session_id, base, queries[m:], after[m:], given=n - m))
 
     def _evaluate(self, session_id: str, n: int) -> None:

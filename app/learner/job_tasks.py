@@ -42,7 +42,6 @@ from app.learner.jobs import (
     advance_priority,
     defer_advance,
     notify_on_commit,
-    session_lock,
 )
 from app.learner.store import (
     SessionSpec,
@@ -145,7 +144,7 @@ class _JobRunner:
         with Session(self.engine) as db:
             found = prepared_step(db, state.row.id, *key)
         assert found is not None
-        log.info("step %d of session %s was prepared ahead of its answer", k, state.row.id)
+        log.info("step %d of session %s was prepared by a resample job", k, state.row.id)
         return found
 
     def failure(self, state: SessionState, k: int) -> Failure:
@@ -283,7 +282,12 @@ def resample(context: procrastinate.JobContext, session_id: str, k: int, choice:
     engine = _engine(context)
     with Session(engine) as db:
         state = load_state(db, session_id)
+        done = prepared_step(db, session_id, k, choice) is not None
     if state is None or state.m >= k:
+        return
+    if done:  # by a twin of this job (queued again while it ran)
+        if k <= state.n:
+            defer_advance(context.app, session_id, advance_priority(state.row.expert))
         return
     if k <= state.n and last_choice(state.choices, k) == choice:
         queries, choices = [query_of(q) for q in state.answered[:k]], state.choices[:k]
@@ -342,9 +346,18 @@ def _rederive(context: procrastinate.JobContext) -> None:
         due = crud.learner_due(db)
     if not due:
         return
-    served = {j.lock for status in ("todo", "doing")
-              for j in context.app.job_manager.list_jobs(queue=LEARNER_QUEUE, status=status)}
+    # a session is served by its step, or by a resample an answer waits for (whose end
+    # queues the step; a speculation may give way instead); a resample recorded as running
+    # without a job gets a step, which queues it again
+    served = {_session_of(j.lock) for status in ("todo", "doing")
+              for j in context.app.job_manager.list_jobs(queue=LEARNER_QUEUE, status=status)
+              if j.lock is not None and (j.task_name != RESAMPLE_TASK
+                                         or j.priority > PRIORITIES["speculate"])}
     for sid, expert in due:
-        if session_lock(sid) not in served and defer_advance(context.app, sid,
-                                                              advance_priority(expert)):
+        if sid not in served and defer_advance(context.app, sid, advance_priority(expert)):
             log.info("re-derived a step of session %s from the database", sid)
+
+
+def _session_of(lock: str) -> str:
+    """The session of a step's lock (:func:`app.learner.jobs.session_lock`) or of a resample's."""
+    return lock.split(":")[1] if lock.startswith(("session:", "resample:")) else ""

@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 
 from app.learner.decide import (
+    PRIORITY_ORDER,
     ExpertAnswers,
     Prioritise,
     Speculate,
@@ -14,6 +15,8 @@ from app.learner.decide import (
     StepFailed,
     WriteProvisional,
     WriteStep,
+    after_failure,
+    failure_message,
     next_actions,
 )
 
@@ -64,3 +67,26 @@ CASES = [
 @pytest.mark.parametrize(("standing", "expected"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_next_actions(standing, expected):
     assert next_actions(standing) == expected
+
+
+@pytest.mark.parametrize(("raised", "lost", "expected"), [
+    (1, 0, "again"), (0, 1, "again"), (1, 2, "again"),  # once more; a lost worker says little
+    (2, 0, "fail"), (0, 3, "fail"), (2, 3, "fail"),  # an error that comes back; workers dying
+])
+def test_after_failure(raised, lost, expected):
+    assert after_failure(raised, lost) == expected
+
+
+def test_the_failure_message_names_the_step_and_the_cause():
+    assert failure_message(4, 2, 0, "ValueError: NaN") == (
+        "resampling after 4 answers failed 2 times: ValueError: NaN")
+    assert failure_message(0, 0, 3, "WorkerLost: killed").startswith(
+        "the learner process computing the resample after 0 answers died 3 times in a row")
+
+
+def test_priorities_are_one_order_in_both_backends():
+    from app.learner.compute import PRIORITIES as POOL
+    from app.learner.jobs import PRIORITIES as JOBS
+
+    assert sorted(POOL, key=POOL.__getitem__) == list(PRIORITY_ORDER)  # lower runs first
+    assert sorted(JOBS, key=JOBS.__getitem__, reverse=True) == list(PRIORITY_ORDER)

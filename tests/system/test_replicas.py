@@ -130,9 +130,8 @@ def test_a_person_alternating_between_two_replicas_sees_one_session(postgres, tm
 
 def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres, tmp_path):
     """Steps of seconds (HMC with long warm-ups, as a Bicycle step takes): once a resample is
-    known to be slow, an answer also queues a provisional job, which a second worker runs
-    while the first computes the step; the export replays bit for bit, provisional queries
-    included."""
+    known to be slow, the step after an answer queues it as a job and poses a provisional
+    query at once; the export replays bit for bit, provisional queries included."""
     url = postgres.new_database()
     jobs.prepare_database(url)
     slow = TINY | {"smc": False, "n_chains": 16, "n_warmup": 200, "n_warmup_first": 10,
@@ -171,13 +170,14 @@ def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres,
     assert _counts(url, sid) == (3, 3, len(posteriors))
 
 
-def _speculated(url: str, sid: str) -> set[tuple[int, str]]:
-    """The (posterior n, choice) speculations stored for the session."""
+def _speculated(url: str, sid: str, done: bool = True) -> set[tuple[int, str]]:
+    """The (posterior n, choice) resamples stored for the session, done ones or all."""
     engine = make_engine(url)
     try:
         with Session(engine) as db:
             return {(r.n_answers, r.choice) for r in db.scalars(
-                select(SpeculationRow).where(SpeculationRow.session_id == sid))}
+                select(SpeculationRow).where(SpeculationRow.session_id == sid))
+                if r.posterior is not None or not done}
     finally:
         engine.dispose()
 
@@ -220,8 +220,8 @@ def test_workers_prepare_both_answers_ahead_and_the_step_writes_the_prepared_one
         _stop(workers)
     replay_export(export)
     assert _counts(url, sid) == (4, 4, 5)
-    assert _speculated(url, sid) == set()  # each step deleted the speculations it passed
-    assert (tmp_path / "w0.log").read_text().count("was prepared ahead of its answer") == 4
+    assert _speculated(url, sid, done=False) == set()  # each step deleted the rows it passed
+    assert (tmp_path / "w0.log").read_text().count("was prepared by a resample job") == 4
 
 
 def test_an_automated_session_on_workers_gives_the_embedded_servers_rows(postgres, tmp_path):
