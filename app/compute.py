@@ -108,7 +108,7 @@ def references(domain: str) -> dict[str, float] | None:
     ``reference.json`` for seed 0): ``{"target", "uniform", "episodes"}``; ``None`` for a domain
     without a target."""
     from app.domains import has_target
-    from app.experiment import reference_returns
+    from app.experiments.references import reference_returns
 
     return reference_returns(domain, 0) if has_target(domain) else None
 

@@ -136,7 +136,7 @@ def experiment_run(context: procrastinate.JobContext, sweep: str, spec: dict, do
     """The task of one run of an experiment sweep (:data:`EXPERIMENT_RUN_TASK`); its curve
     goes to ``sweep_runs``. A run already recorded (a job redone after its worker wrote the
     row, or queued twice by two drivers) is not computed again."""
-    from app.experiment import ExperimentSpec, run_task  # the worker's import, not the app's
+    from app.experiments.tasks import ExperimentSpec, run_task  # the worker's import, not the app's
 
     engine = make_engine(context.additional_context["db_url"])
     try:

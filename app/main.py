@@ -1,7 +1,7 @@
 """The web app: ``create_app(settings)`` builds the FastAPI application.
 
 At start-up the database is migrated to the newest revision, the keys of the replays' signed
-links are read (the first one made if there is none; :mod:`app.api.signing`) and the learning
+links are read (the first one made if there is none; :mod:`app.replay.signing`) and the learning
 worker resumes every unfinished session; at shutdown the learner thread finishes its current
 task and the computations still queued or running are dropped (the next start computes them
 again).
@@ -27,6 +27,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 
+from app.api.deps import STATIC_DIR
 from app.api.docs import DOCS_URL, docs_router
 from app.api.edge import StorableRequests
 from app.api.errors import install_error_handlers
@@ -35,13 +36,14 @@ from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.ratelimit import CreationLimits, JoinLimits
 from app.api.routes import domains, health, pages, replays, selectors, sessions, studies
-from app.api.routes.pages import STATIC_DIR
 from app.api.routes.replays import VISER_CLIENT_DIR
-from app.api.signing import LinkKeys
 from app.replay.record import Replays
+from app.replay.service import ReplayService
+from app.replay.signing import LinkKeys
 from app.service import Service
 from app.settings import Settings
-from app.studies import Studies
+from app.studies.participants import Participants
+from app.studies.service import Studies
 from db.engine import make_engine
 from db.migrate import upgrade
 
@@ -75,7 +77,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         app.state.settings, app.state.service = settings, service
         app.state.studies = Studies(service, join_expire_s=settings.join_expire_s)
-        app.state.replays = Replays(settings.data_dir)
+        app.state.participants = Participants(app.state.studies)
+        app.state.replays = ReplayService(service, Replays(settings.data_dir))
         if settings.run_worker:
             service.start(resume=settings.resume)
         try:

@@ -65,8 +65,8 @@ from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow
 
 if TYPE_CHECKING:  # hints only: without the [postgres] extra the job engine is not installed
-    from app.api.signing import LinkKeys
     from app.learner_jobs import JobScheduler
+    from app.replay.signing import LinkKeys
 
 __all__ = [
     "Service",
@@ -520,3 +520,31 @@ class Service:
         if spec is None:
             spec = self._specs[row.id] = spec_of(row)
         return spec
+
+    # ---- for studies ----
+    # The studies (app.studies) and the replays (app.replay.service) keep rows of their own
+    # beside the sessions' and wait for the learner's writes as the service's long polls do.
+    def transaction(self, read_only: bool = False) -> Session:
+        """A new database session over the service's engine, for ``with ... as db:``;
+        ``read_only``: one that only reads, and so never blocks the learner's writes (SQLite).
+        The caller commits."""
+        return (self.reader if read_only else self.sessionmaker)()
+
+    async def long_poll(self, session_id: str, read: Callable[[], Any], wait: float,
+                        disconnected: Callable[[], Any], check_storage: bool = True) -> Any:
+        """``read()`` (in a worker thread) until it returns something other than ``None``, for
+        up to ``wait`` seconds (then its last ``None``), as :meth:`wait_for_query` waits: read
+        again only after the learner wrote for ``session_id`` (or once a second, should another
+        process write to the same database), holding no thread meanwhile; ``disconnected``: the
+        client went away, and the wait ends. With ``check_storage``, :class:`CannotStore` while
+        the storage refuses the learner's writes for the session (:meth:`check_storage`)."""
+        deadline = time.monotonic() + wait
+        while True:
+            seen = self.changes.generation(session_id)  # before the read: no write is missed
+            found = await run_in_threadpool(read)
+            left = deadline - time.monotonic()
+            if found is None and check_storage:
+                self.check_storage(session_id)
+            if found is not None or left <= 0 or await disconnected():
+                return found
+            await self.changes.wait(session_id, seen, min(1.0, left))

@@ -16,7 +16,7 @@
   beyond them 429 with ``Retry-After`` (:mod:`app.api.ratelimit`)
 - ``TPQ_LINK_SECRET``: the secrets that sign replay links, comma-separated hex of at least 32
   bytes each, the first signing (unset: the keys in the database, made at the first start and
-  rotated with ``tpq secrets rotate``; :mod:`app.api.signing`)
+  rotated with ``tpq secrets rotate``; :mod:`app.replay.signing`)
 - ``TPQ_JOIN_RATE``, ``TPQ_JOIN_BURST``: requests of studies' join links one client address may
   make, per minute on average and at once (defaults 20 and 40: a lab's participants share an
   address; a rate of ``0``: no limit); beyond them the join page is a 429 with ``Retry-After``
@@ -147,7 +147,7 @@ class Settings:
                 o.strip() for o in env["TPQ_CORS_ORIGINS"].split(",") if o.strip()
             )
         if "link_secrets" not in flags and env.get("TPQ_LINK_SECRET", "").strip():
-            from app.api.signing import parse_secrets
+            from app.replay.signing import parse_secrets
 
             flags["link_secrets"] = parse_secrets(env["TPQ_LINK_SECRET"])
         for field, var, kind in (("max_body_bytes", "TPQ_MAX_BODY_BYTES", int),

@@ -1,7 +1,7 @@
 """Query helpers over :class:`~db.models.LinkKeyRow`, the secrets that sign replay links.
 
 As in :mod:`db.crud`: every helper takes an open session and never commits. Which key signs and
-which still verify is :mod:`app.api.signing`'s business.
+which still verify is :mod:`app.replay.signing`'s business.
 """
 
 from __future__ import annotations

@@ -360,7 +360,7 @@ class TrialRow(Base):
 
 
 class LinkKeyRow(Base):
-    """A secret that signs replay links (:mod:`app.api.signing`): the newest signs, and each
+    """A secret that signs replay links (:mod:`app.replay.signing`): the newest signs, and each
     older one still verifies for a while after the next was made. Read by the API processes
     only; never exported, never logged."""
 

@@ -27,7 +27,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from app import jobs  # noqa: E402
-from app.experiment import ExperimentSpec, run_experiment  # noqa: E402
+from app.experiments.sweep import run_experiment  # noqa: E402
+from app.experiments.tasks import ExperimentSpec  # noqa: E402
 from tests.postgres_support import PostgresServer  # noqa: E402
 
 

@@ -5,7 +5,7 @@
 Each ``C,W,S`` (chains, warm-up transitions, kept transitions) builds its own QBD session of
 ``--answers − 1`` answers with those settings (so step size and mass matrix are adapted as in a
 running session), then times three warm-started resamples after the last answer with
-:func:`app.bench_learner.time_resample`, as ``tpq bench posterior`` does (seed 0), and prints
+:func:`app.experiments.bench_learner.time_resample`, as ``tpq bench posterior`` does (seed 0), and prints
 the median time, the ESS and the acceptance.
 """
 
@@ -17,8 +17,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.bench_learner import time_resample  # noqa: E402
 from app.commands._args import domain_name  # noqa: E402
+from app.experiments.bench_learner import time_resample  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

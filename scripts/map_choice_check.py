@@ -35,7 +35,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.commands._args import domain_name  # noqa: E402
 from app.domains import get_domain  # noqa: E402
-from app.experiment import reference_returns  # noqa: E402
+from app.experiments.references import reference_returns  # noqa: E402
 from core.learner import SELECTOR_NAMES, AutomatedExpert, LearnerConfig  # noqa: E402
 from core.likelihood import choice_targets  # noqa: E402
 from core.posterior import held_out_log_posterior  # noqa: E402

@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.experiment import area_under_curve  # noqa: E402
+from app.experiments.report import area_under_curve  # noqa: E402
 
 
 def load(arm: str) -> dict[tuple[str, int], dict[int, float]]:

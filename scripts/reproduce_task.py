@@ -18,7 +18,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.experiment import ExperimentSpec, run_task, task_csv, task_path  # noqa: E402
+from app.experiments.tasks import ExperimentSpec, run_task, task_csv, task_path  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

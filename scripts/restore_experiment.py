@@ -23,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from app.experiment import CSV_HEADER, task_path  # noqa: E402
+from app.experiments.tasks import CSV_HEADER, task_path  # noqa: E402
 
 
 def task_files(curves: Path) -> dict[tuple[str, str, int], str]:

@@ -1,4 +1,6 @@
-"""FastAPI dependencies: the service, a database session, the session a bearer token opens.
+"""FastAPI dependencies: the service, the replays, a database session, the session a bearer
+token opens; and what several route files share (the static files, the longest long poll, a
+recording's response).
 
 Two kinds of bearer token: a session's own (opens that session only) and the admin token
 (``TPQ_ADMIN_TOKEN``), which lists every session and exports or deletes any of them. Both are
@@ -9,16 +11,27 @@ compared as sha256 digests in constant time (:meth:`app.service.Service.is_admin
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path as FilePath
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Path, Request, status
+from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from app.replay.service import ReplayService
 from app.service import NotFound, Service
 from db.models import SessionRow
 
-__all__ = ["ServiceDep", "DbDep", "AuthedSession", "OwnerOrAdminSession", "Admin"]
+__all__ = ["ServiceDep", "ReplaysDep", "DbDep", "AuthedSession", "OwnerOrAdminSession", "Admin",
+           "QueryId", "STATIC_DIR", "MAX_WAIT_S", "VISER_MEDIA", "viser_response"]
+
+#: the pages' files (the expert's page, a participant's, the admin's), served from the checkout
+STATIC_DIR = FilePath(__file__).resolve().parents[2] / "static"
+#: the longest long poll of ``GET /sessions/{id}/query?wait=`` and of a participant's step
+#: (seconds)
+MAX_WAIT_S = 60.0
+VISER_MEDIA = "application/octet-stream"
 
 
 def get_service(request: Request) -> Service:
@@ -39,6 +52,14 @@ def get_db(request: Request, service: ServiceDep) -> Iterator[Session]:
 
 
 DbDep = Annotated[Session, Depends(get_db)]
+
+
+def get_replays(request: Request) -> ReplayService:
+    """The app's replays (``app.state.replays``, built in the lifespan)."""
+    return request.app.state.replays
+
+
+ReplaysDep = Annotated[ReplayService, Depends(get_replays)]
 
 _bearer = HTTPBearer(auto_error=False, description="the token returned by POST /sessions")
 
@@ -118,3 +139,10 @@ Admin = Depends(admin)
 
 #: a query's id in a path: a positive 64-bit integer (larger ones would overflow the database driver)
 QueryId = Annotated[int, Path(ge=1, le=2**63 - 1, description="the query's id")]
+
+
+def viser_response(data: bytes) -> Response:
+    """A ``.viser`` recording; private (a session's own replay), and cached by the browser for a
+    day, since a recording never changes once made."""
+    return Response(data, media_type=VISER_MEDIA,
+                    headers={"Cache-Control": "private, max-age=86400"})

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from app.bench_learner import bench_posterior, bench_select
 from app.commands._args import domain_name, learner_setting, positive_int
 from app.domains import domain_names, get_domain
+from app.experiments.bench_learner import bench_posterior, bench_select
 from core.rollout import rollout
 
 __all__ = ["BENCHMARKS", "Benchmark", "register", "bench_rollouts", "batch_layout"]
@@ -184,7 +184,7 @@ def _table_rollouts(result: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-# ---- learner (app/bench_learner.py) ------------------------------------------------------
+# ---- learner (app/experiments/bench_learner.py) -----------------------------------------
 
 
 def _configure_learner(parser: argparse.ArgumentParser) -> None:

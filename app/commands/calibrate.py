@@ -31,7 +31,7 @@ __all__ = ["register", "run"]
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.calibration import CalibrationSpec, run_calibration, summary_line
+    from app.experiments.calibration import CalibrationSpec, run_calibration, summary_line
 
     settings = dict(args.settings)
     # refuse a bad setting before any work, naming it
@@ -47,7 +47,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from app.calibration import CALIBRATION_MODELS
+    from app.experiments.calibration import CALIBRATION_MODELS
     from core.selector_registry import SELECTORS
 
     p = subparsers.add_parser("calibrate", help="simulation-based calibration of the posterior",

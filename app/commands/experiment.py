@@ -31,7 +31,8 @@ from app.commands._args import (
     session_body,
 )
 from app.domains import check_domain, has_target
-from app.experiment import ExperimentSpec, SweepFailed, run_experiment, run_noise_sweep
+from app.experiments.sweep import SweepFailed, run_experiment, run_noise_sweep
+from app.experiments.tasks import ExperimentSpec
 from core.domains import PAPER_DOMAINS
 from core.expert import NOISE_PRESETS
 from core.selector_registry import SELECTORS

@@ -1,7 +1,7 @@
 """``tpq secrets rotate --db URL``: a new key for the replays' signed links, without downtime.
 
 The keys live in the database's ``link_keys`` table, shared by every API process on it
-(:mod:`app.api.signing`). ``rotate`` makes a new key, which signs from then on; the key before
+(:mod:`app.replay.signing`). ``rotate`` makes a new key, which signs from then on; the key before
 it still opens the links it signed until they expire (at most 11.5 minutes), every process
 takes the new key up within 30 s without a restart, and keys retired longer ago are removed.
 ``rotate --revoke`` removes every older key at once instead: every link made so far stops
@@ -39,7 +39,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _new(args: argparse.Namespace) -> int:
-    from app.api.signing import new_secret
+    from app.replay.signing import new_secret
 
     print(new_secret().hex())
     return 0
@@ -50,8 +50,8 @@ def _utc(t: float) -> str:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from app.api import signing
     from app.commands._args import database_errors
+    from app.replay import signing
     from app.settings import Settings
     from db.engine import make_engine, make_sessionmaker
     from db.migrate import upgrade

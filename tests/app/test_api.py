@@ -11,7 +11,7 @@ import pytest
 from sqlalchemy import create_engine, text
 
 from app.domains import get_domain
-from app.experiment import reference_returns
+from app.experiments.references import reference_returns
 from tests.sessions_support import (
     TINY,
     answer,

@@ -1,5 +1,5 @@
 """The pairs a study shows outside the learning (``core.checks``) and the study's randomisation
-(``app.studies.assign_condition``, ``check_positions``): known answers, reproducibility, balance."""
+(``app.studies.plan.assign_condition``, ``check_positions``): known answers, reproducibility, balance."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from app.studies import assign_condition, check_positions
+from app.studies.plan import assign_condition, check_positions
 from core.checks import CHECK_KINDS, attention_check, check_kind, practice_pair
 from core.domains import builtin_domain
 from core.model import LearnerConfig

@@ -22,9 +22,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 
 from app import cli
-from app.api import signing
-from app.api.signing import CLOCK_SKEW_S, LINK_SECONDS, LinkKeys
 from app.main import create_app
+from app.replay.signing import CLOCK_SKEW_S, LINK_SECONDS, LinkKeys, sign
 from app.service import hash_token
 from app.settings import Settings
 from db.engine import make_engine, make_sessionmaker
@@ -179,7 +178,7 @@ def test_links_open_on_every_instance_and_a_rotation_needs_no_restart(
         exp = int(time.time()) + LINK_SECONDS
         holder = hash_token(h["Authorization"].removeprefix("Bearer "))
         leaked = (f"{path}?exp={exp}&kid={kid1}"
-                  f"&sig={signing.sign(old_secret, kid1, path, exp, holder)}")
+                  f"&sig={sign(old_secret, kid1, path, exp, holder)}")
         for c in (a, b):
             _links(c).reload()  # what their re-read does within REFRESH_S
             for link in (first, leaked):

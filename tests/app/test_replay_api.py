@@ -12,8 +12,8 @@ from urllib.parse import parse_qs, urlsplit
 import pytest
 from fastapi.testclient import TestClient
 
-from app.api import signing
 from app.main import create_app
+from app.replay.signing import LINK_SECONDS
 from app.service import hash_token
 from app.settings import Settings
 
@@ -108,7 +108,7 @@ def test_a_signed_link_opens_its_own_replay_only(client: TestClient) -> None:
     sig = parse_qs(urlsplit(link).query)["sig"][0]
     exp = int(parse_qs(urlsplit(link).query)["exp"][0])
     kid = parse_qs(urlsplit(link).query)["kid"][0]
-    assert 0 < exp - time.time() <= signing.LINK_SECONDS
+    assert 0 < exp - time.time() <= LINK_SECONDS
     bad = "0" * len(sig) if sig[0] != "0" else "1" * len(sig)
     # tampered signature, or expiry pushed later with the old signature: 403
     for tampered in (_with(link, sig=bad), _with(link, exp=str(exp + 3600)), _with(link, sig="é")):
@@ -133,7 +133,7 @@ def test_a_signed_link_opens_its_own_replay_only(client: TestClient) -> None:
     # a genuine link past its expiry: 403, saying it expired and what to do
     path = urlsplit(link).path
     links = client.app.state.service.links  # type: ignore[attr-defined]
-    old = links.signed_url(path, hash_token(token), now=time.time() - signing.LINK_SECONDS - 1)
+    old = links.signed_url(path, hash_token(token), now=time.time() - LINK_SECONDS - 1)
     r = client.get(old)
     assert r.status_code == 403
     assert "expired" in r.json()["detail"] and "fetch a new one" in r.json()["detail"]

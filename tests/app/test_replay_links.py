@@ -1,4 +1,4 @@
-"""Signed replay links (:mod:`app.api.signing`) without a server: what a signature covers, when
+"""Signed replay links (:mod:`app.replay.signing`) without a server: what a signature covers, when
 it expires, how far ahead it may claim to last, and which keys verify after a rotation. Their
 use by the replay routes, over one database and several app instances:
 ``tests/app/test_replay_api.py`` and ``tests/app/test_link_keys.py``."""
@@ -11,7 +11,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import pytest
 
-from app.api.signing import (
+from app.replay.signing import (
     CLOCK_SKEW_S,
     KEY_GRACE_S,
     LINK_SECONDS,

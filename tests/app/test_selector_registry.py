@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from app.domains import get_domain
-from app.experiment import ExperimentSpec, task_work
+from app.experiments.tasks import ExperimentSpec, task_work
 from app.schemas import SessionCreate
 from core.domains import Domain
 from core.learner import LearnerConfig, Posterior, Query, prior_posterior, select_query

@@ -22,7 +22,7 @@ from sqlalchemy import create_engine, text
 from sqlalchemy.orm import Session
 
 from app.simulate import simulate_participant
-from app.study_results import CSV_COLUMNS
+from app.studies.results import CSV_COLUMNS
 from db.models import ParticipantRow
 from tests.sessions_support import (
     TINY,

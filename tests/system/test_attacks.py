@@ -36,7 +36,9 @@ from sqlalchemy import create_engine, text
 
 from app.api.errors import ECHO_CHARS, MESSAGE_CHARS, safe_echo, safe_message, safe_text
 from app.api.ratelimit import TokenBuckets
-from app.experiment import CSV_HEADER, ExperimentSpec, combine, task_csv, task_path
+from app.experiments.report import combine
+from app.experiments.spreadsheet import csv_dict_writer, safe_cell
+from app.experiments.tasks import CSV_HEADER, ExperimentSpec, task_csv, task_path
 from app.settings import (
     DEFAULT_JOIN_BURST,
     DEFAULT_JOIN_EXPIRE_S,
@@ -49,7 +51,6 @@ from app.settings import (
     Settings,
 )
 from app.simulate import simulate_participant
-from app.spreadsheet import csv_dict_writer, safe_cell
 from app.storable import value_problem
 from tests.server_support import Server
 from tests.sessions_support import (

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from app.api.routes.sessions import MAX_WAIT_S
+from app.api.deps import MAX_WAIT_S
 from app.cli import build_parser
 from app.settings import DEFAULT_PORT
 

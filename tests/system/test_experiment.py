@@ -6,11 +6,11 @@ from pathlib import Path
 import pytest
 
 from app.cli import main
-from app.experiment import (
+from app.experiments.sweep import run_experiment
+from app.experiments.tasks import (
     CSV_HEADER,
     ExperimentSpec,
     missing_tasks,
-    run_experiment,
     task_path,
     task_work,
 )
@@ -60,7 +60,7 @@ def test_same_seed_same_csv_and_resume(tmp_path):
 def test_area_under_curve_closed_form():
     import numpy as np
 
-    from app.experiment import area_under_curve
+    from app.experiments.report import area_under_curve
 
     # a straight line from 0 to 1 over [0, 10] has mean height 0.5
     assert area_under_curve(np.array([0, 5, 10]), np.array([0.0, 0.5, 1.0])) == pytest.approx(0.5)
@@ -75,7 +75,7 @@ def test_different_experiment_in_same_dir_refused(tmp_path):
 def test_learner_settings_are_recorded_and_change_the_learner(tmp_path):
     import json
 
-    from app.experiment import run_task
+    from app.experiments.tasks import run_task
 
     spec = _spec(selectors=("ebc",), runs=1, n_queries=2)
     raw = _spec(selectors=("ebc",), runs=1, n_queries=2, settings={"scaled_distance": False})
@@ -150,7 +150,7 @@ def test_a_noise_sweep_is_one_experiment_per_preset_with_every_arm_in_one_table(
     rows), and the sweep's CSV, summary and per-domain figures hold every arm."""
     import json
 
-    from app.experiment import noise_dir
+    from app.experiments.sweep import noise_dir
 
     args = ["experiment", "--domain", "mountain_car", "--selectors", "ebc", "--queries", "2",
             "--runs", "2", "--eval-every", "1", "--no-progress", "--set", "n_particles=8"]

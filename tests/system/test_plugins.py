@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from app import domains
-from app.experiment import ExperimentSpec, reference_returns, run_task
+from app.experiments.references import reference_returns
+from app.experiments.tasks import ExperimentSpec, run_task
 from tests.sessions_support import TINY, client, current_query
 
 EXAMPLE = "line_world"

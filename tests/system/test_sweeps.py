@@ -20,7 +20,8 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app import jobs
-from app.experiment import ExperimentSpec, run_experiment
+from app.experiments.sweep import run_experiment
+from app.experiments.tasks import ExperimentSpec
 from db.engine import make_engine
 from db.models import SweepRunRow
 from tests.server_support import start_worker, stop_processes

@@ -4,14 +4,12 @@ the server). ``GET /`` is the same file, served by the static mount of :mod:`app
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
-__all__ = ["router", "STATIC_DIR"]
+from app.api.deps import STATIC_DIR
 
-STATIC_DIR = Path(__file__).resolve().parents[3] / "static"
+__all__ = ["router"]
 
 router = APIRouter()
 

@@ -15,15 +15,19 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query, Request, Response, status
 from fastapi.responses import JSONResponse
 
-from app.api.deps import Admin, AuthedSession, DbDep, OwnerOrAdminSession, QueryId, ServiceDep
-from app.api.ratelimit import TOO_MANY, LimitCreation
-from app.api.routes.replays import (
+from app.api.deps import (
+    MAX_WAIT_S,
+    Admin,
+    AuthedSession,
+    DbDep,
+    OwnerOrAdminSession,
+    QueryId,
     ReplaysDep,
-    next_replay_url,
-    policy_replay_url,
-    query_replay_url,
-    wait_branches,
+    ServiceDep,
 )
+from app.api.ratelimit import TOO_MANY, LimitCreation
+from app.replay.links import next_replay_url, policy_replay_url, query_replay_url
+from app.replay.service import wait_branches
 from app.schemas import (
     AnswerCreate,
     AnswerPublic,
@@ -38,9 +42,6 @@ from app.schemas import (
 )
 
 router = APIRouter(prefix="/sessions", tags=["sessions"])
-
-#: the longest long poll of ``GET /sessions/{id}/query?wait=`` (seconds)
-MAX_WAIT_S = 60.0
 
 _PREPARING: dict[int | str, dict[str, Any]] = {202: {"model": Preparing, "description": "being computed; poll again"}}
 
@@ -86,7 +87,7 @@ async def read_current_query(
     409 once the session ended.
 
     ``replay_url`` and ``next_replay_url`` are signed links to its replays, made afresh on
-    every read (they expire after minutes; see :mod:`app.api.signing`).
+    every read (they expire after minutes; see :mod:`app.replay.signing`).
     """
     query = await service.wait_for_query(session, wait, request.is_disconnected)
     if query is None:
@@ -153,7 +154,7 @@ def delete_session(
     or the admin's)."""
     sid = session.id
     service.delete_session(db, session)
-    replays.cache.remove(sid)
+    replays.forget(sid)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 

@@ -12,43 +12,32 @@
 - ``/api/v1/participants/{id}`` (the participant's token, from the fragment): their stage, the
   consent and instructions, the current step and its answer, the replays of their trials.
 
-Routes are thin: :class:`app.studies.Studies` (built in the app's lifespan) does the work;
-its ``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
+Routes are thin: :class:`app.studies.service.Studies` and
+:class:`app.studies.participants.Participants` (built in the app's lifespan) do the work; their
+``NotFound``/``Conflict`` become 404/409 (:mod:`app.api.errors`).
 """
 
 from __future__ import annotations
 
 import logging
-from functools import partial
 from typing import Annotated, Any
 from urllib.parse import quote
 
-import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Path, Query, Request, status
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, RedirectResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.exc import SQLAlchemyError
-from starlette.concurrency import run_in_threadpool
 
-from app.api.deps import Admin, DbDep, ServiceDep
+from app.api.deps import MAX_WAIT_S, STATIC_DIR, Admin, DbDep, ReplaysDep, viser_response
 from app.api.edge import notice_page as _notice
 from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
-from app.api.routes.pages import STATIC_DIR
-from app.api.routes.replays import (
-    ReplaysDep,
-    next_replay_url,
-    query_replay_url,
-    viser_response,
-    wait_branches,
-)
-from app.api.routes.sessions import MAX_WAIT_S
-from app.domains import get_domain
-from app.replay.record import record_pair
+from app.replay.links import TRIAL_REPLAY
 from app.schemas import BranchesPublic, Preparing
 from app.service import Conflict, NotFound
-from app.studies import PANEL_ID_PARAMS, TRIAL_REPLAY, Busy, NotRecognised, Studies
-from app.study_results import answers_csv, export, results
-from app.study_schemas import (
+from app.studies.participants import Participants
+from app.studies.plan import PANEL_ID_PARAMS
+from app.studies.results import answers_csv, export, results
+from app.studies.schemas import (
     ConsentCreate,
     ParticipantPublic,
     StepAnswer,
@@ -59,8 +48,8 @@ from app.study_schemas import (
     StudyResults,
     StudyUpdate,
 )
-from db import studies as store
-from db.models import ParticipantRow, SessionRow
+from app.studies.service import Busy, NotRecognised, Studies
+from db.models import ParticipantRow
 
 __all__ = ["api_router", "participant_router", "pages_router", "RESUME_COOKIE"]
 
@@ -79,6 +68,13 @@ def get_studies(request: Request) -> Studies:
 
 
 StudiesDep = Annotated[Studies, Depends(get_studies)]
+
+
+def get_participants(request: Request) -> Participants:
+    return request.app.state.participants
+
+
+ParticipantsDep = Annotated[Participants, Depends(get_participants)]
 StudyId = Annotated[str, Path(max_length=64, description="the id returned by POST /studies")]
 ParticipantId = Annotated[str, Path(max_length=64, description="the participant's id")]
 _bearer = HTTPBearer(auto_error=False, description="the participant's token (#token= of their page)")
@@ -123,7 +119,7 @@ def study_results(study_id: StudyId, db: DbDep, studies: StudiesDep) -> StudyRes
 @api_router.get("/{study_id}/answers.csv", response_class=Response,
                 responses={200: {"content": {"text/csv": {}}}})
 def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
-    """One row per answer (``app.study_results.CSV_COLUMNS``)."""
+    """One row per answer (``app.studies.results.CSV_COLUMNS``)."""
     text = answers_csv(studies, db, study_id)
     return Response(text, media_type="text/csv; charset=utf-8", headers={
         "Content-Disposition": f'attachment; filename="study-{study_id}-answers.csv"'})
@@ -137,21 +133,17 @@ def study_export(study_id: StudyId, db: DbDep, studies: StudiesDep) -> JSONRespo
 
 
 # ---- the participant -----------------------------------------------------------------------
-def authenticated_participant(participant_id: ParticipantId, studies: StudiesDep,
+def authenticated_participant(participant_id: ParticipantId, participants: ParticipantsDep,
                               credentials: Credentials) -> ParticipantRow:
     """The participant whose token this is: 401 without one, 404 unknown, 403 another's."""
     if credentials is None:
         raise HTTPException(status.HTTP_401_UNAUTHORIZED,
                             "missing bearer token: send 'Authorization: Bearer <token>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    with studies.service.reader() as db:
-        try:
-            row = studies.authenticate(db, participant_id, credentials.credentials)
-        except PermissionError as exc:
-            raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
-        finally:
-            db.commit()
-    return row
+    try:
+        return participants.authenticate(participant_id, credentials.credentials)
+    except PermissionError as exc:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
 
 
 Participant = Annotated[ParticipantRow, Depends(authenticated_participant)]
@@ -160,27 +152,28 @@ _PREPARING: dict[int | str, dict[str, Any]] = {202: {"model": Preparing, "descri
 
 
 @participant_router.get("/{participant_id}")
-def read_participant(p: Participant, db: DbDep, studies: StudiesDep) -> ParticipantPublic:
+def read_participant(p: Participant, db: DbDep,
+                     participants: ParticipantsDep) -> ParticipantPublic:
     """Where the participant stands: ``consent``, ``instructions``, ``practice``,
     ``questions``, ``complete`` (with the completion code) or ``declined``."""
-    return studies.participant(db, p)
+    return participants.participant(db, p)
 
 
 @participant_router.post("/{participant_id}/consent")
 def give_consent(p: Participant, body: ConsentCreate, db: DbDep,
-                 studies: StudiesDep) -> ParticipantPublic:
-    return studies.consent(db, p, body.agree)
+                 participants: ParticipantsDep) -> ParticipantPublic:
+    return participants.consent(db, p, body.agree)
 
 
 @participant_router.post("/{participant_id}/begin", responses=TOO_MANY)
-def begin_tasks(p: Participant, db: DbDep, studies: StudiesDep,
+def begin_tasks(p: Participant, db: DbDep, participants: ParticipantsDep,
                 request: Request) -> ParticipantPublic:
     """The instructions were read: the tasks begin (their learning session is made now);
     429 with ``Retry-After`` while the study or the server has its cap of active ones."""
     limits = request.app.state.creation_limits
     try:
-        return studies.begin(db, p, admit=lambda: limits.check_active(
-            active_counter(studies.service)))
+        return participants.begin(db, p, admit=lambda: limits.check_active(
+            active_counter(participants.service)))
     except Busy as exc:
         raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS, str(exc),
                             headers={"Retry-After": str(exc.retry_after_s)}) from None
@@ -188,46 +181,35 @@ def begin_tasks(p: Participant, db: DbDep, studies: StudiesDep,
 
 @participant_router.get("/{participant_id}/step", response_model=StepPublic, responses=_PREPARING)
 async def read_step(
-    p: Participant, studies: StudiesDep, request: Request,
+    p: Participant, participants: ParticipantsDep, request: Request,
     wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S, description="seconds to wait for the "
                                  "step's pair if it is still being prepared")] = 0,
 ) -> StepPublic | JSONResponse:
     """The pair to answer now; 202 while it is prepared; 409 outside the tasks."""
-    links = studies.service.link_keys
-    view = await studies.wait_step(p, wait, request.is_disconnected,
-                                   partial(query_replay_url, links),
-                                   partial(next_replay_url, links))
+    view = await participants.wait_step(p, wait, request.is_disconnected)
     if view is None:
         return JSONResponse(Preparing(detail="the next pair is being prepared").model_dump(),
                             status_code=status.HTTP_202_ACCEPTED)
-    return StepPublic(**view)
+    return view
 
 
 @participant_router.get("/{participant_id}/branches")
 async def read_branches(
-    p: Participant, studies: StudiesDep, request: Request,
+    p: Participant, participants: ParticipantsDep, request: Request,
     step: Annotated[int, Query(ge=0, le=100_000, description="the step being answered")],
     wait: Annotated[float, Query(ge=0, le=MAX_WAIT_S)] = 0,
 ) -> BranchesPublic:
     """The next pair prepared for each answer "A" and "B" to step ``step``, where it depends
     on the answer (a question followed by a question); all ``null`` where it does not (the
     step's ``next_replay_url`` names it) or while it is not prepared."""
-    def read() -> tuple[SessionRow, int, int] | None:
-        with studies.service.reader() as db:
-            return studies.branching_query(db, p, step)
-
-    found = await run_in_threadpool(read)
-    if found is None:
-        return BranchesPublic()
-    session, query_id, index = found
-    return await wait_branches(studies.service, session, query_id, index, wait,
-                               request.is_disconnected, p.token_hash)
+    return await participants.branches(p, step, wait, request.is_disconnected)
 
 
 @participant_router.post("/{participant_id}/answer")
-def answer_step(p: Participant, body: StepAnswer, db: DbDep, studies: StudiesDep) -> StepAnswered:
+def answer_step(p: Participant, body: StepAnswer, db: DbDep,
+                participants: ParticipantsDep) -> StepAnswered:
     """Store the answer to step ``step`` (the current one); the same answer again: 200."""
-    return studies.answer(db, p, body.step, body.choice, body.response_ms)
+    return participants.answer(db, p, body.step, body.choice, body.response_ms)
 
 
 @participant_router.get(TRIAL_REPLAY.removeprefix("/api/v1/participants"), tags=["replays"],
@@ -235,31 +217,16 @@ def answer_step(p: Participant, body: StepAnswer, db: DbDep, studies: StudiesDep
                         responses={200: {"content": {"application/octet-stream": {}}}})
 def trial_replay(
     participant_id: ParticipantId, number: Annotated[int, Path(ge=0, le=10_000)],
-    request: Request, db: DbDep, replays: ReplaysDep, service: ServiceDep,
+    request: Request, db: DbDep, replays: ReplaysDep,
     exp: Annotated[int, Query(ge=0, le=2**62)], sig: Annotated[str, Query(max_length=128)],
     kid: Annotated[str | None, Query(max_length=64)] = None,
 ) -> Response:
     """Both runs of the participant's trial ``number``, opened by its signed link only."""
-    p = store.get_participant(db, participant_id)
-    if p is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"no participant {participant_id!r}")
     try:
-        service.link_keys.verify(request.url.path, p.token_hash, exp, kid, sig)
+        return viser_response(replays.trial(db, participant_id, number, request.url.path, exp,
+                                            kid, sig))
     except PermissionError as exc:
         raise HTTPException(status.HTTP_403_FORBIDDEN, str(exc)) from None
-    trial = next((t for t in store.list_trials(db, p.id) if t.number == number), None)
-    if trial is None:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"participant has no trial {number}")
-    assert p.session_id is not None  # a participant's trials are made with their session
-    domain_name = service.get_session(db, p.session_id).domain
-    states = np.asarray(trial.states, dtype=np.float64)
-    sid = p.session_id
-    db.commit()
-    path = replays.cache.path(sid, f"t{number}")
-    data = replays.cache.get_or_build(
-        path, lambda: record_pair(replays.recorder, domain_name, get_domain(domain_name).dt,
-                                  states[0], states[1]))
-    return viser_response(data)
 
 
 # ---- pages ---------------------------------------------------------------------------------

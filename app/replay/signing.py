@@ -17,7 +17,7 @@ when::
   server makes no such link.
 - ``holder`` is the stored hash of the credential the replay's owner opens it with: the
   session's token hash, or for a study participant's session and trials the participant's
-  (:func:`app.api.routes.replays.link_holder`). It is part of the message, not the key: a
+  (:func:`app.replay.links.link_holder`). It is part of the message, not the key: a
   participant's new token (a return through the join link) ends every link made for the old
   one, and deleting the session ends all of its links.
 - The key is a secret only the server knows: 32 random bytes (:func:`secrets.token_bytes`) in

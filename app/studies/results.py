@@ -1,6 +1,6 @@
 """What a study's participants gave, for the researcher: the dashboard's results, the answers
 as CSV and the whole study as JSON (``GET /api/v1/studies/{id}/results``, ``/answers.csv``,
-``/export``). Read only; the participants' path is :mod:`app.studies`."""
+``/export``). Read only; the participants' path is :mod:`app.studies.participants`."""
 
 from __future__ import annotations
 
@@ -13,9 +13,10 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.spreadsheet import csv_writer
-from app.studies import Studies, planned_trials, step_order
-from app.study_schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
+from app.experiments.spreadsheet import csv_writer
+from app.studies.plan import planned_trials, step_order
+from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
+from app.studies.service import Studies
 from db import studies as store
 from db.models import ParticipantRow, StudyRow
 
@@ -114,7 +115,7 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     """One row per answer of every participant, in enrolment and step order (see
     :data:`CSV_COLUMNS`); times in UTC (ISO 8601); a text cell that a spreadsheet would read as
     a formula (an external id or a study name such as ``=HYPERLINK(…)``) begins with ``'``
-    (:mod:`app.spreadsheet`)."""
+    (:mod:`app.experiments.spreadsheet`)."""
     given = _given(studies, db, study_id)
     study = given.study
     out = io.StringIO()

@@ -34,8 +34,8 @@ from typing import Any, Protocol
 import numpy as np
 
 from app.domains import get_domain
-from app.experiment import _write_atomic, check_output_dir, in_processes
-from app.spreadsheet import csv_writer
+from app.experiments.folders import check_output_dir, in_processes, write_atomic
+from app.experiments.spreadsheet import csv_writer
 from core.calibration import (
     default_bins,
     identified_differences,
@@ -235,7 +235,7 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     if meta.exists():  # more replicates of the same calibration extend it
         old = json.loads(meta.read_text())
         if isinstance(old, dict) and {**old, "replicates": spec.replicates} == spec.to_dict():
-            _write_atomic(meta, json.dumps(spec.to_dict(), indent=2))
+            write_atomic(meta, json.dumps(spec.to_dict(), indent=2))
     check_output_dir(out, spec, meta_name="calibration.json")
     todo = [(spec, r) for r in range(spec.replicates) if not replicate_path(out, r).exists()]
     from tqdm import tqdm
@@ -244,7 +244,7 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
                disable=not progress, desc="tpq calibrate")
     (out / "replicates").mkdir(exist_ok=True)
     for record in in_processes(_replicate_worker, todo, jobs):
-        _write_atomic(replicate_path(out, record["replicate"]), json.dumps(record))
+        write_atomic(replicate_path(out, record["replicate"]), json.dumps(record))
         bar.update(1)
     bar.close()
     records = [json.loads(replicate_path(out, r).read_text()) for r in range(spec.replicates)]
@@ -256,8 +256,8 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     for rec in records:
         for name, t, r in zip(names, rec["truth"], rec["ranks"], strict=True):
             w.writerow([rec["replicate"], rec["seed"], name, f"{t:.6g}", r, rec["n_draws"]])
-    _write_atomic(out / "ranks.csv", buf.getvalue())
-    _write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+    write_atomic(out / "ranks.csv", buf.getvalue())
+    write_atomic(out / "summary.json", json.dumps(summary, indent=2))
     plot_ranks(summary, out / "ranks.png")
     return summary
 

@@ -1,0 +1,33 @@
+"""Studies: one link, participants assigned to conditions, practice pairs, attention checks.
+
+- :mod:`app.studies.service`: the researcher's studies (create, read, pause, close) and the
+  joins (enrolment, resumption, expiry): :class:`~app.studies.service.Studies`;
+- :mod:`app.studies.participants`: a participant's path through the steps (consent, begin,
+  the current step, its answer): :class:`~app.studies.participants.Participants`;
+- :mod:`app.studies.plan`: what a participant's steps and trials are, from the study's seed
+  (pure functions of the rows);
+- :mod:`app.studies.results`: what the participants gave, for the researcher;
+- :mod:`app.studies.schemas`: the API's bodies.
+
+A participant is a person's learning session (:class:`app.service.Service` runs it as any
+other) wrapped in a study's sequence of *steps*::
+
+    practice pairs | for n in 0..max_queries-1: [the checks due before query n], query n
+
+A join writes the participant's row alone (their condition, number and check places). Their
+learning session (whose first query the learner then computes) is made when they begin the
+tasks, under the study's cap of participants active at once, in one transaction with the
+trials of their first two steps; every other practice pair and check is made when the
+participant reaches the step before it (:meth:`Studies.prepare`), so a person who stops early
+costs only what they saw. A participant who has not begun within ``join_expire_s`` of joining
+is ``expired`` and gives their place in the condition back.
+
+Practice pairs and checks are :class:`~db.models.TrialRow` s, a table the learner never reads,
+so they never reach the likelihood. A participant's page sees steps only: the pair, its replay,
+"step k of N", never the condition, the selector or whether a pair is a check.
+
+Randomness comes from the study's seed and the participant's enrolment number
+(:func:`core.seeding.session_rng` with the study's purposes): the condition's tie-break, the
+participant's session seed, where the checks go, and the practice and check pairs (each trial
+from a stream of its own, so that it is the same whenever it is made).
+"""
