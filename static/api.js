@@ -76,6 +76,36 @@ function makeApi(getToken) {
   };
 }
 
+// ---- long polls ------------------------------------------------------------------------------
+// The seconds the server holds a long poll open (at most: it answers the moment what is asked
+// for is stored)
+const LONG_POLL_S = 20;
+
+// The JSON of `GET path` once it is ready: the server holds each request open up to ?wait=
+// seconds and answers 202 while it is still being prepared after that (then `onPending()` is
+// called and it is asked again, for LONG_POLL_S), or 503 while it cannot store it (the page
+// says so and asks again after Retry-After). `firstWait`: the first ask's seconds (0: at once,
+// so that a "being prepared" note shows without delay). Any other error is thrown.
+async function longPoll(api, path, firstWait, onPending) {
+  const sep = path.includes("?") ? "&" : "?";
+  let wait = firstWait, stalled = false;
+  for (;;) {
+    let res;
+    try {
+      res = await api("GET", `${path}${sep}wait=${wait}`);
+    } catch (err) {
+      if (err.status !== 503) throw err;
+      stalled = true;
+      await waitForStorage(err);
+      continue;
+    }
+    if (stalled) clearError();
+    if (res.status === 200) return res.data;
+    onPending();
+    wait = LONG_POLL_S;
+  }
+}
+
 // What the server says of its domains and selectors (GET /api/v1/domains, /domains/{name} and
 // /selectors): the one source of every list, name, note and return text these pages show.
 async function listDomains(api) { return (await api("GET", "/domains")).data; }

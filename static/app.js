@@ -87,32 +87,24 @@ async function openSession(id, token) {
   await nextQuery();
 }
 
-// Ask for the next query until it is ready: the server holds each request open until the query
-// is stored (a long poll, ?wait=), and answers 202 if it is still being prepared after that, or
-// 503 while it cannot store it (then the page says so and asks again after Retry-After).
+// Ask for the next query until it is ready (a long poll, longPoll in api.js); a 409: the
+// session asks no more.
 async function nextQuery() {
   clearTimeout(state.pollTimer);
   setButtons(false);
-  // the first ask answers at once, so the "preparing" note shows without delay (unless the
-  // answer's branch is shown already: then wait for the stored query)
-  let wait = state.early ? 20 : 0, stalled = false;
-  for (;;) {
-    let res;
-    try {
-      res = await api("GET", `/sessions/${state.id}/query?wait=${wait}`);
-    } catch (err) {
-      if (err.status === 409) { await finished(); return; }
-      if (err.status !== 503) throw err;
-      stalled = true;
-      await waitForStorage(err);
-      continue;
-    }
-    if (stalled) clearError();
-    if (res.status === 200) { showQuery(res.data); return; }
-    if (state.answered) state.answered.polls += 1;
-    if (!state.early) $("replay-wait").hidden = false;
-    wait = 20;
+  let q;
+  try {
+    // the first ask answers at once, so the "preparing" note shows without delay (unless the
+    // answer's branch is shown already: then wait for the stored query)
+    q = await longPoll(api, `/sessions/${state.id}/query`, state.early ? LONG_POLL_S : 0, () => {
+      if (state.answered) state.answered.polls += 1;
+      if (!state.early) $("replay-wait").hidden = false;
+    });
+  } catch (err) {
+    if (err.status === 409) { await finished(); return; }
+    throw err;
   }
+  showQuery(q);
 }
 
 // Spare players (static/player.js) hold what may come next: first "the query after q" (the
@@ -154,7 +146,7 @@ function showQuery(q) {
 async function loadBranches(q) {
   let res;
   try {
-    res = await api("GET", `/sessions/${state.id}/queries/${q.id}/branches?wait=20`);
+    res = await api("GET", `/sessions/${state.id}/queries/${q.id}/branches?wait=${LONG_POLL_S}`);
   } catch (_) { return; }  // the spare with "the query after" still serves
   if (state.query === q) player.preloadBranches(res.data, q.id);
 }

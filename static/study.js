@@ -94,27 +94,19 @@ function renderProgress() {
   $("practice-note").hidden = !st.practice;
 }
 
-// Ask for the step's pair until it is ready (a long poll: the server answers the moment the
-// learner has stored it; a 503 while it cannot store it: say so, ask again after Retry-After).
+// Ask for the step's pair until it is ready (a long poll, longPoll in api.js); a 409: the
+// participant is past the tasks, and their page says where they stand.
 async function nextStep() {
   setButtons(false);
-  let wait = state.early ? 20 : 0, stalled = false;
-  for (;;) {
-    let res;
-    try {
-      res = await api("GET", `/participants/${state.id}/step?wait=${wait}`);
-    } catch (err) {
-      if (err.status === 409) { await load(); return; }
-      if (err.status !== 503) throw err;
-      stalled = true;
-      await waitForStorage(err);
-      continue;
-    }
-    if (stalled) clearError();
-    if (res.status === 200) { showStep(res.data); return; }
-    if (!state.early) $("replay-wait").hidden = false;
-    wait = 20;
+  let st;
+  try {
+    st = await longPoll(api, `/participants/${state.id}/step`, state.early ? LONG_POLL_S : 0,
+                        () => { if (!state.early) $("replay-wait").hidden = false; });
+  } catch (err) {
+    if (err.status === 409) { await load(); return; }
+    throw err;
   }
+  showStep(st);
 }
 
 const stepKey = (step) => `${state.id}:${step}`;
@@ -150,7 +142,7 @@ function showStep(st) {
 async function loadBranches(st) {
   let res;
   try {
-    res = await api("GET", `/participants/${state.id}/branches?step=${st.step}&wait=20`);
+    res = await api("GET", `/participants/${state.id}/branches?step=${st.step}&wait=${LONG_POLL_S}`);
   } catch (_) { return; }
   if (state.step === st) player.preloadBranches(res.data, st.step);
 }
