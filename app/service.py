@@ -26,7 +26,7 @@ import secrets
 import time
 import uuid
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, TypeVar
 
 from sqlalchemy import Engine
 from sqlalchemy.exc import IntegrityError
@@ -64,7 +64,7 @@ from db.engine import derived, make_sessionmaker, read_only
 from db.models import QueryRow, ResponseRow, SessionRow
 
 if TYPE_CHECKING:
-    from app.api.signing import LinkKeys
+    from app.replay.signing import LinkKeys
 
 __all__ = [
     "Service",
@@ -77,6 +77,7 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 
 class ServiceError(Exception):
@@ -290,13 +291,9 @@ class Service:
         """
         def read() -> QueryPublic | None:
             with self.reader() as db:
-                view = self.current_query(db, self.get_session(db, row.id))
-            if view is None:
-                self.check_storage(row.id)
-            return view
+                return self.current_query(db, self.get_session(db, row.id))
 
-        return await self.changes.poll(row.id, lambda: run_in_threadpool(read),
-                                       lambda view: view is not None, wait, disconnected)
+        return await self.long_poll(row.id, read, wait, disconnected)
 
     def check_storage(self, session_id: str) -> None:
         """:class:`CannotStore` while the storage refuses the learner's writes for the session
@@ -446,3 +443,29 @@ class Service:
         if spec is None:
             spec = self._specs[row.id] = spec_of(row)
         return spec
+
+    # ---- for studies ----
+    # The studies (app.studies) and the replays (app.replay.service) keep rows of their own
+    # beside the sessions' and wait for the learner's writes as the service's long polls do.
+    def transaction(self, read_only: bool = False) -> Session:
+        """A new database session over the service's engine, for ``with ... as db:``;
+        ``read_only``: one that only reads, and so never blocks the learner's writes (SQLite).
+        The caller commits."""
+        return (self.reader if read_only else self.sessionmaker)()
+
+    async def long_poll(self, session_id: str, read: Callable[[], T | None], wait: float,
+                        disconnected: Callable[[], Any], check_storage: bool = True) -> T | None:
+        """``read()`` (in a worker thread) until it returns something other than ``None``, for
+        up to ``wait`` seconds (then its last ``None``): read again only after the learner wrote
+        for ``session_id`` (or once a second, should another process write to the same
+        database), holding no thread meanwhile (:meth:`SessionChanges.poll`); ``disconnected``:
+        the client went away, and the wait ends. With ``check_storage``, :class:`CannotStore`
+        while the storage refuses the learner's writes for the session (:meth:`check_storage`)."""
+        async def look() -> T | None:
+            found = await run_in_threadpool(read)
+            if found is None and check_storage:
+                self.check_storage(session_id)
+            return found
+
+        return await self.changes.poll(session_id, look, lambda found: found is not None, wait,
+                                       disconnected)
