@@ -12,7 +12,7 @@ Around every request: every response gets the security headers and its Content-S
 (:class:`app.api.limits.BodySizeLimit`); creating sessions is limited per client address and in
 total (429, :mod:`app.api.ratelimit`); a path, query string or header that holds a NUL, or that is
 not UTF-8 once percent-decoded, gets 422 before any route runs (:mod:`app.api.edge`; request
-bodies: :class:`app.schemas.RequestBody`); CORS is closed (no CORS headers at all) unless
+bodies: :class:`app.sessions.schemas.RequestBody`); CORS is closed (no CORS headers at all) unless
 ``settings.cors_origins`` names origins. Every error is a JSON ``{"detail": ...}`` that encodes
 whatever the request held, with long echoed values cut (:mod:`app.api.errors`).
 """
@@ -40,7 +40,7 @@ from app.api.routes.replays import VISER_CLIENT_DIR
 from app.replay.record import Replays
 from app.replay.service import ReplayService
 from app.replay.signing import LinkKeys
-from app.service import Service
+from app.sessions.service import Service
 from app.settings import Settings
 from app.studies.participants import Participants
 from app.studies.service import Studies

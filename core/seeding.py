@@ -18,7 +18,7 @@ __all__ = ["PURPOSES", "session_rng"]
 #: "assign" … "checks" serve studies, with a participant's enrolment number as the step: the
 #: condition's tie-break, the participant's session seed and check positions, practice pairs,
 #: check pairs; "calibrate" draws a calibration replicate's true parameters (step 0) and breaks
-#: its rank ties (step n, the answers) (:mod:`app.calibration`)
+#: its rank ties (step n, the answers) (:mod:`app.experiments.calibration`)
 PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay",
             "assign", "participant", "practice", "checks", "calibrate")
 

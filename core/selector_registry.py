@@ -7,7 +7,7 @@ its work in policy evaluations and the elements of its largest array. Everything
 this registry: the settings' validation (:data:`core.model.SETTING_RANGES`), the bounds of a
 session's work and memory (:meth:`~core.model.LearnerConfig.step_work`,
 :meth:`~core.model.LearnerConfig.array_sizes`), an experiment's cost accounting
-(:func:`app.experiment.task_work`), the commands' choices, the REST API (``GET
+(:func:`app.experiments.tasks.task_work`), the commands' choices, the REST API (``GET
 /api/v1/selectors``) and the page.
 
 A new selector is its class (in :mod:`core.selectors` or a module of its own), its entry here,

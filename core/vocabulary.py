@@ -1,5 +1,5 @@
 """The words a session is made of, defined once: the answers a person can give, a session's
-statuses and who answers it. ``app/schemas.py`` (the API), ``db/models.py`` (the table
+statuses and who answers it. ``app/sessions/schemas.py`` (the API), ``db/models.py`` (the table
 constraints) and ``core/likelihood.py`` (what each answer means) all take them from here."""
 
 from __future__ import annotations

@@ -6,7 +6,7 @@
 Starts ``tpq serve`` (SQLite, its default 2 learner processes) in a subprocess, creates a study,
 and takes one participant through it in Debian's chromium (Playwright), answering each pair
 ``--think`` seconds after it is drawn (a person watches the runs first). ``--others N`` runs N
-automated participants over HTTP through the same study at the same time (``app.simulate``,
+automated participants over HTTP through the same study at the same time (``app.studies.simulate``,
 each waiting ``--others-think`` seconds, 2-8 by default, before an answer "A" or "B" at
 random: a person's answer costs the server's machine nothing, so theirs do not either), so the server serves N + 1 people.
 
@@ -73,7 +73,7 @@ def _stats(xs: list[float]) -> dict:
 def run(args: argparse.Namespace) -> dict:
     from playwright.sync_api import sync_playwright
 
-    from app.simulate import simulate_study
+    from app.studies.simulate import simulate_study
 
     data = Path(tempfile.mkdtemp(prefix="tpq-browser-latency-"))
     srv = Server(data / "tpq.sqlite3", data / "server.log", workers=2,

@@ -18,7 +18,7 @@ Measured, over all experts:
   time a person would wait);
 - lost answers: every 200 is compared with the session's export (admin token) after the run;
 - how many queries were provisional (posed from reweighted draws because the answer came before
-  the sampler had finished, see ``app/embedded_learner.py``);
+  the sampler had finished, see ``app/learner/embedded.py``);
 - with ``--fresh N``: a fresh session's first query while the experts keep the server busy.
   After ``--fresh-after`` seconds of load, N sessions are created one after another (same
   domain, selector and settings), each timed from its POST until ``GET /query`` returns its

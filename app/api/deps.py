@@ -4,8 +4,8 @@ recording's response).
 
 Two kinds of bearer token: a session's own (opens that session only) and the admin token
 (``TPQ_ADMIN_TOKEN``), which lists every session and exports or deletes any of them. Both are
-compared as sha256 digests in constant time (:meth:`app.service.Service.is_admin`,
-:meth:`~app.service.Service.authenticate`).
+compared as sha256 digests in constant time (:meth:`app.sessions.service.Service.is_admin`,
+:meth:`~app.sessions.service.Service.authenticate`).
 """
 
 from __future__ import annotations
@@ -20,7 +20,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from app.replay.service import ReplayService
-from app.service import NotFound, Service
+from app.sessions.errors import NotFound
+from app.sessions.service import Service
 from db.models import SessionRow
 
 __all__ = ["ServiceDep", "ReplaysDep", "DbDep", "AuthedSession", "OwnerOrAdminSession", "Admin",

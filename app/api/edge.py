@@ -1,5 +1,5 @@
 """An ASGI middleware that refuses, before any route runs, a request whose URL or headers hold
-a value that cannot be read or stored (:mod:`app.storable`).
+a value that cannot be read or stored (:mod:`app.sessions.storable`).
 
 The server hands the app the path and query string percent-decoded with every byte that is not
 UTF-8 replaced by U+FFFD, so that ``?pid=%FF%FE`` and ``?pid=%FE%FF`` read alike; and a NUL
@@ -26,7 +26,7 @@ from starlette.responses import HTMLResponse, JSONResponse, Response
 from starlette.routing import compile_path
 
 from app.api.errors import safe_text
-from app.storable import text_problem
+from app.sessions.storable import text_problem
 
 __all__ = ["StorableRequests", "url_problems", "notice_page", "NOT_UTF8", "UNSTORABLE"]
 

@@ -9,13 +9,13 @@ strings, bytes decoded with escapes, exceptions as their message; strings and ke
 same to a message that embeds such values.
 
 :func:`install_error_handlers` puts this in front of every error the app answers: 422
-(validation), the service's :class:`~app.service.NotFound` (404) and
-:class:`~app.service.Conflict` (409), and every ``HTTPException``.
+(validation), the service's :class:`~app.sessions.service.NotFound` (404) and
+:class:`~app.sessions.service.Conflict` (409), and every ``HTTPException``.
 
 When the storage cannot take or give data (a full disk, an I/O error, a lost database
-connection: :func:`app.storage.is_storage_error`), or a long poll waits for a write the storage
-refuses (:class:`~app.service.CannotStore`), the answer is 503 with ``Retry-After`` and
-:data:`app.storage.CANNOT_STORE`. Any other exception is a JSON 500 that names nothing of it;
+connection: :func:`app.sessions.storage.is_storage_error`), or a long poll waits for a write the storage
+refuses (:class:`~app.sessions.service.CannotStore`), the answer is 503 with ``Retry-After`` and
+:data:`app.sessions.storage.CANNOT_STORE`. Any other exception is a JSON 500 that names nothing of it;
 Starlette's ``ServerErrorMiddleware`` still raises it on, so the server logs its traceback.
 """
 
@@ -34,8 +34,8 @@ from sqlalchemy.exc import DBAPIError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.api.headers import STATIC_HEADERS, policy
-from app.service import CannotStore, Conflict, NotFound
-from app.storage import CANNOT_STORE, RETRY_AFTER_S, is_storage_error
+from app.sessions.errors import CannotStore, Conflict, NotFound
+from app.sessions.storage import CANNOT_STORE, RETRY_AFTER_S, is_storage_error
 
 __all__ = ["ECHO_CHARS", "MESSAGE_CHARS", "ECHO_ITEMS", "ECHO_DEPTH", "safe_echo", "safe_text",
            "safe_message", "install_error_handlers", "INTERNAL_ERROR"]

@@ -32,7 +32,7 @@ from typing import Any
 from fastapi import Depends, HTTPException, Request, status
 
 from app.api.deps import ServiceDep
-from app.service import Service
+from app.sessions.service import Service
 from db import crud
 
 __all__ = ["TokenBuckets", "CreationLimits", "JoinLimits", "limit_creation", "LimitCreation",

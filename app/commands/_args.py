@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from app.schemas import SessionCreate
+    from app.sessions.schemas import SessionCreate
 
 __all__ = ["domain_name", "positive_int", "non_negative_int", "run_range", "learner_setting", "session_body", "CommandFailed",
            "database_errors"]
@@ -111,11 +111,11 @@ def learner_setting(text: str) -> tuple[str, Any]:
 
 
 def session_body(**fields: Any) -> SessionCreate:
-    """An :class:`app.schemas.SessionCreate` of ``fields``, or a ``ValueError`` that names each
+    """An :class:`app.sessions.schemas.SessionCreate` of ``fields``, or a ``ValueError`` that names each
     bad field and value (the CLI prints it and exits 2 before any work)."""
     from pydantic import ValidationError
 
-    from app.schemas import SessionCreate
+    from app.sessions.schemas import SessionCreate
 
     try:
         return SessionCreate(**fields)

@@ -1,7 +1,7 @@
 """``tpq run --domain D --selector S --queries Q --seed N [--db URL]``: one automated session.
 
 Drives a session answered by the automated expert from start to end through the same service
-layer and database as the web app (:class:`app.service.Service`), printing one line per answer:
+layer and database as the web app (:class:`app.sessions.service.Service`), printing one line per answer:
 the answer, the sampler's diagnostics and the MAP policy's estimated return. The same seed gives
 the same answers and MAP policies as one run of ``tpq experiment`` (both follow
 :mod:`core.protocol`). Stopped early, the session stays active: ``tpq serve`` on the same
@@ -48,7 +48,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from app.service import Service
+    from app.sessions.service import Service
     from app.settings import Settings
     from db import crud
     from db.engine import make_engine

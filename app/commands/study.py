@@ -1,7 +1,7 @@
 """``tpq study simulate --url URL --study ID --participants N``: rehearse a study without people.
 
 N automated participants join through the study's link and answer every pair over HTTP, as a
-person's browser would (:mod:`app.simulate`): the server assigns their conditions, shows them
+person's browser would (:mod:`app.studies.simulate`): the server assigns their conditions, shows them
 practice pairs and attention checks, and the dashboard (``/admin``) fills as for people.
 ``--noise`` picks the automated expert's answers (``core.expert.NOISE_PRESETS``: e.g.
 ``mistake`` flips 10 % of them). The external ids are ``sim-<seed>-<i>``: the same command
@@ -56,7 +56,7 @@ def _think_range(text: str) -> tuple[float, float]:
 def simulate(args: argparse.Namespace) -> int:
     import httpx
 
-    from app.simulate import SimulatedParticipant, simulate_study
+    from app.studies.simulate import SimulatedParticipant, simulate_study
 
     def report(p: SimulatedParticipant) -> None:
         print(f"{p.external_id}: {p.steps} answers in {p.seconds:.1f} s, completion code "

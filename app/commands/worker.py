@@ -48,9 +48,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from app.commands._args import CommandFailed, database_errors
-    from app.jobs import WorkerCannotGoOn, conninfo, run_worker
+    from app.jobs import conninfo
     from app.learner.job_tasks import register_tasks
     from app.queues import EXPERIMENTS_QUEUE, LEARNER_QUEUE
+    from app.worker import WorkerCannotGoOn, run_worker
 
     url = args.db or os.environ.get("TPQ_DATABASE_URL")
     if not url:

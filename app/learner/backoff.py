@@ -1,5 +1,5 @@
 """When the embedded learner tries a session's advance again after a passing fault (the storage
-refused a write, the database went away, a worker was lost): after :func:`app.storage.retry_delay`
+refused a write, the database went away, a worker was lost): after :func:`app.sessions.storage.retry_delay`
 of the faults it met in a row (0.5 s, doubling up to 30 s, with jitter), from a thread of its own.
 (The job backend leaves this to procrastinate's retry of the job and to the re-derivation.)"""
 
@@ -10,7 +10,7 @@ import threading
 import time
 from collections.abc import Callable
 
-from app.storage import retry_delay
+from app.sessions.storage import retry_delay
 
 __all__ = ["Backoff"]
 

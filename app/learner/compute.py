@@ -32,18 +32,17 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from functools import cache, partial
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
-from app.domains import get_domain
+from app.domains import get_domain, has_target
+from app.experiments.references import reference_returns
 from app.learner.decide import PRIORITY_ORDER, Priority
+from app.learner.store import SessionSpec
 from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
-
-if TYPE_CHECKING:
-    from app.learner.store import SessionSpec
 
 __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate",
            "references", "exit_with_parent", "PRIORITIES"]
@@ -107,9 +106,6 @@ def references(domain: str) -> dict[str, float] | None:
     """Mean returns of the domain's target policy and of uniform random (``tpq experiment``'s
     ``reference.json`` for seed 0): ``{"target", "uniform", "episodes"}``; ``None`` for a domain
     without a target."""
-    from app.domains import has_target
-    from app.experiments.references import reference_returns
-
     return reference_returns(domain, 0) if has_target(domain) else None
 
 

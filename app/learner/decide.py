@@ -1,7 +1,7 @@
 """What the learner does next for a session, as a pure function of where the session stands.
 
 :func:`next_actions` maps a :class:`Standing` (read from the database, plus which resamples are
-running or done in memory) to the actions that move the session on; :class:`app.service.Service`
+running or done in memory) to the actions that move the session on; :class:`app.sessions.service.Service`
 and the backends only carry them out (one interpreter, :func:`app.learner.advance.advance`).
 No I/O, no clock, no randomness: the table in ``tests/app/test_decide.py`` is the whole
 behaviour of both backends. Here too: the one vocabulary of priorities, and the one policy for

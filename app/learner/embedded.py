@@ -1,35 +1,22 @@
-"""The learner of one process: a learner thread and an evaluator thread over the database.
+"""The learner of one process: a learner thread and an evaluator thread over the database, and
+the runner (:class:`app.learner.advance.Runner`) of the one interpreter of the learner's table.
 
-One learner thread takes tasks from a priority queue and never waits for a resample: each runs
-as a future (in a worker process with ``compute_workers``) whose completion queues the
-session's next ``advance``.
+The learner thread takes tasks from a priority queue and never waits for a resample: each runs
+as a future (in a worker process with ``compute_workers``; a person's first query in the
+thread itself) whose completion queues the session's next ``advance``. While query n is shown
+it speculates: both answers' provisional query n+1 at once, and posterior n+1 with query n+1 in
+the workers; every random stream comes from (seed, step, purpose)
+(:func:`core.seeding.session_rng`), so a speculation is bit-identical to computing after the
+answer. A person who answers before the resample gets a provisional query at once. Automated
+sessions never get provisional queries, so they match ``tpq experiment`` exactly. The
+evaluator estimates each MAP policy's return, never between an answer and the next query;
+worker processes run at a lower CPU priority than the server process.
 
-0. ``advance`` a human's session: after an answer, write posterior n and query n once the
-   resample is done, or, if it is not, a provisional query n at once
-   (:func:`core.protocol.provisional_query`: the newest posterior's draws reweighted by the
-   answers since; milliseconds, computed in this thread). Posterior n follows when its resample
-   finishes; a speculation (below) that matches the answer is that resample, started early.
-1. ``speculate``: while query n is shown, prepare both answers "A" and "B": the provisional
-   query n+1 for each, and posterior n+1 with query n+1 in the workers. Every random stream is
-   derived from (seed, step, purpose) by :func:`core.seeding.session_rng`, so a speculation is
-   bit-identical to computing after the answer. "equal" and "skip" are computed after the answer.
-2. ``advance`` an automated session: the automated expert answers, then the next step runs;
-   automated sessions never get provisional queries, so they match ``tpq experiment`` exactly.
-
-The evaluator estimates the MAP policy's return after each step, so that this never stands
-between an answer and the next query. Worker processes run at a lower CPU priority than the
-server process, which serves requests and poses provisional queries.
-
-The database alone defines where a session stands (n answers, the posteriors written so far, the
-queries posed), so :meth:`EmbeddedLearner.start` re-queues every active session and the learner
-recomputes exactly what is missing. No transaction stays open during a computation.
-
-A session's step that meets a passing fault (the storage refused a write, the database went away,
-a worker was lost) is tried again after :func:`app.storage.retry_delay`: 0.5 s, doubling per
-failure up to 30 s, with jitter; the storage's refusals are kept in :class:`StorageHealth` for the
-long polls. A stop ends a wait for the workers at once: what waits for them is cancelled before
-the threads are joined, and what runs in them is ended, so a stop takes one task of the learner
-thread however many sessions are active.
+The database alone defines where a session stands, so :meth:`EmbeddedLearner.start` re-queues
+every active session and the learner recomputes exactly what is missing; no transaction stays
+open during a computation. A passing fault is tried again after a backoff
+(:mod:`app.learner.backoff`). A stop cancels what waits for the workers and ends what runs in
+them, so it takes one task of the learner thread however many sessions are active.
 """
 
 from __future__ import annotations
@@ -41,13 +28,12 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import CancelledError, Future
-from contextlib import AbstractContextManager, contextmanager
+from contextlib import contextmanager
 from typing import Any, Literal
 
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.changes import SessionChanges
 from app.learner import compute
 from app.learner.advance import Failure, advance
 from app.learner.backoff import Backoff
@@ -63,10 +49,11 @@ from app.learner.store import (
     unevaluated_posterior,
     write_evaluation,
 )
-from app.storage import StorageHealth, is_storage_error
+from app.sessions.changes import SessionChanges
+from app.sessions.storage import StorageHealth, is_storage_error
 from core.learner import Posterior, Query
 from db import crud
-from db.models import QueryRow, SessionRow
+from db.models import SessionRow
 
 __all__ = ["EmbeddedLearner"]
 
@@ -267,7 +254,7 @@ class EmbeddedLearner:
             self.schedule_advance(session_id, expert)
 
     @contextmanager
-    def _store(self, session_id: str) -> Iterator[Session]:
+    def store(self, session_id: str) -> Iterator[Session]:
         """A transaction of the learner's writes for ``session_id``, committed at the end;
         :attr:`storage` hears whether the storage took it, :attr:`changes` that it did."""
         try:
@@ -281,7 +268,7 @@ class EmbeddedLearner:
         self.changes.notify(session_id)
 
     def _fail(self, session_id: str, message: str) -> None:
-        with self._store(session_id) as db:
+        with self.store(session_id) as db:
             fail_session(db, session_id, message)
 
     def _load(self, session_id: str) -> SessionState | None:
@@ -302,9 +289,6 @@ class EmbeddedLearner:
             advance(self, state, self._spec(state.row))
 
     # ---- the runner of app.learner.advance ---------------------------------------------------
-    def store(self, session_id: str) -> AbstractContextManager[Session]:
-        return self._store(session_id)
-
     def steps(self, state: SessionState) -> dict[int, StepState]:
         return self._prepared.states(state)
 
@@ -345,8 +329,8 @@ class EmbeddedLearner:
         cached = self._prepared.provisional(step_key(sid, n, choices), m, pop=True)
         if cached is not None:
             return cached
-        return self._provisional_query(spec, sid, base, state.answered[m:], choices[m:],
-                                       given=n - m)
+        return self._prepared.provisional_query(spec, sid, base, state.answered[m:],
+                                                choices[m:], given=n - m)
 
     def written(self, state: SessionState, k: int) -> None:
         self._prepared.forget(state.row.id, k)
@@ -378,24 +362,6 @@ class EmbeddedLearner:
         future.add_done_callback(lambda _: self.schedule_advance(sid, expert))
         return future
 
-    def _provisional_query(
-        self, spec: SessionSpec, session_id: str, base: Posterior, queries: list[QueryRow],
-        choices: list[str], given: int,
-    ) -> tuple[Posterior, Query]:
-        """Computed here in the learner thread: milliseconds, and the compute workers are busy.
-
-        The first ``given`` choices are the person's (the rest are speculative); their
-        log-likelihoods under ``base``'s draws are kept, so each answer is weighed once.
-        """
-        known = self._prepared.log_liks(session_id, base.n_answers)
-        reweighted, query, log_liks = compute.provisional(
-            spec.domain, spec.config, spec.selector, spec.seed, base,
-            [query_of(q) for q in queries], choices, known[:given],
-        )
-        if given > len(known):
-            self._prepared.put_log_liks(session_id, base.n_answers, log_liks[:given])
-        return reweighted, query
-
     def _speculate(self, session_id: str, n: int, choice: str) -> None:
         """Prepare step n+1 as if query n were answered ``choice``: a provisional query n+1 at
         once, and (once posterior n exists) posterior n+1 and query n+1 in a compute worker."""
@@ -412,7 +378,7 @@ class EmbeddedLearner:
             self._submit_step(row, spec, [query_of(q) for q in queries], after, base, "speculate")
         key = step_key(session_id, n + 1, after)
         if n + 1 < spec.max_queries and self._prepared.provisional(key, m, pop=False) is None:
-            self._prepared.put_provisional(key, self._provisional_query(
+            self._prepared.put_provisional(key, self._prepared.provisional_query(
                 spec, session_id, base, queries[m:], after[m:], given=n - m))
 
     def _evaluate(self, session_id: str, n: int) -> None:
@@ -426,7 +392,7 @@ class EmbeddedLearner:
             compute.evaluate, spec.domain, spec.config, posterior, spec.seed, n,
             owner=session_id, priority="evaluate",
         ).result()
-        with self._store(session_id) as db:
+        with self.store(session_id) as db:
             write_evaluation(db, session_id, n, returns)
         if spec.domain not in self._references:  # once per domain: the scale of the plot
             self._references[spec.domain] = self._compute.submit(

@@ -38,11 +38,11 @@ from sqlalchemy import Engine, text
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.changes import SessionChanges
 from app.learner import compute
 from app.learner.decide import PRIORITY_ORDER, Priority
 from app.learner.store import prepared_step
 from app.queues import LEARNER_QUEUE, STALLED_AFTER_S
+from app.sessions.changes import SessionChanges
 from core.learner import Query
 from db import crud
 from db.models import SpeculationRow

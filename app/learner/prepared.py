@@ -17,11 +17,13 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
+from app.learner import compute
 from app.learner.advance import Failure
 from app.learner.compute import WorkerLost
 from app.learner.decide import StepState
-from app.learner.store import SessionState
+from app.learner.store import SessionSpec, SessionState, query_of
 from core.learner import Posterior, Query
+from db.models import QueryRow
 
 __all__ = ["MAX_SPECULATED", "PreparedSteps", "StepKey", "step_key", "step_error"]
 
@@ -106,12 +108,23 @@ class PreparedSteps:
     def put_provisional(self, key: StepKey, step: tuple[Posterior, Query]) -> None:
         _bounded_put(self._provisional, key, step)
 
-    def log_liks(self, session_id: str, m: int) -> list[np.ndarray]:
-        """The log-likelihoods of answers m, m+1, ... under posterior m's draws, as known."""
-        return self._log_liks.get((session_id, m), [])
-
-    def put_log_liks(self, session_id: str, m: int, log_liks: list[np.ndarray]) -> None:
-        _bounded_put(self._log_liks, (session_id, m), log_liks)
+    def provisional_query(
+        self, spec: SessionSpec, session_id: str, base: Posterior, queries: Sequence[QueryRow],
+        choices: Sequence[str], given: int,
+    ) -> tuple[Posterior, Query]:
+        """``base`` reweighted by the answers ``choices`` to ``queries`` since it, and the
+        query selected from it. Computed in the calling thread (the learner's): milliseconds,
+        and the compute workers are busy. The first ``given`` choices are the person's (the
+        rest are speculative); their log-likelihoods under ``base``'s draws are kept, so each
+        answer is weighed once."""
+        key = (session_id, base.n_answers)
+        known = self._log_liks.get(key, [])
+        reweighted, query, log_liks = compute.provisional(
+            spec.domain, spec.config, spec.selector, spec.seed, base,
+            [query_of(q) for q in queries], choices, known[:given])
+        if given > len(known):
+            _bounded_put(self._log_liks, key, log_liks[:given])
+        return reweighted, query
 
     def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
         """Query n+1 as prepared for the answer ``choice`` to query n, once that speculation

@@ -4,7 +4,7 @@ and the waits for the ones not stored yet.
 
 A recording is read from the database in a transaction that ends before the recording is made
 (:mod:`app.replay.record`, cached on disk), and a wait holds no transaction at all. Errors are the
-service's (:class:`~app.service.NotFound`, :class:`~app.service.Conflict`), which the HTTP layer
+service's (:class:`~app.sessions.service.NotFound`, :class:`~app.sessions.service.Conflict`), which the HTTP layer
 turns into 404 and 409; a link that does not open its path is a ``PermissionError`` (403).
 """
 
@@ -20,9 +20,10 @@ from starlette.concurrency import run_in_threadpool
 from app.domains import get_domain
 from app.replay.links import branch_replay_url, link_holder
 from app.replay.record import Replays, policy_episode, record_episode, record_pair
-from app.schemas import BranchesPublic, BranchPublic
-from app.service import Conflict, NotFound, Service
-from app.views import pair_digest
+from app.sessions.errors import Conflict, NotFound
+from app.sessions.schemas import BranchesPublic, BranchPublic
+from app.sessions.service import Service
+from app.sessions.views import pair_digest
 from core.seeding import session_rng
 from db import crud
 from db import studies as store
@@ -41,7 +42,7 @@ async def wait_branches(service: Service, session: SessionRow, query_id: int, in
     """The next query prepared for "A" and for "B" to query ``query_id`` (number ``index``),
     waiting up to ``wait`` seconds until both are (or the client goes away); their links are
     for ``holder`` (:func:`~app.replay.links.link_holder`); one still missing then while the
-    storage refuses the session's learner writes is :class:`~app.service.CannotStore` (503)."""
+    storage refuses the session's learner writes is :class:`~app.sessions.service.CannotStore` (503)."""
     def look() -> dict[str, Any]:  # choice -> the prepared core Query, or None
         return {c: service.branch_query(session.id, index, c) for c in ("A", "B")}
 

@@ -54,7 +54,7 @@ from sqlalchemy import Engine
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.storage import is_storage_error
+from app.sessions.storage import is_storage_error
 from db import link_keys as store
 from db.engine import make_sessionmaker, read_only
 

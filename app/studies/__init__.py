@@ -9,7 +9,7 @@
 - :mod:`app.studies.results`: what the participants gave, for the researcher;
 - :mod:`app.studies.schemas`: the API's bodies.
 
-A participant is a person's learning session (:class:`app.service.Service` runs it as any
+A participant is a person's learning session (:class:`app.sessions.service.Service` runs it as any
 other) wrapped in a study's sequence of *steps*::
 
     practice pairs | for n in 0..max_queries-1: [the checks due before query n], query n

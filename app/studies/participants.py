@@ -22,12 +22,12 @@ from starlette.concurrency import run_in_threadpool
 
 from app.replay.links import next_replay_url, query_replay_url, trial_replay_url
 from app.replay.service import wait_branches
-from app.schemas import BranchesPublic, TrajectoryPublic
-from app.service import Conflict, NotFound, token_matches
+from app.sessions.errors import Conflict, NotFound, token_matches
+from app.sessions.schemas import BranchesPublic, TrajectoryPublic
+from app.sessions.views import pair_digest
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
 from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
 from app.studies.service import Studies
-from app.views import pair_digest
 from core.vocabulary import Choice
 from db import crud
 from db import studies as store
@@ -278,8 +278,8 @@ class Participants:
     async def wait_step(self, p: ParticipantRow, wait: float,
                         disconnected: Callable[[], Any]) -> StepPublic | None:
         """:meth:`current_step` (its trials made first, :meth:`prepare`), waiting up to ``wait``
-        seconds for its query (a long poll, :meth:`app.service.Service.long_poll`, and like it
-        :class:`~app.service.CannotStore` while the storage refuses the learner's writes for
+        seconds for its query (a long poll, :meth:`app.sessions.service.Service.long_poll`, and like it
+        :class:`~app.sessions.service.CannotStore` while the storage refuses the learner's writes for
         the participant's session)."""
         deadline = time.monotonic() + wait
 

@@ -12,7 +12,7 @@ from urllib.parse import urlsplit
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from app.domains import has_target
-from app.schemas import (
+from app.sessions.schemas import (
     DomainName,
     FiniteNumber,
     RequestBody,
@@ -256,7 +256,7 @@ class StepPublic(BaseModel):
     #: the next step is that pair whatever this answer (a practice pair or check, or a posed
     #: question after a check): the page may show it the moment the answer is given
     next_known: bool
-    #: names the pair (:attr:`app.schemas.QueryPublic.digest`)
+    #: names the pair (:attr:`app.sessions.schemas.QueryPublic.digest`)
     digest: str
 
 

@@ -20,7 +20,8 @@ from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.service import Conflict, NotFound, Service, ServiceError, hash_token, token_matches
+from app.sessions.errors import Conflict, NotFound, ServiceError, hash_token, token_matches
+from app.sessions.service import Service
 from app.studies.plan import (
     BUSY_RETRY_S,
     PANEL_SESSION_PARAMS,

@@ -183,7 +183,7 @@ def test_bicycle_defaults_fit_the_step_budget_to_173_queries():
     evaluations, so Bicycle's defaults fit a 150-query curve but not 200 queries."""
     from pydantic import ValidationError
 
-    from app.schemas import SessionCreate
+    from app.sessions.schemas import SessionCreate
 
     SessionCreate(domain="bicycle", selector="ebc", max_queries=173)
     with pytest.raises(ValidationError, match="one resample 5.0.e\\+10 policy evaluations"):

@@ -1,7 +1,8 @@
 """The layers of app/, held by reading the source (no import): the HTTP layer (app/api/) sits on
 top and nothing below imports it; a route validates, calls the layer below and returns, so it
-never ends a transaction and never borrows from another route file; and the packages split by
-what they serve keep their files short."""
+never ends a transaction and never borrows from another route file; no two modules import each
+other, even through a chain or inside a function; and the packages split by what they serve
+keep their files short."""
 
 import ast
 from pathlib import Path
@@ -9,8 +10,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 APP = ROOT / "app"
 ROUTES = APP / "api" / "routes"
-#: the packages whose files are held to MAX_LINES
-SHORT = ("studies", "experiments", "replay", "api")
+#: the packages split by what they serve (every file of app/ is held to MAX_LINES)
+SHORT = ("sessions", "learner", "studies", "experiments", "replay", "api", "commands")
 MAX_LINES = 400
 
 
@@ -85,14 +86,50 @@ def test_routes_import_nothing_from_another_route_file():
     assert bad == {}
 
 
-def test_the_packages_split_by_what_they_serve_keep_their_files_short():
-    long = {}
-    for package in SHORT:
-        for p in (APP / package).rglob("*.py"):
-            n = len(p.read_text().splitlines())
-            if n > MAX_LINES:
-                long[_rel(p)] = n
+def test_every_file_of_app_is_short():
+    long = {_rel(p): n for p in APP.rglob("*.py")
+            if (n := len(p.read_text().splitlines())) > MAX_LINES}
     assert long == {}, f"files over {MAX_LINES} lines: {long}"
+
+
+def _runtime_imports(path: Path) -> set[str]:
+    """The modules of app/ that ``path`` imports when it runs: everywhere, a function's imports
+    included, but not those only for the type checker (``if TYPE_CHECKING:``)."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    hints = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
+             and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
+             for n in ast.walk(block)}
+    modules = {_module(p) for p in APP.rglob("*.py")}
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if id(node) in hints:
+            continue
+        if isinstance(node, ast.Import):
+            names |= {a.name for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+    return (names & modules) - {_module(path)}
+
+
+def test_no_import_circle_in_app_even_inside_functions():
+    graph = {_module(p): _runtime_imports(p) for p in APP.rglob("*.py")}
+    done: set[str] = set()
+
+    def circle(start: str, path: list[str]) -> list[str] | None:
+        for nxt in sorted(graph[path[-1]]):
+            if nxt == start:
+                return [*path, nxt]
+            if nxt not in path and nxt not in done:
+                found = circle(start, [*path, nxt])
+                if found:
+                    return found
+        return None
+
+    for module in sorted(graph):
+        found = circle(module, [module])
+        assert found is None, " -> ".join(found)
+        done.add(module)
+    assert sum(map(len, graph.values())) > 100  # the graph was read
 
 
 def test_the_checks_see_the_files_they_hold():

@@ -24,7 +24,7 @@ from sqlalchemy import select, update
 from app import cli
 from app.main import create_app
 from app.replay.signing import CLOCK_SKEW_S, LINK_SECONDS, LinkKeys, sign
-from app.service import hash_token
+from app.sessions.errors import hash_token
 from app.settings import Settings
 from db.engine import make_engine, make_sessionmaker
 from db.models import LinkKeyRow

@@ -14,7 +14,7 @@ from fastapi.testclient import TestClient
 
 from app.main import create_app
 from app.replay.signing import LINK_SECONDS
-from app.service import hash_token
+from app.sessions.errors import hash_token
 from app.settings import Settings
 
 

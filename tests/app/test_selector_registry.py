@@ -13,7 +13,7 @@ import pytest
 
 from app.domains import get_domain
 from app.experiments.tasks import ExperimentSpec, task_work
-from app.schemas import SessionCreate
+from app.sessions.schemas import SessionCreate
 from core.domains import Domain
 from core.learner import LearnerConfig, Posterior, Query, prior_posterior, select_query
 from core.model import SETTING_RANGES

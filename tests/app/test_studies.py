@@ -21,8 +21,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, text
 from sqlalchemy.orm import Session
 
-from app.simulate import simulate_participant
 from app.studies.results import CSV_COLUMNS
+from app.studies.simulate import simulate_participant
 from db.models import ParticipantRow
 from tests.sessions_support import (
     TINY,

@@ -39,6 +39,7 @@ from app.api.ratelimit import TokenBuckets
 from app.experiments.report import combine
 from app.experiments.spreadsheet import csv_dict_writer, safe_cell
 from app.experiments.tasks import CSV_HEADER, ExperimentSpec, task_csv, task_path
+from app.sessions.storable import value_problem
 from app.settings import (
     DEFAULT_JOIN_BURST,
     DEFAULT_JOIN_EXPIRE_S,
@@ -50,8 +51,7 @@ from app.settings import (
     DEFAULT_STUDY_JOIN_RATE,
     Settings,
 )
-from app.simulate import simulate_participant
-from app.storable import value_problem
+from app.studies.simulate import simulate_participant
 from tests.server_support import Server
 from tests.sessions_support import (
     TINY,
@@ -650,9 +650,9 @@ def test_a_nul_cr_or_lf_in_a_header_is_a_422_naming_it(c):
 
 
 def test_every_request_body_refuses_what_the_databases_cannot_hold(c):
-    """Every body of the API is an :class:`app.schemas.RequestBody` (which refuses NUL, lone
+    """Every body of the API is an :class:`app.sessions.schemas.RequestBody` (which refuses NUL, lone
     surrogates and integers beyond 64 bits in any field), so no new one can forget."""
-    from app.schemas import RequestBody
+    from app.sessions.schemas import RequestBody
 
     def subclasses(cls: type) -> set[str]:
         return {cls.__name__}.union(*(subclasses(k) for k in cls.__subclasses__()))

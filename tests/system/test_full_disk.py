@@ -7,7 +7,7 @@ on a disk with room, as a careful operator keeps it).
 While the disk is full a write it refuses is answered 503 with ``Retry-After`` and a JSON message
 (never a plain-text 500), reads and replays go on, a long poll for a query the learner cannot
 store says so (503, not "being prepared"), and the learner tries again ever less often
-(exponential backoff, :func:`app.storage.retry_delay`). Once the disk has room again the waiting
+(exponential backoff, :func:`app.sessions.storage.retry_delay`). Once the disk has room again the waiting
 session gets its query by itself, and every answer the server acknowledged is there.
 
 Mounting a tmpfs needs root (CAP_SYS_ADMIN), as in CI; elsewhere these tests are skipped.
@@ -30,9 +30,9 @@ from pathlib import Path
 import httpx
 import pytest
 
-from app.schemas import SessionCreate
-from app.service import Service
-from app.storage import RETRY_FIRST_S, RETRY_MAX_S
+from app.sessions.schemas import SessionCreate
+from app.sessions.service import Service
+from app.sessions.storage import RETRY_FIRST_S, RETRY_MAX_S
 from db.engine import make_engine
 from db.migrate import upgrade
 from tests.server_support import Server
@@ -351,7 +351,7 @@ def _sqlite_error(sql: str) -> Exception:
 def test_storage_errors_are_told_apart_from_bugs():
     from sqlalchemy.exc import OperationalError
 
-    from app.storage import is_storage_error
+    from app.sessions.storage import is_storage_error
 
     full = _sqlite_error("INSERT INTO t VALUES (zeroblob(100000))")
     assert isinstance(full, OperationalError) and "full" in str(full)
@@ -365,7 +365,7 @@ def test_storage_errors_are_told_apart_from_bugs():
 
 
 def test_the_retry_delay_doubles_up_to_its_cap_with_a_seeded_jitter():
-    from app.storage import retry_delay
+    from app.sessions.storage import retry_delay
 
     delays = [retry_delay(k, "session") for k in range(12)]
     for k, d in enumerate(delays):

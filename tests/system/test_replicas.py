@@ -358,7 +358,7 @@ def test_a_study_runs_through_replicas_and_a_worker(postgres, tmp_path):
     results on the first replica, and the session replays bit for bit from its answers."""
     import numpy as np
 
-    from app.simulate import simulate_participant
+    from app.studies.simulate import simulate_participant
 
     admin = "replica-study-admin-token-0123456789"
     url = postgres.new_database()

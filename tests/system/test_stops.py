@@ -23,8 +23,8 @@ from sqlalchemy import text
 
 import app.learner.compute
 from app.learner.compute import WorkerLost
-from app.schemas import SessionCreate
-from app.service import Service
+from app.sessions.schemas import SessionCreate
+from app.sessions.service import Service
 from db.engine import make_engine
 from db.migrate import upgrade
 from tests.server_support import Server

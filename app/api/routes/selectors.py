@@ -7,7 +7,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 from pydantic import BaseModel
 
-from app.schemas import SessionCreate
+from app.sessions.schemas import SessionCreate
 from core.model import SETTING_RANGES
 from core.selector_registry import SELECTORS, SelectorEntry
 

@@ -1,9 +1,9 @@
 """``/api/v1/sessions``: create a learning session, fetch its queries, answer them, read the policy.
 
-Routes are thin: validate (schemas), call :class:`app.service.Service`, return a public schema.
+Routes are thin: validate (schemas), call :class:`app.sessions.service.Service`, return a public schema.
 Each session opens with its own token; the admin token (``TPQ_ADMIN_TOKEN``) lists every
 session and exports or deletes any (see :mod:`app.api.deps`).
-The service's :class:`~app.service.NotFound` and :class:`~app.service.Conflict` become 404 and
+The service's :class:`~app.sessions.service.NotFound` and :class:`~app.sessions.service.Conflict` become 404 and
 409 (handlers in :mod:`app.api.errors`). Creating a session is limited per client and in total
 (429, :mod:`app.api.ratelimit`).
 """
@@ -28,7 +28,7 @@ from app.api.deps import (
 from app.api.ratelimit import TOO_MANY, LimitCreation
 from app.replay.links import next_replay_url, policy_replay_url, query_replay_url
 from app.replay.service import wait_branches
-from app.schemas import (
+from app.sessions.schemas import (
     AnswerCreate,
     AnswerPublic,
     BranchesPublic,

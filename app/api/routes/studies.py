@@ -32,8 +32,8 @@ from app.api.deps import MAX_WAIT_S, STATIC_DIR, Admin, DbDep, ReplaysDep, viser
 from app.api.edge import notice_page as _notice
 from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
 from app.replay.links import TRIAL_REPLAY
-from app.schemas import BranchesPublic, Preparing
-from app.service import Conflict, NotFound
+from app.sessions.errors import Conflict, NotFound
+from app.sessions.schemas import BranchesPublic, Preparing
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
 from app.studies.results import answers_csv, export, results

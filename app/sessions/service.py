@@ -7,20 +7,16 @@ process's :class:`app.learner.embedded.EmbeddedLearner` (a learner thread and an
 processes take the work and write back through the database, so any number of such processes
 serve the same sessions.
 
-The database alone defines where a session stands (n answers, the posteriors written so far, the
-queries posed), so at start-up :meth:`Service.start` has every active session resumed and the
-learner recomputes exactly what is missing. Transactions are owned here and in the learner: the
-:mod:`db.crud` helpers never commit, and no transaction stays open during a computation.
+Transactions are owned here and in the learner: the :mod:`db.crud` helpers never commit, and
+no transaction stays open during a computation.
 
 While the storage refuses the learner's writes for a session (a full disk, a lost database), a
 long poll for its next query ends with :class:`CannotStore` (503 with ``Retry-After``) instead of
-"being prepared" (:mod:`app.storage`).
+"being prepared" (:mod:`app.sessions.storage`).
 """
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import logging
 import secrets
 import time
@@ -33,30 +29,26 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.changes import SessionChanges
 from app.learner.base import Learner
 from app.learner.embedded import EmbeddedLearner
 from app.learner.store import SessionSpec, spec_of
-from app.schemas import (
+from app.sessions.changes import SessionChanges
+from app.sessions.errors import CannotStore, Conflict, NotFound, hash_token, token_matches
+from app.sessions.schemas import (
     AnswerPublic,
-    Diagnostics,
     ExportPublic,
     PolicyPublic,
-    Provisional,
-    QueryExport,
     QueryPublic,
-    ReferenceReturns,
     SessionCreate,
     SessionPublic,
 )
-from app.storage import CANNOT_STORE, StorageHealth
-from app.views import (
+from app.sessions.storage import CANNOT_STORE, StorageHealth
+from app.sessions.views import (
     answer_public,
-    inferred_noise,
-    judge_public,
+    export_public,
+    policy_public,
     query_public,
     session_public,
-    snapshot_public,
 )
 from core.learner import Query
 from db import crud
@@ -66,45 +58,10 @@ from db.models import QueryRow, ResponseRow, SessionRow
 if TYPE_CHECKING:
     from app.replay.signing import LinkKeys
 
-__all__ = [
-    "Service",
-    "ServiceError",
-    "NotFound",
-    "Conflict",
-    "CannotStore",
-    "hash_token",
-    "token_matches",
-]
+__all__ = ["Service"]
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-
-
-class ServiceError(Exception):
-    """A request the service refuses; ``str(exc)`` is the message for the client."""
-
-
-class NotFound(ServiceError):
-    pass
-
-
-class Conflict(ServiceError):
-    pass
-
-
-class CannotStore(ServiceError):
-    """The storage refuses the learner's writes for the session, so what the request waits for
-    cannot come yet (503 with ``Retry-After``, :mod:`app.api.errors`)."""
-
-
-def hash_token(token: str) -> str:
-    """sha256 hex digest of a bearer token (only the digest is stored)."""
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
-def token_matches(token: str, digest: str) -> bool:
-    """Whether ``token`` hashes to the stored ``digest`` (a constant-time comparison)."""
-    return hmac.compare_digest(hash_token(token), digest)
 
 
 # ---- the service ---------------------------------------------------------------------------
@@ -353,25 +310,7 @@ class Service:
         db.commit()
         if snap is None:
             return None
-        spec = self._spec(row)
-        refs = self.reference_returns(row.domain)
-        return PolicyPublic(
-            session_id=row.id,
-            domain=row.domain,
-            n_answers=snap.n_answers,
-            theta=snap.map_theta,
-            action_names=list(spec.action_names),
-            estimated_return=snap.estimated_return,
-            return_std=snap.return_std,
-            eval_episodes=spec.config.eval_episodes,
-            reference_returns=None if refs is None else ReferenceReturns.model_validate(refs),
-            diagnostics=Diagnostics(
-                engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance, ess=snap.ess, seconds=snap.seconds,
-                n_answers=snap.n_answers, noise=inferred_noise(snap),
-            ),
-            judge=judge_public(snap, spec.reward_names) if spec.config.outcome_prior > 0
-            else None,
-        )
+        return policy_public(row, snap, self._spec(row), self.reference_returns(row.domain))
 
     def reference_returns(self, domain: str) -> dict[str, float] | None:
         """The plot's scale for ``domain`` (:meth:`app.learner.base.Learner.reference_returns`)."""
@@ -379,18 +318,7 @@ class Service:
 
     def export(self, db: Session, row: SessionRow, with_posterior: bool = False) -> ExportPublic:
         """The whole session: queries with their answers, and every posterior snapshot."""
-        queries = [
-            QueryExport(
-                **query_public(q).model_dump(),
-                thetas=q.thetas,
-                provisional=(None if q.provisional is None
-                             else Provisional.model_validate(q.provisional)),
-                answer=answer_public(q, q.response) if q.response is not None else None,
-            )
-            for q in crud.list_queries(db, row.id)
-        ]
-        snapshots = [snapshot_public(s, with_posterior) for s in crud.list_snapshots(db, row.id)]
-        view = ExportPublic(session=session_public(db, row), queries=queries, snapshots=snapshots)
+        view = export_public(db, row, with_posterior)
         db.commit()
         return view
 

@@ -10,7 +10,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
-from app.storable import value_problem
+from app.sessions.storable import value_problem
 from core.learner import AutomatedExpert, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
 from core.selector_registry import selector_entry
@@ -67,7 +67,7 @@ MAX_ARRAY_ELEMENTS = 100_000_000
 
 class RequestBody(BaseModel):
     """The base of every request body: no unknown fields, no type coercion, and no value that
-    either database cannot store (:mod:`app.storable`: NUL, lone surrogates, integers beyond
+    either database cannot store (:mod:`app.sessions.storable`: NUL, lone surrogates, integers beyond
     64 bits, in any field at any depth), refused with a 422 that names the field."""
 
     model_config = ConfigDict(extra="forbid", strict=True)

@@ -5,7 +5,7 @@ neither driver can write a lone surrogate (``"\\ud800"``, valid JSON but not a c
 can a 64-bit column hold a larger integer. So that the two backends store the same things, the
 edge refuses such values before anything is stored (422, naming where the value was): in the
 request's path, query string and headers (:class:`app.api.edge.StorableRequests`) and in every
-request body (:class:`app.schemas.RequestBody`). Non-finite numbers are the body schemas' own
+request body (:class:`app.sessions.schemas.RequestBody`). Non-finite numbers are the body schemas' own
 concern (their ``FiniteNumber`` fields).
 """
 

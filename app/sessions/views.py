@@ -1,4 +1,4 @@
-"""The public views (``app.schemas``) of stored rows, as the API returns them."""
+"""The public views (``app.sessions.schemas``) of stored rows, as the API returns them."""
 
 from __future__ import annotations
 
@@ -8,11 +8,18 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from app.schemas import (
+from app.learner.store import SessionSpec
+from app.sessions.schemas import (
     AnswerPublic,
+    Diagnostics,
+    ExportPublic,
     InferredNoise,
     JudgePublic,
+    PolicyPublic,
+    Provisional,
+    QueryExport,
     QueryPublic,
+    ReferenceReturns,
     SessionPublic,
     SnapshotPublic,
     TrajectoryPublic,
@@ -119,3 +126,41 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
         outcome_probability=_outcome_probability(row),
         posterior=row.posterior if with_posterior else None,
     )
+
+
+def policy_public(row: SessionRow, snap: SnapshotRow, spec: SessionSpec,
+                  refs: dict[str, float] | None) -> PolicyPublic:
+    """The MAP policy of posterior ``snap``, with the plot's scale ``refs`` if known."""
+    return PolicyPublic(
+        session_id=row.id,
+        domain=row.domain,
+        n_answers=snap.n_answers,
+        theta=snap.map_theta,
+        action_names=list(spec.action_names),
+        estimated_return=snap.estimated_return,
+        return_std=snap.return_std,
+        eval_episodes=spec.config.eval_episodes,
+        reference_returns=None if refs is None else ReferenceReturns.model_validate(refs),
+        diagnostics=Diagnostics(
+            engine="smc" if spec.config.smc else "hmc", acceptance=snap.acceptance,
+            ess=snap.ess, seconds=snap.seconds, n_answers=snap.n_answers,
+            noise=inferred_noise(snap),
+        ),
+        judge=judge_public(snap, spec.reward_names) if spec.config.outcome_prior > 0 else None,
+    )
+
+
+def export_public(db: Session, row: SessionRow, with_posterior: bool = False) -> ExportPublic:
+    """The whole session: queries with their answers, and every posterior snapshot."""
+    queries = [
+        QueryExport(
+            **query_public(q).model_dump(),
+            thetas=q.thetas,
+            provisional=(None if q.provisional is None
+                         else Provisional.model_validate(q.provisional)),
+            answer=answer_public(q, q.response) if q.response is not None else None,
+        )
+        for q in crud.list_queries(db, row.id)
+    ]
+    snapshots = [snapshot_public(s, with_posterior) for s in crud.list_snapshots(db, row.id)]
+    return ExportPublic(session=session_public(db, row), queries=queries, snapshots=snapshots)
