@@ -17,7 +17,9 @@ index  name        bounds           unit
   trajectory distances are τ itself.
 - Step: one 4th-order Runge-Kutta step of dt = 0.2 s on the book equations
   (m1 = m2 = 1 kg, l1 = 1 m, lc1 = lc2 = 0.5 m, I1 = I2 = 1 kg·m², g = 9.8 m/s²),
-  then wrap both angles to [-π, π] and clip θ̇1 to ±4π, θ̇2 to ±9π.
+  then wrap both angles to [-π, π] and clip θ̇1 to ±4π, θ̇2 to ±9π. It runs as one compiled
+  loop over the systems (:mod:`core.domains._acrobot_kernels`, as does the reward basis ψ),
+  the arithmetic of :meth:`Acrobot.step_numpy` bit for bit.
 - No termination (ours): the task is to reach and hold the handstand, not to touch a line.
 - Reward (ours): -‖foot - (0, 2)‖ of the state reached, foot = (sinθ1 + sin(θ1+θ2),
   -cosθ1 - cos(θ1+θ2)) in m; 0 at the handstand, -4 hanging straight down.
@@ -46,6 +48,7 @@ index  name        bounds           unit
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -163,7 +166,32 @@ class Acrobot(Domain):
         ddtheta1 = -(d2 * ddtheta2 + phi1) / d1
         return np.array([dtheta1, dtheta2, ddtheta1, ddtheta2])
 
+    @cached_property
+    def _constants(self) -> np.ndarray:
+        """The constant factors of :meth:`_dsdt`, each folded as Python folds them there (left
+        to right), in the order :func:`core.domains._acrobot_kernels.step` takes them."""
+        m1, m2 = self.link_mass_1, self.link_mass_2
+        l1, lc1, lc2 = self.link_length_1, self.link_com_pos_1, self.link_com_pos_2
+        I1 = I2 = self.link_moi
+        g = self.gravity
+        return np.array([m1 * lc1**2, m2, l1**2 + lc2**2, 2 * l1 * lc2, I1, I2, lc2**2,
+                         l1 * lc2, m2 * lc2 * g, np.pi / 2.0, -m2 * l1 * lc2,
+                         2 * m2 * l1 * lc2, (m1 * lc1 + m2 * l1) * g, m2 * l1 * lc2,
+                         m2 * lc2**2 + I2])
+
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        # one compiled pass per system, the arithmetic of step_numpy bit for bit
+        from core.domains._acrobot_kernels import step
+
+        torque = self.torques[np.asarray(actions)]
+        return step(np.asarray(states, dtype=np.float64), torque, self._constants,
+                    float(self.step_time), float(self.max_vel_1), float(self.max_vel_2))
+
+    def step_numpy(self, states: np.ndarray, actions: np.ndarray,
+                   rng: np.random.Generator | None = None) -> np.ndarray:
+        """:meth:`step` as NumPy passes over the batch: the formulation the compiled kernel
+        (:mod:`core.domains._acrobot_kernels`) reproduces bit for bit, kept as its reference
+        (tests/core/test_domains_reference.py)."""
         a = self.torques[actions]
         h = self.step_time
         h2 = h / 2.0
@@ -212,6 +240,16 @@ class Acrobot(Domain):
 
     def reward_basis(self, states: np.ndarray, actions: np.ndarray,
                      next_states: np.ndarray) -> np.ndarray:
+        # one compiled pass per system, reward_basis_numpy's arithmetic bit for bit
+        from core.domains._acrobot_kernels import reward_basis
+
+        return reward_basis(np.asarray(next_states, dtype=np.float64),
+                            float(self.link_length_1), float(self.link_length_2),
+                            float(_QUERY_HALF_WIDTHS[2]), float(_QUERY_HALF_WIDTHS[3]))
+
+    def reward_basis_numpy(self, states: np.ndarray, actions: np.ndarray,
+                           next_states: np.ndarray) -> np.ndarray:
+        """:meth:`reward_basis` as NumPy passes, the compiled kernel's reference."""
         f = 0.5 * self.foot(next_states)
         w1 = next_states[:, 2] / _QUERY_HALF_WIDTHS[2]
         w2 = next_states[:, 3] / _QUERY_HALF_WIDTHS[3]

@@ -144,6 +144,29 @@ def test_acrobot_matches_gymnasium_book_dynamics() -> None:
     assert np.abs(ours[..., 2]).max() <= 4 * np.pi and np.abs(ours[..., 3]).max() <= 9 * np.pi
 
 
+def test_acrobot_compiled_step_and_basis_are_the_numpy_formulation_bit_for_bit() -> None:
+    """The compiled step and reward basis (core/domains/_acrobot_kernels.py) against their NumPy
+    formulation, ``Acrobot.step_numpy`` and ``reward_basis_numpy``, with ``assert_array_equal``:
+    every Acrobot result measured with the NumPy step reproduces. States beyond P̂0's box (up to
+    3× its half-widths) exercise the wrap by one and more turns and both speed clips."""
+    d = Acrobot()
+    rng = np.random.default_rng(11)
+    n = 4000
+    s = d.sample_query_start(n, rng) * rng.uniform(0.2, 3.0, (n, 4))
+    clipped = np.zeros(2, dtype=bool)
+    for _ in range(30):
+        a = rng.integers(0, 3, n)
+        got, want = d.step(s, a, rng), d.step_numpy(s, a)
+        np.testing.assert_array_equal(got, want)
+        np.testing.assert_array_equal(d.reward_basis(s, a, got), d.reward_basis_numpy(s, a, got))
+        clipped |= (np.abs(got[:, 2:]) == [d.max_vel_1, d.max_vel_2]).any(axis=0)
+        s = got
+    assert clipped.all()
+    # a batch of one and a non-contiguous batch (every other row) step as their rows do
+    np.testing.assert_array_equal(d.step(s[::2], a[::2], rng), d.step_numpy(s[::2], a[::2]))
+    np.testing.assert_array_equal(d.step(s[:1], a[:1], rng), d.step_numpy(s[:1], a[:1]))
+
+
 # ---- closed forms ------------------------------------------------------------------------------
 def test_cart_pole_reward_and_failure_closed_form() -> None:
     d = CartPole()
