@@ -6,6 +6,10 @@ are adapted as in a running session), and the ``n_answers``-th query answered. T
 
 - posterior: the time of one warm-started resample after one more answer (the step every answer
   triggers), its effective sample size and ESS per second; the median of ``repeats`` resamples.
+  Beside the wall-clock seconds, the CPU seconds of this process (``resample_cpu_s``): on a
+  machine shared with other jobs the wall clock also counts the time spent waiting for a core,
+  the CPU seconds only the step's own work (on one core, with no BLAS threads at work, the
+  wall time of the same step on a quiet machine).
 - select: the time of QBD's and of EBC's selection with the same number of candidates, and
   their ratio (the paper: EBC about 10× QBD).
 """
@@ -50,16 +54,18 @@ def time_resample(domain_name: str, n_answers: int, repeats: int, seed: int,
     ``n_answers`` of :func:`learned_state`'s session (``overrides`` as there)."""
     domain, config, queries, choices, post = learned_state(domain_name, n_answers, seed,
                                                            **overrides)
-    times, ess, acc = [], [], []
+    times, cpu, ess, acc = [], [], [], []
     for r in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         new = update_posterior(domain, config, queries, choices, post,
                                np.random.default_rng([seed, r]))
         times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
         ess.append(new.diagnostics["ess"])
         acc.append(new.diagnostics["acceptance"])
     t, e = float(np.median(times)), float(np.median(ess))
-    return {"resample_s": t, "ess": e, "ess_per_s": e / t, "acceptance": float(np.median(acc)),
+    return {"resample_s": t, "resample_cpu_s": float(np.median(cpu)), "ess": e,
+            "ess_per_s": e / t, "acceptance": float(np.median(acc)),
             "n_answers": n_answers, "draws": int(config.n_draws),
             "engine": "smc" if config.smc else "hmc"}
 

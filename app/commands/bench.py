@@ -224,7 +224,8 @@ BENCHMARKS: dict[str, Benchmark] = {
         configure=lambda p: _configure_learner(p),
         measure=lambda a: bench_posterior(tuple(a.domains), a.answers, a.repeats, a.seed,
                                           **dict(a.settings)),
-        table=lambda r: _table_learner(r, ("resample_s", "ess", "ess_per_s", "acceptance")),
+        table=lambda r: _table_learner(r, ("resample_s", "resample_cpu_s", "ess", "ess_per_s",
+                                            "acceptance")),
     ),
     "select": Benchmark(
         help="time of Random, QBD, EBC and BALD query selection, per domain",
