@@ -99,12 +99,13 @@ def reward_basis(states: np.ndarray, l1: float, l2: float, speed_1: float,
     for i in range(n):
         t1 = states[i, 0]
         t12 = t1 + states[i, 1]
+        cos1 = np.cos(t1)
         cos12 = np.cos(t12)
         w1 = states[i, 2] / speed_1
         w2 = states[i, 3] / speed_2
-        out[i, 0] = 0.5 * (-l1 * np.cos(t1) - l2 * cos12)
+        out[i, 0] = 0.5 * (-l1 * cos1 - l2 * cos12)
         out[i, 1] = 0.5 * (l1 * np.sin(t1) + l2 * np.sin(t12))
-        out[i, 2] = -np.cos(t1)
+        out[i, 2] = -cos1
         out[i, 3] = -cos12
         out[i, 4] = w1
         out[i, 5] = w2
