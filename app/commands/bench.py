@@ -203,11 +203,14 @@ def _configure_learner(parser: argparse.ArgumentParser) -> None:
 
 
 def _table_learner(result: dict[str, Any], keys: tuple[str, ...]) -> str:
-    head = f"{'domain':<26}" + "".join(f"{k:>14}" for k in keys)
+    widths = [max(14, len(k) + 2) for k in keys]
+    head = f"{'domain':<26}" + "".join(f"{k:>{w}}" for k, w in zip(keys, widths, strict=True))
     lines = [head, "-" * len(head)]
     for name, row in result.items():
-        lines.append(f"{name:<26}" + "".join(f"{row[k]:>14.3f}" for k in keys))
-    lines.append("median of the timed repeats, wall-clock seconds, one process")
+        lines.append(f"{name:<26}" + "".join(f"{row[k]:>{w}.3f}"
+                                             for k, w in zip(keys, widths, strict=True)))
+    lines.append("median of the timed repeats, wall-clock seconds (*_cpu_s: CPU seconds of this "
+                 "process), one process")
     return "\n".join(lines)
 
 
