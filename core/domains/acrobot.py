@@ -89,6 +89,13 @@ def _wrap(x: np.ndarray, low: float, high: float) -> np.ndarray:
     return x
 
 
+def _kernel_input(states: np.ndarray) -> np.ndarray:
+    """``states`` as the one array type the compiled kernels are built for: C-contiguous,
+    writeable float64 (a copy only where it is not; a strided or read-only batch would
+    otherwise have numba compile another version of each kernel, about a second, at run time)."""
+    return np.require(states, dtype=np.float64, requirements=("C", "W"))
+
+
 @dataclass(frozen=True)
 class Acrobot(Domain):
     link_length_1: float = 1.0  # m
@@ -184,7 +191,7 @@ class Acrobot(Domain):
         from core.domains._acrobot_kernels import step
 
         torque = self.torques[np.asarray(actions)]
-        return step(np.asarray(states, dtype=np.float64), torque, self._constants,
+        return step(_kernel_input(states), torque, self._constants,
                     float(self.step_time), float(self.max_vel_1), float(self.max_vel_2))
 
     def step_numpy(self, states: np.ndarray, actions: np.ndarray,
@@ -243,7 +250,7 @@ class Acrobot(Domain):
         # one compiled pass per system, reward_basis_numpy's arithmetic bit for bit
         from core.domains._acrobot_kernels import reward_basis
 
-        return reward_basis(np.asarray(next_states, dtype=np.float64),
+        return reward_basis(_kernel_input(next_states),
                             float(self.link_length_1), float(self.link_length_2),
                             float(_QUERY_HALF_WIDTHS[2]), float(_QUERY_HALF_WIDTHS[3]))
 
