@@ -93,6 +93,9 @@ def _kernel_input(states: np.ndarray) -> np.ndarray:
     """``states`` as the one array type the compiled kernels are built for: C-contiguous,
     writeable float64 (a copy only where it is not; a strided or read-only batch would
     otherwise have numba compile another version of each kernel, about a second, at run time)."""
+    if type(states) is np.ndarray and states.dtype == np.float64 \
+            and states.flags.c_contiguous and states.flags.writeable:
+        return states  # the rollouts' batches: np.require's own checks cost a microsecond
     return np.require(states, dtype=np.float64, requirements=("C", "W"))
 
 
