@@ -12,6 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -126,3 +127,16 @@ def stop_processes(procs: list[subprocess.Popen[bytes]], timeout: float = 30.0) 
             p.wait(timeout)
         except subprocess.TimeoutExpired:
             p.kill()
+
+
+def long_poll_query(c: httpx.Client, sid: str, headers: dict[str, str],
+                    deadline_s: float = 120.0) -> dict[str, Any]:
+    """The session's current query from a real server, long-polling (5 s at a time) until it
+    is posed; fails after ``deadline_s`` seconds."""
+    deadline = time.monotonic() + deadline_s
+    while True:
+        r = c.get(f"/api/v1/sessions/{sid}/query", headers=headers, params={"wait": 5})
+        if r.status_code == 200:
+            return r.json()
+        assert r.status_code == 202, r.text
+        assert time.monotonic() < deadline, "no query came"

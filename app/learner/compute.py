@@ -40,12 +40,12 @@ from app.domains import get_domain, has_target
 from app.experiments.references import reference_returns
 from app.learner.decide import PRIORITY_ORDER, Priority
 from app.learner.store import SessionSpec
-from core.domains import BUILTIN_DOMAINS, Domain
+from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
 __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer", "evaluate",
-           "references", "exit_with_parent", "PRIORITIES", "warm_up"]
+           "references", "exit_with_parent", "PRIORITIES"]
 
 T = TypeVar("T")
 
@@ -100,21 +100,6 @@ WORKER_NICENESS = 10
 ORPHAN_POLL_S = 0.5
 #: rank of each job class (:data:`app.learner.decide.PRIORITY_ORDER`; lower runs first)
 PRIORITIES = {name: rank for rank, name in enumerate(PRIORITY_ORDER)}
-
-
-@cache
-def warm_up() -> None:
-    """Step every built-in domain once, so that their compiled kernels are loaded (numba's
-    cache: about a second, once per process) before a person waits for a provisional query;
-    meant for a thread of its own at start-up."""
-    rng = np.random.default_rng(0)
-    for name in BUILTIN_DOMAINS:
-        domain = _domain(name)
-        starts = domain.sample_start(2, rng)
-        actions = np.zeros(2, dtype=np.int64)
-        after = domain.step(starts, actions, rng)
-        if domain.reward_basis_names:
-            domain.reward_basis(starts, actions, after)
 
 
 def references(domain: str) -> dict[str, float] | None:

@@ -126,7 +126,6 @@ class EmbeddedLearner:
         for thread in self._threads:
             thread.start()
         self._backoff.start()
-        threading.Thread(target=compute.warm_up, name="tpq-warm-up", daemon=True).start()
 
     def stop(self, timeout: float | None = 60.0) -> None:
         """Finish the running task, drop the rest (they are recomputed on the next start).

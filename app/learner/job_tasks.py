@@ -18,7 +18,6 @@ worker was SIGKILLed (``app.jobs``' stalled-job recovery) writes nothing twice.
 from __future__ import annotations
 
 import logging
-import threading
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 
@@ -81,9 +80,7 @@ KEEP_JOBS_HOURS = 1
 
 
 def register_tasks(app: procrastinate.App) -> None:
-    """Add the learner's tasks and the periodic re-derivation to ``app`` (and load the domains'
-    compiled kernels in a thread, :func:`app.learner.compute.warm_up`)."""
-    threading.Thread(target=compute.warm_up, name="tpq-warm-up", daemon=True).start()
+    """Add the learner's tasks and the periodic re-derivation to ``app``."""
     app.task(name=ADVANCE_TASK, queue=LEARNER_QUEUE, pass_context=True,
              retry=procrastinate.RetryStrategy(max_attempts=ADVANCE_ATTEMPTS, wait=1))(advance_job)
     app.task(name=RESAMPLE_TASK, queue=LEARNER_QUEUE, pass_context=True)(resample)

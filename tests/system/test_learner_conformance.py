@@ -24,7 +24,7 @@ import httpx
 import pytest
 
 from app import jobs
-from tests.server_support import Server, start_worker, stop_processes
+from tests.server_support import Server, long_poll_query, start_worker, stop_processes
 from tests.sessions_support import TINY, replay_export
 
 DEADLINE = 120.0
@@ -56,7 +56,9 @@ def deploy(kind: str, tmp_path: Path, request: pytest.FixtureRequest,
     procs, servers = [], []
     try:
         if kind == "embedded":
-            server = Server(tmp_path / "tpq.sqlite3", tmp_path / "server.log", env=env)
+            # one compute process, as a worker has: the learner thread itself stays free
+            server = Server(tmp_path / "tpq.sqlite3", tmp_path / "server.log", workers=1,
+                            env=env)
         else:
             url = request.getfixturevalue("postgres").new_database()
             jobs.prepare_database(url)
@@ -92,13 +94,7 @@ def _until(c: httpx.Client, path: str, h: dict[str, str], ok: Any) -> dict[str, 
 
 
 def _query(c: httpx.Client, sid: str, h: dict[str, str]) -> dict[str, Any]:
-    deadline = time.monotonic() + DEADLINE
-    while True:
-        r = c.get(f"/api/v1/sessions/{sid}/query", headers=h, params={"wait": 5})
-        if r.status_code == 200:
-            return r.json()
-        assert r.status_code == 202, r.text
-        assert time.monotonic() < deadline, "no query"
+    return long_poll_query(c, sid, h, DEADLINE)
 
 
 def _answer(c: httpx.Client, sid: str, h: dict[str, str], q: dict[str, Any],

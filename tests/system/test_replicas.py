@@ -26,7 +26,7 @@ from app import jobs
 from db import crud
 from db.engine import make_engine
 from db.models import QueryRow, ResponseRow, SnapshotRow, SpeculationRow
-from tests.server_support import Server, start_worker, stop_processes
+from tests.server_support import Server, long_poll_query, start_worker, stop_processes
 from tests.sessions_support import TINY, client, replay_export
 
 DEADLINE = 120.0
@@ -52,13 +52,7 @@ def _body(**kw: Any) -> dict[str, Any]:
 
 
 def _current_query(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
-    deadline = time.monotonic() + DEADLINE
-    while True:
-        r = c.get(f"/api/v1/sessions/{sid}/query", headers=headers, params={"wait": 5})
-        if r.status_code == 200:
-            return r.json()
-        assert r.status_code == 202, r.text
-        assert time.monotonic() < deadline, "no query came"
+    return long_poll_query(c, sid, headers, DEADLINE)
 
 
 def _finished(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
@@ -292,6 +286,10 @@ def test_killed_workers_and_replicas_lose_nothing_and_stored_answers_get_their_q
         r = c1.post("/api/v1/sessions", json=_body())
         sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
         q = _current_query(c1, sid, headers)
+        deadline = time.monotonic() + DEADLINE  # both answers prepared: nothing else moves it
+        while not {(1, "A"), (1, "B")} <= _speculated(url, sid):
+            assert time.monotonic() < deadline, "the answers were not prepared"
+            time.sleep(0.1)
         engine = make_engine(url)
         try:
             with Session(engine) as db, db.begin():

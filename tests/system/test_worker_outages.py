@@ -79,7 +79,11 @@ def test_workers_ride_out_database_restarts_in_the_middle_of_answering(own_postg
         stop_processes(workers)
     assert restarts == 2
     replay_export(export)  # every posterior and query as the answers make them, bit for bit
-    assert _counts(url, sid) == (6, 6, 7)  # nothing written twice
+    # nothing written twice; a posterior is skipped only where newer answers came before its
+    # resample started (app.learner.decide: the resample goes straight to them)
+    posteriors = [s["n_answers"] for s in export["snapshots"]]
+    assert len(set(posteriors)) == len(posteriors) and posteriors[0] == 0 and posteriors[-1] == 6
+    assert _counts(url, sid) == (6, 6, len(posteriors))
 
 
 def _worker_exit(url: str, *args: str) -> subprocess.CompletedProcess[str]:
