@@ -114,6 +114,12 @@ class LearnerConfig:
     #: search still score with the plug-in Φ(f̂*/c). False: the plug-in everywhere (what
     #: each measures: docs/results.md, "Is the posterior calibrated?")
     smc_noise_aware: bool = False
+    #: SMC: pseudo-marginal particles (:mod:`core.smc`): each particle keeps its own estimate
+    #: of its log likelihood through reweighting and moves (a proposal is estimated afresh, the
+    #: current particle is not), so the particles target the posterior under the expected
+    #: estimated likelihood exactly. False: every move re-estimates both (Monte Carlo within
+    #: Metropolis)
+    smc_pseudo_marginal: bool = False
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -414,6 +420,9 @@ SETTING_RANGES: dict[str, SettingRange] = {
     "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
     "smc_noise_aware": (0, 1, "SMC: weigh and move the particles by Φ(f̂*/sqrt(c² + v̂)), v̂ the "
                               "Monte-Carlo variance of f̂* (false: the plug-in Φ(f̂*/c))"),
+    "smc_pseudo_marginal": (0, 1, "SMC: each particle keeps its own likelihood estimate "
+                                  "through reweighting and moves (pseudo-marginal; false: "
+                                  "re-estimated at every move)"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),
@@ -607,18 +616,26 @@ class SMCEngineState:
 
     - ``step_size``: the scale of the random-walk moves in prior-whitened coordinates, adapted
       by the last update and carried to the next
+    - ``log_likelihood``: with ``LearnerConfig.smc_pseudo_marginal``, each particle's stored
+      estimate ``(N,)`` of log P(answers so far | particle), which the pseudo-marginal engine
+      carries through reweighting and moves (``None``: not pseudo-marginal)
     """
 
     step_size: float
+    log_likelihood: np.ndarray | None = field(default=None, compare=False)
 
     ENGINE: ClassVar[str] = "smc"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"engine": self.ENGINE, "step_size": float(self.step_size)}
+        out: dict[str, Any] = {"engine": self.ENGINE, "step_size": float(self.step_size)}
+        if self.log_likelihood is not None:
+            out["log_likelihood"] = np.asarray(self.log_likelihood, dtype=np.float64).tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SMCEngineState:
-        return cls(float(d["step_size"]))
+        ll = d.get("log_likelihood")
+        return cls(float(d["step_size"]), None if ll is None else _arr(ll))
 
 
 #: the state of one of the posterior engines (:mod:`core.engine`)

@@ -185,16 +185,26 @@ def smc_update(
     white = _Whitening(domain, config)
 
     theta, noise = previous.samples, previous.noise
+    stored = _stored_log_likelihood(previous, N) if config.smc_pseudo_marginal else None
     if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
         pick = rng.choice(len(theta), size=N, replace=len(theta) < N)
         theta, noise = theta[pick], None if noise is None else noise[pick]
     if config.infers_noise and noise is None:  # a posterior made with c fixed
         noise = config.sample_noise(N, rng)
+        stored = None
     noise = noise if config.infers_noise else None
+    if config.smc_pseudo_marginal and stored is None:
+        # no estimates carried (the prior, another engine's posterior): estimate the answers
+        # the particles already stand for once, afresh (exact for the prior, which has none)
+        old = np.flatnonzero(~new)
+        stored = _log_likelihood(domain, config, theta, [used[i] for i in old], y[old],
+                                 int(rng.integers(2**63)), noise)
     # 1-2: reweight by the answers the particles have not seen, resample
+    # (pseudo-marginal: with the moves' own estimator, whose stored sum the moves compare)
     logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
                            int(rng.integers(2**63)), noise,
-                           config.evidence_rollouts or config.smc_rollouts)
+                           config.smc_rollouts if config.smc_pseudo_marginal
+                           else config.evidence_rollouts or config.smc_rollouts)
     # the model's evidence: the log mean weight of the new answers under the equal-weight
     # particles of the old ones, added up over the updates
     log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
@@ -208,7 +218,13 @@ def smc_update(
     # 3: rejuvenate in whitened coordinates
     u = white.to_u(theta, noise)
     scale = previous.state.step_size if m else _first_scale(u.shape[1])
-    u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
+    if stored is not None:
+        stored = (stored + logw)[idx]
+        u, stored, scale, acceptance = rejuvenate_pseudo_marginal(
+            domain, config, u, stored, used, y, scale, config.smc_moves, rng)
+    else:
+        u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves,
+                                          rng)
     # noise None: the config's fixed one (= white.noise(u) when c is not inferred)
     theta = white.to_theta(u)
     noise = white.particle_noise(u) if config.infers_noise else None
@@ -222,7 +238,7 @@ def smc_update(
     return Posterior(
         samples=theta,
         log_post=log_post,
-        state=SMCEngineState(step_size=float(scale)),
+        state=SMCEngineState(step_size=float(scale), log_likelihood=stored),
         n_answers=len(choices),
         provenance="sampled",
         based_on=m,
@@ -339,6 +355,56 @@ def rejuvenate(
         accepted.append(float(ok.mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
     return u, scale, float(np.mean(accepted)) if accepted else float("nan")
+
+
+def _stored_log_likelihood(previous: Posterior, n: int) -> np.ndarray | None:
+    """The pseudo-marginal estimates ``(n,)`` ``previous`` carries for its particles, or
+    ``None`` when it carries none that fit (another engine, another particle count)."""
+    state = previous.state
+    ll = state.log_likelihood if isinstance(state, SMCEngineState) else None
+    if (ll is None or previous.provenance == "reweighted" or len(ll) != n
+            or len(previous.samples) != n):
+        return None
+    return np.asarray(ll, dtype=np.float64)
+
+
+def rejuvenate_pseudo_marginal(
+    domain: Domain,
+    config: LearnerConfig,
+    u: np.ndarray,
+    log_likelihood: np.ndarray,
+    queries: Sequence[Query],
+    y: np.ndarray,
+    scale: float,
+    n_moves: int,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """:func:`rejuvenate`'s moves, pseudo-marginal (Andrieu & Roberts 2009): every particle
+    ``u (N, ·)`` keeps its stored estimate ``log_likelihood (N,)`` of log P(``queries``, ``y`` |
+    u); a proposal is estimated on fresh rollouts and accepted against the stored estimate,
+    which it replaces when accepted. Each move then leaves invariant the joint law of
+    (u, estimate) whose u-marginal is ∝ prior(u) · E[L̂(u)], the posterior under the expected
+    estimated likelihood, exactly, however noisy L̂ is (the noise costs acceptance, not bias).
+    Returns the particles, their estimates, the adapted scale and the mean acceptance."""
+    white = _Whitening(domain, config)
+    N = len(u)
+    accepted = []
+    for _ in range(n_moves):
+        chol = np.linalg.cholesky(regularised_covariance(u))
+        step = scale * rng.standard_normal(u.shape) @ chol.T
+        a, b = _two_others(N, rng)
+        jump = rng.random(N) < config.de_jump
+        proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
+        ll_new = _log_likelihood(domain, config, white.to_theta(proposal), queries, y,
+                                 int(rng.integers(2**63)), white.noise(proposal))
+        log_alpha = (ll_new + white.log_prior(proposal)) - (log_likelihood + white.log_prior(u))
+        ok = np.log(rng.random(N)) < log_alpha
+        u = np.where(ok[:, None], proposal, u)
+        log_likelihood = np.where(ok, ll_new, log_likelihood)
+        rate = float(ok[~jump].mean()) if (~jump).any() else TARGET_ACCEPTANCE
+        accepted.append(float(ok.mean()))
+        scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
+    return u, log_likelihood, scale, float(np.mean(accepted)) if accepted else float("nan")
 
 
 def _elite_covariance(elites: np.ndarray) -> np.ndarray:
