@@ -616,26 +616,35 @@ class SMCEngineState:
 
     - ``step_size``: the scale of the random-walk moves in prior-whitened coordinates, adapted
       by the last update and carried to the next
-    - ``log_likelihood``: with ``LearnerConfig.smc_pseudo_marginal``, each particle's stored
-      estimate ``(N,)`` of log P(answers so far | particle), which the pseudo-marginal engine
-      carries through reweighting and moves (``None``: not pseudo-marginal)
+    - ``answer_keys``, ``answer_log_likelihoods``: with ``LearnerConfig.smc_pseudo_marginal``,
+      each particle's key of the random numbers of its rollouts for each answer that carries
+      data, ``(N, D)`` uint64, and its estimate log L̂_j of that answer, ``(N, D)``, which the
+      pseudo-marginal engine carries through reweighting and moves (:mod:`core.pseudo_marginal`;
+      ``None``: not pseudo-marginal)
     """
 
     step_size: float
-    log_likelihood: np.ndarray | None = field(default=None, compare=False)
+    answer_keys: np.ndarray | None = field(default=None, compare=False)
+    answer_log_likelihoods: np.ndarray | None = field(default=None, compare=False)
 
     ENGINE: ClassVar[str] = "smc"
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"engine": self.ENGINE, "step_size": float(self.step_size)}
-        if self.log_likelihood is not None:
-            out["log_likelihood"] = np.asarray(self.log_likelihood, dtype=np.float64).tolist()
+        if self.answer_keys is not None and self.answer_log_likelihoods is not None:
+            out["answer_keys"] = np.asarray(self.answer_keys, dtype=np.uint64).tolist()
+            out["answer_log_likelihoods"] = np.asarray(self.answer_log_likelihoods,
+                                                       dtype=np.float64).tolist()
         return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SMCEngineState:
-        ll = d.get("log_likelihood")
-        return cls(float(d["step_size"]), None if ll is None else _arr(ll))
+        keys, ll = d.get("answer_keys"), d.get("answer_log_likelihoods")
+        if keys is None or ll is None:
+            return cls(float(d["step_size"]))
+        n = len(keys)
+        return cls(float(d["step_size"]), np.array(keys, dtype=np.uint64).reshape(n, -1),
+                   _arr(ll).reshape(n, -1))
 
 
 #: the state of one of the posterior engines (:mod:`core.engine`)

@@ -52,6 +52,7 @@ from core.engine import Engine, prior_draws
 from core.hmc import regularised_covariance
 from core.likelihood import choice_targets, monte_carlo_log_likelihood
 from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query, SMCEngineState
+from core.pseudo_marginal import answer_log_likelihoods, new_keys
 
 __all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEPTANCE"]
 
@@ -185,26 +186,36 @@ def smc_update(
     white = _Whitening(domain, config)
 
     theta, noise = previous.samples, previous.noise
-    stored = _stored_log_likelihood(previous, N) if config.smc_pseudo_marginal else None
+    if config.smc_pseudo_marginal and not domain.vectorised:
+        raise ValueError("LearnerConfig.smc_pseudo_marginal needs a vectorised domain (its "
+                         f"particles' rollouts are replayed from stored keys); {domain.name!r} "
+                         "is not")
+    carried = _carried_estimates(previous, N, int((~new).sum())) \
+        if config.smc_pseudo_marginal else None
     if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
         pick = rng.choice(len(theta), size=N, replace=len(theta) < N)
         theta, noise = theta[pick], None if noise is None else noise[pick]
     if config.infers_noise and noise is None:  # a posterior made with c fixed
         noise = config.sample_noise(N, rng)
-        stored = None
+        carried = None
     noise = noise if config.infers_noise else None
-    if config.smc_pseudo_marginal and stored is None:
-        # no estimates carried (the prior, another engine's posterior): estimate the answers
-        # the particles already stand for once, afresh (exact for the prior, which has none)
-        old = np.flatnonzero(~new)
-        stored = _log_likelihood(domain, config, theta, [used[i] for i in old], y[old],
-                                 int(rng.integers(2**63)), noise)
+    if config.smc_pseudo_marginal and carried is None:
+        # no estimates carried (the prior, another engine's posterior): draw keys for the
+        # answers the particles already stand for and estimate them once (exact for the prior)
+        old = [used[i] for i in np.flatnonzero(~new)]
+        keys = new_keys((N, len(old)), rng)
+        carried = (keys, _answer_ll(domain, config, theta, old, y[~new], keys, noise, rng))
     # 1-2: reweight by the answers the particles have not seen, resample
-    # (pseudo-marginal: with the moves' own estimator, whose stored sum the moves compare)
-    logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
-                           int(rng.integers(2**63)), noise,
-                           config.smc_rollouts if config.smc_pseudo_marginal
-                           else config.evidence_rollouts or config.smc_rollouts)
+    fresh = [used[i] for i in np.flatnonzero(new)]
+    if carried is not None:  # pseudo-marginal: the new answers' own keys and estimates
+        new_k = new_keys((N, len(fresh)), rng)
+        new_ll = _answer_ll(domain, config, theta, fresh, y[new], new_k, noise, rng)
+        carried = (np.concatenate([carried[0], new_k], axis=1),
+                   np.concatenate([carried[1], new_ll], axis=1))
+        logw = new_ll.sum(axis=1)
+    else:
+        logw = _log_likelihood(domain, config, theta, fresh, y[new], int(rng.integers(2**63)),
+                               noise, config.evidence_rollouts or config.smc_rollouts)
     # the model's evidence: the log mean weight of the new answers under the equal-weight
     # particles of the old ones, added up over the updates
     log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
@@ -218,10 +229,11 @@ def smc_update(
     # 3: rejuvenate in whitened coordinates
     u = white.to_u(theta, noise)
     scale = previous.state.step_size if m else _first_scale(u.shape[1])
-    if stored is not None:
-        stored = (stored + logw)[idx]
-        u, stored, scale, acceptance = rejuvenate_pseudo_marginal(
-            domain, config, u, stored, used, y, scale, config.smc_moves, rng)
+    refreshed = float("nan")
+    if carried is not None:
+        carried = (carried[0][idx], carried[1][idx])
+        u, carried, scale, acceptance, refreshed = rejuvenate_pseudo_marginal(
+            domain, config, u, carried, used, y, scale, config.smc_moves, rng)
     else:
         u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves,
                                           rng)
@@ -238,7 +250,9 @@ def smc_update(
     return Posterior(
         samples=theta,
         log_post=log_post,
-        state=SMCEngineState(step_size=float(scale), log_likelihood=stored),
+        state=SMCEngineState(step_size=float(scale),
+                             answer_keys=None if carried is None else carried[0],
+                             answer_log_likelihoods=None if carried is None else carried[1]),
         n_answers=len(choices),
         provenance="sampled",
         based_on=m,
@@ -248,6 +262,7 @@ def smc_update(
             "weight_ess": weight_ess,
             "unique": float(len(np.unique(u, axis=0))),
             "seconds": time.perf_counter() - t0,
+            **({"refreshed": refreshed} if carried is not None else {}),
             **(_noise_summary(noise) if noise is not None else {}),
         },
         search=search,
@@ -357,54 +372,81 @@ def rejuvenate(
     return u, scale, float(np.mean(accepted)) if accepted else float("nan")
 
 
-def _stored_log_likelihood(previous: Posterior, n: int) -> np.ndarray | None:
-    """The pseudo-marginal estimates ``(n,)`` ``previous`` carries for its particles, or
-    ``None`` when it carries none that fit (another engine, another particle count)."""
+def _carried_estimates(previous: Posterior, n: int, answers: int
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pseudo-marginal keys and estimates ``(n, answers)`` each ``previous`` carries for
+    its particles, or ``None`` when it carries none that fit (another engine, another particle
+    count, a provisional reweighting)."""
     state = previous.state
-    ll = state.log_likelihood if isinstance(state, SMCEngineState) else None
-    if (ll is None or previous.provenance == "reweighted" or len(ll) != n
-            or len(previous.samples) != n):
+    if not isinstance(state, SMCEngineState) or previous.provenance == "reweighted":
         return None
-    return np.asarray(ll, dtype=np.float64)
+    keys, ll = state.answer_keys, state.answer_log_likelihoods
+    if keys is None or ll is None or len(previous.samples) != n or keys.shape != (n, answers):
+        return None
+    return np.asarray(keys, dtype=np.uint64), np.asarray(ll, dtype=np.float64)
+
+
+def _answer_ll(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
+               queries: Sequence[Query], y: np.ndarray, keys: np.ndarray,
+               noise: np.ndarray | float | None, rng: np.random.Generator) -> np.ndarray:
+    """log L̂_j of each answer under each of ``thetas`` with its ``keys (P, D)`` -> ``(P, D)``
+    (:func:`core.pseudo_marginal.answer_log_likelihoods` with the config's settings)."""
+    noise = config.learner_sigma_r if noise is None else noise
+    return answer_log_likelihoods(domain, thetas, queries, y, keys, config.smc_rollouts, noise,
+                                  config.scale(domain), config.lapse, rng,
+                                  noise_aware=config.smc_noise_aware)
 
 
 def rejuvenate_pseudo_marginal(
     domain: Domain,
     config: LearnerConfig,
     u: np.ndarray,
-    log_likelihood: np.ndarray,
+    carried: tuple[np.ndarray, np.ndarray],
     queries: Sequence[Query],
     y: np.ndarray,
     scale: float,
     n_moves: int,
     rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """:func:`rejuvenate`'s moves, pseudo-marginal (Andrieu & Roberts 2009): every particle
-    ``u (N, ·)`` keeps its stored estimate ``log_likelihood (N,)`` of log P(``queries``, ``y`` |
-    u); a proposal is estimated on fresh rollouts and accepted against the stored estimate,
-    which it replaces when accepted. Each move then leaves invariant the joint law of
-    (u, estimate) whose u-marginal is ∝ prior(u) · E[L̂(u)], the posterior under the expected
-    estimated likelihood, exactly, however noisy L̂ is (the noise costs acceptance, not bias).
-    Returns the particles, their estimates, the adapted scale and the mean acceptance."""
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float]:
+    """``n_moves`` pseudo-marginal moves of every particle ``u (N, ·)`` with its ``carried``
+    keys and estimates ``(N, D)`` of the answers ``queries``, ``y`` (:mod:`core.pseudo_marginal`):
+    each move is a θ-move with the particle's own random numbers (:func:`rejuvenate`'s random
+    walk or differential-evolution jump, accepted on prior × Π_j L̂_j(θ', U_j)), then a refresh
+    of every answer's random numbers, each accepted on its own by L̂_j(θ, U'_j) / L̂_j(θ, U_j).
+    Returns the particles, their keys and estimates, the adapted scale, the θ-moves' mean
+    acceptance and the refreshes' (NaN without moves)."""
     white = _Whitening(domain, config)
     N = len(u)
-    accepted = []
+    keys, ll = carried
+    accepted, refreshed = [], []
     for _ in range(n_moves):
         chol = np.linalg.cholesky(regularised_covariance(u))
         step = scale * rng.standard_normal(u.shape) @ chol.T
         a, b = _two_others(N, rng)
         jump = rng.random(N) < config.de_jump
         proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
-        ll_new = _log_likelihood(domain, config, white.to_theta(proposal), queries, y,
-                                 int(rng.integers(2**63)), white.noise(proposal))
-        log_alpha = (ll_new + white.log_prior(proposal)) - (log_likelihood + white.log_prior(u))
+        ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
+                            white.noise(proposal), rng)
+        log_alpha = (ll_new.sum(1) + white.log_prior(proposal)) - (ll.sum(1)
+                                                                   + white.log_prior(u))
         ok = np.log(rng.random(N)) < log_alpha
         u = np.where(ok[:, None], proposal, u)
-        log_likelihood = np.where(ok, ll_new, log_likelihood)
+        ll = np.where(ok[:, None], ll_new, ll)
         rate = float(ok[~jump].mean()) if (~jump).any() else TARGET_ACCEPTANCE
         accepted.append(float(ok.mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
-    return u, log_likelihood, scale, float(np.mean(accepted)) if accepted else float("nan")
+        if keys.shape[1]:  # every answer's random numbers afresh, each accepted on its own
+            fresh = new_keys(keys.shape, rng)
+            ll_fresh = _answer_ll(domain, config, white.to_theta(u), queries, y, fresh,
+                                  white.noise(u), rng)
+            take = np.log(rng.random(keys.shape)) < ll_fresh - ll
+            keys, ll = np.where(take, fresh, keys), np.where(take, ll_fresh, ll)
+            refreshed.append(float(take.mean()))
+    return u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed)
+
+
+def _mean_or_nan(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 def _elite_covariance(elites: np.ndarray) -> np.ndarray:

@@ -8,12 +8,16 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+import pytest
 from scipy.special import log_ndtr
 
+from core.domains import builtin_domain
 from core.expert import AutomatedExpert
 from core.likelihood import choice_targets, dissimilarity
 from core.model import LearnerConfig, Posterior
 from core.posterior import prior_posterior, update_posterior
+from core.pseudo_marginal import answer_log_likelihoods, key_uniforms, keyed_rollouts
+from core.rollout import rollout
 from tests.tiny_domain import LineWalk, automated_answers, walk_log_prob
 
 DOM = LineWalk()
@@ -63,10 +67,19 @@ def test_pseudo_marginal_particles_follow_the_expected_likelihood_posterior_exac
     # measured: particles (-0.17, -2.87) ± (0.75, 1.34), the target (-0.08, -2.72) ± (0.78, 1.28)
     assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.25), (d.std(0), pm_sd)
-    # every particle carries its stored estimate, which the next update continues from
-    ll = post.state.log_likelihood
-    assert ll is not None and ll.shape == (256,) and np.all(ll <= 0.0)
-    assert np.array_equal(Posterior.from_dict(post.to_dict()).state.log_likelihood, ll)
+    # every particle carries its keys and estimates per answer, which the next update
+    # continues from, through a stored posterior too
+    keys, ll = post.state.answer_keys, post.state.answer_log_likelihoods
+    assert keys is not None and ll is not None
+    assert keys.shape == ll.shape == (256, 12) and keys.dtype == np.uint64 and np.all(ll <= 0.0)
+    back = Posterior.from_dict(post.to_dict()).state
+    assert np.array_equal(back.answer_keys, keys) and np.array_equal(back.answer_log_likelihoods, ll)
+    # the stored estimates are those the keys give (replayed, not remembered noise)
+    cfg = LearnerConfig(smc=True, smc_pseudo_marginal=True)
+    again = answer_log_likelihoods(DOM, post.samples, qs, y, keys, cfg.smc_rollouts,
+                                   cfg.learner_sigma_r, cfg.scale(DOM), 0.0,
+                                   np.random.default_rng(0))
+    np.testing.assert_allclose(again, ll, rtol=1e-12, atol=1e-12)
     # Monte Carlo within Metropolis (the default) targets neither: it drifts to large |δ|,
     # nearly deterministic policies whose 2-run estimates are not noisy (measured: mean
     # δ_x −5.5 ± 2.5 where both posteriors say −2.5 to −2.7 ± 1.2–1.3)
@@ -85,8 +98,30 @@ def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without
     post = update_posterior(DOM, plain, qs[:2], cs[:2],
                             prior_posterior(DOM, plain, np.random.default_rng(0)),
                             np.random.default_rng(1))
-    assert post.state.log_likelihood is None
+    assert post.state.answer_keys is None
     pm = LearnerConfig(smc=True, n_particles=16, smc_pseudo_marginal=True)
     nxt = update_posterior(DOM, pm, qs, cs, post, np.random.default_rng(2))
-    ll = nxt.state.log_likelihood
-    assert ll is not None and ll.shape == (16,) and np.all(np.isfinite(ll))
+    ll = nxt.state.answer_log_likelihoods
+    assert ll is not None and ll.shape == (16, 3) and np.all(np.isfinite(ll))
+
+
+@pytest.mark.parametrize("name", ["cart_pole", "mountain_car", "acrobot"])
+def test_keyed_rollouts_run_as_the_rollouts_do_on_the_same_uniforms(name):
+    """Given the uniforms :func:`core.rollout.rollout` draws (one per system and step,
+    policy-major), the keyed runs are its runs bit for bit, terminal states included."""
+    d = builtin_domain(name)
+    rng = np.random.default_rng(0)
+    th = 2.0 * rng.standard_normal((5, *d.theta_shape))
+    starts = d.sample_query_start(3, rng)
+    P, Q, N, K = 5, 3, 4, d.K
+    r = rollout(d, th, starts, N, K, np.random.default_rng(7))
+    g = np.random.default_rng(7)
+    u = np.stack([g.random(P * Q * N) for _ in range(K)], -1).reshape(P, Q, N, K)
+    states, actions = keyed_rollouts(d, th, starts, u, np.random.default_rng(1))
+    np.testing.assert_array_equal(actions, r.actions)
+    np.testing.assert_array_equal(states, r.states)
+    # keys give uniforms: the same key the same numbers, different keys independent ones
+    v = key_uniforms(np.arange(2000, dtype=np.uint64), 40)
+    np.testing.assert_array_equal(v, key_uniforms(np.arange(2000, dtype=np.uint64), 40))
+    assert np.all((v >= 0) & (v < 1)) and abs(v.mean() - 0.5) < 0.01
+    assert abs(np.corrcoef(v[:, 0], v[:, 1])[0, 1]) < 0.05
