@@ -111,25 +111,21 @@ def answer_log_likelihoods(domain: Domain, thetas: np.ndarray, queries: Sequence
     ``noise_aware`` Φ(f̂*/sqrt(c² + v̂)) as :func:`core.likelihood.monte_carlo_log_likelihood`);
     ``sigma_r`` one c or each policy's ``(P,)``. ``rng`` as in :func:`keyed_rollouts`."""
     P, D = keys.shape
-    out = np.zeros((P, D))
     if D == 0:
-        return out
+        return np.zeros((P, D))
     starts, qstates, qactions = _query_arrays(queries)
     K = qstates.shape[-2] - 1
     distances = _action_distances(domain)
     c = sigma_r if np.ndim(sigma_r) == 0 else np.asarray(sigma_r)[:, None]
     uniforms = key_uniforms(keys, n_rollouts * K).reshape(P, D, n_rollouts, K)
     r_states, r_actions = keyed_rollouts(domain, thetas, starts, uniforms, rng)
-    f = np.empty((P, D, n_rollouts, 2))
-    for q in range(D):
-        f[:, q] = _dissimilarity(r_states[:, q, :, None], r_actions[:, q, :, None], qstates[q],
-                                 qactions[q], scale, distances)
+    f = _dissimilarity(r_states[:, :, :, None], r_actions[:, :, :, None],
+                       qstates[None, :, None], qactions[None, :, None], scale, distances)
     g = f[..., 1] - f[..., 0]  # (P, D, N): f(ξ_B, ξ*) − f(ξ_A, ξ*)
     f_hat = g.mean(axis=2)
     if noise_aware and n_rollouts >= 2:
         z = f_hat / np.sqrt(c * c + g.var(axis=2, ddof=1) / n_rollouts)
     else:
         z = f_hat / c
-    for q in range(D):  # per answer: probit_log_likelihood sums over its last axis
-        out[:, q] = probit_log_likelihood(z[:, q : q + 1], y[q : q + 1], lapse)[0]
-    return out
+    # each answer alone: probit_log_likelihood sums over its last axis
+    return probit_log_likelihood(z[..., None], y[:, None], lapse)[0]
