@@ -120,6 +120,10 @@ class LearnerConfig:
     #: estimated likelihood exactly. False: every move re-estimates both (Monte Carlo within
     #: Metropolis)
     smc_pseudo_marginal: bool = False
+    #: SMC, pseudo-marginal only: above 0, an update whose answers would leave the weights an
+    #: effective sample size below this share of the particles goes through tempered steps,
+    #: each with ``smc_moves`` moves (0: one reweighting, whatever the weights)
+    smc_min_ess: float = 0.0
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -184,7 +188,8 @@ class LearnerConfig:
                                                                  "outcome_moves",
                                                                  "plan_iterations",
                                                                  "plan_horizon",
-                                                                 "plan_caution")):
+                                                                 "plan_caution",
+                                                                 "smc_min_ess")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
@@ -423,6 +428,9 @@ SETTING_RANGES: dict[str, SettingRange] = {
     "smc_pseudo_marginal": (0, 1, "SMC: each particle keeps its own likelihood estimate "
                                   "through reweighting and moves (pseudo-marginal; false: "
                                   "re-estimated at every move)"),
+    "smc_min_ess": (0.0, 0.99, "SMC, pseudo-marginal: temper an update whose weights' "
+                               "effective sample size would fall below this share of the "
+                               "particles (0: never)"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),

@@ -58,6 +58,9 @@ __all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEP
 
 #: the random walk's step scale is adapted towards this acceptance
 TARGET_ACCEPTANCE = 0.25
+#: at most this many tempered steps per update of the pseudo-marginal engine (the last one
+#: goes to β = 1 whatever its weights)
+MAX_TEMPER_STEPS = 20
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -207,34 +210,30 @@ def smc_update(
         carried = (keys, _answer_ll(domain, config, theta, old, y[~new], keys, noise, rng))
     # 1-2: reweight by the answers the particles have not seen, resample
     fresh = [used[i] for i in np.flatnonzero(new)]
+    scale = previous.state.step_size if m else _first_scale(white.to_u(theta, noise).shape[1])
+    refreshed = float("nan")
     if carried is not None:  # pseudo-marginal: the new answers' own keys and estimates
         new_k = new_keys((N, len(fresh)), rng)
         new_ll = _answer_ll(domain, config, theta, fresh, y[new], new_k, noise, rng)
         carried = (np.concatenate([carried[0], new_k], axis=1),
                    np.concatenate([carried[1], new_ll], axis=1))
-        logw = new_ll.sum(axis=1)
+        u, carried, scale, acceptance, refreshed, weight_ess, log_z = _tempered_pseudo_marginal(
+            domain, config, white.to_u(theta, noise), carried, used, y, len(fresh), scale, rng)
+        log_evidence = (previous.log_evidence or 0.0) + log_z
     else:
         logw = _log_likelihood(domain, config, theta, fresh, y[new], int(rng.integers(2**63)),
                                noise, config.evidence_rollouts or config.smc_rollouts)
-    # the model's evidence: the log mean weight of the new answers under the equal-weight
-    # particles of the old ones, added up over the updates
-    log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
-        np.mean(np.exp(logw - logw.max()))))
-    w = np.exp(logw - logw.max())
-    w /= w.sum()
-    weight_ess = float(1.0 / np.sum(w * w))
-    idx = systematic_resample(w, rng)
-    theta, noise = theta[idx], None if noise is None else noise[idx]
-
-    # 3: rejuvenate in whitened coordinates
-    u = white.to_u(theta, noise)
-    scale = previous.state.step_size if m else _first_scale(u.shape[1])
-    refreshed = float("nan")
-    if carried is not None:
-        carried = (carried[0][idx], carried[1][idx])
-        u, carried, scale, acceptance, refreshed = rejuvenate_pseudo_marginal(
-            domain, config, u, carried, used, y, scale, config.smc_moves, rng)
-    else:
+        # the model's evidence: the log mean weight of the new answers under the equal-weight
+        # particles of the old ones, added up over the updates
+        log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
+            np.mean(np.exp(logw - logw.max()))))
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        weight_ess = float(1.0 / np.sum(w * w))
+        idx = systematic_resample(w, rng)
+        theta, noise = theta[idx], None if noise is None else noise[idx]
+        # 3: rejuvenate in whitened coordinates
+        u = white.to_u(theta, noise)
         u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves,
                                           rng)
     # noise None: the config's fixed one (= white.noise(u) when c is not inferred)
@@ -372,6 +371,69 @@ def rejuvenate(
     return u, scale, float(np.mean(accepted)) if accepted else float("nan")
 
 
+def _tempered_pseudo_marginal(
+    domain: Domain,
+    config: LearnerConfig,
+    u: np.ndarray,
+    carried: tuple[np.ndarray, np.ndarray],
+    queries: Sequence[Query],
+    y: np.ndarray,
+    n_new: int,
+    scale: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float, float, float]:
+    """The pseudo-marginal reweight-resample-move by the last ``n_new`` answers, whose
+    estimates ``carried`` already holds: in one step, or with ``smc_min_ess`` > 0 through
+    tempered targets prior · Π_old L̂_j · Π_new L̂_j^β, each next β the largest whose weights
+    keep an effective sample size of ``smc_min_ess`` · N (at most :data:`MAX_TEMPER_STEPS`
+    steps), with ``smc_moves`` moves after each. Returns the particles, their keys and
+    estimates, the scale, the mean acceptance and refresh rate, the smallest weight ESS and the
+    log evidence of the new answers."""
+    N, D = carried[1].shape
+    power = np.ones(D)
+    beta, log_z, min_ess = 0.0, 0.0, float(N)
+    acc, ref = [], []
+    for step in range(MAX_TEMPER_STEPS):
+        s = carried[1][:, D - n_new:].sum(axis=1)
+        nxt = 1.0
+        if config.smc_min_ess > 0 and step < MAX_TEMPER_STEPS - 1:
+            nxt = _next_temperature(s, beta, config.smc_min_ess * N)
+        logw = (nxt - beta) * s
+        log_z += float(logw.max() + np.log(np.mean(np.exp(logw - logw.max()))))
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        min_ess = min(min_ess, float(1.0 / np.sum(w * w)))
+        idx = systematic_resample(w, rng)
+        u, carried = u[idx], (carried[0][idx], carried[1][idx])
+        beta = nxt
+        power[D - n_new:] = beta
+        u, carried, scale, a, r = rejuvenate_pseudo_marginal(
+            domain, config, u, carried, queries, y, scale, config.smc_moves, rng, power)
+        acc.append(a)
+        ref.append(r)
+        if beta >= 1.0:
+            break
+    return (u, carried, scale, float(np.nanmean(acc)) if config.smc_moves else float("nan"),
+            float(np.nanmean(ref)) if config.smc_moves and D else float("nan"), min_ess, log_z)
+
+
+def _next_temperature(s: np.ndarray, beta: float, min_ess: float) -> float:
+    """The largest β' in (``beta``, 1] whose weights exp((β' − β) s) keep an effective sample
+    size of ``min_ess`` (bisection; 1 when even β' = 1 keeps it)."""
+    def ess(b: float) -> float:
+        lw = (b - beta) * s
+        w = np.exp(lw - lw.max())
+        return float(w.sum() ** 2 / np.sum(w * w))
+
+    if ess(1.0) >= min_ess:
+        return 1.0
+    lo, hi = beta, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ess(mid) >= min_ess else (lo, mid)
+    return max(lo, beta + 1e-6)
+
+
 def _carried_estimates(previous: Posterior, n: int, answers: int
                        ) -> tuple[np.ndarray, np.ndarray] | None:
     """The pseudo-marginal keys and estimates ``(n, answers)`` each ``previous`` carries for
@@ -407,6 +469,7 @@ def rejuvenate_pseudo_marginal(
     scale: float,
     n_moves: int,
     rng: np.random.Generator,
+    power: np.ndarray | None = None,
 ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float]:
     """``n_moves`` pseudo-marginal moves of every particle ``u (N, ·)`` with its ``carried``
     keys and estimates ``(N, D)`` of the answers ``queries``, ``y`` (:mod:`core.pseudo_marginal`):
@@ -414,10 +477,12 @@ def rejuvenate_pseudo_marginal(
     walk or differential-evolution jump, accepted on prior × Π_j L̂_j(θ', U_j)), then a refresh
     of every answer's random numbers, each accepted on its own by L̂_j(θ, U'_j) / L̂_j(θ, U_j).
     Returns the particles, their keys and estimates, the adapted scale, the θ-moves' mean
-    acceptance and the refreshes' (NaN without moves)."""
+    acceptance and the refreshes' (NaN without moves). ``power (D,)``: the target takes
+    answer j's estimate to this power (a tempered target; default 1 for every answer)."""
     white = _Whitening(domain, config)
     N = len(u)
     keys, ll = carried
+    power = np.ones(keys.shape[1]) if power is None else power
     accepted, refreshed = [], []
     for _ in range(n_moves):
         chol = np.linalg.cholesky(regularised_covariance(u))
@@ -427,8 +492,8 @@ def rejuvenate_pseudo_marginal(
         proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
         ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
                             white.noise(proposal), rng)
-        log_alpha = (ll_new.sum(1) + white.log_prior(proposal)) - (ll.sum(1)
-                                                                   + white.log_prior(u))
+        log_alpha = ((ll_new @ power + white.log_prior(proposal))
+                     - (ll @ power + white.log_prior(u)))
         ok = np.log(rng.random(N)) < log_alpha
         u = np.where(ok[:, None], proposal, u)
         ll = np.where(ok[:, None], ll_new, ll)
@@ -439,7 +504,7 @@ def rejuvenate_pseudo_marginal(
             fresh = new_keys(keys.shape, rng)
             ll_fresh = _answer_ll(domain, config, white.to_theta(u), queries, y, fresh,
                                   white.noise(u), rng)
-            take = np.log(rng.random(keys.shape)) < ll_fresh - ll
+            take = np.log(rng.random(keys.shape)) < power * (ll_fresh - ll)
             keys, ll = np.where(take, fresh, keys), np.where(take, ll_fresh, ll)
             refreshed.append(float(take.mean()))
     return u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed)

@@ -49,9 +49,10 @@ def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.nda
     return mean, np.sqrt(w @ (delta - mean) ** 2)
 
 
-def _smc_deltas(queries, choices, pseudo_marginal: bool) -> tuple[np.ndarray, Posterior]:
+def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0
+                ) -> tuple[np.ndarray, Posterior]:
     cfg = LearnerConfig(smc=True, n_particles=256, smc_moves=8,
-                        smc_pseudo_marginal=pseudo_marginal)
+                        smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess)
     post = prior_posterior(DOM, cfg, np.random.default_rng(1))
     for n in range(1, len(queries) + 1):
         post = update_posterior(DOM, cfg, queries[:n], choices[:n], post,
@@ -88,6 +89,19 @@ def test_pseudo_marginal_particles_follow_the_expected_likelihood_posterior_exac
     assert abs(mcwm.mean(0)[1] - exact_mean[1]) > 1.5 * exact_sd[1]
     assert abs(mcwm.mean(0)[1] - pm_mean[1]) > 1.5 * pm_sd[1]
     assert mcwm.std(0)[1] > 1.5 * pm_sd[1]
+
+
+def test_tempered_pseudo_marginal_updates_follow_the_same_posterior():
+    """``smc_min_ess``: an update whose weights would collapse goes through tempered targets
+    prior · Π_old L̂ · Π_new L̂^β; the particles still end on the same exact posterior, and no
+    step's weights fall below the asked effective sample size."""
+    qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
+    _, y = choice_targets(cs)
+    pm_mean, pm_sd = _grid_moments(qs, y, pseudo_marginal=True)
+    d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6)
+    assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
+    assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.25), (d.std(0), pm_sd)
+    assert post.diagnostics["weight_ess"] >= 0.6 * 256 - 1e-6
 
 
 def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without_estimates():
