@@ -124,6 +124,9 @@ class LearnerConfig:
     #: effective sample size below this share of the particles goes through tempered steps,
     #: each with ``smc_moves`` moves (0: one reweighting, whatever the weights)
     smc_min_ess: float = 0.0
+    #: SMC, pseudo-marginal only: the share of each move's proposals drawn independently from
+    #: the particles' Gaussian, widened 1.5 times (a global move; 0: random walk and jumps only)
+    smc_independent: float = 0.0
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -189,7 +192,8 @@ class LearnerConfig:
                                                                  "plan_iterations",
                                                                  "plan_horizon",
                                                                  "plan_caution",
-                                                                 "smc_min_ess")):
+                                                                 "smc_min_ess",
+                                                                 "smc_independent")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
@@ -431,6 +435,8 @@ SETTING_RANGES: dict[str, SettingRange] = {
     "smc_min_ess": (0.0, 0.99, "SMC, pseudo-marginal: temper an update whose weights' "
                                "effective sample size would fall below this share of the "
                                "particles (0: never)"),
+    "smc_independent": (0.0, 1.0, "SMC, pseudo-marginal: share of proposals drawn from the "
+                                  "particles' widened Gaussian (0: random walk and jumps only)"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),

@@ -61,6 +61,9 @@ TARGET_ACCEPTANCE = 0.25
 #: at most this many tempered steps per update of the pseudo-marginal engine (the last one
 #: goes to β = 1 whatever its weights)
 MAX_TEMPER_STEPS = 20
+#: the pseudo-marginal engine's independence proposals (``smc_independent``) are drawn from the
+#: particles' Gaussian with its standard deviations times this
+INDEPENDENT_WIDTH = 1.5
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -490,14 +493,26 @@ def rejuvenate_pseudo_marginal(
         a, b = _two_others(N, rng)
         jump = rng.random(N) < config.de_jump
         proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
+        # independence proposals from the particles' Gaussian, widened: a global move whose
+        # density enters the acceptance (the population is fixed during the move)
+        wide = (rng.random(N) < config.smc_independent) & ~jump
+        log_q = np.zeros(N)
+        if wide.any():
+            mean = u.mean(axis=0)
+            cw = INDEPENDENT_WIDTH * chol
+            draw = mean + rng.standard_normal(u.shape) @ cw.T
+            proposal = np.where(wide[:, None], draw, proposal)
+            log_q = np.where(wide, _gaussian_log_density(u, mean, cw)
+                             - _gaussian_log_density(proposal, mean, cw), 0.0)
         ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
                             white.noise(proposal), rng)
         log_alpha = ((ll_new @ power + white.log_prior(proposal))
-                     - (ll @ power + white.log_prior(u)))
+                     - (ll @ power + white.log_prior(u))) + log_q
         ok = np.log(rng.random(N)) < log_alpha
         u = np.where(ok[:, None], proposal, u)
         ll = np.where(ok[:, None], ll_new, ll)
-        rate = float(ok[~jump].mean()) if (~jump).any() else TARGET_ACCEPTANCE
+        walk = ~jump & ~wide
+        rate = float(ok[walk].mean()) if walk.any() else TARGET_ACCEPTANCE
         accepted.append(float(ok.mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
         if keys.shape[1]:  # every answer's random numbers afresh, each accepted on its own
@@ -508,6 +523,12 @@ def rejuvenate_pseudo_marginal(
             keys, ll = np.where(take, fresh, keys), np.where(take, ll_fresh, ll)
             refreshed.append(float(take.mean()))
     return u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed)
+
+
+def _gaussian_log_density(x: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
+    """log N(x; mean, chol cholᵀ) up to a constant, for every row of ``x (n, P)``."""
+    z = np.linalg.solve(chol, (x - mean).T)
+    return -0.5 * (z * z).sum(axis=0)
 
 
 def _mean_or_nan(values: list[float]) -> float:

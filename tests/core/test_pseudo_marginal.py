@@ -49,10 +49,11 @@ def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.nda
     return mean, np.sqrt(w @ (delta - mean) ** 2)
 
 
-def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0
-                ) -> tuple[np.ndarray, Posterior]:
+def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
+                independent: float = 0.0) -> tuple[np.ndarray, Posterior]:
     cfg = LearnerConfig(smc=True, n_particles=256, smc_moves=8,
-                        smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess)
+                        smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess,
+                        smc_independent=independent)
     post = prior_posterior(DOM, cfg, np.random.default_rng(1))
     for n in range(1, len(queries) + 1):
         post = update_posterior(DOM, cfg, queries[:n], choices[:n], post,
@@ -91,10 +92,11 @@ def test_pseudo_marginal_particles_follow_the_expected_likelihood_posterior_exac
     assert mcwm.std(0)[1] > 1.5 * pm_sd[1]
 
 
-def test_tempered_pseudo_marginal_updates_follow_the_same_posterior():
+def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_same_posterior():
     """``smc_min_ess``: an update whose weights would collapse goes through tempered targets
-    prior · Π_old L̂ · Π_new L̂^β; the particles still end on the same exact posterior, and no
-    step's weights fall below the asked effective sample size."""
+    prior · Π_old L̂ · Π_new L̂^β; ``smc_independent``: proposals from the particles' widened
+    Gaussian, their density in the acceptance. The particles still end on the same exact
+    posterior, and no step's weights fall below the asked effective sample size."""
     qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
     _, y = choice_targets(cs)
     pm_mean, pm_sd = _grid_moments(qs, y, pseudo_marginal=True)
@@ -102,6 +104,11 @@ def test_tempered_pseudo_marginal_updates_follow_the_same_posterior():
     assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.25), (d.std(0), pm_sd)
     assert post.diagnostics["weight_ess"] >= 0.6 * 256 - 1e-6
+    # with every proposal an independent draw from the particles' widened Gaussian (measured:
+    # sd 0.98 of the target's; without its density in the acceptance 0.75 and 0.64)
+    d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6, independent=1.0)
+    assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
+    assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
 
 
 def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without_estimates():
