@@ -25,9 +25,13 @@ One update, from an equal-weight particle set for the first m answers to one for
    Metropolis), so a particle cannot stick on one lucky over-estimate. The step scale adapts
    to an acceptance near 0.25 and carries over to the next update.
 
-Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood, so
-the moves target a smoothed π_n (roughly with c² increased by the variance of the estimated
-f*), not π_n exactly; and a few moves per answer do not mix a 100-dimensional posterior, they
+Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood,
+and re-estimating the current particle at every move targets no fixed density: it favours
+policies whose runs vary little (log Φ of a noisy f̂* is on average far below log Φ of f*), so
+the particles drift to large |θ| (issue 33; docs/results.md). With
+``LearnerConfig.smc_pseudo_marginal`` the particles keep their rollouts' random numbers instead
+and target prior · E L̂ exactly (:mod:`core.pseudo_marginal`, :func:`rejuvenate_pseudo_marginal`,
+optionally tempered, ``smc_min_ess``, and with global proposals, ``smc_independent``); and a few moves per answer do not mix a 100-dimensional posterior, they
 keep the particles on the region the answers allow, which is what the selectors and the MAP
 choice read. ``log_post`` is estimated once more on rollouts independent of the moves, so the
 MAP particle is not chosen by the noise that accepted it.
