@@ -114,6 +114,19 @@ class LearnerConfig:
     #: search still score with the plug-in Φ(f̂*/c). False: the plug-in everywhere (what
     #: each measures: docs/results.md, "Is the posterior calibrated?")
     smc_noise_aware: bool = False
+    #: SMC: pseudo-marginal particles (:mod:`core.smc`): each particle keeps its own estimate
+    #: of its log likelihood through reweighting and moves (a proposal is estimated afresh, the
+    #: current particle is not), so the particles target the posterior under the expected
+    #: estimated likelihood exactly. False: every move re-estimates both (Monte Carlo within
+    #: Metropolis)
+    smc_pseudo_marginal: bool = False
+    #: SMC, pseudo-marginal only: above 0, an update whose answers would leave the weights an
+    #: effective sample size below this share of the particles goes through tempered steps,
+    #: each with ``smc_moves`` moves (0: one reweighting, whatever the weights)
+    smc_min_ess: float = 0.0
+    #: SMC, pseudo-marginal only: the share of each move's proposals drawn independently from
+    #: the particles' Gaussian, widened 1.5 times (a global move; 0: random walk and jumps only)
+    smc_independent: float = 0.0
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -178,7 +191,9 @@ class LearnerConfig:
                                                                  "outcome_moves",
                                                                  "plan_iterations",
                                                                  "plan_horizon",
-                                                                 "plan_caution")):
+                                                                 "plan_caution",
+                                                                 "smc_min_ess",
+                                                                 "smc_independent")):
                 raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
@@ -414,6 +429,14 @@ SETTING_RANGES: dict[str, SettingRange] = {
     "smc_rollouts": (1, 64, "SMC rollouts of each particle per query"),
     "smc_noise_aware": (0, 1, "SMC: weigh and move the particles by Φ(f̂*/sqrt(c² + v̂)), v̂ the "
                               "Monte-Carlo variance of f̂* (false: the plug-in Φ(f̂*/c))"),
+    "smc_pseudo_marginal": (0, 1, "SMC: each particle keeps its own likelihood estimate "
+                                  "through reweighting and moves (pseudo-marginal; false: "
+                                  "re-estimated at every move)"),
+    "smc_min_ess": (0.0, 0.99, "SMC, pseudo-marginal: temper an update whose weights' "
+                               "effective sample size would fall below this share of the "
+                               "particles (0: never)"),
+    "smc_independent": (0.0, 1.0, "SMC, pseudo-marginal: share of proposals drawn from the "
+                                  "particles' widened Gaussian (0: random walk and jumps only)"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),
@@ -607,18 +630,35 @@ class SMCEngineState:
 
     - ``step_size``: the scale of the random-walk moves in prior-whitened coordinates, adapted
       by the last update and carried to the next
+    - ``answer_keys``, ``answer_log_likelihoods``: with ``LearnerConfig.smc_pseudo_marginal``,
+      each particle's key of the random numbers of its rollouts for each answer that carries
+      data, ``(N, D)`` uint64, and its estimate log L̂_j of that answer, ``(N, D)``, which the
+      pseudo-marginal engine carries through reweighting and moves (:mod:`core.pseudo_marginal`;
+      ``None``: not pseudo-marginal)
     """
 
     step_size: float
+    answer_keys: np.ndarray | None = field(default=None, compare=False)
+    answer_log_likelihoods: np.ndarray | None = field(default=None, compare=False)
 
     ENGINE: ClassVar[str] = "smc"
 
     def to_dict(self) -> dict[str, Any]:
-        return {"engine": self.ENGINE, "step_size": float(self.step_size)}
+        out: dict[str, Any] = {"engine": self.ENGINE, "step_size": float(self.step_size)}
+        if self.answer_keys is not None and self.answer_log_likelihoods is not None:
+            out["answer_keys"] = np.asarray(self.answer_keys, dtype=np.uint64).tolist()
+            out["answer_log_likelihoods"] = np.asarray(self.answer_log_likelihoods,
+                                                       dtype=np.float64).tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SMCEngineState:
-        return cls(float(d["step_size"]))
+        keys, ll = d.get("answer_keys"), d.get("answer_log_likelihoods")
+        if keys is None or ll is None:
+            return cls(float(d["step_size"]))
+        n = len(keys)
+        return cls(float(d["step_size"]), np.array(keys, dtype=np.uint64).reshape(n, -1),
+                   _arr(ll).reshape(n, -1))
 
 
 #: the state of one of the posterior engines (:mod:`core.engine`)

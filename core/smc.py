@@ -25,9 +25,13 @@ One update, from an equal-weight particle set for the first m answers to one for
    Metropolis), so a particle cannot stick on one lucky over-estimate. The step scale adapts
    to an acceptance near 0.25 and carries over to the next update.
 
-Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood, so
-the moves target a smoothed π_n (roughly with c² increased by the variance of the estimated
-f*), not π_n exactly; and a few moves per answer do not mix a 100-dimensional posterior, they
+Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood,
+and re-estimating the current particle at every move targets no fixed density: it favours
+policies whose runs vary little (log Φ of a noisy f̂* is on average far below log Φ of f*), so
+the particles drift to large |θ| (issue 33; docs/results.md). With
+``LearnerConfig.smc_pseudo_marginal`` the particles keep their rollouts' random numbers instead
+and target prior · E L̂ exactly (:mod:`core.pseudo_marginal`, :func:`rejuvenate_pseudo_marginal`,
+optionally tempered, ``smc_min_ess``, and with global proposals, ``smc_independent``); and a few moves per answer do not mix a 100-dimensional posterior, they
 keep the particles on the region the answers allow, which is what the selectors and the MAP
 choice read. ``log_post`` is estimated once more on rollouts independent of the moves, so the
 MAP particle is not chosen by the noise that accepted it.
@@ -52,11 +56,18 @@ from core.engine import Engine, prior_draws
 from core.hmc import regularised_covariance
 from core.likelihood import choice_targets, monte_carlo_log_likelihood
 from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query, SMCEngineState
+from core.pseudo_marginal import answer_log_likelihoods, new_keys
 
 __all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEPTANCE"]
 
 #: the random walk's step scale is adapted towards this acceptance
 TARGET_ACCEPTANCE = 0.25
+#: at most this many tempered steps per update of the pseudo-marginal engine (the last one
+#: goes to β = 1 whatever its weights)
+MAX_TEMPER_STEPS = 20
+#: the pseudo-marginal engine's independence proposals (``smc_independent``) are drawn from the
+#: particles' Gaussian with its standard deviations times this
+INDEPENDENT_WIDTH = 1.5
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -185,30 +196,53 @@ def smc_update(
     white = _Whitening(domain, config)
 
     theta, noise = previous.samples, previous.noise
+    if config.smc_pseudo_marginal and not domain.vectorised:
+        raise ValueError("LearnerConfig.smc_pseudo_marginal needs a vectorised domain (its "
+                         f"particles' rollouts are replayed from stored keys); {domain.name!r} "
+                         "is not")
+    carried = _carried_estimates(previous, N, int((~new).sum())) \
+        if config.smc_pseudo_marginal else None
     if len(theta) != N:  # e.g. an HMC posterior or another particle count: resample to N
         pick = rng.choice(len(theta), size=N, replace=len(theta) < N)
         theta, noise = theta[pick], None if noise is None else noise[pick]
     if config.infers_noise and noise is None:  # a posterior made with c fixed
         noise = config.sample_noise(N, rng)
+        carried = None
     noise = noise if config.infers_noise else None
+    if config.smc_pseudo_marginal and carried is None:
+        # no estimates carried (the prior, another engine's posterior): draw keys for the
+        # answers the particles already stand for and estimate them once (exact for the prior)
+        old = [used[i] for i in np.flatnonzero(~new)]
+        keys = new_keys((N, len(old)), rng)
+        carried = (keys, _answer_ll(domain, config, theta, old, y[~new], keys, noise, rng))
     # 1-2: reweight by the answers the particles have not seen, resample
-    logw = _log_likelihood(domain, config, theta, [used[i] for i in np.flatnonzero(new)], y[new],
-                           int(rng.integers(2**63)), noise,
-                           config.evidence_rollouts or config.smc_rollouts)
-    # the model's evidence: the log mean weight of the new answers under the equal-weight
-    # particles of the old ones, added up over the updates
-    log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
-        np.mean(np.exp(logw - logw.max()))))
-    w = np.exp(logw - logw.max())
-    w /= w.sum()
-    weight_ess = float(1.0 / np.sum(w * w))
-    idx = systematic_resample(w, rng)
-    theta, noise = theta[idx], None if noise is None else noise[idx]
-
-    # 3: rejuvenate in whitened coordinates
-    u = white.to_u(theta, noise)
-    scale = previous.state.step_size if m else _first_scale(u.shape[1])
-    u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves, rng)
+    fresh = [used[i] for i in np.flatnonzero(new)]
+    scale = previous.state.step_size if m else _first_scale(white.to_u(theta, noise).shape[1])
+    refreshed = float("nan")
+    if carried is not None:  # pseudo-marginal: the new answers' own keys and estimates
+        new_k = new_keys((N, len(fresh)), rng)
+        new_ll = _answer_ll(domain, config, theta, fresh, y[new], new_k, noise, rng)
+        carried = (np.concatenate([carried[0], new_k], axis=1),
+                   np.concatenate([carried[1], new_ll], axis=1))
+        u, carried, scale, acceptance, refreshed, weight_ess, log_z = _tempered_pseudo_marginal(
+            domain, config, white.to_u(theta, noise), carried, used, y, len(fresh), scale, rng)
+        log_evidence = (previous.log_evidence or 0.0) + log_z
+    else:
+        logw = _log_likelihood(domain, config, theta, fresh, y[new], int(rng.integers(2**63)),
+                               noise, config.evidence_rollouts or config.smc_rollouts)
+        # the model's evidence: the log mean weight of the new answers under the equal-weight
+        # particles of the old ones, added up over the updates
+        log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
+            np.mean(np.exp(logw - logw.max()))))
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        weight_ess = float(1.0 / np.sum(w * w))
+        idx = systematic_resample(w, rng)
+        theta, noise = theta[idx], None if noise is None else noise[idx]
+        # 3: rejuvenate in whitened coordinates
+        u = white.to_u(theta, noise)
+        u, scale, acceptance = rejuvenate(domain, config, u, used, y, scale, config.smc_moves,
+                                          rng)
     # noise None: the config's fixed one (= white.noise(u) when c is not inferred)
     theta = white.to_theta(u)
     noise = white.particle_noise(u) if config.infers_noise else None
@@ -222,7 +256,9 @@ def smc_update(
     return Posterior(
         samples=theta,
         log_post=log_post,
-        state=SMCEngineState(step_size=float(scale)),
+        state=SMCEngineState(step_size=float(scale),
+                             answer_keys=None if carried is None else carried[0],
+                             answer_log_likelihoods=None if carried is None else carried[1]),
         n_answers=len(choices),
         provenance="sampled",
         based_on=m,
@@ -232,6 +268,7 @@ def smc_update(
             "weight_ess": weight_ess,
             "unique": float(len(np.unique(u, axis=0))),
             "seconds": time.perf_counter() - t0,
+            **({"refreshed": refreshed} if carried is not None else {}),
             **(_noise_summary(noise) if noise is not None else {}),
         },
         search=search,
@@ -339,6 +376,167 @@ def rejuvenate(
         accepted.append(float(ok.mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
     return u, scale, float(np.mean(accepted)) if accepted else float("nan")
+
+
+def _tempered_pseudo_marginal(
+    domain: Domain,
+    config: LearnerConfig,
+    u: np.ndarray,
+    carried: tuple[np.ndarray, np.ndarray],
+    queries: Sequence[Query],
+    y: np.ndarray,
+    n_new: int,
+    scale: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float, float, float]:
+    """The pseudo-marginal reweight-resample-move by the last ``n_new`` answers, whose
+    estimates ``carried`` already holds: in one step, or with ``smc_min_ess`` > 0 through
+    tempered targets prior · Π_old L̂_j · Π_new L̂_j^β, each next β the largest whose weights
+    keep an effective sample size of ``smc_min_ess`` · N (at most :data:`MAX_TEMPER_STEPS`
+    steps), with ``smc_moves`` moves after each. Returns the particles, their keys and
+    estimates, the scale, the mean acceptance and refresh rate, the smallest weight ESS and the
+    log evidence of the new answers."""
+    N, D = carried[1].shape
+    power = np.ones(D)
+    beta, log_z, min_ess = 0.0, 0.0, float(N)
+    acc, ref = [], []
+    for step in range(MAX_TEMPER_STEPS):
+        s = carried[1][:, D - n_new:].sum(axis=1)
+        nxt = 1.0
+        if config.smc_min_ess > 0 and step < MAX_TEMPER_STEPS - 1:
+            nxt = _next_temperature(s, beta, config.smc_min_ess * N)
+        logw = (nxt - beta) * s
+        log_z += float(logw.max() + np.log(np.mean(np.exp(logw - logw.max()))))
+        w = np.exp(logw - logw.max())
+        w /= w.sum()
+        min_ess = min(min_ess, float(1.0 / np.sum(w * w)))
+        idx = systematic_resample(w, rng)
+        u, carried = u[idx], (carried[0][idx], carried[1][idx])
+        beta = nxt
+        power[D - n_new:] = beta
+        u, carried, scale, a, r = rejuvenate_pseudo_marginal(
+            domain, config, u, carried, queries, y, scale, config.smc_moves, rng, power)
+        acc.append(a)
+        ref.append(r)
+        if beta >= 1.0:
+            break
+    return (u, carried, scale, float(np.nanmean(acc)) if config.smc_moves else float("nan"),
+            float(np.nanmean(ref)) if config.smc_moves and D else float("nan"), min_ess, log_z)
+
+
+def _next_temperature(s: np.ndarray, beta: float, min_ess: float) -> float:
+    """The largest β' in (``beta``, 1] whose weights exp((β' − β) s) keep an effective sample
+    size of ``min_ess`` (bisection; 1 when even β' = 1 keeps it)."""
+    def ess(b: float) -> float:
+        lw = (b - beta) * s
+        w = np.exp(lw - lw.max())
+        return float(w.sum() ** 2 / np.sum(w * w))
+
+    if ess(1.0) >= min_ess:
+        return 1.0
+    lo, hi = beta, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ess(mid) >= min_ess else (lo, mid)
+    return max(lo, beta + 1e-6)
+
+
+def _carried_estimates(previous: Posterior, n: int, answers: int
+                       ) -> tuple[np.ndarray, np.ndarray] | None:
+    """The pseudo-marginal keys and estimates ``(n, answers)`` each ``previous`` carries for
+    its particles, or ``None`` when it carries none that fit (another engine, another particle
+    count, a provisional reweighting)."""
+    state = previous.state
+    if not isinstance(state, SMCEngineState) or previous.provenance == "reweighted":
+        return None
+    keys, ll = state.answer_keys, state.answer_log_likelihoods
+    if keys is None or ll is None or len(previous.samples) != n or keys.shape != (n, answers):
+        return None
+    return np.asarray(keys, dtype=np.uint64), np.asarray(ll, dtype=np.float64)
+
+
+def _answer_ll(domain: Domain, config: LearnerConfig, thetas: np.ndarray,
+               queries: Sequence[Query], y: np.ndarray, keys: np.ndarray,
+               noise: np.ndarray | float | None, rng: np.random.Generator) -> np.ndarray:
+    """log L̂_j of each answer under each of ``thetas`` with its ``keys (P, D)`` -> ``(P, D)``
+    (:func:`core.pseudo_marginal.answer_log_likelihoods` with the config's settings)."""
+    noise = config.learner_sigma_r if noise is None else noise
+    return answer_log_likelihoods(domain, thetas, queries, y, keys, config.smc_rollouts, noise,
+                                  config.scale(domain), config.lapse, rng,
+                                  noise_aware=config.smc_noise_aware)
+
+
+def rejuvenate_pseudo_marginal(
+    domain: Domain,
+    config: LearnerConfig,
+    u: np.ndarray,
+    carried: tuple[np.ndarray, np.ndarray],
+    queries: Sequence[Query],
+    y: np.ndarray,
+    scale: float,
+    n_moves: int,
+    rng: np.random.Generator,
+    power: np.ndarray | None = None,
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float]:
+    """``n_moves`` pseudo-marginal moves of every particle ``u (N, ·)`` with its ``carried``
+    keys and estimates ``(N, D)`` of the answers ``queries``, ``y`` (:mod:`core.pseudo_marginal`):
+    each move is a θ-move with the particle's own random numbers (:func:`rejuvenate`'s random
+    walk or differential-evolution jump, accepted on prior × Π_j L̂_j(θ', U_j)), then a refresh
+    of every answer's random numbers, each accepted on its own by L̂_j(θ, U'_j) / L̂_j(θ, U_j).
+    Returns the particles, their keys and estimates, the adapted scale, the θ-moves' mean
+    acceptance and the refreshes' (NaN without moves). ``power (D,)``: the target takes
+    answer j's estimate to this power (a tempered target; default 1 for every answer)."""
+    white = _Whitening(domain, config)
+    N = len(u)
+    keys, ll = carried
+    power = np.ones(keys.shape[1]) if power is None else power
+    accepted, refreshed = [], []
+    for _ in range(n_moves):
+        chol = np.linalg.cholesky(regularised_covariance(u))
+        step = scale * rng.standard_normal(u.shape) @ chol.T
+        a, b = _two_others(N, rng)
+        jump = rng.random(N) < config.de_jump
+        proposal = np.where(jump[:, None], u + (u[a] - u[b]), u + step)
+        # independence proposals from the particles' Gaussian, widened: a global move whose
+        # density enters the acceptance (the population is fixed during the move)
+        wide = (rng.random(N) < config.smc_independent) & ~jump
+        log_q = np.zeros(N)
+        if wide.any():
+            mean = u.mean(axis=0)
+            cw = INDEPENDENT_WIDTH * chol
+            draw = mean + rng.standard_normal(u.shape) @ cw.T
+            proposal = np.where(wide[:, None], draw, proposal)
+            log_q = np.where(wide, _gaussian_log_density(u, mean, cw)
+                             - _gaussian_log_density(proposal, mean, cw), 0.0)
+        ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
+                            white.noise(proposal), rng)
+        log_alpha = ((ll_new @ power + white.log_prior(proposal))
+                     - (ll @ power + white.log_prior(u))) + log_q
+        ok = np.log(rng.random(N)) < log_alpha
+        u = np.where(ok[:, None], proposal, u)
+        ll = np.where(ok[:, None], ll_new, ll)
+        walk = ~jump & ~wide
+        rate = float(ok[walk].mean()) if walk.any() else TARGET_ACCEPTANCE
+        accepted.append(float(ok.mean()))
+        scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
+        if keys.shape[1]:  # every answer's random numbers afresh, each accepted on its own
+            fresh = new_keys(keys.shape, rng)
+            ll_fresh = _answer_ll(domain, config, white.to_theta(u), queries, y, fresh,
+                                  white.noise(u), rng)
+            take = np.log(rng.random(keys.shape)) < power * (ll_fresh - ll)
+            keys, ll = np.where(take, fresh, keys), np.where(take, ll_fresh, ll)
+            refreshed.append(float(take.mean()))
+    return u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed)
+
+
+def _gaussian_log_density(x: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
+    """log N(x; mean, chol cholᵀ) up to a constant, for every row of ``x (n, P)``."""
+    z = np.linalg.solve(chol, (x - mean).T)
+    return -0.5 * (z * z).sum(axis=0)
+
+
+def _mean_or_nan(values: list[float]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 def _elite_covariance(elites: np.ndarray) -> np.ndarray:
