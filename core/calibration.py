@@ -18,7 +18,7 @@ covers the truth 48 % and 86 % of the time at ℓ = 0.5 and 0.9, not 50 % and 90
 Exchangeability also needs the M draws to be independent given the data: duplicated draws (a
 resampled particle set whose moves left copies) make the histogram U-shaped on their own.
 
-Pure functions of arrays; the command that simulates the sessions is :mod:`app.calibration`.
+Pure functions of arrays; the command that simulates the sessions is :mod:`app.experiments.calibration`.
 """
 
 from __future__ import annotations
