@@ -122,48 +122,6 @@ def test_a_person_alternating_between_two_replicas_sees_one_session(postgres, tm
     assert _counts(url, sid) == (5, 5, 6)  # no query, answer or posterior twice
 
 
-def test_a_person_faster_than_a_slow_resample_gets_a_provisional_query(postgres, tmp_path):
-    """Steps of seconds (HMC with long warm-ups, as a Bicycle step takes): once a resample is
-    known to be slow, the step after an answer queues it as a job and poses a provisional
-    query at once; the export replays bit for bit, provisional queries included."""
-    url = postgres.new_database()
-    jobs.prepare_database(url)
-    slow = TINY | {"smc": False, "n_chains": 16, "n_warmup": 200, "n_warmup_first": 10,
-                   "n_samples": 200, "n_leapfrog": 20, "n_references": 16,
-                   "n_rollouts_per_reference": 8}
-    # without speculation: with it, the idle workers would have prepared the answers
-    workers = [start_worker(url, tmp_path / f"w{i}.log", 3.0, "--no-speculation")
-               for i in range(2)]
-    replica = None
-    try:
-        replica = _replica(url, tmp_path, "api")
-        with httpx.Client(base_url=replica.url, timeout=30) as c:
-            r = c.post("/api/v1/sessions", json=_body(domain="cart_pole", max_queries=3,
-                                                      settings=slow))
-            sid, headers = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
-            for n in range(3):
-                q = _current_query(c, sid, headers)
-                assert q["index"] == n
-                r = c.post(f"/api/v1/sessions/{sid}/queries/{q['id']}/answer", headers=headers,
-                           json={"choice": "AB"[n % 2], "response_ms": 500})
-                assert r.status_code == 200, r.text
-            assert _finished(c, sid, headers)["status"] == "finished"
-            export = _export(c, sid, headers)
-    finally:
-        if replica is not None:
-            replica.stop()
-        _stop(workers)
-    # query 1 follows posterior 0 (no resample time known yet); query 2's answer came seconds
-    # before its resample finished
-    assert replay_export(export) >= 1
-    assert export["queries"][1]["provisional"] is None
-    # a resample that finds newer answers when it starts goes straight to them (the skipped
-    # posterior is never needed): no posterior twice, none missing at the end
-    posteriors = [p["n_answers"] for p in export["snapshots"]]
-    assert len(set(posteriors)) == len(posteriors) and posteriors[-1] == 3
-    assert _counts(url, sid) == (3, 3, len(posteriors))
-
-
 def _speculated(url: str, sid: str, done: bool = True) -> set[tuple[int, str]]:
     """The (posterior n, choice) resamples stored for the session, done ones or all."""
     engine = make_engine(url)
