@@ -15,7 +15,7 @@ if os.environ.get("TPQ_FAULT_FILE"):
 
     _real_step = _compute.step
 
-    def _step(*args, **kwargs):  # type: ignore[no-untyped-def]
+    def _step(*args: object, **kwargs: object) -> object:
         choices = args[5]
         if choices and choices[-1] == os.environ["TPQ_FAULT_CHOICE"]:
             with open(os.environ["TPQ_FAULT_FILE"], "a+") as f:
