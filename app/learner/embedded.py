@@ -222,7 +222,7 @@ class EmbeddedLearner:
             log.info("task %s ended by the stop (%s); resumed at the next start", task, exc)
         elif isinstance(exc, _PASSING):
             if kind == "advance":
-                delay = self._retry_later(session_id)
+                delay = self._backoff.later(session_id)
                 log.warning("task %s met a passing fault, tried again in %.1f s: %r",
                             task, delay, exc)
             else:
@@ -232,14 +232,11 @@ class EmbeddedLearner:
             try:
                 self._fail(session_id, f"{type(exc).__name__}: {exc}")
             except OperationalError as fault:  # not stored: the step is tried again later
-                delay = self._retry_later(session_id)
+                delay = self._backoff.later(session_id)
                 log.warning("the failure of session %s could not be stored, tried again in "
                             "%.1f s: %r", session_id, delay, fault)
         else:  # a speculation is redone after the answer; an evaluation is only an estimate
             log.exception("task %s failed", task)
-
-    def _retry_later(self, session_id: str) -> float:
-        return self._backoff.later(session_id)
 
     def _retry_now(self, session_id: str) -> None:
         """The backoff of the session's advance has passed: queue it."""

@@ -22,6 +22,7 @@ from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 
 import procrastinate
+import procrastinate.jobs
 import procrastinate.utils
 from procrastinate.exceptions import AlreadyEnqueued
 from sqlalchemy import Engine, text
@@ -50,6 +51,7 @@ from app.learner.store import (
     load_state,
     prepared_step,
     query_of,
+    resample_done,
     resample_failure,
     resample_states,
     spec_of,
@@ -245,12 +247,17 @@ def _resample_lock(session_id: str, k: int, choice: str) -> str:
     return f"resample:{session_id}:{k}:{choice}"
 
 
+def _waited_for(job: procrastinate.jobs.Job) -> bool:
+    """Whether someone waits for the learner job: a step, or a resample that is no speculation
+    (evaluations and the re-derivation wait for nobody)."""
+    return job.task_name == ADVANCE_TASK or (
+        job.task_name == RESAMPLE_TASK and job.priority > PRIORITIES["speculate"])
+
+
 def _real_work_waits(app: procrastinate.App) -> bool:
     """Whether a step, or a resample someone waits for, waits in the learner's queue."""
-    todo = app.job_manager.list_jobs(queue=LEARNER_QUEUE, status="todo")
-    return any(j.task_name == ADVANCE_TASK or
-               (j.task_name == RESAMPLE_TASK and j.priority > PRIORITIES["speculate"])
-               for j in todo)
+    return any(_waited_for(j) for j in app.job_manager.list_jobs(queue=LEARNER_QUEUE,
+                                                                  status="todo"))
 
 
 # ---- the tasks -----------------------------------------------------------------------------
@@ -282,7 +289,7 @@ def resample(context: procrastinate.JobContext, session_id: str, k: int, choice:
     engine = _engine(context)
     with Session(engine) as db:
         state = load_state(db, session_id)
-        done = prepared_step(db, session_id, k, choice) is not None
+        done = resample_done(db, session_id, k, choice)
     if state is None or state.m >= k:
         return
     if done:  # by a twin of this job (queued again while it ran)
@@ -351,8 +358,7 @@ def _rederive(context: procrastinate.JobContext) -> None:
     # without a job gets a step, which queues it again
     served = {_session_of(j.lock) for status in ("todo", "doing")
               for j in context.app.job_manager.list_jobs(queue=LEARNER_QUEUE, status=status)
-              if j.lock is not None and (j.task_name != RESAMPLE_TASK
-                                         or j.priority > PRIORITIES["speculate"])}
+              if j.lock is not None and _waited_for(j)}
     for sid, expert in due:
         if sid not in served and defer_advance(context.app, sid, advance_priority(expert)):
             log.info("re-derived a step of session %s from the database", sid)

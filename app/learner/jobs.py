@@ -40,12 +40,10 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.learner import compute
 from app.learner.decide import PRIORITY_ORDER, Priority
-from app.learner.store import prepared_step
+from app.learner.store import done_resamples, forget_failures, prepared_step
 from app.queues import LEARNER_QUEUE, STALLED_AFTER_S
 from app.sessions.changes import SessionChanges
 from core.learner import Query
-from db import crud
-from db.models import SpeculationRow
 
 __all__ = ["LEARNER_QUEUE", "PRIORITIES", "REDERIVE_EVERY_S", "NOTIFY_CHANNEL", "JobLearner",
            "ChangeListener", "session_lock", "defer_advance", "live_workers"]
@@ -141,7 +139,7 @@ class JobLearner:
     def forget_errors(self, session_id: str) -> None:
         """Count the session's failed resamples afresh (a retry): their rows go."""
         with self._writes.begin() as db:
-            crud.delete_failed_speculations(db, session_id)
+            forget_failures(db, session_id)
 
     def branch_query(self, session_id: str, n: int, choice: str) -> Query | None:
         """Query n+1 as a worker prepared it for the answer ``choice`` to query n (read from
@@ -153,9 +151,7 @@ class JobLearner:
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) resamples of the session the workers have done."""
         with self.reader() as db:
-            rows = db.query(SpeculationRow.n_answers, SpeculationRow.choice).filter(
-                SpeculationRow.session_id == session_id, SpeculationRow.posterior.is_not(None))
-            return {(n, c) for n, c in rows}
+            return done_resamples(db, session_id)
 
     def reference_returns(self, domain: str) -> dict[str, float] | None:
         """The plot's scale for ``domain``; ``None`` until a thread of this process has

@@ -30,7 +30,7 @@ __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
            "write_evaluation", "last_choice", "resample_states", "start_resample",
            "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
-           "prepared_step"]
+           "resample_done", "done_resamples", "prepared_step"]
 
 
 @dataclass(frozen=True)
@@ -246,6 +246,18 @@ def resample_failure(db: Session, session_id: str, k: int, choice: str) -> tuple
 def forget_failures(db: Session, session_id: str) -> None:
     """Delete the session's failed resamples (a retry counts its failures afresh)."""
     crud.delete_failed_speculations(db, session_id)
+
+
+def resample_done(db: Session, session_id: str, k: int, choice: str) -> bool:
+    """Whether resample (k, ``choice``) is done (without reading its posterior)."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    return row is not None and row.posterior is not None
+
+
+def done_resamples(db: Session, session_id: str) -> set[tuple[int, str]]:
+    """The (k, last choice) resamples of the session that are done."""
+    return {(r.n_answers, r.choice) for r in crud.speculations_after(db, session_id, -1)
+            if r.posterior is not None}
 
 
 def prepared_step(db: Session, session_id: str, k: int,
