@@ -40,7 +40,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.learner import compute
 from app.learner.decide import PRIORITY_ORDER, Priority
-from app.learner.store import done_resamples, forget_failures, prepared_step
+from app.learner.store import done_resamples, forget_failures, prepared_query
 from app.queues import LEARNER_QUEUE, STALLED_AFTER_S
 from app.sessions.changes import SessionChanges
 from core.learner import Query
@@ -145,8 +145,7 @@ class JobLearner:
         """Query n+1 as a worker prepared it for the answer ``choice`` to query n (read from
         the database: call it from a thread, not the event loop)."""
         with self.reader() as db:
-            found = prepared_step(db, session_id, n + 1, choice)
-        return None if found is None else found[1]
+            return prepared_query(db, session_id, n + 1, choice)
 
     def speculated(self, session_id: str) -> set[tuple[int, str]]:
         """The (n answers, last choice) resamples of the session the workers have done."""

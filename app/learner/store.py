@@ -30,7 +30,7 @@ __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
            "write_evaluation", "last_choice", "resample_states", "start_resample",
            "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
-           "resample_done", "done_resamples", "prepared_step"]
+           "resample_done", "done_resamples", "prepared_query", "prepared_step"]
 
 
 @dataclass(frozen=True)
@@ -258,6 +258,13 @@ def done_resamples(db: Session, session_id: str) -> set[tuple[int, str]]:
     """The (k, last choice) resamples of the session that are done."""
     return {(r.n_answers, r.choice) for r in crud.speculations_after(db, session_id, -1)
             if r.posterior is not None}
+
+
+def prepared_query(db: Session, session_id: str, k: int, choice: str) -> Query | None:
+    """Query k of resample (k, ``choice``) once it is done (without reading its posterior);
+    ``None`` before, or where the posterior ends the session."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    return None if row is None or row.query is None else Query.from_dict(row.query)
 
 
 def prepared_step(db: Session, session_id: str, k: int,
