@@ -21,7 +21,7 @@ from app.learner import compute
 from app.learner.advance import Failure
 from app.learner.compute import WorkerLost
 from app.learner.decide import StepState
-from app.learner.store import SessionSpec, SessionState, query_of
+from app.learner.store import SessionSpec, SessionState, last_choice, query_of
 from core.learner import Posterior, Query
 from db.models import QueryRow
 
@@ -35,7 +35,7 @@ StepKey = tuple[str, int, str]
 
 def step_key(session_id: str, n: int, choices: Sequence[str]) -> StepKey:
     """Key of the resample after n answers whose last one is ``choices[n - 1]``."""
-    return session_id, n, choices[n - 1] if n else ""
+    return session_id, n, last_choice(choices, n)
 
 
 def step_error(future: Future[Any]) -> BaseException | None:
