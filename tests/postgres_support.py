@@ -1,6 +1,8 @@
 """A real PostgreSQL server for the tests, from Debian's ``postgresql`` package: started once per
 test run on a unix socket in a temporary folder (no TCP port), with a fresh database for each
-test that asks, and thrown away at the end.
+test that asks, and thrown away at the end. The folder is on ``/dev/shm`` (memory) where it has
+room: a run makes a few hundred databases of about 8 MB each, whose deletion from a disk took
+one to two minutes at the end of a run.
 
 ``scripts/test.sh`` installs the package. Without it the PostgreSQL variants are skipped with
 the reason, except under CI (``CI`` set), where a missing server is an error.
@@ -29,6 +31,22 @@ def find_bin_dir() -> Path | None:
     return Path(initdb).resolve().parent if initdb else None
 
 
+#: the free space a memory-backed folder must have to hold a run's databases
+_SCRATCH_NEEDS = 4 * 2**30
+
+
+def _scratch_dir() -> str | None:
+    """``/dev/shm`` when it is a writable tmpfs with room for a run's databases, else ``None``
+    (the system's temporary folder)."""
+    shm = Path("/dev/shm")
+    try:
+        if os.access(shm, os.W_OK) and shutil.disk_usage(shm).free >= _SCRATCH_NEEDS:
+            return str(shm)
+    except OSError:
+        pass
+    return None
+
+
 class PostgresServer:
     """``initdb`` + ``pg_ctl start`` in a temporary folder, listening on a unix socket only.
 
@@ -41,7 +59,7 @@ class PostgresServer:
         if bin_dir is None:
             raise FileNotFoundError("PostgreSQL's initdb was not found (apt-get install postgresql)")
         self.bin = bin_dir
-        self.root = Path(tempfile.mkdtemp(prefix="tpq-pg-"))
+        self.root = Path(tempfile.mkdtemp(prefix="tpq-pg-", dir=_scratch_dir()))
         self.data, self.socket = self.root / "data", self.root / "socket"
         self.socket.mkdir()
         self._as: list[str] = []

@@ -146,7 +146,7 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
         "--domains",
         nargs="+",
         type=domain_name,
-        default=list(domain_names()),
+        default=None,
         metavar="NAME",
         help="domains to measure (default: all)",
     )
@@ -169,7 +169,7 @@ def _configure_rollouts(parser: argparse.ArgumentParser) -> None:
 
 def _measure_rollouts(args: argparse.Namespace) -> dict[str, Any]:
     return bench_rollouts(
-        tuple(args.domains), args.batch, args.repeats, args.seed, args.budget, args.clock
+        tuple(args.domains or domain_names()), args.batch, args.repeats, args.seed, args.budget, args.clock
     )
 
 

@@ -10,6 +10,7 @@ seed and stored answers (:func:`tests.sessions_support.replay_export`).
 from __future__ import annotations
 
 import hashlib
+import os
 import sqlite3
 import threading
 import time
@@ -32,7 +33,8 @@ SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
             "expert_rollouts": 8, "eval_episodes": 2}
 #: the client's answer to query i (every kind of answer occurs)
 CHOICES = ("A", "B", "A", "equal", "B", "skip")
-KILLS = 20
+#: kills per run; a longer soak: ``TPQ_FAULT_KILLS=200 pytest tests/system/test_faults.py -k sigkill``
+KILLS = int(os.environ.get("TPQ_FAULT_KILLS", "10"))
 MAX_QUERIES = 60
 #: a guard against a hang, not a speed target
 DEADLINE = 900.0

@@ -30,10 +30,9 @@ from tests.sessions_support import TINY, replay_export
 DEADLINE = 120.0
 BACKENDS = ["embedded", "jobs"]
 FAULTS = Path(__file__).resolve().parents[1] / "faults"
-#: resamples of a second or more (HMC with long warm-ups, as a Bicycle step takes)
-SLOW = TINY | {"smc": False, "n_chains": 16, "n_warmup": 200, "n_warmup_first": 10,
-               "n_samples": 200, "n_leapfrog": 20, "n_references": 16,
-               "n_rollouts_per_reference": 8}
+#: how much longer every resample after an answer takes in the slow scenario (a Bicycle step
+#: takes about this long); slept, so the scenario costs its neighbours no CPU
+SLOW_S = 2.5
 
 
 class Deployment:
@@ -141,7 +140,7 @@ def faster_than_the_resample(d: Deployment) -> dict[str, Any]:
     """A person who answers each query at once while resamples take seconds: provisional
     queries meanwhile, every posterior written once in the end, and all of it replays."""
     c = d.client
-    sid, h = _new(c, domain="cart_pole", selector="qbd", max_queries=3, settings=SLOW)
+    sid, h = _new(c, domain="cart_pole", selector="qbd", max_queries=3)
     for n in range(3):
         q = _query(c, sid, h)
         assert q["index"] == n
@@ -191,7 +190,8 @@ def _fault(tmp_path: Path, times: int) -> dict[str, str]:
 SCENARIOS: list[tuple[str, Any, Any, tuple[str, ...]]] = [
     # name, scenario, environment of the processes (from tmp_path), flags of the worker
     ("prepared answers", prepared_answers, lambda p: {}, ()),
-    ("faster than the resample", faster_than_the_resample, lambda p: {}, ("--no-speculation",)),
+    ("faster than the resample", faster_than_the_resample,
+     lambda p: {"TPQ_FAULT_SLOW_S": str(SLOW_S)}, ("--no-speculation",)),
     ("an error that comes back", an_error_that_comes_back, lambda p: _fault(p, 2), ()),
     ("an error once", an_error_once, lambda p: _fault(p, 1), ()),
 ]
