@@ -181,20 +181,10 @@ class LearnerConfig:
             v = getattr(self, f.name)
             if isinstance(v, bool):
                 continue
-            if not np.isfinite(v) or (v <= 0 and f.name not in ("prior_mu", "n_warmup", "de_jump",
-                                                                 "smc_moves", "lapse",
-                                                                 "mode_iterations",
-                                                                 "noise_log_sd", "outcome_prior",
-                                                                 "outcome_ahead_prior",
-                                                                 "select_model_weight",
-                                                                 "evidence_rollouts",
-                                                                 "outcome_moves",
-                                                                 "plan_iterations",
-                                                                 "plan_horizon",
-                                                                 "plan_caution",
-                                                                 "smc_min_ess",
-                                                                 "smc_independent")):
-                raise ValueError(f"LearnerConfig.{f.name} must be positive and finite, got {v!r}")
+            low = SETTING_RANGES[f.name][0] if f.name in SETTING_RANGES else 1.0
+            if not np.isfinite(v) or (v <= 0 and low > 0) or (v < 0 and low >= 0):
+                need = "positive" if low > 0 else ">= 0" if low == 0 else "finite"
+                raise ValueError(f"LearnerConfig.{f.name} must be {need} and finite, got {v!r}")
         if self.noise_log_sd < 0 or (self.noise_log_sd > 0 and not self.smc):
             raise ValueError("LearnerConfig.noise_log_sd (the response noise inferred with θ) must "
                              f"be >= 0 and needs the SMC engine (smc=true), got {self.noise_log_sd!r}"
@@ -407,8 +397,6 @@ SETTING_RANGES: dict[str, SettingRange] = {
     "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),
     "outcome_ahead_prior": (0.0, 1.0, "prior probability that a person who judges by outcomes "
                             "looks past the shown steps to each run's whole episode"),
-    "select_model_weight": (0.0, 100.0, "EBC and BALD: weight of the information an answer "
-                            "carries about which model the person follows (0: none)"),
     "ahead_rollouts": (1, 256, "continuations of each run for its looking-ahead contrast"),
     "plan_draws": (1, 64, "draws of the reward a policy is planned for"),
     "plan_candidates": (2, 1024, "candidate policies per draw and planning iteration"),

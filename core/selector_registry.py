@@ -152,6 +152,9 @@ SELECTORS: dict[str, SelectorEntry] = {e.name: e for e in (
         settings={
             "ebc_samples": (1, 1024, "posterior samples for EBC's P(y|q,θ)"),
             "ebc_rollouts": (1, 64, "rollouts per sample for EBC"),
+            "select_model_weight": (0.0, 100.0, "EBC and BALD: weight of the information an "
+                                    "answer carries about which model the person follows "
+                                    "(0: none)"),
         },
         shared=("n_candidates",), work=_ebc_work, memory=_ebc_memory),
     SelectorEntry(
@@ -165,7 +168,8 @@ SELECTORS: dict[str, SelectorEntry] = {e.name: e for e in (
             "bald_split_pairs": (0, 1, "BALD pairs draws that act differently at the start "
                                        "(false: uniform pairs)"),
         },
-        shared=("ebc_samples", "ebc_rollouts"), work=_bald_work, memory=_bald_memory),
+        shared=("ebc_samples", "ebc_rollouts", "select_model_weight"), work=_bald_work,
+        memory=_bald_memory),
 )}
 
 SELECTOR_NAMES: tuple[str, ...] = tuple(SELECTORS)

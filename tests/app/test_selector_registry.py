@@ -40,7 +40,8 @@ def test_every_setting_has_one_range_and_each_selector_setting_one_owner() -> No
         assert {n: SETTING_RANGES[n] for n in e.settings} == dict(e.settings)
         assert all(n in owned and n not in e.settings for n in e.shared), e.name
     assert SELECTORS["bald"].reads == ("bald_candidates", "bald_screen", "bald_split_pairs",
-                                       "ebc_samples", "ebc_rollouts")
+                                       "ebc_samples", "ebc_rollouts", "select_model_weight")
+    assert "select_model_weight" in SELECTORS["ebc"].settings
 
 
 def test_make_selector_builds_each_entrys_class() -> None:
@@ -89,7 +90,7 @@ def test_the_api_lists_the_registry(tmp_path: Path) -> None:
     by_name = {s["name"]: s for s in listing["selectors"]}
     assert by_name["qbd"]["title"] == SELECTORS["qbd"].title
     ebc = {s["name"]: s for s in by_name["ebc"]["settings"]}
-    assert list(ebc) == ["ebc_samples", "ebc_rollouts", "n_candidates"]
+    assert list(ebc) == ["ebc_samples", "ebc_rollouts", "select_model_weight", "n_candidates"]
     assert (ebc["n_candidates"]["minimum"], ebc["n_candidates"]["maximum"]) == (1, 2000)
     assert bad.status_code == 422 and "known selectors: random, qbd, ebc, bald" in bad.text
 
