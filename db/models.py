@@ -12,6 +12,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     CheckConstraint,
     DateTime,
     Float,
@@ -206,8 +207,9 @@ class SpeculationRow(Base):
     One row per resample and state: ``posterior`` ``None`` and ``error`` ``None`` while it runs;
     ``posterior`` (``Posterior.to_dict()``) and ``query`` (a ``Query.to_dict()``, ``None``
     where the posterior ends the session) once done; ``error`` once it raised, with
-    ``failures`` the times it raised (:func:`app.learner.decide.after_failure` decides from
-    it). Rows of steps the session has passed are deleted."""
+    ``failures`` the times it raised; ``computing`` while a worker computes it, and ``lost``
+    the computations that never ended (their worker died); :func:`app.learner.decide.after_failure`
+    decides from the two counts. Rows of steps the session has passed are deleted."""
 
     __tablename__ = "speculations"
     __table_args__ = (UniqueConstraint("session_id", "n_answers", "choice"),
@@ -221,6 +223,8 @@ class SpeculationRow(Base):
     query: Mapped[dict[str, Any] | None]
     error: Mapped[str | None] = mapped_column(Text, default=None)
     failures: Mapped[int] = mapped_column(Integer, default=0)
+    computing: Mapped[bool] = mapped_column(Boolean, default=False)
+    lost: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 

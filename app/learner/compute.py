@@ -38,7 +38,7 @@ import numpy as np
 
 from app.domains import get_domain, has_target
 from app.experiments.references import reference_returns
-from app.learner.decide import PRIORITY_ORDER, Priority
+from app.learner.decide import PRIORITY_ORDER, WORKER_DIED, Priority
 from app.learner.store import SessionSpec
 from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
@@ -306,8 +306,7 @@ class Compute:
             if lost and not self._closed:
                 self._replace_pool()
         if lost:
-            job.future.set_exception(WorkerLost(
-                "the compute worker running this job died or was stopped"))
+            job.future.set_exception(WorkerLost(WORKER_DIED))
         elif inner.exception() is not None:
             job.future.set_exception(inner.exception())
         else:

@@ -34,6 +34,7 @@ __all__ = [
     "PRIORITY_ORDER",
     "MAX_ERRORS",
     "MAX_WORKER_LOSSES",
+    "WORKER_DIED",
     "after_failure",
     "failure_message",
 ]
@@ -51,6 +52,8 @@ StepPriority = Literal["waiting", "behind", "automated"]
 #: a resample that raised is computed once more before its session fails; one whose worker
 #: died (killed, out of memory) fails the session only if this happens this many times in a row
 MAX_ERRORS, MAX_WORKER_LOSSES = 2, 3
+#: what a resample whose worker died fails with, on either backend
+WORKER_DIED = "the compute worker running this job died or was stopped"
 
 
 @dataclass(frozen=True)

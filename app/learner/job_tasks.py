@@ -32,7 +32,7 @@ from sqlalchemy.orm import Session
 from app.jobs import job_heartbeat
 from app.learner import compute
 from app.learner.advance import Failure, advance
-from app.learner.decide import Priority, StepPriority, StepState
+from app.learner.decide import MAX_WORKER_LOSSES, Priority, StepPriority, StepState
 from app.learner.jobs import (
     ADVANCE_TASK,
     EVALUATE_TASK,
@@ -47,6 +47,7 @@ from app.learner.jobs import (
 from app.learner.store import (
     SessionSpec,
     SessionState,
+    begin_computation,
     last_choice,
     load_state,
     prepared_step,
@@ -60,6 +61,7 @@ from app.learner.store import (
     write_evaluation,
     write_resample,
     write_resample_failure,
+    write_resample_lost,
 )
 from app.queues import LEARNER_QUEUE
 from core.learner import Posterior, Query
@@ -151,8 +153,9 @@ class _JobRunner:
 
     def failure(self, state: SessionState, k: int) -> Failure:
         with Session(self.engine) as db:
-            error, raised = resample_failure(db, state.row.id, k, last_choice(state.choices, k))
-        return Failure(error, raised, 0)
+            error, raised, lost = resample_failure(db, state.row.id, k,
+                                                   last_choice(state.choices, k))
+        return Failure(error, raised, lost)
 
     def retry(self, state: SessionState, k: int, priority: StepPriority) -> None:
         """Computed again by a resample job (its count of failures kept)."""
@@ -168,6 +171,9 @@ class _JobRunner:
             if took is not None and took >= AT_ONCE_BELOW_S:  # slow: pose a provisional query
                 self._start_job(sid, n, choice, priority)
                 return False
+        if not _begin(self.engine, sid, n, choice):  # it took down too many workers
+            self.rerun = True
+            return True
         try:
             self._at_once[(n, choice)] = compute.session_step(
                 spec, [query_of(q) for q in state.answered], state.choices, state.posterior())
@@ -243,6 +249,20 @@ class _JobRunner:
         return True
 
 
+def _begin(engine: Engine, session_id: str, k: int, choice: str) -> bool:
+    """Record that this worker begins computing resample (k, ``choice``); ``False`` (and the
+    resample failed) if the computations before it took down as many workers as the embedded
+    backend allows (:data:`app.learner.decide.MAX_WORKER_LOSSES`): a poison job, which would
+    otherwise kill every worker that takes it."""
+    with _writes(engine, session_id) as db:
+        if begin_computation(db, session_id, k, choice) < MAX_WORKER_LOSSES:
+            return True
+        write_resample_lost(db, session_id, k, choice)
+    log.error("the resample after %d answers of session %s took down %d workers; failed", k,
+              session_id, MAX_WORKER_LOSSES)
+    return False
+
+
 def _resample_lock(session_id: str, k: int, choice: str) -> str:
     return f"resample:{session_id}:{k}:{choice}"
 
@@ -306,6 +326,9 @@ def resample(context: procrastinate.JobContext, session_id: str, k: int, choice:
     else:
         return  # another answer was given: not on the session's path
     spec = spec_of(state.row)
+    if not _begin(engine, session_id, k, choice):  # it took down too many workers
+        defer_advance(context.app, session_id, advance_priority(state.row.expert))
+        return
     with _heartbeat_of(context):
         try:
             posterior, query = compute.session_step(spec, queries, choices, state.posterior())

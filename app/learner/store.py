@@ -20,7 +20,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.domains import get_domain
-from app.learner.decide import StepState
+from app.learner.decide import WORKER_DIED, StepState
 from core.learner import LearnerConfig, Posterior, Query
 from core.outcome import basis_names
 from db import crud
@@ -29,7 +29,7 @@ from db.models import QueryRow, SessionRow, SnapshotRow, SpeculationRow
 __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
            "write_evaluation", "last_choice", "resample_states", "start_resample",
-           "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
+           "begin_computation", "write_resample_lost", "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
            "resample_done", "done_resamples", "prepared_query", "prepared_step"]
 
 
@@ -213,6 +213,27 @@ def start_resample(db: Session, session_id: str, k: int, choice: str) -> bool:
     return True
 
 
+def begin_computation(db: Session, session_id: str, k: int, choice: str) -> int:
+    """A worker begins computing resample (k, ``choice``); returns how many of its computations
+    never ended (their worker died: the row still said it was being computed), counting the
+    one before this."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    if row is None:
+        row = crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
+    if row.computing:
+        row.lost = (row.lost or 0) + 1
+    row.computing = True
+    return row.lost or 0
+
+
+def write_resample_lost(db: Session, session_id: str, k: int, choice: str) -> None:
+    """Resample (k, ``choice``) took down too many workers: failed with the embedded backend's
+    error for a lost worker, its counts kept."""
+    row = crud.get_speculation(db, session_id, k, choice)
+    assert row is not None
+    row.error, row.computing = f"WorkerLost: {WORKER_DIED}", False
+
+
 def write_resample(db: Session, session_id: str, k: int, choice: str, posterior: Posterior,
                    query: Query | None) -> bool:
     """Posterior k and query k of resample (k, ``choice``), unless stored already; returns
@@ -222,7 +243,7 @@ def write_resample(db: Session, session_id: str, k: int, choice: str, posterior:
         row = crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
     elif row.posterior is not None:
         return False
-    row.posterior, row.error = posterior.to_dict(), None
+    row.posterior, row.error, row.computing = posterior.to_dict(), None, False
     row.query = None if query is None else query.to_dict()
     return True
 
@@ -233,14 +254,16 @@ def write_resample_failure(db: Session, session_id: str, k: int, choice: str,
     row = crud.get_speculation(db, session_id, k, choice)
     if row is None:
         row = crud.add_speculation(db, session_id, k, choice, posterior=None, query=None)
-    row.error, row.failures = error[:2000], (row.failures or 0) + 1
+    row.error, row.failures, row.computing = error[:2000], (row.failures or 0) + 1, False
 
 
-def resample_failure(db: Session, session_id: str, k: int, choice: str) -> tuple[str, int]:
-    """What resample (k, ``choice``) raised last and how many times it raised."""
+def resample_failure(db: Session, session_id: str, k: int,
+                     choice: str) -> tuple[str, int, int]:
+    """What resample (k, ``choice``) raised last, how many times it raised, and how many of
+    its workers died."""
     row = crud.get_speculation(db, session_id, k, choice)
     assert row is not None and row.error is not None
-    return row.error, row.failures
+    return row.error, row.failures, row.lost or 0
 
 
 def forget_failures(db: Session, session_id: str) -> None:

@@ -4,7 +4,8 @@ loaded by every interpreter whose ``PYTHONPATH`` starts with this folder: the se
 
 With ``TPQ_FAULT_FILE`` set, the learner's resample whose last answer is
 ``TPQ_FAULT_CHOICE`` raises ``ValueError("injected fault")`` on its first ``TPQ_FAULT_TIMES``
-computations, counted in that file across processes (one line per computation).
+computations, counted in that file across processes (one line per computation); with
+``TPQ_FAULT_KILL`` set too, it SIGKILLs the process computing it instead (a worker lost).
 
 With ``TPQ_FAULT_SLOW_S`` set, every resample after an answer takes that many seconds longer:
 slept (no CPU is used, so the test does not slow its neighbours down) and counted in the time
@@ -14,6 +15,7 @@ import os
 
 if os.environ.get("TPQ_FAULT_FILE") or os.environ.get("TPQ_FAULT_SLOW_S"):
     import fcntl
+    import signal
     import time
 
     import app.learner.compute as _compute
@@ -30,6 +32,8 @@ if os.environ.get("TPQ_FAULT_FILE") or os.environ.get("TPQ_FAULT_SLOW_S"):
                 seen = len(f.readlines())
                 f.write(f"{len(choices)}\n")
             if seen < int(os.environ["TPQ_FAULT_TIMES"]):
+                if os.environ.get("TPQ_FAULT_KILL"):  # the process dies, as out of memory
+                    os.kill(os.getpid(), signal.SIGKILL)
                 raise ValueError("injected fault")
 
     def _step(*args: object, **kwargs: object) -> object:

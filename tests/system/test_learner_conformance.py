@@ -14,6 +14,8 @@ into the real processes by ``tests/faults/sitecustomize.py``.
 from __future__ import annotations
 
 import os
+import subprocess
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,6 +26,7 @@ import httpx
 import pytest
 
 from app import jobs
+from app.learner.decide import MAX_WORKER_LOSSES, WORKER_DIED
 from tests.server_support import Server, long_poll_query, start_worker, stop_processes
 from tests.sessions_support import TINY, replay_export
 
@@ -48,11 +51,14 @@ class Deployment:
 @contextmanager
 def deploy(kind: str, tmp_path: Path, request: pytest.FixtureRequest,
            env: dict[str, str] | None = None, *worker_args: str) -> Iterator[Deployment]:
-    """Start backend ``kind`` (with ``env`` added to its processes' environment)."""
+    """Start backend ``kind`` (with ``env`` added to its processes' environment). The job
+    backend's worker is started again whenever it exits, as a service manager would."""
     env = (env or {}) | {"PYTHONPATH": os.pathsep.join(
         [str(FAULTS), *filter(None, [os.environ.get("PYTHONPATH")])])}
     tmp_path.mkdir(parents=True, exist_ok=True)
-    procs, servers = [], []
+    procs: list[subprocess.Popen[bytes]] = []
+    servers: list[Server] = []
+    stop = threading.Event()
     try:
         if kind == "embedded":
             # one compute process, as a worker has: the learner thread itself stays free
@@ -62,13 +68,22 @@ def deploy(kind: str, tmp_path: Path, request: pytest.FixtureRequest,
             url = request.getfixturevalue("postgres").new_database()
             jobs.prepare_database(url)
             procs.append(start_worker(url, tmp_path / "worker.log", 3.0, *worker_args, env=env))
+
+            def supervise() -> None:
+                while not stop.wait(0.2):
+                    if procs[-1].poll() is not None:
+                        log = tmp_path / f"worker-{len(procs)}.log"
+                        procs.append(start_worker(url, log, 3.0, *worker_args, env=env))
+
+            threading.Thread(target=supervise, daemon=True).start()
             server = Server(tmp_path / "unused.sqlite3", tmp_path / "server.log", database=url,
                             args=("--no-workers",), env=env)
         servers.append(server)
         server.start()
         with httpx.Client(base_url=server.url, timeout=30) as c:
-            yield Deployment(c, [tmp_path / "server.log", tmp_path / "worker.log"])
+            yield Deployment(c, [tmp_path / "server.log", *sorted(tmp_path.glob("worker*.log"))])
     finally:
+        stop.set()
         for s in servers:
             s.stop()
         stop_processes(procs)
@@ -182,6 +197,21 @@ def an_error_once(d: Deployment) -> dict[str, Any]:
     return s
 
 
+def a_resample_that_takes_its_worker_down(d: Deployment) -> dict[str, Any]:
+    """The resample after an "equal" answer kills the process computing it, every time: after
+    as many lost workers as the failure policy allows, the session fails, saying so, and the
+    next worker survives."""
+    c = d.client
+    sid, h = _new(c)
+    _answer(c, sid, h, _query(c, sid, h), "equal")
+    s = _status(c, sid, h, lambda s: s["status"] != "active")
+    assert s["status"] == "failed", s
+    assert s["error"] == (f"the learner process computing the resample after 1 answers died "
+                          f"{MAX_WORKER_LOSSES} times in a row (out of memory, or killed): "
+                          f"WorkerLost: {WORKER_DIED}")
+    return s
+
+
 def _fault(tmp_path: Path, times: int) -> dict[str, str]:
     return {"TPQ_FAULT_FILE": str(tmp_path / "faults.txt"), "TPQ_FAULT_CHOICE": "equal",
             "TPQ_FAULT_TIMES": str(times)}
@@ -194,6 +224,8 @@ SCENARIOS: list[tuple[str, Any, Any, tuple[str, ...]]] = [
      lambda p: {"TPQ_FAULT_SLOW_S": str(SLOW_S)}, ("--no-speculation",)),
     ("an error that comes back", an_error_that_comes_back, lambda p: _fault(p, 2), ()),
     ("an error once", an_error_once, lambda p: _fault(p, 1), ()),
+    ("a resample that takes its worker down", a_resample_that_takes_its_worker_down,
+     lambda p: _fault(p, MAX_WORKER_LOSSES) | {"TPQ_FAULT_KILL": "1"}, ()),
 ]
 
 
