@@ -25,6 +25,7 @@ _COMMAND_MODULES = (
     "app.commands.calibrate",
     "app.commands.domains",
     "app.commands.experiment",
+    "app.commands.policy",
     "app.commands.run",
     "app.commands.secrets",
     "app.commands.serve",

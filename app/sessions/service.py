@@ -34,6 +34,7 @@ from app.learner.embedded import EmbeddedLearner
 from app.learner.store import SessionSpec, spec_of
 from app.sessions.changes import SessionChanges
 from app.sessions.errors import CannotStore, Conflict, NotFound, hash_token, token_matches
+from app.sessions.policy_file import PolicyFiles
 from app.sessions.schemas import (
     AnswerPublic,
     ExportPublic,
@@ -67,7 +68,7 @@ T = TypeVar("T")
 # ---- the service ---------------------------------------------------------------------------
 
 
-class Service:
+class Service(PolicyFiles):
     """Sessions, answers and the background learning worker over one database."""
 
     def __init__(

@@ -49,10 +49,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
-from core.domains.base import Domain
+from core.domains.base import Domain, polynomial_map
 from core.drawing import DARK, GREEN, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["Acrobot", "TARGET_THETA"]
@@ -148,6 +149,11 @@ class Acrobot(Domain):
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return np.array(states, dtype=np.float64, copy=True)
+
+    def feature_map(self) -> dict[str, Any]:
+        # the state itself
+        return polynomial_map([(n, i, 0.0, 1.0) for i, n in enumerate(self.state_names)],
+                              np.eye(4, dtype=int).tolist(), list(self.state_names))
 
     def _dsdt(self, s: np.ndarray, a: np.ndarray) -> np.ndarray:
         """Book equations: the state by rows ``s (4, n)``, torque ``a (n,)`` -> ds/dt ``(4, n)``.

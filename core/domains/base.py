@@ -14,11 +14,11 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from functools import cached_property
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-__all__ = ["Domain", "Simulator", "check_states", "check_actions"]
+__all__ = ["Domain", "Simulator", "check_states", "check_actions", "polynomial_map"]
 
 
 class Simulator(Protocol):
@@ -187,6 +187,17 @@ class Domain(ABC):
         """``n`` TPQ start states from P̂0 -> ``(n, S)``. Defaults to P0."""
         return self.sample_start(n, rng)
 
+    def feature_map(self) -> dict[str, Any] | None:
+        """:meth:`features` written out as data, for a policy file (``tpq_policy.py`` computes
+        φ from it with numpy alone), or ``None`` if it cannot be (then a file's loader calls
+        this domain's :meth:`features`). The one form, ``"polynomial"``: variables
+        z_j = (t_j(x[index_j]) − offset_j) / scale_j of the observation x (a state row of a
+        native domain), t_j the identity or a named ``transform``, and φ_f = Π_j z_j^e_fj with
+        the integer exponents ``terms (F, Z)``; ``docs/domains.md``, "Policy files". Use
+        :func:`polynomial_map`. A test checks it against :meth:`features` for every built-in
+        domain."""
+        return None
+
     @property
     def feature_scale(self) -> np.ndarray:
         """``(F,)`` float64: the standard deviation of each feature over P̂0's query starts (1
@@ -229,3 +240,20 @@ def check_actions(domain: Domain, actions: np.ndarray, n: int) -> np.ndarray:
             f"actions for {domain.name} must lie in 0..{domain.n_actions - 1}, got {arr.min()}..{arr.max()}"
         )
     return arr.astype(np.int64, copy=False)
+
+
+def polynomial_map(variables: list[tuple[str, int, float, float]], terms: list[list[int]],
+                   names: list[str], *, source: str = "state",
+                   transforms: dict[str, str] | None = None) -> dict[str, Any]:
+    """A ``"polynomial"`` feature map (:meth:`Domain.feature_map`): ``variables`` as (name,
+    index into the observation, offset, scale), one exponent row per feature in ``terms``,
+    the features' ``names``; ``source``: what the observation is (``"state"``: a native
+    domain's state row; ``"observation"``: a Gymnasium observation); ``transforms``: variable
+    name -> transform applied before the offset (``"psi_hat"``: π − x, or −π − x when x > 0)."""
+    transforms = transforms or {}
+    if any(len(t) != len(variables) for t in terms) or len(terms) != len(names):
+        raise ValueError("a polynomial feature map needs one exponent per variable per feature")
+    return {"kind": "polynomial", "source": source,
+            "variables": [{"name": n, "index": int(i), "offset": float(o), "scale": float(s),
+                           "transform": transforms.get(n)} for n, i, o, s in variables],
+            "terms": [[int(e) for e in t] for t in terms], "names": list(names)}

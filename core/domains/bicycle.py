@@ -54,10 +54,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 
-from core.domains.base import Domain, check_actions, check_states
+from core.domains.base import Domain, check_actions, check_states, polynomial_map
 from core.drawing import DARK, GREY, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["Bicycle"]
@@ -195,6 +196,21 @@ class Bicycle(Domain):
         from core.domains._bicycle_kernels import features
 
         return features(check_states(self, states)).T
+
+    def feature_map(self) -> dict[str, Any]:
+        # LSPI's 20 features in raw units (the kernel's features, in its order)
+        names = ["1", "w", "wd", "w^2", "wd^2", "w*wd", "t", "td", "t^2", "td^2", "t*td",
+                 "w*t", "w*t^2", "w^2*t", "psi", "psi^2", "psi*t", "psih", "psih^2", "psih*t"]
+        variables = ["w", "wd", "t", "td", "psi", "psih"]
+        terms = []
+        for name in names:
+            e = [0] * 6
+            for factor in ([] if name == "1" else name.split("*")):
+                v, _, power = factor.partition("^")
+                e[variables.index(v)] += int(power or 1)
+            terms.append(e)
+        return polynomial_map([(v, min(i, 4), 0.0, 1.0) for i, v in enumerate(variables)], terms,
+                              names, transforms={"psih": "psi_hat"})
 
     @cached_property
     def _radius_constants(self) -> tuple[float, float, float]:

@@ -50,10 +50,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from core.domains.base import Domain
+from core.domains.base import Domain, polynomial_map
 from core.drawing import DARK, RED, RGB, Drawing, Part, check_frames, segment
 
 __all__ = ["CartPole", "gymnasium_target_weights"]
@@ -123,6 +124,12 @@ class CartPole(Domain):
 
     def features(self, states: np.ndarray) -> np.ndarray:
         return states / self.state_scale
+
+    def feature_map(self) -> dict[str, Any]:
+        # each state variable divided by its state_scale
+        scale = self.state_scale
+        return polynomial_map([(n, i, 0.0, float(scale[i])) for i, n in enumerate(self.state_names)],
+                              np.eye(4, dtype=int).tolist(), list(self.state_names))
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         x, x_dot, theta, theta_dot = states.T

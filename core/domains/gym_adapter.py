@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from core.domains.base import Domain
+from core.domains.base import Domain, polynomial_map
 
 __all__ = ["GymnasiumDomain", "GYMNASIUM_PREFIX", "ACTION_NAMES"]
 
@@ -240,6 +240,16 @@ class GymnasiumDomain(Domain):
         out[:, 0] = 1.0
         np.divide(obs, self.obs_scale, out=out[:, 1:])
         return out
+
+    def feature_map(self) -> dict[str, Any] | None:
+        """``[1, obs / obs_scale]`` on the environment's observation; ``None`` for a user's
+        feature function (a callable, which a file cannot hold)."""
+        if self._user_features is not None:
+            return None
+        o = self.n_obs
+        terms = [[0] * o] + np.eye(o, dtype=int).tolist()
+        return polynomial_map([(f"obs_{i}", i, 0.0, float(self.obs_scale[i])) for i in range(o)],
+                              terms, ["1"] + [f"obs_{i}" for i in range(o)], source="observation")
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return states[:, self.n_obs + 1] > 0.5

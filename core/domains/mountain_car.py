@@ -33,10 +33,11 @@ index  name      bounds           unit
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from core.domains.base import Domain
+from core.domains.base import Domain, polynomial_map
 from core.drawing import DARK, GREEN, RGB, Drawing, Part, check_frames
 
 __all__ = ["MountainCar"]
@@ -94,6 +95,12 @@ class MountainCar(Domain):
         x3 = x2 * x
         # feature-major then transposed: one contiguous write per feature (rollout reads it as is)
         return np.stack([x, v, x2, x3, x * v, x2 * v, x3 * v, v * v]).T
+
+    def feature_map(self) -> dict[str, Any]:
+        # x = (x + 0.3) / 0.9, v = v / max_speed; x, v, x², x³, xv, x²v, x³v, v²
+        return polynomial_map([("x", 0, -0.3, 0.9), ("v", 1, 0.0, self.max_speed)],
+                              [[1, 0], [0, 1], [2, 0], [3, 0], [1, 1], [2, 1], [3, 1], [0, 2]],
+                              ["x", "v", "x^2", "x^3", "x*v", "x^2*v", "x^3*v", "v^2"])
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         x = states[:, 0]

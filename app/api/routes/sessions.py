@@ -146,6 +146,19 @@ def read_policy(
         service.link_keys, session, policy.n_answers, session.token_hash)})
 
 
+@router.get("/{session_id}/policy/file", responses=_PREPARING)
+def read_policy_file(session: OwnerOrAdminSession, db: DbDep, service: ServiceDep) -> JSONResponse:
+    """The MAP policy of the newest posterior as one file that acts without tpq (its token or
+    the admin's): the domain and its version, the feature map and its parameters, θ (the MAP
+    and a few posterior draws), the actions, provenance; load it with ``tpq_policy.load``
+    (``docs/domains.md``, "Policy files"). 202 before the first posterior exists."""
+    data = service.policy_file(db, session)
+    if data is None:
+        return _preparing("the first posterior is being sampled")
+    return JSONResponse(data, headers={
+        "Content-Disposition": f'attachment; filename="tpq-policy-{session.id}.json"'})
+
+
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_session(
     session: OwnerOrAdminSession, db: DbDep, service: ServiceDep, replays: ReplaysDep
