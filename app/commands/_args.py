@@ -33,14 +33,21 @@ class CommandFailed(RuntimeError):
 @contextlib.contextmanager
 def database_errors(url: str) -> Iterator[None]:
     """Turn a database that cannot be reached (SQLAlchemy's or procrastinate's connection
-    errors) into a :class:`CommandFailed` naming the URL without its password."""
-    from procrastinate.exceptions import ConnectorException
+    errors) into a :class:`CommandFailed` naming the URL without its password (procrastinate
+    comes with the ``[postgres]`` extra: without it, SQLAlchemy's alone)."""
     from sqlalchemy.engine import make_url
     from sqlalchemy.exc import OperationalError
 
+    errors: tuple[type[Exception], ...] = (OperationalError,)
+    try:
+        from procrastinate.exceptions import ConnectorException
+    except ImportError:
+        pass
+    else:
+        errors += (ConnectorException,)
     try:
         yield
-    except (OperationalError, ConnectorException) as exc:
+    except errors as exc:
         cause = exc.__cause__ or exc.__context__ or exc
         shown = make_url(url).render_as_string(hide_password=True)
         first = str(getattr(exc, "orig", None) or cause).strip().splitlines()
