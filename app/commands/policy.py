@@ -1,5 +1,8 @@
-"""``tpq policy export --session ID [--db URL] [--out FILE]`` and ``tpq policy run FILE
+"""``tpq policy export --session ID [--db URL] [--out FILE]``, ``tpq policy run FILE
 [--episodes N] [--seed S]``: a taught policy taken out of tpq, and run.
+
+``tpq policy onnx FILE --out MODEL``: a file whose features are linear in the observation as an
+ONNX model (:mod:`app.policy_onnx`).
 
 ``export`` writes the newest posterior's policy file (what ``GET
 /api/v1/sessions/{id}/policy/file`` returns; the format: ``docs/domains.md``, "Policy
@@ -42,6 +45,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--episodes", type=positive_int, default=20, metavar="N")
     r.add_argument("--seed", type=int, default=0, metavar="S")
     r.set_defaults(func=_run)
+    o = sub.add_parser("onnx", help="write a policy file with linear features as an ONNX model")
+    o.add_argument("file", metavar="FILE", help="a policy file (tpq policy export)")
+    o.add_argument("--out", metavar="MODEL", required=True, help="the .onnx file to write")
+    o.set_defaults(func=_onnx)
 
 
 def _export(args: argparse.Namespace) -> int:
@@ -102,15 +109,38 @@ def native_returns(policy: Any, domain: Any, episodes: int, seed: int) -> list[f
     return out
 
 
-def _run(args: argparse.Namespace) -> int:
+def _load(file: str) -> Any:
     import tpq_policy
 
     try:
-        policy = tpq_policy.load(args.file)
+        return tpq_policy.load(file)
     except OSError as exc:
-        raise ValueError(f"cannot read {args.file}: {exc.strerror or exc}") from None
+        raise ValueError(f"cannot read {file}: {exc.strerror or exc}") from None
     except tpq_policy.PolicyFileError as exc:
+        raise ValueError(f"{file}: {exc}") from None
+
+
+def _onnx(args: argparse.Namespace) -> int:
+    policy = _load(args.file)
+    try:
+        from app.policy_onnx import onnx_model
+
+        model = onnx_model(policy.data)
+    except ModuleNotFoundError as exc:
+        raise CommandFailed(f"ONNX export needs the onnx package (pip install 'tpq[onnx]'): "
+                            f"{exc}") from None
+    except ValueError as exc:
         raise ValueError(f"{args.file}: {exc}") from None
+    Path(args.out).write_bytes(model)
+    print(f"tpq policy onnx: {args.out} (input obs (n, O) float64; outputs probs and logits "
+          f"(n, {policy.n_actions}))")
+    return 0
+
+
+def _run(args: argparse.Namespace) -> int:
+    import tpq_policy
+
+    policy = _load(args.file)
     if policy.source == "observation":
         try:
             returns = tpq_policy.gymnasium_returns(policy, args.episodes, args.seed)

@@ -193,3 +193,34 @@ def test_export_names_an_unknown_session(tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["policy", "export", "--session", "nope", "--db", db_url(tmp_path)])
     assert exc.value.code == 1 and "no session 'nope'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["gymnasium:CartPole-v1", "cart_pole", "acrobot"])
+def test_an_onnx_export_of_linear_features_gives_the_numpy_policys_probabilities(
+        name, tmp_path, capsys):
+    """``tpq policy onnx`` on a file with features linear in the observation; onnxruntime's
+    probabilities equal the loader's to 1e-12 (the affine map reorders the sums)."""
+    ort = pytest.importorskip("onnxruntime")
+    if name.startswith("gymnasium:"):
+        pytest.importorskip("gymnasium")
+    d = get_domain(name)
+    rng = np.random.default_rng(2)
+    path, model = tmp_path / "p.json", tmp_path / "p.onnx"
+    path.write_text(json.dumps(_file(d, rng.normal(size=d.theta_shape) * 2.0)))
+    assert main(["policy", "onnx", str(path), "--out", str(model)]) == 0
+    assert "tpq policy onnx" in capsys.readouterr().out
+    policy = tpq_policy.load(path)
+    obs, _ = _observations(d, rng)
+    run = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    got = run.run(["probs"], {"obs": np.ascontiguousarray(obs)})[0]
+    np.testing.assert_allclose(got, policy.probs(obs), rtol=0, atol=1e-12)
+
+
+def test_an_onnx_export_of_nonlinear_features_is_refused_by_name(tmp_path, capsys):
+    d = builtin_domain("mountain_car")
+    path = tmp_path / "mc.json"
+    path.write_text(json.dumps(_file(d, d.target_theta)))
+    with pytest.raises(SystemExit) as exc:
+        main(["policy", "onnx", str(path), "--out", str(tmp_path / "mc.onnx")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "feature 'x^2' is not linear in the observation" in err
