@@ -86,6 +86,9 @@ class _Polynomial:
             raise PolicyFileError(f"features.terms must be F rows of {len(variables)} "
                                   "non-negative integer exponents")
         self.n_features = len(self.terms)
+        #: each feature's factors, the variables in order, each as often as its exponent
+        self.factors = [[j for j, e in enumerate(row.tolist()) for _ in range(e)]
+                        for row in self.terms]
         self.n_inputs = max(self.index, default=-1) + 1
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
@@ -97,10 +100,9 @@ class _Polynomial:
             col = x[:, i] if t is None else TRANSFORMS[t](x[:, i])
             z.append((col - o) / s)
         out = np.ones((len(x), self.n_features))
-        for f, exps in enumerate(self.terms):
-            for j, e in enumerate(exps):
-                for _ in range(e):
-                    out[:, f] *= z[j]
+        for f, factors in enumerate(self.factors):
+            for j in factors:
+                out[:, f] *= z[j]
         return out
 
 
