@@ -21,6 +21,7 @@ COPY pyproject.toml README.md ./
 COPY app ./app
 COPY core ./core
 COPY db ./db
+COPY tpq_policy.py ./
 COPY static ./static
 
 # editable: the app finds static/ and db/migrations/ beside its sources in /app; [postgres]: the
