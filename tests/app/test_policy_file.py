@@ -17,7 +17,8 @@ import pytest
 import tpq_policy
 from app.cli import main
 from app.commands.policy import native_returns
-from app.domains import get_domain
+from app.domains import get_domain, is_plugin
+from app.sessions.policy_file import _domain
 from core.domains import BUILTIN_DOMAINS, builtin_domain
 from core.policy import probs
 from core.rollout import episode_returns
@@ -29,10 +30,11 @@ API = "/api/v1/sessions"
 
 
 def _file(domain, theta) -> dict:
-    """A policy file's acting part for ``domain`` with MAP ``theta``, as the exporter writes
-    it (its other keys are for people)."""
-    return {"format": "tpq-policy", "version": 1, "domain": {"name": domain.name},
-            "features": domain.feature_map(), "theta": {"map": np.asarray(theta).tolist()},
+    """A policy file for ``domain`` with MAP ``theta``: its domain and features as the exporter
+    writes them (``app.sessions.policy_file``), without a session's provenance."""
+    info, features, _ = _domain(domain.name)
+    return {"format": "tpq-policy", "version": 1, "domain": info, "features": features,
+            "theta": {"map": np.asarray(theta).tolist()},
             "actions": {"n": domain.n_actions, "names": list(domain.action_names)}}
 
 
@@ -50,10 +52,15 @@ def _observations(domain, rng, n=300):
     return s, s
 
 
-@pytest.mark.parametrize("name", [*BUILTIN_DOMAINS, "gymnasium:CartPole-v1"])
+@pytest.mark.parametrize("name", [*BUILTIN_DOMAINS, "gymnasium:CartPole-v1", "line_world"])
 def test_the_loaders_probabilities_are_cores_softmax_policys(name):
-    pytest.importorskip("gymnasium") if name.startswith("gymnasium:") else None
-    d = get_domain(name) if name.startswith("gymnasium:") else builtin_domain(name)
+    """Every built-in domain's features written out, CartPole-v1's ``[1, obs / obs_scale]``,
+    and a plugin's own feature function (``examples/tpq-line-world``: ``"kind": "domain"``)."""
+    if name.startswith("gymnasium:"):
+        pytest.importorskip("gymnasium")
+    if name == "line_world" and not is_plugin(name):
+        pytest.skip("examples/tpq-line-world is not installed")
+    d = get_domain(name)
     rng = np.random.default_rng(5)
     theta = rng.normal(size=d.theta_shape) * 2.0
     policy = tpq_policy.from_dict(json.loads(json.dumps(_file(d, theta))))  # through JSON
@@ -62,6 +69,8 @@ def test_the_loaders_probabilities_are_cores_softmax_policys(name):
     np.testing.assert_allclose(policy.probs(obs), want, rtol=0, atol=1e-12)
     np.testing.assert_allclose(policy.probs(obs[0]), want[0], rtol=0, atol=1e-12)
     assert policy.probs(obs).min() < 0.05  # far from uniform: the comparison means something
+    assert _file(d, theta)["features"]["kind"] == ("domain" if name == "line_world"
+                                                   else "polynomial")
 
 
 def test_the_loader_imports_neither_the_web_nor_the_database_nor_tpqs_core():
