@@ -39,7 +39,7 @@ from core.mixture import reweight_mixture
 from core.rollout import episode_returns
 from core.seeding import session_rng
 
-__all__ = ["learning_step", "provisional_query", "expert_choice", "evaluate_map",
+__all__ = ["learning_step", "provisional_query", "provisional_posterior", "expert_choice", "evaluate_map",
            "target_and_uniform_returns", "automated_session", "Answerer"]
 
 
@@ -99,9 +99,28 @@ def provisional_query(
     likelihood uses ``session_rng(seed, j, "reweight")``, so it is the same whichever later
     query needs it). ``known``: log-likelihoods ``(M,)`` of the first answers, returned by an
     earlier call with the same ``base``; they are not computed again. Returns the reweighted
-    draws, the query ``selector`` picks from them (``session_rng(seed, n, "select")``), and the
-    n − m log-likelihoods. Milliseconds where :func:`learning_step` takes a sampler run.
+    draws (:func:`provisional_posterior`), the query ``selector`` picks from them
+    (``session_rng(seed, n, "select")``, after the reweighting's draws), and the n − m
+    log-likelihoods. Milliseconds where :func:`learning_step` takes a sampler run.
     """
+    reweighted, rng, log_liks = provisional_posterior(domain, config, seed, base, queries,
+                                                      choices, known)
+    return reweighted, select_query(domain, config, selector, reweighted, rng), log_liks
+
+
+def provisional_posterior(
+    domain: Domain,
+    config: LearnerConfig,
+    seed: int,
+    base: Posterior,
+    queries: Sequence[Query],
+    choices: Sequence[str],
+    known: Sequence[np.ndarray] = (),
+) -> tuple[Posterior, np.random.Generator, list[np.ndarray]]:
+    """The posterior a provisional query n is selected from: posterior m (``base``) reweighted
+    by the n − m answers since (arguments as in :func:`provisional_query`). Returns it, the
+    ``session_rng(seed, n, "select")`` stream after the reweighting's draws (the selection
+    continues it) and the n − m log-likelihoods ``(M,)``."""
     m = base.n_answers
     n = m + len(choices)
     if not choices or len(queries) != len(choices) or len(known) > len(choices):
@@ -122,7 +141,7 @@ def provisional_query(
     if base.outcome is not None:
         reweighted = reweight_mixture(domain, config, base, reweighted, total, queries, choices,
                                       rng)
-    return reweighted, select_query(domain, config, selector, reweighted, rng), log_liks
+    return reweighted, rng, log_liks
 
 
 def expert_choice(expert: Answerer, query: Query, seed: int, index: int) -> str:

@@ -18,9 +18,11 @@ __all__ = ["PURPOSES", "session_rng"]
 #: "assign" … "checks" serve studies, with a participant's enrolment number as the step: the
 #: condition's tie-break, the participant's session seed and check positions, practice pairs,
 #: check pairs; "calibrate" draws a calibration replicate's true parameters (step 0) and breaks
-#: its rank ties (step n, the answers) (:mod:`app.experiments.calibration`)
+#: its rank ties (step n, the answers) (:mod:`app.experiments.calibration`); "predictive" the
+#: outcome model's look-ahead rollouts when answer n's predictive probability is computed
+#: (:mod:`core.predictive`)
 PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay",
-            "assign", "participant", "practice", "checks", "calibrate")
+            "assign", "participant", "practice", "checks", "calibrate", "predictive")
 
 
 def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:

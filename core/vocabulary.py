@@ -26,9 +26,12 @@ StudyStatus = Literal["open", "paused", "closed"]
 STUDY_STATUSES: tuple[str, ...] = get_args(StudyStatus)
 #: where a study's participant stands: consent, instructions, then the tasks (practice pairs,
 #: then the questions), then complete; declined: said no to the consent; expired: did not begin
-#: the tasks in time (``TPQ_JOIN_EXPIRE_S``), their place given to someone else
-ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined", "expired"]
+#: the tasks in time (``TPQ_JOIN_EXPIRE_S``), their place given to someone else; screened_out:
+#: their attention-check pass rate fell below the study's ``min_check_pass`` (``screen_out``)
+ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined", "expired",
+                           "screened_out"]
 PARTICIPANT_STAGES: tuple[str, ...] = get_args(ParticipantStage)
 #: the pairs a participant answers outside the learning (``core.checks``)
-TrialKind = Literal["practice", "target_vs_uniform", "identical"]
+#: (instructed: a pair shown with an instruction of the answer to give, "Can't tell")
+TrialKind = Literal["practice", "target_vs_uniform", "identical", "instructed"]
 TRIAL_KINDS: tuple[str, ...] = get_args(TrialKind)

@@ -12,6 +12,7 @@ from typing import Any
 from sqlalchemy import (
     JSON,
     BigInteger,
+    Boolean,
     CheckConstraint,
     DateTime,
     Float,
@@ -22,6 +23,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -51,6 +53,10 @@ __all__ = [
     "ParticipantRow",
     "TrialRow",
     "LinkKeyRow",
+    "PredictionRow",
+    "QuestionnaireRow",
+    "AnswerViewRow",
+    "QUESTIONNAIRE_WHEN",
     "EXPERT_KINDS",
     "SESSION_STATUSES",
     "CHOICE_NAMES",
@@ -287,6 +293,13 @@ class StudyRow(Base):
     #: it is refused for now): the study's share of the server's active sessions (server
     #: default 200)
     max_active_participants: Mapped[int] = mapped_column(Integer, server_default="200")
+    #: the questionnaire's items (``app.studies.questionnaire``); ``None``: none (rows from
+    #: before migration 0010)
+    questions: Mapped[list[Any] | None] = mapped_column(default=None)
+    #: seconds a pair is shown before its answer buttons work (``None``: at once)
+    min_view_s: Mapped[float | None] = mapped_column(Float, default=None)
+    #: a participant whose check pass rate falls below ``min_check_pass`` is screened out
+    screen_out: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
@@ -376,4 +389,65 @@ class LinkKeyRow(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     secret: Mapped[bytes] = mapped_column(LargeBinary(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class PredictionRow(Base):
+    """The learner's posterior predictive probability that learning query ``query_index`` is
+    answered "A", from the posterior it was selected with, before its answer
+    (:mod:`core.predictive`): computed when first read and kept (the same stored rows give the
+    same value)."""
+
+    __tablename__ = "predictions"
+    __table_args__ = (UniqueConstraint("session_id", "query_index"),
+                      CheckConstraint("p_a >= 0 AND p_a <= 1", name="p_a"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    session_id: Mapped[str] = mapped_column(ForeignKey("sessions.id", ondelete="CASCADE"), index=True)
+    query_index: Mapped[int] = mapped_column(Integer)
+    p_a: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+#: when a questionnaire is shown: before the tasks (after the consent) or after them
+QUESTIONNAIRE_WHEN = ("before", "after")
+
+
+class QuestionnaireRow(Base):
+    """A participant's answers to one of their study's questionnaires: ``answers``
+    ``{question id: value}`` (text, a Likert point, or a choice), validated against the study's
+    ``questions``."""
+
+    __tablename__ = "questionnaires"
+    __table_args__ = (UniqueConstraint("participant_id", "part"),
+                      CheckConstraint(_in("part", QUESTIONNAIRE_WHEN), name="part"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    #: "before" or "after" the tasks (the question's ``when``)
+    part: Mapped[str] = mapped_column(String(8))
+    answers: Mapped[dict[str, Any]]
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AnswerViewRow(Base):
+    """How a participant answered step ``step`` (any step: practice, check or question), as
+    their page measured it: whether each run was played to its end, how often the replay was
+    started again, and how long the tab was hidden while the pair was shown. Each field is
+    ``None`` where the page did not send it."""
+
+    __tablename__ = "answer_views"
+    __table_args__ = (UniqueConstraint("participant_id", "step"),
+                      CheckConstraint("replays IS NULL OR replays >= 0", name="replays"),
+                      CheckConstraint("hidden_ms IS NULL OR hidden_ms >= 0", name="hidden_ms"))
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    participant_id: Mapped[str] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    step: Mapped[int] = mapped_column(Integer)
+    played_a: Mapped[bool | None] = mapped_column(Boolean, default=None)
+    played_b: Mapped[bool | None] = mapped_column(Boolean, default=None)
+    replays: Mapped[int | None] = mapped_column(Integer, default=None)
+    hidden_ms: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
