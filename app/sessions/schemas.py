@@ -28,6 +28,8 @@ __all__ = [
     "AnswerCreate",
     "AnswerPublic",
     "PolicyPublic",
+    "PredictivePoint",
+    "PredictivePublic",
     "ReferenceReturns",
     "SnapshotPublic",
     "Provisional",
@@ -326,6 +328,26 @@ class ReferenceReturns(BaseModel):
     episodes: int
 
 
+class PredictivePoint(BaseModel):
+    """After ``n_answers`` learning answers: the learner's probability of the answer given to
+    the last of them, computed before it (from the posterior the query was selected with), and
+    its running accuracy and mean log predictive (natural log) over the "A"/"B" answers so far."""
+
+    n_answers: int
+    p_answer: float
+    accuracy: float
+    mean_log: float
+
+
+class PredictivePublic(BaseModel):
+    """How well the learner predicted each answer before it saw it (``core.predictive``):
+    needs no target policy. ``pending``: answered learning queries whose prediction is not
+    computed yet (a read does a bounded amount of that work; the next read goes on)."""
+
+    curve: list[PredictivePoint]
+    pending: int
+
+
 class PolicyPublic(BaseModel):
     session_id: str
     domain: str
@@ -346,6 +368,8 @@ class PolicyPublic(BaseModel):
     #: which kind of person the answers point to; ``null`` where the learner keeps only the
     #: paper's model (``outcome_prior`` 0, the default)
     judge: JudgePublic | None = None
+    #: the predictive learning curve: how well the learner predicted each answer before it
+    predictive: PredictivePublic | None = None
 
 
 class SnapshotPublic(BaseModel):

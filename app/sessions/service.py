@@ -34,6 +34,7 @@ from app.learner.embedded import EmbeddedLearner
 from app.learner.store import SessionSpec, spec_of
 from app.sessions.changes import SessionChanges
 from app.sessions.errors import CannotStore, Conflict, NotFound, hash_token, token_matches
+from app.sessions.predictive import session_predictive
 from app.sessions.schemas import (
     AnswerPublic,
     ExportPublic,
@@ -298,10 +299,8 @@ class Service:
     @staticmethod
     def _repeat(query: QueryRow, response: ResponseRow, choice: str) -> AnswerPublic:
         if response.choice != choice:
-            raise Conflict(
-                f"query {query.id} was already answered {response.choice!r}; "
-                f"an answer cannot be changed to {choice!r}"
-            )
+            raise Conflict(f"query {query.id} was already answered {response.choice!r}; "
+                           f"an answer cannot be changed to {choice!r}")
         return answer_public(query, response)
 
     def policy(self, db: Session, row: SessionRow) -> PolicyPublic | None:
@@ -310,7 +309,8 @@ class Service:
         db.commit()
         if snap is None:
             return None
-        return policy_public(row, snap, self._spec(row), self.reference_returns(row.domain))
+        return policy_public(row, snap, self._spec(row), self.reference_returns(row.domain),
+                             session_predictive(self.transaction, db, row.id))
 
     def reference_returns(self, domain: str) -> dict[str, float] | None:
         """The plot's scale for ``domain`` (:meth:`app.learner.base.Learner.reference_returns`)."""

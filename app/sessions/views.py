@@ -16,6 +16,7 @@ from app.sessions.schemas import (
     InferredNoise,
     JudgePublic,
     PolicyPublic,
+    PredictivePublic,
     Provisional,
     QueryExport,
     QueryPublic,
@@ -129,8 +130,10 @@ def snapshot_public(row: SnapshotRow, with_posterior: bool = False) -> SnapshotP
 
 
 def policy_public(row: SessionRow, snap: SnapshotRow, spec: SessionSpec,
-                  refs: dict[str, float] | None) -> PolicyPublic:
-    """The MAP policy of posterior ``snap``, with the plot's scale ``refs`` if known."""
+                  refs: dict[str, float] | None,
+                  predictive: PredictivePublic | None = None) -> PolicyPublic:
+    """The MAP policy of posterior ``snap``, with the plot's scale ``refs`` if known and the
+    session's predictive curve."""
     return PolicyPublic(
         session_id=row.id,
         domain=row.domain,
@@ -147,6 +150,7 @@ def policy_public(row: SessionRow, snap: SnapshotRow, spec: SessionSpec,
             noise=inferred_noise(snap),
         ),
         judge=judge_public(snap, spec.reward_names) if spec.config.outcome_prior > 0 else None,
+        predictive=predictive,
     )
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import statistics
+import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -14,22 +15,31 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.experiments.spreadsheet import csv_writer
+from app.sessions.predictive import fill, predicted
 from app.studies.plan import planned_trials, step_order
+from app.studies.predictive import study_predictive
 from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from app.studies.service import Studies
+from core.predictive import answer_probability
 from db import studies as store
 from db.models import ParticipantRow, StudyRow
 
-__all__ = ["results", "answers_csv", "export", "CSV_COLUMNS"]
+__all__ = ["results", "answers_csv", "export", "CSV_COLUMNS", "CSV_BUDGET_S"]
+
+#: seconds of predictive work a CSV download may do first (the rest of its cells are empty
+#: until a later read has computed them)
+CSV_BUDGET_S = 60.0
 
 #: the columns of ``GET /studies/{id}/answers.csv``: ``step`` counts from 0 over everything the
 #: participant answered; ``query_index`` is the learning query's (empty for practice and
 #: checks); ``passed`` only for checks; ``estimated_return_after``: the MAP policy's estimated
-#: return after this answer (empty until evaluated, and for practice and checks)
+#: return after this answer (empty until evaluated, and for practice and checks);
+#: ``predictive_p_answer``: the learner's probability of this answer before it saw it
+#: (:mod:`app.sessions.predictive`; empty for practice, checks, "equal" and "skip")
 CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
                "session", "step", "query_index", "practice", "check", "check_kind", "expected",
                "passed", "choice", "response_ms", "posed_at", "answered_at",
-               "estimated_return_after")
+               "estimated_return_after", "predictive_p_answer")
 
 
 @dataclass(frozen=True)
@@ -103,8 +113,13 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
                                          participants=len(kept), curve=points))
     view = studies.view(db, study)
     db.commit()
+    predictive = study_predictive(
+        studies.service.transaction, db,
+        [(s.id, s.session_id, s.condition, s.excluded) for s in summaries],
+        [c["selector"] for c in study.conditions])
     return StudyResults(study=view, participants=summaries, conditions=conditions,
-                        reference_returns=studies.service.reference_returns(study.domain))
+                        reference_returns=studies.service.reference_returns(study.domain),
+                        predictive=predictive)
 
 
 def _probability(log_odds: float | None) -> float | None:
@@ -118,6 +133,11 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     (:mod:`app.experiments.spreadsheet`)."""
     given = _given(studies, db, study_id)
     study = given.study
+    sessions = [p.session_id for p in given.participants if p.session_id is not None]
+    db.commit()
+    fill(studies.service.transaction, sessions, time.monotonic() + CSV_BUDGET_S)
+    predictions = {sid: {a.index: a for a in answers}
+                   for sid, answers in predicted(db, sessions).items()}
     out = io.StringIO()
     writer = csv_writer(out, lineterminator="\n")  # no cell a spreadsheet runs
     writer.writerow(CSV_COLUMNS)
@@ -125,6 +145,7 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
         mine = {t[1]: t for t in given.trials.get(p.id, [])}
         answers = {a[0]: a for a in given.answers.get(p.session_id or "", [])}
         returns = dict(given.returns.get(p.session_id or "", []))
+        mine_predicted = predictions.get(p.session_id or "", {})
         base = [study.id, study.name, p.condition, study.conditions[p.condition]["selector"],
                 p.id, p.external_id or "", p.session_id]
         order = step_order(planned_trials(study.practice_queries, p.check_after),
@@ -138,11 +159,15 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
                 writer.writerow(base + [
                     step, "", int(not is_check), int(is_check), t[2] if is_check else "",
                     t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
-                    _iso(t[7]), _iso(t[8]), ""])
+                    _iso(t[7]), _iso(t[8]), "", ""])
             elif q is not None and (a := answers.get(q)) is not None:
                 ret = returns.get(q + 1)
+                pa = mine_predicted.get(q)
+                pred = (answer_probability(pa.p_a, a[1])
+                        if pa is not None and pa.p_a is not None else None)
                 writer.writerow(base + [step, q, 0, 0, "", "", "", a[1], a[2], _iso(a[3]),
-                                        _iso(a[4]), "" if ret is None else repr(ret)])
+                                        _iso(a[4]), "" if ret is None else repr(ret),
+                                        "" if pred is None else repr(pred)])
     db.commit()
     return out.getvalue()
 
@@ -168,6 +193,9 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                 "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
             "session": (service.export(db, session).model_dump(mode="json")
                         if session is not None else None),
+            "predictions": ([{"query_index": a.index, "choice": a.choice, "p_a": a.p_a}
+                             for a in predicted(db, [p.session_id])[p.session_id]]
+                            if p.session_id is not None else []),
         })
     db.commit()
     return {"study": study.model_dump(mode="json"), "participants": people}

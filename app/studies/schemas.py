@@ -22,6 +22,7 @@ from app.sessions.schemas import (
     TrajectoryPublic,
     UtcDatetime,
 )
+from app.studies.predictive import StudyPredictive
 from core.vocabulary import Choice, StudyStatus
 
 __all__ = [
@@ -218,6 +219,8 @@ class StudyResults(BaseModel):
     participants: list[ParticipantSummary]
     conditions: list[ConditionCurve]
     reference_returns: dict[str, float] | None
+    #: the predictive learning curves (:mod:`app.studies.predictive`)
+    predictive: StudyPredictive | None = None
 
 
 class ParticipantPublic(BaseModel):
