@@ -126,11 +126,18 @@ function renderStudy(res) {
       <td>${swatch(p.condition)} ${p.condition} (${esc(p.selector)})</td>
       <td>${esc(p.stage)}${p.session_status === "failed" ? " (learner failed)" : ""}</td>
       <td>${p.answers}</td><td>${p.median_response_ms === null ? "–" : (p.median_response_ms / 1000).toFixed(1)}</td>
-      <td>${checks}</td><td>${fmt(last)}</td>
+      <td>${checks}</td><td>${fmt(last)}</td><td>${predicted(res, p.id)}</td>
       <td>${p.outcome_probability === null || p.outcome_probability === undefined ? "–" : p.outcome_probability.toFixed(2)}</td>
       <td>${p.excluded ? "left out" : "in"}</td></tr>`;
   }).join("");
   drawFigure(res);
+  drawStudyPredictive($("predictive"), res);
+}
+
+// The participant's running share of answers predicted (static/predictive.js), or "–".
+function predicted(res, id) {
+  const mine = res.predictive && res.predictive.participants[id];
+  return mine && mine.curve.length ? mine.curve[mine.curve.length - 1].accuracy.toFixed(2) : "–";
 }
 
 function drawFigure(res) {

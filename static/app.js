@@ -221,6 +221,7 @@ async function refreshLearned() {
       frame.dataset.shown = shown;
     }
     showJudge(pol.data.judge);
+    drawSessionPredictive($("predictive-plot"), pol.data.predictive);
     const exp = await api("GET", `/sessions/${state.id}/export`);
     const points = exp.data.snapshots
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)

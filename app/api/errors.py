@@ -36,6 +36,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from app.api.headers import STATIC_HEADERS, policy
 from app.sessions.errors import CannotStore, Conflict, NotFound
 from app.sessions.storage import CANNOT_STORE, RETRY_AFTER_S, is_storage_error
+from app.studies.questionnaire import Invalid
 
 __all__ = ["ECHO_CHARS", "MESSAGE_CHARS", "ECHO_ITEMS", "ECHO_DEPTH", "safe_echo", "safe_text",
            "safe_message", "install_error_handlers", "INTERNAL_ERROR"]
@@ -196,6 +197,11 @@ def install_error_handlers(app: FastAPI) -> None:
     async def _conflict(request: Request, exc: Conflict) -> JSONResponse:
         return JSONResponse({"detail": _detail(request, str(exc))},
                             status_code=status.HTTP_409_CONFLICT)
+
+    @app.exception_handler(Invalid)
+    async def _invalid_answer(request: Request, exc: Invalid) -> JSONResponse:
+        return JSONResponse({"detail": _detail(request, str(exc))},
+                            status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:

@@ -25,13 +25,14 @@ from app.replay.service import wait_branches
 from app.sessions.errors import Conflict, NotFound, token_matches
 from app.sessions.schemas import BranchesPublic, TrajectoryPublic
 from app.sessions.views import pair_digest
+from app.studies import questionnaire
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
 from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
 from app.studies.service import Studies
 from core.vocabulary import Choice
 from db import crud
 from db import studies as store
-from db.models import ParticipantRow, SessionRow, StudyRow, TrialRow
+from db.models import ParticipantRow, QuestionnaireRow, SessionRow, StudyRow, TrialRow
 
 __all__ = ["Participants"]
 
@@ -141,10 +142,14 @@ class Participants:
             study, _, steps, done = self._standing(db, p)
             total = len(steps)
         stage = "expired" if self.studies.overdue(p) else p.stage
+        part = questionnaire.due(study, p, done, total, questionnaire.answered_parts(db, p.id))
         view = ParticipantPublic(
             id=p.id, study_name=study.name, domain=study.domain,
-            stage="practice" if stage == "tasks" and done < study.practice_queries
+            stage="questionnaire" if part is not None and stage == p.stage
+            else "practice" if stage == "tasks" and done < study.practice_queries
             else "questions" if stage == "tasks" else stage,
+            questionnaire=part,
+            questions=questionnaire.items(study, part) if part is not None else [],
             consent_html=render_markdown(study.consent),
             instructions_html=render_markdown(study.instructions),
             practice_steps=study.practice_queries, total_steps=total, answered_steps=done,
@@ -179,6 +184,11 @@ class Participants:
         has its cap of participants in the tasks. ``db`` is used only after (SQLite has one
         writer)."""
         if p.stage == "instructions":
+            study = self.studies.get(db, p.study_id)
+            if questionnaire.due(study, p, 0, 1, questionnaire.answered_parts(db, p.id)):
+                db.commit()
+                raise Conflict(f"participant {p.id!r} has a questionnaire to answer first")
+            db.commit()
             self._start(p, admit)
         p = self.studies.participant_row(db, p.id)
         if p.stage == "expired":
@@ -186,6 +196,45 @@ class Participants:
         if p.stage in ("consent", "declined"):
             raise Conflict(f"participant {p.id!r} has not consented ({p.stage})")
         return self.participant(db, p)
+
+    def questionnaire(self, db: Session, p: ParticipantRow,
+                      answers: dict[str, str | int]) -> ParticipantPublic:
+        """Store the answers to the questionnaire due now (:func:`questionnaire.due`) and move
+        on (after the tasks: complete). The same answers again are the same 200; none due is a
+        :class:`Conflict`; answers that do not fit its items are :class:`questionnaire.Invalid`
+        and nothing is stored."""
+        p = self.studies.participant_row(db, p.id)
+        study = self.studies.get(db, p.study_id)
+        done, total = self._progress(db, study, p)
+        given = questionnaire.answered_parts(db, p.id)
+        part = questionnaire.due(study, p, done, total, given)
+        if part is None:
+            for k, stored in given.items():
+                try:
+                    if questionnaire.validate(questionnaire.items(study, cast(questionnaire.Part, k)),
+                                              answers) == stored:
+                        return self.participant(db, p)  # the same answers again
+                except questionnaire.Invalid:
+                    pass
+            raise Conflict(f"participant {p.id!r} has no questionnaire to answer now")
+        clean = questionnaire.validate(questionnaire.items(study, part), answers)
+        db.add(QuestionnaireRow(participant_id=p.id, part=part, answers=clean))
+        if part == "after":
+            db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
+                       .values(stage="complete", completed_at=now()))
+        try:
+            db.commit()
+        except IntegrityError:  # answered concurrently: one answer wins
+            db.rollback()
+            return self.questionnaire(db, p, answers)
+        return self.participant(db, p)
+
+    def _progress(self, db: Session, study: StudyRow, p: ParticipantRow) -> tuple[int, int]:
+        """Steps answered and steps in all."""
+        if p.session_id is None:
+            return 0, len(participant_steps(study, p, []))
+        _, _, steps, done = self._standing(db, p)
+        return done, len(steps)
 
     def _expired(self, p: ParticipantRow) -> Conflict:
         return Conflict(f"participant {p.id!r} did not begin the tasks within "
@@ -332,8 +381,10 @@ class Participants:
             was_answered = q.response is not None
             self.service.answer(db, session, q.id, choice, response_ms)  # commits
             done += 0 if was_answered else 1
-        stage = p.stage
-        if done >= len(steps) and stage != "complete":
+        stage: str = p.stage
+        if done >= len(steps) and stage != "complete" and questionnaire.items(study, "after"):
+            stage = "questionnaire"  # the questionnaire after the tasks completes them
+        elif done >= len(steps) and stage != "complete":
             with self.service.transaction() as w:
                 w.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
                           .values(stage="complete", completed_at=now()))

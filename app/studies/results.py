@@ -18,13 +18,21 @@ from app.experiments.spreadsheet import csv_writer
 from app.sessions.predictive import fill, predicted
 from app.studies.plan import planned_trials, step_order
 from app.studies.predictive import study_predictive
+from app.studies.questionnaire import items, study_questionnaires
 from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from app.studies.service import Studies
 from core.predictive import answer_probability
 from db import studies as store
 from db.models import ParticipantRow, StudyRow
 
-__all__ = ["results", "answers_csv", "export", "CSV_COLUMNS", "CSV_BUDGET_S"]
+__all__ = ["results", "answers_csv", "questionnaire_csv", "export", "CSV_COLUMNS",
+           "QUESTIONNAIRE_COLUMNS", "CSV_BUDGET_S"]
+
+#: the columns of ``GET /studies/{id}/questionnaire.csv``, one row per answered item (a file
+#: of its own: a participant answers it once, not once per pair, and free texts repeated on
+#: every answer's row would swell the answers' file; join the two on ``participant``)
+QUESTIONNAIRE_COLUMNS = ("study", "study_name", "condition", "selector", "participant",
+                         "external_id", "part", "question", "kind", "value", "answered_at")
 
 #: seconds of predictive work a CSV download may do first (the rest of its cells are empty
 #: until a later read has computed them)
@@ -172,12 +180,34 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     return out.getvalue()
 
 
+def questionnaire_csv(studies: Studies, db: Session, study_id: str) -> str:
+    """One row per answered questionnaire item of every participant, in enrolment order and
+    then the study's order of the items (see :data:`QUESTIONNAIRE_COLUMNS`); cells a
+    spreadsheet would run begin with ``'`` as in :func:`answers_csv`."""
+    study = studies.get(db, study_id)
+    given = study_questionnaires(db, study_id)
+    order = {q.id: (i, q.kind) for i, q in enumerate(items(study))}
+    out = io.StringIO()
+    writer = csv_writer(out, lineterminator="\n")
+    writer.writerow(QUESTIONNAIRE_COLUMNS)
+    for p in store.list_participants(db, study_id):
+        for row in given.get(p.id, []):
+            for qid, value in sorted(row.answers.items(), key=lambda kv: order[kv[0]][0]):
+                writer.writerow([study.id, study.name, p.condition,
+                                 study.conditions[p.condition]["selector"], p.id,
+                                 p.external_id or "", row.part, qid, order[qid][1], value,
+                                 _iso(row.created_at)])
+    db.commit()
+    return out.getvalue()
+
+
 def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     """The whole study: its settings, every participant with their trials (with the runs)
     and their session's full export (queries, answers, posterior snapshots)."""
     service = studies.service
     study = studies.view(db, studies.get(db, study_id))
     people = []
+    questionnaires = study_questionnaires(db, study_id)
     for p in store.list_participants(db, study_id):
         session = service.get_session(db, p.session_id) if p.session_id is not None else None
         people.append({
@@ -193,6 +223,9 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                 "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
             "session": (service.export(db, session).model_dump(mode="json")
                         if session is not None else None),
+            "questionnaires": [{"part": q.part, "answers": q.answers,
+                                "answered_at": _iso(q.created_at)}
+                               for q in questionnaires.get(p.id, [])],
             "predictions": ([{"query_index": a.index, "choice": a.choice, "p_a": a.p_a}
                              for a in predicted(db, [p.session_id])[p.session_id]]
                             if p.session_id is not None else []),

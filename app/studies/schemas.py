@@ -23,6 +23,7 @@ from app.sessions.schemas import (
     UtcDatetime,
 )
 from app.studies.predictive import StudyPredictive
+from app.studies.questionnaire import Part, Question, Questions
 from core.vocabulary import Choice, StudyStatus
 
 __all__ = [
@@ -87,6 +88,8 @@ class StudyCreate(RequestBody):
     #: participants who have begun and not finished, at most: beyond it the join link asks
     #: newcomers to come back later (429), so that one study cannot take every active session
     max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
+    #: the questionnaire's items, before the tasks or after them (:mod:`app.studies.questionnaire`)
+    questions: Questions = []
 
     @field_validator("completion_url")
     @classmethod
@@ -159,6 +162,7 @@ class StudyPublic(BaseModel):
     consent: str
     completion_url: str | None
     max_active_participants: int
+    questions: list[Question] = []
     enrolled: int
     completed: int
     #: participants who have begun the tasks and not finished them
@@ -237,6 +241,9 @@ class ParticipantPublic(BaseModel):
     answered_steps: int
     completion_code: str | None
     completion_url: str | None
+    #: at the stage ``questionnaire``: which one, and its items
+    questionnaire: Part | None = None
+    questions: list[Question] = []
 
 
 class ConsentCreate(RequestBody):

@@ -30,6 +30,7 @@ from app.studies.plan import (
     now,
     utc,
 )
+from app.studies.questionnaire import items
 from app.studies.schemas import ConditionPublic, StudyCreate, StudyPublic, StudyUpdate
 from core.seeding import session_rng
 from db import studies as store
@@ -97,6 +98,7 @@ class Studies:
             status="open", min_check_pass=body.min_check_pass,
             completion_url=body.completion_url,
             max_active_participants=body.max_active_participants,
+            questions=[q.model_dump(exclude_none=True) for q in body.questions] or None,
         )
         db.add(row)
         db.flush()
@@ -125,7 +127,7 @@ class Studies:
             check_rate=row.check_rate, min_check_pass=row.min_check_pass, seed=row.seed,
             instructions=row.instructions, consent=row.consent,
             completion_url=row.completion_url,
-            max_active_participants=row.max_active_participants,
+            max_active_participants=row.max_active_participants, questions=items(row),
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
             active=store.count_begun(db, row.id),

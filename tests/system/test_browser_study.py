@@ -158,6 +158,23 @@ def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
     page.wait_for_selector(f"#figure path.mean[data-condition='{me['condition']}']")
     figure = page.locator("#figure svg[role=img]").screenshot()  # the plot, not its legend
     assert _colour_pixels(figure, COLORS[me["condition"]]) > 100
+    # beside it, the predictive curve: the share of answers predicted and the mean log
+    # predictive, per participant and per condition, the same numbers as the results' API
+    acc = "#predictive svg[data-kind=accuracy]"
+    page.wait_for_selector(f"{acc} path.person[data-participant='{me['id']}']", timeout=60000)
+    page.wait_for_selector(f"{acc} path.mean[data-condition='{me['condition']}']")
+    page.wait_for_selector(f"#predictive svg[data-kind=mean_log] path.person"
+                           f"[data-participant='{me['id']}']")
+    res = httpx.get(f"{server.url}/api/v1/studies/{study['id']}/results", headers=H,
+                    timeout=30).json()
+    curve = res["predictive"]["participants"][me["id"]]["curve"]
+    assert 1 <= len(curve) <= 3
+    d = page.get_attribute(f"{acc} path.person[data-participant='{me['id']}']", "d")
+    assert d is not None and d.count("L") == len(curve) - 1  # one vertex per scored answer
+    cells = page.locator("#participants tbody tr:has-text('browser-1') td").all_inner_texts()
+    assert cells[8] == f"{curve[-1]['accuracy']:.2f}"
+    panel = page.locator(acc).screenshot()
+    assert _colour_pixels(panel, COLORS[me["condition"]]) > 50
     page.screenshot(path=str(SHOTS / "admin-dashboard.png"), full_page=True)
     with page.expect_download() as download:
         page.click("#csv")

@@ -36,7 +36,8 @@ from app.sessions.errors import Conflict, NotFound
 from app.sessions.schemas import BranchesPublic, Preparing
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
-from app.studies.results import answers_csv, export, results
+from app.studies.questionnaire import QuestionnaireAnswers
+from app.studies.results import answers_csv, export, questionnaire_csv, results
 from app.studies.schemas import (
     ConsentCreate,
     ParticipantPublic,
@@ -125,6 +126,15 @@ def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Resp
         "Content-Disposition": f'attachment; filename="study-{study_id}-answers.csv"'})
 
 
+@api_router.get("/{study_id}/questionnaire.csv", response_class=Response,
+                responses={200: {"content": {"text/csv": {}}}})
+def study_questionnaire_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
+    """One row per questionnaire answer (``app.studies.results.QUESTIONNAIRE_COLUMNS``)."""
+    text = questionnaire_csv(studies, db, study_id)
+    return Response(text, media_type="text/csv; charset=utf-8", headers={
+        "Content-Disposition": f'attachment; filename="study-{study_id}-questionnaire.csv"'})
+
+
 @api_router.get("/{study_id}/export")
 def study_export(study_id: StudyId, db: DbDep, studies: StudiesDep) -> JSONResponse:
     """The whole study: settings, participants, their trials and their sessions' exports."""
@@ -163,6 +173,14 @@ def read_participant(p: Participant, db: DbDep,
 def give_consent(p: Participant, body: ConsentCreate, db: DbDep,
                  participants: ParticipantsDep) -> ParticipantPublic:
     return participants.consent(db, p, body.agree)
+
+
+@participant_router.post("/{participant_id}/questionnaire")
+def answer_questionnaire(p: Participant, body: QuestionnaireAnswers, db: DbDep,
+                         participants: ParticipantsDep) -> ParticipantPublic:
+    """The answers to the questionnaire shown now (stage ``questionnaire``); 422 naming the
+    question whose answer does not fit it; 409 when none is due."""
+    return participants.questionnaire(db, p, body.answers)
 
 
 @participant_router.post("/{participant_id}/begin", responses=TOO_MANY)
