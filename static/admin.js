@@ -224,6 +224,7 @@ $("close").addEventListener("click", () => {
   if (confirm("Close the study? A closed study takes no new participants, ever.")) setStatus("closed");
 });
 $("csv").addEventListener("click", () => download(`/studies/${state.study}/answers.csv`, `study-${state.study}-answers.csv`));
+$("questionnaire-csv").addEventListener("click", () => download(`/studies/${state.study}/questionnaire.csv`, `study-${state.study}-questionnaire.csv`));
 $("json").addEventListener("click", () => download(`/studies/${state.study}/export`, `study-${state.study}.json`));
 $("exclude-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();

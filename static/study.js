@@ -7,6 +7,7 @@
 const state = { id: null, token: null, info: null, step: null, shownAt: 0, busy: false,
                 early: null, answeredAt: null };
 const api = makeApi(() => state.token);
+const viewing = new PairViewing();  // static/viewing.js
 const player = new ReplayPlayer($("replay"), (choice) => answer(choice));
 // answer -> next pair in front, and -> two frames of its viser client painted (ms), for the
 // browser benchmark (scripts/browser_latency.py)
@@ -31,7 +32,7 @@ function notePaint(t0, early) {
   poll();
 }
 const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view",
-               "expired-view"];
+               "expired-view", "questionnaire-view"];
 
 function show(view) {
   for (const v of VIEWS) $(v).hidden = v !== view;
@@ -49,6 +50,7 @@ async function load() {
   $("task-name").textContent = task.title;
   $("task-note").textContent = task.replay_note;
   $("task-about").textContent = task.replay_note;
+  state.dt = task.dt;
   switch (data.stage) {
     case "consent":
       $("consent-text").innerHTML = data.consent_html;  // safe HTML, rendered by the server
@@ -62,6 +64,13 @@ async function load() {
           `${data.practice_steps > 1 ? "s are" : " is"} practice: ${data.practice_steps > 1 ? "they do" : "it does"} not count.`;
       }
       show("instructions-view");
+      break;
+    case "questionnaire":  // static/questionnaire.js
+      $("questionnaire-title").textContent = data.questionnaire === "before"
+        ? "Before you begin: a few questions" : "Last: a few questions";
+      showQuestionnaire($("questionnaire-form"), data,
+                        (answers) => act("POST", "questionnaire", { answers }));
+      show("questionnaire-view");
       break;
     case "practice":
     case "questions":
@@ -135,8 +144,17 @@ function showStep(st) {
     state.answeredAt = null;
   }
   state.busy = false;
-  setButtons(true);
+  viewing.start(st, state.shownAt, state.dt, state.info.min_view_s);
+  enableWhenViewed();
   renderProgress();
+}
+
+// The answer buttons work once the pair has been in front for the study's min_view_s.
+function enableWhenViewed() {
+  clearTimeout(state.viewTimer);
+  const ready = viewing.ready();
+  setButtons(ready);
+  if (!ready) state.viewTimer = setTimeout(enableWhenViewed, 100);
 }
 
 async function loadBranches(st) {
@@ -157,19 +175,20 @@ function showEarly(st, choice) {
 }
 
 async function answer(choice) {
-  if (state.busy || !state.step || $("task-view").hidden) return;
+  if (state.busy || !state.step || $("task-view").hidden || !viewing.ready()) return;
   state.busy = true;
   setButtons(false);
   clearError();
   const st = state.step;
   state.answeredAt = window.tpqAnswerAt = performance.now();
   const response_ms = Math.max(0, Math.round(state.answeredAt - state.shownAt));
+  const watched = viewing.summary();
   state.early = st.step + 1 < st.total_steps ? showEarly(st, choice) : null;
   if (state.early) notePaint(state.answeredAt, true); else player.leave();
   try {
     const { data } = await api("POST", `/participants/${state.id}/answer`,
-                               { step: st.step, choice, response_ms });
-    if (data.stage === "complete") { await load(); return; }
+                               { step: st.step, choice, response_ms, ...watched });
+    if (data.stage === "complete" || data.stage === "questionnaire") { await load(); return; }
     if (!state.early) $("replay-wait").hidden = false;
     await nextStep();
   } catch (err) {
@@ -202,7 +221,7 @@ for (const b of document.querySelectorAll(".choice")) {
   b.addEventListener("click", () => answer(b.dataset.choice));
 }
 document.addEventListener("keydown", (ev) => {
-  if (ev.target instanceof HTMLInputElement || ev.altKey || ev.ctrlKey || ev.metaKey) return;
+  if (ev.target instanceof HTMLInputElement || ev.target instanceof HTMLTextAreaElement || ev.altKey || ev.ctrlKey || ev.metaKey) return;
   const choice = ANSWER_KEYS[ev.key];
   if (choice && !$("task-view").hidden) { ev.preventDefault(); answer(choice); }
 });

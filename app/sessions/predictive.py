@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from app.domains import get_domain
 from app.learner.store import SessionSpec, query_of, spec_of
-from app.sessions.schemas import PredictivePoint, PredictivePublic
+from app.sessions.predictive_public import PredictivePoint, PredictivePublic
 from core.model import Posterior
 from core.predictive import probability_of_a, running_scores, selected_from
 from db import crud

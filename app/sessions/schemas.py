@@ -10,6 +10,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
+from app.sessions.predictive_public import PredictivePublic
 from app.sessions.storable import value_problem
 from core.learner import AutomatedExpert, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
@@ -28,8 +29,6 @@ __all__ = [
     "AnswerCreate",
     "AnswerPublic",
     "PolicyPublic",
-    "PredictivePoint",
-    "PredictivePublic",
     "ReferenceReturns",
     "SnapshotPublic",
     "Provisional",
@@ -326,26 +325,6 @@ class ReferenceReturns(BaseModel):
     target: float
     uniform: float
     episodes: int
-
-
-class PredictivePoint(BaseModel):
-    """After ``n_answers`` learning answers: the learner's probability of the answer given to
-    the last of them, computed before it (from the posterior the query was selected with), and
-    its running accuracy and mean log predictive (natural log) over the "A"/"B" answers so far."""
-
-    n_answers: int
-    p_answer: float
-    accuracy: float
-    mean_log: float
-
-
-class PredictivePublic(BaseModel):
-    """How well the learner predicted each answer before it saw it (``core.predictive``):
-    needs no target policy. ``pending``: answered learning queries whose prediction is not
-    computed yet (a read does a bounded amount of that work; the next read goes on)."""
-
-    curve: list[PredictivePoint]
-    pending: int
 
 
 class PolicyPublic(BaseModel):

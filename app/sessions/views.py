@@ -9,6 +9,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.learner.store import SessionSpec
+from app.sessions.predictive_public import PredictivePublic
 from app.sessions.schemas import (
     AnswerPublic,
     Diagnostics,
@@ -16,7 +17,6 @@ from app.sessions.schemas import (
     InferredNoise,
     JudgePublic,
     PolicyPublic,
-    PredictivePublic,
     Provisional,
     QueryExport,
     QueryPublic,

@@ -29,10 +29,11 @@ from app.studies import questionnaire
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
 from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
 from app.studies.service import Studies
+from app.studies.viewing import Viewing, record
 from core.vocabulary import Choice
 from db import crud
 from db import studies as store
-from db.models import ParticipantRow, QuestionnaireRow, SessionRow, StudyRow, TrialRow
+from db.models import ParticipantRow, SessionRow, StudyRow, TrialRow
 
 __all__ = ["Participants"]
 
@@ -150,6 +151,7 @@ class Participants:
             else "questions" if stage == "tasks" else stage,
             questionnaire=part,
             questions=questionnaire.items(study, part) if part is not None else [],
+            min_view_s=study.min_view_s,
             consent_html=render_markdown(study.consent),
             instructions_html=render_markdown(study.instructions),
             practice_steps=study.practice_queries, total_steps=total, answered_steps=done,
@@ -199,42 +201,10 @@ class Participants:
 
     def questionnaire(self, db: Session, p: ParticipantRow,
                       answers: dict[str, str | int]) -> ParticipantPublic:
-        """Store the answers to the questionnaire due now (:func:`questionnaire.due`) and move
-        on (after the tasks: complete). The same answers again are the same 200; none due is a
-        :class:`Conflict`; answers that do not fit its items are :class:`questionnaire.Invalid`
-        and nothing is stored."""
-        p = self.studies.participant_row(db, p.id)
-        study = self.studies.get(db, p.study_id)
-        done, total = self._progress(db, study, p)
-        given = questionnaire.answered_parts(db, p.id)
-        part = questionnaire.due(study, p, done, total, given)
-        if part is None:
-            for k, stored in given.items():
-                try:
-                    if questionnaire.validate(questionnaire.items(study, cast(questionnaire.Part, k)),
-                                              answers) == stored:
-                        return self.participant(db, p)  # the same answers again
-                except questionnaire.Invalid:
-                    pass
-            raise Conflict(f"participant {p.id!r} has no questionnaire to answer now")
-        clean = questionnaire.validate(questionnaire.items(study, part), answers)
-        db.add(QuestionnaireRow(participant_id=p.id, part=part, answers=clean))
-        if part == "after":
-            db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
-                       .values(stage="complete", completed_at=now()))
-        try:
-            db.commit()
-        except IntegrityError:  # answered concurrently: one answer wins
-            db.rollback()
-            return self.questionnaire(db, p, answers)
+        """Store the answers to the questionnaire due now and move on
+        (:func:`app.studies.questionnaire.answer`)."""
+        questionnaire.answer(self.studies, db, p, answers)
         return self.participant(db, p)
-
-    def _progress(self, db: Session, study: StudyRow, p: ParticipantRow) -> tuple[int, int]:
-        """Steps answered and steps in all."""
-        if p.session_id is None:
-            return 0, len(participant_steps(study, p, []))
-        _, _, steps, done = self._standing(db, p)
-        return done, len(steps)
 
     def _expired(self, p: ParticipantRow) -> Conflict:
         return Conflict(f"participant {p.id!r} did not begin the tasks within "
@@ -343,9 +313,18 @@ class Participants:
                                             disconnected)
 
     def answer(self, db: Session, p: ParticipantRow, number: int, choice: Choice,
-               response_ms: int) -> StepAnswered:
-        """Store the answer to step ``number``; the same answer again returns the same body;
-        another answer, or a step that is not the current one, is a :class:`Conflict`."""
+               response_ms: int, viewing: Viewing | None = None) -> StepAnswered:
+        """Store the answer to step ``number`` and then how it was watched (``viewing``); the
+        same answer again returns the same body; another answer, or a step that is not the
+        current one, is a :class:`Conflict`."""
+        answered = self._answer(db, p, number, choice, response_ms)
+        if viewing is not None:
+            with self.service.transaction() as w:
+                record(w, p.id, number, viewing)
+        return answered
+
+    def _answer(self, db: Session, p: ParticipantRow, number: int, choice: Choice,
+                response_ms: int) -> StepAnswered:
         p = self.studies.participant_row(db, p.id)
         if p.stage not in ("tasks", "complete"):
             raise Conflict(f"participant {p.id!r} has no pair to answer now ({p.stage})")
@@ -370,7 +349,7 @@ class Participants:
                     .values(choice=choice, response_ms=response_ms, answered_at=now())))
                 if stored.rowcount == 0:  # answered concurrently: one answer wins
                     db.rollback()
-                    return self.answer(db, p, number, choice, response_ms)
+                    return self._answer(db, p, number, choice, response_ms)
                 done += 1
             db.commit()
         else:

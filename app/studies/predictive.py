@@ -14,7 +14,7 @@ from pydantic import BaseModel
 from sqlalchemy.orm import Session
 
 from app.sessions.predictive import DEFAULT_BUDGET_S, fill, predicted, public
-from app.sessions.schemas import PredictivePublic
+from app.sessions.predictive_public import PredictivePublic
 
 __all__ = ["PredictiveCurvePoint", "ConditionPredictive", "StudyPredictive", "study_predictive"]
 

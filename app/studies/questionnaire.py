@@ -11,90 +11,27 @@ naming the id and the value) and nothing is stored.
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import TYPE_CHECKING, Any, cast
 
-from pydantic import AfterValidator, ConfigDict, Field, model_validator
-from sqlalchemy import select
+from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.sessions.errors import ServiceError
-from app.sessions.schemas import RequestBody
+from app.sessions.errors import Conflict, ServiceError
+from app.studies.plan import now, participant_steps
+from app.studies.questions import Part, Question
+from db import crud
+from db import studies as store
 from db.models import ParticipantRow, QuestionnaireRow, StudyRow
 
-__all__ = ["Question", "Questions", "QuestionnaireAnswers", "Invalid", "Part", "items",
-           "answered_parts", "due", "validate", "study_questionnaires",
-           "MAX_QUESTIONS", "MAX_ANSWER_TEXT"]
+if TYPE_CHECKING:
+    from app.studies.service import Studies
 
-#: items of one study, at most
-MAX_QUESTIONS = 50
-#: characters of a text answer, at most
-MAX_ANSWER_TEXT = 4000
-Part = Literal["before", "after"]
-
+__all__ = ["Invalid", "items", "answered_parts", "due", "validate", "answer",
+           "study_questionnaires"]
 
 class Invalid(ServiceError):
     """A questionnaire answer that does not fit the study's items (422)."""
-
-
-class Question(RequestBody):
-    """One item: ``text`` (a free answer), ``likert`` (a point 1 … ``scale``, the ends named by
-    ``anchors`` if given) or ``choice`` (one of ``options``); ``required``: it must be answered;
-    ``when``: before the tasks or after them."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    id: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
-    kind: Literal["text", "likert", "choice"]
-    text: Annotated[str, Field(min_length=1, max_length=2000)]
-    options: Annotated[list[Annotated[str, Field(min_length=1, max_length=200)]],
-                       Field(min_length=2, max_length=20)] | None = None
-    #: the Likert scale's points (e.g. 5 or 7)
-    scale: Annotated[int, Field(ge=2, le=11)] | None = None
-    #: the names of a Likert scale's two ends, e.g. ``["very easy", "very hard"]``
-    anchors: Annotated[list[Annotated[str, Field(min_length=1, max_length=100)]],
-                       Field(min_length=2, max_length=2)] | None = None
-    required: bool = False
-    when: Part = "after"
-
-    @model_validator(mode="after")
-    def _fits_its_kind(self) -> Question:
-        if self.kind == "choice":
-            if self.options is None:
-                raise ValueError(f"question {self.id!r}: a choice needs its options")
-            if len(set(self.options)) != len(self.options):
-                raise ValueError(f"question {self.id!r}: the options repeat one")
-        elif self.options is not None:
-            raise ValueError(f"question {self.id!r}: only a choice has options")
-        if self.kind == "likert" and self.scale is None:
-            raise ValueError(f"question {self.id!r}: a likert item states its scale "
-                             "(points, e.g. 5 or 7)")
-        if self.kind != "likert" and (self.scale is not None or self.anchors is not None):
-            raise ValueError(f"question {self.id!r}: only a likert item has a scale and anchors")
-        return self
-
-
-def _unique_ids(questions: list[Question]) -> list[Question]:
-    seen: set[str] = set()
-    for q in questions:
-        if q.id in seen:
-            raise ValueError(f"question id {q.id!r} is used twice")
-        seen.add(q.id)
-    return questions
-
-
-Questions = Annotated[list[Question], Field(max_length=MAX_QUESTIONS), AfterValidator(_unique_ids)]
-
-AnswerValue = Annotated[str, Field(max_length=MAX_ANSWER_TEXT)] | int
-
-
-class QuestionnaireAnswers(RequestBody):
-    """``POST /api/v1/participants/{id}/questionnaire``: ``{question id: value}`` (a string for
-    text and choice items, an integer for likert items)."""
-
-    model_config = ConfigDict(extra="forbid", strict=True)
-
-    answers: Annotated[dict[Annotated[str, Field(max_length=64)], AnswerValue],
-                       Field(max_length=MAX_QUESTIONS)]
 
 
 def items(study: StudyRow, part: Part | None = None) -> list[Question]:
@@ -153,6 +90,49 @@ def validate(questions: list[Question], answers: dict[str, str | int]) -> dict[s
             raise Invalid(f"question {q.id!r}: {value!r} is not a text")
         out[q.id] = value
     return out
+
+
+def _progress(db: Session, study: StudyRow, p: ParticipantRow) -> tuple[int, int]:
+    """Steps answered and steps in all (as :class:`app.studies.participants.Participants`
+    counts them)."""
+    steps = participant_steps(study, p, store.list_trials(db, p.id))
+    if p.session_id is None:
+        return 0, len(steps)
+    answers = crud.count_answers(db, p.session_id)
+    return sum(1 for s in steps if (s.trial is not None and s.trial.choice is not None)
+               or (s.query_index is not None and s.query_index < answers)), len(steps)
+
+
+def answer(studies: Studies, db: Session, p: ParticipantRow,
+           answers: dict[str, str | int]) -> None:
+    """Store the answers to the questionnaire due now (:func:`due`) and move on (after the
+    tasks: complete), in one transaction. The same answers again change nothing; none due is a
+    :class:`Conflict`; answers that do not fit its items are :class:`Invalid` and nothing is
+    stored."""
+    p = studies.participant_row(db, p.id)
+    study = studies.get(db, p.study_id)
+    done, total = _progress(db, study, p)
+    given = answered_parts(db, p.id)
+    part = due(study, p, done, total, given)
+    if part is None:
+        for k, stored in given.items():
+            try:
+                if validate(items(study, cast(Part, k)), answers) == stored:
+                    db.commit()
+                    return  # the same answers again
+            except Invalid:
+                pass
+        raise Conflict(f"participant {p.id!r} has no questionnaire to answer now")
+    clean = validate(items(study, part), answers)
+    db.add(QuestionnaireRow(participant_id=p.id, part=part, answers=clean))
+    if part == "after":
+        db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
+                   .values(stage="complete", completed_at=now()))
+    try:
+        db.commit()
+    except IntegrityError:  # answered concurrently: one answer wins
+        db.rollback()
+        answer(studies, db, p, answers)
 
 
 def study_questionnaires(db: Session, study_id: str) -> dict[str, list[QuestionnaireRow]]:

@@ -21,9 +21,10 @@ from app.studies.predictive import study_predictive
 from app.studies.questionnaire import items, study_questionnaires
 from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from app.studies.service import Studies
+from app.studies.viewing import study_views
 from core.predictive import answer_probability
 from db import studies as store
-from db.models import ParticipantRow, StudyRow
+from db.models import AnswerViewRow, ParticipantRow, StudyRow
 
 __all__ = ["results", "answers_csv", "questionnaire_csv", "export", "CSV_COLUMNS",
            "QUESTIONNAIRE_COLUMNS", "CSV_BUDGET_S"]
@@ -43,11 +44,14 @@ CSV_BUDGET_S = 60.0
 #: checks); ``passed`` only for checks; ``estimated_return_after``: the MAP policy's estimated
 #: return after this answer (empty until evaluated, and for practice and checks);
 #: ``predictive_p_answer``: the learner's probability of this answer before it saw it
-#: (:mod:`app.sessions.predictive`; empty for practice, checks, "equal" and "skip")
+#: (:mod:`app.sessions.predictive`; empty for practice, checks, "equal" and "skip");
+#: ``played_a`` … ``hidden_ms``: how the pair was watched, as the page measured it
+#: (:mod:`app.studies.viewing`; empty where it sent nothing)
 CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
                "session", "step", "query_index", "practice", "check", "check_kind", "expected",
                "passed", "choice", "response_ms", "posed_at", "answered_at",
-               "estimated_return_after", "predictive_p_answer")
+               "estimated_return_after", "predictive_p_answer", "played_a", "played_b",
+               "replays", "hidden_ms")
 
 
 @dataclass(frozen=True)
@@ -146,6 +150,7 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     fill(studies.service.transaction, sessions, time.monotonic() + CSV_BUDGET_S)
     predictions = {sid: {a.index: a for a in answers}
                    for sid, answers in predicted(db, sessions).items()}
+    views = study_views(db, study_id)
     out = io.StringIO()
     writer = csv_writer(out, lineterminator="\n")  # no cell a spreadsheet runs
     writer.writerow(CSV_COLUMNS)
@@ -167,7 +172,7 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
                 writer.writerow(base + [
                     step, "", int(not is_check), int(is_check), t[2] if is_check else "",
                     t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
-                    _iso(t[7]), _iso(t[8]), "", ""])
+                    _iso(t[7]), _iso(t[8]), "", ""] + _viewing(views.get((p.id, step))))
             elif q is not None and (a := answers.get(q)) is not None:
                 ret = returns.get(q + 1)
                 pa = mine_predicted.get(q)
@@ -175,7 +180,8 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
                         if pa is not None and pa.p_a is not None else None)
                 writer.writerow(base + [step, q, 0, 0, "", "", "", a[1], a[2], _iso(a[3]),
                                         _iso(a[4]), "" if ret is None else repr(ret),
-                                        "" if pred is None else repr(pred)])
+                                        "" if pred is None else repr(pred)]
+                                + _viewing(views.get((p.id, step))))
     db.commit()
     return out.getvalue()
 
@@ -208,6 +214,7 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     study = studies.view(db, studies.get(db, study_id))
     people = []
     questionnaires = study_questionnaires(db, study_id)
+    views = study_views(db, study_id)
     for p in store.list_participants(db, study_id):
         session = service.get_session(db, p.session_id) if p.session_id is not None else None
         people.append({
@@ -223,6 +230,9 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                 "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
             "session": (service.export(db, session).model_dump(mode="json")
                         if session is not None else None),
+            "viewing": {str(step): {"played_a": v.played_a, "played_b": v.played_b,
+                                    "replays": v.replays, "hidden_ms": v.hidden_ms}
+                        for (pid, step), v in views.items() if pid == p.id},
             "questionnaires": [{"part": q.part, "answers": q.answers,
                                 "answered_at": _iso(q.created_at)}
                                for q in questionnaires.get(p.id, [])],
@@ -232,6 +242,15 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
         })
     db.commit()
     return {"study": study.model_dump(mode="json"), "participants": people}
+
+
+def _viewing(v: AnswerViewRow | None) -> list[Any]:
+    """The viewing cells of a row: 1/0 flags and counts, empty where not sent."""
+    if v is None:
+        return ["", "", "", ""]
+    flag = lambda b: "" if b is None else int(b)  # noqa: E731
+    return [flag(v.played_a), flag(v.played_b), "" if v.replays is None else v.replays,
+            "" if v.hidden_ms is None else v.hidden_ms]
 
 
 def _iso(value: datetime | None) -> str:

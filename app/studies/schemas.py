@@ -23,7 +23,8 @@ from app.sessions.schemas import (
     UtcDatetime,
 )
 from app.studies.predictive import StudyPredictive
-from app.studies.questionnaire import Part, Question, Questions
+from app.studies.questions import Part, Question, Questions
+from app.studies.viewing import MAX_MIN_VIEW_S, Replays, Viewing
 from core.vocabulary import Choice, StudyStatus
 
 __all__ = [
@@ -90,6 +91,8 @@ class StudyCreate(RequestBody):
     max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
     #: the questionnaire's items, before the tasks or after them (:mod:`app.studies.questionnaire`)
     questions: Questions = []
+    #: seconds each pair is shown before its answer buttons and keys work (the page's rule)
+    min_view_s: Annotated[float, Field(ge=0, le=MAX_MIN_VIEW_S, allow_inf_nan=False)] | None = None
 
     @field_validator("completion_url")
     @classmethod
@@ -163,6 +166,7 @@ class StudyPublic(BaseModel):
     completion_url: str | None
     max_active_participants: int
     questions: list[Question] = []
+    min_view_s: float | None = None
     enrolled: int
     completed: int
     #: participants who have begun the tasks and not finished them
@@ -244,6 +248,8 @@ class ParticipantPublic(BaseModel):
     #: at the stage ``questionnaire``: which one, and its items
     questionnaire: Part | None = None
     questions: list[Question] = []
+    #: seconds a pair is shown before it can be answered
+    min_view_s: float | None = None
 
 
 class ConsentCreate(RequestBody):
@@ -276,6 +282,15 @@ class StepAnswer(RequestBody):
     step: Annotated[int, Field(ge=0, le=100_000)]
     choice: Choice
     response_ms: ResponseMs
+    #: how the pair was watched (:mod:`app.studies.viewing`), each optional
+    played_a: bool | None = None
+    played_b: bool | None = None
+    replays: Replays | None = None
+    hidden_ms: ResponseMs | None = None
+
+    def viewing(self) -> Viewing:
+        return Viewing(played_a=self.played_a, played_b=self.played_b, replays=self.replays,
+                       hidden_ms=self.hidden_ms)
 
 
 class StepAnswered(BaseModel):

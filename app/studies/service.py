@@ -99,6 +99,7 @@ class Studies:
             completion_url=body.completion_url,
             max_active_participants=body.max_active_participants,
             questions=[q.model_dump(exclude_none=True) for q in body.questions] or None,
+            min_view_s=body.min_view_s,
         )
         db.add(row)
         db.flush()
@@ -128,6 +129,7 @@ class Studies:
             instructions=row.instructions, consent=row.consent,
             completion_url=row.completion_url,
             max_active_participants=row.max_active_participants, questions=items(row),
+            min_view_s=row.min_view_s,
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
             active=store.count_begun(db, row.id),

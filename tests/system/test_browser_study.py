@@ -161,10 +161,13 @@ def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
     # beside it, the predictive curve: the share of answers predicted and the mean log
     # predictive, per participant and per condition, the same numbers as the results' API
     acc = "#predictive svg[data-kind=accuracy]"
-    page.wait_for_selector(f"{acc} path.person[data-participant='{me['id']}']", timeout=60000)
-    page.wait_for_selector(f"{acc} path.mean[data-condition='{me['condition']}']")
+    # (attached: a flat line has no height, so Playwright never calls it visible)
+    page.wait_for_selector(f"{acc} path.person[data-participant='{me['id']}']", timeout=60000,
+                           state="attached")
+    page.wait_for_selector(f"{acc} path.mean[data-condition='{me['condition']}']",
+                           state="attached")
     page.wait_for_selector(f"#predictive svg[data-kind=mean_log] path.person"
-                           f"[data-participant='{me['id']}']")
+                           f"[data-participant='{me['id']}']", state="attached")
     res = httpx.get(f"{server.url}/api/v1/studies/{study['id']}/results", headers=H,
                     timeout=30).json()
     curve = res["predictive"]["participants"][me["id"]]["curve"]
@@ -207,3 +210,50 @@ def test_the_same_browser_resumes_and_another_is_refused(
         assert "another browser" in stranger.inner_text("main")
     finally:
         other.close()
+
+
+def test_questionnaire_answers_reach_the_csv(server: Server, page: Page) -> None:
+    """A questionnaire before the tasks (a choice) and after them (a Likert item and a text),
+    answered in the browser, a refused empty required answer on the way; the dashboard's
+    questionnaire CSV holds the answers."""
+    r = httpx.post(server.url + "/api/v1/studies", headers=H, timeout=30, json={
+        "name": "Questionnaire pilot", "domain": "mountain_car",
+        "conditions": [{"selector": "random"}], "participants_per_condition": 1,
+        "max_queries": 1, "seed": 5, "questions": [
+            {"id": "age", "kind": "choice", "text": "Your age", "options": ["18-29", "30+"],
+             "required": True, "when": "before"},
+            {"id": "difficulty", "kind": "likert", "text": "How hard was it?", "scale": 5,
+             "anchors": ["very easy", "very hard"], "required": True},
+            {"id": "how", "kind": "text", "text": "How did you decide?"}]})
+    assert r.status_code == 201, r.text
+    study = r.json()
+    page.goto(f"{server.url}{study['join_url']}?pid=q-1")
+    page.wait_for_selector("#questionnaire-view:not([hidden])")
+    page.check("fieldset[data-question=age] input[value='30+']")
+    page.click("#questionnaire-form button[type=submit]")
+    page.wait_for_selector("#instructions-view:not([hidden])")
+    page.click("#begin")
+    page.wait_for_function("() => document.getElementById('replay').dataset.step === '0'"
+                           " && !document.getElementById('btn-a').disabled", timeout=120000)
+    page.click("#btn-a")
+    page.wait_for_selector("#questionnaire-view:not([hidden])", timeout=60000)
+    assert page.inner_text("#questionnaire-title") == "Last: a few questions"
+    page.fill("fieldset[data-question=how] textarea", "the car reached the flag")
+    # the browser keeps a required item from being sent empty; past it, the server refuses
+    page.evaluate("document.getElementById('questionnaire-form').noValidate = true")
+    page.click("#questionnaire-form button[type=submit]")
+    page.wait_for_selector("#error:not([hidden])")
+    assert "'difficulty' needs an answer" in page.inner_text("#error")
+    page.check("fieldset[data-question=difficulty] input[value='2']")
+    page.click("#questionnaire-form button[type=submit]")
+    page.wait_for_selector("#done-view:not([hidden])", timeout=30000)
+    page.goto(f"{server.url}/admin#study={study['id']}")
+    page.fill("#login-form input[name=token]", ADMIN)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#study-view:not([hidden])")
+    with page.expect_download() as download:
+        page.click("#questionnaire-csv")
+    rows = list(csv.DictReader(io.StringIO(download.value.path().read_text())))
+    assert [(r["external_id"], r["part"], r["question"], r["value"]) for r in rows] == [
+        ("q-1", "after", "difficulty", "2"), ("q-1", "after", "how", "the car reached the flag"),
+        ("q-1", "before", "age", "30+")]

@@ -34,6 +34,8 @@ class DomainPublic(BaseModel):
     #: steps of a query's runs and of an evaluation episode
     K: int
     T: int
+    #: seconds per step (a replay plays one frame per step in real time)
+    dt: float
     #: what the page calls it: the domain's ``title``, else its name
     title: str
     #: the domain's ``description`` if it has one, else its class's docstring's first line
@@ -65,7 +67,7 @@ def domain_public(name: str) -> DomainPublic:
         doc = []
     return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
                         state_names=list(d.state_names), action_names=list(d.action_names),
-                        n_features=d.n_features, K=d.K, T=d.T,
+                        n_features=d.n_features, K=d.K, T=d.T, dt=float(d.dt),
                         title=getattr(d, "title", "") or name,
                         description=getattr(d, "description", "") or (doc[0] if doc else ""),
                         replay_note=getattr(d, "replay_note", ""),

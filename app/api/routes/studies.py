@@ -36,7 +36,7 @@ from app.sessions.errors import Conflict, NotFound
 from app.sessions.schemas import BranchesPublic, Preparing
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
-from app.studies.questionnaire import QuestionnaireAnswers
+from app.studies.questions import QuestionnaireAnswers
 from app.studies.results import answers_csv, export, questionnaire_csv, results
 from app.studies.schemas import (
     ConsentCreate,
@@ -227,7 +227,7 @@ async def read_branches(
 def answer_step(p: Participant, body: StepAnswer, db: DbDep,
                 participants: ParticipantsDep) -> StepAnswered:
     """Store the answer to step ``step`` (the current one); the same answer again: 200."""
-    return participants.answer(db, p, body.step, body.choice, body.response_ms)
+    return participants.answer(db, p, body.step, body.choice, body.response_ms, body.viewing())
 
 
 @participant_router.get(TRIAL_REPLAY.removeprefix("/api/v1/participants"), tags=["replays"],
