@@ -14,6 +14,13 @@ likelihood.
     way) broken by how much farther the uniform run is from the target's behaviour (the
     dissimilarity d of the response model). Expected: the target's side.
   - ``"identical"``: one run of a prior policy shown on both sides. Expected: ``"equal"``.
+    Needs no target policy.
+  - ``"instructed"``: an instructed-response item: a practice pair shown with an instruction of
+    the answer to give ("please answer *Can't tell* for this pair"), the answer drawn from
+    A, B and "equal". Expected: that answer. Needs no target policy.
+
+A study alternates the kinds it names (:func:`check_kind`); by default those the domain
+allows of ``target_vs_uniform`` and ``identical`` (:func:`default_check_kinds`).
 """
 
 from __future__ import annotations
@@ -28,9 +35,27 @@ from core.model import LearnerConfig, Query
 from core.rollout import rollout, trajectory_returns
 from core.vocabulary import TRIAL_KINDS
 
-__all__ = ["CHECK_KINDS", "KnownPair", "practice_pair", "attention_check", "check_kind"]
+__all__ = ["CHECK_KINDS", "KnownPair", "practice_pair", "attention_check", "check_kind",
+           "default_check_kinds", "INSTRUCTED_CHOICES", "instruction"]
 
-CHECK_KINDS = tuple(k for k in TRIAL_KINDS if k != "practice")  # target_vs_uniform, identical
+#: target_vs_uniform, identical, instructed
+CHECK_KINDS = tuple(k for k in TRIAL_KINDS if k != "practice")
+#: the answers an instructed-response item may ask for
+INSTRUCTED_CHOICES = ("A", "B", "equal")
+_NAMES = {"A": "A is better", "B": "B is better", "equal": "Can't tell"}
+
+
+def instruction(expected: str) -> str:
+    """What the page shows with an instructed-response item asking for ``expected``."""
+    return (f"Attention check: for this pair, please answer \u201c{_NAMES[expected]}\u201d, "
+            "whatever you see.")
+
+
+def default_check_kinds(has_target: bool) -> tuple[str, ...]:
+    """The kinds a study alternates unless it names its own: both of the paper-free kinds'
+    ``target_vs_uniform`` and ``identical`` where the domain has a target, else ``identical``
+    alone."""
+    return ("target_vs_uniform", "identical") if has_target else ("identical",)
 
 
 @dataclass(frozen=True)
@@ -44,9 +69,9 @@ class KnownPair:
     expected: str | None
 
 
-def check_kind(number: int) -> str:
-    """The kind of a participant's check number ``number`` (0, 1, ...): the kinds alternate."""
-    return CHECK_KINDS[number % len(CHECK_KINDS)]
+def check_kind(number: int, kinds: tuple[str, ...] = CHECK_KINDS[:2]) -> str:
+    """The kind of a participant's check number ``number`` (0, 1, ...): ``kinds`` alternate."""
+    return kinds[number % len(kinds)]
 
 
 def practice_pair(domain: Domain, config: LearnerConfig, rng: np.random.Generator) -> KnownPair:
@@ -66,6 +91,11 @@ def attention_check(domain: Domain, config: LearnerConfig, kind: str,
     if candidates < 1:
         raise ValueError(f"candidates must be >= 1, got {candidates}")
     K = domain.K
+    if kind == "instructed":
+        pair = practice_pair(domain, config, rng).query
+        return KnownPair(pair, kind, INSTRUCTED_CHOICES[int(rng.integers(3))])
+    if kind == "target_vs_uniform" and not domain.has_target:
+        raise ValueError("a target-vs-uniform check needs the domain's target policy")
     if kind == "identical":
         pair = practice_pair(domain, config, rng).query
         states = np.repeat(pair.states[:1], 2, axis=0)

@@ -48,8 +48,9 @@ __all__ = [
 
 #: the stages of a participant who has not begun the tasks (no session, no trials yet)
 UNBEGUN = ("consent", "instructions")
-#: the stages that hold no place in a condition
-_PLACELESS = ("declined", "expired")
+#: the stages that hold no place in a condition (a participant screened out by the checks
+#: is replaced, as one who declined)
+_PLACELESS = ("declined", "expired", "screened_out")
 
 
 def get_study(db: Session, study_id: str) -> StudyRow | None:

@@ -32,7 +32,7 @@ function notePaint(t0, early) {
   poll();
 }
 const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view",
-               "expired-view", "questionnaire-view"];
+               "expired-view", "questionnaire-view", "screened-out-view"];
 
 function show(view) {
   for (const v of VIEWS) $(v).hidden = v !== view;
@@ -88,6 +88,9 @@ async function load() {
     case "expired":
       show("expired-view");
       break;
+    case "screened_out":
+      show("screened-out-view");
+      break;
     default:
       show("declined-view");
   }
@@ -101,6 +104,8 @@ function renderProgress() {
     ? `Practice ${st.step + 1} of ${practice}`
     : `Question ${st.step - practice + 1} of ${st.total_steps - practice}`;
   $("practice-note").hidden = !st.practice;
+  $("instruction").hidden = !st.instruction;  // an instructed-response item
+  $("instruction").textContent = st.instruction || "";
 }
 
 // Ask for the step's pair until it is ready (a long poll, longPoll in api.js); a 409: the
@@ -188,7 +193,7 @@ async function answer(choice) {
   try {
     const { data } = await api("POST", `/participants/${state.id}/answer`,
                                { step: st.step, choice, response_ms, ...watched });
-    if (data.stage === "complete" || data.stage === "questionnaire") { await load(); return; }
+    if (["complete", "questionnaire", "screened_out"].includes(data.stage)) { await load(); return; }
     if (!state.early) $("replay-wait").hidden = false;
     await nextStep();
   } catch (err) {

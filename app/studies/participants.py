@@ -28,8 +28,10 @@ from app.sessions.views import pair_digest
 from app.studies import questionnaire
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
 from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
+from app.studies.screening import screened_out
 from app.studies.service import Studies
 from app.studies.viewing import Viewing, record
+from core.checks import instruction
 from core.vocabulary import Choice
 from db import crud
 from db import studies as store
@@ -222,6 +224,7 @@ class Participants:
             db.commit()
             raise Conflict(f"participant {p.id!r} answered every step")
         step = steps[done]
+        asked: Choice | None = None
         if step.trial_number is not None:
             t = step.trial
             if t is None:  # made by prepare()
@@ -229,6 +232,9 @@ class Participants:
                 return None
             start, states, actions = t.start_state, t.states, t.actions
             url = self.trial_replay_url(p, t.number)
+            if t.kind == "instructed":
+                assert t.expected is not None
+                asked = cast(Choice, t.expected)
         else:
             assert step.query_index is not None
             q = crud.query_at(db, session.id, step.query_index)
@@ -259,7 +265,9 @@ class Participants:
             practice=step.number < study.practice_queries, start_state=start,
             trajectories=[TrajectoryPublic(states=states[i], actions=actions[i])
                           for i in range(2)],
-            replay_url=url, next_replay_url=nxt, next_known=known, digest=pair_digest(states))
+            replay_url=url, next_replay_url=nxt, next_known=known, digest=pair_digest(states),
+            instruction=instruction(asked) if asked is not None else None,
+            instructed_choice=asked)
 
     def _branching_query(self, db: Session, p: ParticipantRow,
                          number: int) -> tuple[SessionRow, int, int] | None:
@@ -351,6 +359,13 @@ class Participants:
                     db.rollback()
                     return self._answer(db, p, number, choice, response_ms)
                 done += 1
+                if screened_out(study, [s.trial for s in steps if s.trial is not None],
+                                t.number, choice):
+                    db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
+                               .values(stage="screened_out", completed_at=now()))
+                    db.commit()
+                    return StepAnswered(step=number, choice=choice, answered_steps=done,
+                                        stage="screened_out")
             db.commit()
         else:
             assert step.query_index is not None

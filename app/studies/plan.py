@@ -17,13 +17,13 @@ from markdown_it import MarkdownIt
 
 from app.domains import get_domain
 from app.studies.schemas import session_body
-from core.checks import attention_check, check_kind, practice_pair
+from core.checks import attention_check, check_kind, default_check_kinds, practice_pair
 from core.seeding import session_rng
 from db.models import ParticipantRow, StudyRow, TrialRow
 
 __all__ = ["Step", "step_order", "planned_trials", "participant_steps", "assign_condition",
            "check_positions", "draws", "trial_rng", "make_trial", "render_markdown", "now",
-           "utc", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
+           "utc", "study_check_kinds", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
 
 #: the query parameters that carry a recruitment panel's participant id, in the order they are
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings
@@ -133,6 +133,13 @@ def draws(study: StudyRow, number: int) -> tuple[int, list[int]]:
     return seed, check_positions(study.max_queries, study.check_rate, rng)
 
 
+def study_check_kinds(study: StudyRow) -> tuple[str, ...]:
+    """The kinds of the study's attention checks, alternated (``core.checks``)."""
+    if study.check_kinds:
+        return tuple(study.check_kinds)
+    return default_check_kinds(get_domain(study.domain).has_target)
+
+
 def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
     """The participant's trial ``number`` (an unsaved row): it depends only on the study's
     seed, the enrolment number and ``number``, so making it again gives the same."""
@@ -147,7 +154,7 @@ def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
     else:
         i = number - study.practice_queries
         after = int(p.check_after[i])
-        pair = attention_check(domain, config, check_kind(i),
+        pair = attention_check(domain, config, check_kind(i, study_check_kinds(study)),
                                trial_rng(study.seed, p.number, "checks", i))
     q = pair.query
     return TrialRow(participant_id=p.id, number=number, kind=pair.kind, after_answers=after,

@@ -6,7 +6,7 @@ condition, the selector or whether a pair is an attention check.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -26,6 +26,8 @@ from app.studies.predictive import StudyPredictive
 from app.studies.questions import Part, Question, Questions
 from app.studies.viewing import MAX_MIN_VIEW_S, Replays, Viewing
 from core.vocabulary import Choice, StudyStatus
+
+CheckKind = Literal["target_vs_uniform", "identical", "instructed"]
 
 __all__ = [
     "ConditionCreate",
@@ -91,6 +93,12 @@ class StudyCreate(RequestBody):
     max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
     #: the questionnaire's items, before the tasks or after them (:mod:`app.studies.questionnaire`)
     questions: Questions = []
+    #: the attention checks' kinds, alternated in this order (``core.checks``); default: the
+    #: target against uniform and identical runs where the domain has a target, else identical
+    check_kinds: Annotated[list[CheckKind], Field(min_length=1, max_length=3)] | None = None
+    #: a participant whose check pass rate falls below ``min_check_pass`` (judged from the
+    #: second check answered on) is screened out: their path ends there
+    screen_out: bool = False
     #: seconds each pair is shown before its answer buttons and keys work (the page's rule)
     min_view_s: Annotated[float, Field(ge=0, le=MAX_MIN_VIEW_S, allow_inf_nan=False)] | None = None
 
@@ -103,10 +111,13 @@ class StudyCreate(RequestBody):
 
     @model_validator(mode="after")
     def _valid_conditions(self) -> StudyCreate:
-        if self.check_rate > 0 and not has_target(self.domain):
-            raise ValueError(f"attention checks show {self.domain}'s target policy against "
-                             "uniform-random actions, and it has none: set check_rate to 0 or "
-                             "give it target weights (docs/domains.md)")
+        kinds = self.check_kinds or []
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"check_kinds names a kind twice: {kinds}")
+        if "target_vs_uniform" in kinds and not has_target(self.domain):
+            raise ValueError(f"target_vs_uniform checks show {self.domain}'s target policy "
+                             "against uniform-random actions, and it has none: leave it out of "
+                             "check_kinds or give the domain target weights (docs/domains.md)")
         for i, c in enumerate(self.conditions):
             try:
                 self.session_body(i)
@@ -167,6 +178,8 @@ class StudyPublic(BaseModel):
     max_active_participants: int
     questions: list[Question] = []
     min_view_s: float | None = None
+    check_kinds: list[str] = []
+    screen_out: bool = False
     enrolled: int
     completed: int
     #: participants who have begun the tasks and not finished them
@@ -274,6 +287,10 @@ class StepPublic(BaseModel):
     next_known: bool
     #: names the pair (:attr:`app.sessions.schemas.QueryPublic.digest`)
     digest: str
+    #: an instructed-response item's instruction, shown with the pair, and the answer it asks
+    #: for (``None`` for every other pair)
+    instruction: str | None = None
+    instructed_choice: Choice | None = None
 
 
 class StepAnswer(RequestBody):

@@ -28,6 +28,7 @@ from app.studies.plan import (
     assign_condition,
     draws,
     now,
+    study_check_kinds,
     utc,
 )
 from app.studies.questionnaire import items
@@ -99,7 +100,8 @@ class Studies:
             completion_url=body.completion_url,
             max_active_participants=body.max_active_participants,
             questions=[q.model_dump(exclude_none=True) for q in body.questions] or None,
-            min_view_s=body.min_view_s,
+            min_view_s=body.min_view_s, check_kinds=body.check_kinds,
+            screen_out=body.screen_out,
         )
         db.add(row)
         db.flush()
@@ -129,7 +131,8 @@ class Studies:
             instructions=row.instructions, consent=row.consent,
             completion_url=row.completion_url,
             max_active_participants=row.max_active_participants, questions=items(row),
-            min_view_s=row.min_view_s,
+            min_view_s=row.min_view_s, check_kinds=list(study_check_kinds(row)),
+            screen_out=row.screen_out,
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
             active=store.count_begun(db, row.id),

@@ -6,7 +6,9 @@ resumes its participants), consent, instructions, then every step's pair until t
 code. Answers come from :class:`core.expert.AutomatedExpert` with the chosen noise
 preset, judging the pair's runs as they are shown (it is never told the condition or which
 pairs are checks). Where both runs are the same run (an ``identical`` check), it answers
-"can't tell", as anybody who looks would; the response model itself has no such answer.
+"can't tell", as anybody who looks would; the response model itself has no such answer. It
+follows an instructed-response item's instruction, and answers a questionnaire with each
+item's first option, middle point or the text "simulated".
 """
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
     if me["stage"] == "consent":
         me = _check(client.post(f"{API}/participants/{pid}/consent", headers=headers,
                                 json={"agree": True}), "consenting").json()
+    if me["stage"] == "questionnaire":
+        me = _questionnaire(client, pid, headers, me)
     if me["stage"] == "instructions":
         me = _check(client.post(f"{API}/participants/{pid}/begin", headers=headers),
                     "beginning").json()
@@ -91,7 +95,8 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
             me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading").json()
             break
         step = _check(r, "reading the step").json()
-        choice = str(rng.choice(["A", "B"])) if coin else _answer(expert, step, rng)
+        choice = (str(rng.choice(["A", "B"])) if coin
+                  else step.get("instructed_choice") or _answer(expert, step, rng))
         if think_s[1] > 0:
             time.sleep(float(rng.uniform(*think_s)))
         done = _check(client.post(f"{API}/participants/{pid}/answer", headers=headers, json={
@@ -99,10 +104,23 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
             "answering").json()
         steps += 1
         deadline = time.monotonic() + STEP_TIMEOUT_S
-        if done["stage"] == "complete":
+        if done["stage"] in ("complete", "questionnaire", "screened_out"):
             me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading").json()
+    if me["stage"] == "questionnaire":
+        me = _questionnaire(client, pid, headers, me)
     return SimulatedParticipant(external_id, pid, steps, me.get("completion_code"),
                                 time.monotonic() - t0)
+
+
+def _questionnaire(client: httpx.Client, pid: str, headers: dict[str, str],
+                   me: dict[str, Any]) -> dict[str, Any]:
+    """Answer the questionnaire shown: a choice's first option, a Likert scale's middle point,
+    a text "simulated"."""
+    answers = {q["id"]: (q["options"][0] if q["kind"] == "choice"
+                         else (q["scale"] + 1) // 2 if q["kind"] == "likert" else "simulated")
+               for q in me["questions"]}
+    return _check(client.post(f"{API}/participants/{pid}/questionnaire", headers=headers,
+                              json={"answers": answers}), "answering the questionnaire").json()
 
 
 def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Generator) -> str:

@@ -8,8 +8,17 @@ from collections import Counter
 import numpy as np
 import pytest
 
+from app.domains import get_domain
 from app.studies.plan import assign_condition, check_positions
-from core.checks import CHECK_KINDS, attention_check, check_kind, practice_pair
+from core.checks import (
+    CHECK_KINDS,
+    INSTRUCTED_CHOICES,
+    attention_check,
+    check_kind,
+    default_check_kinds,
+    instruction,
+    practice_pair,
+)
 from core.domains import builtin_domain
 from core.model import LearnerConfig
 from core.rollout import trajectory_returns
@@ -54,9 +63,38 @@ def test_identical_checks_and_practice_pairs() -> None:
     assert practice.expected is None and practice.kind == "practice"
     assert practice.query.states.shape == (2, d.K + 1, d.state_dim)
     assert not np.array_equal(practice.query.thetas[0], practice.query.thetas[1])
-    assert [check_kind(i) for i in range(4)] == list(CHECK_KINDS) * 2
+    assert [check_kind(i) for i in range(4)] == list(CHECK_KINDS[:2]) * 2
+    assert [check_kind(i, CHECK_KINDS) for i in range(4)] == list(CHECK_KINDS) + [CHECK_KINDS[0]]
     with pytest.raises(ValueError, match="unknown check kind"):
         attention_check(d, config, "trick", np.random.default_rng(0))
+
+
+def test_instructed_items_ask_for_each_answer_and_checks_need_no_target() -> None:
+    """An instructed-response item is a practice pair and an answer to give, drawn from A, B and
+    "equal"; it and the identical check are made on a domain without a target policy (a
+    Gymnasium task without target weights), where a target-vs-uniform check is refused."""
+    d = builtin_domain("acrobot")
+    config = LearnerConfig.for_domain(d)
+    asked = Counter()
+    for seed in range(30):
+        item = attention_check(d, config, "instructed", np.random.default_rng(seed))
+        assert item.kind == "instructed" and item.expected in INSTRUCTED_CHOICES
+        assert not np.array_equal(item.query.thetas[0], item.query.thetas[1])
+        asked[item.expected] += 1
+        again = attention_check(d, config, "instructed", np.random.default_rng(seed))
+        assert again.expected == item.expected
+    assert set(asked) == set(INSTRUCTED_CHOICES)
+    assert "\u201cCan't tell\u201d" in instruction("equal")
+    assert default_check_kinds(True) == ("target_vs_uniform", "identical")
+    assert default_check_kinds(False) == ("identical",)
+    gym = get_domain("gymnasium:Acrobot-v1")
+    assert not gym.has_target
+    cfg = LearnerConfig.for_domain(gym)
+    same = attention_check(gym, cfg, "identical", np.random.default_rng(0))
+    assert same.expected == "equal" and np.array_equal(same.query.states[0], same.query.states[1])
+    assert attention_check(gym, cfg, "instructed", np.random.default_rng(0)).expected in "ABequal"
+    with pytest.raises(ValueError, match="needs the domain's target policy"):
+        attention_check(gym, cfg, "target_vs_uniform", np.random.default_rng(0))
 
 
 def test_assignment_fills_the_least_filled_and_breaks_ties_at_random() -> None:

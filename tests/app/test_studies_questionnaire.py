@@ -106,3 +106,48 @@ def test_questionnaires_before_and_after_the_tasks(tmp_path: Path) -> None:
         assert {q["part"]: q["answers"] for q in person["questionnaires"]} == {
             "before": {"age_band": "30-49"},
             "after": {"difficulty": 4, "how": "=the pole, mostly"}}
+
+
+def test_how_each_step_was_watched_is_stored_and_in_the_csv(tmp_path: Path) -> None:
+    """The page's measurements sent with an answer: validated (422, nothing stored), kept once
+    per step (an answer sent again does not change them), in the answers' CSV; min_view_s is
+    validated and handed to the page."""
+    with client(tmp_path, admin_token=ADMIN) as c:
+        base = {"conditions": [{"selector": "random", "settings": TINY}], "max_queries": 2,
+                "practice_queries": 1}
+        r = c.post("/api/v1/studies", headers=H, json={
+            "name": "x", "domain": "mountain_car", "participants_per_condition": 1,
+            "min_view_s": 601, **base})
+        assert r.status_code == 422 and "min_view_s" in r.text
+        study = _study(c, min_view_s=2.5, **base)
+        assert study["min_view_s"] == 2.5
+        pid, h = _join(c, study["id"], pid="watcher")
+        url = f"/api/v1/participants/{pid}"
+        assert c.post(f"{url}/begin", headers=h).status_code == 200
+        assert c.get(url, headers=h).json()["min_view_s"] == 2.5
+        step = _step(c, pid, h)
+        answer = {"step": step["step"], "choice": "A", "response_ms": 3000}
+        for bad in ({"replays": -1}, {"hidden_ms": "12"}, {"played_a": "yes"},
+                    {"played_b": 1}, {"watched": True}):
+            r = c.post(f"{url}/answer", headers=h, json=answer | bad)
+            assert r.status_code == 422, (bad, r.text)
+        assert _count(tmp_path, "answer_views") == 0
+        watched = {"played_a": True, "played_b": False, "replays": 2, "hidden_ms": 1500}
+        assert c.post(f"{url}/answer", headers=h, json=answer | watched).status_code == 200
+        assert c.post(f"{url}/answer", headers=h, json=answer | watched | {
+            "replays": 9}).status_code == 200  # the same answer again: the first kept
+        step = _step(c, pid, h)
+        assert c.post(f"{url}/answer", headers=h, json={  # sent without them
+            "step": step["step"], "choice": "B", "response_ms": 2600}).status_code == 200
+        step = _step(c, pid, h)
+        assert c.post(f"{url}/answer", headers=h, json={
+            "step": step["step"], "choice": "A", "response_ms": 2700,
+            "hidden_ms": 0}).status_code == 200
+        rows = list(csv.DictReader(io.StringIO(
+            c.get(f"/api/v1/studies/{study['id']}/answers.csv", headers=H).text)))
+        assert [(r["step"], r["played_a"], r["played_b"], r["replays"], r["hidden_ms"])
+                for r in rows] == [("0", "1", "0", "2", "1500"), ("1", "", "", "", ""),
+                                   ("2", "", "", "", "0")]
+        (person,) = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()[
+            "participants"]
+        assert person["viewing"]["0"] == watched

@@ -5,7 +5,8 @@ Revision ID: 0010
 Revises: 0008
 Create Date: 2026-12-24 22:00:00.000000
 
-``studies.questions`` (``NULL``: none), ``min_view_s``, ``screen_out``; the participant stage
+``studies.questions`` (``NULL``: none), ``min_view_s``, ``check_kinds`` (``NULL``: the
+domain's default), ``screen_out``; the participant stage
 ``screened_out``; the trial kind ``instructed``. New tables: ``predictions`` (the posterior
 predictive P(A) of each answered learning query, kept once computed), ``questionnaires`` (a
 participant's answers, one row per questionnaire) and ``answer_views`` (per step: each run
@@ -35,6 +36,7 @@ def upgrade() -> None:
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.add_column(sa.Column("questions", sa.JSON(), nullable=True))
         batch_op.add_column(sa.Column("min_view_s", sa.Float(), nullable=True))
+        batch_op.add_column(sa.Column("check_kinds", sa.JSON(), nullable=True))
         batch_op.add_column(sa.Column("screen_out", sa.Boolean(), nullable=False,
                                       server_default=sa.false()))
     with op.batch_alter_table("participants", schema=None) as batch_op:
@@ -108,5 +110,6 @@ def downgrade() -> None:
         batch_op.create_check_constraint("stage", f"stage IN {_STAGES}")
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.drop_column("screen_out")
+        batch_op.drop_column("check_kinds")
         batch_op.drop_column("min_view_s")
         batch_op.drop_column("questions")

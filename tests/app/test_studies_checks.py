@@ -1,0 +1,85 @@
+"""Attention checks without a target policy, instructed-response items and screening out, on
+SQLite and on PostgreSQL: a study of a Gymnasium task without target weights gets identical
+checks and instructed items, a careless participant is screened out from the second check on
+(their place is freed), and a simulated participant who follows the instructions completes."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+from tests.app.test_studies import ADMIN, H, _join, _step
+from tests.sessions_support import TINY, client
+
+GYM = "gymnasium:Acrobot-v1"  # no target weights: no target-vs-uniform check
+
+
+def _body(**over: object) -> dict:
+    return {"name": "no target", "domain": GYM,
+            "conditions": [{"selector": "random", "settings": TINY}],
+            "participants_per_condition": 2, "max_queries": 3, "check_rate": 1.0,
+            "seed": 11} | over
+
+
+def _participant(c, study_id: str, pid_name: str, careful: bool,
+                 joined: tuple[str, dict[str, str]] | None = None) -> list:
+    """Through the steps, answering "A", or, if ``careful``, as one who looks and reads
+    ("can't tell" to one run shown twice, the instructed answer); returns the steps seen and
+    the last stage."""
+    pid, h = joined or _join(c, study_id, pid=pid_name)
+    assert c.post(f"/api/v1/participants/{pid}/begin", headers=h).status_code == 200
+    seen: list = []
+    while True:
+        step = _step(c, pid, h)
+        seen.append(step)
+        runs = step["trajectories"]
+        choice = "A"
+        if careful:
+            choice = step["instructed_choice"] or ("equal" if runs[0] == runs[1] else "A")
+        r = c.post(f"/api/v1/participants/{pid}/answer", headers=h,
+                   json={"step": step["step"], "choice": choice, "response_ms": 800})
+        assert r.status_code == 200, r.text
+        if r.json()["stage"] != "tasks":
+            return seen + [r.json()["stage"]]
+
+
+def test_checks_on_a_domain_without_a_target(tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN) as c:
+        for kinds, message in ((["target_vs_uniform"], "has none"),
+                               (["identical", "identical"], "names a kind twice"),
+                               (["trick"], "'target_vs_uniform', 'identical' or 'instructed'")):
+            r = c.post("/api/v1/studies", headers=H, json=_body(check_kinds=kinds))
+            assert r.status_code == 422 and message in r.text, r.text
+        default = c.post("/api/v1/studies", headers=H, json=_body()).json()
+        assert default["check_kinds"] == ["identical"]
+        study = c.post("/api/v1/studies", headers=H, json=_body(
+            check_kinds=["identical", "instructed"], screen_out=True,
+            min_check_pass=0.75)).json()
+        assert study["screen_out"] and study["check_kinds"] == ["identical", "instructed"]
+
+        # one who follows the instructions and looks: every check passed, complete
+        assert _participant(c, study["id"], "careful", careful=True)[-1] == "complete"
+        # one who answers A to everything: screened out at the second check
+        pid, h = _join(c, study["id"], pid="careless")
+        stages = _participant(c, study["id"], "careless", careful=False, joined=(pid, h))
+        seen = stages[:-1]
+        r_stage = stages[-1]
+        assert r_stage == "screened_out"
+        instructed = [s for s in seen if s["instruction"] is not None]
+        if instructed:  # the second check asked for something other than A
+            assert instructed[0]["instructed_choice"] in ("B", "equal")
+            assert "please answer" in instructed[0]["instruction"]
+        me = c.get(f"/api/v1/participants/{pid}", headers=h).json()
+        assert me["stage"] == "screened_out" and me["completion_code"] is None
+        assert c.get(f"/api/v1/participants/{pid}/step", headers=h).status_code == 409
+        view = c.get(f"/api/v1/studies/{study['id']}", headers=H).json()
+        assert view["conditions"][0]["enrolled"] == 1  # the place is free for someone else
+        rows = list(csv.DictReader(io.StringIO(
+            c.get(f"/api/v1/studies/{study['id']}/answers.csv", headers=H).text)))
+        checks = [(r["external_id"], r["check_kind"], r["passed"]) for r in rows
+                  if r["check"] == "1"]
+        assert [k for e, k, _ in checks if e == "careful"] == ["identical", "instructed"]
+        assert all(p == "1" for e, _, p in checks if e == "careful")
+        assert [(k, p) for e, k, p in checks if e == "careless"] == [
+            ("identical", "0"), ("instructed", "0")]
