@@ -215,11 +215,12 @@ def test_the_same_browser_resumes_and_another_is_refused(
 def test_questionnaire_answers_reach_the_csv(server: Server, page: Page) -> None:
     """A questionnaire before the tasks (a choice) and after them (a Likert item and a text),
     answered in the browser, a refused empty required answer on the way; the dashboard's
-    questionnaire CSV holds the answers."""
+    questionnaire CSV holds the answers. The pair cannot be answered before min_view_s, and
+    how it was watched reaches the answers' CSV."""
     r = httpx.post(server.url + "/api/v1/studies", headers=H, timeout=30, json={
         "name": "Questionnaire pilot", "domain": "mountain_car",
         "conditions": [{"selector": "random"}], "participants_per_condition": 1,
-        "max_queries": 1, "seed": 5, "questions": [
+        "max_queries": 1, "seed": 5, "min_view_s": 3, "questions": [
             {"id": "age", "kind": "choice", "text": "Your age", "options": ["18-29", "30+"],
              "required": True, "when": "before"},
             {"id": "difficulty", "kind": "likert", "text": "How hard was it?", "scale": 5,
@@ -233,8 +234,13 @@ def test_questionnaire_answers_reach_the_csv(server: Server, page: Page) -> None
     page.click("#questionnaire-form button[type=submit]")
     page.wait_for_selector("#instructions-view:not([hidden])")
     page.click("#begin")
-    page.wait_for_function("() => document.getElementById('replay').dataset.step === '0'"
-                           " && !document.getElementById('btn-a').disabled", timeout=120000)
+    page.wait_for_function("() => document.getElementById('replay').dataset.step === '0'",
+                           timeout=120000)
+    shown = page.evaluate("() => performance.now()")
+    assert page.is_disabled("#btn-a")  # min_view_s: not yet
+    page.keyboard.press(KEYS["B"])  # nor by key
+    page.wait_for_function("() => !document.getElementById('btn-a').disabled", timeout=30000)
+    assert page.evaluate("() => performance.now()") - shown > 2500
     page.click("#btn-a")
     page.wait_for_selector("#questionnaire-view:not([hidden])", timeout=60000)
     assert page.inner_text("#questionnaire-title") == "Last: a few questions"
@@ -254,6 +260,13 @@ def test_questionnaire_answers_reach_the_csv(server: Server, page: Page) -> None
     with page.expect_download() as download:
         page.click("#questionnaire-csv")
     rows = list(csv.DictReader(io.StringIO(download.value.path().read_text())))
+    answers = list(csv.DictReader(io.StringIO(httpx.get(
+        f"{server.url}/api/v1/studies/{study['id']}/answers.csv", headers=H,
+        timeout=30).text)))
+    (only,) = answers
+    assert only["choice"] == "A" and int(only["response_ms"]) >= 3000
+    assert only["played_a"] in ("0", "1") and only["played_b"] in ("0", "1")
+    assert only["replays"].isdigit() and only["hidden_ms"] == "0"  # the tab stayed visible
     assert [(r["external_id"], r["part"], r["question"], r["value"]) for r in rows] == [
         ("q-1", "after", "difficulty", "2"), ("q-1", "after", "how", "the car reached the flag"),
         ("q-1", "before", "age", "30+")]
