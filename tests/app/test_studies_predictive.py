@@ -10,6 +10,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from app.domains import get_domain
@@ -114,3 +115,30 @@ def test_the_predictive_curve_needs_no_target_policy(tmp_path: Path) -> None:
         assert [x["n_answers"] for x in pol["predictive"]["curve"]] == [1, 2]
         assert pol["predictive"]["pending"] == 0
         assert _count(tmp_path, "predictions") == 3
+
+
+@pytest.mark.slow
+def test_a_provisional_query_is_predicted_from_the_draws_it_was_selected_from(
+        tmp_path: Path) -> None:
+    """A person faster than the sampler (each answer the moment its query appears): the
+    provisional queries' predictions come from their base posterior reweighted by the answers
+    since, as the learner chose them (recomputed from the export alone)."""
+    slow = TINY | dict(smc=False, n_chains=8, n_warmup=60, n_samples=20, n_leapfrog=8,
+                       n_references=4, n_rollouts_per_reference=8, n_candidates=8)
+    choices = ["A", "B", "B", "A", "skip", "A"]
+    with client(tmp_path, compute_workers=2) as c:
+        sid, h, _ = new_session(c, selector="ebc", seed=3, max_queries=len(choices),
+                                settings=slow)
+        for choice in choices:
+            q = current_query(c, sid, h)
+            assert answer(c, sid, h, q["id"], choice).status_code == 200
+        poll(c, f"/api/v1/sessions/{sid}", h, lambda r: r.json()["status"] == "finished")
+        export = c.get(f"/api/v1/sessions/{sid}/export?posterior=true", headers=h).json()
+        assert sum(q["provisional"] is not None for q in export["queries"]) >= 2
+        pol = poll(c, f"/api/v1/sessions/{sid}/policy", h,
+                   lambda r: r.status_code == 200 and r.json()["predictive"]["pending"] == 0)
+        p_a = _recomputed(export)
+        scored = [(n + 1, p if ch == "A" else 1 - p) for n, (p, ch)
+                  in enumerate(zip(p_a, choices, strict=True)) if ch in ("A", "B")]
+        assert [(x["n_answers"], x["p_answer"]) for x in pol.json()["predictive"]["curve"]] \
+            == scored
