@@ -39,7 +39,7 @@ __all__ = ["CHECK_KINDS", "KnownPair", "practice_pair", "attention_check", "chec
            "default_check_kinds", "INSTRUCTED_CHOICES", "instruction"]
 
 #: target_vs_uniform, identical, instructed
-CHECK_KINDS = tuple(k for k in TRIAL_KINDS if k != "practice")
+CHECK_KINDS = tuple(k for k in TRIAL_KINDS if k not in ("practice", "calibration"))
 #: the answers an instructed-response item may ask for
 INSTRUCTED_CHOICES = ("A", "B", "equal")
 _NAMES = {"A": "A is better", "B": "B is better", "equal": "Can't tell"}

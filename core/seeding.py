@@ -20,9 +20,10 @@ __all__ = ["PURPOSES", "session_rng"]
 #: check pairs; "calibrate" draws a calibration replicate's true parameters (step 0) and breaks
 #: its rank ties (step n, the answers) (:mod:`app.experiments.calibration`); "predictive" the
 #: outcome model's look-ahead rollouts when answer n's predictive probability is computed
-#: (:mod:`core.predictive`)
+#: (:mod:`core.predictive`); "shared" a study's calibration pairs (step: the pair's number),
+#: the same for every participant
 PURPOSES = ("posterior", "reweight", "select", "expert", "evaluate", "replay",
-            "assign", "participant", "practice", "checks", "calibrate", "predictive")
+            "assign", "participant", "practice", "checks", "calibrate", "predictive", "shared")
 
 
 def session_rng(seed: int, step: int, purpose: str) -> np.random.Generator:

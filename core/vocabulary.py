@@ -32,6 +32,7 @@ ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "decl
                            "screened_out"]
 PARTICIPANT_STAGES: tuple[str, ...] = get_args(ParticipantStage)
 #: the pairs a participant answers outside the learning (``core.checks``)
-#: (instructed: a pair shown with an instruction of the answer to give, "Can't tell")
-TrialKind = Literal["practice", "target_vs_uniform", "identical", "instructed"]
+#: (instructed: a pair shown with an instruction of the answer to give, "Can't tell";
+#: calibration: one of a study's shared pairs, the same for every participant)
+TrialKind = Literal["practice", "target_vs_uniform", "identical", "instructed", "calibration"]
 TRIAL_KINDS: tuple[str, ...] = get_args(TrialKind)

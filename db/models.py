@@ -300,6 +300,8 @@ class StudyRow(Base):
     min_view_s: Mapped[float | None] = mapped_column(Float, default=None)
     #: the attention checks' kinds, alternated (``core.checks``); ``None``: the domain's default
     check_kinds: Mapped[list[Any] | None] = mapped_column(default=None)
+    #: pairs every participant answers, the same for all, before the first question
+    calibration_pairs: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     #: a participant whose check pass rate falls below ``min_check_pass`` is screened out
     screen_out: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -132,6 +132,19 @@ function renderStudy(res) {
   }).join("");
   drawFigure(res);
   drawStudyPredictive($("predictive"), res);
+  showCalibration(res.calibration);
+}
+
+// The agreement between participants on the shared calibration pairs (Krippendorff's α).
+function showCalibration(cal) {
+  const box = $("calibration");
+  box.hidden = !cal;
+  if (!cal) return;
+  const a = (x) => x === null ? "–" : x.toFixed(2);
+  const per = cal.conditions.map((c) => `${c.index} (${esc(c.selector)}): ${a(c.alpha)} over ${c.raters}`).join("; ");
+  box.textContent = `Agreement on the ${cal.pairs} calibration pairs every participant answers ` +
+    `(Krippendorff's α, A = 1, can't tell = ½, B = 0): ${a(cal.overall.alpha)} over ` +
+    `${cal.overall.raters} participants (nominal: ${a(cal.overall.alpha_nominal)}). Per condition: ${per}.`;
 }
 
 // The participant's running share of answers predicted (static/predictive.js), or "–".

@@ -17,7 +17,14 @@ from markdown_it import MarkdownIt
 
 from app.domains import get_domain
 from app.studies.schemas import session_body
-from core.checks import attention_check, check_kind, default_check_kinds, practice_pair
+from core.checks import (
+    KnownPair,
+    attention_check,
+    check_kind,
+    default_check_kinds,
+    practice_pair,
+)
+from core.model import LearnerConfig
 from core.seeding import session_rng
 from db.models import ParticipantRow, StudyRow, TrialRow
 
@@ -77,12 +84,15 @@ class Step:
     query_index: int | None = None
 
 
-def planned_trials(practice_queries: int,
-                   check_after: Sequence[int]) -> list[tuple[int, int | None]]:
+def planned_trials(practice_queries: int, check_after: Sequence[int],
+                   calibration_pairs: int = 0) -> list[tuple[int, int | None]]:
     """A participant's trials as ``(number, after_answers)``, made or not: the practice pairs
-    0..P-1 (``None``), then the checks P, P+1, ... with the places drawn at enrolment."""
-    return [(i, None) for i in range(practice_queries)] + [
-        (practice_queries + i, int(after)) for i, after in enumerate(check_after)]
+    0..P-1 (``None``), then the checks P, P+1, ... with the places drawn at enrolment, then the
+    study's calibration pairs, all before the first question (after 0 answers)."""
+    first = practice_queries + len(check_after)
+    trials: list[tuple[int, int | None]] = [(i, None) for i in range(practice_queries)]
+    trials += [(practice_queries + i, int(after)) for i, after in enumerate(check_after)]
+    return trials + [(first + i, 0) for i in range(calibration_pairs)]
 
 
 def step_order(trials: Sequence[tuple[int, int | None]],
@@ -102,7 +112,8 @@ def step_order(trials: Sequence[tuple[int, int | None]],
 def participant_steps(study: StudyRow, p: ParticipantRow, trials: Sequence[TrialRow]) -> list[Step]:
     """The participant's steps, with the rows of the trials made so far."""
     by_number = {t.number: t for t in trials}
-    order = step_order(planned_trials(study.practice_queries, p.check_after), study.max_queries)
+    order = step_order(planned_trials(study.practice_queries, p.check_after,
+                                      study.calibration_pairs), study.max_queries)
     return [Step(i, trial_number=number, query_index=q,
                  trial=by_number.get(number) if number is not None else None)
             for i, (number, q) in enumerate(order)]
@@ -151,6 +162,14 @@ def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
         after = None
         pair = practice_pair(domain, config,
                              trial_rng(study.seed, p.number, "practice", number))
+    elif number >= study.practice_queries + len(p.check_after):
+        # a calibration pair: the same for every participant (the study's seed and the pair's
+        # number only, and the domain's default prior, whatever the condition's settings)
+        i = number - study.practice_queries - len(p.check_after)
+        after = 0
+        shared = practice_pair(domain, LearnerConfig.for_domain(domain),
+                               session_rng(study.seed, i, "shared"))
+        pair = KnownPair(shared.query, "calibration", None)
     else:
         i = number - study.practice_queries
         after = int(p.check_after[i])

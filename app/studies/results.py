@@ -16,6 +16,7 @@ from sqlalchemy.orm import Session
 
 from app.experiments.spreadsheet import csv_writer
 from app.sessions.predictive import fill, predicted
+from app.studies.calibration import agreement
 from app.studies.plan import planned_trials, step_order
 from app.studies.predictive import study_predictive
 from app.studies.questionnaire import items, study_questionnaires
@@ -38,6 +39,8 @@ QUESTIONNAIRE_COLUMNS = ("study", "study_name", "condition", "selector", "partic
 #: seconds of predictive work a CSV download may do first (the rest of its cells are empty
 #: until a later read has computed them)
 CSV_BUDGET_S = 60.0
+#: the trial kinds that are not attention checks
+NOT_CHECKS = ("practice", "calibration")
 
 #: the columns of ``GET /studies/{id}/answers.csv``: ``step`` counts from 0 over everything the
 #: participant answered; ``query_index`` is the learning query's (empty for practice and
@@ -46,12 +49,13 @@ CSV_BUDGET_S = 60.0
 #: ``predictive_p_answer``: the learner's probability of this answer before it saw it
 #: (:mod:`app.sessions.predictive`; empty for practice, checks, "equal" and "skip");
 #: ``played_a`` … ``hidden_ms``: how the pair was watched, as the page measured it
-#: (:mod:`app.studies.viewing`; empty where it sent nothing)
+#: (:mod:`app.studies.viewing`; empty where it sent nothing); ``calibration``: 1 for a
+#: calibration pair (:mod:`app.studies.calibration`)
 CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
                "session", "step", "query_index", "practice", "check", "check_kind", "expected",
                "passed", "choice", "response_ms", "posed_at", "answered_at",
                "estimated_return_after", "predictive_p_answer", "played_a", "played_b",
-               "replays", "hidden_ms")
+               "replays", "hidden_ms", "calibration")
 
 
 @dataclass(frozen=True)
@@ -93,7 +97,7 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
     for p in given.participants:
         answers = given.answers.get(p.session_id or "", [])  # none before the tasks
         mine = given.trials.get(p.id, [])
-        checks = [t for t in mine if t[2] != "practice" and t[5] is not None]
+        checks = [t for t in mine if t[2] not in NOT_CHECKS and t[5] is not None]
         passed = sum(1 for t in checks if t[5] == t[4])
         rate = passed / len(checks) if checks else None
         times = [a[2] for a in answers] + [t[6] for t in checks]
@@ -131,7 +135,10 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
         [c["selector"] for c in study.conditions])
     return StudyResults(study=view, participants=summaries, conditions=conditions,
                         reference_returns=studies.service.reference_returns(study.domain),
-                        predictive=predictive)
+                        predictive=predictive, calibration=agreement(
+                            study, [(p, s.excluded) for p, s in zip(given.participants,
+                                                                    summaries, strict=True)],
+                            given.trials))
 
 
 def _probability(log_odds: float | None) -> float | None:
@@ -161,18 +168,20 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
         mine_predicted = predictions.get(p.session_id or "", {})
         base = [study.id, study.name, p.condition, study.conditions[p.condition]["selector"],
                 p.id, p.external_id or "", p.session_id]
-        order = step_order(planned_trials(study.practice_queries, p.check_after),
+        order = step_order(planned_trials(study.practice_queries, p.check_after,
+                                          study.calibration_pairs),
                            study.max_queries)
         for step, (number, q) in enumerate(order):
             if number is not None:
                 t = mine.get(number)  # made when reached
                 if t is None or t[5] is None:
                     continue
-                is_check = t[2] != "practice"
+                is_check = t[2] not in NOT_CHECKS
                 writer.writerow(base + [
-                    step, "", int(not is_check), int(is_check), t[2] if is_check else "",
+                    step, "", int(t[2] == "practice"), int(is_check), t[2] if is_check else "",
                     t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
-                    _iso(t[7]), _iso(t[8]), "", ""] + _viewing(views.get((p.id, step))))
+                    _iso(t[7]), _iso(t[8]), "", ""] + _viewing(views.get((p.id, step)))
+                    + [int(t[2] == "calibration")])
             elif q is not None and (a := answers.get(q)) is not None:
                 ret = returns.get(q + 1)
                 pa = mine_predicted.get(q)
@@ -181,7 +190,7 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
                 writer.writerow(base + [step, q, 0, 0, "", "", "", a[1], a[2], _iso(a[3]),
                                         _iso(a[4]), "" if ret is None else repr(ret),
                                         "" if pred is None else repr(pred)]
-                                + _viewing(views.get((p.id, step))))
+                                + _viewing(views.get((p.id, step))) + [0])
     db.commit()
     return out.getvalue()
 
@@ -241,7 +250,9 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                             if p.session_id is not None else []),
         })
     db.commit()
-    return {"study": study.model_dump(mode="json"), "participants": people}
+    summary = results(studies, db, study_id).calibration
+    return {"study": study.model_dump(mode="json"), "participants": people,
+            "calibration": summary.model_dump(mode="json") if summary is not None else None}
 
 
 def _viewing(v: AnswerViewRow | None) -> list[Any]:

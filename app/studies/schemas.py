@@ -22,6 +22,7 @@ from app.sessions.schemas import (
     TrajectoryPublic,
     UtcDatetime,
 )
+from app.studies.calibration import MAX_CALIBRATION_PAIRS, CalibrationPublic
 from app.studies.predictive import StudyPredictive
 from app.studies.questions import Part, Question, Questions
 from app.studies.viewing import MAX_MIN_VIEW_S, Replays, Viewing
@@ -99,6 +100,9 @@ class StudyCreate(RequestBody):
     #: a participant whose check pass rate falls below ``min_check_pass`` (judged from the
     #: second check answered on) is screened out: their path ends there
     screen_out: bool = False
+    #: pairs every participant answers, the same for all, before the first question and outside
+    #: the likelihood; their agreement is Krippendorff's α (:mod:`app.studies.calibration`)
+    calibration_pairs: Annotated[int, Field(ge=0, le=MAX_CALIBRATION_PAIRS)] = 0
     #: seconds each pair is shown before its answer buttons and keys work (the page's rule)
     min_view_s: Annotated[float, Field(ge=0, le=MAX_MIN_VIEW_S, allow_inf_nan=False)] | None = None
 
@@ -180,6 +184,7 @@ class StudyPublic(BaseModel):
     min_view_s: float | None = None
     check_kinds: list[str] = []
     screen_out: bool = False
+    calibration_pairs: int = 0
     enrolled: int
     completed: int
     #: participants who have begun the tasks and not finished them
@@ -242,6 +247,8 @@ class StudyResults(BaseModel):
     reference_returns: dict[str, float] | None
     #: the predictive learning curves (:mod:`app.studies.predictive`)
     predictive: StudyPredictive | None = None
+    #: the agreement on the calibration pairs; ``None`` without them
+    calibration: CalibrationPublic | None = None
 
 
 class ParticipantPublic(BaseModel):

@@ -23,7 +23,7 @@ def screened_out(study: StudyRow, trials: Iterable[TrialRow], number: int, choic
     if not study.screen_out:
         return False
     checks = [(t.expected, choice if t.number == number else t.choice) for t in trials
-              if t.kind != "practice"]
+              if t.kind not in ("practice", "calibration")]
     answered = [(expected, given) for expected, given in checks if given is not None]
     if len(answered) < JUDGED_FROM:
         return False

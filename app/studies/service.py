@@ -101,7 +101,7 @@ class Studies:
             max_active_participants=body.max_active_participants,
             questions=[q.model_dump(exclude_none=True) for q in body.questions] or None,
             min_view_s=body.min_view_s, check_kinds=body.check_kinds,
-            screen_out=body.screen_out,
+            screen_out=body.screen_out, calibration_pairs=body.calibration_pairs,
         )
         db.add(row)
         db.flush()
@@ -132,7 +132,7 @@ class Studies:
             completion_url=row.completion_url,
             max_active_participants=row.max_active_participants, questions=items(row),
             min_view_s=row.min_view_s, check_kinds=list(study_check_kinds(row)),
-            screen_out=row.screen_out,
+            screen_out=row.screen_out, calibration_pairs=row.calibration_pairs,
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
             active=store.count_begun(db, row.id),

@@ -1,7 +1,8 @@
 """Attention checks without a target policy, instructed-response items and screening out, on
 SQLite and on PostgreSQL: a study of a Gymnasium task without target weights gets identical
 checks and instructed items, a careless participant is screened out from the second check on
-(their place is freed), and a simulated participant who follows the instructions completes."""
+(their place is freed), and a participant who follows the instructions completes; shared
+calibration pairs and Krippendorff's α of the answers to them."""
 
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import csv
 import io
 from pathlib import Path
 
+import numpy as np
+
+from core.agreement import ANSWER_CODES, krippendorff_alpha
 from tests.app.test_studies import ADMIN, H, _join, _step
 from tests.sessions_support import TINY, client
 
@@ -83,3 +87,52 @@ def test_checks_on_a_domain_without_a_target(tmp_path: Path) -> None:
         assert all(p == "1" for e, _, p in checks if e == "careful")
         assert [(k, p) for e, k, p in checks if e == "careless"] == [
             ("identical", "0"), ("instructed", "0")]
+
+
+def test_calibration_pairs_are_shared_and_their_agreement_is_krippendorffs_alpha(
+        tmp_path: Path) -> None:
+    """Every participant, in either condition (with other learner settings), gets the same two
+    calibration pairs before the first question; they are neither checks nor learning answers;
+    the results and the export give α of the answers (A = 1, can't tell = ½, B = 0)."""
+    answers = {"p1": ["A", "B"], "p2": ["A", "B"], "p3": ["A", "equal"], "p4": ["B", "skip"]}
+    with client(tmp_path, admin_token=ADMIN) as c:
+        r = c.post("/api/v1/studies", headers=H, json={
+            "name": "calibrated", "domain": "mountain_car", "seed": 4,
+            "conditions": [{"selector": "random", "settings": TINY},
+                           {"selector": "qbd", "settings": TINY | {"n_candidates": 4}}],
+            "participants_per_condition": 2, "max_queries": 1, "calibration_pairs": 2})
+        assert r.status_code == 201 and r.json()["calibration_pairs"] == 2
+        study = r.json()
+        pairs = []
+        for name, mine in answers.items():
+            pid, h = _join(c, study["id"], pid=name)
+            assert c.post(f"/api/v1/participants/{pid}/begin", headers=h).status_code == 200
+            shown = []
+            for choice in [*mine, "A"]:
+                step = _step(c, pid, h)
+                shown.append(step["trajectories"])
+                assert c.post(f"/api/v1/participants/{pid}/answer", headers=h, json={
+                    "step": step["step"], "choice": choice,
+                    "response_ms": 600}).status_code == 200
+            pairs.append(shown[:2])
+        assert all(p == pairs[0] for p in pairs)  # the same two pairs for everyone
+        res = c.get(f"/api/v1/studies/{study['id']}/results", headers=H).json()
+        assert all(p["answers"] == 1 and p["checks_answered"] == 0 for p in res["participants"])
+        coded = np.array([[ANSWER_CODES.get(a, np.nan) for a in mine]
+                          for mine in answers.values()])
+        cal = res["calibration"]
+        assert cal["pairs"] == 2 and cal["overall"]["raters"] == 4
+        assert cal["overall"]["alpha"] == krippendorff_alpha(coded, "interval")
+        assert cal["overall"]["alpha_nominal"] == krippendorff_alpha(coded, "nominal")
+        by_condition = {p["external_id"]: p["condition"] for p in res["participants"]}
+        for cond in cal["conditions"]:
+            rows = coded[[by_condition[n] == cond["index"] for n in answers]]
+            assert cond["raters"] == len(rows) == 2
+            assert cond["alpha"] == krippendorff_alpha(rows, "interval")
+        everything = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()
+        assert everything["calibration"] == cal
+        rows = list(csv.DictReader(io.StringIO(
+            c.get(f"/api/v1/studies/{study['id']}/answers.csv", headers=H).text)))
+        assert [(r["step"], r["calibration"], r["check"], r["practice"]) for r in rows
+                if r["external_id"] == "p3"] == [("0", "1", "0", "0"), ("1", "1", "0", "0"),
+                                                 ("2", "0", "0", "0")]

@@ -7,7 +7,8 @@ Create Date: 2026-12-24 22:00:00.000000
 
 ``studies.questions`` (``NULL``: none), ``min_view_s``, ``check_kinds`` (``NULL``: the
 domain's default), ``screen_out``; the participant stage
-``screened_out``; the trial kind ``instructed``. New tables: ``predictions`` (the posterior
+``screened_out``; the trial kinds ``instructed`` and ``calibration`` (``studies.calibration_pairs``: the
+shared pairs every participant answers). New tables: ``predictions`` (the posterior
 predictive P(A) of each answered learning query, kept once computed), ``questionnaires`` (a
 participant's answers, one row per questionnaire) and ``answer_views`` (per step: each run
 played to its end, replays, time with the tab hidden).
@@ -29,7 +30,7 @@ _STAGES = "('consent', 'instructions', 'tasks', 'complete', 'declined', 'expired
 _STAGES_NOW = ("('consent', 'instructions', 'tasks', 'complete', 'declined', 'expired', "
                "'screened_out')")
 _KINDS = "('practice', 'target_vs_uniform', 'identical')"
-_KINDS_NOW = "('practice', 'target_vs_uniform', 'identical', 'instructed')"
+_KINDS_NOW = "('practice', 'target_vs_uniform', 'identical', 'instructed', 'calibration')"
 
 
 def upgrade() -> None:
@@ -37,6 +38,8 @@ def upgrade() -> None:
         batch_op.add_column(sa.Column("questions", sa.JSON(), nullable=True))
         batch_op.add_column(sa.Column("min_view_s", sa.Float(), nullable=True))
         batch_op.add_column(sa.Column("check_kinds", sa.JSON(), nullable=True))
+        batch_op.add_column(sa.Column("calibration_pairs", sa.Integer(), nullable=False,
+                                      server_default="0"))
         batch_op.add_column(sa.Column("screen_out", sa.Boolean(), nullable=False,
                                       server_default=sa.false()))
     with op.batch_alter_table("participants", schema=None) as batch_op:
@@ -100,7 +103,7 @@ def downgrade() -> None:
     op.drop_table("answer_views")
     op.drop_table("questionnaires")
     op.drop_table("predictions")
-    op.execute("DELETE FROM trials WHERE kind = 'instructed'")
+    op.execute("DELETE FROM trials WHERE kind IN ('instructed', 'calibration')")
     op.execute("UPDATE participants SET stage = 'complete' WHERE stage = 'screened_out'")
     with op.batch_alter_table("trials", schema=None) as batch_op:
         batch_op.drop_constraint(op.f("ck_trials_kind"), type_="check")
@@ -110,6 +113,7 @@ def downgrade() -> None:
         batch_op.create_check_constraint("stage", f"stage IN {_STAGES}")
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.drop_column("screen_out")
+        batch_op.drop_column("calibration_pairs")
         batch_op.drop_column("check_kinds")
         batch_op.drop_column("min_view_s")
         batch_op.drop_column("questions")
