@@ -69,8 +69,8 @@ def list_studies(db: Session) -> Sequence[StudyRow]:
 
 
 def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
-    """``{condition: (enrolled, completed)}``; a declined or expired participant counts as
-    neither."""
+    """``{condition: (enrolled, completed)}``; a declined, expired or screened-out participant
+    counts as neither."""
     stmt = (
         select(ParticipantRow.condition, ParticipantRow.stage, func.count())
         .where(ParticipantRow.study_id == study_id)

@@ -7,12 +7,20 @@
 - :mod:`app.studies.plan`: what a participant's steps and trials are, from the study's seed
   (pure functions of the rows);
 - :mod:`app.studies.results`: what the participants gave, for the researcher;
+- :mod:`app.studies.predictive`: the predictive learning curves, per participant and condition
+  (of :mod:`app.sessions.predictive`);
+- :mod:`app.studies.questions`, :mod:`app.studies.questionnaire`: the questionnaire's items
+  and a participant's answers to them;
+- :mod:`app.studies.viewing`: how each step was watched (sent with the answer);
+- :mod:`app.studies.screening`: screening out by the attention checks;
+- :mod:`app.studies.calibration`: the shared calibration pairs' agreement (Krippendorff's α);
 - :mod:`app.studies.schemas`: the API's bodies.
 
 A participant is a person's learning session (:class:`app.sessions.service.Service` runs it as any
 other) wrapped in a study's sequence of *steps*::
 
-    practice pairs | for n in 0..max_queries-1: [the checks due before query n], query n
+    [questionnaire before] | practice pairs | calibration pairs |
+    for n in 0..max_queries-1: [the checks due before query n], query n | [questionnaire after]
 
 A join writes the participant's row alone (their condition, number and check places). Their
 learning session (whose first query the learner then computes) is made when they begin the

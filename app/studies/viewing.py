@@ -39,10 +39,9 @@ class Viewing(BaseModel):
         return any(v is not None for v in self.model_dump().values())
 
 
-def record(transaction_db: Session, participant_id: str, step: int, viewing: Viewing) -> None:
-    """Keep ``viewing`` of ``step`` unless one is kept already (in a transaction of its own,
-    committed here)."""
-    db = transaction_db
+def record(db: Session, participant_id: str, step: int, viewing: Viewing) -> None:
+    """Keep ``viewing`` of ``step`` unless one is kept already, in ``db``'s transaction, which
+    is the caller's own for this and is committed here."""
     if not viewing.given():
         return
     if db.scalar(select(AnswerViewRow.id).where(AnswerViewRow.participant_id == participant_id,

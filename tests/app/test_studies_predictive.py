@@ -54,9 +54,9 @@ def test_every_answer_is_predicted_before_it_and_the_curves_agree_everywhere(
         for i in range(3):
             simulate_participant(c, study["id"], f"sim-{i}", "mistake",
                                  np.random.default_rng(i))
-        results = c.get(f"/api/v1/studies/{study['id']}/results", headers=H).json()
+        results = poll(c, f"/api/v1/studies/{study['id']}/results", H,
+                       lambda r: r.json()["predictive"]["pending"] == 0).json()
         pred = results["predictive"]
-        assert pred["pending"] == 0
         by_id = {p["id"]: p for p in results["participants"]}
         assert set(pred["participants"]) == set(by_id)
         rows = list(csv.DictReader(io.StringIO(
@@ -110,7 +110,9 @@ def test_the_predictive_curve_needs_no_target_policy(tmp_path: Path) -> None:
             q = current_query(c, sid, h)
             assert answer(c, sid, h, q["id"], choice).status_code == 200
         poll(c, f"/api/v1/sessions/{sid}", h, lambda r: r.json()["status"] == "finished")
-        pol = c.get(f"/api/v1/sessions/{sid}/policy", headers=h).json()
+        # each read scores what its budget allows (1 s), the next one goes on
+        pol = poll(c, f"/api/v1/sessions/{sid}/policy", h,
+                   lambda r: r.json()["predictive"]["pending"] == 0).json()
         assert pol["reference_returns"] is None
         assert [x["n_answers"] for x in pol["predictive"]["curve"]] == [1, 2]
         assert pol["predictive"]["pending"] == 0
