@@ -227,7 +227,8 @@ async function refreshLearned() {
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
       .map((s) => [s.n_answers, s.estimated_return]);
     drawPlot(points, pol.data);
-    if (pol.data.estimated_return === null || !pol.data.reference_returns) retryLearned();
+    const unscored = pol.data.predictive && pol.data.predictive.pending;
+    if (pol.data.estimated_return === null || !pol.data.reference_returns || unscored) retryLearned();
   } catch (err) {
     showError(err.message);
   }

@@ -195,6 +195,11 @@ def test_what_it_has_learned_shows_the_policy_and_a_plot(server: dict, page: Pag
     page.wait_for_timeout(1500)
     page.locator("#learned").screenshot(path=str(ARTIFACTS / "learned-mountain_car.png"))
     assert page.locator("#plot circle.dot").count() >= 1
+    # how well it predicted each answer before it saw it: one point per A/B answer
+    page.wait_for_function("() => (document.querySelector('#predictive-plot .note') || {})"
+                           ".textContent?.includes('of your 2 A/B answers')", timeout=60000)
+    d = page.get_attribute("#predictive-plot svg[data-kind=accuracy] path.curve", "d")
+    assert d is not None and d.count("L") == 1
 
 
 def test_no_secret_in_any_url_the_page_asks_for_or_in_the_server_log(
