@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from app.studies.simulate import simulate_participant
 from core.agreement import ANSWER_CODES, krippendorff_alpha
 from tests.app.test_studies import ADMIN, H, _join, _step
 from tests.sessions_support import TINY, client
@@ -136,3 +137,29 @@ def test_calibration_pairs_are_shared_and_their_agreement_is_krippendorffs_alpha
         assert [(r["step"], r["calibration"], r["check"], r["practice"]) for r in rows
                 if r["external_id"] == "p3"] == [("0", "1", "0", "0"), ("1", "1", "0", "0"),
                                                  ("2", "0", "0", "0")]
+
+
+def test_simulated_participants_follow_instructions_and_answer_questionnaires(
+        tmp_path: Path) -> None:
+    """``tpq study simulate``'s participant: instructed items answered as instructed (so never
+    screened out), both questionnaires answered, to the completion code."""
+    with client(tmp_path, admin_token=ADMIN) as c:
+        r = c.post("/api/v1/studies", headers=H, json={
+            "name": "rehearsal", "domain": "mountain_car", "seed": 2,
+            "conditions": [{"selector": "random", "settings": TINY}],
+            "participants_per_condition": 1, "max_queries": 3, "check_rate": 1.0,
+            "check_kinds": ["instructed"], "screen_out": True, "min_check_pass": 1.0,
+            "questions": [{"id": "age", "kind": "choice", "text": "Age", "when": "before",
+                           "options": ["young", "old"], "required": True},
+                          {"id": "hard", "kind": "likert", "text": "Hard?", "scale": 7,
+                           "required": True}]})
+        assert r.status_code == 201, r.text
+        done = simulate_participant(c, r.json()["id"], "sim-0", "mistake",
+                                    np.random.default_rng(1))
+        assert done.completion_code and done.steps == 3 + 2
+        res = c.get(f"/api/v1/studies/{r.json()['id']}/results", headers=H).json()
+        (p,) = res["participants"]
+        assert (p["stage"], p["checks_answered"], p["checks_passed"]) == ("complete", 2, 2)
+        rows = list(csv.DictReader(io.StringIO(c.get(
+            f"/api/v1/studies/{r.json()['id']}/questionnaire.csv", headers=H).text)))
+        assert [(r["question"], r["value"]) for r in rows] == [("hard", "4"), ("age", "young")]
