@@ -9,8 +9,10 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from core.domains import builtin_domain
 from core.learner import LearnerConfig, answer_log_likelihood, prior_posterior, select_query
 from core.model import Query
+from core.outcome import reweight_rewards
 from core.predictive import (
     PROBABILITY_FLOOR,
     answer_probability,
@@ -103,3 +105,24 @@ def test_running_scores_table() -> None:
     assert running_scores([1.0], ["B"])[0][1] == pytest.approx(np.log(PROBABILITY_FLOOR))
     assert [answer_probability(0.7, c) for c in ("A", "B", "equal", "skip")] == \
         [0.7, pytest.approx(0.3), None, None]
+
+
+def test_with_both_models_the_predictive_mixes_them_by_the_outcome_probability() -> None:
+    """The outcome model's P(A) is its particles' mean likelihood (reweight_rewards' evidence),
+    P(A) + P(B) = 1 under it too, and the predictive is the two models' mixture by p."""
+    d = builtin_domain("mountain_car")
+    cfg = LearnerConfig.for_domain(d, outcome_prior=0.5, n_particles=8, smc_moves=1)
+    rng = np.random.default_rng(0)
+    post = prior_posterior(d, cfg, rng)
+    q = select_query(d, cfg, "random", post, rng)
+    assert post.outcome is not None and post.outcome_probability == pytest.approx(0.5)
+    _, la = reweight_rewards(d, cfg, post.outcome, [q], ["A"], session_rng(1, 0, "predictive"))
+    _, lb = reweight_rewards(d, cfg, post.outcome, [q], ["B"], session_rng(1, 0, "predictive"))
+    assert np.exp(la) + np.exp(lb) == pytest.approx(1.0, abs=1e-12)
+    paper = np.exp(answer_log_likelihood(d, cfg, post.samples, q, "A",
+                                         session_rng(1, 0, "reweight"),
+                                         post.response_noise(cfg))).mean()
+    assert probability_of_a(d, cfg, post, q, 1, 0) == pytest.approx(
+        0.5 * paper + 0.5 * np.exp(la), abs=1e-12)
+    only = replace(cfg, outcome_prior=1.0)
+    assert probability_of_a(d, only, post, q, 1, 0) == pytest.approx(np.exp(la), abs=1e-12)
