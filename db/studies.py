@@ -48,8 +48,9 @@ __all__ = [
 
 #: the stages of a participant who has not begun the tasks (no session, no trials yet)
 UNBEGUN = ("consent", "instructions")
-#: the stages that hold no place in a condition
-_PLACELESS = ("declined", "expired")
+#: the stages that hold no place in a condition (a participant screened out by the checks
+#: is replaced, as one who declined)
+_PLACELESS = ("declined", "expired", "screened_out")
 
 
 def get_study(db: Session, study_id: str) -> StudyRow | None:
@@ -68,8 +69,8 @@ def list_studies(db: Session) -> Sequence[StudyRow]:
 
 
 def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
-    """``{condition: (enrolled, completed)}``; a declined or expired participant counts as
-    neither."""
+    """``{condition: (enrolled, completed)}``; a declined, expired or screened-out participant
+    counts as neither."""
     stmt = (
         select(ParticipantRow.condition, ParticipantRow.stage, func.count())
         .where(ParticipantRow.study_id == study_id)

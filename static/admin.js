@@ -126,11 +126,31 @@ function renderStudy(res) {
       <td>${swatch(p.condition)} ${p.condition} (${esc(p.selector)})</td>
       <td>${esc(p.stage)}${p.session_status === "failed" ? " (learner failed)" : ""}</td>
       <td>${p.answers}</td><td>${p.median_response_ms === null ? "–" : (p.median_response_ms / 1000).toFixed(1)}</td>
-      <td>${checks}</td><td>${fmt(last)}</td>
+      <td>${checks}</td><td>${fmt(last)}</td><td>${predicted(res, p.id)}</td>
       <td>${p.outcome_probability === null || p.outcome_probability === undefined ? "–" : p.outcome_probability.toFixed(2)}</td>
       <td>${p.excluded ? "left out" : "in"}</td></tr>`;
   }).join("");
   drawFigure(res);
+  drawStudyPredictive($("predictive"), res);
+  showCalibration(res.calibration);
+}
+
+// The agreement between participants on the shared calibration pairs (Krippendorff's α).
+function showCalibration(cal) {
+  const box = $("calibration");
+  box.hidden = !cal;
+  if (!cal) return;
+  const a = (x) => x === null ? "–" : x.toFixed(2);
+  const per = cal.conditions.map((c) => `${c.index} (${esc(c.selector)}): ${a(c.alpha)} over ${c.raters}`).join("; ");
+  box.textContent = `Agreement on the ${cal.pairs} calibration pairs every participant answers ` +
+    `(Krippendorff's α, A = 1, can't tell = ½, B = 0): ${a(cal.overall.alpha)} over ` +
+    `${cal.overall.raters} participants (nominal: ${a(cal.overall.alpha_nominal)}). Per condition: ${per}.`;
+}
+
+// The participant's running share of answers predicted (static/predictive.js), or "–".
+function predicted(res, id) {
+  const mine = res.predictive && res.predictive.participants[id];
+  return mine && mine.curve.length ? mine.curve[mine.curve.length - 1].accuracy.toFixed(2) : "–";
 }
 
 function drawFigure(res) {
@@ -217,6 +237,7 @@ $("close").addEventListener("click", () => {
   if (confirm("Close the study? A closed study takes no new participants, ever.")) setStatus("closed");
 });
 $("csv").addEventListener("click", () => download(`/studies/${state.study}/answers.csv`, `study-${state.study}-answers.csv`));
+$("questionnaire-csv").addEventListener("click", () => download(`/studies/${state.study}/questionnaire.csv`, `study-${state.study}-questionnaire.csv`));
 $("json").addEventListener("click", () => download(`/studies/${state.study}/export`, `study-${state.study}.json`));
 $("exclude-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();

@@ -221,12 +221,14 @@ async function refreshLearned() {
       frame.dataset.shown = shown;
     }
     showJudge(pol.data.judge);
+    drawSessionPredictive($("predictive-plot"), pol.data.predictive);
     const exp = await api("GET", `/sessions/${state.id}/export`);
     const points = exp.data.snapshots
       .filter((s) => s.estimated_return !== null && s.estimated_return !== undefined)
       .map((s) => [s.n_answers, s.estimated_return]);
     drawPlot(points, pol.data);
-    if (pol.data.estimated_return === null || !pol.data.reference_returns) retryLearned();
+    const unscored = pol.data.predictive && pol.data.predictive.pending;
+    if (pol.data.estimated_return === null || !pol.data.reference_returns || unscored) retryLearned();
   } catch (err) {
     showError(err.message);
   }

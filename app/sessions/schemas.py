@@ -10,6 +10,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 from pydantic_core import PydanticCustomError
 
 from app.domains import check_domain, get_domain
+from app.sessions.predictive_public import PredictivePublic
 from app.sessions.storable import value_problem
 from core.learner import AutomatedExpert, LearnerConfig, parse_noise
 from core.model import SETTING_RANGES
@@ -346,6 +347,8 @@ class PolicyPublic(BaseModel):
     #: which kind of person the answers point to; ``null`` where the learner keeps only the
     #: paper's model (``outcome_prior`` 0, the default)
     judge: JudgePublic | None = None
+    #: the predictive learning curve: how well the learner predicted each answer before it
+    predictive: PredictivePublic | None = None
 
 
 class SnapshotPublic(BaseModel):

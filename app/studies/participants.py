@@ -25,9 +25,13 @@ from app.replay.service import wait_branches
 from app.sessions.errors import Conflict, NotFound, token_matches
 from app.sessions.schemas import BranchesPublic, TrajectoryPublic
 from app.sessions.views import pair_digest
+from app.studies import questionnaire
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
 from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
+from app.studies.screening import screened_out
 from app.studies.service import Studies
+from app.studies.viewing import Viewing, record
+from core.checks import instruction
 from core.vocabulary import Choice
 from db import crud
 from db import studies as store
@@ -141,10 +145,15 @@ class Participants:
             study, _, steps, done = self._standing(db, p)
             total = len(steps)
         stage = "expired" if self.studies.overdue(p) else p.stage
+        part = questionnaire.due(study, p, done, total, questionnaire.answered_parts(db, p.id))
         view = ParticipantPublic(
             id=p.id, study_name=study.name, domain=study.domain,
-            stage="practice" if stage == "tasks" and done < study.practice_queries
+            stage="questionnaire" if part is not None and stage == p.stage
+            else "practice" if stage == "tasks" and done < study.practice_queries
             else "questions" if stage == "tasks" else stage,
+            questionnaire=part,
+            questions=questionnaire.items(study, part) if part is not None else [],
+            min_view_s=study.min_view_s,
             consent_html=render_markdown(study.consent),
             instructions_html=render_markdown(study.instructions),
             practice_steps=study.practice_queries, total_steps=total, answered_steps=done,
@@ -179,12 +188,24 @@ class Participants:
         has its cap of participants in the tasks. ``db`` is used only after (SQLite has one
         writer)."""
         if p.stage == "instructions":
+            study = self.studies.get(db, p.study_id)
+            if questionnaire.due(study, p, 0, 1, questionnaire.answered_parts(db, p.id)):
+                db.commit()
+                raise Conflict(f"participant {p.id!r} has a questionnaire to answer first")
+            db.commit()
             self._start(p, admit)
         p = self.studies.participant_row(db, p.id)
         if p.stage == "expired":
             raise self._expired(p)
         if p.stage in ("consent", "declined"):
             raise Conflict(f"participant {p.id!r} has not consented ({p.stage})")
+        return self.participant(db, p)
+
+    def questionnaire(self, db: Session, p: ParticipantRow,
+                      answers: dict[str, str | int]) -> ParticipantPublic:
+        """Store the answers to the questionnaire due now and move on
+        (:func:`app.studies.questionnaire.answer`)."""
+        questionnaire.answer(self.studies, db, p, answers)
         return self.participant(db, p)
 
     def _expired(self, p: ParticipantRow) -> Conflict:
@@ -203,6 +224,7 @@ class Participants:
             db.commit()
             raise Conflict(f"participant {p.id!r} answered every step")
         step = steps[done]
+        asked: Choice | None = None
         if step.trial_number is not None:
             t = step.trial
             if t is None:  # made by prepare()
@@ -210,6 +232,9 @@ class Participants:
                 return None
             start, states, actions = t.start_state, t.states, t.actions
             url = self.trial_replay_url(p, t.number)
+            if t.kind == "instructed":
+                assert t.expected is not None
+                asked = cast(Choice, t.expected)
         else:
             assert step.query_index is not None
             q = crud.query_at(db, session.id, step.query_index)
@@ -240,7 +265,9 @@ class Participants:
             practice=step.number < study.practice_queries, start_state=start,
             trajectories=[TrajectoryPublic(states=states[i], actions=actions[i])
                           for i in range(2)],
-            replay_url=url, next_replay_url=nxt, next_known=known, digest=pair_digest(states))
+            replay_url=url, next_replay_url=nxt, next_known=known, digest=pair_digest(states),
+            instruction=instruction(asked) if asked is not None else None,
+            instructed_choice=asked)
 
     def _branching_query(self, db: Session, p: ParticipantRow,
                          number: int) -> tuple[SessionRow, int, int] | None:
@@ -294,9 +321,18 @@ class Participants:
                                             disconnected)
 
     def answer(self, db: Session, p: ParticipantRow, number: int, choice: Choice,
-               response_ms: int) -> StepAnswered:
-        """Store the answer to step ``number``; the same answer again returns the same body;
-        another answer, or a step that is not the current one, is a :class:`Conflict`."""
+               response_ms: int, viewing: Viewing | None = None) -> StepAnswered:
+        """Store the answer to step ``number`` and then how it was watched (``viewing``); the
+        same answer again returns the same body; another answer, or a step that is not the
+        current one, is a :class:`Conflict`."""
+        answered = self._answer(db, p, number, choice, response_ms)
+        if viewing is not None:
+            with self.service.transaction() as w:
+                record(w, p.id, number, viewing)
+        return answered
+
+    def _answer(self, db: Session, p: ParticipantRow, number: int, choice: Choice,
+                response_ms: int) -> StepAnswered:
         p = self.studies.participant_row(db, p.id)
         if p.stage not in ("tasks", "complete"):
             raise Conflict(f"participant {p.id!r} has no pair to answer now ({p.stage})")
@@ -321,8 +357,15 @@ class Participants:
                     .values(choice=choice, response_ms=response_ms, answered_at=now())))
                 if stored.rowcount == 0:  # answered concurrently: one answer wins
                     db.rollback()
-                    return self.answer(db, p, number, choice, response_ms)
+                    return self._answer(db, p, number, choice, response_ms)
                 done += 1
+                if screened_out(study, [s.trial for s in steps if s.trial is not None],
+                                t.number, choice):
+                    db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
+                               .values(stage="screened_out", completed_at=now()))
+                    db.commit()
+                    return StepAnswered(step=number, choice=choice, answered_steps=done,
+                                        stage="screened_out")
             db.commit()
         else:
             assert step.query_index is not None
@@ -332,8 +375,10 @@ class Participants:
             was_answered = q.response is not None
             self.service.answer(db, session, q.id, choice, response_ms)  # commits
             done += 0 if was_answered else 1
-        stage = p.stage
-        if done >= len(steps) and stage != "complete":
+        stage: str = p.stage
+        if done >= len(steps) and stage != "complete" and questionnaire.items(study, "after"):
+            stage = "questionnaire"  # the questionnaire after the tasks completes them
+        elif done >= len(steps) and stage != "complete":
             with self.service.transaction() as w:
                 w.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
                           .values(stage="complete", completed_at=now()))

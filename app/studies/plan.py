@@ -17,13 +17,20 @@ from markdown_it import MarkdownIt
 
 from app.domains import get_domain
 from app.studies.schemas import session_body
-from core.checks import attention_check, check_kind, practice_pair
+from core.checks import (
+    KnownPair,
+    attention_check,
+    check_kind,
+    default_check_kinds,
+    practice_pair,
+)
+from core.model import LearnerConfig
 from core.seeding import session_rng
 from db.models import ParticipantRow, StudyRow, TrialRow
 
 __all__ = ["Step", "step_order", "planned_trials", "participant_steps", "assign_condition",
            "check_positions", "draws", "trial_rng", "make_trial", "render_markdown", "now",
-           "utc", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
+           "utc", "study_check_kinds", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
 
 #: the query parameters that carry a recruitment panel's participant id, in the order they are
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings
@@ -77,12 +84,15 @@ class Step:
     query_index: int | None = None
 
 
-def planned_trials(practice_queries: int,
-                   check_after: Sequence[int]) -> list[tuple[int, int | None]]:
+def planned_trials(practice_queries: int, check_after: Sequence[int],
+                   calibration_pairs: int = 0) -> list[tuple[int, int | None]]:
     """A participant's trials as ``(number, after_answers)``, made or not: the practice pairs
-    0..P-1 (``None``), then the checks P, P+1, ... with the places drawn at enrolment."""
-    return [(i, None) for i in range(practice_queries)] + [
-        (practice_queries + i, int(after)) for i, after in enumerate(check_after)]
+    0..P-1 (``None``), then the checks P, P+1, ... with the places drawn at enrolment, then the
+    study's calibration pairs, all before the first question (after 0 answers)."""
+    first = practice_queries + len(check_after)
+    trials: list[tuple[int, int | None]] = [(i, None) for i in range(practice_queries)]
+    trials += [(practice_queries + i, int(after)) for i, after in enumerate(check_after)]
+    return trials + [(first + i, 0) for i in range(calibration_pairs)]
 
 
 def step_order(trials: Sequence[tuple[int, int | None]],
@@ -102,7 +112,8 @@ def step_order(trials: Sequence[tuple[int, int | None]],
 def participant_steps(study: StudyRow, p: ParticipantRow, trials: Sequence[TrialRow]) -> list[Step]:
     """The participant's steps, with the rows of the trials made so far."""
     by_number = {t.number: t for t in trials}
-    order = step_order(planned_trials(study.practice_queries, p.check_after), study.max_queries)
+    order = step_order(planned_trials(study.practice_queries, p.check_after,
+                                      study.calibration_pairs), study.max_queries)
     return [Step(i, trial_number=number, query_index=q,
                  trial=by_number.get(number) if number is not None else None)
             for i, (number, q) in enumerate(order)]
@@ -133,6 +144,13 @@ def draws(study: StudyRow, number: int) -> tuple[int, list[int]]:
     return seed, check_positions(study.max_queries, study.check_rate, rng)
 
 
+def study_check_kinds(study: StudyRow) -> tuple[str, ...]:
+    """The kinds of the study's attention checks, alternated (``core.checks``)."""
+    if study.check_kinds:
+        return tuple(study.check_kinds)
+    return default_check_kinds(get_domain(study.domain).has_target)
+
+
 def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
     """The participant's trial ``number`` (an unsaved row): it depends only on the study's
     seed, the enrolment number and ``number``, so making it again gives the same."""
@@ -144,10 +162,18 @@ def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
         after = None
         pair = practice_pair(domain, config,
                              trial_rng(study.seed, p.number, "practice", number))
+    elif number >= study.practice_queries + len(p.check_after):
+        # a calibration pair: the same for every participant (the study's seed and the pair's
+        # number only, and the domain's default prior, whatever the condition's settings)
+        i = number - study.practice_queries - len(p.check_after)
+        after = 0
+        shared = practice_pair(domain, LearnerConfig.for_domain(domain),
+                               session_rng(study.seed, i, "shared"))
+        pair = KnownPair(shared.query, "calibration", None)
     else:
         i = number - study.practice_queries
         after = int(p.check_after[i])
-        pair = attention_check(domain, config, check_kind(i),
+        pair = attention_check(domain, config, check_kind(i, study_check_kinds(study)),
                                trial_rng(study.seed, p.number, "checks", i))
     q = pair.query
     return TrialRow(participant_id=p.id, number=number, kind=pair.kind, after_answers=after,

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import statistics
+import time
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -14,22 +15,47 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.experiments.spreadsheet import csv_writer
+from app.sessions.predictive import fill, predicted
+from app.studies.calibration import agreement
 from app.studies.plan import planned_trials, step_order
+from app.studies.predictive import study_predictive
+from app.studies.questionnaire import items, study_questionnaires
 from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from app.studies.service import Studies
+from app.studies.viewing import study_views
+from core.predictive import answer_probability
 from db import studies as store
-from db.models import ParticipantRow, StudyRow
+from db.models import AnswerViewRow, ParticipantRow, StudyRow
 
-__all__ = ["results", "answers_csv", "export", "CSV_COLUMNS"]
+__all__ = ["results", "answers_csv", "questionnaire_csv", "export", "CSV_COLUMNS",
+           "QUESTIONNAIRE_COLUMNS", "CSV_BUDGET_S"]
+
+#: the columns of ``GET /studies/{id}/questionnaire.csv``, one row per answered item (a file
+#: of its own: a participant answers it once, not once per pair, and free texts repeated on
+#: every answer's row would swell the answers' file; join the two on ``participant``)
+QUESTIONNAIRE_COLUMNS = ("study", "study_name", "condition", "selector", "participant",
+                         "external_id", "part", "question", "kind", "value", "answered_at")
+
+#: seconds of predictive work a CSV download may do first (the rest of its cells are empty
+#: until a later read has computed them)
+CSV_BUDGET_S = 60.0
+#: the trial kinds that are not attention checks
+NOT_CHECKS = ("practice", "calibration")
 
 #: the columns of ``GET /studies/{id}/answers.csv``: ``step`` counts from 0 over everything the
 #: participant answered; ``query_index`` is the learning query's (empty for practice and
 #: checks); ``passed`` only for checks; ``estimated_return_after``: the MAP policy's estimated
-#: return after this answer (empty until evaluated, and for practice and checks)
+#: return after this answer (empty until evaluated, and for practice and checks);
+#: ``predictive_p_answer``: the learner's probability of this answer before it saw it
+#: (:mod:`app.sessions.predictive`; empty for practice, checks, "equal" and "skip");
+#: ``played_a`` … ``hidden_ms``: how the pair was watched, as the page measured it
+#: (:mod:`app.studies.viewing`; empty where it sent nothing); ``calibration``: 1 for a
+#: calibration pair (:mod:`app.studies.calibration`)
 CSV_COLUMNS = ("study", "study_name", "condition", "selector", "participant", "external_id",
                "session", "step", "query_index", "practice", "check", "check_kind", "expected",
                "passed", "choice", "response_ms", "posed_at", "answered_at",
-               "estimated_return_after")
+               "estimated_return_after", "predictive_p_answer", "played_a", "played_b",
+               "replays", "hidden_ms", "calibration")
 
 
 @dataclass(frozen=True)
@@ -71,7 +97,7 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
     for p in given.participants:
         answers = given.answers.get(p.session_id or "", [])  # none before the tasks
         mine = given.trials.get(p.id, [])
-        checks = [t for t in mine if t[2] != "practice" and t[5] is not None]
+        checks = [t for t in mine if t[2] not in NOT_CHECKS and t[5] is not None]
         passed = sum(1 for t in checks if t[5] == t[4])
         rate = passed / len(checks) if checks else None
         times = [a[2] for a in answers] + [t[6] for t in checks]
@@ -103,8 +129,16 @@ def results(studies: Studies, db: Session, study_id: str) -> StudyResults:
                                          participants=len(kept), curve=points))
     view = studies.view(db, study)
     db.commit()
+    predictive = study_predictive(
+        studies.service.transaction, db,
+        [(s.id, s.session_id, s.condition, s.excluded) for s in summaries],
+        [c["selector"] for c in study.conditions])
     return StudyResults(study=view, participants=summaries, conditions=conditions,
-                        reference_returns=studies.service.reference_returns(study.domain))
+                        reference_returns=studies.service.reference_returns(study.domain),
+                        predictive=predictive, calibration=agreement(
+                            study, [(p, s.excluded) for p, s in zip(given.participants,
+                                                                    summaries, strict=True)],
+                            given.trials))
 
 
 def _probability(log_odds: float | None) -> float | None:
@@ -118,6 +152,12 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
     (:mod:`app.experiments.spreadsheet`)."""
     given = _given(studies, db, study_id)
     study = given.study
+    sessions = [p.session_id for p in given.participants if p.session_id is not None]
+    db.commit()
+    fill(studies.service.transaction, sessions, time.monotonic() + CSV_BUDGET_S)
+    predictions = {sid: {a.index: a for a in answers}
+                   for sid, answers in predicted(db, sessions).items()}
+    views = study_views(db, study_id)
     out = io.StringIO()
     writer = csv_writer(out, lineterminator="\n")  # no cell a spreadsheet runs
     writer.writerow(CSV_COLUMNS)
@@ -125,24 +165,53 @@ def answers_csv(studies: Studies, db: Session, study_id: str) -> str:
         mine = {t[1]: t for t in given.trials.get(p.id, [])}
         answers = {a[0]: a for a in given.answers.get(p.session_id or "", [])}
         returns = dict(given.returns.get(p.session_id or "", []))
+        mine_predicted = predictions.get(p.session_id or "", {})
         base = [study.id, study.name, p.condition, study.conditions[p.condition]["selector"],
                 p.id, p.external_id or "", p.session_id]
-        order = step_order(planned_trials(study.practice_queries, p.check_after),
+        order = step_order(planned_trials(study.practice_queries, p.check_after,
+                                          study.calibration_pairs),
                            study.max_queries)
         for step, (number, q) in enumerate(order):
             if number is not None:
                 t = mine.get(number)  # made when reached
                 if t is None or t[5] is None:
                     continue
-                is_check = t[2] != "practice"
+                is_check = t[2] not in NOT_CHECKS
                 writer.writerow(base + [
-                    step, "", int(not is_check), int(is_check), t[2] if is_check else "",
+                    step, "", int(t[2] == "practice"), int(is_check), t[2] if is_check else "",
                     t[4] or "", (int(t[5] == t[4]) if is_check else ""), t[5], t[6],
-                    _iso(t[7]), _iso(t[8]), ""])
+                    _iso(t[7]), _iso(t[8]), "", ""] + _viewing(views.get((p.id, step)))
+                    + [int(t[2] == "calibration")])
             elif q is not None and (a := answers.get(q)) is not None:
                 ret = returns.get(q + 1)
+                pa = mine_predicted.get(q)
+                pred = (answer_probability(pa.p_a, a[1])
+                        if pa is not None and pa.p_a is not None else None)
                 writer.writerow(base + [step, q, 0, 0, "", "", "", a[1], a[2], _iso(a[3]),
-                                        _iso(a[4]), "" if ret is None else repr(ret)])
+                                        _iso(a[4]), "" if ret is None else repr(ret),
+                                        "" if pred is None else repr(pred)]
+                                + _viewing(views.get((p.id, step))) + [0])
+    db.commit()
+    return out.getvalue()
+
+
+def questionnaire_csv(studies: Studies, db: Session, study_id: str) -> str:
+    """One row per answered questionnaire item of every participant, in enrolment order and
+    then the study's order of the items (see :data:`QUESTIONNAIRE_COLUMNS`); cells a
+    spreadsheet would run begin with ``'`` as in :func:`answers_csv`."""
+    study = studies.get(db, study_id)
+    given = study_questionnaires(db, study_id)
+    order = {q.id: (i, q.kind) for i, q in enumerate(items(study))}
+    out = io.StringIO()
+    writer = csv_writer(out, lineterminator="\n")
+    writer.writerow(QUESTIONNAIRE_COLUMNS)
+    for p in store.list_participants(db, study_id):
+        for row in given.get(p.id, []):
+            for qid, value in sorted(row.answers.items(), key=lambda kv: order[kv[0]][0]):
+                writer.writerow([study.id, study.name, p.condition,
+                                 study.conditions[p.condition]["selector"], p.id,
+                                 p.external_id or "", row.part, qid, order[qid][1], value,
+                                 _iso(row.created_at)])
     db.commit()
     return out.getvalue()
 
@@ -153,6 +222,8 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     service = studies.service
     study = studies.view(db, studies.get(db, study_id))
     people = []
+    questionnaires = study_questionnaires(db, study_id)
+    views = study_views(db, study_id)
     for p in store.list_participants(db, study_id):
         session = service.get_session(db, p.session_id) if p.session_id is not None else None
         people.append({
@@ -168,9 +239,29 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                 "answered_at": _iso(t.answered_at)} for t in store.list_trials(db, p.id)],
             "session": (service.export(db, session).model_dump(mode="json")
                         if session is not None else None),
+            "viewing": {str(step): {"played_a": v.played_a, "played_b": v.played_b,
+                                    "replays": v.replays, "hidden_ms": v.hidden_ms}
+                        for (pid, step), v in views.items() if pid == p.id},
+            "questionnaires": [{"part": q.part, "answers": q.answers,
+                                "answered_at": _iso(q.created_at)}
+                               for q in questionnaires.get(p.id, [])],
+            "predictions": ([{"query_index": a.index, "choice": a.choice, "p_a": a.p_a}
+                             for a in predicted(db, [p.session_id])[p.session_id]]
+                            if p.session_id is not None else []),
         })
     db.commit()
-    return {"study": study.model_dump(mode="json"), "participants": people}
+    summary = results(studies, db, study_id).calibration
+    return {"study": study.model_dump(mode="json"), "participants": people,
+            "calibration": summary.model_dump(mode="json") if summary is not None else None}
+
+
+def _viewing(v: AnswerViewRow | None) -> list[Any]:
+    """The viewing cells of a row: 1/0 flags and counts, empty where not sent."""
+    if v is None:
+        return ["", "", "", ""]
+    flag = lambda b: "" if b is None else int(b)  # noqa: E731
+    return [flag(v.played_a), flag(v.played_b), "" if v.replays is None else v.replays,
+            "" if v.hidden_ms is None else v.hidden_ms]
 
 
 def _iso(value: datetime | None) -> str:

@@ -6,7 +6,7 @@ condition, the selector or whether a pair is an attention check.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -22,7 +22,13 @@ from app.sessions.schemas import (
     TrajectoryPublic,
     UtcDatetime,
 )
+from app.studies.calibration import MAX_CALIBRATION_PAIRS, CalibrationPublic
+from app.studies.predictive import StudyPredictive
+from app.studies.questions import Part, Question, Questions
+from app.studies.viewing import MAX_MIN_VIEW_S, Replays, Viewing
 from core.vocabulary import Choice, StudyStatus
+
+CheckKind = Literal["target_vs_uniform", "identical", "instructed"]
 
 __all__ = [
     "ConditionCreate",
@@ -86,6 +92,19 @@ class StudyCreate(RequestBody):
     #: participants who have begun and not finished, at most: beyond it the join link asks
     #: newcomers to come back later (429), so that one study cannot take every active session
     max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
+    #: the questionnaire's items, before the tasks or after them (:mod:`app.studies.questionnaire`)
+    questions: Questions = []
+    #: the attention checks' kinds, alternated in this order (``core.checks``); default: the
+    #: target against uniform and identical runs where the domain has a target, else identical
+    check_kinds: Annotated[list[CheckKind], Field(min_length=1, max_length=3)] | None = None
+    #: a participant whose check pass rate falls below ``min_check_pass`` (judged from the
+    #: second check answered on) is screened out: their path ends there
+    screen_out: bool = False
+    #: pairs every participant answers, the same for all, before the first question and outside
+    #: the likelihood; their agreement is Krippendorff's α (:mod:`app.studies.calibration`)
+    calibration_pairs: Annotated[int, Field(ge=0, le=MAX_CALIBRATION_PAIRS)] = 0
+    #: seconds each pair is shown before its answer buttons and keys work (the page's rule)
+    min_view_s: Annotated[float, Field(ge=0, le=MAX_MIN_VIEW_S, allow_inf_nan=False)] | None = None
 
     @field_validator("completion_url")
     @classmethod
@@ -96,10 +115,13 @@ class StudyCreate(RequestBody):
 
     @model_validator(mode="after")
     def _valid_conditions(self) -> StudyCreate:
-        if self.check_rate > 0 and not has_target(self.domain):
-            raise ValueError(f"attention checks show {self.domain}'s target policy against "
-                             "uniform-random actions, and it has none: set check_rate to 0 or "
-                             "give it target weights (docs/domains.md)")
+        kinds = self.check_kinds or []
+        if len(set(kinds)) != len(kinds):
+            raise ValueError(f"check_kinds names a kind twice: {kinds}")
+        if "target_vs_uniform" in kinds and not has_target(self.domain):
+            raise ValueError(f"target_vs_uniform checks show {self.domain}'s target policy "
+                             "against uniform-random actions, and it has none: leave it out of "
+                             "check_kinds or give the domain target weights (docs/domains.md)")
         for i, c in enumerate(self.conditions):
             try:
                 self.session_body(i)
@@ -158,6 +180,11 @@ class StudyPublic(BaseModel):
     consent: str
     completion_url: str | None
     max_active_participants: int
+    questions: list[Question] = []
+    min_view_s: float | None = None
+    check_kinds: list[str] = []
+    screen_out: bool = False
+    calibration_pairs: int = 0
     enrolled: int
     completed: int
     #: participants who have begun the tasks and not finished them
@@ -218,6 +245,10 @@ class StudyResults(BaseModel):
     participants: list[ParticipantSummary]
     conditions: list[ConditionCurve]
     reference_returns: dict[str, float] | None
+    #: the predictive learning curves (:mod:`app.studies.predictive`)
+    predictive: StudyPredictive | None = None
+    #: the agreement on the calibration pairs; ``None`` without them
+    calibration: CalibrationPublic | None = None
 
 
 class ParticipantPublic(BaseModel):
@@ -234,6 +265,11 @@ class ParticipantPublic(BaseModel):
     answered_steps: int
     completion_code: str | None
     completion_url: str | None
+    #: at the stage ``questionnaire``: which one, and its items
+    questionnaire: Part | None = None
+    questions: list[Question] = []
+    #: seconds a pair is shown before it can be answered
+    min_view_s: float | None = None
 
 
 class ConsentCreate(RequestBody):
@@ -258,6 +294,10 @@ class StepPublic(BaseModel):
     next_known: bool
     #: names the pair (:attr:`app.sessions.schemas.QueryPublic.digest`)
     digest: str
+    #: an instructed-response item's instruction, shown with the pair, and the answer it asks
+    #: for (``None`` for every other pair)
+    instruction: str | None = None
+    instructed_choice: Choice | None = None
 
 
 class StepAnswer(RequestBody):
@@ -266,6 +306,15 @@ class StepAnswer(RequestBody):
     step: Annotated[int, Field(ge=0, le=100_000)]
     choice: Choice
     response_ms: ResponseMs
+    #: how the pair was watched (:mod:`app.studies.viewing`), each optional
+    played_a: bool | None = None
+    played_b: bool | None = None
+    replays: Replays | None = None
+    hidden_ms: ResponseMs | None = None
+
+    def viewing(self) -> Viewing:
+        return Viewing(played_a=self.played_a, played_b=self.played_b, replays=self.replays,
+                       hidden_ms=self.hidden_ms)
 
 
 class StepAnswered(BaseModel):

@@ -28,8 +28,10 @@ from app.studies.plan import (
     assign_condition,
     draws,
     now,
+    study_check_kinds,
     utc,
 )
+from app.studies.questionnaire import items
 from app.studies.schemas import ConditionPublic, StudyCreate, StudyPublic, StudyUpdate
 from core.seeding import session_rng
 from db import studies as store
@@ -97,6 +99,9 @@ class Studies:
             status="open", min_check_pass=body.min_check_pass,
             completion_url=body.completion_url,
             max_active_participants=body.max_active_participants,
+            questions=[q.model_dump(exclude_none=True) for q in body.questions] or None,
+            min_view_s=body.min_view_s, check_kinds=body.check_kinds,
+            screen_out=body.screen_out, calibration_pairs=body.calibration_pairs,
         )
         db.add(row)
         db.flush()
@@ -125,7 +130,9 @@ class Studies:
             check_rate=row.check_rate, min_check_pass=row.min_check_pass, seed=row.seed,
             instructions=row.instructions, consent=row.consent,
             completion_url=row.completion_url,
-            max_active_participants=row.max_active_participants,
+            max_active_participants=row.max_active_participants, questions=items(row),
+            min_view_s=row.min_view_s, check_kinds=list(study_check_kinds(row)),
+            screen_out=row.screen_out, calibration_pairs=row.calibration_pairs,
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
             active=store.count_begun(db, row.id),

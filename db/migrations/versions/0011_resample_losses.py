@@ -1,7 +1,7 @@
 """speculations: the computations of a resample that never ended (its worker died)
 
 Revision ID: 0011
-Revises: 0008
+Revises: 0010
 Create Date: 2026-12-24 22:30:00.000000
 
 ``computing`` is true from the moment a worker begins computing the resample until it writes
@@ -18,7 +18,7 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0011"
-down_revision: str | None = "0008"
+down_revision: str | None = "0010"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
