@@ -31,7 +31,7 @@ from app.api.deps import STATIC_DIR
 from app.api.docs import DOCS_URL, docs_router
 from app.api.edge import StorableRequests
 from app.api.errors import install_error_handlers
-from app.api.headers import SecurityHeaders, policy
+from app.api.headers import SecurityHeaders
 from app.api.inline import viser_client_sources
 from app.api.limits import BodySizeLimit
 from app.api.ratelimit import CreationLimits, JoinLimits
@@ -42,6 +42,7 @@ from app.replay.service import ReplayService
 from app.replay.signing import LinkKeys
 from app.sessions.service import Service
 from app.settings import Settings
+from app.studies.framing import FrameOrigins, may_be_framed
 from app.studies.participants import Participants
 from app.studies.service import Studies
 from db.engine import make_engine
@@ -82,6 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.settings, app.state.service = settings, service
         app.state.studies = Studies(service, join_expire_s=settings.join_expire_s)
         app.state.participants = Participants(app.state.studies)
+        app.state.frame_origins = FrameOrigins(service)
         app.state.replays = ReplayService(service, Replays(settings.data_dir))
         if settings.run_worker:
             service.start(resume=settings.resume)
@@ -144,10 +146,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(  # outermost: every response gets the headers, a 413 too
         SecurityHeaders,
-        default=policy(),
         by_prefix={
-            "/viser-client": policy(viser_client_sources(VISER_CLIENT_DIR / "index.html")),
-            DOCS_URL: policy(docs_sources),
+            "/viser-client": viser_client_sources(VISER_CLIENT_DIR / "index.html"),
+            DOCS_URL: docs_sources,
         },
+        # a study's participant pages may be framed by its frame_origins (app.studies.framing)
+        framing=lambda path, query: app.state.frame_origins.origins(path, query),
+        may_frame=may_be_framed,
     )
     return app

@@ -14,8 +14,9 @@ __all__ = ["Choice", "CHOICES", "SessionStatus", "SESSION_STATUSES", "ExpertKind
 Choice = Literal["A", "B", "equal", "skip"]
 CHOICES: tuple[str, ...] = get_args(Choice)
 #: active: queries are being asked (or prepared); finished: max_queries answered;
-#: failed: the learner's own computation raised twice, ``error`` says why
-SessionStatus = Literal["active", "finished", "failed"]
+#: failed: the learner's own computation raised twice, ``error`` says why; stopped: ended
+#: before max_queries because its person left (a study's participant timed out or returned)
+SessionStatus = Literal["active", "finished", "failed", "stopped"]
 SESSION_STATUSES: tuple[str, ...] = get_args(SessionStatus)
 #: a person (the page, the REST API) or the automated expert of ``core.expert``
 ExpertKind = Literal["human", "automated"]
@@ -26,8 +27,11 @@ StudyStatus = Literal["open", "paused", "closed"]
 STUDY_STATUSES: tuple[str, ...] = get_args(StudyStatus)
 #: where a study's participant stands: consent, instructions, then the tasks (practice pairs,
 #: then the questions), then complete; declined: said no to the consent; expired: did not begin
-#: the tasks in time (``TPQ_JOIN_EXPIRE_S``), their place given to someone else
-ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined", "expired"]
+#: the tasks in time (``TPQ_JOIN_EXPIRE_S``); timed_out: past the study's time limit or
+#: inactivity limit; returned: marked by the researcher as having given the place back on the
+#: panel; screened_out: failed the study's checks. The last five hold no place in a condition.
+ParticipantStage = Literal["consent", "instructions", "tasks", "complete", "declined", "expired",
+                           "timed_out", "returned", "screened_out"]
 PARTICIPANT_STAGES: tuple[str, ...] = get_args(ParticipantStage)
 #: the pairs a participant answers outside the learning (``core.checks``)
 TrialKind = Literal["practice", "target_vs_uniform", "identical"]

@@ -266,6 +266,8 @@ class StudyRow(Base):
         CheckConstraint("check_rate >= 0 AND check_rate <= 1", name="check_rate"),
         CheckConstraint("seed >= 0", name="seed"),
         CheckConstraint("max_active_participants >= 1", name="max_active_participants"),
+        CheckConstraint("time_limit_s >= 1", name="time_limit_s"),
+        CheckConstraint("inactivity_limit_s >= 1", name="inactivity_limit_s"),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
@@ -287,6 +289,16 @@ class StudyRow(Base):
     #: it is refused for now): the study's share of the server's active sessions (server
     #: default 200)
     max_active_participants: Mapped[int] = mapped_column(Integer, server_default="200")
+    #: outcome (``completed``, ``declined``, ``screened_out``, ``timed_out``) -> the panel's
+    #: code for it; an outcome without one gets the participant's own ``completion_code``
+    completion_codes: Mapped[dict[str, Any]] = mapped_column(default=dict, server_default="{}")
+    #: origins (``https://host[:port]``) that may frame the study's participant pages and
+    #: receive their forms (a panel that shows the task in an iframe: MTurk)
+    frame_origins: Mapped[list[Any]] = mapped_column(default=list, server_default="[]")
+    #: seconds from enrolment, and seconds without progress, after which a participant who
+    #: has not finished is ``timed_out`` (``None``: no limit)
+    time_limit_s: Mapped[int | None] = mapped_column(Integer, default=None)
+    inactivity_limit_s: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
@@ -330,6 +342,11 @@ class ParticipantRow(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+    #: the participant's last step forward (the join, the consent, "Begin", an answer): the
+    #: study's inactivity limit counts from it
+    last_active_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+    #: when the path ended other than by completing it (timed out, returned, declined)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
     trials: Mapped[list[TrialRow]] = relationship(
         order_by="TrialRow.number", cascade="all, delete-orphan")

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from datetime import datetime
 from typing import Any, cast
 
-from sqlalchemy import CursorResult, func, select, update
+from sqlalchemy import CursorResult, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from db.models import (
@@ -32,7 +32,11 @@ __all__ = [
     "count_participants",
     "count_begun",
     "expire_unbegun",
+    "time_out",
+    "end_participant",
     "UNBEGUN",
+    "UNFINISHED",
+    "PLACELESS",
     "get_participant",
     "participant_by_external_id",
     "participant_token_hash",
@@ -43,13 +47,20 @@ __all__ = [
     "estimated_returns",
     "judges",
     "session_statuses",
+    "stop_sessions",
+    "frame_origins",
+    "study_of_participant",
+    "study_of_session",
 ]
 
 
 #: the stages of a participant who has not begun the tasks (no session, no trials yet)
 UNBEGUN = ("consent", "instructions")
-#: the stages that hold no place in a condition
-_PLACELESS = ("declined", "expired")
+#: the stages of a participant whose path goes on
+UNFINISHED = ("consent", "instructions", "tasks")
+#: the stages that hold no place in a condition: condition assignment counts the completed
+#: participants and those whose path goes on, so that a replacement takes these places
+PLACELESS = ("declined", "expired", "timed_out", "returned", "screened_out")
 
 
 def get_study(db: Session, study_id: str) -> StudyRow | None:
@@ -77,7 +88,7 @@ def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
     )
     counts: dict[int, list[int]] = {}
     for condition, stage, n in db.execute(stmt):
-        if stage in _PLACELESS:
+        if stage in PLACELESS:
             continue
         c = counts.setdefault(int(condition), [0, 0])
         c[0] += int(n)
@@ -109,6 +120,61 @@ def expire_unbegun(db: Session, study_id: str, joined_before: datetime) -> int:
             .values(stage="expired"))
     # an UPDATE's result is a CursorResult, which Session.execute's types do not promise
     return int(cast(CursorResult[Any], db.execute(stmt)).rowcount or 0)
+
+
+def time_out(db: Session, study_id: str, enrolled_before: datetime | None,
+             idle_before: datetime | None, at: datetime) -> list[str]:
+    """Mark ``timed_out`` (ended ``at``) the study's unfinished participants who joined before
+    ``enrolled_before`` or whose last step forward is before ``idle_before`` (``None``: no such
+    limit), and stop their learning sessions; returns the stopped sessions' ids."""
+    late = []
+    if enrolled_before is not None:
+        late.append(ParticipantRow.created_at < enrolled_before)
+    if idle_before is not None:
+        late.append(func.coalesce(ParticipantRow.last_active_at, ParticipantRow.created_at)
+                    < idle_before)
+    if not late:
+        return []
+    stmt = select(ParticipantRow.id, ParticipantRow.session_id).where(
+        ParticipantRow.study_id == study_id, ParticipantRow.stage.in_(UNFINISHED), or_(*late))
+    found = [(str(pid), sid) for pid, sid in db.execute(stmt)]
+    for pid, _ in found:
+        end_participant(db, pid, "timed_out", at)
+    return stop_sessions(db, [sid for _, sid in found if sid is not None])
+
+
+def end_participant(db: Session, participant_id: str, stage: str, at: datetime) -> None:
+    """Set the participant's final ``stage`` (ended ``at``)."""
+    db.execute(update(ParticipantRow).where(ParticipantRow.id == participant_id)
+               .values(stage=stage, ended_at=at))
+
+
+def stop_sessions(db: Session, session_ids: Sequence[str]) -> list[str]:
+    """Stop those of the sessions that are active (their learner asks nothing more and they
+    count towards no cap of active sessions); returns the ones stopped."""
+    if not session_ids:
+        return []
+    stmt = select(SessionRow.id).where(SessionRow.id.in_(session_ids),
+                                       SessionRow.status == "active")
+    active = [str(i) for i in db.scalars(stmt)]
+    if active:
+        db.execute(update(SessionRow).where(SessionRow.id.in_(active)).values(status="stopped"))
+    return active
+
+
+def frame_origins(db: Session, study_id: str) -> list[Any] | None:
+    """The study's ``frame_origins`` (``None``: no such study)."""
+    return db.scalar(select(StudyRow.frame_origins).where(StudyRow.id == study_id))
+
+
+def study_of_participant(db: Session, participant_id: str) -> str | None:
+    return db.scalar(select(ParticipantRow.study_id).where(ParticipantRow.id == participant_id))
+
+
+def study_of_session(db: Session, session_id: str) -> str | None:
+    """The study whose participant's learning session ``session_id`` is (``None``: none's)."""
+    return db.scalar(select(ParticipantRow.study_id)
+                     .where(ParticipantRow.session_id == session_id))
 
 
 def get_participant(db: Session, participant_id: str) -> ParticipantRow | None:

@@ -40,12 +40,14 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 _BAD_HEADER_BYTES = (b"\x00", b"\r", b"\n")
 
 
-def notice_page(title: str, text: str, code: int) -> HTMLResponse:
+def notice_page(title: str, text: str, code: int, safe_html: str = "") -> HTMLResponse:
     """A short HTML page saying ``title`` and ``text`` with status ``code`` (for a person who
-    opened a link, such as a study's join link)."""
+    opened a link, such as a study's join link), then ``safe_html`` (HTML that is safe to
+    insert as it is: rendered by :func:`app.studies.plan.render_markdown`)."""
+    more = f'<div class="prose">{safe_html}</div>' if safe_html else ""
     body = (f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}'
             '</title><link rel="stylesheet" href="/style.css"></head><body><main class="notice">'
-            f"<h1>{html.escape(title)}</h1><p>{html.escape(text)}</p></main></body></html>")
+            f"<h1>{html.escape(title)}</h1><p>{html.escape(text)}</p>{more}</main></body></html>")
     return HTMLResponse(body, status_code=code)
 
 

@@ -6,8 +6,10 @@ no-referrer``, ``Cross-Origin-Opener-Policy: same-origin``, ``Cross-Origin-Resou
 same-origin``, a ``Permissions-Policy`` that turns off every browser feature the app never uses,
 and a ``Content-Security-Policy``: :data:`BASE_POLICY` unless the path starts with one of the
 prefixes given a policy of their own (the viser client, the docs page: see
-:mod:`app.api.inline`). A header the response already carries is left as it is. Why each source
-of each policy is there: ``docs/security.md``.
+:mod:`app.api.inline`). A page that some other origins may frame (a study's participant pages
+with its ``frame_origins``: :mod:`app.studies.framing`) has them added to its ``frame-ancestors``
+and ``form-action`` and no ``X-Frame-Options`` (which cannot name them). A header the response
+already carries is left as it is. Why each source of each policy is there: ``docs/security.md``.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable, Mapping, MutableMapping, Sequence
 from typing import Any
 
+from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import MutableHeaders
 
 from app.api.inline import source_hash
@@ -26,6 +29,8 @@ Message = MutableMapping[str, Any]
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]
 ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+#: (path, query string) -> the origins besides the app's own that may frame that page
+Framing = Callable[[str, str], Sequence[str]]
 
 #: the one style the page (``static/app.js``, ``quiet()``) puts into each replay frame, which
 #: hides the viser client's software-WebGL warning; a frame still blank (about:blank) has the
@@ -80,30 +85,56 @@ def policy(extra: Mapping[str, Sequence[str]] | None = None,
 
 class SecurityHeaders:
     """Wraps ``app``: every HTTP response gets :data:`STATIC_HEADERS` and a
-    Content-Security-Policy, ``by_prefix[p]`` for the longest prefix ``p`` of its path, else
-    ``default``."""
+    Content-Security-Policy: :func:`policy` of ``by_prefix[p]`` for the longest prefix ``p`` of
+    its path, else of nothing. Where ``may_frame(path)`` holds, ``framing(path, query)`` (run
+    in a thread: it may read the database) names origins that may frame the page: they join its
+    ``frame-ancestors`` and ``form-action``, and ``X-Frame-Options`` is left out."""
 
-    def __init__(self, app: ASGIApp, default: str, by_prefix: Mapping[str, str] | None = None) -> None:
-        self.app, self.default = app, default
+    def __init__(self, app: ASGIApp,
+                 by_prefix: Mapping[str, Mapping[str, Sequence[str]]] | None = None,
+                 framing: Framing | None = None,
+                 may_frame: Callable[[str], bool] = lambda path: False) -> None:
+        self.app, self.framing, self.may_frame = app, framing, may_frame
         self.by_prefix = sorted((by_prefix or {}).items(), key=lambda kv: -len(kv[0]))
+        self.default = policy()
+        self._policies = {prefix: policy(extra) for prefix, extra in self.by_prefix}
+        self._framed: dict[tuple[str, tuple[str, ...]], str] = {}
 
-    def csp_for(self, path: str) -> str:
-        for prefix, value in self.by_prefix:
-            if path.startswith(prefix):
-                return value
-        return self.default
+    def _prefix(self, path: str) -> str:
+        return next((prefix for prefix, _ in self.by_prefix if path.startswith(prefix)), "")
+
+    def csp_for(self, path: str, framers: Sequence[str] = ()) -> str:
+        """The policy of ``path``, with ``framers`` allowed to frame it and take its forms."""
+        prefix = self._prefix(path)
+        if not framers:
+            return self._policies.get(prefix, self.default)
+        key = (prefix, tuple(framers))
+        if key not in self._framed:
+            extra = {k: list(v) for k, v in dict(self.by_prefix).get(prefix, {}).items()}
+            for name in ("frame-ancestors", "form-action"):
+                extra[name] = [*extra.get(name, ()), *framers]
+            if len(self._framed) > 1000:
+                self._framed.clear()
+            self._framed[key] = policy(extra)
+        return self._framed[key]
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        csp = self.csp_for(scope.get("path", ""))
+        path = scope.get("path", "")
+        framers: Sequence[str] = ()
+        if self.framing is not None and self.may_frame(path):
+            query = scope.get("query_string", b"").decode("latin-1")
+            framers = await run_in_threadpool(self.framing, path, query)
+        csp = self.csp_for(path, framers)
 
         async def send_with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
                 headers = MutableHeaders(scope=message)
                 for name, value in STATIC_HEADERS:
-                    headers.setdefault(name, value)
+                    if not (framers and name == "x-frame-options"):
+                        headers.setdefault(name, value)
                 headers.setdefault("content-security-policy", csp)
             await send(message)
 

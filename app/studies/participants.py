@@ -25,8 +25,15 @@ from app.replay.service import wait_branches
 from app.sessions.errors import Conflict, NotFound, token_matches
 from app.sessions.schemas import BranchesPublic, TrajectoryPublic
 from app.sessions.views import pair_digest
+from app.studies.outcomes import completion_code, completion_form, completion_link
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
-from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
+from app.studies.schemas import (
+    CompletionFormPublic,
+    ParticipantPublic,
+    StepAnswered,
+    StepPublic,
+    session_body,
+)
 from app.studies.service import Studies
 from core.vocabulary import Choice
 from db import crud
@@ -76,7 +83,7 @@ class Participants:
                                 study.max_queries, draws(study, row.number)[0])
 
             def link(session: SessionRow) -> None:
-                row.stage, row.session_id = "tasks", session.id
+                row.stage, row.session_id, row.last_active_at = "tasks", session.id, now()
                 db.add_all(trials)
 
             self.service.create_session(db, body, link=link)
@@ -116,7 +123,13 @@ class Participants:
                 if not token_matches(token, row.token_hash):
                     raise PermissionError(
                         f"the token is not valid for participant {participant_id!r}")
+                late = self.studies.timed_out(self.studies.get(db, row.study_id), row)
             finally:
+                db.commit()
+        if late:  # past the study's time limit or inactivity limit: marked so first
+            self.studies.expire(row.study_id)
+            with self.service.transaction(read_only=True) as db:
+                row = self.studies.participant_row(db, participant_id)
                 db.commit()
         return row
 
@@ -141,6 +154,8 @@ class Participants:
             study, _, steps, done = self._standing(db, p)
             total = len(steps)
         stage = "expired" if self.studies.overdue(p) else p.stage
+        code = completion_code(study, p, stage)
+        form = completion_form(study, p, code)
         view = ParticipantPublic(
             id=p.id, study_name=study.name, domain=study.domain,
             stage="practice" if stage == "tasks" and done < study.practice_queries
@@ -148,9 +163,9 @@ class Participants:
             consent_html=render_markdown(study.consent),
             instructions_html=render_markdown(study.instructions),
             practice_steps=study.practice_queries, total_steps=total, answered_steps=done,
-            completion_code=p.completion_code if p.stage == "complete" else None,
-            completion_url=(study.completion_url.replace("{code}", p.completion_code)
-                            if p.stage == "complete" and study.completion_url else None),
+            completion_code=code, completion_link=completion_link(study, code),
+            completion_form=(CompletionFormPublic(action=form.action, fields=form.fields)
+                             if form is not None else None),
         )
         db.commit()
         return view
@@ -163,11 +178,16 @@ class Participants:
             db.commit()
         if p.stage == "expired":
             raise self._expired(p)
+        if p.stage in ("timed_out", "returned", "screened_out"):
+            raise Conflict(f"participant {p.id!r} can no longer answer the consent ({p.stage})")
         if p.stage != "consent":
             if (p.stage == "declined") == (not agree):
                 return self.participant(db, p)  # the same answer again
             raise Conflict(f"participant {p.id!r} already answered the consent ({p.stage})")
         p.stage, p.consented_at = ("instructions", now()) if agree else ("declined", None)
+        p.last_active_at = now()
+        if not agree:
+            p.ended_at = p.last_active_at
         db.flush()
         return self.participant(db, p)
 
@@ -183,6 +203,8 @@ class Participants:
         p = self.studies.participant_row(db, p.id)
         if p.stage == "expired":
             raise self._expired(p)
+        if p.stage in ("timed_out", "returned", "screened_out"):
+            raise Conflict(f"participant {p.id!r} has no tasks to begin ({p.stage})")
         if p.stage in ("consent", "declined"):
             raise Conflict(f"participant {p.id!r} has not consented ({p.stage})")
         return self.participant(db, p)
@@ -323,6 +345,7 @@ class Participants:
                     db.rollback()
                     return self.answer(db, p, number, choice, response_ms)
                 done += 1
+                self._moved_on(db, study, p)
             db.commit()
         else:
             assert step.query_index is not None
@@ -332,6 +355,10 @@ class Participants:
             was_answered = q.response is not None
             self.service.answer(db, session, q.id, choice, response_ms)  # commits
             done += 0 if was_answered else 1
+            if not was_answered and study.inactivity_limit_s:
+                with self.service.transaction() as w:
+                    self._moved_on(w, study, p)
+                    w.commit()
         stage = p.stage
         if done >= len(steps) and stage != "complete":
             with self.service.transaction() as w:
@@ -340,6 +367,14 @@ class Participants:
                 w.commit()
             stage = "complete"
         return StepAnswered(step=number, choice=choice, answered_steps=done, stage=stage)
+
+    @staticmethod
+    def _moved_on(db: Session, study: StudyRow, p: ParticipantRow) -> None:
+        """An answer was stored: the participant's last step forward, where the study has an
+        inactivity limit that counts from it."""
+        if study.inactivity_limit_s:
+            db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
+                       .values(last_active_at=now()))
 
     def trial_replay_url(self, p: ParticipantRow, number: int) -> str:
         """A signed link to trial ``number``'s replay for the participant's current token."""

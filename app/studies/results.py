@@ -160,6 +160,7 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
             "condition": p.condition, "stage": p.stage, "check_after": p.check_after,
             "completion_code": p.completion_code, "created_at": _iso(p.created_at),
             "consented_at": _iso(p.consented_at), "completed_at": _iso(p.completed_at),
+            "ended_at": _iso(p.ended_at),
             "trials": [{
                 "number": t.number, "kind": t.kind, "after_answers": t.after_answers,
                 "expected": t.expected, "choice": t.choice, "response_ms": t.response_ms,

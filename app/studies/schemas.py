@@ -6,7 +6,7 @@ condition, the selector or whether a pair is an attention check.
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 from urllib.parse import urlsplit
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -22,6 +22,7 @@ from app.sessions.schemas import (
     TrajectoryPublic,
     UtcDatetime,
 )
+from app.studies.outcomes import origin_of
 from core.vocabulary import Choice, StudyStatus
 
 __all__ = [
@@ -39,6 +40,9 @@ __all__ = [
     "StepPublic",
     "StepAnswer",
     "StepAnswered",
+    "CompletionCodes",
+    "ParticipantUpdate",
+    "CompletionFormPublic",
     "MAX_CONDITIONS",
     "DEFAULT_MAX_ACTIVE_PARTICIPANTS",
 ]
@@ -52,6 +56,24 @@ MAX_TEXT = 20_000
 #: a study's cap of participants active at once unless it names one
 DEFAULT_MAX_ACTIVE_PARTICIPANTS = 200
 MaxActiveParticipants = Annotated[int, Field(ge=1, le=100_000)]
+
+
+#: a panel's completion code: letters, digits, ``-`` and ``_``
+PanelCode = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
+#: a time limit, in seconds (1 s to 30 days)
+LimitS = Annotated[int, Field(ge=1, le=30 * 24 * 3600)]
+
+
+class CompletionCodes(RequestBody):
+    """The panel's code for each way a participant's path ends (each optional: an outcome
+    without one gives the participant's own random code)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    completed: PanelCode | None = None
+    declined: PanelCode | None = None
+    screened_out: PanelCode | None = None
+    timed_out: PanelCode | None = None
 
 
 class ConditionCreate(RequestBody):
@@ -86,6 +108,28 @@ class StudyCreate(RequestBody):
     #: participants who have begun and not finished, at most: beyond it the join link asks
     #: newcomers to come back later (429), so that one study cannot take every active session
     max_active_participants: MaxActiveParticipants = DEFAULT_MAX_ACTIVE_PARTICIPANTS
+    #: the panel's code per outcome (Prolific's completion codes)
+    completion_codes: CompletionCodes | None = None
+    #: origins that may frame the participant pages and receive their forms (MTurk)
+    frame_origins: Annotated[list[str], Field(max_length=20)] = []
+    #: a participant who has not finished this many seconds after joining is timed out
+    time_limit_s: LimitS | None = None
+    #: a participant without a step forward (an answer, the consent, "Begin") for this many
+    #: seconds is timed out
+    inactivity_limit_s: LimitS | None = None
+
+    @field_validator("frame_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        out: list[str] = []
+        for i, o in enumerate(v):
+            origin = origin_of(o) if len(o) <= 300 else None
+            if origin is None or o.rstrip("/").lower() != origin:
+                raise ValueError(f"frame_origins[{i}] must be an origin, scheme://host[:port] "
+                                 f"(http or https, no path), got {o!r}")
+            if origin not in out:
+                out.append(origin)
+        return out
 
     @field_validator("completion_url")
     @classmethod
@@ -157,6 +201,10 @@ class StudyPublic(BaseModel):
     instructions: str
     consent: str
     completion_url: str | None
+    completion_codes: dict[str, str]
+    frame_origins: list[str]
+    time_limit_s: int | None
+    inactivity_limit_s: int | None
     max_active_participants: int
     enrolled: int
     completed: int
@@ -220,6 +268,13 @@ class StudyResults(BaseModel):
     reference_returns: dict[str, float] | None
 
 
+class CompletionFormPublic(BaseModel):
+    """A form the page submits at the end: ``POST`` ``fields`` to ``action``."""
+
+    action: str
+    fields: dict[str, str]
+
+
 class ParticipantPublic(BaseModel):
     """What a participant's page shows (``GET /api/v1/participants/{id}``)."""
 
@@ -232,8 +287,20 @@ class ParticipantPublic(BaseModel):
     practice_steps: int
     total_steps: int
     answered_steps: int
+    #: once the path has ended (completed, declined, screened out, timed out): the code for
+    #: that outcome, the study's ``completion_url`` with it, and MTurk's submit form
     completion_code: str | None
-    completion_url: str | None
+    completion_link: str | None
+    completion_form: CompletionFormPublic | None = None
+
+
+class ParticipantUpdate(RequestBody):
+    """``PATCH /api/v1/studies/{id}/participants/{pid}``: mark a participant ``returned`` (they
+    gave their place back on the panel); their place goes to a replacement."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    stage: Literal["returned"]
 
 
 class ConsentCreate(RequestBody):

@@ -28,6 +28,7 @@ from app.studies.plan import (
     assign_condition,
     draws,
     now,
+    render_markdown,
     utc,
 )
 from app.studies.schemas import ConditionPublic, StudyCreate, StudyPublic, StudyUpdate
@@ -97,6 +98,10 @@ class Studies:
             status="open", min_check_pass=body.min_check_pass,
             completion_url=body.completion_url,
             max_active_participants=body.max_active_participants,
+            completion_codes=(body.completion_codes.model_dump(exclude_none=True)
+                              if body.completion_codes is not None else {}),
+            frame_origins=list(body.frame_origins), time_limit_s=body.time_limit_s,
+            inactivity_limit_s=body.inactivity_limit_s,
         )
         db.add(row)
         db.flush()
@@ -125,6 +130,9 @@ class Studies:
             check_rate=row.check_rate, min_check_pass=row.min_check_pass, seed=row.seed,
             instructions=row.instructions, consent=row.consent,
             completion_url=row.completion_url,
+            completion_codes=dict(row.completion_codes or {}),
+            frame_origins=list(row.frame_origins or []), time_limit_s=row.time_limit_s,
+            inactivity_limit_s=row.inactivity_limit_s,
             max_active_participants=row.max_active_participants,
             enrolled=sum(c.enrolled for c in conditions),
             completed=sum(c.completed for c in conditions),
@@ -167,6 +175,14 @@ class Studies:
         view = self.view(db, row)
         db.commit()
         return view
+
+    def preview(self, study_id: str) -> tuple[str, str]:
+        """The study's name and its instructions as safe HTML: what a panel's preview of the
+        task shows (MTurk's, before a worker accepts); nothing is stored."""
+        with self.service.transaction(read_only=True) as db:
+            row = self.get(db, study_id)
+            db.commit()
+        return row.name, render_markdown(row.instructions)
 
     def participant_row(self, db: Session, participant_id: str) -> ParticipantRow:
         """The participant as this transaction sees it; :class:`NotFound` if there is none."""
@@ -236,7 +252,7 @@ class Studies:
                 resume_hash=hash_token(secret) if secret is not None else None,
                 stage="consent" if study.consent.strip() else "instructions",
                 check_after=draws(study, number)[1],
-                completion_code=secrets.token_hex(4).upper(),
+                completion_code=secrets.token_hex(4).upper(), last_active_at=now(),
             )
             db.add(participant)
             db.commit()
@@ -271,27 +287,76 @@ class Studies:
             raise Busy(f"the study {study.name!r} has {begun} participants doing its tasks, "
                        f"as many as it takes at once: please try again in a few minutes")
 
-    # ---- expiry ----------------------------------------------------------------------------
+    # ---- expiry and time-outs ----------------------------------------------------------------
+    @staticmethod
+    def _late(study: StudyRow) -> tuple[datetime | None, datetime | None]:
+        """Unfinished participants who joined before the first, or made their last step
+        forward before the second, are past the study's time limit or inactivity limit
+        (``None``: no such limit)."""
+        t = now()
+        return (t - timedelta(seconds=study.time_limit_s) if study.time_limit_s else None,
+                t - timedelta(seconds=study.inactivity_limit_s)
+                if study.inactivity_limit_s else None)
+
+    def timed_out(self, study: StudyRow, p: ParticipantRow) -> bool:
+        """Whether ``p`` is past the study's time limit or inactivity limit and has not
+        finished (timed out, if not yet marked)."""
+        enrolled_before, idle_before = self._late(study)
+        return p.stage in store.UNFINISHED and (
+            (enrolled_before is not None and utc(p.created_at) < enrolled_before)
+            or (idle_before is not None
+                and utc(p.last_active_at or p.created_at) < idle_before))
+
     def _cutoff(self) -> datetime | None:
         """Participants who joined before this and have not begun are expired (``None``: no
         expiry)."""
         return now() - timedelta(seconds=self.join_expire_s) if self.join_expire_s else None
 
     def expire_in(self, db: Session, study_id: str) -> None:
-        """Mark the study's overdue participants expired (in ``db``'s transaction)."""
+        """Mark the study's participants past its time limit or inactivity limit timed out
+        (their sessions stopped) and those who joined too long ago without beginning expired
+        (in ``db``'s transaction, which holds the study's lock)."""
+        study = store.get_study(db, study_id)
+        if study is not None and (study.time_limit_s or study.inactivity_limit_s):
+            store.time_out(db, study_id, *self._late(study), at=now())
         cutoff = self._cutoff()
         if cutoff is not None:
             store.expire_unbegun(db, study_id, cutoff)
 
     def expire(self, study_id: str) -> None:
-        """Mark the study's overdue participants expired, in a transaction of its own (under
-        the study's lock, as enrolments)."""
-        if self._cutoff() is None:
+        """:meth:`expire_in` in a transaction of its own (under the study's lock, as
+        enrolments)."""
+        with self.service.transaction(read_only=True) as db:
+            study = store.get_study(db, study_id)
+            limited = study is not None and bool(study.time_limit_s or study.inactivity_limit_s)
+            db.commit()
+        if self._cutoff() is None and not limited:
             return
         with self.service.transaction() as db:
             if store.lock_study(db, study_id) is not None:
                 self.expire_in(db, study_id)
             db.commit()
+
+    def mark_returned(self, db: Session, study_id: str, participant_id: str) -> StudyPublic:
+        """The researcher's word that the participant gave their place back on the panel:
+        ``returned``, their session stopped and their place free for a replacement;
+        :class:`Conflict` for one who completed, declined or was screened out."""
+        if store.lock_study(db, study_id) is None:
+            raise NotFound(f"no study {study_id!r}")
+        p = self.participant_row(db, participant_id)
+        if p.study_id != study_id:
+            raise NotFound(f"study {study_id!r} has no participant {participant_id!r}")
+        if p.stage in ("complete", "declined", "screened_out"):
+            raise Conflict(f"participant {participant_id!r} is {p.stage}; only a participant "
+                           "who has not finished, or timed out, can be marked returned")
+        if p.stage != "returned":
+            store.end_participant(db, p.id, "returned", now())
+            if p.session_id is not None:
+                store.stop_sessions(db, [p.session_id])
+        db.flush()
+        view = self.view(db, self.get(db, study_id))
+        db.commit()
+        return view
 
     def overdue(self, p: ParticipantRow) -> bool:
         """Whether ``p`` has not begun and is past the time to (expired, if not yet marked)."""

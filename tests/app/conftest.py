@@ -10,7 +10,7 @@ from tests.backends import backend, both_backends, postgres  # noqa: F401
 
 #: modules whose tests run on SQLite and on PostgreSQL
 BOTH_BACKENDS = {"test_api", "test_service", "test_access", "test_db", "test_studies",
-                 "test_link_keys", "test_outcome_api"}
+                 "test_link_keys", "test_outcome_api", "test_studies_panels"}
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:

@@ -34,12 +34,14 @@ from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
 from app.replay.links import TRIAL_REPLAY
 from app.sessions.errors import Conflict, NotFound
 from app.sessions.schemas import BranchesPublic, Preparing
+from app.studies.outcomes import MTURK_PREVIEW
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
 from app.studies.results import answers_csv, export, results
 from app.studies.schemas import (
     ConsentCreate,
     ParticipantPublic,
+    ParticipantUpdate,
     StepAnswer,
     StepAnswered,
     StepPublic,
@@ -107,6 +109,15 @@ def update_study(study_id: StudyId, body: StudyUpdate, db: DbDep, studies: Studi
     """Pause (no new participants for now), resume, or close (no new participants ever); set
     the check pass rate below which participants are left out of the analysis."""
     return studies.update(db, study_id, body)
+
+
+@api_router.patch("/{study_id}/participants/{participant_id}")
+def update_participant(study_id: StudyId, participant_id: ParticipantId, body: ParticipantUpdate,
+                       db: DbDep, studies: StudiesDep) -> StudyPublic:
+    """Mark a participant ``returned`` (they gave their place back on the panel): their session
+    stops and their place goes to a replacement; 409 for one who completed, declined or was
+    screened out. The answer is the study with its counts."""
+    return studies.mark_returned(db, study_id, participant_id)
 
 
 @api_router.get("/{study_id}/results")
@@ -251,6 +262,13 @@ def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Resp
     except HTTPException as exc:
         return _busy("Too many visits", f"{exc.detail}.", (exc.headers or {})["Retry-After"])
     params = dict(request.query_params)
+    if params.get("assignmentId") == MTURK_PREVIEW:  # MTurk's preview: the task, nobody enrolled
+        try:
+            name, instructions = studies.preview(study_id)
+        except NotFound:
+            return _notice("No such study", "This link does not lead to a study on this server.", 404)
+        return _notice(name, "This is a preview of the task. Accept it to begin.", 200,
+                       instructions)
     external = next((params[k].strip() for k in PANEL_ID_PARAMS if params.get(k, "").strip()),
                     None)
     if external is not None and len(external) > 128:
