@@ -31,7 +31,7 @@ function notePaint(t0, early) {
   poll();
 }
 const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view",
-               "expired-view"];
+               "expired-view", "ended-view"];
 
 function show(view) {
   for (const v of VIEWS) $(v).hidden = v !== view;
@@ -69,19 +69,19 @@ async function load() {
       await nextStep();
       break;
     case "complete":
-      $("completion-code").textContent = data.completion_code;
-      if (data.completion_url) {
-        $("completion-href").href = data.completion_url;
-        $("completion-link").hidden = false;
-      }
       show("done-view");
       break;
     case "expired":
       show("expired-view");
       break;
-    default:
+    case "declined":
       show("declined-view");
+      break;
+    default:  // timed out, returned, screened out (outcome.js)
+      showEnded(data.stage);
+      show("ended-view");
   }
+  showOutcome(data);  // the code, and back to the panel, once the path has ended
 }
 
 function renderProgress() {

@@ -434,13 +434,15 @@ def test_the_panels_session_id_resumes_in_another_browser(tmp_path: Path) -> Non
         assert c.get(f"/api/v1/participants/{pid}", headers=h).status_code == 403
         assert c.get(f"/api/v1/participants/{pid}", headers=h2).status_code == 200
         assert _join(phone, study["id"], PROLIFIC_PID="p1")[0] == pid  # now by its cookie
-        # MTurk's preview id names nobody: it resumes nobody
-        _join(TestClient(c.app), study["id"], workerId="w1",
-              assignmentId="ASSIGNMENT_ID_NOT_AVAILABLE")
+        # MTurk's preview id names nobody: it enrols and resumes nobody (the preview page)
+        _join(TestClient(c.app), study["id"], workerId="w1", assignmentId="A-1")
         r = TestClient(c.app).get(f"/studies/{study['id']}/join", params={
             "workerId": "w1", "assignmentId": "ASSIGNMENT_ID_NOT_AVAILABLE"},
             follow_redirects=False)
-        assert r.status_code == 409
+        assert r.status_code == 200 and "preview" in r.text
+        r = TestClient(c.app).get(f"/studies/{study['id']}/join", params={
+            "workerId": "w1", "assignmentId": "A-2"}, follow_redirects=False)
+        assert r.status_code == 409  # another assignment, another browser: not them
 
 
 def test_concurrent_joins_with_one_pid_make_one_participant(tmp_path: Path) -> None:

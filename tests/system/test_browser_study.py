@@ -96,6 +96,8 @@ def test_simulated_participants_join_over_http(server: Server, study: dict) -> N
 def test_a_participant_from_the_link_to_the_code_and_on_the_dashboard(
         server: Server, study: dict, page: Page) -> None:
     SHOTS.mkdir(parents=True, exist_ok=True)
+    # the completion link's site (the page goes there a moment after showing the code)
+    page.route("https://example.org/**", lambda route: route.fulfill(body="the panel"))
     page.goto(f"{server.url}{study['join_url']}?PROLIFIC_PID=browser-1&STUDY_ID=pilot")
     page.wait_for_selector("#consent-view:not([hidden])")
     assert page.locator("#consent-text strong").inner_text() == "short runs"
