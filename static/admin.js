@@ -128,7 +128,8 @@ function renderStudy(res) {
       <td>${p.answers}</td><td>${p.median_response_ms === null ? "–" : (p.median_response_ms / 1000).toFixed(1)}</td>
       <td>${checks}</td><td>${fmt(last)}</td>
       <td>${p.outcome_probability === null || p.outcome_probability === undefined ? "–" : p.outcome_probability.toFixed(2)}</td>
-      <td>${p.excluded ? "left out" : "in"}</td></tr>`;
+      <td>${p.excluded ? "left out" : "in"}</td>
+      <td>${RETURNABLE.includes(p.stage) ? `<button type="button" class="mark-returned" data-participant="${esc(p.id)}" title="they returned their place on the panel: it goes to a replacement">Mark returned</button>` : ""}</td></tr>`;
   }).join("");
   drawFigure(res);
 }
@@ -179,6 +180,17 @@ function drawFigure(res) {
   </svg>`;
 }
 
+// the stages a researcher can mark "returned" (db.studies: unfinished, or timed out)
+const RETURNABLE = ["consent", "instructions", "tasks", "timed_out", "expired"];
+
+async function markReturned(participant) {
+  clearError();
+  try {
+    await api("PATCH", `/studies/${state.study}/participants/${participant}`, { stage: "returned" });
+    await refresh();
+  } catch (err) { showError(err.message); }
+}
+
 async function setStatus(status) {
   clearError();
   try {
@@ -216,6 +228,12 @@ $("resume").addEventListener("click", () => setStatus("open"));
 $("close").addEventListener("click", () => {
   if (confirm("Close the study? A closed study takes no new participants, ever.")) setStatus("closed");
 });
+$("participants").addEventListener("click", (ev) => {
+  const b = ev.target.closest("button.mark-returned");
+  if (b && confirm("Mark this participant returned? Their place goes to a replacement.")) {
+    markReturned(b.dataset.participant);
+  }
+});
 $("csv").addEventListener("click", () => download(`/studies/${state.study}/answers.csv`, `study-${state.study}-answers.csv`));
 $("json").addEventListener("click", () => download(`/studies/${state.study}/export`, `study-${state.study}.json`));
 $("exclude-form").addEventListener("submit", async (ev) => {
@@ -241,6 +259,16 @@ $("study-form").addEventListener("submit", async (ev) => {
   };
   if (f.get("seed")) body.seed = Number(f.get("seed"));
   if (f.get("completion_url")) body.completion_url = f.get("completion_url");
+  const codes = {};
+  for (const outcome of ["completed", "declined", "screened_out", "timed_out"]) {
+    if (f.get(`code_${outcome}`)) codes[outcome] = f.get(`code_${outcome}`);
+  }
+  if (Object.keys(codes).length) body.completion_codes = codes;
+  for (const limit of ["time_limit_s", "inactivity_limit_s"]) {
+    if (f.get(limit)) body[limit] = Number(f.get(limit));
+  }
+  const origins = String(f.get("frame_origins") || "").split(/\s+/).filter(Boolean);
+  if (origins.length) body.frame_origins = origins;
   try {
     const { data } = await api("POST", "/studies", body);
     $("new-study").open = false;

@@ -196,3 +196,29 @@ def test_a_study_without_the_panels_origin_is_not_shown_in_its_frame(
     page.wait_for_timeout(1500)
     (frame,) = [f for f in page.frames if f != page.main_frame]
     assert frame.url.startswith("chrome-error:")  # refused: frame-ancestors 'self'
+
+
+def test_the_researcher_marks_a_participant_returned_on_the_dashboard(
+        server: Server, page: Page) -> None:
+    study = _study(server, name="Returns", participants_per_condition=1)
+    r = httpx.get(f"{server.url}{study['join_url']}", params={"PROLIFIC_PID": "gone-1"},
+                  timeout=30)
+    assert r.status_code == 303  # to the participant's page: enrolled
+    full = httpx.get(f"{server.url}{study['join_url']}", params={"PROLIFIC_PID": "next-1"},
+                     timeout=30)
+    assert full.status_code == 409  # the one place is held
+    page.goto(f"{server.url}/admin")
+    page.fill("#login-form input[name=token]", ADMIN)
+    page.click("#login-form button[type=submit]")
+    page.click("#studies tbody tr:has-text('Returns')")
+    row = page.locator("#participants tbody tr:has-text('gone-1')")
+    page.once("dialog", lambda dialog: dialog.accept())
+    row.locator("button.mark-returned").click()
+    page.wait_for_function("() => [...document.querySelectorAll('#participants tbody tr')].some("
+                           "r => r.textContent.includes('gone-1') && "
+                           "r.cells[3].textContent === 'returned')", timeout=15000)
+    assert row.locator("button.mark-returned").count() == 0
+    assert page.inner_text("#conditions tbody tr td:nth-child(3)") == "0 / 1"
+    again = httpx.get(f"{server.url}{study['join_url']}", params={"PROLIFIC_PID": "next-1"},
+                      timeout=30)
+    assert again.status_code == 303  # the replacement takes the place
