@@ -5,7 +5,10 @@ person's browser would (:mod:`app.studies.simulate`): the server assigns their c
 practice pairs and attention checks, and the dashboard (``/admin``) fills as for people.
 ``--noise`` picks the automated expert's answers (``core.expert.NOISE_PRESETS``: e.g.
 ``mistake`` flips 10 % of them). The external ids are ``sim-<seed>-<i>``: the same command
-again resumes those participants instead of enrolling new ones.
+again resumes those participants instead of enrolling new ones. ``--abandon 0.2``: a fifth of
+them leave after a few answers and never come back; each is followed by a replacement
+(``sim-<seed>-<N>``, ``<N+1>``, …) that waits for the place the study frees once the one who
+left is past its time limit or inactivity limit.
 """
 
 from __future__ import annotations
@@ -40,7 +43,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--think", type=_think_range, default=(0.0, 0.0), metavar="LOW,HIGH",
                    help="seconds each participant waits before an answer, drawn uniformly "
                         "(e.g. 2,8; default 0,0: at once)")
+    s.add_argument("--abandon", type=_rate, default=0.0, metavar="RATE",
+                   help="share of participants who leave after 0-3 answers, each followed by "
+                        "a replacement (default 0)")
     s.set_defaults(func=simulate)
+
+
+def _rate(text: str) -> float:
+    try:
+        rate = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {text!r}") from None
+    if not 0 <= rate < 1:
+        raise argparse.ArgumentTypeError(f"expected a rate in [0, 1), got {text!r}")
+    return rate
 
 
 def _think_range(text: str) -> tuple[float, float]:
@@ -59,6 +75,9 @@ def simulate(args: argparse.Namespace) -> int:
     from app.studies.simulate import SimulatedParticipant, simulate_study
 
     def report(p: SimulatedParticipant) -> None:
+        if p.abandoned:
+            print(f"{p.external_id}: left after {p.steps} answers", flush=True)
+            return
         print(f"{p.external_id}: {p.steps} answers in {p.seconds:.1f} s, completion code "
               f"{p.completion_code}", flush=True)
 
@@ -66,8 +85,10 @@ def simulate(args: argparse.Namespace) -> int:
         done = simulate_study(lambda: httpx.Client(base_url=args.url, timeout=60.0), args.study,
                               args.participants, noise=args.noise, seed=args.seed,
                               concurrency=args.concurrency, think_s=args.think,
-                              on_done=report)
+                              abandon=args.abandon, on_done=report)
     except (httpx.HTTPError, RuntimeError) as exc:
         raise CommandFailed(str(exc)) from None
-    print(f"{len(done)} participants finished study {args.study}", file=sys.stderr)
+    left = sum(p.abandoned for p in done)
+    print(f"{len(done) - left} participants finished study {args.study}"
+          + (f", {left} left and were replaced" if left else ""), file=sys.stderr)
     return 0

@@ -7,10 +7,18 @@ code. Answers come from :class:`core.expert.AutomatedExpert` with the chosen noi
 preset, judging the pair's runs as they are shown (it is never told the condition or which
 pairs are checks). Where both runs are the same run (an ``identical`` check), it answers
 "can't tell", as anybody who looks would; the response model itself has no such answer.
+
+With an abandonment rate, that share of them stop after a few answers (or before the
+consent) and never come back, as people on a panel do; each is followed by a replacement, a new
+person who joins at once and, while the study is full (the one who left still holds the place,
+until the study's time limit or inactivity limit frees it), tries again every second, as a
+panel keeps the slot open.
 """
 
 from __future__ import annotations
 
+import itertools
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -30,6 +38,8 @@ __all__ = ["SimulatedParticipant", "simulate_participant", "simulate_study"]
 API = "/api/v1"
 #: the longest one step's pair may take to be prepared (seconds)
 STEP_TIMEOUT_S = 600.0
+#: replacements of one place at most (each may leave too)
+MAX_REPLACEMENTS = 20
 
 
 @dataclass(frozen=True)
@@ -39,6 +49,8 @@ class SimulatedParticipant:
     steps: int
     completion_code: str | None
     seconds: float
+    #: the participant stopped after ``steps`` answers and never came back
+    abandoned: bool = False
 
 
 def _check(r: httpx.Response, what: str) -> httpx.Response:
@@ -50,17 +62,23 @@ def _check(r: httpx.Response, what: str) -> httpx.Response:
 def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
                          noise: str, rng: np.random.Generator, response_ms: int = 1500,
                          think_s: tuple[float, float] = (0.0, 0.0),
-                         coin: bool = False) -> SimulatedParticipant:
+                         coin: bool = False, abandon_after: int | None = None,
+                         wait_for_place: bool = False) -> SimulatedParticipant:
     """One participant from the join link to the completion code; ``client`` has the server's
     base URL (any ``httpx.Client``, FastAPI's ``TestClient`` too). ``think_s``: before each
-    answer it waits a time drawn uniformly from this range, as a person watching the runs."""
+    answer it waits a time drawn uniformly from this range, as a person watching the runs.
+    ``abandon_after``: the participant stops after that many answers (0: before the consent).
+    ``wait_for_place``: a full study is asked again every second (a replacement waiting for
+    a place to be freed), for up to :data:`STEP_TIMEOUT_S`."""
     t0 = time.monotonic()
     deadline = t0 + STEP_TIMEOUT_S
     while True:
         r = client.get(f"/studies/{quote(study_id)}/join",
                        params={"pid": external_id, "SESSION_ID": f"{external_id}-session"},
                        follow_redirects=False)
-        if r.status_code != 429 or time.monotonic() > deadline:
+        full = r.status_code == 409 and "all the participants it needs" in r.text
+        if not (r.status_code == 429 or (full and wait_for_place)) \
+                or time.monotonic() > deadline:
             break
         # the join limits (all simulated participants come from one address): as asked
         time.sleep(float(r.headers.get("retry-after", "1")))
@@ -73,6 +91,8 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
     me = _check(client.get(f"{API}/participants/{pid}", headers=headers), "reading the page").json()
     domain = get_domain(me["domain"])
     expert = AutomatedExpert(domain, LearnerConfig.for_domain(domain), noise=noise)
+    if abandon_after == 0:
+        return SimulatedParticipant(external_id, pid, 0, None, time.monotonic() - t0, True)
     if me["stage"] == "consent":
         me = _check(client.post(f"{API}/participants/{pid}/consent", headers=headers,
                                 json={"agree": True}), "consenting").json()
@@ -82,6 +102,9 @@ def simulate_participant(client: httpx.Client, study_id: str, external_id: str,
     steps = 0
     deadline = time.monotonic() + STEP_TIMEOUT_S
     while me["stage"] in ("practice", "questions"):
+        if abandon_after is not None and steps >= abandon_after:
+            return SimulatedParticipant(external_id, pid, steps, None, time.monotonic() - t0,
+                                        True)
         r = client.get(f"{API}/participants/{pid}/step", params={"wait": 20}, headers=headers)
         if r.status_code == 202:
             if time.monotonic() > deadline:
@@ -120,20 +143,37 @@ def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Genera
 def simulate_study(make_client: Callable[[], httpx.Client], study_id: str, participants: int,
                    noise: str = "probit", seed: int = 0, concurrency: int = 4,
                    prefix: str = "sim", think_s: tuple[float, float] = (0.0, 0.0),
-                   coin: bool = False,
+                   coin: bool = False, abandon: float = 0.0,
                    on_done: Callable[[SimulatedParticipant], None] | None = None,
                    ) -> list[SimulatedParticipant]:
     """``participants`` automated participants, ``concurrency`` at a time, with external ids
-    ``{prefix}-{seed}-{i}``; participant ``i`` answers from the random stream ``(seed, i)``."""
+    ``{prefix}-{seed}-{i}``; participant ``i`` answers from the random stream ``(seed, i)``.
 
-    def one(i: int) -> SimulatedParticipant:
-        with make_client() as client:
-            done = simulate_participant(client, study_id, f"{prefix}-{seed}-{i}", noise,
-                                        np.random.default_rng([seed, i]), think_s=think_s,
-                                        coin=coin)
-        if on_done is not None:
-            on_done(done)
-        return done
+    ``abandon``: the probability that a participant leaves after 0–3 answers (drawn from the
+    stream ``(seed, i, 1)``); each who does is followed by a replacement, numbered from
+    ``participants`` on (up to :data:`MAX_REPLACEMENTS` for one place). With ``abandon``
+    above 0, every participant who finds the study full waits for a place. Every participant
+    is in the answer, those who left too (``abandoned``)."""
+    numbers = itertools.count(participants)
+    lock = threading.Lock()
+
+    def one(i: int) -> list[SimulatedParticipant]:
+        out: list[SimulatedParticipant] = []
+        while True:
+            leave = np.random.default_rng([seed, i, 1])
+            after = int(leave.integers(0, 4)) if leave.random() < abandon else None
+            with make_client() as client:
+                done = simulate_participant(client, study_id, f"{prefix}-{seed}-{i}", noise,
+                                            np.random.default_rng([seed, i]), think_s=think_s,
+                                            coin=coin, abandon_after=after,
+                                            wait_for_place=bool(out) or abandon > 0)
+            if on_done is not None:
+                on_done(done)
+            out.append(done)
+            if not done.abandoned or len(out) > MAX_REPLACEMENTS:
+                return out
+            with lock:
+                i = next(numbers)
 
     with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
-        return list(pool.map(one, range(participants)))
+        return [p for group in pool.map(one, range(participants)) for p in group]

@@ -6,6 +6,7 @@ preview and submit form, and the framing headers of a study's participant pages.
 from __future__ import annotations
 
 import time
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote
@@ -13,7 +14,7 @@ from urllib.parse import quote
 import numpy as np
 from fastapi.testclient import TestClient
 
-from app.studies.simulate import simulate_participant
+from app.studies.simulate import simulate_participant, simulate_study
 from tests.app.test_studies import ADMIN, H, _join, _step, _study, _through_intro
 from tests.sessions_support import TINY, client
 
@@ -225,3 +226,23 @@ def test_only_a_studys_participant_pages_may_be_framed_by_its_origins(tmp_path: 
             csp = _csp(r)
             assert csp["frame-ancestors"] == ["'self'"] and csp["form-action"] == ["'self'"], url
             assert r.headers["x-frame-options"] == "SAMEORIGIN", url
+
+
+def test_simulated_participants_who_abandon_are_replaced_until_the_quota_fills(
+        tmp_path: Path) -> None:
+    """``tpq study simulate --abandon``: participant 0 leaves (seed 6, rate 0.4: the others
+    stay); a replacement, ``sim-6-3``, takes a place, and the study's inactivity limit frees
+    the one that was left, so that all three places are completed."""
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = _study(c, conditions=ONE, participants_per_condition=3, max_queries=4,
+                       inactivity_limit_s=1)  # 4 questions: one who leaves after 0-3 left
+        done = simulate_study(lambda: nullcontext(c), study["id"], 3, noise="noiseless",
+                              seed=6, concurrency=1, abandon=0.4)
+        assert [(p.external_id, p.abandoned) for p in done] == [
+            ("sim-6-0", True), ("sim-6-3", False), ("sim-6-1", False), ("sim-6-2", False)]
+        view = _view(c, study)
+        assert (view["completed"], view["enrolled"]) == (3, 3)
+        results = c.get(f"/api/v1/studies/{study['id']}/results", headers=H).json()
+        stages = {p["external_id"]: p["stage"] for p in results["participants"]}
+        assert stages == {"sim-6-0": "timed_out", "sim-6-1": "complete",
+                          "sim-6-2": "complete", "sim-6-3": "complete"}
