@@ -50,6 +50,7 @@ __all__ = [
     "StudyRow",
     "ParticipantRow",
     "TrialRow",
+    "DeletionRow",
     "LinkKeyRow",
     "EXPERT_KINDS",
     "SESSION_STATUSES",
@@ -382,6 +383,22 @@ class TrialRow(Base):
     response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+
+class DeletionRow(Base):
+    """The record that a participant's data was deleted at their request: which participant
+    of which study (tpq's id and enrolment number, nothing they gave, not the panel's id), when,
+    and by whom (the researcher's word for it, e.g. "the admin, by email of 3 May")."""
+
+    __tablename__ = "deletions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"),
+                                          index=True)
+    participant_id: Mapped[str] = mapped_column(String(32))
+    number: Mapped[int] = mapped_column(Integer)
+    requested_by: Mapped[str] = mapped_column(String(200), default="")
+    deleted_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class LinkKeyRow(Base):

@@ -15,6 +15,7 @@ from sqlalchemy import CursorResult, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from db.models import (
+    DeletionRow,
     ParticipantRow,
     QueryRow,
     ResponseRow,
@@ -30,6 +31,7 @@ __all__ = [
     "list_studies",
     "condition_counts",
     "count_participants",
+    "list_deletions",
     "count_begun",
     "expire_unbegun",
     "time_out",
@@ -98,10 +100,19 @@ def condition_counts(db: Session, study_id: str) -> dict[int, tuple[int, int]]:
 
 
 def count_participants(db: Session, study_id: str) -> int:
-    """Participants ever enrolled in the study (declined ones too): the next one's number."""
+    """Participants ever enrolled in the study (declined ones too, and those whose data was
+    deleted since): the next one's number."""
     stmt = select(func.count()).select_from(ParticipantRow).where(
         ParticipantRow.study_id == study_id)
-    return int(db.scalar(stmt) or 0)
+    gone = select(func.count()).select_from(DeletionRow).where(DeletionRow.study_id == study_id)
+    return int(db.scalar(stmt) or 0) + int(db.scalar(gone) or 0)
+
+
+def list_deletions(db: Session, study_id: str) -> Sequence[DeletionRow]:
+    """The study's log of participants' data deleted at their request, oldest first."""
+    stmt = (select(DeletionRow).where(DeletionRow.study_id == study_id)
+            .order_by(DeletionRow.id))
+    return db.scalars(stmt).all()
 
 
 def count_begun(db: Session, study_id: str) -> int:

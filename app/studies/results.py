@@ -14,6 +14,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.experiments.spreadsheet import csv_writer
+from app.studies.erasure import deletions
 from app.studies.plan import planned_trials, step_order
 from app.studies.schemas import ConditionCurve, CurvePoint, ParticipantSummary, StudyResults
 from app.studies.service import Studies
@@ -171,7 +172,8 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
                         if session is not None else None),
         })
     db.commit()
-    return {"study": study.model_dump(mode="json"), "participants": people}
+    return {"study": study.model_dump(mode="json"), "participants": people,
+            "deletions": deletions(db, study_id)}
 
 
 def _iso(value: datetime | None) -> str:

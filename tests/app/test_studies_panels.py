@@ -246,3 +246,39 @@ def test_simulated_participants_who_abandon_are_replaced_until_the_quota_fills(
         stages = {p["external_id"]: p["stage"] for p in results["participants"]}
         assert stages == {"sim-6-0": "timed_out", "sim-6-1": "complete",
                           "sim-6-2": "complete", "sim-6-3": "complete"}
+
+
+def test_a_participants_data_is_deleted_on_request_and_the_deletion_logged(
+        tmp_path: Path) -> None:
+    with client(tmp_path, admin_token=ADMIN) as c:
+        study = _study(c, conditions=ONE, participants_per_condition=1, practice_queries=1)
+        pid, h = _join(c, study["id"], PROLIFIC_PID="private-5f3a", SESSION_ID="sess-77")
+        _through_intro(c, pid, h)
+        step = _step(c, pid, h)
+        assert c.post(f"/api/v1/participants/{pid}/answer", headers=h, json={
+            "step": step["step"], "choice": "A", "response_ms": 700}).status_code == 200
+        _step(c, pid, h)  # the first question, posed by the learner
+        (before,) = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()[
+            "participants"]
+        sid = before["session"]["session"]["id"]
+        url = f"/api/v1/studies/{study['id']}/participants/{pid}"
+        assert c.delete(url).status_code == 401
+        assert c.delete(url, headers=h).status_code == 403
+        assert c.delete(f"/api/v1/studies/nope/participants/{pid}", headers=H).status_code == 404
+        r = c.delete(url, headers=H, params={"requested_by": "admin, email of 20 Dec"})
+        assert r.status_code == 204
+        assert c.delete(url, headers=H).status_code == 404  # gone already
+        assert c.get(f"/api/v1/participants/{pid}", headers=h).status_code == 404
+        assert c.get(f"/api/v1/sessions/{sid}", headers=H).status_code == 404
+        export = c.get(f"/api/v1/studies/{study['id']}/export", headers=H)
+        assert export.json()["participants"] == []
+        (log,) = export.json()["deletions"]
+        assert (log["participant"], log["number"], log["requested_by"]) == (
+            pid, 0, "admin, email of 20 Dec") and log["deleted_at"]
+        assert "private-5f3a" not in export.text and "sess-77" not in export.text
+        csv_text = c.get(f"/api/v1/studies/{study['id']}/answers.csv", headers=H).text
+        assert pid not in csv_text and "private-5f3a" not in csv_text
+        # the place is free, and the next participant's number is a new one
+        _join(c, study["id"], pid="next")
+        (p,) = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()["participants"]
+        assert p["number"] == 1

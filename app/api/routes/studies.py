@@ -34,6 +34,7 @@ from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
 from app.replay.links import TRIAL_REPLAY
 from app.sessions.errors import Conflict, NotFound
 from app.sessions.schemas import BranchesPublic, Preparing
+from app.studies.erasure import delete_participant
 from app.studies.outcomes import MTURK_PREVIEW
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
@@ -118,6 +119,18 @@ def update_participant(study_id: StudyId, participant_id: ParticipantId, body: P
     stops and their place goes to a replacement; 409 for one who completed, declined or was
     screened out. The answer is the study with its counts."""
     return studies.mark_returned(db, study_id, participant_id)
+
+
+@api_router.delete("/{study_id}/participants/{participant_id}",
+                   status_code=status.HTTP_204_NO_CONTENT)
+def delete_participant_data(
+    study_id: StudyId, participant_id: ParticipantId, db: DbDep, studies: StudiesDep,
+    requested_by: Annotated[str, Query(max_length=200, description="at whose word (logged)")] = "",
+) -> Response:
+    """Delete the participant's data at their request (their answers, trials and learning
+    session); the study's deletion log keeps which participant, when and ``requested_by``."""
+    delete_participant(studies, db, study_id, participant_id, requested_by)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @api_router.get("/{study_id}/results")

@@ -1,6 +1,7 @@
 """studies on panels: completion codes per outcome, origins that may frame the participant
 pages, a time limit and an inactivity limit; participants: their last step forward, when their
-path ended, the stages "timed_out", "returned" and "screened_out"; sessions: "stopped".
+path ended, the stages "timed_out", "returned" and "screened_out"; sessions: "stopped";
+deletions: the log of participants' data deleted at their request.
 
 Revision ID: 0009
 Revises: 0008
@@ -31,6 +32,20 @@ _STATUSES_NOW = "('active', 'finished', 'failed', 'stopped')"
 
 
 def upgrade() -> None:
+    op.create_table(
+        "deletions",
+        sa.Column("id", sa.Integer(), autoincrement=True, nullable=False),
+        sa.Column("study_id", sa.String(length=32), nullable=False),
+        sa.Column("participant_id", sa.String(length=32), nullable=False),
+        sa.Column("number", sa.Integer(), nullable=False),
+        sa.Column("requested_by", sa.String(length=200), nullable=False),
+        sa.Column("deleted_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(["study_id"], ["studies.id"],
+                                name=op.f("fk_deletions_study_id_studies"), ondelete="CASCADE"),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_deletions")),
+    )
+    with op.batch_alter_table("deletions", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_deletions_study_id"), ["study_id"], unique=False)
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.add_column(sa.Column("completion_codes", sa.JSON(), nullable=False,
                                       server_default="{}"))
@@ -71,3 +86,6 @@ def downgrade() -> None:
         batch_op.drop_column("time_limit_s")
         batch_op.drop_column("frame_origins")
         batch_op.drop_column("completion_codes")
+    with op.batch_alter_table("deletions", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_deletions_study_id"))
+    op.drop_table("deletions")
