@@ -21,6 +21,17 @@ function showEnded(stage) {
   $("ended-text").textContent = text;
 }
 
+// Whether the participant's path has ended meanwhile (an answer refused with 409: timed out,
+// or marked returned, while the pair was shown).
+async function pathEnded(api, id) {
+  try {
+    const { data } = await api("GET", `/participants/${id}`);
+    return !["practice", "questions"].includes(data.stage);
+  } catch (_) {
+    return false;
+  }
+}
+
 let outcomeSent = false;
 
 function showOutcome(data) {

@@ -173,6 +173,7 @@ async function answer(choice) {
     if (!state.early) $("replay-wait").hidden = false;
     await nextStep();
   } catch (err) {
+    if (err.status === 409 && await pathEnded(api, state.id)) { await load(); return; }
     showError(err.message);
     if (state.early) {  // the answer was not stored: the answered pair again
       state.early = null;

@@ -16,20 +16,28 @@ participant or session.
 
 from __future__ import annotations
 
+import logging
 import re
 from collections import OrderedDict
-from urllib.parse import parse_qs, unquote
+from urllib.parse import parse_qs
+
+from sqlalchemy.exc import SQLAlchemyError
 
 from app.sessions.service import Service
 from db import studies as store
 
 __all__ = ["FrameOrigins", "may_be_framed"]
 
-_JOIN = re.compile(r"^/studies/([^/]{1,64})/join/?$")
-_PAGE = re.compile(r"^/participate/([^/]{1,64})/?$")
+log = logging.getLogger(__name__)
+
+#: the ids tpq makes (uuid4 hex): anything else names nothing, and is not looked up (a path
+#: with a NUL reaches this middleware before the edge's 422)
+_ID = r"([0-9A-Za-z_-]{1,64})"
+_JOIN = re.compile(rf"^/studies/{_ID}/join/?$")
+_PAGE = re.compile(rf"^/participate/{_ID}/?$")
 _PLAYER = "/viser-client"
-_TRIAL = re.compile(r"^/api/v1/participants/([^/]{1,64})/")
-_SESSION = re.compile(r"^/api/v1/sessions/([^/]{1,64})/")
+_TRIAL = re.compile(rf"^/api/v1/participants/{_ID}/")
+_SESSION = re.compile(rf"^/api/v1/sessions/{_ID}/")
 #: entries kept of each kind (a study's origins, a participant's or session's study)
 _KEEP = 20_000
 
@@ -58,7 +66,16 @@ class FrameOrigins:
 
     def origins(self, path: str, query: str = "") -> tuple[str, ...]:
         """The origins besides the app's own that may frame the page at ``path`` (with its
-        query string ``query``) and receive its forms; ``()`` for every other page."""
+        query string ``query``) and receive its forms; ``()`` for every other page, and while
+        the database cannot be read (the page then keeps the app's own headers, and its own
+        route answers for the outage)."""
+        try:
+            return self._lookup(path, query)
+        except SQLAlchemyError:
+            log.warning("the framing origins of %r could not be read", path, exc_info=True)
+            return ()
+
+    def _lookup(self, path: str, query: str) -> tuple[str, ...]:
         study_id = self._study_of(path, query)
         if study_id is None:
             return ()
@@ -75,15 +92,15 @@ class FrameOrigins:
 
     def _study_of(self, path: str, query: str) -> str | None:
         if m := _JOIN.match(path):
-            return unquote(m.group(1))
+            return m.group(1)
         if m := _PAGE.match(path):
-            return self._participant_study(unquote(m.group(1)))
+            return self._participant_study(m.group(1))
         if path.startswith(_PLAYER):
             played = parse_qs(query).get("playbackPath", [""])[0]
             if m := _TRIAL.match(played):
-                return self._participant_study(unquote(m.group(1)))
+                return self._participant_study(m.group(1))
             if m := _SESSION.match(played):
-                return self._session_study(unquote(m.group(1)))
+                return self._session_study(m.group(1))
         return None
 
     def _participant_study(self, participant_id: str) -> str | None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import html
 import threading
+import time
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -222,3 +223,25 @@ def test_the_researcher_marks_a_participant_returned_on_the_dashboard(
     again = httpx.get(f"{server.url}{study['join_url']}", params={"PROLIFIC_PID": "next-1"},
                       timeout=30)
     assert again.status_code == 303  # the replacement takes the place
+
+
+def test_a_participant_past_the_time_limit_gets_the_time_out_code(
+        server: Server, page: Page) -> None:
+    """Their answer after the limit is refused; the page says the time is up and sends them
+    to the panel with the time-out code."""
+    study = _study(server, time_limit_s=4, completion_url=PROLIFIC, completion_codes=CODES)
+    seen = _stand_in_prolific(page)
+    page.goto(f"{server.url}{study['join_url']}?PROLIFIC_PID=slow-1")
+    joined = time.monotonic()
+    page.click("#agree")
+    page.click("#begin")
+    page.wait_for_selector("#btn-b:not([disabled])", timeout=60000)
+    time.sleep(max(0.0, joined + 4.5 - time.monotonic()))
+    page.click("#btn-b")
+    page.wait_for_selector("#ended-view:not([hidden])", timeout=15000)
+    assert page.inner_text("#ended-title") == "Time is up"
+    assert page.inner_text("#completion-code") == "C4LATE"
+    page.wait_for_url("https://app.prolific.com/**", timeout=15000)
+    assert seen == ["https://app.prolific.com/submissions/complete?cc=C4LATE"]
+    (me,) = _participants(server, study)
+    assert me["stage"] == "timed_out" and me["session"]["session"]["status"] == "stopped"
