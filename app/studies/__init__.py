@@ -6,6 +6,10 @@
   the current step, its answer): :class:`~app.studies.participants.Participants`;
 - :mod:`app.studies.plan`: what a participant's steps and trials are, from the study's seed
   (pure functions of the rows);
+- :mod:`app.studies.outcomes`: how a path ends and what the panel is told (the outcome's
+  completion code, the link back, MTurk's submit form);
+- :mod:`app.studies.framing`: which origins may frame a study's participant pages;
+- :mod:`app.studies.erasure`: a participant's data deleted at their request, and the log of it;
 - :mod:`app.studies.results`: what the participants gave, for the researcher;
 - :mod:`app.studies.schemas`: the API's bodies.
 
@@ -20,7 +24,9 @@ tasks, under the study's cap of participants active at once, in one transaction 
 trials of their first two steps; every other practice pair and check is made when the
 participant reaches the step before it (:meth:`Studies.prepare`), so a person who stops early
 costs only what they saw. A participant who has not begun within ``join_expire_s`` of joining
-is ``expired`` and gives their place in the condition back.
+is ``expired`` and gives their place in the condition back; so does one past the study's
+``time_limit_s`` or ``inactivity_limit_s`` (``timed_out``, their learning session stopped), or
+marked ``returned`` by the researcher.
 
 Practice pairs and checks are :class:`~db.models.TrialRow` s, a table the learner never reads,
 so they never reach the likelihood. A participant's page sees steps only: the pair, its replay,
