@@ -129,7 +129,8 @@ function renderStudy(res) {
       <td>${checks}</td><td>${fmt(last)}</td>
       <td>${p.outcome_probability === null || p.outcome_probability === undefined ? "–" : p.outcome_probability.toFixed(2)}</td>
       <td>${p.excluded ? "left out" : "in"}</td>
-      <td>${RETURNABLE.includes(p.stage) ? `<button type="button" class="mark-returned" data-participant="${esc(p.id)}" title="they returned their place on the panel: it goes to a replacement">Mark returned</button>` : ""}</td></tr>`;
+      <td>${RETURNABLE.includes(p.stage) ? `<button type="button" class="mark-returned" data-participant="${esc(p.id)}" title="they returned their place on the panel: it goes to a replacement">Mark returned</button>` : ""}
+        <button type="button" class="delete-data" data-participant="${esc(p.id)}" title="delete everything of this participant at their request (the deletion is logged)">Delete data</button></td></tr>`;
   }).join("");
   drawFigure(res);
 }
@@ -191,6 +192,17 @@ async function markReturned(participant) {
   } catch (err) { showError(err.message); }
 }
 
+async function deleteData(participant) {
+  const by = prompt("Delete all of this participant's data, at their request? It cannot be " +
+                    "undone; the study's log keeps that it was done. At whose request?");
+  if (by === null) return;
+  clearError();
+  try {
+    await api("DELETE", `/studies/${state.study}/participants/${participant}?requested_by=${encodeURIComponent(by.slice(0, 200))}`);
+    await refresh();
+  } catch (err) { showError(err.message); }
+}
+
 async function setStatus(status) {
   clearError();
   try {
@@ -233,6 +245,8 @@ $("participants").addEventListener("click", (ev) => {
   if (b && confirm("Mark this participant returned? Their place goes to a replacement.")) {
     markReturned(b.dataset.participant);
   }
+  const d = ev.target.closest("button.delete-data");
+  if (d) deleteData(d.dataset.participant);
 });
 $("csv").addEventListener("click", () => download(`/studies/${state.study}/answers.csv`, `study-${state.study}-answers.csv`));
 $("json").addEventListener("click", () => download(`/studies/${state.study}/export`, `study-${state.study}.json`));

@@ -223,6 +223,15 @@ def test_the_researcher_marks_a_participant_returned_on_the_dashboard(
     again = httpx.get(f"{server.url}{study['join_url']}", params={"PROLIFIC_PID": "next-1"},
                       timeout=30)
     assert again.status_code == 303  # the replacement takes the place
+    # the one who left asks for their data to be deleted
+    (gone,) = [p for p in _participants(server, study) if p["external_id"] == "gone-1"]
+    page.once("dialog", lambda dialog: dialog.accept("email of 24 Dec"))
+    row.locator("button.delete-data").click()
+    row.wait_for(state="detached", timeout=15000)
+    r = httpx.get(f"{server.url}/api/v1/studies/{study['id']}/export", headers=H, timeout=30)
+    assert [p["external_id"] for p in r.json()["participants"]] == ["next-1"]
+    assert [(d["participant"], d["requested_by"]) for d in r.json()["deletions"]] == [
+        (gone["id"], "email of 24 Dec")]
 
 
 def test_a_participant_past_the_time_limit_gets_the_time_out_code(
