@@ -282,3 +282,16 @@ def test_a_participants_data_is_deleted_on_request_and_the_deletion_logged(
         _join(c, study["id"], pid="next")
         (p,) = c.get(f"/api/v1/studies/{study['id']}/export", headers=H).json()["participants"]
         assert p["number"] == 1
+
+
+def test_the_abandonment_rate_is_a_rate(capsys: Any) -> None:
+    from app.cli import main
+
+    for bad in ("1", "-0.1", "often"):
+        try:
+            main(["study", "simulate", "--study", "x", "--participants", "1", "--abandon", bad])
+        except SystemExit as exc:
+            assert exc.code == 2
+        else:
+            raise AssertionError(f"--abandon {bad} was taken")
+        assert f"expected a rate in [0, 1), got '{bad}'" in capsys.readouterr().err
