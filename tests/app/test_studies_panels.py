@@ -94,19 +94,20 @@ def test_each_outcome_gets_its_code_and_the_link_back(tmp_path: Path) -> None:
 
 def test_a_participant_past_the_time_limit_is_replaced_and_the_quota_fills(
         tmp_path: Path) -> None:
-    """One place, a 2 s limit: the first participant begins and abandons; the study is full
+    """One place, a 4 s limit: the first participant begins and abandons; the study is full
     until their time is up; then they are timed out (their session stopped, the time-out code
     on their page) and a replacement takes the place and completes it."""
     with client(tmp_path, admin_token=ADMIN) as c:
         study = _study(c, conditions=ONE, participants_per_condition=1, max_queries=1,
-                       time_limit_s=2, completion_url=PROLIFIC, completion_codes=CODES)
+                       time_limit_s=4, completion_url=PROLIFIC, completion_codes=CODES)
+        joined = time.monotonic()
         gone, hg = _join(c, study["id"], pid="gone")
         _through_intro(c, gone, hg)
         _step(c, gone, hg)  # sees the first pair, then leaves
         r = c.get(f"/studies/{study['id']}/join", params={"pid": "late"}, follow_redirects=False)
         assert r.status_code == 409 and "all the participants it needs" in r.text
         assert _view(c, study)["active"] == 1
-        time.sleep(2.2)
+        time.sleep(max(0.0, joined + 4.3 - time.monotonic()))
         # their own request marks them (lazily): the time-out code, and no more pairs
         me = _me(c, gone, hg)
         assert (me["stage"], me["completion_code"]) == ("timed_out", "C3LATE")
@@ -127,13 +128,13 @@ def test_a_participant_past_the_time_limit_is_replaced_and_the_quota_fills(
 
 def test_the_inactivity_limit_counts_from_the_last_step_forward(tmp_path: Path) -> None:
     with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
-        study = _study(c, conditions=ONE, consent="Agree?", inactivity_limit_s=2)
+        study = _study(c, conditions=ONE, consent="Agree?", inactivity_limit_s=3)
         pid, h = _join(c, study["id"], pid="slow")
-        time.sleep(1.2)
+        time.sleep(1.8)
         c.post(f"/api/v1/participants/{pid}/consent", headers=h, json={"agree": True})
-        time.sleep(1.2)  # 2.4 s after the join, 1.2 s after the consent: still in
+        time.sleep(1.8)  # 3.6 s after the join, 1.8 s after the consent: still in
         assert _me(c, pid, h)["stage"] == "instructions"
-        time.sleep(1.2)
+        time.sleep(1.8)
         # the researcher's reads apply it too (Studies.expire_in)
         assert _view(c, study)["enrolled"] == 0
         assert _me(c, pid, h)["stage"] == "timed_out"
@@ -232,10 +233,13 @@ def test_simulated_participants_who_abandon_are_replaced_until_the_quota_fills(
         tmp_path: Path) -> None:
     """``tpq study simulate --abandon``: participant 0 leaves (seed 6, rate 0.4: the others
     stay); a replacement, ``sim-6-3``, takes a place, and the study's inactivity limit frees
-    the one that was left, so that all three places are completed."""
+    the one that was left (the last of the others waits for it), so that all three places are
+    completed."""
     with client(tmp_path, admin_token=ADMIN) as c:
+        # 4 questions: one who leaves after 0-3 answers has left; 3 s without an answer frees
+        # their place (and is far more than the learner takes to pose a pair here)
         study = _study(c, conditions=ONE, participants_per_condition=3, max_queries=4,
-                       inactivity_limit_s=1)  # 4 questions: one who leaves after 0-3 left
+                       inactivity_limit_s=3)
         done = simulate_study(lambda: nullcontext(c), study["id"], 3, noise="noiseless",
                               seed=6, concurrency=1, abandon=0.4)
         assert [(p.external_id, p.abandoned) for p in done] == [

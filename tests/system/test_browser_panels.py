@@ -238,14 +238,14 @@ def test_a_participant_past_the_time_limit_gets_the_time_out_code(
         server: Server, page: Page) -> None:
     """Their answer after the limit is refused; the page says the time is up and sends them
     to the panel with the time-out code."""
-    study = _study(server, time_limit_s=4, completion_url=PROLIFIC, completion_codes=CODES)
+    study = _study(server, time_limit_s=6, completion_url=PROLIFIC, completion_codes=CODES)
     seen = _stand_in_prolific(page)
     page.goto(f"{server.url}{study['join_url']}?PROLIFIC_PID=slow-1")
     joined = time.monotonic()
     page.click("#agree")
     page.click("#begin")
     page.wait_for_selector("#btn-b:not([disabled])", timeout=60000)
-    time.sleep(max(0.0, joined + 4.5 - time.monotonic()))
+    time.sleep(max(0.0, joined + 6.5 - time.monotonic()))
     page.click("#btn-b")
     page.wait_for_selector("#ended-view:not([hidden])", timeout=15000)
     assert page.inner_text("#ended-title") == "Time is up"
