@@ -100,8 +100,8 @@ def test_a_participant_past_the_time_limit_is_replaced_and_the_quota_fills(
     with client(tmp_path, admin_token=ADMIN) as c:
         study = _study(c, conditions=ONE, participants_per_condition=1, max_queries=1,
                        time_limit_s=4, completion_url=PROLIFIC, completion_codes=CODES)
-        joined = time.monotonic()
         gone, hg = _join(c, study["id"], pid="gone")
+        joined = time.monotonic()  # after the join: their clock started before this
         _through_intro(c, gone, hg)
         _step(c, gone, hg)  # sees the first pair, then leaves
         r = c.get(f"/studies/{study['id']}/join", params={"pid": "late"}, follow_redirects=False)
