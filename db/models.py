@@ -52,6 +52,7 @@ __all__ = [
     "StudyRow",
     "ParticipantRow",
     "TrialRow",
+    "DeletionRow",
     "LinkKeyRow",
     "PredictionRow",
     "QuestionnaireRow",
@@ -275,6 +276,8 @@ class StudyRow(Base):
         CheckConstraint("check_rate >= 0 AND check_rate <= 1", name="check_rate"),
         CheckConstraint("seed >= 0", name="seed"),
         CheckConstraint("max_active_participants >= 1", name="max_active_participants"),
+        CheckConstraint("time_limit_s >= 1", name="time_limit_s"),
+        CheckConstraint("inactivity_limit_s >= 1", name="inactivity_limit_s"),
     )
 
     id: Mapped[str] = mapped_column(String(32), primary_key=True)
@@ -307,6 +310,16 @@ class StudyRow(Base):
     calibration_pairs: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     #: a participant whose check pass rate falls below ``min_check_pass`` is screened out
     screen_out: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    #: outcome (``completed``, ``declined``, ``screened_out``, ``timed_out``) -> the panel's
+    #: code for it; an outcome without one gets the participant's own ``completion_code``
+    completion_codes: Mapped[dict[str, Any]] = mapped_column(default=dict, server_default="{}")
+    #: origins (``https://host[:port]``) that may frame the study's participant pages and
+    #: receive their forms (a panel that shows the task in an iframe: MTurk)
+    frame_origins: Mapped[list[Any]] = mapped_column(default=list, server_default="[]")
+    #: seconds from enrolment, and seconds without progress, after which a participant who
+    #: has not finished is ``timed_out`` (``None``: no limit)
+    time_limit_s: Mapped[int | None] = mapped_column(Integer, default=None)
+    inactivity_limit_s: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     closed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
@@ -350,6 +363,11 @@ class ParticipantRow(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+    #: the participant's last step forward (the join, the consent, "Begin", an answer): the
+    #: study's inactivity limit counts from it
+    last_active_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+    #: when the path ended other than by completing it (timed out, returned, declined)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
 
     trials: Mapped[list[TrialRow]] = relationship(
         order_by="TrialRow.number", cascade="all, delete-orphan")
@@ -385,6 +403,22 @@ class TrialRow(Base):
     response_ms: Mapped[int | None] = mapped_column(Integer, default=None)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     answered_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), default=None)
+
+
+class DeletionRow(Base):
+    """The record that a participant's data was deleted at their request: which participant
+    of which study (tpq's id and enrolment number, nothing they gave, not the panel's id), when,
+    and by whom (the researcher's word for it, e.g. "the admin, by email of 3 May")."""
+
+    __tablename__ = "deletions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    study_id: Mapped[str] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"),
+                                          index=True)
+    participant_id: Mapped[str] = mapped_column(String(32))
+    number: Mapped[int] = mapped_column(Integer)
+    requested_by: Mapped[str] = mapped_column(String(200), default="")
+    deleted_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class LinkKeyRow(Base):

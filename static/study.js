@@ -32,7 +32,7 @@ function notePaint(t0, early) {
   poll();
 }
 const VIEWS = ["consent-view", "instructions-view", "task-view", "done-view", "declined-view",
-               "expired-view", "questionnaire-view", "screened-out-view"];
+               "expired-view", "questionnaire-view", "ended-view"];
 
 function show(view) {
   for (const v of VIEWS) $(v).hidden = v !== view;
@@ -78,22 +78,19 @@ async function load() {
       await nextStep();
       break;
     case "complete":
-      $("completion-code").textContent = data.completion_code;
-      if (data.completion_url) {
-        $("completion-href").href = data.completion_url;
-        $("completion-link").hidden = false;
-      }
       show("done-view");
       break;
     case "expired":
       show("expired-view");
       break;
-    case "screened_out":
-      show("screened-out-view");
-      break;
-    default:
+    case "declined":
       show("declined-view");
+      break;
+    default:  // timed out, returned, screened out (outcome.js)
+      showEnded(data.stage);
+      show("ended-view");
   }
+  showOutcome(data);  // the code, and back to the panel, once the path has ended
 }
 
 function renderProgress() {
@@ -197,6 +194,7 @@ async function answer(choice) {
     if (!state.early) $("replay-wait").hidden = false;
     await nextStep();
   } catch (err) {
+    if (err.status === 409 && await pathEnded(api, state.id)) { await load(); return; }
     showError(err.message);
     if (state.early) {  // the answer was not stored: the answered pair again
       state.early = null;

@@ -20,16 +20,24 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
-from app.replay.links import next_replay_url, query_replay_url, trial_replay_url
+from app.replay.links import query_replay_url, trial_replay_url
 from app.replay.service import wait_branches
 from app.sessions.errors import Conflict, NotFound, token_matches
 from app.sessions.schemas import BranchesPublic, TrajectoryPublic
 from app.sessions.views import pair_digest
 from app.studies import questionnaire
+from app.studies.outcomes import completion_code, completion_form, completion_link
 from app.studies.plan import Step, draws, make_trial, now, participant_steps, render_markdown
-from app.studies.schemas import ParticipantPublic, StepAnswered, StepPublic, session_body
+from app.studies.schemas import (
+    CompletionFormPublic,
+    ParticipantPublic,
+    StepAnswered,
+    StepPublic,
+    session_body,
+)
 from app.studies.screening import screened_out
 from app.studies.service import Studies
+from app.studies.step_links import branching_query, moved_on, next_step_link
 from app.studies.viewing import Viewing, record
 from core.checks import instruction
 from core.vocabulary import Choice
@@ -80,7 +88,7 @@ class Participants:
                                 study.max_queries, draws(study, row.number)[0])
 
             def link(session: SessionRow) -> None:
-                row.stage, row.session_id = "tasks", session.id
+                row.stage, row.session_id, row.last_active_at = "tasks", session.id, now()
                 db.add_all(trials)
 
             self.service.create_session(db, body, link=link)
@@ -120,7 +128,13 @@ class Participants:
                 if not token_matches(token, row.token_hash):
                     raise PermissionError(
                         f"the token is not valid for participant {participant_id!r}")
+                late = self.studies.timed_out(self.studies.get(db, row.study_id), row)
             finally:
+                db.commit()
+        if late:  # past the study's time limit or inactivity limit: marked so first
+            self.studies.expire(row.study_id)
+            with self.service.transaction(read_only=True) as db:
+                row = self.studies.participant_row(db, participant_id)
                 db.commit()
         return row
 
@@ -146,6 +160,8 @@ class Participants:
             total = len(steps)
         stage = "expired" if self.studies.overdue(p) else p.stage
         part = questionnaire.due(study, p, done, total, questionnaire.answered_parts(db, p.id))
+        code = completion_code(study, p, stage)
+        form = completion_form(study, p, code)
         view = ParticipantPublic(
             id=p.id, study_name=study.name, domain=study.domain,
             stage="questionnaire" if part is not None and stage == p.stage
@@ -157,9 +173,9 @@ class Participants:
             consent_html=render_markdown(study.consent),
             instructions_html=render_markdown(study.instructions),
             practice_steps=study.practice_queries, total_steps=total, answered_steps=done,
-            completion_code=p.completion_code if p.stage == "complete" else None,
-            completion_url=(study.completion_url.replace("{code}", p.completion_code)
-                            if p.stage == "complete" and study.completion_url else None),
+            completion_code=code, completion_link=completion_link(study, code),
+            completion_form=(CompletionFormPublic(action=form.action, fields=form.fields)
+                             if form is not None else None),
         )
         db.commit()
         return view
@@ -172,11 +188,16 @@ class Participants:
             db.commit()
         if p.stage == "expired":
             raise self._expired(p)
+        if p.stage in ("timed_out", "returned", "screened_out"):
+            raise Conflict(f"participant {p.id!r} can no longer answer the consent ({p.stage})")
         if p.stage != "consent":
             if (p.stage == "declined") == (not agree):
                 return self.participant(db, p)  # the same answer again
             raise Conflict(f"participant {p.id!r} already answered the consent ({p.stage})")
         p.stage, p.consented_at = ("instructions", now()) if agree else ("declined", None)
+        p.last_active_at = now()
+        if not agree:
+            p.ended_at = p.last_active_at
         db.flush()
         return self.participant(db, p)
 
@@ -197,6 +218,8 @@ class Participants:
         p = self.studies.participant_row(db, p.id)
         if p.stage == "expired":
             raise self._expired(p)
+        if p.stage in ("timed_out", "returned", "screened_out"):
+            raise Conflict(f"participant {p.id!r} has no tasks to begin ({p.stage})")
         if p.stage in ("consent", "declined"):
             raise Conflict(f"participant {p.id!r} has not consented ({p.stage})")
         return self.participant(db, p)
@@ -243,22 +266,7 @@ class Participants:
                 return None
             start, states, actions = q.start_state, q.states, q.actions
             url = query_replay_url(self.service.link_keys, session, q.id, p.token_hash)
-        nxt, known = None, False
-        links = self.service.link_keys
-        if done + 1 < len(steps):
-            following = steps[done + 1]
-            if following.trial_number is not None:
-                nxt, known = self.trial_replay_url(p, following.trial_number), True
-            else:
-                assert following.query_index is not None
-                posed = crud.query_at(db, session.id, following.query_index)
-                before = crud.query_at(db, session.id, following.query_index - 1) \
-                    if following.query_index > 0 else None
-                known = posed is not None and step.query_index is None
-                nxt = (query_replay_url(links, session, posed.id, p.token_hash)
-                       if posed is not None
-                       else next_replay_url(links, session, before.id, p.token_hash)
-                       if before is not None else None)
+        nxt, known = next_step_link(self.service.link_keys, db, session, steps, done, p)
         db.commit()
         return StepPublic(
             step=step.number, total_steps=len(steps),
@@ -269,22 +277,6 @@ class Participants:
             instruction=instruction(asked) if asked is not None else None,
             instructed_choice=asked)
 
-    def _branching_query(self, db: Session, p: ParticipantRow,
-                         number: int) -> tuple[SessionRow, int, int] | None:
-        """``(session, query id, index)`` when step ``number`` is learning query n and the step
-        after it learning query n+1 (which then depends on the answer); else ``None``."""
-        if p.session_id is None:
-            return None
-        study, session, steps, _ = self._standing(db, p)
-        if not 0 <= number < len(steps) - 1:
-            return None
-        here, after = steps[number].query_index, steps[number + 1].query_index
-        if here is None or after is None:
-            return None
-        q = crud.query_at(db, session.id, here)
-        db.commit()
-        return (session, q.id, here) if q is not None else None
-
     async def branches(self, p: ParticipantRow, number: int, wait: float,
                        disconnected: Callable[[], Any]) -> BranchesPublic:
         """The next pair prepared for each answer "A" and "B" to step ``number``, where it
@@ -293,7 +285,12 @@ class Participants:
         while it is not prepared."""
         def read() -> tuple[SessionRow, int, int] | None:
             with self.service.transaction(read_only=True) as db:
-                return self._branching_query(db, p, number)
+                if p.session_id is None:
+                    return None
+                _, session, steps, _ = self._standing(db, p)
+                found = branching_query(db, session, steps, number)
+                db.commit()
+                return found
 
         found = await run_in_threadpool(read)
         if found is None:
@@ -359,10 +356,12 @@ class Participants:
                     db.rollback()
                     return self._answer(db, p, number, choice, response_ms)
                 done += 1
+                moved_on(db, study, p.id)
                 if screened_out(study, [s.trial for s in steps if s.trial is not None],
                                 t.number, choice):
-                    db.execute(update(ParticipantRow).where(ParticipantRow.id == p.id)
-                               .values(stage="screened_out", completed_at=now()))
+                    store.end_participant(db, p.id, "screened_out", now())
+                    if p.session_id is not None:
+                        store.stop_sessions(db, [p.session_id])
                     db.commit()
                     return StepAnswered(step=number, choice=choice, answered_steps=done,
                                         stage="screened_out")
@@ -375,6 +374,10 @@ class Participants:
             was_answered = q.response is not None
             self.service.answer(db, session, q.id, choice, response_ms)  # commits
             done += 0 if was_answered else 1
+            if not was_answered and study.inactivity_limit_s:
+                with self.service.transaction() as w:
+                    moved_on(w, study, p.id)
+                    w.commit()
         stage: str = p.stage
         if done >= len(steps) and stage != "complete" and questionnaire.items(study, "after"):
             stage = "questionnaire"  # the questionnaire after the tasks completes them

@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 from app.experiments.spreadsheet import csv_writer
 from app.sessions.predictive import fill, predicted
 from app.studies.calibration import agreement
+from app.studies.erasure import deletions
 from app.studies.plan import planned_trials, step_order
 from app.studies.predictive import study_predictive
 from app.studies.questionnaire import items, study_questionnaires
@@ -231,6 +232,7 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
             "condition": p.condition, "stage": p.stage, "check_after": p.check_after,
             "completion_code": p.completion_code, "created_at": _iso(p.created_at),
             "consented_at": _iso(p.consented_at), "completed_at": _iso(p.completed_at),
+            "ended_at": _iso(p.ended_at),
             "trials": [{
                 "number": t.number, "kind": t.kind, "after_answers": t.after_answers,
                 "expected": t.expected, "choice": t.choice, "response_ms": t.response_ms,
@@ -252,7 +254,8 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     db.commit()
     summary = results(studies, db, study_id).calibration
     return {"study": study.model_dump(mode="json"), "participants": people,
-            "calibration": summary.model_dump(mode="json") if summary is not None else None}
+            "calibration": summary.model_dump(mode="json") if summary is not None else None,
+            "deletions": deletions(db, study_id)}
 
 
 def _viewing(v: AnswerViewRow | None) -> list[Any]:

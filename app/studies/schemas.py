@@ -23,6 +23,7 @@ from app.sessions.schemas import (
     UtcDatetime,
 )
 from app.studies.calibration import MAX_CALIBRATION_PAIRS, CalibrationPublic
+from app.studies.outcomes import origin_of
 from app.studies.predictive import StudyPredictive
 from app.studies.questions import Part, Question, Questions
 from app.studies.viewing import MAX_MIN_VIEW_S, Replays, Viewing
@@ -45,6 +46,9 @@ __all__ = [
     "StepPublic",
     "StepAnswer",
     "StepAnswered",
+    "CompletionCodes",
+    "ParticipantUpdate",
+    "CompletionFormPublic",
     "MAX_CONDITIONS",
     "DEFAULT_MAX_ACTIVE_PARTICIPANTS",
 ]
@@ -58,6 +62,24 @@ MAX_TEXT = 20_000
 #: a study's cap of participants active at once unless it names one
 DEFAULT_MAX_ACTIVE_PARTICIPANTS = 200
 MaxActiveParticipants = Annotated[int, Field(ge=1, le=100_000)]
+
+
+#: a panel's completion code: letters, digits, ``-`` and ``_``
+PanelCode = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")]
+#: a time limit, in seconds (1 s to 30 days)
+LimitS = Annotated[int, Field(ge=1, le=30 * 24 * 3600)]
+
+
+class CompletionCodes(RequestBody):
+    """The panel's code for each way a participant's path ends (each optional: an outcome
+    without one gives the participant's own random code)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    completed: PanelCode | None = None
+    declined: PanelCode | None = None
+    screened_out: PanelCode | None = None
+    timed_out: PanelCode | None = None
 
 
 class ConditionCreate(RequestBody):
@@ -105,6 +127,28 @@ class StudyCreate(RequestBody):
     calibration_pairs: Annotated[int, Field(ge=0, le=MAX_CALIBRATION_PAIRS)] = 0
     #: seconds each pair is shown before its answer buttons and keys work (the page's rule)
     min_view_s: Annotated[float, Field(ge=0, le=MAX_MIN_VIEW_S, allow_inf_nan=False)] | None = None
+    #: the panel's code per outcome (Prolific's completion codes)
+    completion_codes: CompletionCodes | None = None
+    #: origins that may frame the participant pages and receive their forms (MTurk)
+    frame_origins: Annotated[list[str], Field(max_length=20)] = []
+    #: a participant who has not finished this many seconds after joining is timed out
+    time_limit_s: LimitS | None = None
+    #: a participant without a step forward (an answer, the consent, "Begin") for this many
+    #: seconds is timed out
+    inactivity_limit_s: LimitS | None = None
+
+    @field_validator("frame_origins")
+    @classmethod
+    def _origins(cls, v: list[str]) -> list[str]:
+        out: list[str] = []
+        for i, o in enumerate(v):
+            origin = origin_of(o) if len(o) <= 300 else None
+            if origin is None or o.rstrip("/").lower() != origin:
+                raise ValueError(f"frame_origins[{i}] must be an origin, scheme://host[:port] "
+                                 f"(http or https, no path), got {o!r}")
+            if origin not in out:
+                out.append(origin)
+        return out
 
     @field_validator("completion_url")
     @classmethod
@@ -179,6 +223,10 @@ class StudyPublic(BaseModel):
     instructions: str
     consent: str
     completion_url: str | None
+    completion_codes: dict[str, str]
+    frame_origins: list[str]
+    time_limit_s: int | None
+    inactivity_limit_s: int | None
     max_active_participants: int
     questions: list[Question] = []
     min_view_s: float | None = None
@@ -251,6 +299,13 @@ class StudyResults(BaseModel):
     calibration: CalibrationPublic | None = None
 
 
+class CompletionFormPublic(BaseModel):
+    """A form the page submits at the end: ``POST`` ``fields`` to ``action``."""
+
+    action: str
+    fields: dict[str, str]
+
+
 class ParticipantPublic(BaseModel):
     """What a participant's page shows (``GET /api/v1/participants/{id}``)."""
 
@@ -263,13 +318,25 @@ class ParticipantPublic(BaseModel):
     practice_steps: int
     total_steps: int
     answered_steps: int
+    #: once the path has ended (completed, declined, screened out, timed out): the code for
+    #: that outcome, the study's ``completion_url`` with it, and MTurk's submit form
     completion_code: str | None
-    completion_url: str | None
+    completion_link: str | None
+    completion_form: CompletionFormPublic | None = None
     #: at the stage ``questionnaire``: which one, and its items
     questionnaire: Part | None = None
     questions: list[Question] = []
     #: seconds a pair is shown before it can be answered
     min_view_s: float | None = None
+
+
+class ParticipantUpdate(RequestBody):
+    """``PATCH /api/v1/studies/{id}/participants/{pid}``: mark a participant ``returned`` (they
+    gave their place back on the panel); their place goes to a replacement."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+    stage: Literal["returned"]
 
 
 class ConsentCreate(RequestBody):

@@ -34,6 +34,8 @@ from app.api.ratelimit import TOO_MANY, JoinLimits, active_counter
 from app.replay.links import TRIAL_REPLAY
 from app.sessions.errors import Conflict, NotFound
 from app.sessions.schemas import BranchesPublic, Preparing
+from app.studies.erasure import delete_participant
+from app.studies.outcomes import MTURK_PREVIEW
 from app.studies.participants import Participants
 from app.studies.plan import PANEL_ID_PARAMS
 from app.studies.questions import QuestionnaireAnswers
@@ -41,6 +43,7 @@ from app.studies.results import answers_csv, export, questionnaire_csv, results
 from app.studies.schemas import (
     ConsentCreate,
     ParticipantPublic,
+    ParticipantUpdate,
     StepAnswer,
     StepAnswered,
     StepPublic,
@@ -108,6 +111,27 @@ def update_study(study_id: StudyId, body: StudyUpdate, db: DbDep, studies: Studi
     """Pause (no new participants for now), resume, or close (no new participants ever); set
     the check pass rate below which participants are left out of the analysis."""
     return studies.update(db, study_id, body)
+
+
+@api_router.patch("/{study_id}/participants/{participant_id}")
+def update_participant(study_id: StudyId, participant_id: ParticipantId, body: ParticipantUpdate,
+                       db: DbDep, studies: StudiesDep) -> StudyPublic:
+    """Mark a participant ``returned`` (they gave their place back on the panel): their session
+    stops and their place goes to a replacement; 409 for one who completed, declined or was
+    screened out. The answer is the study with its counts."""
+    return studies.mark_returned(db, study_id, participant_id)
+
+
+@api_router.delete("/{study_id}/participants/{participant_id}",
+                   status_code=status.HTTP_204_NO_CONTENT)
+def delete_participant_data(
+    study_id: StudyId, participant_id: ParticipantId, db: DbDep, studies: StudiesDep,
+    requested_by: Annotated[str, Query(max_length=200, description="at whose word (logged)")] = "",
+) -> Response:
+    """Delete the participant's data at their request (their answers, trials and learning
+    session); the study's deletion log keeps which participant, when and ``requested_by``."""
+    delete_participant(studies, db, study_id, participant_id, requested_by)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @api_router.get("/{study_id}/results")
@@ -269,6 +293,13 @@ def join_study(study_id: StudyId, request: Request, studies: StudiesDep) -> Resp
     except HTTPException as exc:
         return _busy("Too many visits", f"{exc.detail}.", (exc.headers or {})["Retry-After"])
     params = dict(request.query_params)
+    if params.get("assignmentId") == MTURK_PREVIEW:  # MTurk's preview: the task, nobody enrolled
+        try:
+            name, instructions = studies.preview(study_id)
+        except NotFound:
+            return _notice("No such study", "This link does not lead to a study on this server.", 404)
+        return _notice(name, "This is a preview of the task. Accept it to begin.", 200,
+                       instructions)
     external = next((params[k].strip() for k in PANEL_ID_PARAMS if params.get(k, "").strip()),
                     None)
     if external is not None and len(external) > 128:

@@ -2,12 +2,12 @@
 predictive probability of each answer; how each step was answered; instructed-response checks
 
 Revision ID: 0010
-Revises: 0008
+Revises: 0009
 Create Date: 2026-12-24 22:00:00.000000
 
 ``studies.questions`` (``NULL``: none), ``min_view_s``, ``check_kinds`` (``NULL``: the
-domain's default), ``screen_out``; the participant stage
-``screened_out``; the trial kinds ``instructed`` and ``calibration`` (``studies.calibration_pairs``: the
+domain's default), ``screen_out`` (the participant stage ``screened_out`` came with 0009); the
+trial kinds ``instructed`` and ``calibration`` (``studies.calibration_pairs``: the
 shared pairs every participant answers). New tables: ``predictions`` (the posterior
 predictive P(A) of each answered learning query, kept once computed), ``questionnaires`` (a
 participant's answers, one row per questionnaire) and ``answer_views`` (per step: each run
@@ -22,13 +22,10 @@ import sqlalchemy as sa
 from alembic import op
 
 revision: str = "0010"
-down_revision: str | None = "0008"
+down_revision: str | None = "0009"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
-_STAGES = "('consent', 'instructions', 'tasks', 'complete', 'declined', 'expired')"
-_STAGES_NOW = ("('consent', 'instructions', 'tasks', 'complete', 'declined', 'expired', "
-               "'screened_out')")
 _KINDS = "('practice', 'target_vs_uniform', 'identical')"
 _KINDS_NOW = "('practice', 'target_vs_uniform', 'identical', 'instructed', 'calibration')"
 
@@ -42,9 +39,6 @@ def upgrade() -> None:
                                       server_default="0"))
         batch_op.add_column(sa.Column("screen_out", sa.Boolean(), nullable=False,
                                       server_default=sa.false()))
-    with op.batch_alter_table("participants", schema=None) as batch_op:
-        batch_op.drop_constraint(op.f("ck_participants_stage"), type_="check")
-        batch_op.create_check_constraint("stage", f"stage IN {_STAGES_NOW}")
     with op.batch_alter_table("trials", schema=None) as batch_op:
         batch_op.drop_constraint(op.f("ck_trials_kind"), type_="check")
         batch_op.create_check_constraint("kind", f"kind IN {_KINDS_NOW}")
@@ -104,13 +98,9 @@ def downgrade() -> None:
     op.drop_table("questionnaires")
     op.drop_table("predictions")
     op.execute("DELETE FROM trials WHERE kind IN ('instructed', 'calibration')")
-    op.execute("UPDATE participants SET stage = 'complete' WHERE stage = 'screened_out'")
     with op.batch_alter_table("trials", schema=None) as batch_op:
         batch_op.drop_constraint(op.f("ck_trials_kind"), type_="check")
         batch_op.create_check_constraint("kind", f"kind IN {_KINDS}")
-    with op.batch_alter_table("participants", schema=None) as batch_op:
-        batch_op.drop_constraint(op.f("ck_participants_stage"), type_="check")
-        batch_op.create_check_constraint("stage", f"stage IN {_STAGES}")
     with op.batch_alter_table("studies", schema=None) as batch_op:
         batch_op.drop_column("screen_out")
         batch_op.drop_column("calibration_pairs")
