@@ -76,7 +76,8 @@ def test_checks_on_a_domain_without_a_target(tmp_path: Path) -> None:
             assert instructed[0]["instructed_choice"] in ("B", "equal")
             assert "please answer" in instructed[0]["instruction"]
         me = c.get(f"/api/v1/participants/{pid}", headers=h).json()
-        assert me["stage"] == "screened_out" and me["completion_code"] is None
+        # the path has ended: the outcome's code (the participant's own, none being configured)
+        assert me["stage"] == "screened_out" and me["completion_code"]
         assert c.get(f"/api/v1/participants/{pid}/step", headers=h).status_code == 409
         view = c.get(f"/api/v1/studies/{study['id']}", headers=H).json()
         assert view["conditions"][0]["enrolled"] == 1  # the place is free for someone else
