@@ -49,11 +49,35 @@ def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.nda
     return mean, np.sqrt(w @ (delta - mean) ** 2)
 
 
+def _grid_answer_log_likelihoods(queries, y, rollouts: int) -> tuple[np.ndarray, np.ndarray]:
+    """The grid of δ (G, 2), its normalised log prior (G,) and log E L̂_j(δ) of every answer
+    under an estimate of f* from ``rollouts`` independent runs of θ (G, n): the sum over the
+    8^rollouts tuples of runs, each f̂* = the mean of their g."""
+    g = np.linspace(-8.0, 8.0, 161)
+    delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+    seqs = np.array(list(itertools.product(range(2), repeat=DOM.K)))
+    log_prior = -(delta**2).sum(1) / (2 * 2 * LearnerConfig().prior_sigma2)
+    log_prior -= np.log(np.exp(log_prior).sum())
+    ll = []
+    for q, yj in zip(queries, y, strict=True):
+        xs = q.start[0] + np.concatenate([np.zeros((8, 1)), np.cumsum(2 * seqs - 1, 1)], 1)
+        gg = (dissimilarity(DOM, xs[..., None], seqs, q.states[1], q.actions[1])
+              - dissimilarity(DOM, xs[..., None], seqs, q.states[0], q.actions[0]))  # (8,)
+        p = np.exp(walk_log_prob(delta, xs[:, :-1], seqs))  # (G, 8)
+        sign = 1.0 if yj == 1.0 else -1.0
+        tuples = np.array(list(itertools.product(range(8), repeat=rollouts)))  # (8^R, R)
+        f_hat = gg[tuples].mean(1)
+        weight = np.prod(p[:, tuples], axis=2)  # (G, 8^R)
+        ll.append(np.log(weight @ np.exp(log_ndtr(sign * f_hat))))
+    return log_prior, np.stack(ll, 1)
+
+
 def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
-                independent: float = 0.0) -> tuple[np.ndarray, Posterior]:
+                independent: float = 0.0, evidence_rollouts: int = 0
+                ) -> tuple[np.ndarray, Posterior]:
     cfg = LearnerConfig(smc=True, n_particles=256, smc_moves=8,
                         smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess,
-                        smc_independent=independent)
+                        smc_independent=independent, evidence_rollouts=evidence_rollouts)
     post = prior_posterior(DOM, cfg, np.random.default_rng(1))
     for n in range(1, len(queries) + 1):
         post = update_posterior(DOM, cfg, queries[:n], choices[:n], post,
@@ -109,6 +133,31 @@ def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_s
     d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6, independent=1.0)
     assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
+
+
+def test_the_pseudo_marginal_evidence_is_its_models_or_the_prequential_one_of_more_runs():
+    """Without ``evidence_rollouts`` the engine's log evidence is that of the model it samples,
+    log ∫ prior Π_j E L̂_j (2 runs per answer); with it, as the default engine's, the sum over
+    answers of the log mean likelihood of each new answer under the particles of the earlier
+    ones, each estimated from that many runs: Σ_n log ∫ π_{n−1} E L̂^(R)_n, π_{n−1} the
+    2-run posterior. Both are sums over enumerated runs on the line walk."""
+    qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
+    _, y = choice_targets(cs)
+    log_prior, ll2 = _grid_answer_log_likelihoods(qs, y, 2)
+    own = float(np.log(np.exp(log_prior + ll2.sum(1)).sum()))
+    _, post = _smc_deltas(qs, cs, pseudo_marginal=True)
+    # measured: -5.69 against the exact -5.76
+    assert post.log_evidence == pytest.approx(own, abs=0.15)
+    _, ll3 = _grid_answer_log_likelihoods(qs, y, 3)
+    cum = log_prior[:, None] + np.concatenate([np.zeros((len(log_prior), 1)), np.cumsum(ll2, 1)], 1)
+    prequential = sum(float(np.log(np.exp(cum[:, n] + ll3[:, n]).sum() / np.exp(cum[:, n]).sum()))
+                      for n in range(len(qs)))
+    _, post3 = _smc_deltas(qs, cs, pseudo_marginal=True, evidence_rollouts=3)
+    # measured: -5.54 against the exact -5.59
+    assert post3.log_evidence == pytest.approx(prequential, abs=0.15)
+    # each nearer its own quantity than the other (they differ by 0.16 here)
+    assert abs(post.log_evidence - own) < abs(post.log_evidence - prequential)
+    assert abs(post3.log_evidence - prequential) < abs(post3.log_evidence - own)
 
 
 def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without_estimates():
