@@ -220,21 +220,20 @@ def smc_update(
     scale = previous.state.step_size if m else _first_scale(white.to_u(theta, noise).shape[1])
     refreshed = float("nan")
     if carried is not None:  # pseudo-marginal: the new answers' own keys and estimates
-        # (its evidence from them, or from evidence_rollouts fresh ones: _evidence_increment)
-        z_new = _evidence_increment(domain, config, theta, fresh, y[new], noise, rng)
         new_k = new_keys((N, len(fresh)), rng)
         new_ll = _answer_ll(domain, config, theta, fresh, y[new], new_k, noise, rng)
         carried = (np.concatenate([carried[0], new_k], axis=1),
                    np.concatenate([carried[1], new_ll], axis=1))
         u, carried, scale, acceptance, refreshed, weight_ess, log_z = _tempered_pseudo_marginal(
             domain, config, white.to_u(theta, noise), carried, used, y, len(fresh), scale, rng)
-        log_evidence = (previous.log_evidence or 0.0) + (log_z if z_new is None else z_new)
+        log_evidence = (previous.log_evidence or 0.0) + log_z
     else:
         logw = _log_likelihood(domain, config, theta, fresh, y[new], int(rng.integers(2**63)),
                                noise, config.evidence_rollouts or config.smc_rollouts)
         # the model's evidence: the log mean weight of the new answers under the equal-weight
         # particles of the old ones, added up over the updates
-        log_evidence = (previous.log_evidence or 0.0) + _log_mean_exp(logw)
+        log_evidence = (previous.log_evidence or 0.0) + float(logw.max() + np.log(
+            np.mean(np.exp(logw - logw.max()))))
         w = np.exp(logw - logw.max())
         w /= w.sum()
         weight_ess = float(1.0 / np.sum(w * w))
@@ -280,26 +279,6 @@ def smc_update(
 
 #: sequential Monte Carlo over the answers with fresh rollouts
 SMC = Engine("smc", smc_init, smc_update)
-
-
-def _log_mean_exp(logw: np.ndarray) -> float:
-    return float(logw.max() + np.log(np.mean(np.exp(logw - logw.max()))))
-
-
-def _evidence_increment(domain: Domain, config: LearnerConfig, theta: np.ndarray,
-                        queries: Sequence[Query], y: np.ndarray, noise: np.ndarray | None,
-                        rng: np.random.Generator) -> float | None:
-    """The pseudo-marginal engine's log evidence of the new answers ``queries``, ``y``, as the
-    default engine's: their log mean likelihood under the equal-weight particles ``theta`` of
-    the old answers, from ``evidence_rollouts`` fresh rollouts per particle and answer (not the
-    particles' own ``smc_rollouts``-run estimates, whose expectation is the flatter likelihood
-    of a person who judges by that few runs); ``None`` with ``evidence_rollouts`` 0 (the
-    engine's own weights then give it)."""
-    if not config.evidence_rollouts or not len(queries):
-        return None
-    return _log_mean_exp(_log_likelihood(domain, config, theta, queries, y,
-                                         int(rng.integers(2**63)), noise,
-                                         config.evidence_rollouts))
 
 
 def _noise_summary(noise: np.ndarray) -> dict[str, float]:

@@ -135,29 +135,26 @@ def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_s
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
 
 
-def test_the_pseudo_marginal_evidence_is_its_models_or_the_prequential_one_of_more_runs():
-    """Without ``evidence_rollouts`` the engine's log evidence is that of the model it samples,
-    log ∫ prior Π_j E L̂_j (2 runs per answer); with it, as the default engine's, the sum over
-    answers of the log mean likelihood of each new answer under the particles of the earlier
-    ones, each estimated from that many runs: Σ_n log ∫ π_{n−1} E L̂^(R)_n, π_{n−1} the
-    2-run posterior. Both are sums over enumerated runs on the line walk."""
+def test_the_pseudo_marginal_evidence_is_that_of_the_model_it_samples():
+    """The engine's log evidence, the sum of its updates' log mean weights, estimates that of
+    the model its particles sample, log ∫ prior Π_j E L̂_j (a person who judges by 2 runs per
+    answer: what the mixture compares with the outcome model's), and not the prequential
+    score of the same particles under a sharper likelihood, Σ_n log ∫ π_{n−1} E L̂^(3)_n (3
+    runs; ``evidence_rollouts``, which only the default engine reads). Both are sums over
+    enumerated runs on the line walk."""
     qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
     _, y = choice_targets(cs)
     log_prior, ll2 = _grid_answer_log_likelihoods(qs, y, 2)
     own = float(np.log(np.exp(log_prior + ll2.sum(1)).sum()))
-    _, post = _smc_deltas(qs, cs, pseudo_marginal=True)
-    # measured: -5.69 against the exact -5.76
-    assert post.log_evidence == pytest.approx(own, abs=0.15)
     _, ll3 = _grid_answer_log_likelihoods(qs, y, 3)
-    cum = log_prior[:, None] + np.concatenate([np.zeros((len(log_prior), 1)), np.cumsum(ll2, 1)], 1)
-    prequential = sum(float(np.log(np.exp(cum[:, n] + ll3[:, n]).sum() / np.exp(cum[:, n]).sum()))
-                      for n in range(len(qs)))
-    _, post3 = _smc_deltas(qs, cs, pseudo_marginal=True, evidence_rollouts=3)
-    # measured: -5.54 against the exact -5.59
-    assert post3.log_evidence == pytest.approx(prequential, abs=0.15)
-    # each nearer its own quantity than the other (they differ by 0.16 here)
-    assert abs(post.log_evidence - own) < abs(post.log_evidence - prequential)
-    assert abs(post3.log_evidence - prequential) < abs(post3.log_evidence - own)
+    cum = log_prior[:, None] + np.concatenate([np.zeros((len(log_prior), 1)), np.cumsum(ll2, 1)],
+                                              1)
+    sharper = sum(float(np.log(np.exp(cum[:, n] + ll3[:, n]).sum() / np.exp(cum[:, n]).sum()))
+                  for n in range(len(qs)))
+    _, post = _smc_deltas(qs, cs, pseudo_marginal=True, evidence_rollouts=16)
+    # measured: -5.69 against the exact -5.76 (the sharper score: -5.59)
+    assert post.log_evidence == pytest.approx(own, abs=0.15)
+    assert abs(post.log_evidence - own) < abs(post.log_evidence - sharper)
 
 
 def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without_estimates():
