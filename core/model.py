@@ -64,7 +64,9 @@ class LearnerConfig:
     #: rollouts per particle and new answer of the paper model's SMC reweighting, whose log mean
     #: weight is its evidence (0: ``smc_rollouts``, the paper model alone). More where the
     #: evidence is compared with the outcome model's: Φ of a noisier estimate of d is flatter
-    #: on average, and would understate how well a careful person's answers fit
+    #: on average, and would understate how well a careful person's answers fit. The
+    #: pseudo-marginal engine (``smc_pseudo_marginal``) does not read it: its evidence is its own
+    #: weights', that of the model its particles sample
     evidence_rollouts: int = 0
     #: particles of the posterior over w, Metropolis moves per answer, prior sd σ_w of w
     outcome_particles: int = 512
@@ -401,7 +403,8 @@ SETTING_RANGES: dict[str, SettingRange] = {
                                 "reward of what they see (0: only the paper's target-policy "
                                 "model; 1: only the outcome model)"),
     "evidence_rollouts": (0, 256, "rollouts per particle of the paper model's reweighting by a "
-                                  "new answer, its evidence (0: smc_rollouts)"),
+                                  "new answer, its evidence (0: smc_rollouts; the "
+                                  "pseudo-marginal engine uses its own estimates)"),
     "outcome_particles": (16, 8192, "particles of the posterior over the reward weights w"),
     "outcome_moves": (0, 200, "Metropolis moves of the reward particles per answer"),
     "outcome_prior_sd": (1e-2, 1e3, "prior standard deviation of every reward weight"),
