@@ -23,39 +23,16 @@ from tests.tiny_domain import LineWalk, automated_answers, walk_log_prob
 DOM = LineWalk()
 
 
-def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and sd of δ = θ_right − θ_left (all the answers see of θ; a priori N(0, 2σ²) each)
-    under the posterior with the exact likelihood Π Φ(±f*/c) or, with ``pseudo_marginal``,
-    with the expected 2-rollout estimate Π E Φ(±f̂*/c): f̂* = (g_a + g_b)/2 over two
-    independent runs a, b of θ, E the sum over the 8 × 8 pairs of runs of p_a p_b."""
+def _grid_answer_log_likelihoods(queries, y, rollouts: int | None
+                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid of δ = θ_right − θ_left (G, 2) (all the answers see of θ; a priori N(0, 2σ²)
+    each), its normalised log prior (G,) and every answer's log-likelihood (G, n): the exact
+    log Φ(±f*/c) with ``rollouts`` None, else log E Φ(±f̂*/c) under an estimate of f* from
+    that many independent runs of θ, the sum over the 8^rollouts tuples of runs (each f̂*
+    the mean of their g, each tuple weighted by the product of its runs' probabilities)."""
     g = np.linspace(-8.0, 8.0, 161)
     delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # (G, 2)
     seqs = np.array(list(itertools.product(range(2), repeat=DOM.K)))  # the 8 runs' actions
-    log_w = -(delta**2).sum(1) / (2 * 2 * LearnerConfig().prior_sigma2)
-    for q, yj in zip(queries, y, strict=True):
-        xs = q.start[0] + np.concatenate([np.zeros((8, 1)), np.cumsum(2 * seqs - 1, 1)], 1)
-        gg = (dissimilarity(DOM, xs[..., None], seqs, q.states[1], q.actions[1])
-              - dissimilarity(DOM, xs[..., None], seqs, q.states[0], q.actions[0]))  # (8,)
-        p = np.exp(walk_log_prob(delta, xs[:, :-1], seqs))  # (G, 8)
-        sign = 1.0 if yj == 1.0 else -1.0
-        if pseudo_marginal:
-            pair = np.exp(log_ndtr(sign * (gg[:, None] + gg[None, :]) / 2))  # (8, 8)
-            log_w += np.log(np.einsum("ga,gb,ab->g", p, p, pair))
-        else:
-            log_w += log_ndtr(sign * (p @ gg))
-    w = np.exp(log_w - log_w.max())
-    w /= w.sum()
-    mean = w @ delta
-    return mean, np.sqrt(w @ (delta - mean) ** 2)
-
-
-def _grid_answer_log_likelihoods(queries, y, rollouts: int) -> tuple[np.ndarray, np.ndarray]:
-    """The grid of δ (G, 2), its normalised log prior (G,) and log E L̂_j(δ) of every answer
-    under an estimate of f* from ``rollouts`` independent runs of θ (G, n): the sum over the
-    8^rollouts tuples of runs, each f̂* = the mean of their g."""
-    g = np.linspace(-8.0, 8.0, 161)
-    delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
-    seqs = np.array(list(itertools.product(range(2), repeat=DOM.K)))
     log_prior = -(delta**2).sum(1) / (2 * 2 * LearnerConfig().prior_sigma2)
     log_prior -= np.log(np.exp(log_prior).sum())
     ll = []
@@ -65,11 +42,25 @@ def _grid_answer_log_likelihoods(queries, y, rollouts: int) -> tuple[np.ndarray,
               - dissimilarity(DOM, xs[..., None], seqs, q.states[0], q.actions[0]))  # (8,)
         p = np.exp(walk_log_prob(delta, xs[:, :-1], seqs))  # (G, 8)
         sign = 1.0 if yj == 1.0 else -1.0
+        if rollouts is None:
+            ll.append(log_ndtr(sign * (p @ gg)))
+            continue
         tuples = np.array(list(itertools.product(range(8), repeat=rollouts)))  # (8^R, R)
-        f_hat = gg[tuples].mean(1)
         weight = np.prod(p[:, tuples], axis=2)  # (G, 8^R)
-        ll.append(np.log(weight @ np.exp(log_ndtr(sign * f_hat))))
-    return log_prior, np.stack(ll, 1)
+        ll.append(np.log(weight @ np.exp(log_ndtr(sign * gg[tuples].mean(1)))))
+    return delta, log_prior, np.stack(ll, 1)
+
+
+def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sd of δ under the posterior with the exact likelihood Π Φ(±f*/c) or, with
+    ``pseudo_marginal``, with the expected 2-rollout estimate Π E Φ(±f̂*/c)."""
+    delta, log_prior, ll = _grid_answer_log_likelihoods(queries, y,
+                                                        2 if pseudo_marginal else None)
+    log_w = log_prior + ll.sum(1)
+    w = np.exp(log_w - log_w.max())
+    w /= w.sum()
+    mean = w @ delta
+    return mean, np.sqrt(w @ (delta - mean) ** 2)
 
 
 def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
@@ -144,9 +135,9 @@ def test_the_pseudo_marginal_evidence_is_that_of_the_model_it_samples():
     enumerated runs on the line walk."""
     qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
     _, y = choice_targets(cs)
-    log_prior, ll2 = _grid_answer_log_likelihoods(qs, y, 2)
+    _, log_prior, ll2 = _grid_answer_log_likelihoods(qs, y, 2)
     own = float(np.log(np.exp(log_prior + ll2.sum(1)).sum()))
-    _, ll3 = _grid_answer_log_likelihoods(qs, y, 3)
+    _, _, ll3 = _grid_answer_log_likelihoods(qs, y, 3)
     cum = log_prior[:, None] + np.concatenate([np.zeros((len(log_prior), 1)), np.cumsum(ll2, 1)],
                                               1)
     sharper = sum(float(np.log(np.exp(cum[:, n] + ll3[:, n]).sum() / np.exp(cum[:, n]).sum()))
