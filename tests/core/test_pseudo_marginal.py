@@ -23,26 +23,40 @@ from tests.tiny_domain import LineWalk, automated_answers, walk_log_prob
 DOM = LineWalk()
 
 
-def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and sd of δ = θ_right − θ_left (all the answers see of θ; a priori N(0, 2σ²) each)
-    under the posterior with the exact likelihood Π Φ(±f*/c) or, with ``pseudo_marginal``,
-    with the expected 2-rollout estimate Π E Φ(±f̂*/c): f̂* = (g_a + g_b)/2 over two
-    independent runs a, b of θ, E the sum over the 8 × 8 pairs of runs of p_a p_b."""
+def _grid_answer_log_likelihoods(queries, y, rollouts: int | None
+                                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The grid of δ = θ_right − θ_left (G, 2) (all the answers see of θ; a priori N(0, 2σ²)
+    each), its normalised log prior (G,) and every answer's log-likelihood (G, n): the exact
+    log Φ(±f*/c) with ``rollouts`` None, else log E Φ(±f̂*/c) under an estimate of f* from
+    that many independent runs of θ, the sum over the 8^rollouts tuples of runs (each f̂*
+    the mean of their g, each tuple weighted by the product of its runs' probabilities)."""
     g = np.linspace(-8.0, 8.0, 161)
     delta = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)  # (G, 2)
     seqs = np.array(list(itertools.product(range(2), repeat=DOM.K)))  # the 8 runs' actions
-    log_w = -(delta**2).sum(1) / (2 * 2 * LearnerConfig().prior_sigma2)
+    log_prior = -(delta**2).sum(1) / (2 * 2 * LearnerConfig().prior_sigma2)
+    log_prior -= np.log(np.exp(log_prior).sum())
+    ll = []
     for q, yj in zip(queries, y, strict=True):
         xs = q.start[0] + np.concatenate([np.zeros((8, 1)), np.cumsum(2 * seqs - 1, 1)], 1)
         gg = (dissimilarity(DOM, xs[..., None], seqs, q.states[1], q.actions[1])
               - dissimilarity(DOM, xs[..., None], seqs, q.states[0], q.actions[0]))  # (8,)
         p = np.exp(walk_log_prob(delta, xs[:, :-1], seqs))  # (G, 8)
         sign = 1.0 if yj == 1.0 else -1.0
-        if pseudo_marginal:
-            pair = np.exp(log_ndtr(sign * (gg[:, None] + gg[None, :]) / 2))  # (8, 8)
-            log_w += np.log(np.einsum("ga,gb,ab->g", p, p, pair))
-        else:
-            log_w += log_ndtr(sign * (p @ gg))
+        if rollouts is None:
+            ll.append(log_ndtr(sign * (p @ gg)))
+            continue
+        tuples = np.array(list(itertools.product(range(8), repeat=rollouts)))  # (8^R, R)
+        weight = np.prod(p[:, tuples], axis=2)  # (G, 8^R)
+        ll.append(np.log(weight @ np.exp(log_ndtr(sign * gg[tuples].mean(1)))))
+    return delta, log_prior, np.stack(ll, 1)
+
+
+def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sd of δ under the posterior with the exact likelihood Π Φ(±f*/c) or, with
+    ``pseudo_marginal``, with the expected 2-rollout estimate Π E Φ(±f̂*/c)."""
+    delta, log_prior, ll = _grid_answer_log_likelihoods(queries, y,
+                                                        2 if pseudo_marginal else None)
+    log_w = log_prior + ll.sum(1)
     w = np.exp(log_w - log_w.max())
     w /= w.sum()
     mean = w @ delta
@@ -50,10 +64,11 @@ def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.nda
 
 
 def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
-                independent: float = 0.0) -> tuple[np.ndarray, Posterior]:
+                independent: float = 0.0, evidence_rollouts: int = 0
+                ) -> tuple[np.ndarray, Posterior]:
     cfg = LearnerConfig(smc=True, n_particles=256, smc_moves=8,
                         smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess,
-                        smc_independent=independent)
+                        smc_independent=independent, evidence_rollouts=evidence_rollouts)
     post = prior_posterior(DOM, cfg, np.random.default_rng(1))
     for n in range(1, len(queries) + 1):
         post = update_posterior(DOM, cfg, queries[:n], choices[:n], post,
@@ -109,6 +124,28 @@ def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_s
     d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6, independent=1.0)
     assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
+
+
+def test_the_pseudo_marginal_evidence_is_that_of_the_model_it_samples():
+    """The engine's log evidence, the sum of its updates' log mean weights, estimates that of
+    the model its particles sample, log ∫ prior Π_j E L̂_j (a person who judges by 2 runs per
+    answer: what the mixture compares with the outcome model's), and not the prequential
+    score of the same particles under a sharper likelihood, Σ_n log ∫ π_{n−1} E L̂^(3)_n (3
+    runs; ``evidence_rollouts``, which only the default engine reads). Both are sums over
+    enumerated runs on the line walk."""
+    qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
+    _, y = choice_targets(cs)
+    _, log_prior, ll2 = _grid_answer_log_likelihoods(qs, y, 2)
+    own = float(np.log(np.exp(log_prior + ll2.sum(1)).sum()))
+    _, _, ll3 = _grid_answer_log_likelihoods(qs, y, 3)
+    cum = log_prior[:, None] + np.concatenate([np.zeros((len(log_prior), 1)), np.cumsum(ll2, 1)],
+                                              1)
+    sharper = sum(float(np.log(np.exp(cum[:, n] + ll3[:, n]).sum() / np.exp(cum[:, n]).sum()))
+                  for n in range(len(qs)))
+    _, post = _smc_deltas(qs, cs, pseudo_marginal=True, evidence_rollouts=16)
+    # measured: -5.69 against the exact -5.76 (the sharper score: -5.59)
+    assert post.log_evidence == pytest.approx(own, abs=0.15)
+    assert abs(post.log_evidence - own) < abs(post.log_evidence - sharper)
 
 
 def test_the_pseudo_marginal_engine_estimates_the_answers_of_a_posterior_without_estimates():
