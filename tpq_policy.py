@@ -162,6 +162,14 @@ class Policy:
         else:
             raise PolicyFileError(f"features.kind {kind!r} is unknown (polynomial or domain)")
         self.source: str = spec.get("source", "state")
+        shape = spec.get("observation_shape")
+        if shape is not None and (not isinstance(shape, list) or not shape or not all(
+                isinstance(n, int) and n > 0 for n in shape)):
+            raise PolicyFileError("features.observation_shape must be a list of positive "
+                                  f"integers, got {shape!r}")
+        #: the shape of one observation when it is not a vector (a 2-D Box: highway-env's
+        #: kinematics); :meth:`features` flattens it in C order first. ``None``: a vector
+        self.observation_shape: tuple[int, ...] | None = None if shape is None else tuple(shape)
         theta = _need(data, "theta", dict, "file")
         #: the MAP θ ``(A, F)``, the policy :meth:`act` follows
         self.theta = _matrix(_need(theta, "map", list, "theta"), (n, F), "theta.map")
@@ -175,8 +183,18 @@ class Policy:
         return len(self.action_names)
 
     def features(self, obs: Any) -> np.ndarray:
-        """φ of one observation ``(O,)`` -> ``(F,)``, or of a batch ``(n, O)`` -> ``(n, F)``."""
+        """φ of one observation ``(O,)`` -> ``(F,)``, or of a batch ``(n, O)`` -> ``(n, F)``; for
+        a file with ``features.observation_shape`` (an N-D Box), one observation of that shape
+        or a batch ``(n, *shape)``, flattened in C order as tpq flattened it."""
         x = np.asarray(obs, dtype=np.float64)
+        shape = self.observation_shape
+        if shape is not None:  # an N-D observation: one of that shape, or a batch of them
+            if x.shape == shape:
+                return self._features(x.reshape(1, -1))[0]
+            if x.shape[1:] != shape:
+                raise ValueError(f"observations must have shape {shape} (or (n, *{shape}) for "
+                                 f"a batch), got {x.shape}")
+            return self._features(x.reshape(len(x), -1))
         phi = self._features(np.atleast_2d(x))
         return phi[0] if x.ndim == 1 else phi
 

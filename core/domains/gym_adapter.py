@@ -1,4 +1,4 @@
-"""Any Gymnasium environment with a discrete action space and a vector observation, as a domain.
+"""Any Gymnasium environment with a discrete action space and a Box observation, as a domain.
 
 ``GymnasiumDomain("CartPole-v1")`` is the domain ``gymnasium:CartPole-v1``. Gymnasium (and, for
 Box2D tasks, ``box2d``) is an optional extra: ``pip install 'tpq[gymnasium]'``.
@@ -31,6 +31,16 @@ the steps taken by uniformly random actions drawn from ``default_rng(seed)`` (a 
 ends the episode stops one step before), so that queries also show the middle of an episode
 (LunarLander's descent, not only its first second).
 
+Observations: a Box of any shape that is not an image. A 1-D one is stored as it is; an N-D
+one (highway-env's kinematics, ``(V, F)``) is flattened in C order, as
+``gymnasium.spaces.utils.flatten`` flattens a Box, so ``obs_i`` is entry i of
+``obs.reshape(-1)`` (for ``(V, F)``: vehicle ``i // F``, feature ``i % F``); everything below
+(the features, ``obs_scale``, the reward basis, target weights) is on those O = prod(shape)
+entries. Refused, with a message naming the space: an image (a ``uint8`` Box of shape ``(H, W)``
+or ``(H, W, C)``, as Gymnasium's image wrappers take one), a Dict or Tuple space (tpq runs the
+environment unwrapped, so it cannot be flattened by a wrapper; an environment class that
+returns the flattened array, registered under its own id, is the way), and any other space.
+
 Features are ``[1, obs / obs_scale]`` (``obs_scale``: the observation's spread over 256 query starts)
 or a user function of the observation. Target weights are given on ``[1, obs]`` in the
 environment's own units (``target_weights``) and converted; without them a domain has no target
@@ -41,6 +51,7 @@ Gymnasium's ``TimeLimit``).
 
 from __future__ import annotations
 
+import importlib
 import threading
 from collections.abc import Callable
 from typing import Any
@@ -90,7 +101,9 @@ class GymnasiumDomain(Domain):
                  env_kwargs: dict[str, Any] | None = None) -> None:
         gym = _gym()
         try:
-            spec = gym.spec(env_id)
+            if ":" in env_id:  # Gymnasium's "module:EnvId": import the module that registers it
+                importlib.import_module(env_id.split(":")[0])
+            spec = gym.spec(env_id.split(":")[-1])
         except Exception as exc:
             raise ValueError(f"no Gymnasium environment {env_id!r}: {exc}") from exc
         self.env_id, self.spec = env_id, spec
@@ -100,15 +113,17 @@ class GymnasiumDomain(Domain):
         if not isinstance(space, gym.spaces.Discrete):
             raise ValueError(f"{env_id} has a {type(space).__name__} action space; tpq's softmax "
                              "policies need a Discrete one")
-        if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-            raise ValueError(f"{env_id} observes {obs_space}; tpq needs a 1-D Box observation")
+        _check_observation(env_id, obs_space, gym)
         probe.reset(seed=0)
         own: Any = getattr(probe, "state", None)  # an environment's own attribute, if any
         self.start_mode = "state" if isinstance(own, np.ndarray) and own.ndim == 1 else "seed"
         how = ("its own state setter" if self.start_mode == "state"
                else "resetting from the same seed")
         self.description = f"Gymnasium's {env_id}; both runs of a query start by {how}"
-        self.n_obs = int(obs_space.shape[0])
+        #: the observation's own shape; a row holds it flattened in C order (row-major, as
+        #: ``gymnasium.spaces.utils.flatten`` flattens a Box): ``obs_i`` is entry i of that
+        self.obs_shape: tuple[int, ...] = tuple(int(n) for n in obs_space.shape)
+        self.n_obs = int(np.prod(self.obs_shape))
         hidden = ([f"state_{i}" for i in range(len(own))] if self.start_mode == "state"
                   else ["seed", "warmup"])
         self.name = name or GYMNASIUM_PREFIX + env_id
@@ -190,7 +205,7 @@ class GymnasiumDomain(Domain):
         h = self.n_obs + 3
         for i, env in enumerate(self._pool(len(seeds))):
             obs, w = self._warm_up(env, int(seeds[i]), int(warmups[i]))
-            rows[i, : self.n_obs] = obs
+            rows[i, : self.n_obs] = _flat(obs)
             rows[i, h - 1] = -1.0
             if self.start_mode == "state":
                 rows[i, h:] = env.state
@@ -248,8 +263,11 @@ class GymnasiumDomain(Domain):
             return None
         o = self.n_obs
         terms = [[0] * o] + np.eye(o, dtype=int).tolist()
-        return polynomial_map([(f"obs_{i}", i, 0.0, float(self.obs_scale[i])) for i in range(o)],
+        spec = polynomial_map([(f"obs_{i}", i, 0.0, float(self.obs_scale[i])) for i in range(o)],
                               terms, ["1"] + [f"obs_{i}" for i in range(o)], source="observation")
+        if len(self.obs_shape) > 1:  # the loader flattens an observation of this shape first
+            spec["observation_shape"] = list(self.obs_shape)
+        return spec
 
     def terminal(self, states: np.ndarray) -> np.ndarray:
         return states[:, self.n_obs + 1] > 0.5
@@ -308,7 +326,7 @@ class GymnasiumDomain(Domain):
                     env.state = np.array(row[o + 3:])
                 elif k:
                     obs = env.step(int(row[o + 2]))[0]
-                    if not np.allclose(obs, row[:o], atol=1e-4):
+                    if not np.allclose(_flat(obs), row[:o], atol=1e-4):
                         raise ValueError(f"{self.name}: replaying the stored actions from seed "
                                          f"{int(row[-2])} departs from the stored run at "
                                          f"step {k}")
@@ -319,6 +337,42 @@ class GymnasiumDomain(Domain):
 
     def __repr__(self) -> str:
         return f"GymnasiumDomain({self.env_id!r})"
+
+
+def _flat(obs: Any) -> np.ndarray:
+    """An observation as the row's ``(O,)`` float64 entries (C order, as Gymnasium flattens a
+    Box)."""
+    return np.asarray(obs, dtype=np.float64).reshape(-1)
+
+
+def _is_image(space: Any) -> bool:
+    """Gymnasium's image observation: a ``uint8`` Box of shape ``(H, W)`` or ``(H, W, C)``
+    (what ``gymnasium.wrappers.ResizeObservation`` and ``GrayscaleObservation`` take)."""
+    return space.dtype == np.uint8 and len(space.shape) in (2, 3)
+
+
+def _check_observation(env_id: str, space: Any, gym: Any) -> None:
+    """``ValueError`` naming ``space`` and why, unless it is a non-image Box that tpq flattens."""
+    spaces = gym.spaces
+    if isinstance(space, spaces.Dict | spaces.Tuple):
+        raise ValueError(
+            f"{env_id} observes {space}, a {type(space).__name__} space; tpq needs one Box "
+            "observation (its features are linear in named entries of a single array, and "
+            "tpq runs the environment unwrapped, so a FlattenObservation wrapper would be "
+            "dropped): give the environment a Box observation (for example an environment "
+            "class that returns gymnasium.spaces.utils.flatten of its dict, registered under "
+            "its own id)")
+    if not isinstance(space, spaces.Box):
+        raise ValueError(f"{env_id} observes {space}, a {type(space).__name__} space; tpq needs "
+                         "a Box observation (a vector, or an array it flattens)")
+    if _is_image(space):
+        raise ValueError(
+            f"{env_id} observes {space}, an image (a uint8 Box of shape (H, W) or (H, W, C), "
+            "as Gymnasium's image wrappers take it); tpq's softmax policies are linear in the "
+            "observation's entries and cannot learn from pixels: use the environment's vector "
+            "observation (its state, RAM or kinematics) instead")
+    if len(space.shape) == 0 or int(np.prod(space.shape)) == 0:
+        raise ValueError(f"{env_id} observes {space}; tpq needs a Box with at least one entry")
 
 
 def _shrink(image: np.ndarray, f: int) -> np.ndarray:
@@ -361,7 +415,7 @@ class _Batch:
             u.state = np.ascontiguousarray(states[:, o + 3:].T)
             u.prev_done[:] = False
             obs, r, term, _, _ = self.vec.step(np.asarray(actions))
-            out[:, :o] = obs
+            out[:, :o] = np.asarray(obs, dtype=np.float64).reshape(len(out), o)
             out[:, o] = r
             out[:, o + 1] = term
             out[:, o + 3:] = u.state.T
@@ -371,7 +425,7 @@ class _Batch:
             if d.start_mode == "state":
                 env.state = np.array(states[i, o + 3:])
             obs, r, term, _, _ = env.step(int(actions[i]))
-            out[i, :o] = obs
+            out[i, :o] = _flat(obs)
             out[i, o] = r
             out[i, o + 1] = bool(term)
             if d.start_mode == "state":
