@@ -101,7 +101,9 @@ def _can_make(env_id: str) -> bool:
     try:
         import gymnasium
 
-        entry = gymnasium.spec(env_id).entry_point
+        if ":" in env_id:  # "module:EnvId": the module registers the environment on import
+            importlib.import_module(env_id.split(":")[0])
+        entry = gymnasium.spec(env_id.split(":")[-1]).entry_point
         if isinstance(entry, str):
             importlib.import_module(entry.split(":")[0])
     except Exception:  # no gymnasium, no such id, a missing Box2D

@@ -4,7 +4,8 @@
 goal g; reward −|p − g|. The observation is a ``(2, 2)`` Box, ``[[p_x, p_y], [g_x, g_y]]``
 (one row per object, like highway-env's kinematics, whose rows are vehicles), so tpq's
 flattened ``obs_0..3`` are ``p_x, p_y, g_x, g_y``. ``unwrapped.state`` is that vector, settable
-(tpq's ``"state"`` start mode). Tests register it with :func:`register`.
+(tpq's ``"state"`` start mode). Importing the module registers it (:func:`register`), so
+``gymnasium:tests.gym_reach2d:Reach2D-v0`` names it too.
 """
 
 from __future__ import annotations
@@ -56,3 +57,6 @@ def target_weights(beta: float = 10.0) -> np.ndarray:
 def register() -> None:
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(ENV_ID, entry_point=Reach2D, max_episode_steps=50)
+
+
+register()

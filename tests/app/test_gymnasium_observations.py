@@ -91,6 +91,20 @@ def test_a_2d_observation_is_flattened_in_c_order(reach2d):
     assert fm["observation_shape"] == [2, 2] and len(fm["variables"]) == 4
 
 
+def test_a_module_prefixed_id_imports_the_module_that_registers_it(monkeypatch):
+    """Gymnasium's ``module:EnvId`` (as ``gym.make`` takes it): highway-env's environments
+    register themselves on ``import highway_env``, so ``gymnasium:highway_env:highway-v0``."""
+    monkeypatch.delitem(gymnasium.registry, gym_reach2d.ENV_ID, raising=False)
+    monkeypatch.delitem(__import__("sys").modules, "tests.gym_reach2d")
+    app_domains._gymnasium.cache_clear()
+    try:
+        d = get_domain("gymnasium:tests.gym_reach2d:" + gym_reach2d.ENV_ID)
+        assert d.obs_shape == (2, 2) and d.env_id == "tests.gym_reach2d:Reach2D-v0"
+        assert d.sample_start(2, np.random.default_rng(0)).shape == (2, d.state_dim)
+    finally:
+        app_domains._gymnasium.cache_clear()
+
+
 @pytest.mark.parametrize("env_id", sorted(REFUSED))
 def test_images_dicts_tuples_and_other_spaces_are_refused_by_name(env_id):
     space, why = REFUSED[env_id]
@@ -133,6 +147,17 @@ def test_the_loaders_probabilities_are_cores_for_a_2d_observation(reach2d):
     assert policy.probs(obs).min() < 0.05
     with pytest.raises(ValueError, match=r"must have shape \(2, 2\)"):
         policy.probs(rows[:, :4])
+    try:  # the ONNX export takes the flattened observation (n, O)
+        import onnxruntime
+
+        from app.policy_onnx import onnx_model
+    except ModuleNotFoundError:
+        pass
+    else:
+        run = onnxruntime.InferenceSession(onnx_model(data))
+        assert run.get_inputs()[0].shape == ["n", 4]
+        got = run.run(None, {run.get_inputs()[0].name: rows[:, :4]})[0]
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     # the file's returns in Gymnasium itself, episode for episode tpq's evaluation's
     gym = tpq_policy.gymnasium_returns(policy, 10, 3)
     tpq = [episode_returns(d, theta, 1, np.random.default_rng([3, i]))[0, 0] for i in range(10)]
