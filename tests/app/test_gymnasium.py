@@ -78,6 +78,7 @@ def test_the_bundled_cart_pole_v1_target_is_tpqs_own_mapped():
     np.testing.assert_allclose(z[:, 1] - z[:, 0], 2 * CartPole.target_gain * u, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_lunar_lander_starts_from_its_seed_and_replays_the_stored_runs():
     """Box2D has no state setter: a start is a reset seed and seeded warm-up steps; the same
     start and random numbers give the same runs, a replay rebuilds every stored observation,
@@ -115,6 +116,7 @@ def test_lunar_lander_starts_from_its_seed_and_replays_the_stored_runs():
         d.step(run[:1], np.array([0]), np.random.default_rng(0))
 
 
+@pytest.mark.slow
 def test_a_users_feature_function_takes_its_weights_as_they_are():
     def quadratic(obs: np.ndarray) -> np.ndarray:
         return np.concatenate([np.ones((len(obs), 1)), obs, obs**2], axis=1)
@@ -168,6 +170,7 @@ def test_a_users_target_file_comes_first_and_offers_the_environment(fresh_domain
     assert ret[0] > ret[1] + 100  # the pumping target swings up where uniform random does not
 
 
+@pytest.mark.slow
 def test_the_api_lists_gymnasium_domains_and_refuses_what_they_cannot_do(tmp_path):
     with client(tmp_path) as c:
         _api_checks(c)

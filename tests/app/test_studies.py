@@ -303,6 +303,7 @@ def test_the_join_link_keeps_the_servers_cap_of_active_sessions(tmp_path: Path) 
         assert c.get(f"/api/v1/studies/{study['id']}", headers=H).json()["enrolled"] == 3
 
 
+@pytest.mark.slow
 def test_the_branch_of_an_answer_is_the_query_that_answer_stores(tmp_path: Path) -> None:
     """The next query prepared for "A" and for "B" (shown at the key press by the pages) is
     the query the answer then stores, by digest, through the session API and a participant's."""

@@ -11,6 +11,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from app.studies.simulate import simulate_participant
 from core.agreement import ANSWER_CODES, krippendorff_alpha
@@ -49,6 +50,7 @@ def _participant(c, study_id: str, pid_name: str, careful: bool,
             return seen + [r.json()["stage"]]
 
 
+@pytest.mark.slow
 def test_checks_on_a_domain_without_a_target(tmp_path: Path) -> None:
     with client(tmp_path, admin_token=ADMIN) as c:
         for kinds, message in ((["target_vs_uniform"], "has none"),
@@ -91,6 +93,7 @@ def test_checks_on_a_domain_without_a_target(tmp_path: Path) -> None:
             ("identical", "0"), ("instructed", "0")]
 
 
+@pytest.mark.slow
 def test_calibration_pairs_are_shared_and_their_agreement_is_krippendorffs_alpha(
         tmp_path: Path) -> None:
     """Every participant, in either condition (with other learner settings), gets the same two

@@ -12,6 +12,7 @@ from typing import Any
 from urllib.parse import quote
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
 
 from app.studies.simulate import simulate_participant, simulate_study
@@ -92,6 +93,7 @@ def test_each_outcome_gets_its_code_and_the_link_back(tmp_path: Path) -> None:
         assert export["participants"][0]["ended_at"]
 
 
+@pytest.mark.slow
 def test_a_participant_past_the_time_limit_is_replaced_and_the_quota_fills(
         tmp_path: Path) -> None:
     """One place, a 4 s limit: the first participant begins and abandons; the study is full
@@ -126,6 +128,7 @@ def test_a_participant_past_the_time_limit_is_replaced_and_the_quota_fills(
         assert r.status_code == 409  # filled
 
 
+@pytest.mark.slow
 def test_the_inactivity_limit_counts_from_the_last_step_forward(tmp_path: Path) -> None:
     with client(tmp_path, admin_token=ADMIN, run_worker=False) as c:
         study = _study(c, conditions=ONE, consent="Agree?", inactivity_limit_s=3)
@@ -229,6 +232,7 @@ def test_only_a_studys_participant_pages_may_be_framed_by_its_origins(tmp_path: 
             assert r.headers["x-frame-options"] == "SAMEORIGIN", url
 
 
+@pytest.mark.slow
 def test_simulated_participants_who_abandon_are_replaced_until_the_quota_fills(
         tmp_path: Path) -> None:
     """``tpq study simulate --abandon``: participant 0 leaves (seed 6, rate 0.4: the others

@@ -45,6 +45,7 @@ def _recomputed(export: dict) -> list[float]:
     return out
 
 
+@pytest.mark.slow
 def test_every_answer_is_predicted_before_it_and_the_curves_agree_everywhere(
         tmp_path: Path) -> None:
     with client(tmp_path, admin_token=ADMIN) as c:
@@ -99,6 +100,7 @@ def test_every_answer_is_predicted_before_it_and_the_curves_agree_everywhere(
                 assert (point["accuracy_se"] is None) == (len(accs) < 2)
 
 
+@pytest.mark.slow
 def test_the_predictive_curve_needs_no_target_policy(tmp_path: Path) -> None:
     """A session on a Gymnasium task without target weights (so no return curve's scale and
     no automated expert) still gets its predictive curve in GET /policy; "can't tell" is

@@ -76,6 +76,7 @@ def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
     return post.samples[:, 1] - post.samples[:, 0], post
 
 
+@pytest.mark.slow
 def test_pseudo_marginal_particles_follow_the_expected_likelihood_posterior_exactly():
     qs, cs = automated_answers(DOM, LearnerConfig(), AutomatedExpert(DOM, LearnerConfig()), 12, 3)
     _, y = choice_targets(cs)
@@ -107,6 +108,7 @@ def test_pseudo_marginal_particles_follow_the_expected_likelihood_posterior_exac
     assert mcwm.std(0)[1] > 1.5 * pm_sd[1]
 
 
+@pytest.mark.slow
 def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_same_posterior():
     """``smc_min_ess``: an update whose weights would collapse goes through tempered targets
     prior · Π_old L̂ · Π_new L̂^β; ``smc_independent``: proposals from the particles' widened
@@ -126,6 +128,7 @@ def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_s
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
 
 
+@pytest.mark.slow
 def test_the_pseudo_marginal_evidence_is_that_of_the_model_it_samples():
     """The engine's log evidence, the sum of its updates' log mean weights, estimates that of
     the model its particles sample, log ∫ prior Π_j E L̂_j (a person who judges by 2 runs per
