@@ -145,18 +145,20 @@ def study_results(study_id: StudyId, db: DbDep, studies: StudiesDep) -> StudyRes
                 responses={200: {"content": {"text/csv": {}}}})
 def study_answers_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
     """One row per answer (``app.studies.results.CSV_COLUMNS``)."""
-    text = answers_csv(studies, db, study_id)
-    return Response(text, media_type="text/csv; charset=utf-8", headers={
-        "Content-Disposition": f'attachment; filename="study-{study_id}-answers.csv"'})
+    return _csv_file(answers_csv(studies, db, study_id), f"study-{study_id}-answers.csv")
 
 
 @api_router.get("/{study_id}/questionnaire.csv", response_class=Response,
                 responses={200: {"content": {"text/csv": {}}}})
 def study_questionnaire_csv(study_id: StudyId, db: DbDep, studies: StudiesDep) -> Response:
     """One row per questionnaire answer (``app.studies.results.QUESTIONNAIRE_COLUMNS``)."""
-    text = questionnaire_csv(studies, db, study_id)
-    return Response(text, media_type="text/csv; charset=utf-8", headers={
-        "Content-Disposition": f'attachment; filename="study-{study_id}-questionnaire.csv"'})
+    return _csv_file(questionnaire_csv(studies, db, study_id),
+                     f"study-{study_id}-questionnaire.csv")
+
+
+def _csv_file(text: str, name: str) -> Response:
+    return Response(text, media_type="text/csv; charset=utf-8",
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
 @api_router.get("/{study_id}/export")
