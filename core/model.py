@@ -183,7 +183,7 @@ class LearnerConfig:
             v = getattr(self, f.name)
             if isinstance(v, bool):
                 continue
-            low = SETTING_RANGES[f.name][0] if f.name in SETTING_RANGES else 1.0
+            low = SETTING_RANGES[f.name][0]  # every field has a range (its test holds it)
             if not np.isfinite(v) or (v <= 0 and low > 0) or (v < 0 and low >= 0):
                 need = "positive" if low > 0 else ">= 0" if low == 0 else "finite"
                 raise ValueError(f"LearnerConfig.{f.name} must be {need} and finite, got {v!r}")

@@ -29,7 +29,8 @@ from db.models import QueryRow, SessionRow, SnapshotRow, SpeculationRow
 __all__ = ["SessionSpec", "SessionState", "spec_of", "query_of", "load_state", "write_posterior",
            "write_query", "write_expert_answer", "fail_session", "unevaluated_posterior",
            "write_evaluation", "last_choice", "resample_states", "start_resample",
-           "begin_computation", "write_resample_lost", "write_resample", "write_resample_failure", "resample_failure", "forget_failures",
+           "begin_computation", "write_resample_lost", "write_resample", "write_resample_failure",
+           "resample_failure", "forget_failures",
            "resample_done", "done_resamples", "prepared_query", "prepared_step"]
 
 

@@ -225,7 +225,9 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
     people = []
     questionnaires = study_questionnaires(db, study_id)
     views = study_views(db, study_id)
-    for p in store.list_participants(db, study_id):
+    participants = store.list_participants(db, study_id)
+    kept = predicted(db, [p.session_id for p in participants if p.session_id is not None])
+    for p in participants:
         session = service.get_session(db, p.session_id) if p.session_id is not None else None
         people.append({
             "id": p.id, "number": p.number, "external_id": p.external_id, "panel": p.panel,
@@ -247,12 +249,12 @@ def export(studies: Studies, db: Session, study_id: str) -> dict[str, Any]:
             "questionnaires": [{"part": q.part, "answers": q.answers,
                                 "answered_at": _iso(q.created_at)}
                                for q in questionnaires.get(p.id, [])],
-            "predictions": ([{"query_index": a.index, "choice": a.choice, "p_a": a.p_a}
-                             for a in predicted(db, [p.session_id])[p.session_id]]
-                            if p.session_id is not None else []),
+            "predictions": [{"query_index": a.index, "choice": a.choice, "p_a": a.p_a}
+                            for a in kept.get(p.session_id or "", [])],
         })
     db.commit()
-    summary = results(studies, db, study_id).calibration
+    # the agreement needs the results' exclusions; without calibration pairs there is none
+    summary = results(studies, db, study_id).calibration if study.calibration_pairs else None
     return {"study": study.model_dump(mode="json"), "participants": people,
             "calibration": summary.model_dump(mode="json") if summary is not None else None,
             "deletions": deletions(db, study_id)}
