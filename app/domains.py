@@ -39,10 +39,11 @@ import numpy as np
 from core import domains as builtin
 from core.domains import Domain
 from core.domains.gym_adapter import GYMNASIUM_PREFIX, GymnasiumDomain
+from core.model import LearnerConfig
 
 __all__ = ["ENTRY_POINT_GROUP", "DomainSource", "domain_names", "get_domain", "domain_source",
            "plugin_errors", "is_plugin", "is_domain", "check_domain", "gymnasium_target",
-           "GYMNASIUM_TARGETS", "has_target"]
+           "GYMNASIUM_TARGETS", "has_target", "session_domain"]
 
 ENTRY_POINT_GROUP = "tpq.domains"
 #: the targets tpq ships for Gymnasium environments, ``<env id>.json``
@@ -218,6 +219,20 @@ def get_domain(name: str) -> Domain:
         raise ValueError(f"domain {name!r} ({ep.value}) calls itself {domain.name!r}: its "
                          "class attribute name must be the entry point's name")
     return domain
+
+
+def session_domain(name: str, config: LearnerConfig) -> Domain:
+    """The domain ``name`` as a session of ``config`` sees it: with its query length
+    (``config.segment_length``, :meth:`core.model.LearnerConfig.domain_view`), what the
+    learner, the automated expert, the checks, the replays and the cost estimates of the
+    session read K from. One instance per process and length (a view whose reward basis
+    scale is measured again measures once)."""
+    return _view(name, config.segment_length)
+
+
+@functools.cache
+def _view(name: str, k: int) -> Domain:
+    return get_domain(name).with_segment_length(k)
 
 
 def plugin_errors() -> dict[str, str]:

@@ -39,6 +39,11 @@ SEQUENTIAL_STEP_FACTOR = 70
 class LearnerConfig:
     """Settings of the model, the sampler and the selectors (paper defaults where it has them)."""
 
+    #: steps of each run a query shows, K (0: the domain's own ``Domain.K``). A domain allows
+    #: the range ``Domain.K_range``; :meth:`domain_view` gives the domain with this K, which
+    #: is what the queries, the selectors, the outcome model, the checks and the cost
+    #: estimates of a session read
+    segment_length: int = 0
     #: response noise σ_r (paper: σ_r² = 1); the automated expert answers with it
     sigma_r: float = 1.0
     #: the learner assumes response noise σ_r · noise_scale (paper: 1). Above 1 it tempers the
@@ -209,7 +214,10 @@ class LearnerConfig:
 
     @classmethod
     def for_domain(cls, domain: Domain, **overrides: Any) -> LearnerConfig:
-        """Defaults tuned to the domain's cost (Bicycle's K = 300 rollouts are 30× longer)."""
+        """Defaults tuned to the domain's cost (Bicycle's K = 300 rollouts are 30× longer), at
+        the query length the overrides choose (``segment_length``; ``ValueError`` for one the
+        domain does not allow, naming the value and the range)."""
+        domain = domain.with_segment_length(overrides.get("segment_length", 0))
         base: dict[str, Any] = {}
         if domain.K >= 100:
             base = dict(n_chains=8, n_references=4, n_rollouts_per_reference=2,
@@ -252,7 +260,9 @@ class LearnerConfig:
 
     def array_sizes(self, domain: Domain, max_queries: int) -> dict[str, int]:
         """Elements of the largest array each part of the learner builds for a session of
-        ``max_queries`` answers on ``domain`` (what the memory needed grows with)."""
+        ``max_queries`` answers on ``domain`` at this configuration's K (:meth:`domain_view`)
+        (what the memory needed grows with)."""
+        domain = self.domain_view(domain)
         A, F = domain.theta_shape
         steps = (domain.K + 1) * domain.state_dim  # one stored rollout
         draws = self.n_draws
@@ -285,8 +295,10 @@ class LearnerConfig:
         What the time of a step grows with: the resample is the gradient of the likelihood
         over every reference rollout of every answered query, for every leapfrog step of every
         chain and transition (:mod:`core.posterior`); with ``smc``, fresh rollouts of every
-        particle for every answered query, twice per move (:mod:`core.smc`).
+        particle for every answered query, twice per move (:mod:`core.smc`). At this
+        configuration's K (:meth:`domain_view`).
         """
+        domain = self.domain_view(domain)
         A, F = domain.theta_shape
         per_step = A * F
         fresh = FRESH_ROLLOUT_STEP_WORK * per_step  # one step of a new rollout of one θ
@@ -372,6 +384,12 @@ class LearnerConfig:
             raise ValueError(f"unknown learner settings: {', '.join(sorted(unknown))}")
         return cls(**d)
 
+    def domain_view(self, domain: Domain) -> Domain:
+        """``domain`` with this configuration's query length (:attr:`segment_length`; 0: the
+        domain itself), what every part of a session reads K from: ``ValueError`` for a
+        length outside the domain's ``K_range``."""
+        return domain.with_segment_length(self.segment_length)
+
     def scale(self, domain: Domain) -> np.ndarray:
         """The per-dimension state scale used in f."""
         return domain.state_scale if self.scaled_distance else np.ones(domain.state_dim)
@@ -380,6 +398,8 @@ class LearnerConfig:
 #: the range of every setting that a person would ever need, ``(low, high, what it is)``: the
 #: REST API and the CLI refuse values outside it (``LearnerConfig`` itself takes any valid value)
 SETTING_RANGES: dict[str, SettingRange] = {
+    "segment_length": (0, 100_000, "steps of each run a query shows, K (0: the domain's own; "
+                                   "each domain allows its own range, GET /api/v1/domains)"),
     "sigma_r": (1e-3, 1e3, "response noise σ_r of the probit (paper: 1)"),
     "noise_scale": (1e-3, 1e4, "the learner assumes response noise σ_r·noise_scale (paper: 1; "
                                "in nats with surprise_response)"),

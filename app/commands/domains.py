@@ -27,7 +27,7 @@ from core.seeding import session_rng
 __all__ = ["register", "summarise", "run"]
 
 #: the keys of each object of ``--json``, in order
-KEYS = ("name", "state_dim", "n_actions", "n_features", "K", "T", "target_return",
+KEYS = ("name", "state_dim", "n_actions", "n_features", "K", "K_range", "T", "target_return",
         "uniform_return")
 
 
@@ -52,6 +52,7 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
         "n_actions": domain.n_actions,
         "n_features": domain.n_features,
         "K": domain.K,
+        "K_range": list(domain.K_range),
         "T": domain.T,
         "target_return": None if np.isnan(mean[0]) else float(mean[0]),
         "uniform_return": float(mean[1]),
@@ -61,14 +62,16 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
 
 
 def _table(rows: list[tuple[dict[str, Any], dict[str, float | None]]], n_episodes: int, seed: int) -> str:
-    head = f"{'domain':<26}{'S':>3}{'A':>3}{'F':>4}{'K':>5}{'T':>7}  {'target return':>22}  {'uniform return':>22}"
+    head = (f"{'domain':<26}{'S':>3}{'A':>3}{'F':>4}{'K':>5}{'K range':>11}{'T':>7}"
+            f"  {'target return':>22}  {'uniform return':>22}")
     lines = [head, "-" * len(head)]
     for row, se in rows:
         target = ("no target" if row["target_return"] is None
                   else f"{row['target_return']:.2f} ± {se['target_se']:.2f}")
         uniform = f"{row['uniform_return']:.2f} ± {se['uniform_se']:.2f}"
         lines.append(f"{row['name']:<26}{row['state_dim']:>3}{row['n_actions']:>3}{row['n_features']:>4}"
-                     f"{row['K']:>5}{row['T']:>7}  {target:>22}  {uniform:>22}")
+                     f"{row['K']:>5}{'{}..{}'.format(*row['K_range']):>11}{row['T']:>7}"
+                     f"  {target:>22}  {uniform:>22}")
     lines.append(f"mean ± standard error over {n_episodes} episodes from P0, seed {seed}")
     return "\n".join(lines)
 

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from app.domains import get_domain
+from app.domains import get_domain, session_domain
 from core.learner import AutomatedExpert, LearnerConfig, select_query, update_posterior
 from core.protocol import automated_session
 from core.selector_registry import SELECTORS
@@ -34,8 +34,8 @@ def learned_state(domain_name: str, n_answers: int, seed: int, selector: str = "
     """A session after ``n_answers − 1`` answers, run as a real one (:mod:`core.protocol`):
     returns (domain, config, the ``n_answers`` queries, their choices, posterior n − 1).
     ``overrides`` change the domain's default :class:`LearnerConfig`."""
-    domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain, **overrides)
+    config = LearnerConfig.for_domain(get_domain(domain_name), **overrides)
+    domain = session_domain(domain_name, config)
     expert = AutomatedExpert(domain, config)
     queries, choices, post = [], [], None
     for n, posterior, query, choice in automated_session(domain, config, selector, seed,

@@ -33,7 +33,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from app.domains import get_domain
+from app.domains import get_domain, session_domain
 from app.experiments.folders import check_output_dir, in_processes, write_atomic
 from app.experiments.spreadsheet import csv_writer
 from core.calibration import (
@@ -150,8 +150,8 @@ class CalibrationSpec:
 
 def run_replicate(spec: CalibrationSpec, replicate: int) -> dict[str, Any]:
     """One replicate: the truth, the session, the ranks -> a JSON-able record."""
-    domain = get_domain(spec.domain)
     config = _config(spec)
+    domain = session_domain(spec.domain, config)
     model = CALIBRATION_MODELS[spec.model]
     seed = spec.seed + replicate
     truth = model.sample_truth(domain, config, session_rng(seed, 0, "calibrate"))
@@ -178,8 +178,8 @@ def replicate_path(out: Path, replicate: int) -> Path:
 def prior_variance(spec: CalibrationSpec, n: int = 4096) -> np.ndarray:
     """The prior variance of every identified coordinate ``(C,)``, from ``n`` draws of the
     model's truth sampler (a fixed seed: the same figure for every run)."""
-    domain = get_domain(spec.domain)
     config = _config(spec)
+    domain = session_domain(spec.domain, config)
     model = CALIBRATION_MODELS[spec.model]
     rng = np.random.default_rng(0)
     truths = np.stack([model.sample_truth(domain, config, rng) for _ in range(n)])

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from app.domains import get_domain
+from app.domains import get_domain, session_domain
 from app.experiments.spreadsheet import csv_writer
 from core.learner import AutomatedExpert, LearnerConfig
 from core.protocol import automated_session
@@ -73,8 +73,8 @@ def run_task(domain_name: str, selector: str, run: int, spec: ExperimentSpec) ->
     episodes (``session_rng(seed, n_queries, "evaluate")``): Bicycle's 30,000-step episodes
     then cost one simulation per run instead of one per point.
     """
-    domain = get_domain(domain_name)
-    config = LearnerConfig.for_domain(domain, **spec.settings)
+    config = LearnerConfig.for_domain(get_domain(domain_name), **spec.settings)
+    domain = session_domain(domain_name, config)
     expert = AutomatedExpert(domain, config, spec.noise)
     seed = spec.seed + run
     points = set(eval_points(spec.n_queries, spec.eval_every))

@@ -31,16 +31,15 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from functools import cache, partial
+from functools import partial
 from typing import Any, TypeVar
 
 import numpy as np
 
-from app.domains import get_domain, has_target
+from app.domains import has_target, session_domain
 from app.experiments.references import reference_returns
 from app.learner.decide import PRIORITY_ORDER, WORKER_DIED, Priority
 from app.learner.store import SessionSpec
-from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
@@ -50,17 +49,12 @@ __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer"
 T = TypeVar("T")
 
 
-@cache
-def _domain(name: str) -> Domain:
-    return get_domain(name)
-
-
 def step(
     domain: str, config: LearnerConfig, selector: str, seed: int, queries: Sequence[Query],
     choices: Sequence[str], previous: Posterior | None, max_queries: int,
 ) -> tuple[Posterior, Query | None]:
     """:func:`core.protocol.learning_step` for the domain called ``domain``."""
-    return learning_step(_domain(domain), config, selector, seed, queries, choices, previous,
+    return learning_step(session_domain(domain, config), config, selector, seed, queries, choices, previous,
                          max_queries)
 
 
@@ -79,18 +73,18 @@ def provisional(
     queries: Sequence[Query], choices: Sequence[str], known: Sequence[np.ndarray] = (),
 ) -> tuple[Posterior, Query, list[np.ndarray]]:
     """:func:`core.protocol.provisional_query` for the domain called ``domain``."""
-    return provisional_query(_domain(domain), config, selector, seed, base, queries, choices,
+    return provisional_query(session_domain(domain, config), config, selector, seed, base, queries, choices,
                              known)
 
 
 def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
     """The automated expert's answer to query ``index``."""
-    return expert_choice(AutomatedExpert(_domain(domain), config, noise), query, seed, index)
+    return expert_choice(AutomatedExpert(session_domain(domain, config), config, noise), query, seed, index)
 
 
 def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int, n: int) -> np.ndarray:
     """Returns of the MAP policy after ``n`` answers, ``(config.eval_episodes,)``."""
-    return evaluate_map(_domain(domain), config, posterior, seed, n)
+    return evaluate_map(session_domain(domain, config), config, posterior, seed, n)
 
 
 #: niceness added to worker processes: their resamples are throughput work, while the server

@@ -19,6 +19,7 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.domains import domain_source, get_domain
+from app.sessions.views import session_segment_length
 from core.domains.gym_adapter import GymnasiumDomain
 from core.model import Posterior
 from db import crud
@@ -81,7 +82,8 @@ def policy_file(row: SessionRow, snap: SnapshotRow, choices: Sequence[str]) -> d
         "policy": "softmax: pi(a|x) = exp(phi(x).theta_a) / sum_b exp(phi(x).theta_b)",
         "provenance": {
             "session_id": row.id, "selector": row.selector, "expert": row.expert,
-            "seed": row.seed, "n_answers": snap.n_answers, "answers": list(choices[:snap.n_answers]),
+            "seed": row.seed, "segment_length": session_segment_length(row),
+            "n_answers": snap.n_answers, "answers": list(choices[:snap.n_answers]),
             "session_created_at": row.created_at.isoformat(),
             "tpq_version": _version("tpq"),
             "created_at": datetime.now(UTC).isoformat(timespec="seconds")},

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.domains import get_domain
+from app.domains import session_domain
 from app.learner.store import SessionSpec, query_of, spec_of
 from app.sessions.predictive_public import PredictivePoint, PredictivePublic
 from core.model import Posterior
@@ -64,7 +64,7 @@ def _compute(db: Session, session_id: str, spec: SessionSpec,
         if snap is None:
             return None
         bases[m] = Posterior.from_dict(snap.posterior)
-    domain = get_domain(spec.domain)
+    domain = session_domain(spec.domain, spec.config)
     since = history[m:n]
     posterior = selected_from(domain, spec.config, spec.seed, bases[m],
                               [query_of(a) for a, _ in since], [r.choice for _, r in since])

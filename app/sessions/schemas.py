@@ -206,6 +206,9 @@ class SessionPublic(BaseModel):
     #: the query waiting for an answer; ``null`` while the next one is being prepared or at the end
     current_query_id: int | None
     settings: dict[str, Any]
+    #: K, the steps of each run its queries show: ``settings.segment_length``, or where that is
+    #: 0 the domain's own K (``null`` if the domain cannot be loaded here)
+    segment_length: int | None
     error: str | None
     created_at: UtcDatetime
     finished_at: UtcDatetime | None

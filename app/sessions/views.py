@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from app.domains import get_domain
 from app.learner.store import SessionSpec
 from app.sessions.predictive_public import PredictivePublic
 from app.sessions.schemas import (
@@ -29,7 +30,7 @@ from core.model import Posterior
 from db import crud
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
-__all__ = ["session_public", "query_public", "answer_public", "snapshot_public", "pair_digest",
+__all__ = ["session_public", "session_segment_length", "query_public", "answer_public", "snapshot_public", "pair_digest",
            "judge_public"]
 
 
@@ -38,6 +39,18 @@ def pair_digest(states: Any) -> str:
     arrays give the same: JSON keeps every float bit for bit)."""
     data = np.ascontiguousarray(np.asarray(states, dtype=np.float64)).tobytes()
     return hashlib.sha256(data).hexdigest()[:20]
+
+def session_segment_length(row: SessionRow) -> int | None:
+    """The steps of each run session ``row``'s queries show: its learner's ``segment_length``,
+    else its domain's own K (``None`` if that domain cannot be loaded here)."""
+    k = int(row.settings["learner"].get("segment_length", 0))
+    if k:
+        return k
+    try:
+        return int(get_domain(row.domain).K)
+    except ValueError:  # a plugin no longer installed: the session is still listed
+        return None
+
 
 def session_public(db: Session, row: SessionRow) -> SessionPublic:
     answers = crud.count_answers(db, row.id)
@@ -57,6 +70,7 @@ def session_public(db: Session, row: SessionRow) -> SessionPublic:
         answers=answers,
         current_query_id=latest[0] if waiting and latest is not None else None,
         settings=row.settings["learner"],
+        segment_length=session_segment_length(row),
         error=row.error,
         created_at=row.created_at,
         finished_at=row.finished_at,

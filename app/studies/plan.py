@@ -15,7 +15,7 @@ from datetime import UTC, datetime
 import numpy as np
 from markdown_it import MarkdownIt
 
-from app.domains import get_domain
+from app.domains import get_domain, session_domain
 from app.studies.schemas import session_body
 from core.checks import (
     KnownPair,
@@ -30,7 +30,7 @@ from db.models import ParticipantRow, StudyRow, TrialRow
 
 __all__ = ["Step", "step_order", "planned_trials", "participant_steps", "assign_condition",
            "check_positions", "draws", "trial_rng", "make_trial", "render_markdown", "now",
-           "utc", "study_check_kinds", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
+           "utc", "study_check_kinds", "shared_segment_length", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
 
 #: the query parameters that carry a recruitment panel's participant id, in the order they are
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings
@@ -151,23 +151,33 @@ def study_check_kinds(study: StudyRow) -> tuple[str, ...]:
     return default_check_kinds(get_domain(study.domain).has_target)
 
 
+def shared_segment_length(study: StudyRow) -> int:
+    """The query length of the study's calibration pairs, which every participant sees alike:
+    the conditions' ``segment_length`` where they all set the same, else 0 (the domain's K)."""
+    lengths = {int((c.get("settings") or {}).get("segment_length", 0)) for c in study.conditions}
+    return lengths.pop() if len(lengths) == 1 else 0
+
+
 def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
     """The participant's trial ``number`` (an unsaved row): it depends only on the study's
     seed, the enrolment number and ``number``, so making it again gives the same."""
     c = study.conditions[p.condition]
     config = session_body(study.domain, c["selector"], c.get("settings"),
                           study.max_queries, 0).learner_config()
-    domain = get_domain(study.domain)
+    domain = session_domain(study.domain, config)  # the condition's K
     if number < study.practice_queries:
         after = None
         pair = practice_pair(domain, config,
                              trial_rng(study.seed, p.number, "practice", number))
     elif number >= study.practice_queries + len(p.check_after):
         # a calibration pair: the same for every participant (the study's seed and the pair's
-        # number only, and the domain's default prior, whatever the condition's settings)
+        # number only, and the domain's default prior, whatever the condition's settings; its
+        # runs as long as every condition's, where they all have one K, else the domain's own)
         i = number - study.practice_queries - len(p.check_after)
         after = 0
-        shared = practice_pair(domain, LearnerConfig.for_domain(domain),
+        plain = LearnerConfig.for_domain(get_domain(study.domain),
+                                         segment_length=shared_segment_length(study))
+        shared = practice_pair(session_domain(study.domain, plain), plain,
                                session_rng(study.seed, i, "shared"))
         pair = KnownPair(shared.query, "calibration", None)
     else:

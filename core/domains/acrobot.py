@@ -249,7 +249,7 @@ class Acrobot(Domain):
         return self.foot(states)[:, 1]
 
     @property
-    def reward_basis_scale(self) -> np.ndarray:
+    def declared_reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/core/test_outcome.py measures again (never absorbed: 1)
         return np.array([0.072, 0.067, 0.079, 0.091, 0.045, 0.073, 0.042, 0.053, 1.0])

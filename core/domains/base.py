@@ -12,6 +12,7 @@ dynamics implementation per domain.
 
 from __future__ import annotations
 
+import copy
 from abc import ABC, abstractmethod
 from functools import cached_property
 from typing import Any, Protocol
@@ -44,10 +45,14 @@ class Domain(ABC):
     state_names: tuple[str, ...]
     #: one name per action, ``len == A``
     action_names: tuple[str, ...]
-    #: query length K of the paper (steps per TPQ trajectory)
+    #: query length K of the paper (steps per TPQ trajectory): the domain's own, which a
+    #: session may change within :attr:`K_range` (:meth:`with_segment_length`)
     K: int
     #: evaluation horizon T (steps per episode)
     T: int
+    #: the query lengths ``(low, high)`` a session may choose (``LearnerConfig.segment_length``),
+    #: both included; ``None``: 1..T (a domain narrows it where its model holds only for some K)
+    K_bounds: tuple[int, int] | None = None
     #: seconds of simulated time per step (used for real-time replay)
     dt: float
     #: steps a whole batch with array operations. False for a domain that steps its systems one
@@ -80,6 +85,39 @@ class Domain(ABC):
     variant_of: str | None = None
     # a domain that draws its own replays also has ``replay_drawing(states (K+1, S), color) ->
     # core.drawing.Drawing`` (every built-in domain does; app.replay.poses.drawing has the rest)
+
+    # ---- query length -------------------------------------------------------------------------
+    @property
+    def K_range(self) -> tuple[int, int]:
+        """The query lengths ``(low, high)`` a session may choose, both included: the domain's
+        :attr:`K_bounds`, else 1..T."""
+        return self.K_bounds if self.K_bounds is not None else (1, int(self.T))
+
+    def with_segment_length(self, k: int) -> Domain:
+        """This domain as a session whose queries show ``k`` steps sees it: a copy whose
+        :attr:`K` is ``k`` and whose every other parameter is this one's (0, or this domain's
+        own K: the domain itself). Everything that reads K (the selectors' runs, attention
+        checks, the outcome model's steps ahead T − K, cost estimates) then uses ``k``; what
+        does not depend on K (P0, P̂0, the features and their scales) is unchanged. A
+        declared :attr:`reward_basis_scale`, a measurement at the domain's own K, is measured
+        again at ``k``. ``ValueError`` for a ``k`` outside :attr:`K_range`."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)):
+            raise ValueError(f"segment_length must be an integer number of steps, got {k!r}")
+        k = int(k)
+        if k == 0 or k == self.K:
+            return self
+        low, high = self.K_range
+        if not low <= k <= high:
+            raise ValueError(f"segment_length {k} is outside the range {low}..{high} of query "
+                             f"lengths {self.name} allows (its own K is {self.K}; 0 keeps it)")
+        view = copy.copy(self)
+        # written to the instance's own dict: the built-in domains are frozen dataclasses, and
+        # K is not one of their fields (== and hash ignore it)
+        state = vars(view)
+        state.setdefault("_own_K", self.K)  # a view of a view keeps the first domain's K
+        state["K"] = k
+        state.pop("reward_basis_scale", None)  # a cached measurement at the old K
+        return view
 
     # ---- sizes -------------------------------------------------------------------------------
     @property
@@ -170,10 +208,21 @@ class Domain(ABC):
         :mod:`core.outcome` divides Ψ by so that a reward weight of 1 moves a typical answer
         by one probit unit whatever the term's units. By default measured once on 256 queries
         of prior policies from P̂0 (:func:`core.outcome.measure_contrast_scale`, which rolls
-        out); the built-in domains declare the rounded measurements (tests measure again)."""
+        out); the built-in domains declare the rounded measurements at their own K
+        (:attr:`declared_reward_basis_scale`, tests measure again), which a domain with
+        another K (:meth:`with_segment_length`) measures again."""
+        declared = self.declared_reward_basis_scale
+        if declared is not None and self.K == vars(self).get("_own_K", self.K):
+            return declared
         from core.outcome import measure_contrast_scale
 
         return measure_contrast_scale(self)
+
+    @property
+    def declared_reward_basis_scale(self) -> np.ndarray | None:
+        """``(G + 1,)``: :attr:`reward_basis_scale` as measured at the domain's own K and
+        written down, or ``None`` (measured when first needed)."""
+        return None
 
     def terminal_reward(self, states: np.ndarray) -> np.ndarray:
         """Reward of each step spent in an absorbing state, ``(n, S)`` -> ``(n,)``."""

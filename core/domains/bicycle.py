@@ -103,6 +103,10 @@ class Bicycle(Domain):
     action_names = ("torque_left", "torque_right", "lean_left", "lean_right", "none")
     K = 300
     T = 30000
+    #: the fall's penalty, −1000, outweighs every sum of the per-step penalty (at most 1 a step)
+    #: over a query's steps only while K < 1000: past that a run that falls late could earn
+    #: less than one that tilts throughout, and the reward judge would prefer the fall
+    K_bounds = (1, 999)
     dt = 0.01
     title = "Bicycle"
     description = ("Keep a bicycle riding at constant speed from falling over, by steering and "
@@ -261,7 +265,7 @@ class Bicycle(Domain):
         return np.where(tilt > 1.0, -2.0, -tilt)
 
     @property
-    def reward_basis_scale(self) -> np.ndarray:
+    def declared_reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/core/test_outcome.py measures again
         return np.array([1.4, 1.7, 1.7, 0.15, 0.98, 0.79, 0.12])

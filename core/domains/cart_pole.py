@@ -171,7 +171,7 @@ class CartPole(Domain):
         return np.where(self.terminal(states), -2.0, -0.5 * (upright + central))
 
     @property
-    def reward_basis_scale(self) -> np.ndarray:
+    def declared_reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/core/test_outcome.py measures again
         return np.array([0.043, 0.67, 0.65, 1.2, 0.032, 0.75, 0.45, 1.1, 0.39])

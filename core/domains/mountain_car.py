@@ -118,7 +118,7 @@ class MountainCar(Domain):
         return np.full(len(states), -1.0)
 
     @property
-    def reward_basis_scale(self) -> np.ndarray:
+    def declared_reward_basis_scale(self) -> np.ndarray:
         # core.outcome.measure_contrast_scale (4096 queries; Bicycle 512), rounded;
         # tests/core/test_outcome.py measures again
         return np.array([0.021, 0.019, 0.067, 0.017, 0.059, 0.027])

@@ -31,9 +31,12 @@ class DomainPublic(BaseModel):
     state_names: list[str]
     action_names: list[str]
     n_features: int
-    #: steps of a query's runs and of an evaluation episode
+    #: steps of a query's runs (the domain's own; a session's ``segment_length`` may choose
+    #: another within ``K_range``) and of an evaluation episode
     K: int
     T: int
+    #: the query lengths ``[low, high]`` a session may choose (both included)
+    K_range: list[int]
     #: seconds per step (a replay plays one frame per step in real time)
     dt: float
     #: what the page calls it: the domain's ``title``, else its name
@@ -67,7 +70,8 @@ def domain_public(name: str) -> DomainPublic:
         doc = []
     return DomainPublic(name=name, origin=src.origin, entry_point=src.entry_point,
                         state_names=list(d.state_names), action_names=list(d.action_names),
-                        n_features=d.n_features, K=d.K, T=d.T, dt=float(d.dt),
+                        n_features=d.n_features, K=d.K, T=d.T, K_range=list(d.K_range),
+                        dt=float(d.dt),
                         title=getattr(d, "title", "") or name,
                         description=getattr(d, "description", "") or (doc[0] if doc else ""),
                         replay_note=getattr(d, "replay_note", ""),
