@@ -94,8 +94,8 @@ def replay_export(e: dict[str, Any]) -> int:
     the posterior it names, reweighted by the answers since.
     """
     s = e["session"]
-    domain = get_domain(s["domain"])
     config = LearnerConfig.from_dict(s["settings"])
+    domain = config.domain_view(get_domain(s["domain"]))  # the session's K
     queries = [Query.from_dict({
         "start": q["start_state"], "states": [t["states"] for t in q["trajectories"]],
         "actions": [t["actions"] for t in q["trajectories"]], "thetas": q["thetas"],
