@@ -17,25 +17,10 @@ from core.model import SETTING_RANGES
 from core.selector_registry import selector_entry
 from core.vocabulary import Choice, ExpertKind, SessionStatus
 
-__all__ = [
-    "RequestBody",
-    "SessionCreate",
-    "SessionPublic",
-    "SessionCreated",
-    "TrajectoryPublic",
-    "QueryPublic",
-    "BranchPublic",
-    "BranchesPublic",
-    "AnswerCreate",
-    "AnswerPublic",
-    "PolicyPublic",
-    "ReferenceReturns",
-    "SnapshotPublic",
-    "Provisional",
-    "QueryExport",
-    "ExportPublic",
-    "Preparing",
-]
+__all__ = ["RequestBody", "SessionCreate", "SessionPublic", "SessionCreated",
+           "TrajectoryPublic", "QueryPublic", "BranchPublic", "BranchesPublic",
+           "AnswerCreate", "AnswerPublic", "PolicyPublic", "ReferenceReturns",
+           "SnapshotPublic", "Provisional", "QueryExport", "ExportPublic", "Preparing"]
 
 
 def _as_utc(value: datetime) -> datetime:
@@ -206,8 +191,7 @@ class SessionPublic(BaseModel):
     #: the query waiting for an answer; ``null`` while the next one is being prepared or at the end
     current_query_id: int | None
     settings: dict[str, Any]
-    #: K, the steps of each run its queries show: ``settings.segment_length``, or where that is
-    #: 0 the domain's own K (``null`` if the domain cannot be loaded here)
+    #: K, steps per run of its queries (``settings.segment_length``, else the domain's own)
     segment_length: int | None
     error: str | None
     created_at: UtcDatetime
