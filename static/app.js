@@ -81,7 +81,11 @@ async function openSession(id, token) {
   const { data } = await api("GET", `/sessions/${id}`);
   state.session = data;
   state.domain = await domainInfo(api, data.domain);
-  $("task-name").textContent = `${state.domain.title} · ${data.selector}`;
+  // K, the steps each run shows (the session's segment_length, else the domain's own)
+  const k = data.segment_length ?? state.domain.K;
+  const seconds = (k * state.domain.dt).toFixed(k * state.domain.dt < 10 ? 1 : 0);
+  $("task-name").textContent = `${state.domain.title} · ${data.selector} · ` +
+    `runs of ${k} step${k === 1 ? "" : "s"} (${seconds} s)`;
   $("task-note").textContent = state.domain.replay_note;
   renderProgress();
   await nextQuery();

@@ -107,6 +107,9 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     page.click("#start-form button[type=submit]")
     q1 = _wait_new_query(page, None)
     assert "/sessions/" in page.url and "#token=" in page.url
+    # the session's K, Mountain Car's own 10 steps of 0.02 s
+    assert page.locator("#task-name").text_content() == \
+        "Mountain Car · qbd · runs of 10 steps (0.2 s)"
     wait_drawn(page)
     page.wait_for_timeout(300)
     page.locator("#query-view").screenshot(path=str(ARTIFACTS / "query-mountain_car.png"))
