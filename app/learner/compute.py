@@ -54,8 +54,8 @@ def step(
     choices: Sequence[str], previous: Posterior | None, max_queries: int,
 ) -> tuple[Posterior, Query | None]:
     """:func:`core.protocol.learning_step` for the domain called ``domain``."""
-    return learning_step(session_domain(domain, config), config, selector, seed, queries, choices, previous,
-                         max_queries)
+    return learning_step(session_domain(domain, config), config, selector, seed, queries, choices,
+                         previous, max_queries)
 
 
 def session_step(
@@ -73,13 +73,14 @@ def provisional(
     queries: Sequence[Query], choices: Sequence[str], known: Sequence[np.ndarray] = (),
 ) -> tuple[Posterior, Query, list[np.ndarray]]:
     """:func:`core.protocol.provisional_query` for the domain called ``domain``."""
-    return provisional_query(session_domain(domain, config), config, selector, seed, base, queries, choices,
-                             known)
+    return provisional_query(session_domain(domain, config), config, selector, seed, base, queries,
+                             choices, known)
 
 
 def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
     """The automated expert's answer to query ``index``."""
-    return expert_choice(AutomatedExpert(session_domain(domain, config), config, noise), query, seed, index)
+    expert = AutomatedExpert(session_domain(domain, config), config, noise)
+    return expert_choice(expert, query, seed, index)
 
 
 def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int, n: int) -> np.ndarray:

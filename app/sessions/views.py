@@ -30,8 +30,8 @@ from core.model import Posterior
 from db import crud
 from db.models import QueryRow, ResponseRow, SessionRow, SnapshotRow
 
-__all__ = ["session_public", "session_segment_length", "query_public", "answer_public", "snapshot_public", "pair_digest",
-           "judge_public"]
+__all__ = ["session_public", "session_segment_length", "query_public", "answer_public",
+           "snapshot_public", "pair_digest", "judge_public"]
 
 
 def pair_digest(states: Any) -> str:
@@ -39,6 +39,7 @@ def pair_digest(states: Any) -> str:
     arrays give the same: JSON keeps every float bit for bit)."""
     data = np.ascontiguousarray(np.asarray(states, dtype=np.float64)).tobytes()
     return hashlib.sha256(data).hexdigest()[:20]
+
 
 def session_segment_length(row: SessionRow) -> int | None:
     """The steps of each run session ``row``'s queries show: its learner's ``segment_length``,

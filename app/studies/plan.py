@@ -30,7 +30,8 @@ from db.models import ParticipantRow, StudyRow, TrialRow
 
 __all__ = ["Step", "step_order", "planned_trials", "participant_steps", "assign_condition",
            "check_positions", "draws", "trial_rng", "make_trial", "render_markdown", "now",
-           "utc", "study_check_kinds", "shared_segment_length", "PANEL_ID_PARAMS", "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
+           "utc", "study_check_kinds", "shared_segment_length", "PANEL_ID_PARAMS",
+           "PANEL_SESSION_PARAMS", "BUSY_RETRY_S"]
 
 #: the query parameters that carry a recruitment panel's participant id, in the order they are
 #: looked for: tpq's own, Prolific's, MTurk's, CloudResearch's, and two common spellings

@@ -120,8 +120,8 @@ def test_the_cli_takes_a_K_and_refuses_one_out_of_range(tmp_path: Path, capsys):
     for command in (["run", "--selector", "qbd", "--queries", "2", "--seed", "1", "--db", url],
                     ["experiment", "--queries", "2", "--runs", "1", "--out",
                      str(tmp_path / "x")],
-                    ["calibrate", "--selector", "qbd", "--answers", "2", "--replicates", "1", "--out",
-                     str(tmp_path / "y")]):
+                    ["calibrate", "--selector", "qbd", "--answers", "2", "--replicates", "1",
+                     "--out", str(tmp_path / "y")]):
         with pytest.raises(SystemExit) as exc:
             tpq([command[0], "--domain", "cart_pole", *command[1:], "--set",
                  "segment_length=501"])
