@@ -47,6 +47,18 @@ async function fillStartForm() {
   }
   const first = form.querySelector("input[name=domain]");
   if (first) first.checked = true;
+  // the steps per run each task allows (K_range), its own K as the placeholder
+  const byName = new Map(domains.domains.map((d) => [d.name, d]));
+  const steps = form.querySelector("input[name=segment_length]");
+  const showSteps = () => {
+    const d = byName.get(new FormData(form).get("domain"));
+    if (!d) return;
+    [steps.min, steps.max] = d.K_range;
+    steps.placeholder = String(d.K);
+    steps.title = `${d.K_range[0]} to ${d.K_range[1]}; empty: the task's own, ${d.K}`;
+  };
+  form.addEventListener("change", (ev) => { if (ev.target.name === "domain") showSteps(); });
+  showSteps();
   for (const sel of selectors.selectors) {
     const label = choiceLabel("radio", "selector", sel.name, sel.title, sel.description);
     label.querySelector("input").checked = sel.name === selectors.default;
@@ -321,6 +333,7 @@ $("start-form").addEventListener("submit", async (ev) => {
     domain: f.get("domain"), selector: f.get("selector"), expert: "human",
     max_queries: Number(f.get("max_queries")),
   };
+  if (f.get("segment_length")) body.settings = { segment_length: Number(f.get("segment_length")) };
   const button = ev.target.querySelector("button[type=submit]");
   button.disabled = true;
   try {

@@ -22,7 +22,7 @@ import pytest
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
-from db.models import ResponseRow
+from db.models import QueryRow, ResponseRow
 
 pytestmark = pytest.mark.browser
 
@@ -343,3 +343,31 @@ def test_a_gymnasium_session_shows_both_runs_frames_side_by_side(server: dict, p
     page.keyboard.press("ArrowRight")
     _wait_new_query(page, q1)
     assert _stored_choice(server["db_url"], q1) == "B"
+
+
+def test_the_start_form_sets_the_steps_per_run_within_the_tasks_range(server: dict,
+                                                                       page: Page) -> None:
+    """The field's range and placeholder follow the chosen task (``K_range``, ``K``); a
+    session started with 7 steps shows runs of 7 steps, and the stored query has them."""
+    page.goto(server["base"] + "/")
+    page.check("input[name=domain][value=cart_pole]")
+    steps = page.locator("input[name=segment_length]")
+    assert (steps.get_attribute("min"), steps.get_attribute("max"),
+            steps.get_attribute("placeholder")) == ("1", "500", "20")
+    page.check("input[name=domain][value=bicycle]")
+    assert (steps.get_attribute("max"), steps.get_attribute("placeholder")) == ("999", "300")
+    page.check("input[name=domain][value=cart_pole]")
+    page.check("input[name=selector][value=random]")
+    page.fill("input[name=max_queries]", "3")
+    steps.fill("7")
+    page.click("#start-form button[type=submit]")
+    qid = _wait_new_query(page, None)
+    assert page.locator("#task-name").text_content() == \
+        "Cart-Pole · random · runs of 7 steps (0.1 s)"
+    engine = create_engine(server["db_url"])
+    try:
+        with Session(engine) as db:
+            row = db.get(QueryRow, int(qid))
+            assert row is not None and [len(a) for a in row.actions] == [7, 7]
+    finally:
+        engine.dispose()
