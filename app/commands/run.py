@@ -66,7 +66,8 @@ def run(args: argparse.Namespace) -> int:
     with service.sessionmaker() as db:
         view, _ = service.create_session(db, body)
     sid = view.id
-    print(f"tpq run: session {sid} ({args.domain}, {args.selector}, seed {args.seed}) in {settings.database_url}", flush=True)
+    print(f"tpq run: session {sid} ({args.domain}, {args.selector}, seed {args.seed}, "
+          f"{view.segment_length} steps per run) in {settings.database_url}", flush=True)
     service.start(resume=False)
     t0 = time.perf_counter()
     try:

@@ -129,7 +129,8 @@ def test_the_cli_takes_a_K_and_refuses_one_out_of_range(tmp_path: Path, capsys):
         assert exc.value.code == 2 and "segment_length 501" in err and "1..500" in err, err
     assert tpq(["run", "--domain", "cart_pole", "--selector", "random", "--queries", "2",
                 "--seed", "2", "--db", url, *sets, "--set", "segment_length=6"]) == 0
-    assert "answers " in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "answers " in out and "seed 2, 6 steps per run)" in out
     engine = make_engine(url)
     with Session(engine) as db:
         rows = db.scalars(select(QueryRow)).all()
