@@ -225,8 +225,10 @@ def session_domain(name: str, config: LearnerConfig) -> Domain:
     """The domain ``name`` as a session of ``config`` sees it: with its query length
     (``config.segment_length``, :meth:`core.model.LearnerConfig.domain_view`), what the
     learner, the automated expert, the checks, the replays and the cost estimates of the
-    session read K from. One instance per process and length (a view whose reward basis
-    scale is measured again measures once)."""
+    session read K from: the domain itself (:func:`get_domain`) at its own K, else one view
+    per process and length (whose reward basis scale, measured again, is measured once)."""
+    if not config.segment_length:
+        return get_domain(name)
     return _view(name, config.segment_length)
 
 

@@ -31,7 +31,7 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from functools import partial
+from functools import cache, partial
 from typing import Any, TypeVar
 
 import numpy as np
@@ -40,6 +40,7 @@ from app.domains import has_target, session_domain
 from app.experiments.references import reference_returns
 from app.learner.decide import PRIORITY_ORDER, WORKER_DIED, Priority
 from app.learner.store import SessionSpec
+from core.domains import Domain
 from core.learner import AutomatedExpert, LearnerConfig, Posterior, Query
 from core.protocol import evaluate_map, expert_choice, learning_step, provisional_query
 
@@ -49,13 +50,20 @@ __all__ = ["Compute", "FairShare", "WorkerLost", "step", "provisional", "answer"
 T = TypeVar("T")
 
 
+@cache
+def _domain(name: str, segment_length: int) -> Domain:
+    """The session's domain (:func:`app.domains.session_domain`), one per process: a pymunk
+    domain keeps its pool of spaces from step to step."""
+    return session_domain(name, LearnerConfig(segment_length=segment_length))
+
+
 def step(
     domain: str, config: LearnerConfig, selector: str, seed: int, queries: Sequence[Query],
     choices: Sequence[str], previous: Posterior | None, max_queries: int,
 ) -> tuple[Posterior, Query | None]:
     """:func:`core.protocol.learning_step` for the domain called ``domain``."""
-    return learning_step(session_domain(domain, config), config, selector, seed, queries, choices,
-                         previous, max_queries)
+    return learning_step(_domain(domain, config.segment_length), config, selector, seed, queries,
+                         choices, previous, max_queries)
 
 
 def session_step(
@@ -73,19 +81,19 @@ def provisional(
     queries: Sequence[Query], choices: Sequence[str], known: Sequence[np.ndarray] = (),
 ) -> tuple[Posterior, Query, list[np.ndarray]]:
     """:func:`core.protocol.provisional_query` for the domain called ``domain``."""
-    return provisional_query(session_domain(domain, config), config, selector, seed, base, queries,
-                             choices, known)
+    return provisional_query(_domain(domain, config.segment_length), config, selector, seed, base,
+                             queries, choices, known)
 
 
 def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
     """The automated expert's answer to query ``index``."""
-    expert = AutomatedExpert(session_domain(domain, config), config, noise)
+    expert = AutomatedExpert(_domain(domain, config.segment_length), config, noise)
     return expert_choice(expert, query, seed, index)
 
 
 def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int, n: int) -> np.ndarray:
     """Returns of the MAP policy after ``n`` answers, ``(config.eval_episodes,)``."""
-    return evaluate_map(session_domain(domain, config), config, posterior, seed, n)
+    return evaluate_map(_domain(domain, config.segment_length), config, posterior, seed, n)
 
 
 #: niceness added to worker processes: their resamples are throughput work, while the server
