@@ -115,7 +115,7 @@ function renderStudy(res) {
   $("conditions").querySelector("tbody").innerHTML = s.conditions.map((c) => {
     const kept = res.conditions[c.index].participants;
     return `<tr><td>${swatch(c.index)} ${c.index}</td>
-      <td>${esc(c.selector)}${c.settings ? ` <span class="note">(${esc(Object.keys(c.settings).length)} settings)</span>` : ""}</td>
+      <td>${esc(c.selector)}${c.settings ? ` <span class="note">(${esc(Object.entries(c.settings).map(([k, v]) => `${k}=${v}`).join(", "))})</span>` : ""}</td>
       <td>${c.enrolled} / ${c.target}</td><td>${c.completed}</td><td>${kept}</td></tr>`;
   }).join("");
   $("participants").querySelector("tbody").innerHTML = res.participants.map((p) => {
@@ -285,7 +285,10 @@ $("study-form").addEventListener("submit", async (ev) => {
   const f = new FormData(ev.target);
   const body = {
     name: f.get("name"), domain: f.get("domain"),
-    conditions: f.getAll("selector").map((selector) => ({ selector })),
+    // the steps per run, if given, are every condition's (segment_length; empty: the task's K)
+    conditions: f.getAll("selector").map((selector) => (f.get("segment_length")
+      ? { selector, settings: { segment_length: Number(f.get("segment_length")) } }
+      : { selector })),
     participants_per_condition: Number(f.get("participants_per_condition")),
     max_queries: Number(f.get("max_queries")),
     practice_queries: Number(f.get("practice_queries") || 0),
