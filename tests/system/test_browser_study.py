@@ -272,3 +272,24 @@ def test_questionnaire_answers_reach_the_csv(server: Server, page: Page) -> None
     assert [(r["external_id"], r["part"], r["question"], r["value"]) for r in rows] == [
         ("q-1", "after", "difficulty", "2"), ("q-1", "after", "how", "the car reached the flag"),
         ("q-1", "before", "age", "30+")]
+
+
+def test_the_new_study_forms_steps_per_run_are_every_conditions(server: Server,
+                                                                 page: Page) -> None:
+    """The dashboard's new-study form: "Steps per run" becomes every condition's
+    ``segment_length``, which the conditions' table then names."""
+    page.goto(server.url + "/admin")
+    page.fill("#login-form input[name=token]", ADMIN)
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#study-domain option[value=cart_pole]", state="attached")
+    page.click("#new-study summary")
+    page.fill("#study-form input[name=name]", "Cart-Pole, six steps")
+    page.select_option("#study-domain", "cart_pole")
+    page.fill("#study-form input[name=segment_length]", "6")
+    page.click("#study-form button[type=submit]")
+    # the CSP allows no eval: a locator, not a function, waits for the table
+    page.get_by_text("(segment_length=6)").first.wait_for(timeout=30000)
+    studies = httpx.get(server.url + "/api/v1/studies", headers=H, timeout=30).json()
+    (made,) = [s for s in studies if s["name"] == "Cart-Pole, six steps"]
+    assert made["conditions"] and all(c["settings"] == {"segment_length": 6}
+                                      for c in made["conditions"])
