@@ -146,7 +146,10 @@ def test_the_route_is_the_sessions_own_or_the_admins(tmp_path):
         r = c.get(f"{API}/0123456789abcdef/policy/file",
                   headers={"Authorization": f"Bearer {ADMIN}"})
         assert r.status_code == 404
-        r = poll(c, url, h, lambda r: r.status_code != 202)
+        # until the posterior's return is estimated too (written after it, in the background),
+        # so that the admin's read below sees the same file
+        r = poll(c, url, h, lambda r: r.status_code != 202
+                 and r.json()["theta"]["estimated_return"] is not None)
         assert r.status_code == 200 and "attachment" in r.headers["content-disposition"]
         mine = r.json()
         r = c.get(url, headers={"Authorization": f"Bearer {ADMIN}"})
