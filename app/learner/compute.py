@@ -36,7 +36,7 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from app.domains import get_domain, has_target
+from app.domains import has_target, session_domain
 from app.experiments.references import reference_returns
 from app.learner.decide import PRIORITY_ORDER, WORKER_DIED, Priority
 from app.learner.store import SessionSpec
@@ -51,8 +51,10 @@ T = TypeVar("T")
 
 
 @cache
-def _domain(name: str) -> Domain:
-    return get_domain(name)
+def _domain(name: str, segment_length: int) -> Domain:
+    """The session's domain (:func:`app.domains.session_domain`), one per process: a pymunk
+    domain keeps its pool of spaces from step to step."""
+    return session_domain(name, LearnerConfig(segment_length=segment_length))
 
 
 def step(
@@ -60,8 +62,8 @@ def step(
     choices: Sequence[str], previous: Posterior | None, max_queries: int,
 ) -> tuple[Posterior, Query | None]:
     """:func:`core.protocol.learning_step` for the domain called ``domain``."""
-    return learning_step(_domain(domain), config, selector, seed, queries, choices, previous,
-                         max_queries)
+    return learning_step(_domain(domain, config.segment_length), config, selector, seed, queries,
+                         choices, previous, max_queries)
 
 
 def session_step(
@@ -79,18 +81,19 @@ def provisional(
     queries: Sequence[Query], choices: Sequence[str], known: Sequence[np.ndarray] = (),
 ) -> tuple[Posterior, Query, list[np.ndarray]]:
     """:func:`core.protocol.provisional_query` for the domain called ``domain``."""
-    return provisional_query(_domain(domain), config, selector, seed, base, queries, choices,
-                             known)
+    return provisional_query(_domain(domain, config.segment_length), config, selector, seed, base,
+                             queries, choices, known)
 
 
 def answer(domain: str, config: LearnerConfig, noise: str, query: Query, seed: int, index: int) -> str:
     """The automated expert's answer to query ``index``."""
-    return expert_choice(AutomatedExpert(_domain(domain), config, noise), query, seed, index)
+    expert = AutomatedExpert(_domain(domain, config.segment_length), config, noise)
+    return expert_choice(expert, query, seed, index)
 
 
 def evaluate(domain: str, config: LearnerConfig, posterior: Posterior, seed: int, n: int) -> np.ndarray:
     """Returns of the MAP policy after ``n`` answers, ``(config.eval_episodes,)``."""
-    return evaluate_map(_domain(domain), config, posterior, seed, n)
+    return evaluate_map(_domain(domain, config.segment_length), config, posterior, seed, n)
 
 
 #: niceness added to worker processes: their resamples are throughput work, while the server
