@@ -104,11 +104,11 @@ def attention_check(domain: Domain, config: LearnerConfig, kind: str,
         return KnownPair(Query(pair.start, states, actions, thetas), kind, "equal")
     starts = domain.sample_query_start(candidates, rng)  # (C, S)
     thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])  # target, uniform
-    r = rollout(domain, thetas, starts, 1, K, rng)
-    states, actions = r.states[:, :, 0], r.actions[:, :, 0]  # (2, C, K+1, S), (2, C, K)
+    r = rollout(domain, thetas, starts, 1, K, rng, uniform=np.array([False, True]))
+    states, actions = r.states[:, :, 0], r.actions[:, :, 0]  # (2, C, K+1, S), (2, C, K[, U])
     returns = trajectory_returns(domain, states, actions)  # (2, C)
     d = expected_dissimilarity(domain, domain.target_theta[None], starts,
-                               states.transpose(1, 0, 2, 3), actions.transpose(1, 0, 2),
+                               states.transpose(1, 0, 2, 3), np.swapaxes(actions, 0, 1),
                                config.expert_rollouts, rng, config.scale(domain))[0]  # (C, 2)
     best = int(np.lexsort((-(d[:, 1] - d[:, 0]), -(returns[0] - returns[1])))[0])
     target_side = int(rng.integers(2))  # 0: the target's run is A

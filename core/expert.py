@@ -152,7 +152,7 @@ class AutomatedExpert:
 
     def _self_spread(self, query: Query, rng: np.random.Generator) -> float:
         """90th percentile of f between two runs of θ* from the query's start."""
-        d, K = self.domain, query.actions.shape[-1]
+        d, K = self.domain, query.states.shape[-2] - 1
         r = rollout(d, self.target, query.start[None], 2 * 16, K, rng)
         s, a = r.states[0, 0], r.actions[0, 0]
         f = dissimilarity(d, s[:16], a[:16], s[16:], a[16:], self.config.scale(d))
@@ -163,7 +163,7 @@ def judged_values(domain: Domain, judge: str, query: Query,
                   rng: np.random.Generator) -> np.ndarray:
     """What the judge ``judge`` (one of :data:`JUDGES`) sees in runs A and B of ``query`` ->
     ``(2,)``, higher better (module doc)."""
-    K = query.actions.shape[-1]
+    K = query.states.shape[-2] - 1
     if judge == "reward":
         return trajectory_returns(domain, query.states, query.actions)
     if judge == "progress":

@@ -5,7 +5,9 @@ preferred. The dissimilarity of two K-step trajectories is
 
     f(ξ, ξ') = Σ_{t=0..K} ‖(s_t − s'_t) / scale‖ + Σ_{t=0..K−1} ‖u(a_t) − u(a'_t)‖,
 
-with u the action's real vector (zero for the ``-1`` recorded once a system is terminal).
+with u the action's real vector (zero for the ``-1`` recorded once a system is terminal). On a
+continuous domain u(a) is the action the environment was given, clip(a) to the Box, divided by
+the Box's range (zero for the NaN recorded once terminal).
 d(ξ, θ) = E f(ξ, ξ*), ξ* ~ π_θ from ξ's start; f* = d(ξ_B, θ) − d(ξ_A, θ) and
 P(y = 1 | q, θ) = Φ(f*/σ_r). An answer "equal" enters as y = ½, i.e. half an observation of
 each preference, so it pulls the posterior towards policies for which the two runs look alike.
@@ -45,7 +47,7 @@ import numpy as np
 from scipy.special import log_ndtr, ndtr
 
 from core.domains.base import Domain
-from core.policy import check_theta, log_probs
+from core.policy import BoxActions, check_theta, log_probs
 from core.rollout import Rollouts, rollout
 from core.vocabulary import CHOICES
 
@@ -86,9 +88,12 @@ def choice_targets(choices: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     return np.array(keep, dtype=np.int64), np.array(ys, dtype=np.float64)
 
 
-def _action_distances(domain: Domain) -> np.ndarray:
+def _action_distances(domain: Domain) -> np.ndarray | BoxActions:
     """``(A + 1, A + 1)``: ‖u(a) − u(b)‖ for every pair of actions, where index ``-1`` (the
-    last) is the zero vector of a terminal system's "no action"."""
+    last) is the zero vector of a terminal system's "no action"; a continuous domain's Box,
+    from which :func:`_action_term` computes them."""
+    if domain.action_box is not None:
+        return domain.action_box
     vals = domain.action_values
     table = np.vstack([vals, np.zeros((1, vals.shape[1]))])
     return np.linalg.norm(table[:, None] - table[None, :], axis=-1)
@@ -112,8 +117,20 @@ def dissimilarity(
                           _action_distances(domain))
 
 
+def _action_term(actions_a: np.ndarray, actions_b: np.ndarray,
+                 distances: np.ndarray | BoxActions) -> np.ndarray:
+    """Σ_t ‖u(a_t) − u(a'_t)‖: discrete ``actions_* (..., K)`` through the table
+    ``distances``; continuous ``(..., K, U)`` on the Box ``distances`` -> ``(...)``."""
+    if isinstance(distances, BoxActions):
+        u_a = np.nan_to_num(distances.clip(actions_a) / distances.scale)  # NaN: terminal, 0
+        u_b = np.nan_to_num(distances.clip(actions_b) / distances.scale)
+        return np.linalg.norm(u_a - u_b, axis=-1).sum(axis=-1)
+    return distances[actions_a, actions_b].sum(axis=-1)
+
+
 def _dissimilarity(states_a: np.ndarray, actions_a: np.ndarray, states_b: np.ndarray,
-                   actions_b: np.ndarray, scale: np.ndarray, distances: np.ndarray) -> np.ndarray:
+                   actions_b: np.ndarray, scale: np.ndarray,
+                   distances: np.ndarray | BoxActions) -> np.ndarray:
     """:func:`dissimilarity` with the state ``scale (S,)`` and the action-distance table
     ``distances (A+1, A+1)`` given, for callers that evaluate f many times."""
     # the norm over the short state axis built one state variable at a time: the same
@@ -130,8 +147,7 @@ def _dissimilarity(states_a: np.ndarray, actions_a: np.ndarray, states_b: np.nda
             sq += t
     assert sq is not None  # a state has at least one variable
     ds = np.sqrt(sq, out=sq).sum(axis=-1)
-    da = distances[actions_a, actions_b].sum(axis=-1)
-    return ds + da
+    return ds + _action_term(actions_a, actions_b, distances)
 
 
 def response_probability(

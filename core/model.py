@@ -457,10 +457,26 @@ def _arr(x: Any, dtype: Any = np.float64) -> np.ndarray:
     return np.asarray(x, dtype=dtype)
 
 
+def actions_to_json(actions: np.ndarray) -> list[Any]:
+    """Stored actions as JSON lists: discrete ``(..., K)`` ints as they are; continuous
+    ``(..., K, U)`` floats with ``None`` for the NaN of a terminal system (JSON has no NaN)."""
+    actions = np.asarray(actions)
+    if np.issubdtype(actions.dtype, np.integer):
+        return actions.tolist()
+    return np.where(np.isnan(actions), None, actions).tolist()
+
+
+def actions_from_json(x: Any, continuous: bool) -> np.ndarray:
+    """:func:`actions_to_json`'s inverse: int64 for discrete actions, float64 (``None`` -> NaN)
+    for a continuous domain's."""
+    return np.asarray(x, dtype=np.float64 if continuous else np.int64)
+
+
 @dataclass(frozen=True)
 class Query:
     """A TPQ: ``start (S,)``, ``states (2, K+1, S)``, ``actions (2, K)`` int (``-1`` once
-    terminal), ``thetas (2, A, F)`` the policies that made trajectory A (0) and B (1)."""
+    terminal; a continuous domain's ``(2, K, U)`` float, NaN once terminal), ``thetas (2, A,
+    F)`` the policies that made trajectory A (0) and B (1)."""
 
     start: np.ndarray
     states: np.ndarray
@@ -471,13 +487,16 @@ class Query:
         return {
             "start": self.start.tolist(),
             "states": self.states.tolist(),
-            "actions": self.actions.tolist(),
+            "actions": actions_to_json(self.actions),
             "thetas": self.thetas.tolist(),
         }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Query:
-        return cls(_arr(d["start"]), _arr(d["states"]), _arr(d["actions"], np.int64),
+        """``d["actions"]`` nested three deep (``(2, K, U)``) are a continuous domain's."""
+        states = _arr(d["states"])
+        continuous = np.ndim(np.asarray(d["actions"], dtype=object)) == 3
+        return cls(_arr(d["start"]), states, actions_from_json(d["actions"], continuous),
                    _arr(d["thetas"]))
 
 

@@ -1,4 +1,5 @@
-"""Log-linear softmax policies π(a|s,θ) = exp(φ(s)·θ_a) / Σ_b exp(φ(s)·θ_b).
+"""The policy families: log-linear softmax policies π(a|s,θ) = exp(φ(s)·θ_a) / Σ_b exp(φ(s)·θ_b)
+over discrete actions, and linear-Gaussian policies a ~ N(θ φ(s), diag σ²) over a Box (below).
 
 θ has shape ``(A, F)``; a batch of policies is ``(P, A, F)``. Features are ``(n, F)`` or, for a
 batch of policies each with its own states, ``(P, n, F)``.
@@ -11,6 +12,8 @@ calling ``max``/``sum``/``cumsum`` along it.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 __all__ = [
@@ -21,10 +24,15 @@ __all__ = [
     "sample_actions",
     "score",
     "check_theta",
+    "BoxActions",
+    "gaussian_log_density",
+    "gaussian_score",
+    "live_steps",
 ]
 
 # above this many actions the per-slice loops lose to NumPy's own reductions
 _SLICE_LOOP_MAX_A = 32
+_LOG_SQRT_2PI = 0.5 * float(np.log(2.0 * np.pi))
 
 
 def check_theta(theta: np.ndarray, shape: tuple[int, int], what: str = "theta") -> np.ndarray:
@@ -139,3 +147,81 @@ def score(features: np.ndarray, actions: np.ndarray, theta: np.ndarray) -> np.nd
     onehot = np.zeros_like(p)
     onehot[np.arange(len(actions)), actions] = 1.0
     return (onehot - p)[:, :, None] * features[:, None, :]
+
+
+# ---- the linear-Gaussian family, for a Box action space ---------------------------------------
+# A domain with ``action_box`` set (:attr:`core.domains.base.Domain.action_box`) has policies
+# a = μ(s) + σ ε, μ(s) = θ φ(s), ε ~ N(0, I): θ is ``(U, F)`` (the softmax's ``(A, F)`` with one
+# row per action dimension), σ ``(U,)`` is the domain's, fixed (docs/learner.md, "Continuous
+# actions"). An action is the drawn vector a itself, ``(..., U)`` float64 (NaN once a system is
+# terminal); the environment is given a clipped to the Box, as Gymnasium users clip. The density
+# of the drawn a is the Gaussian one, so the likelihood's importance weights stay exact: the
+# clipping is part of the dynamics, which do not depend on θ.
+
+
+@dataclass(frozen=True)
+class BoxActions:
+    """A Box action space and the fixed spread of a linear-Gaussian policy on it.
+
+    ``low``, ``high``: ``(U,)`` finite bounds; ``sd``: ``(U,)`` σ > 0 of each dimension.
+    """
+
+    low: np.ndarray
+    high: np.ndarray
+    sd: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("low", "high", "sd"):
+            object.__setattr__(self, name, np.asarray(getattr(self, name), dtype=np.float64)
+                               .reshape(-1))
+        if not (self.low.shape == self.high.shape == self.sd.shape) or not len(self.low):
+            raise ValueError("a Box's low, high and sd must be (U,) each, U >= 1")
+        if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))
+                and np.all(self.high > self.low)):
+            raise ValueError(f"a Box needs finite bounds low < high, got {self.low} {self.high}")
+        if not (np.all(np.isfinite(self.sd)) and np.all(self.sd > 0.0)):
+            raise ValueError(f"a Gaussian policy's sd must be finite and > 0, got {self.sd}")
+
+    @property
+    def dim(self) -> int:
+        """U, the number of action dimensions."""
+        return len(self.low)
+
+    @property
+    def scale(self) -> np.ndarray:
+        """``(U,)``: the range high − low, the unit of a trajectory's action distance (the
+        whole range counts one, as two different discrete actions do)."""
+        return self.high - self.low
+
+    def clip(self, actions: np.ndarray) -> np.ndarray:
+        """What the environment is given: ``actions (..., U)`` clipped to the Box."""
+        return np.clip(actions, self.low, self.high)
+
+    def uniform(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` actions uniform over the Box -> ``(n, U)``: the uniform-random baseline."""
+        return self.low + (self.high - self.low) * rng.random((n, self.dim))
+
+
+def gaussian_log_density(features: np.ndarray, actions: np.ndarray, theta: np.ndarray,
+                         sd: np.ndarray) -> np.ndarray:
+    """log N(a; θ φ(s), diag σ²) summed over the U dimensions: ``features (..., n, F)``,
+    ``actions (n, U)``, ``theta (..., U, F)``, ``sd (U,)`` -> ``(..., n)``."""
+    z = (actions - logits(features, theta)) / sd
+    return -0.5 * (z * z).sum(axis=-1) - float(np.log(sd).sum()) - len(sd) * _LOG_SQRT_2PI
+
+
+def gaussian_score(features: np.ndarray, actions: np.ndarray, theta: np.ndarray,
+                   sd: np.ndarray) -> np.ndarray:
+    """∇_θ log N(a; θ φ(s), diag σ²) = ((a − θ φ) / σ²) φᵀ for each row: ``features (n, F)``,
+    ``actions (n, U)``, ``theta (U, F)``, ``sd (U,)`` -> ``(n, U, F)``."""
+    w = (actions - logits(features, theta)) / (sd * sd)
+    return w[:, :, None] * features[:, None, :]
+
+
+def live_steps(actions: np.ndarray) -> np.ndarray:
+    """Which steps were taken from a live state: discrete ``actions (...)`` int (``-1`` once
+    terminal) -> ``(...)``; continuous ``(..., U)`` float (NaN once terminal) -> ``(...)``."""
+    actions = np.asarray(actions)
+    if np.issubdtype(actions.dtype, np.integer):
+        return actions >= 0
+    return ~np.isnan(actions[..., 0])

@@ -160,11 +160,12 @@ def evaluate_map(
 def target_and_uniform_returns(
     domain: Domain, n_episodes: int, rng: np.random.Generator
 ) -> np.ndarray:
-    """Returns of the target policy θ* (row 0) and of uniform random, θ = 0 (row 1), over
-    ``n_episodes`` episodes from P0 each -> ``(2, n_episodes)``: the two ends of the scale on
-    which a learned policy's return is read."""
+    """Returns of the target policy θ* (row 0) and of uniform random (row 1: θ = 0 for softmax
+    policies, uniform over the Box for continuous actions) over ``n_episodes`` episodes from P0
+    each -> ``(2, n_episodes)``: the two ends of the scale on which a learned policy's return is
+    read."""
     thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
-    return episode_returns(domain, thetas, n_episodes, rng)
+    return episode_returns(domain, thetas, n_episodes, rng, uniform=np.array([False, True]))
 
 
 def automated_session(

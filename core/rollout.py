@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.domains.base import Domain, check_states
-from core.policy import check_theta, sample_actions, softmax
+from core.policy import check_theta, live_steps, sample_actions, softmax
 
 __all__ = ["Rollouts", "rollout", "episode_returns", "episode_totals", "trajectory_returns"]
 
@@ -30,7 +30,9 @@ class Rollouts:
     """A batch of K-step trajectories with batch shape ``B = (P, Q, N)``.
 
     - ``states``: ``(*B, K+1, S)`` float64, s_0 .. s_K
-    - ``actions``: ``(*B, K)`` int64, a_0 .. a_{K-1}; ``-1`` once the system is terminal
+    - ``actions``: ``(*B, K)`` int64, a_0 .. a_{K-1}; ``-1`` once the system is terminal. A
+      continuous domain's (:attr:`Domain.action_box`): ``(*B, K, U)`` float64, the Gaussian
+      draws (the environment was given them clipped to the Box), NaN once terminal
     - ``score``: ``(*B, A, F)`` float64, Σ_k ∇_θ log π(a_k|s_k,θ) over live steps, or ``None``;
       a strided view of an ``(P, A, F, Q·N)`` block (use ``np.ascontiguousarray`` if that matters)
     """
@@ -42,7 +44,7 @@ class Rollouts:
     @property
     def alive(self) -> np.ndarray:
         """``(*B, K)`` bool: step k was taken from a live state."""
-        return self.actions >= 0
+        return live_steps(self.actions)
 
 
 def _as_batch(
@@ -77,8 +79,15 @@ class _Stepper:
     :mod:`core.policy` on short axes). Buffers are reused from step to step.
     """
 
-    def __init__(self, domain: Domain, thetas: np.ndarray, R: int, starts: np.ndarray) -> None:
+    def __init__(self, domain: Domain, thetas: np.ndarray, R: int, starts: np.ndarray,
+                 uniform: np.ndarray | None = None) -> None:
         self.domain, self.thetas, self.R = domain, thetas, R
+        self.box = domain.action_box
+        #: systems whose actions are uniform over the Box (a continuous domain's uniform-random
+        #: baseline, which no Gaussian θ is), ``(n,)`` bool, or ``None``
+        self.uniform = None
+        if uniform is not None and self.box is not None and np.any(uniform):
+            self.uniform = np.repeat(np.asarray(uniform, dtype=bool), R)
         #: steps this batch (``domain`` itself unless it keeps its systems in objects)
         self.sim = domain.simulator(starts)
         self.P = len(thetas)
@@ -92,9 +101,10 @@ class _Stepper:
         self.row = np.dtype((np.void, 8 * domain.state_dim))
 
     def act(self, s: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """Actions ``(n,)`` drawn at states ``s (n, S)`` and their probabilities ``(P, A, R)``.
+        """Actions ``(n,)`` drawn at states ``s (n, S)`` and their probabilities ``(P, A, R)``;
+        for a continuous domain, Gaussian draws ``(n, U)`` and their means ``(P, U, R)``.
 
-        The probabilities live in a reused buffer: valid until the next call.
+        The probabilities (means) live in a reused buffer: valid until the next call.
         """
         P, F, R = self.P, self.F, self.R
         phi = self.domain.features(s)  # (n, F)
@@ -104,6 +114,13 @@ class _Stepper:
             self.phi_t = self._phi_t
             np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
         np.matmul(self.thetas, self.phi_t, out=self.z)
+        if self.box is not None:  # a = θ φ + σ ε, one normal per system and dimension
+            U = self.A
+            a = self.z.transpose(0, 2, 1) + self.box.sd * rng.standard_normal((P, R, U))
+            a = a.reshape(P * R, U)
+            if self.uniform is not None:
+                a[self.uniform] = self.box.uniform(int(self.uniform.sum()), rng)
+            return a, self.z
         p = softmax(self.z, axis=1, out=self.z)
         return sample_actions(p, rng, axis=1).reshape(P * R), p
 
@@ -120,6 +137,8 @@ class _Stepper:
         return s_next
 
     def step(self, s: np.ndarray, a: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if self.box is not None:  # the environment is given the draws clipped to its Box
+            a = self.box.clip(a)
         s_next = self.sim.step(s, a, rng)
         return np.ascontiguousarray(s_next, dtype=np.float64)
 
@@ -134,6 +153,7 @@ def rollout(
     *,
     with_score: bool = False,
     live_only: bool = False,
+    uniform: np.ndarray | None = None,
 ) -> Rollouts:
     """Roll out every policy from every start state ``n_samples`` times for ``steps`` steps.
 
@@ -145,7 +165,8 @@ def rollout(
     ``live_only``: once a quarter of the systems have reached a terminal state, step only the
     live ones (the same distribution of rollouts, about twice as fast where most policies fail
     early, as on Bicycle; but fewer random numbers are drawn, so the rollouts differ from the
-    default's for the same ``rng``). Not with ``with_score``.
+    default's for the same ``rng``). Not with ``with_score``. ``uniform``: as in
+    :func:`episode_returns`.
     """
     if live_only and with_score:
         raise ValueError("live_only rollouts carry no score")
@@ -157,7 +178,7 @@ def rollout(
     n = P * R
     A, F = domain.theta_shape
     s = np.repeat(starts, N, axis=1).reshape(n, S)
-    run = _Stepper(domain, thetas, R, s)
+    run = _Stepper(domain, thetas, R, s, uniform)
     # a batch held in objects steps all its rows together
     live_only = live_only and run.sim is domain
     # written time-major, one contiguous (n, S) block per step, and transposed once at the end:
@@ -165,7 +186,9 @@ def rollout(
     # K + 1 rows apart
     steps_states = np.empty((K + 1, n, S))
     # −1 until a step is taken: the steps of only the live systems leave the others' as they are
-    actions = np.full((n, K), -1, dtype=np.int64)
+    box = domain.action_box
+    actions = (np.full((n, K), -1, dtype=np.int64) if box is None
+               else np.full((n, K, A), np.nan))
     steps_states[0] = s
     live = ~domain.terminal(s)
     all_live = bool(live.all())
@@ -182,7 +205,13 @@ def rollout(
             steps_states[k + 1] = s
             continue
         a, p = run.act(s, rng)
-        if with_score:
+        if with_score and box is not None:
+            # ∇_θ log N(a; θφ, σ²) = ((a − θφ) / σ²) φᵀ, accumulated as (P, U, F, R)
+            w = (a.reshape(P, R, A).transpose(0, 2, 1) - p) / (box.sd * box.sd)[:, None]
+            if not all_live:
+                w *= live.reshape(P, 1, R)
+            acc += w[:, :, None, :] * run.phi_t[:, None]
+        elif with_score:
             w = np.negative(p[:, : A - 1], out=p[:, : A - 1])  # −π_b for b < A−1 (p is spent)
             a_pr = a.reshape(P, R)
             for b in range(A - 1):
@@ -202,7 +231,9 @@ def rollout(
         else:
             dead = ~live
             s = run.freeze(dead, s_next, s)
-            np.copyto(a, -1, where=dead)  # a is spent: the step has been taken
+            # a is spent: the step has been taken
+            np.copyto(a, -1 if box is None else np.nan,
+                      where=dead if box is None else dead[:, None])
             actions[:, k] = a
         steps_states[k + 1] = s
         if all_live:
@@ -212,14 +243,16 @@ def rollout(
             live &= ~domain.terminal(s)
     score = None
     if with_score:
-        last = acc[:, A - 1]
-        for b in range(A - 1):
-            last -= acc[:, b]
+        if box is None:
+            last = acc[:, A - 1]
+            for b in range(A - 1):
+                last -= acc[:, b]
         # a strided view, not a copy: a fresh 8·P·R·A·F-byte result costs its page faults on
         # every call (about 15% of a Mountain Car batch of 10⁴ rollouts)
         score = acc.transpose(0, 3, 1, 2).reshape(P, Q, N, A, F)
     states = _system_major(steps_states, run.row)
-    return Rollouts(states.reshape(P, Q, N, K + 1, S), actions.reshape(P, Q, N, K), score)
+    return Rollouts(states.reshape(P, Q, N, K + 1, S),
+                    actions.reshape(P, Q, N, K, *actions.shape[2:]), score)
 
 
 def _system_major(steps_states: np.ndarray, row: np.dtype) -> np.ndarray:
@@ -244,7 +277,13 @@ def _step_live(domain: Domain, run: _Stepper, thetas: np.ndarray, s: np.ndarray,
         return
     s_live = s[idx]
     z = np.einsum("nf,naf->na", domain.features(s_live), thetas[idx // run.R])
-    a = sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
+    if run.box is not None:
+        a = z + run.box.sd * rng.standard_normal(z.shape)
+        if run.uniform is not None:
+            flat = run.uniform[idx]
+            a[flat] = run.box.uniform(int(flat.sum()), rng)
+    else:
+        a = sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
     s_next = run.step(s_live, a, rng)
     s[idx] = s_next
     actions[idx] = a
@@ -258,11 +297,13 @@ def episode_returns(
     rng: np.random.Generator,
     *,
     horizon: int | None = None,
+    uniform: np.ndarray | None = None,
 ) -> np.ndarray:
     """Undiscounted return of ``n_episodes`` episodes from P0 per policy.
 
     ``thetas``: ``(P, A, F)`` or ``(A, F)`` -> ``(P, n_episodes)`` float64. For the
-    uniform-random policy pass zeros. Episodes run for ``horizon`` (default ``domain.T``)
+    uniform-random policy pass zeros (softmax), and on a continuous domain also mark its row in
+    ``uniform (P,)`` bool: those rows act uniformly over the Box, whatever their θ. Episodes run for ``horizon`` (default ``domain.T``)
     steps; steps spent in an absorbing state earn ``domain.terminal_reward``. States are not
     stored, so long horizons cost no memory. Random numbers are drawn as in :func:`rollout`
     (after the ``P · n_episodes`` start states), so both replay the same episodes for a seed.
@@ -274,7 +315,8 @@ def episode_returns(
             return domain.reward(s, s_next)
         return np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
 
-    return episode_totals(domain, thetas, n_episodes, rng, reward, horizon=horizon)
+    return episode_totals(domain, thetas, n_episodes, rng, reward, horizon=horizon,
+                          uniform=uniform)
 
 
 #: what :func:`episode_totals` adds up: ``(s (n, S), a (n,), s_next (n, S), live (n,) bool or
@@ -290,13 +332,14 @@ def episode_totals(
     per_step: PerStep,
     *,
     horizon: int | None = None,
+    uniform: np.ndarray | None = None,
 ) -> np.ndarray:
     """The sum over ``horizon`` (default ``domain.T``) steps of ``per_step(s, a, s', live)``
     along ``n_episodes`` episodes from P0 per policy ``thetas (P, A, F)`` (or ``(A, F)``) ->
     ``(P, n_episodes, ...)``, with ``per_step``'s trailing shape. A step spent absorbed is
-    passed with ``live`` False, its action ``-1`` and ``s'`` meaningless (only ``s``, its frozen
-    state, may be read). The episodes, their random numbers and their order are
-    :func:`episode_returns`'."""
+    passed with ``live`` False, its action ``-1`` (NaN on a continuous domain) and ``s'``
+    meaningless (only ``s``, its frozen state, may be read). The episodes, their random numbers
+    and their order, and ``uniform``, are :func:`episode_returns`'."""
     n_episodes = _check_count(n_episodes, "n_episodes", 1)
     T = _check_count(domain.T if horizon is None else horizon, "horizon", 1)
     thetas = check_theta(thetas, domain.theta_shape, "thetas")
@@ -306,7 +349,7 @@ def episode_totals(
         raise ValueError(f"thetas must be (P, A, F) or (A, F), got {thetas.shape}")
     P = len(thetas)
     s = np.ascontiguousarray(domain.sample_start(P * n_episodes, rng), dtype=np.float64)
-    run = _Stepper(domain, thetas, n_episodes, s)
+    run = _Stepper(domain, thetas, n_episodes, s, uniform)
     live = ~domain.terminal(s)
     total = None
     for _ in range(T):
@@ -316,7 +359,9 @@ def episode_totals(
             step = per_step(s, a, s_next, None)
             s = s_next
         else:
-            step = per_step(s, np.where(live, a, -1), s_next, live)
+            gone = (np.where(live, a, -1) if run.box is None
+                    else np.where(live[:, None], a, np.nan))
+            step = per_step(s, gone, s_next, live)
             s = run.freeze(~live, s_next, s)
         total = step if total is None else total + step
         live &= ~domain.terminal(s)
@@ -329,16 +374,16 @@ def trajectory_returns(domain: Domain, states: np.ndarray, actions: np.ndarray) 
     step from a live state earns ``domain.reward(s_k, s_{k+1})``, a step spent absorbed (action
     ``-1``) earns ``domain.terminal_reward(s_k)``.
 
-    ``states (..., K+1, S)``, ``actions (..., K)`` -> ``(...)`` float64.
+    ``states (..., K+1, S)``, ``actions (..., K)`` (continuous: ``(..., K, U)``) -> ``(...)``
+    float64.
     """
     states = np.asarray(states, dtype=np.float64)
-    actions = np.asarray(actions)
-    K, S = actions.shape[-1], states.shape[-1]
-    if states.shape[:-2] != actions.shape[:-1] or states.shape[-2] != K + 1:
+    taken = live_steps(actions)  # (..., K)
+    K, S = taken.shape[-1], states.shape[-1]
+    if states.shape[:-2] != taken.shape[:-1] or states.shape[-2] != K + 1:
         raise ValueError(f"states (..., K+1, S) and actions (..., K) disagree: {states.shape}, "
-                         f"{actions.shape}")
+                         f"{np.shape(actions)}")
     s = states[..., :-1, :].reshape(-1, S)
     s_next = states[..., 1:, :].reshape(-1, S)
-    live = actions.reshape(-1) >= 0
-    r = np.where(live, domain.reward(s, s_next), domain.terminal_reward(s))
-    return r.reshape(actions.shape).sum(axis=-1)
+    r = np.where(taken.reshape(-1), domain.reward(s, s_next), domain.terminal_reward(s))
+    return r.reshape(taken.shape).sum(axis=-1)

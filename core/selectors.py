@@ -148,7 +148,7 @@ def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
     ``propose``, and ``n_rollouts`` rollouts of each.
 
     Returns ``starts (M, S)``, ``thetas (M, 2, A, F)``, rollout states ``(M, 2, N, K+1, S)``
-    and actions ``(M, 2, N, K)``.
+    and actions ``(M, 2, N, K)`` (continuous: ``(M, 2, N, K, U)``).
     """
     M = config.n_candidates if M is None else M
     if posterior.outcome is not None and posterior.outcome.plans is not None:
@@ -165,7 +165,7 @@ def _candidates(domain: Domain, config: LearnerConfig, posterior: Posterior,
     r = rollout(domain, thetas.reshape(2 * M, A, F), own_starts, n_rollouts, domain.K, rng)
     S = domain.state_dim
     states = r.states.reshape(M, 2, n_rollouts, domain.K + 1, S)
-    actions = r.actions.reshape(M, 2, n_rollouts, domain.K)
+    actions = r.actions.reshape(M, 2, n_rollouts, domain.K, *r.actions.shape[4:])  # [, U]
     return starts, thetas, states, actions
 
 

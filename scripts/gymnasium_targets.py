@@ -12,6 +12,13 @@ and print their mean returns beside the uniform-random policy's::
   written as an argmax of linear functions of the observation, without its |x| term in the
   hover target and its override once a leg touches (neither is linear). Softened to a softmax
   with β = 100.
+- ``Pendulum-v1`` (a Box of one torque, Gaussian policies): the mean torque
+  u = −7 + 7 cos θ − 8 sin θ − 1.8 θ̇ on the observation [cos θ, sin θ, θ̇]. Near the top
+  (cos θ ≈ 1) it is a PD controller, −8 sin θ − 1.8 θ̇; hanging down (cos θ ≈ −1) its offset
+  −14 saturates the torque, which swings the pendulum up one way. Hand-rounded from a
+  cross-entropy search over the four weights (with the Box's σ = 0.4 on top).
+- ``MountainCarContinuous-v0`` (a Box of one force): u = 100 v, the force along the car's
+  velocity, saturated: it pumps energy into the swing until the car reaches the flag.
 
 A file holds ``weights``: (A, 1 + O) on ``[1, obs]`` in the environment's units; other keys are
 notes. Users put their own in the folder ``TPQ_GYMNASIUM_TARGETS`` names (docs/domains.md).
@@ -50,6 +57,13 @@ TARGETS = {
                     " tpq's Cart-Pole target mapped to CartPole-v1's two actions"),
     "LunarLander-v3": (lunar_lander_weights, "scripts/gymnasium_targets.py: Gymnasium's heuristic "
                        "lander as a softmax of linear signals, beta = 100"),
+    "Pendulum-v1": (lambda: np.array([[-7.0, 7.0, -8.0, -1.8]]),
+                    "scripts/gymnasium_targets.py: the Gaussian policy's mean torque "
+                    "-7 + 7 cos - 8 sin - 1.8 thetadot, a PD controller at the top that "
+                    "saturates hanging down"),
+    "MountainCarContinuous-v0": (lambda: np.array([[0.0, 0.0, 100.0]]),
+                                 "scripts/gymnasium_targets.py: the Gaussian policy's mean force "
+                                 "100 v, pushing along the velocity"),
 }
 
 
@@ -57,13 +71,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--only", nargs="*", help="these environment ids only (default: all)")
     a = p.parse_args()
     for env_id, (weights, source) in TARGETS.items():
+        if a.only and env_id not in a.only:
+            continue
         w = weights()
         d = GymnasiumDomain(env_id, target_weights=w)
         rng = np.random.default_rng(a.seed)
         target = episode_returns(d, d.target_theta, a.episodes, rng)[0]
-        uniform = episode_returns(d, np.zeros(d.theta_shape), a.episodes, rng)[0]
+        uniform = episode_returns(d, np.zeros(d.theta_shape), a.episodes, rng,
+                                  uniform=np.array([True]))[0]  # on a Box: uniform over it
         note = {"env_id": env_id, "features": "[1, obs] in the environment's units",
                 "weights": w.tolist(), "source": source,
                 "returns": f"target {target.mean():.1f} (median {np.median(target):.1f}), "

@@ -42,7 +42,8 @@ def summarise(name: str, n_episodes: int, seed: int) -> tuple[dict[str, Any], di
     if has_target(name):
         returns = target_and_uniform_returns(domain, n_episodes, rng)
     else:  # uniform random only (the same episodes as its row of the pair would be)
-        uniform = episode_returns(domain, np.zeros(domain.theta_shape), n_episodes, rng)[0]
+        uniform = episode_returns(domain, np.zeros(domain.theta_shape), n_episodes, rng,
+                                  uniform=np.array([True]))[0]
         returns = np.stack([np.full(n_episodes, np.nan), uniform])
     mean = returns.mean(axis=1)
     se = returns.std(axis=1, ddof=1) / math.sqrt(n_episodes) if n_episodes > 1 else np.zeros(2)

@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from app.domains import get_domain
 from app.learner.decide import WORKER_DIED, StepState
 from core.learner import LearnerConfig, Posterior, Query
+from core.model import actions_to_json
 from core.outcome import basis_names
 from db import crud
 from db.models import QueryRow, SessionRow, SnapshotRow, SpeculationRow
@@ -139,7 +140,7 @@ def write_query(db: Session, session_id: str, n: int, query: Query | None,
     crud.add_query(
         db, session_id, n,
         start_state=query.start.tolist(), states=query.states.tolist(),
-        actions=query.actions.tolist(), thetas=query.thetas.tolist(), provisional=provisional,
+        actions=actions_to_json(query.actions), thetas=query.thetas.tolist(), provisional=provisional,
     )
 
 

@@ -219,8 +219,10 @@ class SessionCreated(SessionPublic):
 class TrajectoryPublic(BaseModel):
     #: ``(K+1, S)``: s_0 .. s_K
     states: list[list[float]]
-    #: ``(K,)`` action indices; ``-1`` once the system is terminal
-    actions: list[int]
+    #: ``(K,)`` action indices, ``-1`` once the system is terminal; a continuous domain's
+    #: ``(K, U)`` actions as drawn (the environment was given them clipped to its Box),
+    #: ``null`` once terminal
+    actions: list[int] | list[list[float | None]]
 
 
 class QueryPublic(BaseModel):

@@ -24,7 +24,7 @@ from core.checks import (
     default_check_kinds,
     practice_pair,
 )
-from core.model import LearnerConfig
+from core.model import LearnerConfig, actions_to_json
 from core.seeding import session_rng
 from db.models import ParticipantRow, StudyRow, TrialRow
 
@@ -178,6 +178,6 @@ def make_trial(study: StudyRow, p: ParticipantRow, number: int) -> TrialRow:
     q = pair.query
     return TrialRow(participant_id=p.id, number=number, kind=pair.kind, after_answers=after,
                     expected=pair.expected, start_state=q.start.tolist(),
-                    states=q.states.tolist(), actions=q.actions.tolist(),
+                    states=q.states.tolist(), actions=actions_to_json(q.actions),
                     thetas=q.thetas.tolist())
 

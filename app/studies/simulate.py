@@ -153,7 +153,8 @@ def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Genera
     d = expert.domain
     query = Query(np.asarray(step["start_state"], dtype=np.float64),
                   np.asarray([t["states"] for t in runs], dtype=np.float64),
-                  np.asarray([t["actions"] for t in runs], dtype=np.int64),
+                  np.asarray([t["actions"] for t in runs],
+                             dtype=np.float64 if d.continuous else np.int64),
                   np.zeros((2, *d.theta_shape)))
     return expert.answer(query, rng)
 

@@ -2,7 +2,9 @@
 
 A domain is a vectorised simulator of an MDP over a batch of states. Arrays are always laid out
 batch-first: ``states`` is ``(n, S)`` float64, ``actions`` is ``(n,)`` int64 holding indices into
-:attr:`Domain.action_values` (``(A, U)`` float64, the real vectors used for distances).
+:attr:`Domain.action_values` (``(A, U)`` float64, the real vectors used for distances). A domain
+with a Box action space (:attr:`Domain.action_box`) takes ``actions (n, U)`` float64 instead,
+already clipped to the Box, and its policies are linear-Gaussian (:mod:`core.policy`).
 
 Episodes end in an absorbing *terminal* state (a failure or a goal). :mod:`core.rollout` freezes a
 terminal state and stops stepping it; the domain itself only says which states are terminal and
@@ -17,6 +19,8 @@ from functools import cached_property
 from typing import Any, Protocol
 
 import numpy as np
+
+from core.policy import BoxActions
 
 __all__ = ["Domain", "Simulator", "check_states", "check_actions", "polynomial_map"]
 
@@ -65,6 +69,10 @@ class Domain(ABC):
     #: a reward r_w = w·ψ. ``()``: the domain declares none, and the outcome model refuses it.
     #: :mod:`core.outcome` adds one term, ``absorbed``, 1 for a step spent in a terminal state
     reward_basis_names: tuple[str, ...] = ()
+    #: the Box of a continuous action space and its policies' fixed σ, or ``None`` for discrete
+    #: actions (softmax policies). With a Box, :attr:`action_names` names its U dimensions, so
+    #: :attr:`theta_shape` is ``(U, F)``; :attr:`action_values` is unused
+    action_box: BoxActions | None = None
 
     # ---- what a person is told of it: the REST API (``GET /api/v1/domains``) and the page ------
     #: what the page calls it, e.g. ``"Mountain Car"`` (empty: its :attr:`name`)
@@ -91,12 +99,18 @@ class Domain(ABC):
         return len(self.action_names)
 
     @property
+    def continuous(self) -> bool:
+        """Whether actions are vectors in :attr:`action_box` (linear-Gaussian policies) rather
+        than indices of :attr:`action_values` (softmax policies)."""
+        return self.action_box is not None
+
+    @property
     def n_features(self) -> int:
         return int(self.features(np.zeros((1, self.state_dim))).shape[1])
 
     @property
     def theta_shape(self) -> tuple[int, int]:
-        """Shape ``(A, F)`` of a softmax policy's parameters."""
+        """Shape ``(A, F)`` of a softmax policy's parameters (``(U, F)``: a Gaussian's)."""
         return (self.n_actions, self.n_features)
 
     # ---- constants ---------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""Any Gymnasium environment with a discrete action space and a Box observation, as a domain.
+"""Any Gymnasium environment with a discrete or Box action space and a Box observation, as a
+domain.
 
 ``GymnasiumDomain("CartPole-v1")`` is the domain ``gymnasium:CartPole-v1``. Gymnasium (and, for
 Box2D tasks, ``box2d``) is an optional extra: ``pip install 'tpq[gymnasium]'``.
@@ -11,7 +12,8 @@ columns            what
 ``obs_0..O-1``     the observation the environment returned
 ``reward``         the reward of the step that led here (0 at a start)
 ``terminated``     1 once the environment said ``terminated`` (absorbing, as in tpq)
-``action``         the action that led here (-1 at a start)
+``action``         the action that led here (-1 at a start); a Box's U entries as given to
+                   the environment (``action_0..U-1`` when U > 1; 0 at a start)
 ``state_*``/seed   how to rebuild the environment: its own state vector where it has one
 =================  ====================================================================
 
@@ -47,6 +49,13 @@ environment's own units (``target_weights``) and converted; without them a domai
 (:attr:`has_target` false) and only a person can teach it. The episode horizon T is the
 environment's ``max_episode_steps``; tpq owns it (the environments run unwrapped, without
 Gymnasium's ``TimeLimit``).
+
+A Box action space (finite bounds, one axis of U entries) has linear-Gaussian policies
+(:mod:`core.policy`): a ~ N(θ φ(s), diag σ²) with the fixed σ = ``action_noise`` × (high − low),
+given to the environment clipped to the Box. Its reward basis has the applied action divided
+by the range in place of a discrete action's one-hot; its warm-up steps are uniform over the Box.
+An environment whose own ``step`` broadcasts over a batch held in its ``state`` (Pendulum-v1,
+:data:`BROADCAST_STEPS`) steps a whole batch at once in one environment.
 """
 
 from __future__ import annotations
@@ -59,8 +68,9 @@ from typing import Any
 import numpy as np
 
 from core.domains.base import Domain, polynomial_map
+from core.policy import BoxActions
 
-__all__ = ["GymnasiumDomain", "GYMNASIUM_PREFIX", "ACTION_NAMES"]
+__all__ = ["GymnasiumDomain", "GYMNASIUM_PREFIX", "ACTION_NAMES", "BROADCAST_STEPS"]
 
 GYMNASIUM_PREFIX = "gymnasium:"
 
@@ -70,7 +80,18 @@ ACTION_NAMES: dict[str, tuple[str, ...]] = {
     "Acrobot-v1": ("torque_-1", "torque_0", "torque_+1"),
     "MountainCar-v0": ("accelerate_left", "none", "accelerate_right"),
     "LunarLander-v3": ("none", "fire_left", "fire_main", "fire_right"),
+    "Pendulum-v1": ("torque",),
+    "MountainCarContinuous-v0": ("force",),
+    "InvertedPendulum-v5": ("force",),
 }
+
+#: environments whose own ``step`` computes a whole batch when their ``state`` holds one column
+#: per system and the action one column per system (``state (D, n)``, ``action (U, n)``):
+#: Gymnasium's Pendulum-v1 is array code throughout (a test checks it against one by one)
+BROADCAST_STEPS = frozenset({"Pendulum-v1"})
+
+#: σ of a Box's Gaussian policies as a share of its range, by default
+ACTION_NOISE = 0.1
 
 _META = ("reward", "terminated", "action")
 
@@ -93,12 +114,14 @@ class GymnasiumDomain(Domain):
     - ``target_weights``: ``(A, 1 + O)`` softmax weights on ``[1, obs]`` in the environment's
       units (with the default features), or ``(A, F)`` on a user's ``features``.
     - ``name``: the registry name, default ``gymnasium:<env_id>``.
+    - ``action_noise``: a Box's Gaussian σ as a share of its range (default 0.1).
     """
 
     def __init__(self, env_id: str, *, K: int = 50, warmup: int | None = None,
                  features: Callable[[np.ndarray], np.ndarray] | None = None,
                  target_weights: np.ndarray | None = None, name: str | None = None,
-                 env_kwargs: dict[str, Any] | None = None) -> None:
+                 env_kwargs: dict[str, Any] | None = None,
+                 action_noise: float = ACTION_NOISE) -> None:
         gym = _gym()
         try:
             if ":" in env_id:  # Gymnasium's "module:EnvId": import the module that registers it
@@ -110,9 +133,13 @@ class GymnasiumDomain(Domain):
         self.env_kwargs = dict(env_kwargs or {})
         probe = self._make()
         space, obs_space = probe.action_space, probe.observation_space
-        if not isinstance(space, gym.spaces.Discrete):
-            raise ValueError(f"{env_id} has a {type(space).__name__} action space; tpq's softmax "
-                             "policies need a Discrete one")
+        if isinstance(space, gym.spaces.Box):
+            self.action_box: BoxActions | None = _box_actions(env_id, space, action_noise)
+        elif isinstance(space, gym.spaces.Discrete):
+            self.action_box = None
+        else:
+            raise ValueError(f"{env_id} has a {type(space).__name__} action space; tpq's "
+                             "policies need a Discrete one (softmax) or a Box (Gaussian)")
         _check_observation(env_id, obs_space, gym)
         probe.reset(seed=0)
         own: Any = getattr(probe, "state", None)  # an environment's own attribute, if any
@@ -127,13 +154,18 @@ class GymnasiumDomain(Domain):
         hidden = ([f"state_{i}" for i in range(len(own))] if self.start_mode == "state"
                   else ["seed", "warmup"])
         self.name = name or GYMNASIUM_PREFIX + env_id
-        self.state_names = tuple(f"obs_{i}" for i in range(self.n_obs)) + _META + tuple(hidden)
-        n_act = int(space.n)
+        n_act = int(space.n) if self.action_box is None else self.action_box.dim
+        #: the action's columns in a row: one for a discrete action, U for a Box's
+        self.n_action_columns = 1 if self.action_box is None else n_act
+        acts = (("action",) if self.n_action_columns == 1
+                else tuple(f"action_{i}" for i in range(n_act)))
+        self.state_names = (tuple(f"obs_{i}" for i in range(self.n_obs)) + _META[:2] + acts
+                            + tuple(hidden))
         names = ACTION_NAMES.get(env_id)
         self.action_names = names if names and len(names) == n_act else tuple(
             f"a{i}" for i in range(n_act))
         # the outcome model's reward basis (core.outcome): the scaled observation reached, a
-        # bias and the action taken (one-hot)
+        # bias and the action taken (one-hot; a Box's applied action divided by its range)
         self.reward_basis_names = (tuple(f"obs_{i}" for i in range(self.n_obs)) + ("bias",)
                                    + tuple(f"action_{a}" for a in self.action_names))
         self.K = int(K)
@@ -142,7 +174,9 @@ class GymnasiumDomain(Domain):
         self.dt = 1.0 / float(probe.metadata.get("render_fps") or 50)
         # gymnasium's own array implementation (one NumPy op per step for the whole batch)
         # where there is one and the state can be set; else the live environments one by one
-        self.vectorised = bool(spec.vector_entry_point) and self.start_mode == "state"
+        self.broadcast = env_id in BROADCAST_STEPS and self.start_mode == "state"
+        self.vectorised = ((bool(spec.vector_entry_point) or self.broadcast)
+                           and self.start_mode == "state")
         self.stateful = self.start_mode == "seed"
         self._user_features = features
         self._feature_scale: np.ndarray | None = None
@@ -177,9 +211,14 @@ class GymnasiumDomain(Domain):
             pool.append(self._make())
         return pool[:n]
 
+    @property
+    def _hidden(self) -> int:
+        """The column where the environment's own state (or its seed) begins."""
+        return self.n_obs + 2 + self.n_action_columns
+
     def _start(self, env: Any, row: np.ndarray) -> None:
         """Put ``env`` in the start state ``row (S,)``."""
-        h = self.n_obs + 3
+        h = self._hidden
         if self.start_mode == "seed":
             self._warm_up(env, int(row[h]), int(row[h + 1]))
         else:
@@ -192,9 +231,11 @@ class GymnasiumDomain(Domain):
         obs, _ = env.reset(seed=seed)
         if steps <= 0:
             return obs, 0
-        actions = np.random.default_rng(seed).integers(0, self.n_actions, steps)
+        gen = np.random.default_rng(seed)
+        actions = (gen.integers(0, self.n_actions, steps) if self.action_box is None
+                   else self.action_box.uniform(steps, gen))
         for k, a in enumerate(actions):
-            nxt, _, term, _, _ = env.step(int(a))
+            nxt, _, term, _, _ = env.step(self._env_action(a))
             if term:  # replay the k steps before it
                 return self._warm_up(env, seed, k)
             obs = nxt
@@ -202,16 +243,23 @@ class GymnasiumDomain(Domain):
 
     def _rows(self, seeds: np.ndarray, warmups: np.ndarray) -> np.ndarray:
         rows = np.zeros((len(seeds), self.state_dim))
-        h = self.n_obs + 3
+        h = self._hidden
         for i, env in enumerate(self._pool(len(seeds))):
             obs, w = self._warm_up(env, int(seeds[i]), int(warmups[i]))
             rows[i, : self.n_obs] = _flat(obs)
-            rows[i, h - 1] = -1.0
+            if self.action_box is None:
+                rows[i, h - 1] = -1.0
             if self.start_mode == "state":
                 rows[i, h:] = env.state
             else:
                 rows[i, h:] = seeds[i], w
         return rows
+
+    def _env_action(self, a: Any) -> Any:
+        """One action as the environment takes it: an int, or a Box's ``(U,)`` float64 array."""
+        if self.action_box is None:
+            return int(a)
+        return np.asarray(a, dtype=np.float64).reshape(self.action_box.dim)
 
     # ---- the Domain contract -------------------------------------------------------------
     @property
@@ -277,6 +325,10 @@ class GymnasiumDomain(Domain):
         out = np.zeros((len(states), self.n_obs + 1 + self.n_actions))
         np.divide(next_states[:, : self.n_obs], self.obs_scale, out=out[:, : self.n_obs])
         out[:, self.n_obs] = 1.0
+        if self.action_box is not None:  # the applied action / range; NaN (absorbed): 0
+            box = self.action_box
+            out[:, self.n_obs + 1:] = np.nan_to_num(box.clip(np.asarray(actions)) / box.scale)
+            return out
         acted = np.flatnonzero(np.asarray(actions) >= 0)  # -1: a step spent absorbed
         out[acted, self.n_obs + 1 + np.asarray(actions)[acted]] = 1.0
         return out
@@ -323,9 +375,9 @@ class GymnasiumDomain(Domain):
                     frames.append(frames[-1])
                     continue
                 if k and self.start_mode == "state":
-                    env.state = np.array(row[o + 3:])
+                    env.state = np.array(row[self._hidden:])
                 elif k:
-                    obs = env.step(int(row[o + 2]))[0]
+                    obs = env.step(self._env_action(row[o + 2: self._hidden]))[0]
                     if not np.allclose(_flat(obs), row[:o], atol=1e-4):
                         raise ValueError(f"{self.name}: replaying the stored actions from seed "
                                          f"{int(row[-2])} departs from the stored run at "
@@ -375,6 +427,22 @@ def _check_observation(env_id: str, space: Any, gym: Any) -> None:
         raise ValueError(f"{env_id} observes {space}; tpq needs a Box with at least one entry")
 
 
+def _box_actions(env_id: str, space: Any, noise: float) -> BoxActions:
+    """A Box action ``space`` as the Gaussian policies' :class:`BoxActions` (σ = ``noise`` ×
+    range), or ``ValueError`` naming what tpq cannot use."""
+    if len(space.shape) != 1:
+        raise ValueError(f"{env_id} acts in {space}; tpq's Gaussian policies need a Box of one "
+                         "axis (U,)")
+    low, high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        raise ValueError(f"{env_id} acts in {space}, unbounded; tpq's Gaussian policies need "
+                         "finite bounds (the uniform baseline and the action distance use them)")
+    if not (np.isfinite(noise) and noise > 0.0):
+        raise ValueError(f"action_noise must be a finite share > 0 of the action range, got "
+                         f"{noise!r}")
+    return BoxActions(low, high, noise * (high - low))
+
+
 def _shrink(image: np.ndarray, f: int) -> np.ndarray:
     """``image (H, W, 3)`` uint8 made ``f`` times smaller by averaging ``f × f`` blocks (a
     one-pixel line, such as CartPole's track, stays visible, fainter)."""
@@ -389,14 +457,16 @@ class _Batch:
     def __init__(self, domain: GymnasiumDomain, starts: np.ndarray) -> None:
         self.d = domain
         n = len(starts)
-        o = domain.n_obs
-        if domain.vectorised:
+        o, h = domain.n_obs, domain._hidden
+        if domain.broadcast:  # one environment holding the whole batch in its state
+            self.env = domain._pool(1)[0]
+        elif domain.vectorised:
             self.vec = _gym().make_vec(domain.env_id, num_envs=n,
                                        vectorization_mode="vector_entry_point",
                                        **domain.env_kwargs)
             self.vec.reset(seed=0)
             u = self.vec.unwrapped
-            u.state = np.ascontiguousarray(starts[:, o + 3:].T)
+            u.state = np.ascontiguousarray(starts[:, h:].T)
             u.max_episode_steps = np.iinfo(np.int64).max  # tpq owns the horizon
             u.steps[:] = 0
             u.prev_done[:] = False
@@ -407,27 +477,36 @@ class _Batch:
                     domain._start(env, row)
 
     def step(self, states: np.ndarray, actions: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        d, o = self.d, self.d.n_obs
+        d, o, h = self.d, self.d.n_obs, self.d._hidden
         out = states.copy()
-        out[:, o + 2] = actions
+        out[:, o + 2: h] = np.asarray(actions, dtype=np.float64).reshape(len(out), -1)
+        if d.broadcast:
+            env = self.env
+            env.state = np.ascontiguousarray(states[:, h:].T)  # (D, n)
+            obs, r, term, _, _ = env.step(np.ascontiguousarray(np.asarray(actions).T))
+            out[:, :o] = np.asarray(obs, dtype=np.float64).reshape(o, len(out)).T
+            out[:, o] = r
+            out[:, o + 1] = term
+            out[:, h:] = np.asarray(env.state).T
+            return out
         if d.vectorised:
             u = self.vec.unwrapped
-            u.state = np.ascontiguousarray(states[:, o + 3:].T)
+            u.state = np.ascontiguousarray(states[:, h:].T)
             u.prev_done[:] = False
             obs, r, term, _, _ = self.vec.step(np.asarray(actions))
             out[:, :o] = np.asarray(obs, dtype=np.float64).reshape(len(out), o)
             out[:, o] = r
             out[:, o + 1] = term
-            out[:, o + 3:] = u.state.T
+            out[:, h:] = u.state.T
             return out
         for i in np.flatnonzero(states[:, o + 1] <= 0.5):
             env = self.envs[i]
             if d.start_mode == "state":
-                env.state = np.array(states[i, o + 3:])
-            obs, r, term, _, _ = env.step(int(actions[i]))
+                env.state = np.array(states[i, h:])
+            obs, r, term, _, _ = env.step(d._env_action(actions[i]))
             out[i, :o] = _flat(obs)
             out[i, o] = r
             out[i, o + 1] = bool(term)
             if d.start_mode == "state":
-                out[i, o + 3:] = env.state
+                out[i, h:] = env.state
         return out
