@@ -3,7 +3,9 @@
 A policy file (``GET /api/v1/sessions/{id}/policy/file``, ``tpq policy export``) holds all that
 acting needs: the domain, its feature map φ with its parameters, θ (the MAP and a few posterior
 draws), the actions and where it came from. The policy is the softmax
-π(a | x) = exp(φ(x)·θ_a) / Σ_b exp(φ(x)·θ_b). In a Gymnasium loop::
+π(a | x) = exp(φ(x)·θ_a) / Σ_b exp(φ(x)·θ_b), or for a Box action space (``actions.kind``
+``"box"``) the linear Gaussian a = θ φ(x) + σ ε, ε ~ N(0, I), clipped to the Box. In a
+Gymnasium loop::
 
     import tpq_policy
     policy = tpq_policy.load("policy.json")
@@ -150,6 +152,17 @@ class Policy:
         if n != len(self.action_names) or n < 1:
             raise PolicyFileError(f"actions.n is {n} but actions.names has "
                                   f"{len(self.action_names)}")
+        #: a Box's ``(low, high, sd)``, each ``(U,)``; ``None`` for discrete actions
+        self.box: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        if actions.get("kind", "discrete") == "box":
+            low, high, sd = (_matrix(_need(actions, k, list, "actions"), (n,), f"actions.{k}")
+                             for k in ("low", "high", "sd"))
+            if np.any(high <= low) or np.any(sd <= 0.0):
+                raise PolicyFileError("actions: a Box needs low < high and sd > 0")
+            self.box = (low, high, sd)
+        elif actions.get("kind", "discrete") != "discrete":
+            raise PolicyFileError(f"actions.kind {actions.get('kind')!r} is unknown "
+                                  "(discrete or box)")
         spec = _need(data, "features", dict, "file")
         kind = _need(spec, "kind", str, "features")
         self._features: Callable[[np.ndarray], np.ndarray]
@@ -198,17 +211,36 @@ class Policy:
         phi = self._features(np.atleast_2d(x))
         return phi[0] if x.ndim == 1 else phi
 
+    def mean(self, obs: Any, theta: np.ndarray | None = None) -> np.ndarray:
+        """A Box policy's mean action θ φ(obs), unclipped: ``(O,)`` -> ``(U,)`` or ``(n, O)`` ->
+        ``(n, U)``."""
+        if self.box is None:
+            raise ValueError("a softmax policy has action probabilities (probs), not a mean")
+        return self.features(obs) @ (self.theta if theta is None else theta).T
+
     def probs(self, obs: Any, theta: np.ndarray | None = None) -> np.ndarray:
         """π(· | obs): ``(O,)`` -> ``(A,)`` or ``(n, O)`` -> ``(n, A)``; ``theta`` another
         ``(A, F)`` (such as one of :attr:`draws`) instead of the MAP."""
+        if self.box is not None:
+            raise ValueError("a Gaussian policy on a Box has a density, not action "
+                             "probabilities: use mean (and actions.sd)")
         z = self.features(obs) @ (self.theta if theta is None else theta).T
         z = z - z.max(axis=-1, keepdims=True)
         np.exp(z, out=z)
         return z / z.sum(axis=-1, keepdims=True)
 
-    def act(self, obs: Any, rng: np.random.Generator, theta: np.ndarray | None = None) -> int:
+    def act(self, obs: Any, rng: np.random.Generator,
+            theta: np.ndarray | None = None) -> Any:
         """An action index drawn from π(· | obs) with one ``rng.random()`` (the inverse CDF, as
-        tpq's rollouts draw: the same generator gives tpq's own actions)."""
+        tpq's rollouts draw: the same generator gives tpq's own actions). A Box policy: the
+        float64 ``(U,)`` array θ φ(obs) + σ ε clipped to the Box, ε from one
+        ``rng.standard_normal(U)`` (as tpq draws it)."""
+        if self.box is not None:
+            low, high, sd = self.box
+            m = self.mean(obs, theta)
+            if m.ndim != 1:
+                raise ValueError("act takes one observation; mean takes a batch")
+            return np.clip(m + sd * rng.standard_normal(len(sd)), low, high)
         p = self.probs(obs, theta)
         if p.ndim != 1:
             raise ValueError("act takes one observation; probs takes a batch")
@@ -219,8 +251,10 @@ class Policy:
             a += u >= c
         return a
 
-    def greedy(self, obs: Any) -> int:
-        """The most probable action at ``obs``."""
+    def greedy(self, obs: Any) -> Any:
+        """The most probable action at ``obs`` (a Box policy's: its mean, clipped)."""
+        if self.box is not None:
+            return np.clip(self.mean(obs), self.box[0], self.box[1])
         return int(np.argmax(self.probs(obs)))
 
 

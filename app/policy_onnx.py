@@ -8,6 +8,11 @@ the features f = z_j(f) of observation entry i, and b_a = Σ_f θ_af c_f, c_f th
 ``probs`` (n, A) (Softmax of the logits) and ``logits``. Folding reorders the sums: its
 probabilities equal the loader's to about 1e-15, not bit for bit. A feature of degree two or
 more (Mountain Car, the Bicycle) has no such map and is refused by name.
+
+A Gaussian policy on a Box (``actions.kind`` ``"box"``) exports its mean action instead: output
+``action`` (n, U), the affine map's θ φ(obs) clipped to the Box (what the loader's ``greedy``
+returns), and ``mean`` unclipped; the fixed σ is in the model's metadata (``sd``), for a caller
+that samples.
 """
 
 from __future__ import annotations
@@ -57,6 +62,8 @@ def onnx_model(data: dict[str, Any]) -> bytes:
 
     W, b = affine_policy(data)
     n_obs, n_act = W.shape
+    if data["actions"].get("kind") == "box":
+        return _box_model(data, W, b)
     graph = helper.make_graph(
         [helper.make_node("MatMul", ["obs", "W"], ["z"]),
          helper.make_node("Add", ["z", "b"], ["logits"]),
@@ -71,5 +78,36 @@ def onnx_model(data: dict[str, Any]) -> bytes:
     model.ir_version = 8  # what onnxruntime releases of the last years all read
     meta = model.metadata_props.add()
     meta.key, meta.value = "actions", ",".join(data["actions"]["names"])
+    onnx.checker.check_model(model)
+    return bytes(model.SerializeToString())
+
+
+def _box_model(data: dict[str, Any], W: np.ndarray, b: np.ndarray) -> bytes:
+    """A Gaussian Box policy's model: ``mean`` = obs @ W + b and ``action`` = it clipped to
+    [low, high] (elementwise Max and Min: ONNX's Clip takes scalar bounds only)."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    n_obs, n_act = W.shape
+    acts = data["actions"]
+    low, high = np.asarray(acts["low"], np.float64), np.asarray(acts["high"], np.float64)
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["obs", "W"], ["z"]),
+         helper.make_node("Add", ["z", "b"], ["mean"]),
+         helper.make_node("Max", ["mean", "low"], ["above"]),
+         helper.make_node("Min", ["above", "high"], ["action"])],
+        "tpq_policy",
+        [helper.make_tensor_value_info("obs", TensorProto.DOUBLE, ["n", n_obs])],
+        [helper.make_tensor_value_info("action", TensorProto.DOUBLE, ["n", n_act]),
+         helper.make_tensor_value_info("mean", TensorProto.DOUBLE, ["n", n_act])],
+        [numpy_helper.from_array(W, "W"), numpy_helper.from_array(b, "b"),
+         numpy_helper.from_array(low, "low"), numpy_helper.from_array(high, "high")])
+    model = helper.make_model(graph, producer_name="tpq",
+                              opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for key, value in (("actions", ",".join(acts["names"])),
+                       ("sd", ",".join(repr(float(x)) for x in acts["sd"]))):
+        meta = model.metadata_props.add()
+        meta.key, meta.value = key, value
     onnx.checker.check_model(model)
     return bytes(model.SerializeToString())

@@ -47,7 +47,7 @@ import numpy as np
 from scipy.special import log_ndtr, ndtr
 
 from core.domains.base import Domain
-from core.policy import BoxActions, check_theta, log_probs
+from core.policy import BoxActions, check_theta, gaussian_log_density, log_probs
 from core.rollout import Rollouts, rollout
 from core.vocabulary import CHOICES
 
@@ -256,10 +256,23 @@ def action_surprise(
     A step after a terminal state (action ``-1``) adds log A: the run is still K steps long,
     spent in an absorbing state where no action changes anything, and there a maximum-entropy
     policy is uniform. (Adding nothing instead would make every run that ends early look
-    likelier, a fall as much as a goal; the learner is not told which an end is.)"""
+    likelier, a fall as much as a goal; the learner is not told which an end is.)
+
+    A continuous domain's ``actions (Q, J, K, U)``: log π is the Gaussian density of the drawn
+    action, and a step after a terminal state adds the log volume of the Box (the uniform
+    density there, the maximum-entropy one on a Box)."""
     thetas = check_theta(thetas, domain.theta_shape)
     if thetas.ndim != 3:
         raise ValueError(f"thetas must be a batch (P, A, F), got shape {thetas.shape}")
+    box = domain.action_box
+    if box is not None:
+        Q, J, K, U = actions.shape
+        taken_u = actions.reshape(-1, U)
+        live_u = ~np.isnan(taken_u[:, 0])
+        phi = domain.features(states[..., :K, :].reshape(Q * J * K, -1)[live_u])
+        out = np.full((len(thetas), Q * J * K), -float(np.log(box.scale).sum()))
+        out[:, live_u] = gaussian_log_density(phi, taken_u[live_u], thetas, box.sd)
+        return -out.reshape(len(thetas), Q, J, K).sum(axis=-1)
     Q, J, K = actions.shape
     taken = actions.reshape(-1)
     live = taken >= 0
@@ -428,19 +441,24 @@ class ISLikelihood:
         self.N = R * n_per_reference
         # (D, N, ...) with rollout n = (reference, sample)
         roll_states = np.swapaxes(r.states, 0, 1).reshape(self.D, self.N, K + 1, -1)
-        roll_actions = np.swapaxes(r.actions, 0, 1).reshape(self.D, self.N, K)
+        roll_actions = np.swapaxes(r.actions, 0, 1).reshape(self.D, self.N, K,
+                                                            *r.actions.shape[4:])  # [, U]
         f = dissimilarity(
             domain, roll_states[:, :, None], roll_actions[:, :, None],
             states[:, None], actions[:, None], scale,
         )  # (D, N, 2)
         self.f_a, self.f_b = f[..., 0], f[..., 1]
+        self.K = K
+        self.box = domain.action_box
+        if self.box is not None:
+            self._gaussian_statistics(roll_states, roll_actions, refs)
+            return
         # Steps are laid out time-major, step (k, n) at k·DN + n, padded to K per rollout: a sum
         # over each rollout's steps is then a sum of K contiguous rows and a per-rollout factor
         # broadcasts over them (no gather or reduceat per step). A padded step (after a
         # terminal state) has φ = 0, so it adds nothing to the gradient and log A to the
         # log-normaliser, which is taken off again.
         DN = self.D * self.N
-        self.K = K
         act = np.moveaxis(roll_actions, -1, 0).reshape(K, DN)
         live = act >= 0
         phi = domain.features(np.moveaxis(roll_states[:, :, :K], 2, 0).reshape(K * DN, -1))
@@ -466,6 +484,40 @@ class ISLikelihood:
         m = logp_refs.max(axis=0)
         self.log_q = m + np.log(np.exp(logp_refs - m).mean(axis=0))
 
+    def _gaussian_statistics(self, roll_states: np.ndarray, roll_actions: np.ndarray,
+                             refs: np.ndarray) -> None:
+        """A continuous domain's rollouts ``(D, N, K+1, S)``, ``(D, N, K, U)`` as the sufficient
+        statistics of their Gaussian path densities. Up to a constant that does not depend on
+        θ (and cancels in the self-normalised weights),
+
+            log P(ξ_n|θ) = Σ_u (θ_u · b_nu − ½ θ_uᵀ G_n θ_u) / σ_u²,
+            b_nu = Σ_k a_kuφ_k,  G_n = Σ_k φ_k φ_kᵀ  (live steps k),
+
+        so the surrogate is exact and its cost does not grow with K."""
+        assert self.box is not None  # a continuous domain's
+        DN = self.D * self.N
+        acts = roll_actions.reshape(DN * self.K, -1)
+        live = ~np.isnan(acts[:, 0])
+        self._live_steps = int(live.sum())
+        phi = self.domain.features(roll_states[:, :, : self.K].reshape(DN * self.K, -1))
+        phi[~live] = 0.0
+        acts = np.where(live[:, None], acts, 0.0)
+        phi = phi.reshape(DN, self.K, self.F)
+        self.b = np.einsum("nku,nkf->nuf", acts.reshape(DN, self.K, -1), phi)  # (DN, U, F)
+        self.G = np.einsum("nkf,nkg->nfg", phi, phi)  # (DN, F, F)
+        self.inv_var = 1.0 / (self.box.sd * self.box.sd)  # (U,)
+        logp_refs = self._log_path_probs(refs, with_pi=False)[0]  # (R, D*N)
+        m = logp_refs.max(axis=0)
+        self.log_q = m + np.log(np.exp(logp_refs - m).mean(axis=0))
+
+    def _gaussian_log_path(self, thetas: np.ndarray) -> np.ndarray:
+        """:meth:`_gaussian_statistics`' log P(ξ_n|θ): ``(C, U, F)`` -> ``(C, D·N)``."""
+        C = len(thetas)
+        lin = (thetas * self.inv_var[:, None]).reshape(C, -1) @ self.b.reshape(len(self.b), -1).T
+        quad = np.einsum("cuf,nfg,cug,u->cn", thetas, self.G, thetas, self.inv_var,
+                         optimize=True)
+        return lin - 0.5 * quad
+
     @property
     def n_steps(self) -> int:
         """Live steps held by the surrogate (its cost per evaluation is
@@ -488,6 +540,8 @@ class ISLikelihood:
         log-normaliser (a relative 6e-8). The exponents are shifted by their maximum (or 0)
         only when a bound says float32's exp could overflow.
         """
+        if self.box is not None:
+            return self._gaussian_log_path(thetas), None
         C, A = len(thetas), self.A
         delta = thetas[:, 1:] - thetas[:, :1]  # (C, A−1, F)
         e = (delta.reshape(-1, self.F).astype(np.float32) @ self.phi_t).reshape(C, A - 1, -1)
@@ -542,8 +596,7 @@ class ISLikelihood:
         C = len(thetas)
         if self.D == 0:
             return np.zeros(C), np.zeros((C, self.A, self.F))
-        w, pi = self._weights(thetas)
-        assert pi is not None  # with_pi=True
+        w, pi = self._weights(thetas, with_pi=self.box is None)
         d_a = (w * self.f_a).sum(axis=-1)
         d_b = (w * self.f_b).sum(axis=-1)
         z = (d_b - d_a) / self.sigma_r
@@ -553,8 +606,13 @@ class ISLikelihood:
             (self.f_b - d_b[..., None]) - (self.f_a - d_a[..., None])
         )
         c = c.reshape(C, -1)
+        if self.box is not None:  # Σ_n c_n (b_nu − G_n θ_u) / σ_u²
+            cb = (c @ self.b.reshape(len(self.b), -1)).reshape(C, self.A, self.F)
+            cG = (c @ self.G.reshape(len(self.G), -1)).reshape(C, self.F, self.F)
+            return ll, (cb - np.einsum("cfg,cug->cuf", cG, thetas)) * self.inv_var[:, None]
         # Σ_n c_n Σ_k (onehot(a_k) − π_k) ⊗ φ_k: the onehot half per rollout; π's half per step
         # for b ≥ 1, and for b = 0 from π_0 = 1 − Σ_b π_b
+        assert pi is not None  # a softmax's π
         A, F = self.A, self.F
         pi.reshape(C, A - 1, self.K, -1)[...] *= c.astype(np.float32)[:, None, None, :]
         expect = np.empty((C, A, F))

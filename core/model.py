@@ -245,6 +245,10 @@ class LearnerConfig:
             raise ValueError(f"outcome_prior > 0 (the outcome response model) needs a reward basis"
                              f", which the domain {domain.name!r} does not declare "
                              "(Domain.reward_basis_names)")
+        if domain.continuous and (config.outcome_prior > 0 or config.smc_pseudo_marginal):
+            raise ValueError(f"the domain {domain.name!r} has continuous actions, whose Gaussian "
+                             "policies neither the outcome model's planner (outcome_prior > 0) "
+                             "nor the keyed rollouts of smc_pseudo_marginal take")
         if config.outcome_prior > 0 and config.outcome_ahead_prior > 0 and domain.stateful:
             raise ValueError(f"outcome_ahead_prior > 0 continues each run from its last state, "
                              f"which the domain {domain.name!r} cannot be started from")
@@ -463,7 +467,7 @@ def actions_to_json(actions: np.ndarray) -> list[Any]:
     actions = np.asarray(actions)
     if np.issubdtype(actions.dtype, np.integer):
         return actions.tolist()
-    return np.where(np.isnan(actions), None, actions).tolist()
+    return np.where(np.isnan(actions), np.array(None), actions.astype(object)).tolist()
 
 
 def actions_from_json(x: Any, continuous: bool) -> np.ndarray:

@@ -121,6 +121,9 @@ def _disagreement_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarr
     starts: no rollout. Same returns as :func:`_uniform_proposal`.
     """
     P = len(pool)
+    if domain.continuous:
+        raise ValueError(f"BALD's screening reads the action probabilities of softmax policies; "
+                         f"{domain.name} has continuous actions (use ebc, qbd or random)")
     if config.bald_screen > 1:
         screened = domain.sample_query_start(config.bald_screen * M, rng)
         info = action_information(probs(domain.features(screened), pool))  # (L·M,)

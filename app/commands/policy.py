@@ -132,7 +132,8 @@ def _onnx(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise ValueError(f"{args.file}: {exc}") from None
     Path(args.out).write_bytes(model)
-    print(f"tpq policy onnx: {args.out} (input obs (n, O) float64; outputs probs and logits "
+    outputs = "probs and logits" if policy.box is None else "action (clipped mean) and mean"
+    print(f"tpq policy onnx: {args.out} (input obs (n, O) float64; outputs {outputs} "
           f"(n, {policy.n_actions}))")
     return 0
 

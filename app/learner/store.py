@@ -50,6 +50,8 @@ class SessionSpec:
     #: the outcome model's reward terms (``core.outcome.basis_names``); ``()`` if the domain
     #: declares no reward basis
     reward_names: tuple[str, ...] = ()
+    #: whether the domain's actions are a Box (Gaussian policies)
+    continuous: bool = False
 
 
 def spec_of(row: SessionRow) -> SessionSpec:
@@ -57,7 +59,8 @@ def spec_of(row: SessionRow) -> SessionSpec:
     domain = get_domain(row.domain)
     return SessionSpec(row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
                        row.seed, row.max_queries, noise, domain.action_names,
-                       basis_names(domain) if domain.reward_basis_names else ())
+                       basis_names(domain) if domain.reward_basis_names else (),
+                       domain.continuous)
 
 
 def query_of(row: QueryRow) -> Query:

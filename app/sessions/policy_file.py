@@ -77,8 +77,10 @@ def policy_file(row: SessionRow, snap: SnapshotRow, choices: Sequence[str]) -> d
                   "shape": list(d.theta_shape),
                   "map_is": "the reported policy of the posterior (GET /sessions/{id}/policy)",
                   "estimated_return": snap.estimated_return, "return_std": snap.return_std},
-        "actions": {"n": d.n_actions, "names": list(d.action_names)},
-        "policy": "softmax: pi(a|x) = exp(phi(x).theta_a) / sum_b exp(phi(x).theta_b)",
+        "actions": _actions(d),
+        "policy": ("softmax: pi(a|x) = exp(phi(x).theta_a) / sum_b exp(phi(x).theta_b)"
+                   if d.action_box is None else "gaussian: a = theta phi(x) + sd * eps, eps ~ "
+                   "N(0, I), given to the environment clipped to [low, high]"),
         "provenance": {
             "session_id": row.id, "selector": row.selector, "expert": row.expert,
             "seed": row.seed, "n_answers": snap.n_answers, "answers": list(choices[:snap.n_answers]),
@@ -86,6 +88,17 @@ def policy_file(row: SessionRow, snap: SnapshotRow, choices: Sequence[str]) -> d
             "tpq_version": _version("tpq"),
             "created_at": datetime.now(UTC).isoformat(timespec="seconds")},
     }
+
+
+def _actions(d: Any) -> dict[str, Any]:
+    """The file's ``actions``: their number and names; a Box's also its bounds and the Gaussian
+    policy's fixed ``sd`` (``kind`` ``"box"``; ``"discrete"`` otherwise)."""
+    out: dict[str, Any] = {"n": d.n_actions, "names": list(d.action_names)}
+    box = d.action_box
+    if box is None:
+        return out
+    return out | {"kind": "box", "low": box.low.tolist(), "high": box.high.tolist(),
+                  "sd": box.sd.tolist()}
 
 
 def session_policy_file(db: Session, row: SessionRow) -> dict[str, Any] | None:

@@ -219,9 +219,7 @@ class SessionCreated(SessionPublic):
 class TrajectoryPublic(BaseModel):
     #: ``(K+1, S)``: s_0 .. s_K
     states: list[list[float]]
-    #: ``(K,)`` action indices, ``-1`` once the system is terminal; a continuous domain's
-    #: ``(K, U)`` actions as drawn (the environment was given them clipped to its Box),
-    #: ``null`` once terminal
+    #: ``(K,)`` action indices, ``-1`` once terminal; a Box's ``(K, U)`` draws, ``null`` once terminal
     actions: list[int] | list[list[float | None]]
 
 
@@ -332,10 +330,10 @@ class ReferenceReturns(BaseModel):
 class PolicyPublic(BaseModel):
     session_id: str
     domain: str
-    #: answers the posterior is conditioned on
-    n_answers: int
-    #: the MAP policy's softmax parameters, ``(A, F)``
+    n_answers: int  # answers the posterior is conditioned on
+    #: the MAP policy's parameters ``(A, F)``: softmax, or a Box's Gaussian mean θφ ``(U, F)``
     theta: list[list[float]]
+    policy: Literal["softmax", "gaussian"] = "softmax"
     action_names: list[str]
     #: mean return of ``eval_episodes`` episodes of the MAP policy; ``null`` until evaluated
     estimated_return: float | None

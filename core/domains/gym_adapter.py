@@ -144,6 +144,16 @@ class GymnasiumDomain(Domain):
         probe.reset(seed=0)
         own: Any = getattr(probe, "state", None)  # an environment's own attribute, if any
         self.start_mode = "state" if isinstance(own, np.ndarray) and own.ndim == 1 else "seed"
+        #: the dtype the environment keeps its state in once stepped (MountainCarContinuous:
+        #: float32, after a float64 reset): a state row that this dtype holds exactly is set
+        #: in it (:meth:`_own_state`), so a step computes as the live environment's does
+        self._state_dtype: Any = np.float64
+        if self.start_mode == "state":
+            probe.step(0 if self.action_box is None else np.asarray(
+                np.clip(np.zeros(space.shape), space.low, space.high), dtype=np.float64))
+            stepped: Any = getattr(probe, "state", None)
+            if isinstance(stepped, np.ndarray):
+                self._state_dtype = stepped.dtype
         how = ("its own state setter" if self.start_mode == "state"
                else "resetting from the same seed")
         self.description = f"Gymnasium's {env_id}; both runs of a query start by {how}"
@@ -223,7 +233,7 @@ class GymnasiumDomain(Domain):
             self._warm_up(env, int(row[h]), int(row[h + 1]))
         else:
             env.reset(seed=0)
-            env.state = np.array(row[h:], dtype=np.float64)
+            env.state = self._own_state(row[h:])
 
     def _warm_up(self, env: Any, seed: int, steps: int) -> tuple[np.ndarray, int]:
         """Reset ``env`` from ``seed`` and take up to ``steps`` warm-up steps (stopping one
@@ -260,6 +270,12 @@ class GymnasiumDomain(Domain):
         if self.action_box is None:
             return int(a)
         return np.asarray(a, dtype=np.float64).reshape(self.action_box.dim)
+
+    def _own_state(self, values: np.ndarray) -> np.ndarray:
+        """A row's state ``(D,)`` as the environment holds it: in its stepped dtype where that
+        holds the values exactly (a state it stepped to), else as float64 (a reset's)."""
+        narrow = np.asarray(values).astype(self._state_dtype)
+        return narrow if np.array_equal(narrow, values) else np.array(values, dtype=np.float64)
 
     # ---- the Domain contract -------------------------------------------------------------
     @property
@@ -375,7 +391,7 @@ class GymnasiumDomain(Domain):
                     frames.append(frames[-1])
                     continue
                 if k and self.start_mode == "state":
-                    env.state = np.array(row[self._hidden:])
+                    env.state = self._own_state(row[self._hidden:])
                 elif k:
                     obs = env.step(self._env_action(row[o + 2: self._hidden]))[0]
                     if not np.allclose(_flat(obs), row[:o], atol=1e-4):
@@ -502,7 +518,7 @@ class _Batch:
         for i in np.flatnonzero(states[:, o + 1] <= 0.5):
             env = self.envs[i]
             if d.start_mode == "state":
-                env.state = np.array(states[i, h:])
+                env.state = d._own_state(states[i, h:])
             obs, r, term, _, _ = env.step(d._env_action(actions[i]))
             out[i, :o] = _flat(obs)
             out[i, o] = r
