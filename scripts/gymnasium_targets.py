@@ -19,6 +19,9 @@ and print their mean returns beside the uniform-random policy's::
   cross-entropy search over the four weights (with the Box's σ = 0.4 on top).
 - ``MountainCarContinuous-v0`` (a Box of one force): u = 100 v, the force along the car's
   velocity, saturated: it pumps energy into the swing until the car reaches the flag.
+- ``InvertedPendulum-v5`` (MuJoCo, ``gymnasium[mujoco]``; a Box of one force): the
+  hand-written linear controller u = x + 10 φ + ẋ + φ̇ on [x, φ, ẋ, φ̇] (cart position, pole
+  angle, their velocities): push the cart under the way the pole falls.
 
 A file holds ``weights``: (A, 1 + O) on ``[1, obs]`` in the environment's units; other keys are
 notes. Users put their own in the folder ``TPQ_GYMNASIUM_TARGETS`` names (docs/domains.md).
@@ -64,6 +67,9 @@ TARGETS = {
     "MountainCarContinuous-v0": (lambda: np.array([[0.0, 0.0, 100.0]]),
                                  "scripts/gymnasium_targets.py: the Gaussian policy's mean force "
                                  "100 v, pushing along the velocity"),
+    "InvertedPendulum-v5": (lambda: np.array([[0.0, 1.0, 10.0, 1.0, 1.0]]),
+                            "scripts/gymnasium_targets.py: the Gaussian policy's mean force "
+                            "x + 10 phi + xdot + phidot"),
 }
 
 

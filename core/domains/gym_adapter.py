@@ -268,7 +268,7 @@ class GymnasiumDomain(Domain):
     def _env_action(self, a: Any) -> Any:
         """One action as the environment takes it: an int, or a Box's ``(U,)`` float64 array."""
         if self.action_box is None:
-            return int(a)
+            return int(np.asarray(a).item())
         return np.asarray(a, dtype=np.float64).reshape(self.action_box.dim)
 
     def _own_state(self, values: np.ndarray) -> np.ndarray:

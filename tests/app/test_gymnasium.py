@@ -134,8 +134,6 @@ def test_a_users_feature_function_takes_its_weights_as_they_are():
 
 
 def test_bad_environments_and_target_files_are_named(fresh_domains):
-    with pytest.raises(ValueError, match="Box action space"):
-        check_domain("gymnasium:Pendulum-v1")
     with pytest.raises(ValueError, match="no Gymnasium environment 'Nope-v0'"):
         check_domain("gymnasium:Nope-v0")
     with pytest.raises(ValueError, match=r"must be \(A, 1 \+ O\) = \(3, 7\)"):
@@ -181,8 +179,11 @@ def _api_checks(client) -> None:
     cp = next(d for d in listing if d["name"] == "gymnasium:CartPole-v1")
     assert cp["origin"].startswith("gymnasium ") and cp["start_mode"] == "state"
     assert cp["has_target"] and cp["action_names"] == ["push_left", "push_right"]
-    r = client.post("/api/v1/sessions", json={"domain": "gymnasium:Pendulum-v1"})
-    assert r.status_code == 422 and "Box action space" in r.text
+    pendulum = next(d for d in listing if d["name"] == "gymnasium:Pendulum-v1")
+    assert pendulum["has_target"] and pendulum["action_names"] == ["torque"]
+    r = client.post("/api/v1/sessions", json={"domain": "gymnasium:Pendulum-v1",
+                                               "selector": "bald", "max_queries": 3})
+    assert r.status_code == 422 and "continuous actions" in r.text
     r = client.post("/api/v1/sessions", json={"domain": "gymnasium:Acrobot-v1",
                                                "expert": "automated", "max_queries": 3})
     assert r.status_code == 422 and "has none" in r.text
