@@ -25,6 +25,7 @@ __all__ = [
     "NOISE_PRESETS",
     "parse_noise",
     "SELECTOR_NAMES",
+    "make_selector",
     "AutomatedExpert",
     "answer_log_likelihood",
     "LearnerConfig",

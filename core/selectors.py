@@ -121,9 +121,6 @@ def _disagreement_proposal(domain: Domain, config: LearnerConfig, pool: np.ndarr
     starts: no rollout. Same returns as :func:`_uniform_proposal`.
     """
     P = len(pool)
-    if domain.continuous:
-        raise ValueError(f"BALD's screening reads the action probabilities of softmax policies; "
-                         f"{domain.name} has continuous actions (use ebc, qbd or random)")
     if config.bald_screen > 1:
         screened = domain.sample_query_start(config.bald_screen * M, rng)
         info = action_information(probs(domain.features(screened), pool))  # (L·M,)
@@ -348,6 +345,11 @@ class BALDSelector:
 
     domain: Domain
     config: LearnerConfig
+
+    def __post_init__(self) -> None:
+        if self.domain.continuous:
+            raise ValueError(f"BALD reads the action probabilities of softmax policies; "
+                             f"{self.domain.name} has continuous actions (use ebc, qbd or random)")
 
     def select(self, posterior: Posterior, rng: np.random.Generator) -> Query:
         return _most_informative(self.domain, self.config, posterior, rng,

@@ -12,7 +12,7 @@ from pydantic_core import PydanticCustomError
 from app.domains import check_domain, get_domain
 from app.sessions.predictive_public import PredictivePublic
 from app.sessions.storable import value_problem
-from core.learner import AutomatedExpert, LearnerConfig, parse_noise
+from core.learner import AutomatedExpert, LearnerConfig, make_selector, parse_noise
 from core.model import SETTING_RANGES
 from core.selector_registry import selector_entry
 from core.vocabulary import Choice, ExpertKind, SessionStatus
@@ -126,6 +126,7 @@ class SessionCreate(RequestBody):
         config = self.learner_config()
         if self.expert == "automated":  # a judge the domain cannot serve, named now
             AutomatedExpert(domain, config, self.expert_noise)
+        make_selector(self.selector, domain, config)  # a selector it cannot serve, named now
         sizes = config.array_sizes(domain, self.max_queries)
         for part, size in sizes.items():
             if size > MAX_ARRAY_ELEMENTS:
@@ -331,8 +332,7 @@ class PolicyPublic(BaseModel):
     session_id: str
     domain: str
     n_answers: int  # answers the posterior is conditioned on
-    #: the MAP policy's parameters ``(A, F)``: softmax, or a Box's Gaussian mean θφ ``(U, F)``
-    theta: list[list[float]]
+    theta: list[list[float]]  # the MAP's (A, F): softmax; a Box's Gaussian mean θφ, (U, F)
     policy: Literal["softmax", "gaussian"] = "softmax"
     action_names: list[str]
     #: mean return of ``eval_episodes`` episodes of the MAP policy; ``null`` until evaluated
