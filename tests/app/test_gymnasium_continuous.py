@@ -1,7 +1,8 @@
 """Gymnasium environments with a Box action space (``core.domains.gym_adapter``): Gaussian
 policies' rollouts step as Gymnasium itself steps, their score and the HMC surrogate's path
 densities are the Gaussian's, the uniform baseline acts over the Box, and a policy file from a
-Pendulum-v1 session returns in Gymnasium what tpq's evaluation returns, episode for episode."""
+Pendulum-v1 session returns in Gymnasium what tpq's evaluation returns, episode for episode;
+its replays and its ONNX export (the clipped mean)."""
 
 from __future__ import annotations
 
@@ -197,3 +198,36 @@ def test_action_spaces_tpq_cannot_use_are_refused_by_name(env_id, space, says):
         gym.register(env_id, entry_point=_Acting, kwargs={"space": space})
     with pytest.raises(ValueError, match=says):
         GymnasiumDomain(env_id)
+
+
+def test_a_pendulum_run_replays_as_the_environments_own_frames(pendulum):
+    d = pendulum
+    rng = np.random.default_rng(7)
+    run = rollout(d, d.target_theta, d.sample_query_start(1, rng), 1, 12, rng).states[0, 0, 0]
+    frames = d.render_frames(run)
+    assert frames.shape == (13, 250, 250, 3) and frames.dtype == np.uint8
+    assert not np.array_equal(frames[0], frames[-1])  # the pendulum moved
+
+
+@pytest.mark.slow
+def test_an_onnx_export_of_a_box_policy_gives_the_loaders_clipped_mean(pendulum, tmp_path, capsys):
+    ort = pytest.importorskip("onnxruntime")
+    from app.sessions.policy_file import _actions, _domain
+
+    d = pendulum
+    info, features, _ = _domain(PENDULUM)
+    theta = d.target_theta
+    path, model = tmp_path / "p.json", tmp_path / "p.onnx"
+    path.write_text(json.dumps({"format": "tpq-policy", "version": 1, "domain": info,
+                                "features": features, "theta": {"map": theta.tolist()},
+                                "actions": _actions(d)}))
+    assert main(["policy", "onnx", str(path), "--out", str(model)]) == 0
+    assert "action (clipped mean) and mean" in capsys.readouterr().out
+    policy = tpq_policy.load(path)
+    obs = d.sample_query_start(200, np.random.default_rng(8))[:, : d.n_obs]
+    run = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    action, mean = run.run(["action", "mean"], {"obs": np.ascontiguousarray(obs)})
+    np.testing.assert_allclose(mean, policy.mean(obs), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(action, np.clip(policy.mean(obs), -2.0, 2.0), rtol=0, atol=1e-12)
+    assert np.any(np.abs(mean) > 2.0)  # some means are clipped
+    np.testing.assert_allclose(policy.greedy(obs[0]), action[0], rtol=0, atol=1e-12)
