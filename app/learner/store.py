@@ -22,6 +22,7 @@ from sqlalchemy.orm import Session
 from app.domains import get_domain
 from app.learner.decide import WORKER_DIED, StepState
 from core.learner import LearnerConfig, Posterior, Query
+from core.model import actions_to_json
 from core.outcome import basis_names
 from db import crud
 from db.models import QueryRow, SessionRow, SnapshotRow, SpeculationRow
@@ -49,6 +50,8 @@ class SessionSpec:
     #: the outcome model's reward terms (``core.outcome.basis_names``); ``()`` if the domain
     #: declares no reward basis
     reward_names: tuple[str, ...] = ()
+    #: whether the domain's actions are a Box (Gaussian policies)
+    continuous: bool = False
 
 
 def spec_of(row: SessionRow) -> SessionSpec:
@@ -56,7 +59,8 @@ def spec_of(row: SessionRow) -> SessionSpec:
     domain = get_domain(row.domain)
     return SessionSpec(row.domain, LearnerConfig.from_dict(row.settings["learner"]), row.selector,
                        row.seed, row.max_queries, noise, domain.action_names,
-                       basis_names(domain) if domain.reward_basis_names else ())
+                       basis_names(domain) if domain.reward_basis_names else (),
+                       domain.continuous)
 
 
 def query_of(row: QueryRow) -> Query:
@@ -139,7 +143,7 @@ def write_query(db: Session, session_id: str, n: int, query: Query | None,
     crud.add_query(
         db, session_id, n,
         start_state=query.start.tolist(), states=query.states.tolist(),
-        actions=query.actions.tolist(), thetas=query.thetas.tolist(), provisional=provisional,
+        actions=actions_to_json(query.actions), thetas=query.thetas.tolist(), provisional=provisional,
     )
 
 

@@ -12,7 +12,7 @@ from pydantic_core import PydanticCustomError
 from app.domains import check_domain, get_domain
 from app.sessions.predictive_public import PredictivePublic
 from app.sessions.storable import value_problem
-from core.learner import AutomatedExpert, LearnerConfig, parse_noise
+from core.learner import AutomatedExpert, LearnerConfig, make_selector, parse_noise
 from core.model import SETTING_RANGES
 from core.selector_registry import selector_entry
 from core.vocabulary import Choice, ExpertKind, SessionStatus
@@ -111,6 +111,7 @@ class SessionCreate(RequestBody):
         config = self.learner_config()
         if self.expert == "automated":  # a judge the domain cannot serve, named now
             AutomatedExpert(domain, config, self.expert_noise)
+        make_selector(self.selector, domain, config)  # a selector it cannot serve, named now
         sizes = config.array_sizes(domain, self.max_queries)
         for part, size in sizes.items():
             if size > MAX_ARRAY_ELEMENTS:
@@ -206,8 +207,8 @@ class SessionCreated(SessionPublic):
 class TrajectoryPublic(BaseModel):
     #: ``(K+1, S)``: s_0 .. s_K
     states: list[list[float]]
-    #: ``(K,)`` action indices; ``-1`` once the system is terminal
-    actions: list[int]
+    #: ``(K,)`` action indices, ``-1`` once terminal; a Box's ``(K, U)`` draws, ``null`` once terminal
+    actions: list[int] | list[list[float | None]]
 
 
 class QueryPublic(BaseModel):
@@ -317,10 +318,9 @@ class ReferenceReturns(BaseModel):
 class PolicyPublic(BaseModel):
     session_id: str
     domain: str
-    #: answers the posterior is conditioned on
-    n_answers: int
-    #: the MAP policy's softmax parameters, ``(A, F)``
-    theta: list[list[float]]
+    n_answers: int  # answers the posterior is conditioned on
+    theta: list[list[float]]  # the MAP's (A, F): softmax; a Box's Gaussian mean θφ, (U, F)
+    policy: Literal["softmax", "gaussian"] = "softmax"
     action_names: list[str]
     #: mean return of ``eval_episodes`` episodes of the MAP policy; ``null`` until evaluated
     estimated_return: float | None
