@@ -18,14 +18,18 @@ import shutil
 import tempfile
 import threading
 from collections.abc import Callable, Sequence
+from importlib.metadata import version
 from pathlib import Path
+from typing import TYPE_CHECKING, TypeAlias
 
 import numpy as np
-import viser
 
 from app.replay.poses import FRAME_MARGIN, RGB, Drawing, drawing, shift
 from core.domains import Domain
 from core.rollout import rollout
+
+if TYPE_CHECKING:  # viser itself is imported on the first recording: a server that records none
+    import viser  # does not pay for its import
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +46,7 @@ __all__ = [
     "VISER_VERSION",
 ]
 
-VISER_VERSION: str = viser.__version__
+VISER_VERSION: str = version("viser")
 COLOR_A: RGB = (40, 90, 200)  # blue, matches the page's "A is better" button
 COLOR_B: RGB = (220, 110, 20)  # orange, matches "B is better"
 #: seconds the last frame is held before the recording loops
@@ -93,6 +97,8 @@ class Recorder:
 
     def _get_server(self) -> viser.ViserServer:
         if self._server is None:
+            import viser
+
             self._server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         return self._server
 
@@ -180,7 +186,7 @@ def _set_camera(server: viser.ViserServer, extent: tuple[float, float, float, fl
 
 
 #: what draws a moving part: a box or a sphere
-_PartHandle = viser.BoxHandle | viser.IcosphereHandle
+_PartHandle: TypeAlias = "viser.BoxHandle | viser.IcosphereHandle"
 
 
 def _draw_static(server: viser.ViserServer, placed: list[tuple[str, Drawing]],

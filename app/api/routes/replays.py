@@ -32,10 +32,10 @@ header hands them out (:mod:`app.replay.links`). A link is bound to its holder's
 
 from __future__ import annotations
 
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import viser
 from fastapi import APIRouter, Depends, HTTPException, Query, Request, status
 from fastapi.responses import Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -55,7 +55,17 @@ from db.models import SessionRow
 
 __all__ = ["router", "VISER_CLIENT_DIR"]
 
-VISER_CLIENT_DIR = Path(viser.__file__).resolve().parent / "client" / "build"
+
+def _viser_dir() -> Path:
+    """viser's package folder, found without importing viser (the app imports it on its first
+    recording, so a server that records none does not pay for it)."""
+    spec = find_spec("viser")
+    if spec is None or spec.origin is None:
+        raise ModuleNotFoundError("viser is not installed")
+    return Path(spec.origin).resolve().parent
+
+
+VISER_CLIENT_DIR = _viser_dir() / "client" / "build"
 _RECORDING: dict[int | str, dict[str, Any]] = {200: {"content": {VISER_MEDIA: {}}, "description": "a .viser recording"}}
 
 router = APIRouter()
