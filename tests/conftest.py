@@ -14,6 +14,33 @@ from __future__ import annotations
 
 import pytest
 
+#: the files that take longest, longest first (wall seconds of the whole suite on two workers:
+#: pytest's ``--durations``, summed per file). scripts/test.sh hands whole files to its workers
+#: in collection order (``--dist loadfile --no-loadscope-reorder``): these start first, so the
+#: run does not end on one worker's long file while the other has nothing left.
+LONG_FILES = (
+    "tests/system/test_faults.py",
+    "tests/system/test_browser.py",
+    "tests/system/test_learner_conformance.py",
+    "tests/app/test_gymnasium.py",
+    "tests/app/test_gymnasium_observations.py",
+    "tests/system/test_browser_study.py",
+    "tests/system/test_attacks.py",
+    "tests/system/test_replicas.py",
+    "tests/system/test_stops.py",
+    "tests/system/test_experiment.py",
+    "tests/system/test_full_disk.py",
+    "tests/system/test_browser_panels.py",
+    "tests/core/test_posterior.py",
+)
+
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "sqlite_only: checks SQLite itself; not run on PostgreSQL")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """:data:`LONG_FILES` first, longest first; every other file after them, in the order
+    collected (the tiers in ``testpaths`` order)."""
+    rank = {path: i for i, path in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::", 1)[0], len(rank)))
