@@ -28,6 +28,11 @@ if [ "$quick" = 0 ] && ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; th
     echo "scripts/test.sh: PostgreSQL is missing; install Debian's postgresql package" >&2
   fi
 fi
+# compiled modules are kept (Python's default; __pycache__ is gitignored) even where the environment
+# says not to write them: without them every pytest process rewrites the assertions of every test
+# module and plugin module again (about 10 CPU-s of each worker's collection), and every `tpq serve`
+# the tests start compiles the modules that have none
+unset PYTHONDONTWRITEBYTECODE
 # the worked example of a domain plugin (docs/domains.md), which tests/system/test_plugins.py uses
 python -m pip install -q -e '.[test]' -e examples/tpq-line-world
 if [ "$quick" = 1 ]; then
