@@ -111,6 +111,42 @@ def _runtime_imports(path: Path) -> set[str]:
     return (names & modules) - {_module(path)}
 
 
+def _import_time_modules(path: Path) -> set[str]:
+    """Every module ``path`` imports when it is imported: its imports outside functions and
+    outside ``if TYPE_CHECKING:`` (a class body runs at import too)."""
+    names: set[str] = set()
+
+    def visit(nodes: list[ast.stmt]) -> None:
+        for node in nodes:
+            if isinstance(node, ast.Import):
+                names.update(a.name.split(".")[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names.add(node.module.split(".")[0])
+            elif isinstance(node, ast.If) and not (isinstance(node.test, ast.Name)
+                                                   and node.test.id == "TYPE_CHECKING"):
+                visit(node.body)
+                visit(node.orelse)
+            elif isinstance(node, (ast.ClassDef, ast.With, ast.Try)):
+                visit(node.body)
+                for extra in ("orelse", "finalbody"):
+                    visit(getattr(node, extra, []))
+                for handler in getattr(node, "handlers", []):
+                    visit(handler.body)
+
+    visit(ast.parse(path.read_text(), filename=str(path)).body)
+    return names
+
+
+def test_viser_is_imported_by_the_first_recording_not_by_the_app():
+    """viser (a third of a CPU-second to import) is imported where a recording is made: a
+    server that records no replay never imports it."""
+    eager = sorted(_rel(p) for p in APP.rglob("*.py") if "viser" in _import_time_modules(p))
+    assert eager == []
+    # the reader sees a module's imports (record.py imports numpy at once and viser later)
+    record = APP / "replay" / "record.py"
+    assert "numpy" in _import_time_modules(record) and "import viser" in record.read_text()
+
+
 def test_no_import_circle_in_app_even_inside_functions():
     graph = {_module(p): _runtime_imports(p) for p in APP.rglob("*.py")}
     done: set[str] = set()
