@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Installs everything the test suite needs (Python packages, Debian's chromium for the browser
-# tests, Debian's postgresql for the tests on PostgreSQL) and runs the whole suite, on two
-# pytest-xdist worker processes. Extra arguments go to pytest (a later -n wins: -n 0 runs the
-# tests in this process).
+# tests, Debian's postgresql for the tests on PostgreSQL) and runs the whole suite, on three
+# pytest-xdist worker processes (on two cores: a third of the time a worker waits on a server, a
+# worker process, PostgreSQL or the browser, and the third fills it). Extra arguments go to
+# pytest (a later -n wins: -n 0 runs the tests in this process; the quick tier keeps two).
 #
 # --quick: the quick tier instead: tests/core and tests/app on SQLite, less the tests marked
 # slow or browser (README, "Layout"); neither chromium nor PostgreSQL is installed for it.
@@ -39,4 +40,4 @@ if [ "$quick" = 1 ]; then
   exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder tests/core tests/app \
     -m "not slow and not browser" -k "not postgresql" ${args[@]+"${args[@]}"}
 fi
-exec python -m pytest -n 2 --dist loadfile --no-loadscope-reorder ${args[@]+"${args[@]}"}
+exec python -m pytest -n 3 --dist loadfile --no-loadscope-reorder ${args[@]+"${args[@]}"}

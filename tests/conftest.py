@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import pytest
 
-#: the files that take longest, longest first (wall seconds of the whole suite on two workers:
+#: the files that take longest, longest first (wall seconds of the whole suite:
 #: pytest's ``--durations``, summed per file). scripts/test.sh hands whole files to its workers
 #: in collection order (``--dist loadfile --no-loadscope-reorder``): these start first, so the
 #: run does not end on one worker's long file while the other has nothing left.
