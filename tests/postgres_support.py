@@ -75,8 +75,12 @@ class PostgresServer:
 
     @property
     def _options(self) -> str:
+        # autovacuum off: the databases are thrown away, and a vacuum of a database's catalogs
+        # removes its relcache init file, which a new connection must then write (on a full
+        # tablespace, tests/system/test_full_disk.py, that connection fails)
         return (f"-k {self.socket} -c listen_addresses='' -c fsync=off "
-                "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
+                "-c synchronous_commit=off -c full_page_writes=off -c max_connections=200 "
+                "-c autovacuum=off")
 
     def restart(self, mode: str = "fast") -> None:
         """``pg_ctl restart -m mode``: every connection is closed, and the server is back

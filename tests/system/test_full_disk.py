@@ -151,7 +151,12 @@ class _Postgres:
         pass
 
     def before_fill(self) -> None:
-        pass
+        # a first connection to the database writes its relcache init file while there is room
+        import psycopg
+
+        with psycopg.connect(host=str(self.server.socket), user="postgres", dbname=self.name,
+                             autocommit=True) as conn:
+            conn.execute("SELECT count(*) FROM sessions").fetchall()
 
     def close(self) -> None:
         with self._connect() as conn:
