@@ -26,7 +26,8 @@ from core.seeding import session_rng
 
 def lengths(name: str, n_episodes: int, seed: int, chunk: int) -> tuple[np.ndarray, np.ndarray]:
     """Steps taken from a live state ``(2, n_episodes)`` int and whether the episode ended
-    ``(2, n_episodes)`` bool; target in row 0, uniform random in row 1."""
+    ``(2, n_episodes)`` bool; target in row 0, uniform random in row 1 (θ = 0 for a softmax
+    policy, uniform over the Box for continuous actions, as the normalised score's baseline)."""
     domain = get_domain(name)
     rng = session_rng(seed, 0, "evaluate")
     thetas = np.stack([domain.target_theta, np.zeros(domain.theta_shape)])
@@ -35,7 +36,7 @@ def lengths(name: str, n_episodes: int, seed: int, chunk: int) -> tuple[np.ndarr
     done = 0
     while done < domain.T:
         k = min(chunk, domain.T - done)
-        r = rollout(domain, thetas, s, 1, k, rng)
+        r = rollout(domain, thetas, s, 1, k, rng, uniform=np.array([False, True]))
         alive += r.alive[:, :, 0].sum(axis=-1)
         s = r.states[:, :, 0, -1]
         done += k
