@@ -47,7 +47,7 @@ import numpy as np
 from scipy.special import log_ndtr, ndtr
 
 from core.domains.base import Domain
-from core.policy import BoxActions, check_theta, gaussian_log_density, log_probs
+from core.policy import BoxActions, check_theta, gaussian_log_density, live_steps, log_probs
 from core.rollout import Rollouts, rollout
 from core.vocabulary import CHOICES
 
@@ -268,7 +268,7 @@ def action_surprise(
     if box is not None:
         Q, J, K, U = actions.shape
         taken_u = actions.reshape(-1, U)
-        live_u = ~np.isnan(taken_u[:, 0])
+        live_u = live_steps(taken_u)
         phi = domain.features(states[..., :K, :].reshape(Q * J * K, -1)[live_u])
         out = np.full((len(thetas), Q * J * K), -float(np.log(box.scale).sum()))
         out[:, live_u] = gaussian_log_density(phi, taken_u[live_u], thetas, box.sd)
@@ -497,7 +497,7 @@ class ISLikelihood:
         assert self.box is not None  # a continuous domain's
         DN = self.D * self.N
         acts = roll_actions.reshape(DN * self.K, -1)
-        live = ~np.isnan(acts[:, 0])
+        live = live_steps(acts)
         self._live_steps = int(live.sum())
         phi = self.domain.features(roll_states[:, :, : self.K].reshape(DN * self.K, -1))
         phi[~live] = 0.0

@@ -201,6 +201,16 @@ class BoxActions:
         """``n`` actions uniform over the Box -> ``(n, U)``: the uniform-random baseline."""
         return self.low + (self.high - self.low) * rng.random((n, self.dim))
 
+    def sample(self, means: np.ndarray, rng: np.random.Generator,
+               uniform: np.ndarray | None = None) -> np.ndarray:
+        """Draws a = μ + σ ε about ``means (..., U)`` -> ``(n, U)``, the leading axes flattened
+        in C order (one normal per system and dimension, in that order); the rows marked in
+        ``uniform (n,)`` bool are then drawn uniform over the Box instead (:meth:`uniform`)."""
+        a = (means + self.sd * rng.standard_normal(means.shape)).reshape(-1, self.dim)
+        if uniform is not None:
+            a[uniform] = self.uniform(int(uniform.sum()), rng)
+        return a
+
 
 def gaussian_log_density(features: np.ndarray, actions: np.ndarray, theta: np.ndarray,
                          sd: np.ndarray) -> np.ndarray:

@@ -115,12 +115,7 @@ class _Stepper:
             np.copyto(self.phi_t, phi.reshape(P, R, F).transpose(0, 2, 1))
         np.matmul(self.thetas, self.phi_t, out=self.z)
         if self.box is not None:  # a = θ φ + σ ε, one normal per system and dimension
-            U = self.A
-            a = self.z.transpose(0, 2, 1) + self.box.sd * rng.standard_normal((P, R, U))
-            a = a.reshape(P * R, U)
-            if self.uniform is not None:
-                a[self.uniform] = self.box.uniform(int(self.uniform.sum()), rng)
-            return a, self.z
+            return self.box.sample(self.z.transpose(0, 2, 1), rng, self.uniform), self.z
         p = softmax(self.z, axis=1, out=self.z)
         return sample_actions(p, rng, axis=1).reshape(P * R), p
 
@@ -278,10 +273,7 @@ def _step_live(domain: Domain, run: _Stepper, thetas: np.ndarray, s: np.ndarray,
     s_live = s[idx]
     z = np.einsum("nf,naf->na", domain.features(s_live), thetas[idx // run.R])
     if run.box is not None:
-        a = z + run.box.sd * rng.standard_normal(z.shape)
-        if run.uniform is not None:
-            flat = run.uniform[idx]
-            a[flat] = run.box.uniform(int(flat.sum()), rng)
+        a = run.box.sample(z, rng, None if run.uniform is None else run.uniform[idx])
     else:
         a = sample_actions(softmax(z, axis=1, out=z), rng, axis=1)
     s_next = run.step(s_live, a, rng)

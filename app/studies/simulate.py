@@ -33,7 +33,7 @@ import numpy as np
 
 from app.domains import get_domain
 from core.expert import AutomatedExpert
-from core.model import LearnerConfig, Query
+from core.model import LearnerConfig, Query, actions_from_json
 
 __all__ = ["SimulatedParticipant", "simulate_participant", "simulate_study"]
 
@@ -153,8 +153,7 @@ def _answer(expert: AutomatedExpert, step: dict[str, Any], rng: np.random.Genera
     d = expert.domain
     query = Query(np.asarray(step["start_state"], dtype=np.float64),
                   np.asarray([t["states"] for t in runs], dtype=np.float64),
-                  np.asarray([t["actions"] for t in runs],
-                             dtype=np.float64 if d.continuous else np.int64),
+                  actions_from_json([t["actions"] for t in runs], d.continuous),
                   np.zeros((2, *d.theta_shape)))
     return expert.answer(query, rng)
 
