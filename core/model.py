@@ -132,8 +132,14 @@ class LearnerConfig:
     #: each with ``smc_moves`` moves (0: one reweighting, whatever the weights)
     smc_min_ess: float = 0.0
     #: SMC, pseudo-marginal only: the share of each move's proposals drawn independently from
-    #: the particles' Gaussian, widened 1.5 times (a global move; 0: random walk and jumps only)
+    #: the particles' Gaussian, widened ``smc_independent_width`` times (a global move; 0:
+    #: random walk and jumps only)
     smc_independent: float = 0.0
+    #: SMC, pseudo-marginal only: the independence proposals' standard deviations over the
+    #: particles', and their degrees of freedom (0: a Gaussian; above 0, a multivariate t with
+    #: that many, whose heavier tails reach further out)
+    smc_independent_width: float = 1.5
+    smc_independent_df: float = 0.0
     #: SMC: a persistent cross-entropy search for the posterior's mode, whose elites' mean is
     #: the reported policy (False: the best particle); candidates, elites, iterations per answer
     mode_search: bool = False
@@ -452,6 +458,10 @@ SETTING_RANGES: dict[str, SettingRange] = {
                                "particles (0: never)"),
     "smc_independent": (0.0, 1.0, "SMC, pseudo-marginal: share of proposals drawn from the "
                                   "particles' widened Gaussian (0: random walk and jumps only)"),
+    "smc_independent_width": (0.1, 10.0, "SMC, pseudo-marginal: the independence proposals' "
+                                         "standard deviations over the particles'"),
+    "smc_independent_df": (0.0, 1000.0, "SMC, pseudo-marginal: the independence proposals' "
+                                        "degrees of freedom (0: Gaussian, else multivariate t)"),
     "mode_search": (0, 1, "SMC: a cross-entropy search for the posterior mode, reported as the "
                           "MAP policy"),
     "mode_candidates": (2, 1024, "candidates per iteration of the mode search"),

@@ -65,9 +65,6 @@ TARGET_ACCEPTANCE = 0.25
 #: at most this many tempered steps per update of the pseudo-marginal engine (the last one
 #: goes to β = 1 whatever its weights)
 MAX_TEMPER_STEPS = 20
-#: the pseudo-marginal engine's independence proposals (``smc_independent``) are drawn from the
-#: particles' Gaussian with its standard deviations times this
-INDEPENDENT_WIDTH = 1.5
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -218,14 +215,16 @@ def smc_update(
     # 1-2: reweight by the answers the particles have not seen, resample
     fresh = [used[i] for i in np.flatnonzero(new)]
     scale = previous.state.step_size if m else _first_scale(white.to_u(theta, noise).shape[1])
-    refreshed = float("nan")
+    refreshed = independent = float("nan")
     if carried is not None:  # pseudo-marginal: the new answers' own keys and estimates
         new_k = new_keys((N, len(fresh)), rng)
         new_ll = _answer_ll(domain, config, theta, fresh, y[new], new_k, noise, rng)
         carried = (np.concatenate([carried[0], new_k], axis=1),
                    np.concatenate([carried[1], new_ll], axis=1))
-        u, carried, scale, acceptance, refreshed, weight_ess, log_z = _tempered_pseudo_marginal(
+        u, carried, scale, rates, weight_ess, log_z = _tempered_pseudo_marginal(
             domain, config, white.to_u(theta, noise), carried, used, y, len(fresh), scale, rng)
+        acceptance, refreshed = rates["acceptance"], rates["refreshed"]
+        independent = rates["independent_acceptance"]
         log_evidence = (previous.log_evidence or 0.0) + log_z
     else:
         logw = _log_likelihood(domain, config, theta, fresh, y[new], int(rng.integers(2**63)),
@@ -269,6 +268,8 @@ def smc_update(
             "unique": float(len(np.unique(u, axis=0))),
             "seconds": time.perf_counter() - t0,
             **({"refreshed": refreshed} if carried is not None else {}),
+            **({"independent_acceptance": independent}
+               if carried is not None and config.smc_independent > 0 else {}),
             **(_noise_summary(noise) if noise is not None else {}),
         },
         search=search,
@@ -388,18 +389,19 @@ def _tempered_pseudo_marginal(
     n_new: int,
     scale: float,
     rng: np.random.Generator,
-) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float, float, float]:
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, dict[str, float], float, float]:
     """The pseudo-marginal reweight-resample-move by the last ``n_new`` answers, whose
     estimates ``carried`` already holds: in one step, or with ``smc_min_ess`` > 0 through
     tempered targets prior · Π_old L̂_j · Π_new L̂_j^β, each next β the largest whose weights
     keep an effective sample size of ``smc_min_ess`` · N (at most :data:`MAX_TEMPER_STEPS`
     steps), with ``smc_moves`` moves after each. Returns the particles, their keys and
-    estimates, the scale, the mean acceptance and refresh rate, the smallest weight ESS and the
-    log evidence of the new answers."""
+    estimates, the scale, the moves' mean rates (``acceptance``, ``refreshed``, and
+    ``independent_acceptance`` of the independence proposals alone; NaN where there were none),
+    the smallest weight ESS and the log evidence of the new answers."""
     N, D = carried[1].shape
     power = np.ones(D)
     beta, log_z, min_ess = 0.0, 0.0, float(N)
-    acc, ref = [], []
+    acc, ref, glob = [], [], []
     for step in range(MAX_TEMPER_STEPS):
         s = carried[1][:, D - n_new:].sum(axis=1)
         nxt = 1.0
@@ -414,14 +416,16 @@ def _tempered_pseudo_marginal(
         u, carried = u[idx], (carried[0][idx], carried[1][idx])
         beta = nxt
         power[D - n_new:] = beta
-        u, carried, scale, a, r = rejuvenate_pseudo_marginal(
+        u, carried, scale, a, r, g = rejuvenate_pseudo_marginal(
             domain, config, u, carried, queries, y, scale, config.smc_moves, rng, power)
         acc.append(a)
         ref.append(r)
+        glob.append(g)
         if beta >= 1.0:
             break
-    return (u, carried, scale, float(np.nanmean(acc)) if config.smc_moves else float("nan"),
-            float(np.nanmean(ref)) if config.smc_moves and D else float("nan"), min_ess, log_z)
+    rates = {"acceptance": _mean_or_nan(acc), "refreshed": _mean_or_nan(ref),
+             "independent_acceptance": _mean_or_nan(glob)}
+    return u, carried, scale, rates, min_ess, log_z
 
 
 def _next_temperature(s: np.ndarray, beta: float, min_ess: float) -> float:
@@ -477,20 +481,21 @@ def rejuvenate_pseudo_marginal(
     n_moves: int,
     rng: np.random.Generator,
     power: np.ndarray | None = None,
-) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float]:
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], float, float, float, float]:
     """``n_moves`` pseudo-marginal moves of every particle ``u (N, ·)`` with its ``carried``
     keys and estimates ``(N, D)`` of the answers ``queries``, ``y`` (:mod:`core.pseudo_marginal`):
     each move is a θ-move with the particle's own random numbers (:func:`rejuvenate`'s random
-    walk or differential-evolution jump, accepted on prior × Π_j L̂_j(θ', U_j)), then a refresh
-    of every answer's random numbers, each accepted on its own by L̂_j(θ, U'_j) / L̂_j(θ, U_j).
-    Returns the particles, their keys and estimates, the adapted scale, the θ-moves' mean
-    acceptance and the refreshes' (NaN without moves). ``power (D,)``: the target takes
+    walk or differential-evolution jump, or with probability ``smc_independent`` an independence
+    proposal, accepted on prior × Π_j L̂_j(θ', U_j)), then a refresh of every answer's random
+    numbers, each accepted on its own by L̂_j(θ, U'_j) / L̂_j(θ, U_j). Returns the particles,
+    their keys and estimates, the adapted scale, the θ-moves' mean acceptance, the refreshes'
+    and the independence proposals' alone (NaN without any). ``power (D,)``: the target takes
     answer j's estimate to this power (a tempered target; default 1 for every answer)."""
     white = _Whitening(domain, config)
     N = len(u)
     keys, ll = carried
     power = np.ones(keys.shape[1]) if power is None else power
-    accepted, refreshed = [], []
+    accepted, refreshed, global_accepted = [], [], []
     for _ in range(n_moves):
         chol = np.linalg.cholesky(regularised_covariance(u))
         step = scale * rng.standard_normal(u.shape) @ chol.T
@@ -503,11 +508,12 @@ def rejuvenate_pseudo_marginal(
         log_q = np.zeros(N)
         if wide.any():
             mean = u.mean(axis=0)
-            cw = INDEPENDENT_WIDTH * chol
-            draw = mean + rng.standard_normal(u.shape) @ cw.T
+            cw = config.smc_independent_width * chol
+            draw = mean + _independent_draws(u.shape, config.smc_independent_df, rng) @ cw.T
             proposal = np.where(wide[:, None], draw, proposal)
-            log_q = np.where(wide, _gaussian_log_density(u, mean, cw)
-                             - _gaussian_log_density(proposal, mean, cw), 0.0)
+            log_q = np.where(wide, _proposal_log_density(u, mean, cw, config.smc_independent_df)
+                             - _proposal_log_density(proposal, mean, cw,
+                                                     config.smc_independent_df), 0.0)
         ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
                             white.noise(proposal), rng)
         log_alpha = ((ll_new @ power + white.log_prior(proposal))
@@ -518,6 +524,8 @@ def rejuvenate_pseudo_marginal(
         walk = ~jump & ~wide
         rate = float(ok[walk].mean()) if walk.any() else TARGET_ACCEPTANCE
         accepted.append(float(ok.mean()))
+        if wide.any():
+            global_accepted.append(float(ok[wide].mean()))
         scale *= float(np.exp(rate - TARGET_ACCEPTANCE))
         if keys.shape[1]:  # every answer's random numbers afresh, each accepted on its own
             fresh = new_keys(keys.shape, rng)
@@ -526,17 +534,36 @@ def rejuvenate_pseudo_marginal(
             take = np.log(rng.random(keys.shape)) < power * (ll_fresh - ll)
             keys, ll = np.where(take, fresh, keys), np.where(take, ll_fresh, ll)
             refreshed.append(float(take.mean()))
-    return u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed)
+    return (u, (keys, ll), scale, _mean_or_nan(accepted), _mean_or_nan(refreshed),
+            _mean_or_nan(global_accepted))
 
 
-def _gaussian_log_density(x: np.ndarray, mean: np.ndarray, chol: np.ndarray) -> np.ndarray:
-    """log N(x; mean, chol cholᵀ) up to a constant, for every row of ``x (n, P)``."""
+def _independent_draws(shape: tuple[int, ...], df: float, rng: np.random.Generator
+                       ) -> np.ndarray:
+    """Standard draws ``shape`` (n, P) of the independence proposal: Gaussian (``df`` 0) or
+    multivariate t with ``df`` degrees of freedom (a Gaussian over √(χ²_df / df))."""
+    z = rng.standard_normal(shape)
+    if df <= 0:
+        return z
+    return z / np.sqrt(rng.chisquare(df, size=shape[0]) / df)[:, None]
+
+
+def _proposal_log_density(x: np.ndarray, mean: np.ndarray, chol: np.ndarray, df: float
+                          ) -> np.ndarray:
+    """log density, up to a constant, of the independence proposal at every row of ``x (n, P)``:
+    N(mean, chol cholᵀ) (``df`` 0) or the multivariate t with ``df`` degrees of freedom, that
+    location and scale matrix."""
     z = np.linalg.solve(chol, (x - mean).T)
-    return -0.5 * (z * z).sum(axis=0)
+    r2 = (z * z).sum(axis=0)
+    if df <= 0:
+        return -0.5 * r2
+    return -0.5 * (df + x.shape[1]) * np.log1p(r2 / df)
 
 
 def _mean_or_nan(values: list[float]) -> float:
-    return float(np.mean(values)) if values else float("nan")
+    """The mean of the values that are not NaN, or NaN when none is."""
+    kept = [v for v in values if not np.isnan(v)]
+    return float(np.mean(kept)) if kept else float("nan")
 
 
 def _elite_covariance(elites: np.ndarray) -> np.ndarray:
