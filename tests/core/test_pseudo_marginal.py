@@ -64,11 +64,12 @@ def _grid_moments(queries, y, pseudo_marginal: bool) -> tuple[np.ndarray, np.nda
 
 
 def _smc_deltas(queries, choices, pseudo_marginal: bool, min_ess: float = 0.0,
-                independent: float = 0.0, evidence_rollouts: int = 0
-                ) -> tuple[np.ndarray, Posterior]:
+                independent: float = 0.0, evidence_rollouts: int = 0, width: float = 1.5,
+                df: float = 0.0) -> tuple[np.ndarray, Posterior]:
     cfg = LearnerConfig(smc=True, n_particles=256, smc_moves=8,
                         smc_pseudo_marginal=pseudo_marginal, smc_min_ess=min_ess,
-                        smc_independent=independent, evidence_rollouts=evidence_rollouts)
+                        smc_independent=independent, evidence_rollouts=evidence_rollouts,
+                        smc_independent_width=width, smc_independent_df=df)
     post = prior_posterior(DOM, cfg, np.random.default_rng(1))
     for n in range(1, len(queries) + 1):
         post = update_posterior(DOM, cfg, queries[:n], choices[:n], post,
@@ -124,6 +125,15 @@ def test_tempered_pseudo_marginal_updates_and_independent_proposals_follow_the_s
     # with every proposal an independent draw from the particles' widened Gaussian (measured:
     # sd 0.98 of the target's; without its density in the acceptance 0.75 and 0.64)
     d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6, independent=1.0)
+    assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
+    assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
+    assert 0.0 < post.diagnostics["independent_acceptance"] <= 1.0
+    # and from a multivariate t with 2 degrees of freedom (``smc_independent_df``, here with
+    # ``smc_independent_width`` 1), its own density in the acceptance (measured: sd 1.00 and
+    # 1.02 of the target's, 0.23 of its proposals accepted; with the Gaussian's density in
+    # place of the t's 2.6 and 2.4)
+    d, post = _smc_deltas(qs, cs, pseudo_marginal=True, min_ess=0.6, independent=1.0,
+                          width=1.0, df=2.0)
     assert np.all(np.abs(d.mean(0) - pm_mean) < 0.3 * pm_sd), (d.mean(0), pm_mean, pm_sd)
     assert np.all(np.abs(d.std(0) / pm_sd - 1) < 0.15), (d.std(0), pm_sd)
 
