@@ -28,7 +28,7 @@ One update, from an equal-weight particle set for the first m answers to one for
 Where it approximates: Φ of a Monte-Carlo mean is not an unbiased estimate of the likelihood,
 and re-estimating the current particle at every move targets no fixed density: it favours
 policies whose runs vary little (log Φ of a noisy f̂* is on average far below log Φ of f*), so
-the particles drift to large |θ| (issue 33; docs/results.md). With
+the particles drift to large |θ| (docs/results.md). With
 ``LearnerConfig.smc_pseudo_marginal`` the particles keep their rollouts' random numbers instead
 and target prior · E L̂ exactly (:mod:`core.pseudo_marginal`, :func:`rejuvenate_pseudo_marginal`,
 optionally tempered, ``smc_min_ess``, and with global proposals, ``smc_independent``); and a few moves per answer do not mix a 100-dimensional posterior, they
