@@ -98,16 +98,28 @@ def exact_d_and_grad(domain, theta, start, states, actions):
     return float((w * f).sum()), (w[:, None, None] * f[:, None, None] * glogp).sum(axis=0)
 
 
+def exact_d(domain, thetas, start, states, actions) -> np.ndarray:
+    """Exact d(ξ, θ) by enumeration for each of ``thetas (P, A, F)`` -> ``(P,)``: the walk is
+    deterministic given its actions, so the 2^K paths and their dissimilarities are θ's for
+    every θ, and only their probabilities are computed per θ."""
+    K = actions.shape[0]
+    ps, pa, _, _ = enumerate_paths(domain, thetas[0], start, K)
+    f = dissimilarity(domain, ps, pa, states, actions)                    # (2^K,)
+    phi = np.stack([domain.features(ps[:, k]) for k in range(K)], axis=1)  # (2^K, K, F)
+    logits = np.einsum("paf,nkf->pnka", thetas, phi)
+    logp = logits - np.logaddexp.reduce(logits, axis=-1, keepdims=True)
+    path = np.take_along_axis(logp, pa[None, :, :, None], axis=-1)[..., 0].sum(-1)  # (P, 2^K)
+    return np.exp(path) @ f
+
+
 def exact_log_likelihood(domain, thetas, queries, y, sigma_r=1.0):
     """Exact log P(D|θ) by enumeration for each of ``thetas (P, A, F)`` -> ``(P,)``."""
     from core.likelihood import probit_log_likelihood
 
-    z = np.empty((len(thetas), len(queries)))
-    for p, theta in enumerate(thetas):
-        for i, q in enumerate(queries):
-            d_a, _ = exact_d_and_grad(domain, theta, q.start, q.states[0], q.actions[0])
-            d_b, _ = exact_d_and_grad(domain, theta, q.start, q.states[1], q.actions[1])
-            z[p, i] = (d_b - d_a) / sigma_r
+    thetas = np.asarray(thetas, dtype=float)
+    z = np.stack([(exact_d(domain, thetas, q.start, q.states[1], q.actions[1])
+                   - exact_d(domain, thetas, q.start, q.states[0], q.actions[0])) / sigma_r
+                  for q in queries], axis=1)
     return probit_log_likelihood(z, np.asarray(y))[0]
 
 

@@ -211,15 +211,3 @@ def test_ebc_teaches_gymnasium_cart_pole_in_30_queries():
     the MAP's return goes from about uniform's to the target's 500 (4 seeds measured: 1.0)."""
     before, after = _normalised_map_returns("gymnasium:CartPole-v1", "ebc", 30, 0, (0, 30))
     assert before < 0.2 and after >= 0.9, (before, after)
-
-
-@pytest.mark.slow
-def test_random_queries_teach_lunar_lander_above_uniform_in_20_queries():
-    """LunarLander-v3 through the adapter (seeded starts, HMC on the surrogate, the
-    hand-written target of scripts/gymnasium_targets.py): the MAP's return rises from the
-    prior's (below uniform random, engines fired at random) to above uniform's, towards the
-    target's. Measured (docs/domains.md): 0.19 and 0.22 normalised at 20 queries, 0.22 and 0.29
-    at 30 (seeds 0, 1); the target itself lands in 42 % of episodes."""
-    pytest.importorskip("Box2D")
-    before, after = _normalised_map_returns("gymnasium:LunarLander-v3", "random", 20, 0, (0, 20))
-    assert after >= 0.1 and after > before + 0.3, (before, after)

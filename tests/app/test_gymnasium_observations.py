@@ -54,15 +54,21 @@ REFUSED = {
 
 
 @pytest.fixture
-def reach2d(monkeypatch, tmp_path):
-    """Reach2D-v0 registered, its target in a targets folder of our own."""
+def targets(monkeypatch, tmp_path):
+    """Reach2D-v0 and Reach2DSeeded-v0 registered, their target in a targets folder of our own."""
     gym_reach2d.register()
-    (tmp_path / f"{gym_reach2d.ENV_ID}.json").write_text(
-        json.dumps({"weights": gym_reach2d.target_weights().tolist()}))
+    for env_id in (gym_reach2d.ENV_ID, gym_reach2d.SEEDED_ID):
+        (tmp_path / f"{env_id}.json").write_text(
+            json.dumps({"weights": gym_reach2d.target_weights().tolist()}))
     monkeypatch.setenv("TPQ_GYMNASIUM_TARGETS", str(tmp_path))
     app_domains._gymnasium.cache_clear()
-    yield get_domain(NAME)
+    yield
     app_domains._gymnasium.cache_clear()
+
+
+@pytest.fixture
+def reach2d(targets):
+    return get_domain(NAME)
 
 
 def test_a_2d_observation_is_flattened_in_c_order(reach2d):
@@ -165,17 +171,23 @@ def test_the_loaders_probabilities_are_cores_for_a_2d_observation(reach2d):
 
 
 @pytest.mark.slow
-def test_the_automated_expert_teaches_a_2d_observation_above_uniform(reach2d):
+def test_the_automated_expert_teaches_a_2d_observation_from_seeded_starts(targets):
     """An automated-expert session (core.protocol.automated_session, as ``tpq run``) on
-    Reach2D-v0, Random queries: the MAP's normalised return rises from below uniform random's
-    to well above it by 20 queries. Measured (seed 0, 150 s here): −0.43 at 0, 0.45 at 20."""
-    d = reach2d
-    config = LearnerConfig.for_domain(d)
+    Reach2DSeeded-v0: a 2-D observation, and starts rebuilt from ``reset`` seeds and warm-up
+    steps (the ``"seed"`` start mode, LunarLander's). Random queries of 10 steps, HMC on the
+    surrogate with 8 chains: the MAP's normalised return rises from below uniform random's to
+    well above it by 10 queries. Measured: −0.43 at 0, 0.48 at 10 (seed 0; seeds 1 and 2: 0.38
+    and 0.26 at 10). LunarLander's own learning is an experiment (docs/results.md, "Gymnasium
+    tasks"), 400–500 s a run."""
+    d = get_domain("gymnasium:" + gym_reach2d.SEEDED_ID)
+    assert d.start_mode == "seed" and d.stateful and d.obs_shape == (2, 2)
+    config = LearnerConfig.for_domain(d, segment_length=10, n_chains=8)
+    d = config.domain_view(d)
     target, uniform = target_and_uniform_returns(d, 50, np.random.default_rng(123)).mean(axis=1)
     out = {}
-    for n, posterior, _, _ in automated_session(d, config, "random", 0, 20,
+    for n, posterior, _, _ in automated_session(d, config, "random", 0, 10,
                                                 AutomatedExpert(d, config)):
-        if n in (0, 20):
+        if n in (0, 10):
             r = episode_returns(d, posterior.map_theta, 50, np.random.default_rng(7))[0].mean()
             out[n] = float((r - uniform) / (target - uniform))
-    assert out[20] >= 0.2 and out[20] > out[0] + 0.4, out
+    assert out[10] >= 0.3 and out[10] > out[0] + 0.5, out
