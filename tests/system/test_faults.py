@@ -35,7 +35,7 @@ SETTINGS = {"n_chains": 4, "n_samples": 3, "n_warmup": 2, "n_candidates": 4,
 CHOICES = ("A", "B", "A", "equal", "B", "skip")
 #: kills per run; a longer soak: ``TPQ_FAULT_KILLS=200 pytest tests/system/test_faults.py -k sigkill``
 KILLS = int(os.environ.get("TPQ_FAULT_KILLS", "6"))
-MAX_QUERIES = 30
+MAX_QUERIES = 20
 #: a guard against a hang, not a speed target
 DEADLINE = 900.0
 
