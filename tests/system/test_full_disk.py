@@ -139,9 +139,9 @@ class _Postgres:
     def __init__(self, disk: Path, server) -> None:
         import psycopg
 
-        self.server, self.name = server, "full_" + uuid.uuid4().hex[:12]
-        self._connect = lambda: psycopg.connect(host=str(server.socket), user="postgres",
-                                                dbname="postgres", autocommit=True)
+        self.name = "full_" + uuid.uuid4().hex[:12]
+        self._connect = lambda dbname="postgres": psycopg.connect(
+            host=str(server.socket), user="postgres", dbname=dbname, autocommit=True)
         with self._connect() as conn:
             conn.execute(f"CREATE TABLESPACE {self.name} LOCATION '{disk}'")
             conn.execute(f"CREATE DATABASE {self.name} TABLESPACE {self.name}")
@@ -152,10 +152,7 @@ class _Postgres:
 
     def before_fill(self) -> None:
         # a first connection to the database writes its relcache init file while there is room
-        import psycopg
-
-        with psycopg.connect(host=str(self.server.socket), user="postgres", dbname=self.name,
-                             autocommit=True) as conn:
+        with self._connect(self.name) as conn:
             conn.execute("SELECT count(*) FROM sessions").fetchall()
 
     def close(self) -> None:
