@@ -63,6 +63,12 @@ def _finished(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, A
     return s
 
 
+def _ended_with_posterior(export: dict[str, Any], n: int) -> bool:
+    """Whether the exported session has ended and stored its posterior after ``n`` answers."""
+    return export["session"]["status"] != "active" and any(
+        s["n_answers"] == n for s in export["snapshots"])
+
+
 def _export(c: httpx.Client, sid: str, headers: dict[str, str]) -> dict[str, Any]:
     """The session's export with every posterior (what ``replay_export`` checks)."""
     return c.get(f"/api/v1/sessions/{sid}/export", headers=headers,
@@ -119,7 +125,8 @@ def test_a_person_alternating_between_two_replicas_sees_one_session(postgres, tm
     assert policy["diagnostics"]["engine"] == "smc"
     # every posterior and query is what the learner computes from the answers, bit for bit
     replay_export(export)
-    assert _counts(url, sid) == (5, 5, 6)  # no query, answer or posterior twice
+    # no query, answer or posterior twice (a posterior passed over is not there at all)
+    assert _counts(url, sid) == (5, 5, len({p["n_answers"] for p in export["snapshots"]}))
 
 
 def _speculated(url: str, sid: str, done: bool = True) -> set[tuple[int, str]]:
@@ -345,8 +352,11 @@ def test_a_study_runs_through_replicas_and_a_worker(postgres, tmp_path):
             assert (p["stage"], p["answers"], p["checks_answered"]) == ("complete", 3, 1)
             sid = p["session_id"]
             deadline = time.monotonic() + DEADLINE
-            while (export := _export(c0, sid, h))["session"]["status"] == "active" or len(export["snapshots"]) < 4:
-                assert time.monotonic() < deadline, export["session"]
+            # the learner may pass over a posterior whose answers came together (its newest
+            # resample makes the older one moot): the session's end and its last posterior
+            while not _ended_with_posterior(export := _export(c0, sid, h), 3):
+                assert time.monotonic() < deadline, (
+                    export["session"], [s["n_answers"] for s in export["snapshots"]])
                 time.sleep(0.2)
     finally:
         for server in replicas:
