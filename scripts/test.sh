@@ -34,6 +34,11 @@ fi
 # module and plugin module again (about 10 CPU-s of each worker's collection), and every `tpq serve`
 # the tests start compiles the modules that have none
 unset PYTHONDONTWRITEBYTECODE
+# one BLAS thread per test process, as `tpq` itself sets (app/cli.py): three pytest workers on two
+# cores with OpenBLAS's second thread each spinning doubled the CPU of the matrix-heavy tests
+# (the MAP-score reference: 25 CPU-s at two threads, 12 at one, the same wall time alone)
+export OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}" OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" \
+  MKL_NUM_THREADS="${MKL_NUM_THREADS:-1}"
 # the worked example of a domain plugin (docs/domains.md), which tests/system/test_plugins.py uses
 python -m pip install -q -e '.[test]' -e examples/tpq-line-world
 if [ "$quick" = 1 ]; then

@@ -6,8 +6,9 @@ server (:mod:`tests.postgres_support`), which refuses what SQLite takes (a NUL i
 a 500 there only). Properties: no 5xx, and every 4xx is JSON with a non-empty ``detail``.
 Most requests are sent with the path ids and the token of a real session that has a query
 waiting, so they get past authentication into the handlers; the others keep their generated ids.
-Long polls (``GET /query?wait=``, ``next/replay.viser?max_wait=``) are cut to half a second: this
-app computes no query, so a generated wait would only be waited out.
+Long polls (``GET /query?wait=``, ``next/replay.viser?max_wait=``) are cut to a tenth of a
+second: this app computes no query, so a generated wait would only be waited out (at half a
+second, the waits were most of the fuzzing's time).
 
 The app under test runs without the learning worker, so generated sessions are stored but no
 posterior is ever computed for them.
@@ -47,7 +48,7 @@ app = create_app(Settings(data_dir=_DIR, database_url=_URL, admin_token=ADMIN, r
                           session_rate=0))
 schema = schemathesis.openapi.from_asgi("/openapi.json", app)
 #: query parameters that hold a request open, and the longest wait let through
-_WAITS, _MAX_WAIT = ("wait", "max_wait"), 0.5
+_WAITS, _MAX_WAIT = ("wait", "max_wait"), 0.1
 
 
 def _real(data_dir: Path) -> dict[str, Any]:

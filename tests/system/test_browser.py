@@ -133,14 +133,15 @@ def test_mountain_car_session_answers_by_key_and_click(server: dict, page: Page)
     assert _stored_choice(server["db_url"], q4) == "skip"
     assert page.locator("#error").is_hidden()
 
-    # answer -> next replay drawn, over 10 answers (the backend prepared the next one ahead)
+    # answer -> next replay drawn, over 5 answers (the backend prepared the next one ahead; the
+    # latency over many answers is `scripts/browser_latency.py`'s, bench/results/browser-latency-*)
     times: list[float] = []
     query_times: list[float] = []
     frame_times: list[float] = []
     asked_times: list[float] = []
     arrived: list[float | None] = []
     qid = _query_id(page)
-    for i in range(10):
+    for i in range(5):
         wait_drawn(page)
         page.wait_for_timeout(400)  # a person watches; the server speculates meanwhile
         t0 = time.monotonic()
