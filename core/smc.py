@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -58,7 +58,8 @@ from core.likelihood import choice_targets, monte_carlo_log_likelihood
 from core.model import SMC_BLOCK_ITEMS, LearnerConfig, Posterior, Query, SMCEngineState
 from core.pseudo_marginal import answer_log_likelihoods, new_keys
 
-__all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEPTANCE"]
+__all__ = ["systematic_resample", "smc_init", "smc_update", "SMC", "TARGET_ACCEPTANCE",
+           "IndependenceProposal", "rejuvenate_pseudo_marginal"]
 
 #: the random walk's step scale is adapted towards this acceptance
 TARGET_ACCEPTANCE = 0.25
@@ -507,13 +508,11 @@ def rejuvenate_pseudo_marginal(
         wide = (rng.random(N) < config.smc_independent) & ~jump
         log_q = np.zeros(N)
         if wide.any():
-            mean = u.mean(axis=0)
-            cw = config.smc_independent_width * chol
-            draw = mean + _independent_draws(u.shape, config.smc_independent_df, rng) @ cw.T
-            proposal = np.where(wide[:, None], draw, proposal)
-            log_q = np.where(wide, _proposal_log_density(u, mean, cw, config.smc_independent_df)
-                             - _proposal_log_density(proposal, mean, cw,
-                                                     config.smc_independent_df), 0.0)
+            independence = IndependenceProposal(u.mean(axis=0), config.smc_independent_width
+                                                * chol, config.smc_independent_df)
+            proposal = np.where(wide[:, None], independence.draw(N, rng), proposal)
+            log_q = np.where(wide, independence.log_density(u)
+                             - independence.log_density(proposal), 0.0)
         ll_new = _answer_ll(domain, config, white.to_theta(proposal), queries, y, keys,
                             white.noise(proposal), rng)
         log_alpha = ((ll_new @ power + white.log_prior(proposal))
@@ -538,26 +537,30 @@ def rejuvenate_pseudo_marginal(
             _mean_or_nan(global_accepted))
 
 
-def _independent_draws(shape: tuple[int, ...], df: float, rng: np.random.Generator
-                       ) -> np.ndarray:
-    """Standard draws ``shape`` (n, P) of the independence proposal: Gaussian (``df`` 0) or
-    multivariate t with ``df`` degrees of freedom (a Gaussian over √(χ²_df / df))."""
-    z = rng.standard_normal(shape)
-    if df <= 0:
-        return z
-    return z / np.sqrt(rng.chisquare(df, size=shape[0]) / df)[:, None]
+@dataclass(frozen=True)
+class IndependenceProposal:
+    """The pseudo-marginal kernel's global move: draws around the particles' ``mean (P,)`` with
+    scale matrix ``chol`` ``(P, P)`` (lower-triangular) cholᵀ, Gaussian (``df`` 0) or a
+    multivariate t with ``df`` degrees of freedom; its density enters the acceptance."""
 
+    mean: np.ndarray
+    chol: np.ndarray
+    df: float
 
-def _proposal_log_density(x: np.ndarray, mean: np.ndarray, chol: np.ndarray, df: float
-                          ) -> np.ndarray:
-    """log density, up to a constant, of the independence proposal at every row of ``x (n, P)``:
-    N(mean, chol cholᵀ) (``df`` 0) or the multivariate t with ``df`` degrees of freedom, that
-    location and scale matrix."""
-    z = np.linalg.solve(chol, (x - mean).T)
-    r2 = (z * z).sum(axis=0)
-    if df <= 0:
-        return -0.5 * r2
-    return -0.5 * (df + x.shape[1]) * np.log1p(r2 / df)
+    def draw(self, n: int, rng: np.random.Generator) -> np.ndarray:
+        """``n`` draws ``(n, P)`` (a t draw is a Gaussian one over √(χ²_df / df))."""
+        z = rng.standard_normal((n, len(self.mean)))
+        if self.df > 0:
+            z = z / np.sqrt(rng.chisquare(self.df, size=n) / self.df)[:, None]
+        return self.mean + z @ self.chol.T
+
+    def log_density(self, x: np.ndarray) -> np.ndarray:
+        """log density, up to a constant, at every row of ``x (n, P)`` -> ``(n,)``."""
+        z = np.linalg.solve(self.chol, (x - self.mean).T)
+        r2 = (z * z).sum(axis=0)
+        if self.df <= 0:
+            return -0.5 * r2
+        return -0.5 * (self.df + x.shape[1]) * np.log1p(r2 / self.df)
 
 
 def _mean_or_nan(values: list[float]) -> float:

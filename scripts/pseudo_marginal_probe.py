@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from app.commands._args import domain_name, learner_setting  # noqa: E402
 from app.domains import session_domain  # noqa: E402
-from app.experiments.calibration import CALIBRATION_MODELS, CalibrationSpec, _config  # noqa: E402
+from app.experiments.calibration import CALIBRATION_MODELS, CalibrationSpec  # noqa: E402
 from core import smc  # noqa: E402
 from core.hmc import regularised_covariance  # noqa: E402
 from core.likelihood import choice_targets  # noqa: E402
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     spec = CalibrationSpec(args.domain, args.selector, args.answers, 1, args.seed,
                            settings=dict(args.settings))
-    config = _config(spec)
+    config = spec.config()
     if not config.smc_pseudo_marginal:
         p.error("the probes read the pseudo-marginal engine's keys: --set smc_pseudo_marginal=true")
     domain = session_domain(args.domain, config)
@@ -101,13 +101,12 @@ def main(argv: list[str] | None = None) -> int:
     chol = np.linalg.cholesky(regularised_covariance(u))
     mean = u.mean(axis=0)
     for width, df in WIDTHS:
-        cw = width * chol
-        draw = mean + smc._independent_draws((4 * len(u), u.shape[1]), df, rng) @ cw.T
+        independence = smc.IndependenceProposal(mean, width * chol, df)
+        draw = independence.draw(4 * len(u), rng)
         start = np.tile(u, (4, 1))
         log_alpha = (np.concatenate([summed(d, keys) for d in np.split(draw, 4)])
                      + white.log_prior(draw) - np.tile(own, 4) - white.log_prior(start)
-                     + smc._proposal_log_density(start, mean, cw, df)
-                     - smc._proposal_log_density(draw, mean, cw, df))
+                     + independence.log_density(start) - independence.log_density(draw))
         print(f"independence proposals, width {width:g}, df {df:g}: accepted "
               f"{np.minimum(1, np.exp(log_alpha)).mean():.3f}")
 

@@ -120,15 +120,6 @@ CALIBRATION_MODELS: dict[str, CalibrationModel] = {
 }
 
 
-def _config(spec: CalibrationSpec) -> LearnerConfig:
-    """The learner's (and the automated person's) configuration for ``spec``."""
-    model = CALIBRATION_MODELS[spec.model]
-    clash = {k for k, v in spec.settings.items() if k in model.settings and model.settings[k] != v}
-    if clash:
-        raise ValueError(f"model {spec.model!r} needs {', '.join(f'{k}={model.settings[k]}' for k in sorted(clash))}")
-    return LearnerConfig.for_domain(get_domain(spec.domain), **{**model.settings, **spec.settings})
-
-
 @dataclass(frozen=True)
 class CalibrationSpec:
     domain: str
@@ -140,6 +131,18 @@ class CalibrationSpec:
     #: overrides of the domain's ``LearnerConfig`` (learner and automated person)
     settings: dict[str, bool | int | float] = field(default_factory=dict)
 
+    def config(self) -> LearnerConfig:
+        """The learner's (and the automated person's) configuration; ``ValueError`` for a
+        setting the model fixes otherwise."""
+        model = CALIBRATION_MODELS[self.model]
+        clash = {k for k, v in self.settings.items()
+                 if k in model.settings and model.settings[k] != v}
+        if clash:
+            raise ValueError(f"model {self.model!r} needs "
+                             f"{', '.join(f'{k}={model.settings[k]}' for k in sorted(clash))}")
+        return LearnerConfig.for_domain(get_domain(self.domain),
+                                        **{**model.settings, **self.settings})
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
@@ -150,7 +153,7 @@ class CalibrationSpec:
 
 def run_replicate(spec: CalibrationSpec, replicate: int) -> dict[str, Any]:
     """One replicate: the truth, the session, the ranks -> a JSON-able record."""
-    config = _config(spec)
+    config = spec.config()
     domain = session_domain(spec.domain, config)
     model = CALIBRATION_MODELS[spec.model]
     seed = spec.seed + replicate
@@ -178,7 +181,7 @@ def replicate_path(out: Path, replicate: int) -> Path:
 def prior_variance(spec: CalibrationSpec, n: int = 4096) -> np.ndarray:
     """The prior variance of every identified coordinate ``(C,)``, from ``n`` draws of the
     model's truth sampler (a fixed seed: the same figure for every run)."""
-    config = _config(spec)
+    config = spec.config()
     domain = session_domain(spec.domain, config)
     model = CALIBRATION_MODELS[spec.model]
     rng = np.random.default_rng(0)
@@ -230,7 +233,7 @@ def run_calibration(out: Path, spec: CalibrationSpec, jobs: int = 1, progress: b
     summary.json and ranks.png; returns the summary."""
     if spec.model not in CALIBRATION_MODELS:
         raise ValueError(f"unknown model {spec.model!r}; known: {', '.join(CALIBRATION_MODELS)}")
-    _config(spec)  # refuse a setting the model cannot have before any work
+    spec.config()  # refuse a setting the model cannot have before any work
     meta = out / "calibration.json"
     if meta.exists():  # more replicates of the same calibration extend it
         old = json.loads(meta.read_text())
