@@ -58,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
 
     print(f"tpq serve: database {settings.database_url}; http://{args.host}:{args.port}/docs", flush=True)
     # a stop waits this long for open requests (a replay held open for the next query may wait
-    # for minutes), then the learner finishes its task and the worker processes are ended
+    # for minutes), then the worker processes are ended and the learner's threads stop
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
                 timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S)
     return 0

@@ -25,7 +25,7 @@ class Learner(Protocol):
         ...
 
     def stop(self, timeout: float | None = 60.0) -> None:
-        """Finish the running task, drop the rest (they are recomputed on the next start);
+        """End the running work, drop the rest (they are recomputed on the next start);
         nothing that fails from here on marks a session failed."""
         ...
 

@@ -128,27 +128,27 @@ class EmbeddedLearner:
         self._backoff.start()
 
     def stop(self, timeout: float | None = 60.0) -> None:
-        """Finish the running task, drop the rest (they are recomputed on the next start).
+        """End the running task, drop the rest (they are recomputed on the next start).
 
         Nothing that fails from here on marks a session failed: a stop of any kind leaves every
         session as the database says it stands, to be resumed by the next start. The jobs that
-        wait for a worker are cancelled first: a thread waiting for one of them (the evaluator
-        behind every active session's speculations) ends at once instead of after all of them.
-        The jobs running in worker processes are ended with them: nobody would write their
-        results, so a stop takes one task of the learner thread, not one resample per worker.
+        wait for a worker are cancelled, and the ones running in worker processes are ended
+        with their processes, before the threads are joined: nobody would write their results
+        (a job is pure: only a start would use it), and a thread waiting for one then ends its
+        task at once. So a stop takes what the learner's own threads compute in-process, not a
+        resample or an evaluation in a worker (one of which kept a stop waiting past 25 s on a
+        busy machine).
         """
         self._stopping = True
         for tasks in (self._learner_tasks, self._evaluator_tasks):
             tasks.put((-1, 0.0, next(self._seq), _STOP))
         self._backoff.stop(timeout)
         if self._compute is not None:
-            self._compute.close()
+            self._compute.shutdown(finish=False)
         for thread in self._threads:
             thread.join(timeout)
         self._threads = []
-        if self._compute is not None:  # what the workers compute now only a start would use
-            self._compute.shutdown(finish=False)
-            self._compute = None
+        self._compute = None
 
     def running(self) -> bool:
         """Whether the learner thread is alive (started and not stopped or dead)."""

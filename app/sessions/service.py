@@ -103,7 +103,7 @@ class Service(PolicyFiles):
         self.learner.start(resume)
 
     def stop(self, timeout: float | None = 60.0) -> None:
-        """Finish the running task, drop the rest (they are recomputed on the next start).
+        """Stop the learner: its running work ends, the rest waits for the next start.
 
         Nothing that fails from here on marks a session failed: a stop of any kind leaves every
         session as the database says it stands, to be resumed by the next start.

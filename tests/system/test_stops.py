@@ -171,6 +171,43 @@ def test_a_stop_of_the_process_group_mid_resample_leaves_the_session_resumable(t
     assert "BrokenProcessPool" not in server.log()
 
 
+def test_a_stop_ends_an_evaluation_running_in_a_worker_instead_of_waiting_for_it(tmp_path):
+    """SIGTERM to the server alone while its worker processes estimate the MAP policies' returns
+    (Bicycle, 1000 episodes: about 40 s on a quiet machine): the jobs end with their processes,
+    the stop does not wait for it, and the estimate is left for the next start."""
+    url = db_url(tmp_path)
+    server = Server(tmp_path / "unused.sqlite3", tmp_path / "serve.log", workers=2,
+                    database=url)
+    server.start()
+    engine = make_engine(url)
+    try:
+        with httpx.Client(base_url=server.url, timeout=30) as c:
+            r = c.post(API, json={"domain": "bicycle", "selector": "random", "expert": "automated",
+                                  "seed": 2, "max_queries": 1,
+                                  "settings": TINY | {"eval_episodes": 1000}})
+            assert r.status_code == 201, r.text
+            sid, h = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
+            _status(c, sid, h, lambda s: s["status"] == "finished")
+        time.sleep(1.0)  # both workers estimate: the first evaluation since the first step
+        workers = _children(server.proc.pid)
+        started = time.monotonic()
+        server.proc.send_signal(signal.SIGTERM)
+        code = server.proc.wait(120)
+        seconds = time.monotonic() - started
+        assert code in (0, -signal.SIGTERM), server.log()[-3000:]
+        assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+        with engine.connect() as conn:
+            estimated = conn.execute(text(
+                "SELECT count(estimated_return) FROM posterior_snapshots")).scalar()
+    finally:
+        if server.running():
+            server.kill()
+        engine.dispose()
+    assert estimated == 0, "an evaluation finished before the stop: the test stopped nothing"
+    assert seconds < 15.0, seconds
+    assert "Traceback" not in server.log(), server.log()[-3000:]
+
+
 def _wait_query(c: httpx.Client, sid: str, h: dict[str, str]) -> dict:
     deadline = time.monotonic() + DEADLINE
     while (r := c.get(f"{API}/{sid}/query", headers=h)).status_code == 202:
