@@ -171,6 +171,19 @@ def test_a_stop_of_the_process_group_mid_resample_leaves_the_session_resumable(t
     assert "BrokenProcessPool" not in server.log()
 
 
+def _sigterm_seconds(server: Server) -> float:
+    """SIGTERM to the server alone: the seconds until it has exited, after checking that it
+    exited cleanly and that no learner process outlived it."""
+    workers = _children(server.proc.pid)
+    started = time.monotonic()
+    server.proc.send_signal(signal.SIGTERM)
+    code = server.proc.wait(120)
+    seconds = time.monotonic() - started
+    assert code in (0, -signal.SIGTERM), server.log()[-3000:]
+    assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+    return seconds
+
+
 def test_a_stop_ends_an_evaluation_running_in_a_worker_instead_of_waiting_for_it(tmp_path):
     """SIGTERM to the server alone while its worker processes estimate the MAP policies' returns
     (Bicycle, 1000 episodes: about 40 s on a quiet machine): the jobs end with their processes,
@@ -189,13 +202,7 @@ def test_a_stop_ends_an_evaluation_running_in_a_worker_instead_of_waiting_for_it
             sid, h = r.json()["id"], {"Authorization": f"Bearer {r.json()['token']}"}
             _status(c, sid, h, lambda s: s["status"] == "finished")
         time.sleep(1.0)  # both workers estimate: the first evaluation since the first step
-        workers = _children(server.proc.pid)
-        started = time.monotonic()
-        server.proc.send_signal(signal.SIGTERM)
-        code = server.proc.wait(120)
-        seconds = time.monotonic() - started
-        assert code in (0, -signal.SIGTERM), server.log()[-3000:]
-        assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+        seconds = _sigterm_seconds(server)
         with engine.connect() as conn:
             estimated = conn.execute(text(
                 "SELECT count(estimated_return) FROM posterior_snapshots")).scalar()
@@ -304,13 +311,7 @@ def _stop_seconds(tmp_path: Path, url: str, n: int) -> float:
                 break
             assert time.monotonic() < deadline, "the learner wrote no steps"
             time.sleep(0.05)
-        workers = _children(server.proc.pid)
-        started = time.monotonic()
-        server.proc.send_signal(signal.SIGTERM)
-        code = server.proc.wait(120)
-        seconds = time.monotonic() - started
-        assert code in (0, -signal.SIGTERM), server.log()[-3000:]
-        assert _wait_gone(workers, 10) == [], "a learner process outlived the stop"
+        seconds = _sigterm_seconds(server)
         with engine.connect() as conn:
             states = dict(conn.execute(text(
                 "SELECT status, count(*) FROM sessions GROUP BY status")).all())
