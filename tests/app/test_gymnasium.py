@@ -16,10 +16,9 @@ from app import domains as app_domains  # noqa: E402
 from app.domains import GYMNASIUM_TARGETS, check_domain, domain_names, get_domain  # noqa: E402
 from core.domains.cart_pole import CartPole, gymnasium_target_weights  # noqa: E402
 from core.domains.gym_adapter import GymnasiumDomain  # noqa: E402
-from core.expert import AutomatedExpert  # noqa: E402
-from core.model import LearnerConfig  # noqa: E402
-from core.protocol import automated_session, target_and_uniform_returns  # noqa: E402
+from core.protocol import target_and_uniform_returns  # noqa: E402
 from core.rollout import episode_returns, rollout  # noqa: E402
+from tests.learning_support import normalised_map_returns  # noqa: E402
 from tests.sessions_support import client  # noqa: E402
 
 
@@ -191,23 +190,9 @@ def _api_checks(client) -> None:
     assert r.status_code == 201, r.text
 
 
-def _normalised_map_returns(name: str, selector: str, queries: int, seed: int,
-                            at: tuple[int, ...], **settings) -> list[float]:
-    d = get_domain(name)
-    config = LearnerConfig.for_domain(d, **settings)
-    target, uniform = target_and_uniform_returns(d, 50, np.random.default_rng(123)).mean(axis=1)
-    out = []
-    for n, posterior, _, _ in automated_session(d, config, selector, seed, queries,
-                                                AutomatedExpert(d, config)):
-        if n in at:
-            r = episode_returns(d, posterior.map_theta, 50, np.random.default_rng(7))[0].mean()
-            out.append(float((r - uniform) / (target - uniform)))
-    return out
-
-
 @pytest.mark.slow
 def test_ebc_teaches_gymnasium_cart_pole_in_30_queries():
     """The automated expert with tpq's own Cart-Pole target (mapped) teaches CartPole-v1:
     the MAP's return goes from about uniform's to the target's 500 (4 seeds measured: 1.0)."""
-    before, after = _normalised_map_returns("gymnasium:CartPole-v1", "ebc", 30, 0, (0, 30))
+    before, after = normalised_map_returns("gymnasium:CartPole-v1", "ebc", 30, 0, (0, 30))
     assert before < 0.2 and after >= 0.9, (before, after)

@@ -17,12 +17,10 @@ from app import domains as app_domains  # noqa: E402
 from app.domains import check_domain, domain_names, get_domain  # noqa: E402
 from app.sessions.policy_file import _domain  # noqa: E402
 from core.domains.gym_adapter import GymnasiumDomain  # noqa: E402
-from core.expert import AutomatedExpert  # noqa: E402
-from core.model import LearnerConfig  # noqa: E402
 from core.policy import probs  # noqa: E402
-from core.protocol import automated_session, target_and_uniform_returns  # noqa: E402
 from core.rollout import episode_returns  # noqa: E402
 from tests import gym_reach2d  # noqa: E402
+from tests.learning_support import normalised_map_returns  # noqa: E402
 
 NAME = "gymnasium:" + gym_reach2d.ENV_ID
 
@@ -179,15 +177,9 @@ def test_the_automated_expert_teaches_a_2d_observation_from_seeded_starts(target
     well above it by 10 queries. Measured: −0.43 at 0, 0.48 at 10 (seed 0; seeds 1 and 2: 0.38
     and 0.26 at 10). LunarLander's own learning is an experiment (docs/results.md, "Gymnasium
     tasks"), 400–500 s a run."""
-    d = get_domain("gymnasium:" + gym_reach2d.SEEDED_ID)
+    name = "gymnasium:" + gym_reach2d.SEEDED_ID
+    d = get_domain(name)
     assert d.start_mode == "seed" and d.stateful and d.obs_shape == (2, 2)
-    config = LearnerConfig.for_domain(d, segment_length=10, n_chains=8)
-    d = config.domain_view(d)
-    target, uniform = target_and_uniform_returns(d, 50, np.random.default_rng(123)).mean(axis=1)
-    out = {}
-    for n, posterior, _, _ in automated_session(d, config, "random", 0, 10,
-                                                AutomatedExpert(d, config)):
-        if n in (0, 10):
-            r = episode_returns(d, posterior.map_theta, 50, np.random.default_rng(7))[0].mean()
-            out[n] = float((r - uniform) / (target - uniform))
-    assert out[10] >= 0.3 and out[10] > out[0] + 0.5, out
+    before, after = normalised_map_returns(name, "random", 10, 0, (0, 10), segment_length=10,
+                                           n_chains=8)
+    assert after >= 0.3 and after > before + 0.5, (before, after)
